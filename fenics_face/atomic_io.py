@@ -1,0 +1,59 @@
+"""Writing result files atomically: a reader never sees a half-written file.
+
+Each file is written under a temporary name in the same folder and moved into place with
+``os.replace`` once complete; on any error the temporary file is removed and the old file
+(if any) is left untouched.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path):
+    """Yields a temporary path next to ``path``; on success it replaces ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_directory_files(folder: str | Path):
+    """Yields a temporary folder; on success every file in it is moved into ``folder``.
+
+    For file groups that refer to each other by name (XDMF + HDF5): they are written
+    with their final names in the temporary folder, then moved, the data files first.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".partial.", dir=folder))
+    try:
+        yield tmp
+        files = sorted(tmp.iterdir(), key=lambda p: p.suffix in (".xdmf", ".json"))
+        for f in files:
+            os.replace(f, folder / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_json(path: str | Path, data) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def write_text(path: str | Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)

@@ -1,0 +1,194 @@
+"""Forward benchmark: one Newton equilibrium solve, fenics-face against the scikit-fem reference.
+
+    python -m fenics_face.bench_forward [--size-m H] [--repeats N] [--columns K]
+    fenics-face bench forward [...]
+
+On a gmsh box of 0.1 x 0.1 x 0.02 m (default mesh size 4.3 mm: ~3,200 nodes, ~13,700 tets),
+clamped at z = 0, uniform E = 60 kPa, nu = 0.4, with a point load of (0.3, 0.2, -1.0) N on
+the node nearest the centre of the top face, both implementations solve the same
+Neo-Hookean equilibrium from rest to the same relative residual tolerance (1e-10):
+
+* fenics-face: ``QuasiStaticSolver.solve`` (DOLFINx assembly, MUMPS LDL^T). The model is
+  built once (its forms are JIT-compiled then) and one untimed warm-up solve is made;
+  each timed run then builds a fresh solver (so MUMPS' symbolic analysis is included)
+  and solves from zero displacement.
+* reference: ``tests/skfem_reference.py``, ``NeoHookeanReference.solve`` (NumPy
+  assembly, SuperLU), its set-up likewise made once outside the timing.
+
+Every timed quantity is the best of ``--repeats`` runs (the machine may be shared). Then,
+at the fenics-face solution: one back-substitution with the kept factorization, a batched
+solve of ``--columns`` right-hand sides (cost per column), and the material sensitivity
+dR/dmu (its assembly, then one product G @ v followed by one back-substitution).
+
+The reference lives in the repository's tests/ folder and needs scikit-fem (the ``test``
+extra), so this benchmark runs from a source checkout only.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+BOX_M = (0.1, 0.1, 0.02)
+DEFAULT_SIZE_M = 0.0043
+YOUNGS_PA = 60e3
+POISSON = 0.4
+LOAD_N = np.array([0.3, 0.2, -1.0])
+RTOL = 1e-10
+
+
+def load_reference():
+    """The ``skfem_reference`` module from the checkout's tests/ folder (needs scikit-fem)."""
+    import fenics_face
+
+    path = Path(fenics_face.__file__).resolve().parents[1] / "tests" / "skfem_reference.py"
+    if not path.is_file():
+        raise InputError(path, "not found: the forward benchmark needs the repository's tests/ folder "
+                               "(the scikit-fem reference); run it from a source checkout")
+    try:
+        import skfem  # noqa: F401
+    except ImportError:
+        raise InputError("scikit-fem", "not installed: the forward benchmark needs it, from the test "
+                                       "extras (pip install -e '.[test]')") from None
+    spec = importlib.util.spec_from_file_location("skfem_reference", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def best_of(repeats: int, fn):
+    """(best wall time in s, result of the last call) over ``repeats`` calls of fn()."""
+    best, out = np.inf, None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=prog or "fenics-face bench forward",
+        description="Time one Newton equilibrium solve (rtol 1e-10) with fenics-face and with the "
+                    "scikit-fem reference on the same gmsh box (0.1 x 0.1 x 0.02 m, clamped at z = 0, "
+                    "E = 60 kPa, nu = 0.4, a (0.3, 0.2, -1.0) N point load on the top centre node), "
+                    "plus back-substitution and material-sensitivity costs. Needs the repository's "
+                    "tests/ folder and scikit-fem (test extras).")
+    p.add_argument("--size-m", type=float, default=DEFAULT_SIZE_M,
+                   help=f"gmsh mesh size h in m (default {DEFAULT_SIZE_M}: ~13,700 tets)")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per quantity, best kept (default 3)")
+    p.add_argument("--columns", type=int, default=100,
+                   help="right-hand sides in the batched solve (default 100)")
+    return p
+
+
+def main(argv=None, prog: str | None = None) -> int:
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    if not (args.size_m > 0.0 and np.isfinite(args.size_m)):
+        parser.error("--size-m must be a positive length in m")
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
+    if args.columns < 1:
+        parser.error("--columns must be at least 1")
+
+    ref_mod = load_reference()
+    from .model import FleshModel, Material
+    from .quasi_static import QuasiStaticSolver
+
+    R = args.repeats
+    lx, ly, lz = BOX_M
+    points, tets = ref_mod.gmsh_box_mesh(lx, ly, lz, args.size_m)
+    n_nodes, n_tets = len(points), len(tets)
+    bottom = np.flatnonzero(np.abs(points[:, 2]) < 1e-9 * lz)
+    top = np.flatnonzero(np.abs(points[:, 2] - lz) < 1e-9 * lz)
+    load_node = int(top[np.argmin(np.hypot(points[top, 0] - lx / 2, points[top, 1] - ly / 2))])
+    forces = np.zeros((n_nodes, 3))
+    forces[load_node] = LOAD_N
+
+    print(f"mesh: gmsh box {lx} x {ly} x {lz} m, size h = {args.size_m * 1e3:.2f} mm: "
+          f"{n_nodes} nodes, {n_tets} tets, {3 * n_nodes} dofs ({3 * len(bottom)} clamped at z = 0)")
+    print(f"material: E = {YOUNGS_PA / 1e3:.0f} kPa, nu = {POISSON}; load: ({LOAD_N[0]}, {LOAD_N[1]}, "
+          f"{LOAD_N[2]}) N on node {load_node} at ({points[load_node, 0]:.4f}, {points[load_node, 1]:.4f}, "
+          f"{points[load_node, 2]:.4f}) m; Newton rtol {RTOL:.0e}")
+    print(f"timings: best of {R} runs each")
+
+    # ---- fenics-face: build once (JIT compile here), warm up, then time fresh solves ----
+    t0 = time.perf_counter()
+    model = FleshModel(points, tets, Material.uniform(n_tets, YOUNGS_PA, POISSON))
+    build_s = time.perf_counter() - t0
+    f_dofs = model.to_dofs(forces)
+    QuasiStaticSolver(model, bottom).solve(f_dofs, rtol=RTOL)  # warm-up, untimed
+
+    def ff_solve():
+        return QuasiStaticSolver(model, bottom).solve(f_dofs, rtol=RTOL)
+
+    ff_s, ff_res = best_of(R, ff_solve)
+
+    # ---- reference ----
+    mu, lam = ref_mod.lame_from_young_poisson(YOUNGS_PA, POISSON)
+    t0 = time.perf_counter()
+    ref = ref_mod.NeoHookeanReference(points, tets, mu, lam)
+    ref_setup_s = time.perf_counter() - t0
+    fixed_dofs = (3 * bottom[:, None] + np.arange(3)).ravel()
+    ref_s, (u_ref, ref_its, _) = best_of(R, lambda: ref.solve(fixed_dofs, 0.0, forces.ravel(), rtol=RTOL))
+
+    perm = model.node_dofs(np.arange(n_nodes))  # DOLFINx dof array [perm] -> 3 * node + component
+    u_ff = ff_res.u[perm]
+    rel = float(np.linalg.norm(u_ff - u_ref) / np.linalg.norm(u_ref))
+    print(f"fenics-face: model build {build_s:.2f} s (forms JIT-compiled, or loaded from the FFCx "
+          f"cache; excluded below), then one untimed warm-up solve")
+    print(f"fenics-face solve: {ff_s:.3f} s, {ff_res.iterations} Newton iterations, "
+          f"final residual {ff_res.residual_history[-1]:.2e} N")
+    print(f"scikit-fem reference: set-up {ref_setup_s:.2f} s (excluded below)")
+    print(f"scikit-fem solve: {ref_s:.3f} s, {ref_its} Newton iterations")
+    print(f"solutions agree: relative L2 difference {rel:.2e} (max |u| = "
+          f"{1e3 * np.linalg.norm(u_ref.reshape(-1, 3), axis=1).max():.3f} mm)")
+
+    # ---- linear solves with the kept factorization at the solution ----
+    t0 = time.perf_counter()
+    fact = ff_res.factorization()
+    fact_s = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    free = np.ones(model.num_dofs, dtype=bool)
+    free[model.node_dofs(bottom)] = False
+    rhs = rng.standard_normal(model.num_dofs) * free
+    per_run = 10
+    one_s, _ = best_of(R, lambda: [fact.solve(rhs) for _ in range(per_run)])
+    B = rng.standard_normal((model.num_dofs, args.columns)) * free[:, None]
+    many_s, X = best_of(R, lambda: fact.solve_many(B))
+    x_check = fact.solve(B[:, 0])
+    print(f"factorization at the solution (tangent assembly + MUMPS LDL^T): {fact_s * 1e3:.1f} ms")
+    print(f"one back-substitution (Factorization.solve): {one_s / per_run * 1e3:.3f} ms "
+          f"(mean of {per_run} per run)")
+    print(f"batched solve (solve_many, {args.columns} columns): {many_s * 1e3:.1f} ms total, "
+          f"{many_s / args.columns * 1e3:.3f} ms per column "
+          f"(matches solve to {np.linalg.norm(X[:, 0] - x_check) / np.linalg.norm(x_check):.1e})")
+
+    # ---- material sensitivity ----
+    model.set_displacement(ff_res.u)
+    model.material_sensitivities()  # first call JIT-compiles the sensitivity forms: untimed
+    sens_s, (G_mu, _) = best_of(R, model.material_sensitivities)
+    v = rng.standard_normal(n_tets)
+
+    def product():
+        r = G_mu @ v
+        r[~free] = 0.0
+        return -fact.solve(r)
+
+    prod_s, _ = best_of(R, product)
+    print(f"material sensitivities at the solution: assembling dR/dmu and dR/dlam ({G_mu.shape[0]} x "
+          f"{G_mu.shape[1]} each, one call) {sens_s * 1e3:.1f} ms (after an untimed JIT warm-up)")
+    print(f"one sensitivity product (G @ v, then one back-substitution): {prod_s * 1e3:.3f} ms")
+    print(f"speedup vs scikit-fem: {ref_s / ff_s:.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(prog="python -m fenics_face.bench_forward"))

@@ -1,0 +1,183 @@
+"""Everything that depends on the DOLFINx version lives here (written for DOLFINx 0.5.2).
+
+Newer DOLFINx renamed much of this API (``functionspace``, ``bb_tree``, ``Function.x``
+layout, ``create_matrix`` signatures...). The rest of fenics-face calls only these
+helpers, so a port to a newer DOLFINx touches this file alone.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+
+import numpy as np
+import scipy.sparse
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.fem
+import dolfinx.fem.petsc
+import dolfinx.geometry
+import dolfinx.mesh
+
+DOLFINX_VERSION = dolfinx.__version__
+
+
+def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=MPI.COMM_WORLD) -> dolfinx.mesh.Mesh:
+    """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4)."""
+    domain = ufl.Mesh(ufl.VectorElement("Lagrange", ufl.tetrahedron, 1))
+    x = np.ascontiguousarray(points, dtype=np.float64)
+    cells = np.ascontiguousarray(tets, dtype=np.int64)
+    if comm.rank != 0:
+        x = np.empty((0, 3), dtype=np.float64)
+        cells = np.empty((0, 4), dtype=np.int64)
+    return dolfinx.mesh.create_mesh(comm, cells, x, domain)
+
+
+@contextlib.contextmanager
+def _quiet_jit():
+    """FFCx drives the C compiler through setuptools, which logs each step at INFO level
+    on the root logger; silence that while JIT compilation may happen."""
+    logging.disable(logging.INFO)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def vector_p1_space(mesh):
+    with _quiet_jit():
+        return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", 1))
+
+
+def scalar_p1_space(mesh):
+    with _quiet_jit():
+        return dolfinx.fem.FunctionSpace(mesh, ("Lagrange", 1))
+
+
+def dg0_space(mesh):
+    with _quiet_jit():
+        return dolfinx.fem.FunctionSpace(mesh, ("DG", 0))
+
+
+def original_node_to_block(mesh, V, num_nodes: int) -> np.ndarray:
+    """For each of the ``num_nodes`` input nodes (as given to create_tet_mesh), the block
+    (node) dof of V, or -1 for a node that no cell uses (DOLFINx drops those).
+
+    P1 dofs and geometry nodes sit on the same vertices in the same local order, so the
+    cell-wise dofmaps give the correspondence.
+    """
+    tdim = mesh.topology.dim
+    num_cells = mesh.topology.index_map(tdim).size_local
+    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[:num_cells]
+    dofs = V.dofmap.list.array.reshape(-1, 4)[:num_cells]
+    igi = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+    out = np.full(num_nodes, -1, dtype=np.int64)
+    out[igi[geom.ravel()]] = dofs.ravel()
+    return out
+
+
+def original_cell_index(mesh) -> np.ndarray:
+    """For each local cell of the DOLFINx mesh, its row in the input tets array."""
+    tdim = mesh.topology.dim
+    n = mesh.topology.index_map(tdim).size_local
+    return np.asarray(mesh.topology.original_cell_index, dtype=np.int64)[:n]
+
+
+def dg0_cell_dofs(W) -> np.ndarray:
+    """DG0 dof of each local cell."""
+    return W.dofmap.list.array.reshape(-1)
+
+
+def function_array(f: dolfinx.fem.Function) -> np.ndarray:
+    """The local values of a Function (owned + ghosts), as a writable NumPy view."""
+    return f.x.array
+
+
+def scatter_forward(f: dolfinx.fem.Function) -> None:
+    f.x.scatter_forward()
+
+
+def compile_form(expr):
+    """JIT-compile a UFL form (cached by FFCx in ~/.cache/fenics), quietly."""
+    with _quiet_jit():
+        return dolfinx.fem.form(expr)
+
+
+def assemble_scalar(form) -> float:
+    local = dolfinx.fem.assemble_scalar(form)
+    return form.mesh.comm.allreduce(local, op=MPI.SUM) if hasattr(form, "mesh") else local
+
+
+def create_petsc_matrix(form):
+    return dolfinx.fem.petsc.create_matrix(form)
+
+
+def create_petsc_vector(form):
+    return dolfinx.fem.petsc.create_vector(form)
+
+
+def assemble_petsc_matrix(A, form, bcs=(), diagonal: float = 1.0):
+    A.zeroEntries()
+    dolfinx.fem.petsc.assemble_matrix(A, form, bcs=list(bcs), diagonal=diagonal)
+    A.assemble()
+    return A
+
+
+def assemble_petsc_vector(b, form):
+    with b.localForm() as loc:
+        loc.set(0.0)
+    dolfinx.fem.petsc.assemble_vector(b, form)
+    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    return b
+
+
+def dirichlet_bc_blocks(V, blocks: np.ndarray, values: dolfinx.fem.Function):
+    """A DirichletBC fixing all components of the given block (node) dofs to ``values``."""
+    return dolfinx.fem.dirichletbc(values, np.asarray(blocks, dtype=np.int32))
+
+
+def petsc_to_scipy(A) -> scipy.sparse.csr_matrix:
+    """A serial PETSc AIJ matrix as a SciPy CSR matrix (a copy)."""
+    indptr, indices, data = A.getValuesCSR()
+    return scipy.sparse.csr_matrix((data.copy(), indices.copy(), indptr.copy()), shape=A.getSize())
+
+
+def bounding_box_tree(mesh):
+    return dolfinx.geometry.BoundingBoxTree(mesh, mesh.topology.dim)
+
+
+def cells_containing(mesh, tree, points: np.ndarray):
+    """For each point, the local cells whose closure contains it (an adjacency list)."""
+    candidates = dolfinx.geometry.compute_collisions(tree, points)
+    return dolfinx.geometry.compute_colliding_cells(mesh, candidates, points)
+
+
+def closest_cells(mesh, tree, points: np.ndarray) -> np.ndarray:
+    """For each point, the nearest local cell."""
+    midpoint_tree = dolfinx.geometry.create_midpoint_tree(
+        mesh, mesh.topology.dim, np.arange(mesh.topology.index_map(mesh.topology.dim).size_local, dtype=np.int32))
+    return dolfinx.geometry.compute_closest_entity(tree, midpoint_tree, mesh, points)
+
+
+def cell_vertex_coordinates(mesh) -> np.ndarray:
+    """(num_cells, 4, 3) coordinates of each local cell's geometry nodes."""
+    n = mesh.topology.index_map(mesh.topology.dim).size_local
+    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[:n]
+    return mesh.geometry.x[geom]
+
+
+def cell_block_dofs(V) -> np.ndarray:
+    """(num_cells, 4) block dofs of each local cell (same local order as the geometry)."""
+    return V.dofmap.list.array.reshape(-1, 4)
+
+
+def write_xdmf_functions(path, mesh, functions) -> None:
+    """One XDMF (+ .h5) file with the mesh and P1 / DG0 functions (written at t = 0)."""
+    import dolfinx.io
+
+    with dolfinx.io.XDMFFile(mesh.comm, str(path), "w") as xdmf:
+        xdmf.write_mesh(mesh)
+        for f in functions:
+            xdmf.write_function(f, 0.0)

@@ -1,0 +1,199 @@
+"""The forward maps x(f) and x(p) of the paper and their exact Jacobians.
+
+For one target, x(f) solves the quasi-static equilibrium R(u) = dPi/du(u) - E f = 0 with
+forces f (N) on the control nodes (E injects them into the dof vector), then observes the
+embedded skin: x = obs(u). Differentiating the equilibrium,
+
+    dx/df = D K^-1 E,            dx/dp = -D K^-1 dR/dp,
+
+with K the tangent at the converged u, D = d obs/du (sampling operator B and, when used,
+the normals' Jacobian) and dR/dp from the UFL material derivative. Both reuse the MUMPS
+factorization of K kept from the converged solve: no refactorization per product.
+
+The optimizer works in scaled, dimensionless variables: residuals are divided by
+``length_scale * sqrt(n_skin_vertices)`` (so half the squared norm is half the mean
+squared error in units of length_scale^2), forces by ``force_scale`` (N), and materials
+are p = (log(mu / mu_0), log(lambda / lambda_0)) on the optimized tets (mu_0, lambda_0
+the initial material), which keeps them positive and is zero at the start.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse
+
+from .errors import InputError, SolverError
+from .levenberg_marquardt import JacobianOperator
+from .model import FleshModel, Material
+from .observations import SkinObservation
+from .quasi_static import QuasiStaticSolver, SolveResult
+
+
+@dataclass
+class TargetState:
+    """One sculpted target and the simulation that tries to reach it."""
+
+    name: str
+    positions: np.ndarray                 # (n, 3) target skin positions, m
+    y: np.ndarray                         # stacked target observation
+    forces: np.ndarray                    # dof array, N (non-zero on control nodes only)
+    control_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    u: np.ndarray | None = None           # last equilibrium (dof array, m)
+    result: SolveResult | None = None     # solve at the current parameters
+
+
+class FaceProblem:
+    """Model + solver + skin observation + targets, with the scaled forward maps."""
+
+    def __init__(self, model: FleshModel, solver: QuasiStaticSolver, observation: SkinObservation,
+                 targets: dict[str, np.ndarray], *, optimized_tets: np.ndarray,
+                 length_scale: float = 1e-3, force_scale: float | None = None,
+                 newton_rtol: float = 1e-10):
+        self.model = model
+        self.solver = solver
+        self.obs = observation
+        self.newton_rtol = newton_rtol
+        self.length_scale = float(length_scale)
+        self.residual_scale = 1.0 / (self.length_scale * np.sqrt(observation.num_vertices))
+        if force_scale is None:
+            # The force that moves a node of a typical tet by length_scale: E * h * length.
+            edges = model.points[model.tets[:, 1]] - model.points[model.tets[:, 0]]
+            h = float(np.mean(np.linalg.norm(edges, axis=1)))
+            mu, lam = float(np.mean(model.material.mu)), float(np.mean(model.material.lam))
+            E = mu * (3.0 * lam + 2.0 * mu) / (lam + mu)
+            force_scale = E * h * self.length_scale
+        self.force_scale = float(force_scale)
+        self.optimized_tets = np.flatnonzero(np.asarray(optimized_tets, dtype=bool)) \
+            if np.asarray(optimized_tets).dtype == bool else np.asarray(optimized_tets, dtype=np.int64)
+        self.initial_material = model.material
+        self.rest_obs = observation(np.zeros(model.num_dofs))
+        self.targets = {
+            name: TargetState(name, np.asarray(pos, float), observation.of_positions(np.asarray(pos, float)),
+                              np.zeros(model.num_dofs))
+            for name, pos in targets.items()}
+        self.newton_iterations = 0
+        self.forward_solves = 0
+
+    # ------------------------------------------------------------------ basics
+    def solve_target(self, target: TargetState, forces: np.ndarray) -> SolveResult:
+        """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u."""
+        result = self.solver.solve(forces, u0=target.u, rtol=self.newton_rtol)
+        self.forward_solves += 1
+        self.newton_iterations += result.iterations
+        return result
+
+    def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
+        return self.residual_scale * (self.obs(u) - target.y)
+
+    def skin_positions(self, u: np.ndarray) -> np.ndarray:
+        return self.obs.sampler.positions(u)
+
+    def control_dofs(self, nodes: np.ndarray) -> np.ndarray:
+        return self.model.node_dofs(nodes)
+
+    # ------------------------------------------------------------------ materials
+    def material_parameters(self) -> np.ndarray:
+        """p = [log(mu / mu_0); log(lambda / lambda_0)] on the optimized tets."""
+        m, m0 = self.model.material, self.initial_material
+        ot = self.optimized_tets
+        return np.concatenate([np.log(m.mu[ot] / m0.mu[ot]), np.log(m.lam[ot] / m0.lam[ot])])
+
+    def material_from_parameters(self, p: np.ndarray) -> Material:
+        ot = self.optimized_tets
+        k = len(ot)
+        mu = self.initial_material.mu.copy()
+        lam = self.initial_material.lam.copy()
+        mu[ot] *= np.exp(p[:k])
+        lam[ot] *= np.exp(p[k:])
+        return Material(mu, lam)
+
+    # ------------------------------------------------------------------ force map
+    def force_map(self, target: TargetState, nodes: np.ndarray):
+        """(residual, jacobian) callables of z = f / force_scale on ``nodes`` for LM (dense J)."""
+        dofs = self.control_dofs(nodes)
+        if np.any(~self.solver.free_mask[dofs]):
+            raise InputError("control nodes", "a control node is also fixed; forces there would do nothing")
+        state = {}
+
+        def forces_of(z):
+            f = np.zeros(self.model.num_dofs)
+            f[dofs] = self.force_scale * z
+            return f
+
+        def residual(z):
+            try:
+                result = self.solve_target(target, forces_of(z))
+            except SolverError:
+                return np.full(self.obs.size, np.nan)   # LM rejects the step
+            state["result"] = result
+            return self.scaled_residual(target, result.u)
+
+        def jacobian(z):
+            result = state["result"]
+            target.u, target.result, target.forces = result.u, result, forces_of(z)
+            X = result.factorization().solve_many(_unit_columns(self.model.num_dofs, dofs, self.force_scale))
+            D = self.obs.jacobian(result.u)
+            return self.residual_scale * np.asarray(D @ X)
+
+        return residual, jacobian, forces_of
+
+    # ------------------------------------------------------------------ material map
+    def material_map(self):
+        """(residual, jacobian) callables of p (all targets stacked) for LM (operator J)."""
+        targets = list(self.targets.values())
+        state = {}
+        constrained = self.solver.constrained_dofs
+
+        def residual(p):
+            self.model.set_material(self.material_from_parameters(p))
+            parts, results = [], []
+            for t in targets:
+                try:
+                    result = self.solve_target(t, t.forces)
+                except SolverError:
+                    return np.full(self.obs.size * len(targets), np.nan)
+                results.append(result)
+                parts.append(self.scaled_residual(t, result.u))
+            state["results"] = results
+            return np.concatenate(parts)
+
+        def jacobian(p):
+            ot = self.optimized_tets
+            mu, lam = self.model.material.mu[ot], self.model.material.lam[ot]
+            blocks = []
+            for t, result in zip(targets, state["results"]):
+                t.u, t.result = result.u, result
+                self.model.set_displacement(result.u)
+                dmu, dlam = self.model.material_sensitivities()
+                G = scipy.sparse.hstack([dmu[:, ot] @ scipy.sparse.diags(mu),
+                                         dlam[:, ot] @ scipy.sparse.diags(lam)]).tocsr()
+                G = _zero_rows(G, constrained)
+                D = (self.residual_scale * self.obs.jacobian(result.u)).tocsr()
+                blocks.append((result.factorization(), G, D))
+            m_each = self.obs.size
+
+            def matvec(v):
+                return np.concatenate([-(D @ fact.solve(G @ v)) for fact, G, D in blocks])
+
+            def rmatvec(w):
+                out = np.zeros(len(p))
+                for i, (fact, G, D) in enumerate(blocks):
+                    out -= G.T @ fact.solve(D.T @ w[i * m_each:(i + 1) * m_each])
+                return out
+
+            return JacobianOperator((m_each * len(blocks), len(p)), matvec, rmatvec)
+
+        return residual, jacobian
+
+
+def _unit_columns(n: int, dofs: np.ndarray, scale: float) -> np.ndarray:
+    E = np.zeros((n, len(dofs)))
+    E[dofs, np.arange(len(dofs))] = scale
+    return E
+
+
+def _zero_rows(A: scipy.sparse.csr_matrix, rows: np.ndarray) -> scipy.sparse.csr_matrix:
+    keep = np.ones(A.shape[0])
+    keep[rows] = 0.0
+    return (scipy.sparse.diags(keep) @ A).tocsr()

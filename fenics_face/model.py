@@ -1,0 +1,186 @@
+"""The flesh as a finite-element model: P1 displacement, per-tet Lamé fields, compiled forms.
+
+Everything here is derived from the single energy in ``fenics_face.forms``:
+
+    energy    Pi(u; mu, lam) = int Psi dx
+    residual  R = dPi/du[v]                 (ufl.derivative)
+    tangent   K = dR/du[du]                 (ufl.derivative)
+    material  dR/dmu[dm], dR/dlam[dl]       (ufl.derivative, DG0 trial functions)
+
+The tangent is the second derivative of the same energy written without the small-strain
+guards (``small_strain_guard=False``): the guards only remove round-off from the O(strain)
+energy and residual values, the tangent's entries are O(1), and that kernel is ~3x cheaper.
+
+Arrays handed in and out use the caller's numbering: node i of the input mesh, tet e of
+the input tets. Vectors over displacement dofs are "dof arrays" in DOLFINx's blocked
+order (3 * block + component); ``to_dofs``/``to_nodal`` convert.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import ufl
+
+from . import compat
+from .errors import InputError
+from fenics_face.forms import internal_energy
+
+
+@dataclass(frozen=True)
+class Material:
+    """Per-tet Lamé parameters (Pa), in input tet order."""
+
+    mu: np.ndarray
+    lam: np.ndarray
+
+    @classmethod
+    def uniform(cls, num_tets: int, youngs_modulus: float, poisson_ratio: float) -> "Material":
+        from fenics_face.forms import lame_from_youngs
+
+        mu, lam = lame_from_youngs(youngs_modulus, poisson_ratio)
+        return cls(np.full(num_tets, mu), np.full(num_tets, lam))
+
+
+def _check_mesh(points: np.ndarray, tets: np.ndarray) -> None:
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InputError("mesh", f"points must be a non-empty (N, 3) array, got shape {points.shape}")
+    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
+        raise InputError("mesh", f"tets must be a non-empty (T, 4) array, got shape {tets.shape}")
+    if not np.all(np.isfinite(points)):
+        raise InputError("mesh", "points contain NaN or infinite coordinates")
+    if tets.min() < 0 or tets.max() >= len(points):
+        raise InputError("mesh", f"tet indices must lie in [0, {len(points) - 1}]")
+
+
+class FleshModel:
+    """Neo-Hookean P1 tetrahedral flesh with per-tet mu, lambda in DG0 fields.
+
+    Parameters are SI: points in m, Lamé parameters in Pa.
+    """
+
+    def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material):
+        points = np.asarray(points, dtype=np.float64)
+        tets = np.asarray(tets, dtype=np.int64)
+        _check_mesh(points, tets)
+        self.points = points
+        self.tets = tets
+        self.mesh = compat.create_tet_mesh(points, tets)
+        self.V = compat.vector_p1_space(self.mesh)
+        self.W = compat.dg0_space(self.mesh)
+        self.num_nodes = len(points)
+        self.num_tets = len(tets)
+        self.num_dofs = 3 * self.num_nodes
+
+        self.node_to_block = compat.original_node_to_block(self.mesh, self.V, self.num_nodes)
+        if np.any(self.node_to_block < 0):
+            raise InputError("mesh", "some nodes belong to no tet; remove unused nodes first")
+        self.block_to_node = np.empty_like(self.node_to_block)
+        self.block_to_node[self.node_to_block] = np.arange(self.num_nodes)
+        # DG0 dof of each input tet
+        cell_original = compat.original_cell_index(self.mesh)
+        cell_dofs = compat.dg0_cell_dofs(self.W)
+        self.tet_to_dg0 = np.empty(self.num_tets, dtype=np.int64)
+        self.tet_to_dg0[cell_original] = cell_dofs[: len(cell_original)]
+
+        self.u = _function(self.V, "displacement")
+        self.mu = _function(self.W, "mu")
+        self.lam = _function(self.W, "lambda")
+        self.set_material(material)
+
+        # --- the forms, all derived from the one energy ---
+        dx = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": 1})
+        v = ufl.TestFunction(self.V)
+        du = ufl.TrialFunction(self.V)
+        dm = ufl.TrialFunction(self.W)
+        self.energy_expr = internal_energy(self.u, self.mu, self.lam, dx)
+        self.residual_expr = ufl.derivative(self.energy_expr, self.u, v)
+        direct_energy = internal_energy(self.u, self.mu, self.lam, dx, small_strain_guard=False)
+        self.tangent_expr = ufl.derivative(ufl.derivative(direct_energy, self.u, v), self.u, du)
+        self.dR_dmu_expr = ufl.derivative(self.residual_expr, self.mu, dm)
+        self.dR_dlam_expr = ufl.derivative(self.residual_expr, self.lam, dm)
+        self.energy_form = compat.compile_form(self.energy_expr)
+        self.residual_form = compat.compile_form(self.residual_expr)
+        self.tangent_form = compat.compile_form(self.tangent_expr)
+        self._sensitivity_forms = None  # compiled on first use: a scene without material optimization never needs them
+
+        self._K = compat.create_petsc_matrix(self.tangent_form)
+        self._b = compat.create_petsc_vector(self.residual_form)
+
+    # ----- numbering -----
+    def to_dofs(self, nodal: np.ndarray) -> np.ndarray:
+        """(N, 3) nodal vectors in input order -> dof array."""
+        nodal = np.asarray(nodal, dtype=np.float64).reshape(self.num_nodes, 3)
+        out = np.empty((self.num_nodes, 3))
+        out[self.node_to_block] = nodal
+        return out.reshape(-1)
+
+    def to_nodal(self, dofs: np.ndarray) -> np.ndarray:
+        """dof array -> (N, 3) nodal vectors in input order."""
+        return np.asarray(dofs).reshape(-1, 3)[self.node_to_block]
+
+    def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
+        """The 3 dofs of each given input node, as a flat array (node-major)."""
+        blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
+        return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
+
+    # ----- state -----
+    def set_material(self, material: Material) -> None:
+        mu = np.asarray(material.mu, dtype=np.float64)
+        lam = np.asarray(material.lam, dtype=np.float64)
+        if mu.shape != (self.num_tets,) or lam.shape != (self.num_tets,):
+            raise InputError("material", f"mu and lambda need one value per tet ({self.num_tets})")
+        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(lam))):
+            raise InputError("material", "mu or lambda contains NaN or infinite values")
+        if np.any(mu <= 0) or np.any(lam <= -2.0 / 3.0 * mu):
+            raise InputError("material", "need mu > 0 and a positive bulk modulus (lambda > -2/3 mu)")
+        compat.function_array(self.mu)[self.tet_to_dg0] = mu
+        compat.function_array(self.lam)[self.tet_to_dg0] = lam
+        self.material = Material(mu.copy(), lam.copy())
+
+    def set_displacement(self, u_dofs: np.ndarray) -> None:
+        compat.function_array(self.u)[:] = u_dofs
+        compat.scatter_forward(self.u)
+
+    def displacement(self) -> np.ndarray:
+        return compat.function_array(self.u).copy()
+
+    # ----- evaluations at the current displacement -----
+    def energy(self) -> float:
+        """Internal elastic energy (J) at the current displacement."""
+        return float(compat.assemble_scalar(self.energy_form))
+
+    def assemble_residual(self):
+        """PETSc vector of internal nodal forces dPi/du (N) at the current displacement."""
+        return compat.assemble_petsc_vector(self._b, self.residual_form)
+
+    def assemble_tangent(self, bcs=()):
+        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
+        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
+
+    def internal_force(self) -> np.ndarray:
+        return self.assemble_residual().getArray().copy()
+
+    def tangent_scipy(self) -> scipy.sparse.csr_matrix:
+        return compat.petsc_to_scipy(self.assemble_tangent())
+
+    def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
+        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), input tet order."""
+        if self._sensitivity_forms is None:
+            self._sensitivity_forms = tuple(
+                compat.compile_form(e) for e in (self.dR_dmu_expr, self.dR_dlam_expr))
+            self._sensitivity_mats = tuple(compat.create_petsc_matrix(f) for f in self._sensitivity_forms)
+        out = []
+        for form, mat in zip(self._sensitivity_forms, self._sensitivity_mats):
+            compat.assemble_petsc_matrix(mat, form)
+            out.append(compat.petsc_to_scipy(mat)[:, self.tet_to_dg0].tocsr())
+        return out[0], out[1]
+
+
+def _function(space, name):
+    import dolfinx.fem
+
+    f = dolfinx.fem.Function(space)
+    f.name = name
+    return f

@@ -1,0 +1,275 @@
+"""The paper's optimization: sparse control nodes, then alternating force / material LM.
+
+1. Control nodes (per target). On the model linearized at rest (the paper's force
+   Jacobian "assuming we start from a rest pose"), a group-sparse force fit over all
+   control candidates: iteratively reweighted least squares for
+       1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j||      (z_j: the force on node j)
+   drives most nodal forces to zero. The control nodes are then the paper's rule: those
+   whose force magnitude exceeds ``force_threshold_n`` (at most ``max_control_nodes``,
+   the strongest kept).
+2. Alternation, per outer iteration k with gamma_f,k = gamma_f * decay^k and likewise
+   gamma_m,k:
+     - force LM for each target:    E_f = 1/2 ||y - x(f)||^2 + 1/2 gamma_f ||f||^2;
+     - material LM, all targets:    E_m = 1/2 ||y - x(p)||^2 + 1/2 gamma_m ||L p||^2,
+       p = log of (mu, lambda) relative to the start, E = 60 kPa, nu = 0.4, on the
+       optimized tets.
+   x(.) is the full nonlinear equilibrium (not one step). Stops after
+   ``outer_iterations`` or when an outer iteration improves the total cost by less than
+   ``min_relative_progress``.
+
+Every accepted LM iterate appends a row to the progress log (wall time, stage, target,
+max/mean vertex error in cm, objective), which is the error-against-run-time record.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse
+
+from .errors import InputError
+from .forward_maps import FaceProblem, TargetState
+from .levenberg_marquardt import JacobianOperator, levenberg_marquardt
+from .model import Material
+from .observations import vertex_errors_cm
+from .tet_laplacian import material_smoothness
+
+
+@dataclass
+class OptimizationSettings:
+    """Knobs of the optimization; the scene's [optimization] table maps onto these."""
+
+    force_threshold_n: float = 0.02        # N: the paper's control-node threshold
+    max_control_nodes: int | None = None   # cap on control nodes per target
+    sparsity: float = 0.02                 # gamma_s as a fraction of its zero-solution bound
+    sparsity_rounds: int = 6
+    gamma_f: float = 1e-4                  # force regularization (scaled units)
+    gamma_m: float = 1e-2                  # material smoothness (scaled units)
+    gamma_decay: float = 0.3               # gammas are multiplied by this each outer iteration
+    outer_iterations: int = 3
+    force_iterations: int = 8              # LM iterations per force subproblem
+    material_iterations: int = 6           # LM iterations per material subproblem
+    optimize_materials: bool = True
+    min_relative_progress: float = 1e-3
+    material_bound: float = 50.0           # mu, lambda stay within [1/b, b] x initial
+
+    def validate(self, source: str = "optimization settings") -> None:
+        checks = [
+            ("force_threshold_n", self.force_threshold_n > 0, "must be > 0 N (a zero threshold keeps every candidate)"),
+            ("sparsity", 0 <= self.sparsity < 1, "must lie in [0, 1)"),
+            ("gamma_f", self.gamma_f >= 0, "must be >= 0"),
+            ("gamma_m", self.gamma_m >= 0, "must be >= 0"),
+            ("gamma_decay", 0 < self.gamma_decay <= 1, "must lie in (0, 1]"),
+            ("outer_iterations", self.outer_iterations >= 0, "must be >= 0"),
+            ("force_iterations", self.force_iterations >= 1, "must be >= 1"),
+            ("material_iterations", self.material_iterations >= 1, "must be >= 1"),
+            ("sparsity_rounds", self.sparsity_rounds >= 1, "must be >= 1"),
+            ("material_bound", self.material_bound > 1, "must be > 1"),
+        ]
+        for name, ok, why in checks:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+                raise InputError(source, f"{name} = {value!r} {why}")
+        if self.max_control_nodes is not None and self.max_control_nodes < 1:
+            raise InputError(source, f"max_control_nodes = {self.max_control_nodes!r} must be >= 1")
+
+
+@dataclass
+class TargetOutcome:
+    name: str
+    control_nodes: np.ndarray        # input node ids
+    forces: np.ndarray               # (k, 3) N on the control nodes
+    control_displacements: np.ndarray  # (k, 3) m: what playback prescribes at weight 1
+    u: np.ndarray                    # dof array, m
+    skin_positions: np.ndarray       # (n, 3) m
+    errors_cm: np.ndarray            # (n,) per-vertex distance to the target, cm
+
+    @property
+    def max_error_cm(self) -> float:
+        return float(self.errors_cm.max())
+
+    @property
+    def mean_error_cm(self) -> float:
+        return float(self.errors_cm.mean())
+
+
+@dataclass
+class OptimizationResult:
+    targets: dict[str, TargetOutcome]
+    material: Material
+    progress: list[dict] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    status: str = ""
+
+
+class Optimizer:
+    """Runs the pipeline on a FaceProblem. ``log`` receives one line of text per event."""
+
+    def __init__(self, problem: FaceProblem, settings: OptimizationSettings,
+                 control_candidates: np.ndarray, log=print):
+        settings.validate()
+        self.p = problem
+        self.s = settings
+        self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
+            else np.asarray(control_candidates, dtype=np.int64)
+        if len(self.candidates) == 0:
+            raise InputError("node classes", "there are no control candidates (every node is fixed)")
+        self.log = log
+        self.progress: list[dict] = []
+        self._t0 = time.perf_counter()
+        self._last_u: dict[str, np.ndarray] = {}
+
+    # ----------------------------------------------------------------- progress
+    def _record(self, stage: str, target: TargetState, u: np.ndarray, objective: float) -> dict:
+        err = vertex_errors_cm(self.p.skin_positions(u), target.positions)
+        row = {"wall_seconds": time.perf_counter() - self._t0, "stage": stage, "target": target.name,
+               "max_error_cm": float(err.max()), "mean_error_cm": float(err.mean()),
+               "objective": float(objective)}
+        self.progress.append(row)
+        return row
+
+    # ----------------------------------------------------------------- step 1
+    def find_control_nodes(self, target: TargetState, rest_factorization) -> tuple[np.ndarray, np.ndarray]:
+        """Group-sparse linear force fit at rest; returns (control nodes, their scaled forces z)."""
+        p = self.p
+        cand_dofs = p.control_dofs(self.candidates)
+        D0 = (p.residual_scale * p.obs.jacobian(np.zeros(p.model.num_dofs))).tocsr()
+        b = p.residual_scale * (target.y - p.rest_obs)
+        F0 = p.force_scale
+        n = p.model.num_dofs
+
+        def matvec(z):
+            f = np.zeros(n)
+            f[cand_dofs] = F0 * z
+            return D0 @ rest_factorization.solve(f)
+
+        def rmatvec(w):
+            return F0 * rest_factorization.solve(D0.T @ w)[cand_dofs]
+
+        op = JacobianOperator((len(b), len(cand_dofs)), matvec, rmatvec)
+        g = rmatvec(b).reshape(-1, 3)
+        gamma_s = self.s.sparsity * float(np.linalg.norm(g, axis=1).max())
+        z = np.zeros(len(cand_dofs))
+        weights = np.full(len(self.candidates), max(gamma_s, 1e-12))  # first round: ridge
+        for round_ in range(self.s.sparsity_rounds):
+            gamma_diag = np.sqrt(np.repeat(weights, 3))
+            res = levenberg_marquardt(lambda x: op.matvec(x) - b, lambda x: op, z, rtol=1e-6, atol=0.0,
+                                      regularization=scipy.sparse.diags(gamma_diag), max_iterations=4,
+                                      initial_damping=1e-9, inner_rtol=1e-3, max_inner_iterations=150)
+            z = res.x
+            norms = np.linalg.norm(z.reshape(-1, 3), axis=1)
+            eps = 1e-3 * max(float(norms.max()), 1e-30)
+            weights = gamma_s / (norms + eps)
+            self.log(f"  control search {target.name}: round {round_ + 1}/{self.s.sparsity_rounds}, "
+                     f"{int(np.sum(F0 * norms > self.s.force_threshold_n))} nodes above "
+                     f"{self.s.force_threshold_n:g} N, fit cost {res.cost:.4g}")
+        force_norms = F0 * np.linalg.norm(z.reshape(-1, 3), axis=1)
+        chosen = np.flatnonzero(force_norms > self.s.force_threshold_n)
+        if self.s.max_control_nodes is not None and len(chosen) > self.s.max_control_nodes:
+            chosen = chosen[np.argsort(-force_norms[chosen])[: self.s.max_control_nodes]]
+        if len(chosen) == 0:
+            raise InputError("optimization settings",
+                             f"no candidate force exceeds force_threshold_n = {self.s.force_threshold_n:g} N "
+                             f"for target {target.name} (largest {force_norms.max():.3g} N); lower the threshold")
+        chosen = np.sort(chosen)
+        return self.candidates[chosen], z.reshape(-1, 3)[chosen].reshape(-1)
+
+    # ----------------------------------------------------------------- step 2
+    def fit_forces(self, target: TargetState, z0: np.ndarray, gamma_f: float, outer: int) -> np.ndarray:
+        residual, jacobian, forces_of = self.p.force_map(target, target.control_nodes)
+        stage = f"forces[{outer}]"
+
+        def callback(h):
+            self._record(stage, target, target.u, h["cost"])
+
+        res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0,
+                                  regularization=math.sqrt(gamma_f) if gamma_f > 0 else None,
+                                  max_iterations=self.s.force_iterations, callback=callback)
+        target.forces = forces_of(res.x)
+        result = self.p.solve_target(target, target.forces)   # state at the best point
+        target.u, target.result = result.u, result
+        self.log(f"  forces {target.name} (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status})")
+        return res.x
+
+    def fit_materials(self, gamma_m: float, outer: int) -> float:
+        p = self.p
+        ot_tets = p.model.tets[p.optimized_tets]
+        L = material_smoothness(ot_tets)
+        residual, jacobian = p.material_map()
+        p_init = p.material_parameters()
+        bound = math.log(self.s.material_bound)
+        targets = list(p.targets.values())
+        stage = f"materials[{outer}]"
+
+        def step_filter(x, step):
+            return np.clip(x + step, -bound, bound) - x
+
+        def callback(h):
+            for t in targets:
+                self._record(stage, t, t.u, h["cost"])
+
+        res = levenberg_marquardt(residual, jacobian, p_init, rtol=1e-4, atol=0.0,
+                                  regularization=math.sqrt(gamma_m) * L if gamma_m > 0 else None,
+                                  max_iterations=self.s.material_iterations, callback=callback,
+                                  step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60)
+        p.model.set_material(p.material_from_parameters(res.x))
+        for t in targets:
+            result = p.solve_target(t, t.forces)
+            t.u, t.result = result.u, result
+        self.log(f"  materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status}), "
+                 f"{res.inner_iterations} CGLS iterations")
+        return res.cost
+
+    def total_cost(self, gamma_f: float) -> float:
+        total = 0.0
+        for t in self.p.targets.values():
+            r = self.p.scaled_residual(t, t.u)
+            z = t.forces / self.p.force_scale
+            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
+        return total
+
+    # ----------------------------------------------------------------- driver
+    def run(self) -> OptimizationResult:
+        p, s = self.p, self.s
+        self._t0 = time.perf_counter()
+        rest = p.solver.solve(None)
+        rest_fact = rest.factorization()
+        z_of = {}
+        for t in p.targets.values():
+            self._record("initial", t, rest.u, 0.5 * float(np.sum(p.scaled_residual(t, rest.u) ** 2)))
+            t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
+            # the linear fit, restricted to the control nodes, starts the nonlinear one
+            t.forces = np.zeros(p.model.num_dofs)
+            t.forces[p.control_dofs(t.control_nodes)] = p.force_scale * z_of[t.name]
+            u_lin = rest_fact.solve(t.forces)
+            self._record("control_search", t, u_lin, float("nan"))
+            self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
+        status = "max_outer_iterations"
+        previous = math.inf
+        for k in range(s.outer_iterations):
+            gamma_f = s.gamma_f * s.gamma_decay**k
+            gamma_m = s.gamma_m * s.gamma_decay**k
+            for t in p.targets.values():
+                z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
+            if s.optimize_materials and len(p.optimized_tets):
+                self.fit_materials(gamma_m, k)
+            cost = self.total_cost(gamma_f)
+            self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
+            if previous - cost < s.min_relative_progress * previous:
+                status = "no_progress"
+                break
+            previous = cost
+        if s.outer_iterations == 0:
+            for t in p.targets.values():
+                z_of[t.name] = self.fit_forces(t, z_of[t.name], s.gamma_f, 0)
+        outcomes = {}
+        for t in p.targets.values():
+            dofs = p.control_dofs(t.control_nodes)
+            pos = p.skin_positions(t.u)
+            outcomes[t.name] = TargetOutcome(
+                t.name, t.control_nodes.copy(), t.forces[dofs].reshape(-1, 3).copy(),
+                t.u[dofs].reshape(-1, 3).copy(), t.u.copy(), pos, vertex_errors_cm(pos, t.positions))
+        return OptimizationResult(outcomes, p.model.material, self.progress,
+                                  time.perf_counter() - self._t0, status)

@@ -1,0 +1,177 @@
+"""Quasi-static equilibrium of the flesh: Newton's method with a line search on the energy.
+
+Solves  R(u) = dPi/du(u) - f = 0  on the free dofs, with displacement prescribed on the
+fixed (and, in playback, driven) nodes and point forces f (N) on chosen nodes.
+
+Newton directions come from the exact tangent (``ufl.derivative`` of the residual),
+factored by MUMPS. Each step is accepted by a backtracking line search on the total
+potential Pi(u) - f.u (Armijo), or, once the energy change is lost in round-off near the
+solution, on the residual norm. A non-descent direction (the tangent can be indefinite far
+from rest) is replaced by one from a shifted tangent. The solver never returns NaN: it
+converges or raises one of the SolverError subclasses, each saying why.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import compat
+from .errors import InputError, LineSearchFailed, MaxIterationsReached, NewtonDiverged
+from .linear_solver import Factorization
+from .model import FleshModel
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one equilibrium solve. ``u`` is a dof array (m)."""
+
+    u: np.ndarray
+    iterations: int
+    residual_history: list[float]
+    wall_seconds: float
+    _solver: "QuasiStaticSolver" = field(repr=False)
+    _factorization: Factorization | None = field(default=None, repr=False)
+
+    def factorization(self) -> Factorization:
+        """MUMPS factorization of the tangent at the converged u (made on first use, then kept).
+
+        Its rows and columns at constrained dofs are identity, so K^-1 b with b zero on
+        the constrained dofs gives a response that is zero there as well.
+        """
+        if self._factorization is None:
+            self._solver.model.set_displacement(self.u)
+            K = self._solver.model.assemble_tangent(self._solver.bcs)
+            self._factorization = Factorization(K)
+        return self._factorization
+
+
+class QuasiStaticSolver:
+    """Newton solver for one FleshModel with a fixed set of constrained nodes.
+
+    ``constrained_nodes`` (input node ids) have prescribed displacement (zero unless given
+    per solve): the skull layer, and in playback the driven control nodes too.
+    """
+
+    def __init__(self, model: FleshModel, constrained_nodes: np.ndarray):
+        self.model = model
+        self.constrained_nodes = np.unique(np.asarray(constrained_nodes, dtype=np.int64))
+        self.constrained_dofs = model.node_dofs(self.constrained_nodes)
+        import dolfinx.fem
+
+        zero = dolfinx.fem.Function(model.V)
+        blocks = model.node_to_block[self.constrained_nodes]
+        self.bcs = [compat.dirichlet_bc_blocks(model.V, blocks, zero)]
+        self.free_mask = np.ones(model.num_dofs, dtype=bool)
+        self.free_mask[self.constrained_dofs] = False
+        # One factorization object for all Newton steps: the tangent keeps its sparsity
+        # pattern, so MUMPS redoes only the numerical factorization.
+        self._newton = None
+
+    # ------------------------------------------------------------------
+    def _potential(self, u: np.ndarray, f: np.ndarray) -> float:
+        self.model.set_displacement(u)
+        return self.model.energy() - float(f @ u)
+
+    def _residual(self, u: np.ndarray, f: np.ndarray) -> np.ndarray:
+        self.model.set_displacement(u)
+        r = self.model.assemble_residual().getArray().copy() - f
+        r[self.constrained_dofs] = 0.0
+        return r
+
+    def solve(self, forces: np.ndarray | None = None, *, u0: np.ndarray | None = None,
+              prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 1e-14,
+              max_iterations: int = 50) -> SolveResult:
+        """Equilibrium for dof-array forces (N) and prescribed constrained displacements (m).
+
+        ``u0`` warm-starts Newton (its constrained entries are overwritten by ``prescribed``).
+        Converged when ||R_free|| <= rtol * scale + atol, scale = the larger of ||f|| and the
+        norm of the internal forces at the current iterate (reactions included).
+        """
+        t0 = time.perf_counter()
+        n = self.model.num_dofs
+        f = np.zeros(n) if forces is None else np.asarray(forces, dtype=np.float64).copy()
+        f = _dof_array(f, n, "forces")
+        f[self.constrained_dofs] = 0.0
+        u = np.zeros(n) if u0 is None else _dof_array(u0, n, "initial displacement u0").copy()
+        if prescribed is not None:
+            p = _dof_array(prescribed, n, "prescribed displacement")
+            u[self.constrained_dofs] = p[self.constrained_dofs]
+        else:
+            u[self.constrained_dofs] = 0.0
+
+        history: list[float] = []
+        f_norm = float(np.linalg.norm(f))
+        for it in range(max_iterations + 1):
+            self.model.set_displacement(u)
+            r_int = self.model.assemble_residual().getArray().copy()
+            scale = max(f_norm, float(np.linalg.norm(r_int)))
+            r = r_int - f
+            r[self.constrained_dofs] = 0.0
+            r_norm = float(np.linalg.norm(r))
+            history.append(r_norm)
+            if not math.isfinite(r_norm):
+                raise NewtonDiverged(f"residual became non-finite at Newton iteration {it}", history)
+            if r_norm <= rtol * scale + atol:
+                return SolveResult(u, it, history, time.perf_counter() - t0, self)
+            if it == max_iterations:
+                break
+            du = self._direction(r)
+            u = self._line_search(u, du, r, f, history)
+        raise MaxIterationsReached(
+            f"Newton reached its cap of {max_iterations} iterations with residual {history[-1]:.3e} N "
+            f"(tolerance {rtol:.1e} relative)", history)
+
+    def _direction(self, r: np.ndarray) -> np.ndarray:
+        K = self.model.assemble_tangent(self.bcs)
+        if self._newton is None:
+            self._newton = Factorization(K, copy=False)
+        fact = self._newton
+        fact.refactor()
+        du = -fact.solve(r)
+        if not np.all(np.isfinite(du)) or float(r @ du) >= 0.0:
+            # Not a descent direction: shift the tangent towards positive definiteness.
+            diag = K.getDiagonal().getArray()
+            shift = 1e-3 * float(np.mean(np.abs(diag)))
+            for _ in range(12):
+                K.shift(shift)
+                fact.refactor()
+                du = -fact.solve(r)
+                if np.all(np.isfinite(du)) and float(r @ du) < 0.0:
+                    break
+                shift *= 10.0
+            else:
+                du = -r / float(np.max(np.abs(diag)))
+        du[self.constrained_dofs] = 0.0
+        return du
+
+    def _line_search(self, u, du, r, f, history) -> np.ndarray:
+        phi0 = self._potential(u, f)
+        slope = float(r @ du)  # directional derivative of the potential along du (< 0)
+        r0 = float(np.linalg.norm(r))
+        alpha = 1.0
+        for _ in range(30):
+            trial = u + alpha * du
+            phi = self._potential(trial, f)
+            if math.isfinite(phi):
+                if phi <= phi0 + 1e-4 * alpha * slope:
+                    return trial
+                # Near the solution the energy change drowns in round-off: judge by the residual.
+                if abs(phi - phi0) <= 1e-12 * max(abs(phi0), 1e-300) * 10 + 1e-14:
+                    if np.linalg.norm(self._residual(trial, f)) < r0:
+                        return trial
+            alpha *= 0.5
+        raise LineSearchFailed(
+            f"no step along the Newton direction lowered the energy (residual {r0:.3e} N)", history)
+
+
+def _dof_array(values, n: int, what: str) -> np.ndarray:
+    """A finite float dof array of length n, or an InputError naming ``what``."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.shape != (n,):
+        raise InputError(what, f"expected a dof array of length {n}, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(what, "contains NaN or infinite values")
+    return a

@@ -1,0 +1,89 @@
+"""The optimization result on disk: what playback needs, and what ParaView shows.
+
+``result.npz`` holds, in SI units: the tet mesh (points m, tets), the optimized per-tet
+mu and lambda (Pa), and per target the control nodes, their forces (N) and displacements
+(m), plus a fingerprint of the scene so that a result is never replayed on another scene.
+``result.xdmf`` holds the displacement of each target, mu, lambda and the control nodes.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from . import compat
+from .atomic_io import atomic_directory_files, atomic_path
+from .errors import InputError
+
+
+def mesh_fingerprint(points: np.ndarray, tets: np.ndarray) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(points, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(tets, dtype=np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def save_result(path: Path, model, result, scene_name: str) -> None:
+    arrays = {
+        "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
+        "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
+        "target_names": np.array(list(result.targets)),
+    }
+    for i, o in enumerate(result.targets.values()):
+        arrays[f"target{i}_control_nodes"] = o.control_nodes
+        arrays[f"target{i}_forces_n"] = o.forces
+        arrays[f"target{i}_control_displacements_m"] = o.control_displacements
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+
+def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray | None = None) -> dict:
+    """Read result.npz; with points/tets given, refuse a result made on another mesh."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no optimization result here (run `fenics-face optimize` first)")
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except Exception as exc:  # a truncated or foreign file
+        raise InputError(path, f"not a readable result file ({exc})") from None
+    needed = {"points", "tets", "mu", "lam", "fingerprint", "target_names"}
+    if not needed <= set(data):
+        raise InputError(path, f"missing entries {sorted(needed - set(data))}")
+    if points is not None and str(data["fingerprint"]) != mesh_fingerprint(points, tets):
+        raise InputError(path, f"this result was made for another scene or mesh "
+                               f"(scene {str(data.get('scene_name', '?'))!r})")
+    targets = {}
+    for i, name in enumerate(data["target_names"]):
+        targets[str(name)] = {
+            "control_nodes": data[f"target{i}_control_nodes"],
+            "forces_n": data[f"target{i}_forces_n"],
+            "control_displacements_m": data[f"target{i}_control_displacements_m"],
+        }
+    data["targets"] = targets
+    return data
+
+
+def write_result_xdmf(folder: Path, model, result) -> None:
+    """result.xdmf/.h5: u per target (m), mu and lambda (Pa), control nodes (0/1 per target)."""
+    import dolfinx.fem
+
+    functions = []
+    W1 = compat.scalar_p1_space(model.mesh)
+    scalar_dof_of_node = compat.original_node_to_block(model.mesh, W1, model.num_nodes)
+    for name, o in result.targets.items():
+        u = dolfinx.fem.Function(model.V)
+        u.name = f"displacement_{name}_m"
+        compat.function_array(u)[:] = o.u
+        functions.append(u)
+        c = dolfinx.fem.Function(W1)
+        c.name = f"control_nodes_{name}"
+        flags = np.zeros(model.num_nodes)
+        flags[o.control_nodes] = 1.0
+        compat.function_array(c)[scalar_dof_of_node] = flags
+        functions.append(c)
+    model.set_material(result.material)
+    functions += [model.mu, model.lam]
+    with atomic_directory_files(folder) as tmp:
+        compat.write_xdmf_functions(tmp / "result.xdmf", model.mesh, functions)

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# fenics-face set-up, then run the demo or the tests.
+#
+#   bash setup.sh demo   # set up, then: python demos/smile.py
+#   bash setup.sh test   # set up, then: pytest
+#   bash setup.sh        # set up only
+#
+# Set-up is idempotent: it installs only what is missing.
+#  1. Debian packages (apt, with sudo when not root): FEniCSx 0.5.2 (python3-dolfinx-real,
+#     which brings ufl, basix, ffcx, petsc4py, mpi4py and MUMPS), gmsh, meshio, h5py, scipy,
+#     matplotlib, tqdm, python3-venv, and libopenblas0-pthread (without it PETSc/MUMPS run on
+#     the reference BLAS and factorizations are ~3x slower).
+#  2. A virtual environment .venv made from /usr/bin/python3 with --system-site-packages
+#     (Debian's dolfinx lives in /usr/lib/python3/dist-packages).
+#  3. fenics-face installed editable into .venv with its test extras (pytest, scikit-fem)
+#     from PyPI.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")"
+
+APT_PACKAGES="python3-dolfinx-real python3-gmsh python3-meshio python3-h5py python3-scipy \
+python3-matplotlib python3-tqdm python3-mpmath python3-venv python3-pip libopenblas0-pthread"
+
+sudo_cmd=""
+if [ "$(id -u)" -ne 0 ]; then sudo_cmd="sudo"; fi
+
+missing=""
+for p in $APT_PACKAGES; do
+  if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed"; then
+    missing="$missing $p"
+  fi
+done
+if [ -n "$missing" ]; then
+  echo "setup: installing Debian packages:$missing"
+  $sudo_cmd apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -q --no-install-recommends $missing
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv from /usr/bin/python3 (with system site packages)"
+  /usr/bin/python3 -m venv --system-site-packages .venv
+fi
+if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, skfem" 2>/dev/null; then
+  echo "setup: installing fenics-face (editable) with test extras into .venv"
+  .venv/bin/python -m pip install -q -e '.[test]'
+fi
+.venv/bin/python -c "import dolfinx; assert dolfinx.__version__.startswith('0.5'), dolfinx.__version__"
+
+case "${1:-}" in
+  demo) shift; exec .venv/bin/python demos/smile.py "$@" ;;
+  test) shift; exec .venv/bin/python -m pytest -q "$@" ;;
+  "") echo "setup: done" ;;
+  *) echo "usage: bash setup.sh [demo|test] [args...]" >&2; exit 2 ;;
+esac

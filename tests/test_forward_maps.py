@@ -1,0 +1,315 @@
+"""Taylor tests of the scaled forward maps of fenics_face.forward_maps (the optimizer's r, J).
+
+Scene: the default 2 x 2 x 1 cm box (75 nodes, 192 tets), bottom clamped, E = 60 kPa,
+nu = 0.4; the skin is a 5 x 5 grid 0.1 mm below the top face, triangulated, observed with
+normal_weight_m = 0.002 so that the normals block of obs and of its Jacobian is used.
+
+Why the eps ranges below are what they are. Each residual evaluation re-solves Newton to
+||R|| <= 1e-10 * scale; the solution error is then at most ~1e-10 relative to the
+displacement (Newton converges quadratically, so it is usually far smaller). The Taylor
+remainder is ~ eps^2 * (nonlinearity) * ||J v||, with a nonlinearity of a few % (force map,
+strains of a few %) or O(1) (material map: u scales like exp(-p)). Stopping at eps ~ 8e-4
+keeps the smallest remainder (measured ~4e-10 force map, ~1e-8 material map) well above
+even the worst-case solver floor (~1e-11 here), so the observed order is the true one. The
+tests assert that margin against the floor actually measured at x0 (the last Newton
+residual mapped through residual_scale * D K^-1; ~1e-13 .. 1e-11).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import fenics_face.linear_solver as linear_solver
+from conftest import BOX_EXTENT
+from fenics_face.forward_maps import FaceProblem
+from fenics_face.levenberg_marquardt import JacobianOperator
+from fenics_face.model import FleshModel, Material
+from fenics_face.observations import SkinObservation
+from fenics_face.quasi_static import QuasiStaticSolver
+from fenics_face.skin import build_sampling_operator
+
+TOP_Z = BOX_EXTENT[1][2]
+NORMAL_WEIGHT_M = 0.002
+#: eps values of the Taylor tests (see the module docstring for the lower end)
+TAYLOR_EPS = 0.1 * 2.0 ** -np.arange(8)          # 1e-1 ... 7.8e-4
+
+
+def skin_grid(n=5, z=TOP_Z - 1e-4):
+    xs = np.linspace(0.003, 0.017, n)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    pts = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z)])
+    idx = np.arange(n * n).reshape(n, n)
+    tris = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]
+            tris += [(a, b, c), (a, c, d)]
+    return pts, np.array(tris, dtype=np.int64)
+
+
+@pytest.fixture(params=[TOP_Z - 1e-4, 2e-3], ids=["skin_below_top", "skin_near_clamp"])
+def scene(box_mesh, request):
+    """A fresh model / solver / problem per test (the maps change the model's material).
+
+    Two skin heights: just below the top face, and 2 mm above the clamped bottom, where the
+    skin is sampled in tets that touch constrained nodes (so B has columns at constrained
+    dofs, and the material map's zeroing of dR/dp at those rows matters).
+    """
+    points, tets = (np.array(a) for a in box_mesh)
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    bottom = np.flatnonzero(points[:, 2] < 1e-9)
+    solver = QuasiStaticSolver(model, bottom)
+    skin, tris = skin_grid(z=request.param)
+    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
+    bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
+    targets = {
+        "raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),
+        "shear": skin + np.array([5e-4, -2e-4, -3e-4]),
+    }
+    centroids = points[tets].mean(axis=1)
+    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003)
+    top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
+    top = top[np.lexsort(points[top, :2].T)]
+    return problem, top
+
+
+def max_strain(model, u):
+    """Largest |grad u| entry over the tets (P1: constant per tet)."""
+    X = model.points[model.tets]
+    U = model.to_nodal(u)[model.tets]
+    G = np.linalg.solve(X[:, 1:] - X[:, :1], U[:, 1:] - U[:, :1])
+    return float(np.abs(G).max())
+
+
+def solver_floor(problem, result, forces):
+    """||residual_scale * D K^-1 R_final||: the observation error Newton's tolerance leaves."""
+    model = problem.model
+    model.set_displacement(result.u)
+    r = model.internal_force() - forces
+    r[problem.solver.constrained_dofs] = 0.0
+    du = result.factorization().solve(r)
+    return float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(result.u) @ du)))
+
+
+def orders_of(rem):
+    return np.log(rem[:-1] / rem[1:]) / np.log(TAYLOR_EPS[:-1] / TAYLOR_EPS[1:])
+
+
+class CountFactorizations:
+    """Counts Factorization constructions and refactorizations (monkeypatched methods)."""
+
+    def __init__(self, monkeypatch):
+        self.constructed = 0
+        self.refactored = 0
+        init, refactor = linear_solver.Factorization.__init__, linear_solver.Factorization.refactor
+
+        def counting_init(obj, *a, **k):
+            self.constructed += 1
+            init(obj, *a, **k)
+
+        def counting_refactor(obj, *a, **k):
+            self.refactored += 1
+            refactor(obj, *a, **k)
+
+        monkeypatch.setattr(linear_solver.Factorization, "__init__", counting_init)
+        monkeypatch.setattr(linear_solver.Factorization, "refactor", counting_refactor)
+
+
+# =============================================================================== force map
+
+
+def test_force_map_taylor_order_two(scene, monkeypatch):
+    problem, top = scene
+    target = problem.targets["raise"]
+    nodes = top[[2, 6, 12, 18, 22]]
+    residual, jacobian, forces_of = problem.force_map(target, nodes)
+    rng = np.random.default_rng(10)
+    z0 = 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes)) + 0.3 * rng.standard_normal(3 * len(nodes)))
+
+    counter = CountFactorizations(monkeypatch)
+    r0 = residual(z0)
+    constructed_by_newton = counter.constructed
+    J = jacobian(z0)
+    # one factorization of K(u*) for the whole dense Jacobian, and one solve per column
+    assert counter.constructed - constructed_by_newton == 1
+    fact = target.result.factorization()
+    assert fact.solves == 3 * len(nodes)
+    assert counter.constructed - constructed_by_newton == 1   # kept, not rebuilt
+
+    assert isinstance(J, np.ndarray) and J.shape == (problem.obs.size, 3 * len(nodes))
+    assert r0.shape == (problem.obs.size,)
+    n_pos = 3 * problem.obs.num_vertices
+    assert np.abs(J[n_pos:]).max() > 0          # the normals block is exercised
+    # the state the optimizer keeps: equilibrium and forces at z0
+    np.testing.assert_array_equal(target.forces, forces_of(z0))
+    dofs = problem.control_dofs(nodes)
+    np.testing.assert_array_equal(target.forces[dofs], problem.force_scale * z0)
+    assert np.count_nonzero(target.forces) == len(dofs)
+    # a nonlinear operating point: strains of a few %
+    strain = max_strain(problem.model, target.u)
+    assert 0.01 < strain < 0.1, strain
+
+    floor = solver_floor(problem, target.result, target.forces)
+
+    v = np.abs(z0).mean() * rng.standard_normal(z0.size)
+    Jv = J @ v
+    rem, rem_wrong = [], []
+    for eps in TAYLOR_EPS:
+        d = residual(z0 + eps * v) - r0
+        rem.append(np.linalg.norm(d - eps * Jv))
+        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jv))
+    rem, orders = np.array(rem), orders_of(np.array(rem))
+    assert rem[-1] > 30 * floor, (rem, floor)        # eps range above the Newton floor
+    assert orders.min() >= 1.9, (rem, orders)
+    # the check can fail: a 1 % wrong Jacobian shows a first-order remainder
+    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+
+
+def test_force_map_residual_definition(scene):
+    problem, top = scene
+    target = problem.targets["shear"]
+    nodes = top[[6, 12]]
+    residual, jacobian, forces_of = problem.force_map(target, nodes)
+    # at z = 0 nothing moves: r = scale * (obs(rest) - y)
+    r = residual(np.zeros(6))
+    np.testing.assert_allclose(r, problem.residual_scale * (problem.rest_obs - target.y), rtol=0, atol=1e-12)
+    # residual_scale = 1 / (length_scale * sqrt(n_skin)): 0.5 |r|^2 = 0.5 mean squared error / mm^2
+    assert problem.residual_scale == pytest.approx(1.0 / (1e-3 * np.sqrt(25)), rel=1e-15)
+    # at z != 0: r = scale * (obs(u(f)) - y) with u the equilibrium for f = force_scale * z
+    z = np.array([0.1, -0.2, 0.3, 0.0, 0.1, 0.4])
+    r = residual(z)
+    result = problem.solver.solve(forces_of(z), rtol=1e-12)
+    # both solves converge far below the 1e-10 tolerance: agree to ~1e-10 of |r|
+    np.testing.assert_allclose(r, problem.residual_scale * (problem.obs(result.u) - target.y),
+                               rtol=0, atol=1e-9 * np.abs(r).max())
+
+
+# =============================================================================== material map
+
+
+def smooth_log_material(problem):
+    """p0: smooth, O(0.2) perturbations of log mu and log lambda on the optimized tets."""
+    model = problem.model
+    c = model.points[model.tets[problem.optimized_tets]].mean(axis=1)
+    k = 2 * np.pi / 0.02
+    log_mu = 0.25 * np.sin(k * c[:, 0]) * np.cos(k * c[:, 1]) + 0.1 * c[:, 2] / 0.01
+    log_lam = -0.2 * np.cos(k * c[:, 0] + 0.5) + 0.15 * np.sin(k * c[:, 1])
+    return np.concatenate([log_mu, log_lam])
+
+
+@pytest.fixture
+def loaded_scene(scene):
+    """Targets with the forces (a few % strain) that the material map holds fixed."""
+    problem, top = scene
+    rng = np.random.default_rng(20)
+    for target, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
+        nodes = top[[2, 6, 8, 12, 16, 18, 22]]
+        f = np.zeros(problem.model.num_dofs)
+        f[problem.control_dofs(nodes)] = 0.035 * (np.tile(direction, len(nodes))
+                                                  + 0.3 * rng.standard_normal(3 * len(nodes)))
+        target.forces = f
+    return problem, top
+
+
+def test_material_map_taylor_order_two_and_adjoint(loaded_scene, monkeypatch):
+    problem, _ = loaded_scene
+    targets = list(problem.targets.values())
+    residual, jacobian = problem.material_map()
+    p0 = smooth_log_material(problem)
+    k = len(problem.optimized_tets)
+    assert p0.shape == (2 * k,) and 0 < k < problem.model.num_tets
+
+    counter = CountFactorizations(monkeypatch)
+    r0 = residual(p0)
+    before = counter.constructed
+    J = jacobian(p0)
+    assert isinstance(J, JacobianOperator)
+    m = problem.obs.size * len(targets)
+    assert J.shape == (m, 2 * k) and r0.shape == (m,)
+    # one factorization per target, made when the Jacobian is formed
+    assert counter.constructed - before == len(targets)
+    # the model now holds the material of p0 and the equilibria at p0
+    np.testing.assert_allclose(problem.material_parameters(), p0, rtol=0, atol=1e-14)
+    for t in targets:
+        strain = max_strain(problem.model, t.u)
+        assert 0.02 < strain < 0.1, (t.name, strain)
+
+    rng = np.random.default_rng(21)
+    q = 0.5 * rng.standard_normal(2 * k)
+    w = rng.standard_normal(m)
+    # products: no construction, no refactorization, exactly one solve per target each
+    constructed, refactored = counter.constructed, counter.refactored
+    facts = [t.result.factorization() for t in targets]
+    solves = [f.solves for f in facts]
+    Jq = J.matvec(q)
+    Jtw = J.rmatvec(w)
+    for _ in range(4):
+        J.matvec(rng.standard_normal(2 * k))
+        J.rmatvec(rng.standard_normal(m))
+    assert counter.constructed == constructed and counter.refactored == refactored
+    assert [f.solves - s for f, s in zip(facts, solves)] == [10] * len(targets)
+    assert Jq.shape == (m,) and Jtw.shape == (2 * k,)
+
+    # adjoint: w.(J q) = (J^T w).q; the same symmetric LDL^T factors serve both, so they
+    # agree to round-off times cond(K) (~1e5 here), far inside 1e-10 relative
+    lhs, rhs = w @ Jq, Jtw @ q
+    assert abs(lhs - rhs) <= 1e-10 * abs(lhs), (lhs, rhs)
+    # ... and the product is not small by cancellation (so "relative" means something)
+    assert abs(lhs) > 1e-3 * np.linalg.norm(w) * np.linalg.norm(Jq)
+
+    # both targets contribute (stacked blocks)
+    n_obs = problem.obs.size
+    assert all(np.abs(Jq[i * n_obs:(i + 1) * n_obs]).max() > 0 for i in range(len(targets)))
+    assert np.abs(Jq[3 * problem.obs.num_vertices:n_obs]).max() > 0   # normals block used
+
+    floor = max(solver_floor(problem, t.result, t.forces) for t in targets)
+
+    rem, rem_wrong = [], []
+    for eps in TAYLOR_EPS:
+        d = residual(p0 + eps * q) - r0
+        rem.append(np.linalg.norm(d - eps * Jq))
+        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jq))
+    rem, orders = np.array(rem), orders_of(np.array(rem))
+    assert rem[-1] > 30 * floor, (rem, floor)
+    assert orders.min() >= 1.9, (rem, orders)
+    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+
+    # J stays valid after later residual evaluations (LM's CGLS reuses it at trial points)
+    np.testing.assert_allclose(J.matvec(q), Jq, rtol=0, atol=1e-14 * np.abs(Jq).max())
+
+
+def test_material_map_zero_at_initial_material(loaded_scene):
+    problem, _ = loaded_scene
+    residual, jacobian = problem.material_map()
+    k = len(problem.optimized_tets)
+    assert np.array_equal(problem.material_parameters(), np.zeros(2 * k))
+    r = residual(np.zeros(2 * k))
+    J = jacobian(np.zeros(2 * k))
+    # mu and lambda at p = 0 are the initial ones; the Jacobian is not identically zero
+    np.testing.assert_array_equal(problem.model.material.mu, problem.initial_material.mu)
+    assert np.all(np.isfinite(r))
+    # uniform stiffening of the optimized tets moves the loaded skin: non-zero derivative
+    # in both the mu part and the lambda part
+    for part in (np.r_[np.ones(k), np.zeros(k)], np.r_[np.zeros(k), np.ones(k)]):
+        assert np.linalg.norm(J.matvec(part)) > 1e-6 * np.linalg.norm(r)
+
+
+def test_optimized_tets_mask_or_indices_and_untouched_tets(scene):
+    problem, _ = scene
+    mask = np.zeros(problem.model.num_tets, dtype=bool)
+    mask[problem.optimized_tets] = True
+    from_indices = FaceProblem(problem.model, problem.solver, problem.obs,
+                               {n: t.positions for n, t in problem.targets.items()},
+                               optimized_tets=list(problem.optimized_tets))
+    np.testing.assert_array_equal(from_indices.optimized_tets, problem.optimized_tets)
+    k = len(problem.optimized_tets)
+    p = np.concatenate([np.full(k, 0.5), np.full(k, -0.25)])
+    mat = problem.material_from_parameters(p)
+    m0 = problem.initial_material
+    # optimized tets scaled by exp(p) (one rounding), the others exactly unchanged
+    np.testing.assert_allclose(mat.mu[mask], m0.mu[mask] * np.exp(0.5), rtol=4e-16)
+    np.testing.assert_allclose(mat.lam[mask], m0.lam[mask] * np.exp(-0.25), rtol=4e-16)
+    np.testing.assert_array_equal(mat.mu[~mask], m0.mu[~mask])
+    np.testing.assert_array_equal(mat.lam[~mask], m0.lam[~mask])
+    problem.model.set_material(mat)
+    np.testing.assert_allclose(problem.material_parameters(), p, rtol=0, atol=1e-15)

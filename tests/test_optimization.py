@@ -1,0 +1,71 @@
+"""The optimization pipeline on a synthetic scene with a known answer, and its bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fenics_face.errors import InputError
+from fenics_face.optimize import OptimizationSettings, Optimizer
+from slab_scene import make_problem, make_slab_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_slab_scene()
+
+
+@pytest.fixture(scope="module")
+def recovered(scene):
+    problem, candidates = make_problem(scene)
+    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4)
+    return Optimizer(problem, settings, candidates, log=lambda s: None).run()
+
+
+def test_recovery_reaches_the_target(recovered, scene):
+    out = recovered.targets["T"]
+    # The target is exactly reachable (made by this model); 1e-3 cm = 10 um mean is the
+    # issue's bar, ~1 % of the 1 mm-scale target motion.
+    assert out.mean_error_cm < 1e-3
+    assert out.max_error_cm < 1e-2
+
+
+def test_recovery_finds_most_true_control_nodes(recovered, scene):
+    found = set(recovered.targets["T"].control_nodes.tolist())
+    hits = sum(int(n in found) for n in scene.true_nodes)
+    # "most": more than half of the true nodes must be among the chosen control nodes,
+    # and the selection must stay sparse (not every candidate).
+    assert hits > len(scene.true_nodes) // 2
+    assert len(found) < 0.2 * (len(scene.points) - len(scene.fixed))
+
+
+def test_progress_log_is_monotone_within_each_lm_stage(recovered):
+    rows = recovered.progress
+    assert {"initial", "control_search"} <= {r["stage"] for r in rows}
+    times = [r["wall_seconds"] for r in rows]
+    assert times == sorted(times)
+    for stage in {r["stage"] for r in rows if r["stage"].startswith(("forces", "materials"))}:
+        costs = [r["objective"] for r in rows if r["stage"] == stage]
+        # LM accepts only steps that lower its cost; allow round-off in the last digits.
+        assert all(b <= a * (1 + 1e-12) for a, b in zip(costs, costs[1:]))
+
+
+def test_materials_stay_physical(recovered):
+    m = recovered.material
+    assert np.all(np.isfinite(m.mu)) and np.all(m.mu > 0) and np.all(m.lam > 0)
+    mu0 = m.mu.min()  # bounded by material_bound around the start
+    assert m.mu.max() / mu0 < 50.0**2
+
+
+@pytest.mark.parametrize("field,value", [("force_threshold_n", 0.0), ("gamma_f", -1.0), ("gamma_m", -0.1),
+                                         ("gamma_decay", 0.0), ("sparsity", float("nan"))])
+def test_bad_settings_are_rejected_with_their_name(field, value):
+    settings = OptimizationSettings(**{field: value})
+    with pytest.raises(InputError, match=field):
+        settings.validate()
+
+
+def test_threshold_above_every_force_says_so(scene):
+    problem, candidates = make_problem(scene)
+    settings = OptimizationSettings(force_threshold_n=1e6, outer_iterations=1)
+    with pytest.raises(InputError, match="force_threshold_n"):
+        Optimizer(problem, settings, candidates, log=lambda s: None).run()

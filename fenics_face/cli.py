@@ -77,6 +77,10 @@ def cmd_bench(args) -> int:
         from . import bench_forward
 
         return bench_forward.main(args.rest)
+    if args.which == "stability":
+        from . import bench_stability
+
+        return bench_stability.main(args.rest)
     raise InputError("bench", f"unknown benchmark {args.which!r}")
 
 
@@ -100,8 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("bench", help="benchmarks that print their figures",
-                       description="Benchmarks: forward (fenics-face vs the scikit-fem reference).")
-    p.add_argument("which", choices=["forward"], help="which benchmark")
+                       description="Benchmarks: forward (fenics-face vs the scikit-fem reference), "
+                                   "stability (stiff and extreme cases, writes DIR/stability.csv).")
+    p.add_argument("which", choices=["forward", "stability"], help="which benchmark")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark (see its --help)")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -181,3 +181,62 @@ def write_xdmf_functions(path, mesh, functions) -> None:
         xdmf.write_mesh(mesh)
         for f in functions:
             xdmf.write_function(f, 0.0)
+
+
+# ======================================================================================
+# Playback with dynamics (fenics_face.dynamics / playback / animation_export).
+# Added by the playback work; everything below is DOLFINx 0.5.2 / petsc4py API.
+# ======================================================================================
+
+def constant(mesh, value):
+    """A dolfinx Constant (scalar or vector) on ``mesh``, updatable through ``.value``."""
+    return dolfinx.fem.Constant(mesh, np.asarray(value, dtype=PETSc.ScalarType))
+
+
+def set_constant(c, value) -> None:
+    c.value = np.asarray(value, dtype=PETSc.ScalarType)
+
+
+def assemble_vector_array(form) -> np.ndarray:
+    """A linear form assembled into a NumPy dof array (serial)."""
+    vec = dolfinx.fem.petsc.assemble_vector(form)
+    vec.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    out = vec.getArray().copy()
+    vec.destroy()
+    return out
+
+
+def assemble_scipy_matrix(form) -> scipy.sparse.csr_matrix:
+    """A bilinear form assembled (no boundary conditions) as a SciPy CSR matrix."""
+    A = dolfinx.fem.petsc.assemble_matrix(form)
+    A.assemble()
+    out = petsc_to_scipy(A)
+    A.destroy()
+    return out
+
+
+def scipy_to_petsc(A: scipy.sparse.csr_matrix):
+    """A SciPy CSR matrix as a serial PETSc AIJ matrix (a copy)."""
+    A = scipy.sparse.csr_matrix(A)
+    A.sort_indices()
+    M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(PETSc.IntType),
+                                                 A.indices.astype(PETSc.IntType), A.data))
+    M.assemble()
+    return M
+
+
+def add_subset_matrix(Y, X, alpha: float = 1.0) -> None:
+    """Y += alpha X for PETSc matrices, X's nonzero pattern a subset of Y's."""
+    Y.axpy(alpha, X, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+
+
+def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:
+    """XDMF (+ .h5) with the mesh once and ``function`` set to each array at each time (s)."""
+    import dolfinx.io
+
+    with dolfinx.io.XDMFFile(mesh.comm, str(path), "w") as xdmf:
+        xdmf.write_mesh(mesh)
+        for values, t in zip(arrays, times):
+            function.x.array[:] = values
+            function.x.scatter_forward()
+            xdmf.write_function(function, float(t))

@@ -1,32 +1,40 @@
 """The flesh volume: the tissue layer between the skin patch and the skull, as tets.
 
-Pipeline (``build_flesh_mesh``), all in metres:
+``build_flesh_mesh`` (all lengths in metres):
 
-1. check the skin patch: non-empty, finite, every edge in at most two triangles,
-   consistently oriented; the triangle winding must give OUTWARD normals (pointing out
-   of the face, away from the skull -- the ICT FaceKit winding does);
-2. vertex normals (area weighted), smoothed by a few Laplacian passes over the
-   vertex graph, so that the inward offset of tightly curved places (the lips) does not
-   fold; the offset (skull) surface is ``skin - thickness * smoothed_normal``. If some
-   offset triangle reverses orientation relative to its skin triangle, the normals
-   are smoothed further (up to ``max_smoothing_passes``); if it still folds, the
-   thickness is too large for the patch's curvature and an ``InputError`` says so;
-3. a closed, consistently oriented triangle surface: skin + reversed offset surface +
-   side walls joining every boundary loop of the skin (outer rim, the lip opening) to
-   its offset copy (two triangles per boundary edge). The lips are not glued: the lip
-   opening is a boundary loop like the rim, so the two lip flaps stay separate;
-4. gmsh treats this as a discrete surface, splits it at sharp edges
-   (``classifySurfaces``), builds a reparametrizable geometry (``createGeometry``),
-   REMESHES the boundary at ``mesh_size`` and tetrahedralizes the volume. The tets do
-   not conform to the skin triangles and are much coarser (the lead's embedding /
-   sampling operator maps skin vertices into tets). Remeshing is at the chordal
-   tolerance of ``mesh_size``: with the default 5 mm the tet boundary follows the ICT skin
-   to well under a millimetre except at the lip edges;
-5. checks: no degenerate or inverted tets (all tets are returned positively oriented),
-   quality statistics (min dihedral angle, min radius ratio).
+1. checks the skin patch: non-empty, finite, no degenerate triangles, every edge in at
+   most two triangles, consistently oriented. The triangle winding must give OUTWARD
+   normals (out of the face, away from the skull), as the ICT FaceKit winding does;
+2. a radial chart: a centre c behind the patch (the least-squares sphere centre, or a
+   point one patch-size behind the centroid) and, per skin vertex, its direction from c
+   (flattened azimuthal-equidistantly about the mean normal) and its radius r;
+3. the projected domain (inside the projected outer rim; an inner boundary loop stays a
+   hole only if it is visible from c, i.e. an open mouth) is meshed by gmsh at
+   ``mesh_size`` (finer where the skin curves, down to mesh_size/3) and lifted to the
+   OUTER ENVELOPE of the skin: each node gets the largest r of the skin along its ray.
+   This surface follows the skin to well under a millimetre where the skin faces the
+   centre, and covers hidden curls: in the ICT neutral the lips touch at the front and
+   the lip-opening loop lies on the inner lip, about 4 mm behind the contact, so the
+   envelope closes the mouth in the FLESH (the lip flaps of the skin patch stay
+   separate; the skin vertices of the inner lips are embedded in the flesh behind the
+   contact). A straight per-vertex offset of such a surface along (smoothed) normals
+   folds over itself at any useful thickness, which is why this is not done;
+4. the inner (skull) surface is the envelope moved towards c by ``thickness``
+   (r - thickness along the same rays: it cannot fold unless it reaches c); side walls
+   join the envelope's boundary loops to their inner copies, split into
+   round(thickness / mesh_size) rows. The closed surface is checked for
+   self-intersections, then gmsh tetrahedralizes it (Delaunay + optimization) keeping
+   the surface nodes; the tets are coarser than, and independent of, the skin
+   triangles (the lead's sampling operator embeds the skin vertices in them);
+5. checks: flat boundary slivers (>= 2 boundary faces, min dihedral < 5 deg, left by
+   nearly coplanar surface nodes at rim corners) are peeled off; no zero-volume or
+   inverted tets remain (all tets are returned positively oriented); quality statistics.
 
-Skull surfaces: only the offset mode is implemented. Passing ``skull=`` raises an
-``InputError`` saying that explicit skull surfaces are not supported yet.
+Requirements on the patch: seen from its centre of curvature it must be a radial
+height field apart from hidden curls (no overhangs sticking out of the projected rim:
+the base of the nose is such an overhang, which is why meshes/make_ict_mouth.py leaves
+it out). Skull surfaces: only the offset mode is implemented; passing ``skull=`` raises
+an ``InputError`` saying that explicit skull surfaces are not supported yet.
 """
 from __future__ import annotations
 
@@ -108,54 +116,6 @@ def _check_patch(v: np.ndarray, t: np.ndarray, source: str) -> None:
                                  f"({np.count_nonzero(sfwd[interior] != 1)} edges traversed twice the same way)")
 
 
-def _orient_consistently(t, n, source):
-    """Flip triangles so neighbours traverse shared edges in opposite directions (BFS).
-
-    Returns (triangles, connected-piece label per triangle). Raises if the surface is
-    non-orientable or non-manifold.
-    """
-    t = t.copy()
-    uniq, cnt, directed, inv = surface_edges(t)
-    if np.any(cnt > 2):
-        raise InputError(source, f"{np.count_nonzero(cnt > 2)} edges are shared by more than two triangles")
-    m = len(t)
-    tri_of = np.tile(np.arange(m), 3)
-    order = np.argsort(inv, kind="stable")
-    e_sorted = inv[order]
-    pair = np.nonzero(e_sorted[1:] == e_sorted[:-1])[0]
-    ta, tb = tri_of[order[pair]], tri_of[order[pair + 1]]
-    nbrs = [[] for _ in range(m)]
-    for a, b, ea in zip(ta, tb, e_sorted[pair]):
-        nbrs[a].append((b, ea))
-        nbrs[b].append((a, ea))
-    comp = np.full(m, -1, dtype=np.int64)
-
-    def fwd(k, e):  # does triangle k traverse edge e from its smaller to its larger vertex?
-        lo, hi = uniq[e]
-        r = list(t[k])
-        i = r.index(lo)
-        return r[(i + 1) % 3] == hi
-
-    c = 0
-    for seed in range(m):
-        if comp[seed] >= 0:
-            continue
-        comp[seed] = c
-        stack = [seed]
-        while stack:
-            a = stack.pop()
-            for b, e in nbrs[a]:
-                if comp[b] < 0:
-                    if fwd(a, e) == fwd(b, e):
-                        t[b] = t[b][[0, 2, 1]]
-                    comp[b] = c
-                    stack.append(b)
-                elif fwd(a, e) == fwd(b, e):
-                    raise InputError(source, "the surface is not orientable")
-        c += 1
-    return t, comp
-
-
 def _vertex_normals(v, t):
     fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])  # area weighted
     n = np.zeros_like(v)
@@ -178,58 +138,6 @@ def _smooth(normals, A, passes):
         nrm = nrm + A @ nrm
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
     return nrm
-
-
-def _gaussian_smooth(v, t, sigma):
-    """Gaussian-smoothed (width ``sigma``, m) positions and normals of a triangle surface.
-
-    Both are area-weighted averages over the triangles within 3 sigma of each vertex.
-    """
-    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])  # |fn| = 2 * area
-    area = 0.5 * np.linalg.norm(fn, axis=1)
-    cent = v[t].mean(axis=1)
-    d = cKDTree(v).sparse_distance_matrix(cKDTree(cent), 3.0 * sigma, output_type="coo_matrix")
-    w = np.exp(-0.5 * (d.data / sigma) ** 2)
-    W = sp.coo_matrix((w, (d.row, d.col)), shape=(len(v), len(t))).tocsr()
-    # every vertex sees its own triangles (distance < 3 sigma is not guaranteed for huge ones)
-    own = sp.coo_matrix((np.ones(3 * len(t)), (t.T.ravel(), np.repeat(np.arange(len(t))[None], 3, 0).ravel())),
-                        shape=(len(v), len(t))).tocsr()
-    W = W + 1e-9 * own
-    pos = (W @ (area[:, None] * cent)) / (W @ area)[:, None]
-    nrm = W @ fn
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    return pos, nrm
-
-
-def _offset_surface(v, t, thickness, smoothing_widths, source):
-    """The inner (skull) surface: ``S(v) - thickness * n_S`` for Gaussian-smoothed skin S.
-
-    Smoothing the positions as well as the normals irons out features smaller than the
-    smoothing width (the curl of the lips, the nostrils), so the inner surface does not
-    poke into the lip opening; the flesh is then thicker under protruding features and
-    tapers a little at the rim. The width grows through ``smoothing_widths`` (multiples
-    of the thickness) until no inner triangle is reversed against the smoothed normal
-    field; if it still folds at the widest, the thickness is too large for the patch.
-    Returns (inner vertices, width used in m).
-    """
-    folded = None
-    for f in smoothing_widths:
-        sigma = f * thickness
-        pos, nrm = _gaussian_smooth(v, t, sigma)
-        w = pos - thickness * nrm
-        fo = np.cross(w[t[:, 1]] - w[t[:, 0]], w[t[:, 2]] - w[t[:, 0]])
-        ref = nrm[t].sum(axis=1)
-        cos = np.einsum("ij,ij->i", fo, ref) / np.maximum(
-            np.linalg.norm(fo, axis=1) * np.linalg.norm(ref, axis=1), 1e-300)
-        folded = cos <= 0.05  # reversed, degenerate or nearly edge-on
-        if not folded.any():
-            return w, sigma
-    c = v[t[folded]].mean(axis=1).mean(axis=0)
-    raise InputError(source, (
-        f"thickness {thickness * 1000:.1f} mm folds the offset (skull) surface over itself: "
-        f"{np.count_nonzero(folded)} offset triangles reverse orientation near "
-        f"({c[0] * 100:.1f}, {c[1] * 100:.1f}, {c[2] * 100:.1f}) cm even with the skin smoothed over "
-        f"{smoothing_widths[-1] * thickness * 1000:.0f} mm; use a smaller thickness"))
 
 
 def _segments_cross_triangles(p0, p1, a, b, c):
@@ -270,20 +178,37 @@ def self_intersections(pts, tris) -> np.ndarray:
     return np.stack([i[hit], j[hit]], axis=1)
 
 
-def closed_boundary(v, t, w):
+def closed_boundary(v, t, w, layers=1):
     """Closed outward-oriented surface: skin (label SKIN), reversed offset (SKULL), walls (WALL).
 
-    Node ids: skin vertex i -> i, its offset copy -> n + i.
+    Node ids: skin vertex i -> i, its offset copy -> n + i; walls are split into
+    ``layers`` rows of triangles through intermediate rings of nodes (ids from 2n on).
     """
     n = len(v)
     uniq, cnt, directed, inv = surface_edges(t)
-    is_bnd = (cnt == 1)[inv]
-    be = directed[is_bnd]  # boundary edges, in their triangle's direction a -> b
+    be = directed[(cnt == 1)[inv]]  # boundary edges, in their triangle's direction a -> b
+    bverts = np.unique(be)
+    slot = np.full(n, -1, dtype=np.int64)
+    slot[bverts] = np.arange(len(bverts))
+    rings = [v[bverts] + (w[bverts] - v[bverts]) * (k / layers) for k in range(1, layers)]
+
+    def level(idx, k):
+        if k == 0:
+            return idx
+        if k == layers:
+            return idx + n
+        return 2 * n + (k - 1) * len(bverts) + slot[idx]
+
     a, b = be[:, 0], be[:, 1]
-    walls = np.concatenate([np.stack([b, a, a + n], 1), np.stack([b, a + n, b + n], 1)])
+    walls = []
+    for k in range(layers):
+        a0, b0, a1, b1 = level(a, k), level(b, k), level(a, k + 1), level(b, k + 1)
+        walls += [np.stack([b0, a0, a1], 1), np.stack([b0, a1, b1], 1)]
+    walls = np.concatenate(walls)
     tris = np.concatenate([t, t[:, ::-1] + n, walls])
     labels = np.concatenate([np.full(len(t), SKIN), np.full(len(t), SKULL), np.full(len(walls), WALL)])
-    return np.concatenate([v, w]), tris, labels, len(be)
+    pts = np.concatenate([v, w] + rings) if rings else np.concatenate([v, w])
+    return pts, tris, labels, len(be)
 
 
 # ----------------------------------------------------------------------------- quality
@@ -292,6 +217,47 @@ def closed_boundary(v, t, w):
 def tet_volumes(points, tets):
     p = points[tets]
     return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
+
+
+def _min_dihedral(points, tets):
+    p = points[tets]
+    faces = [(1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1)]
+    fn = np.stack([np.cross(p[:, j] - p[:, i], p[:, k] - p[:, i]) for i, j, k in faces], axis=1)
+    un = fn / np.maximum(np.linalg.norm(fn, axis=2, keepdims=True), 1e-300)
+    ds = [np.arccos(np.clip(-np.einsum("ij,ij->i", un[:, a], un[:, b]), -1.0, 1.0))
+          for a in range(4) for b in range(a + 1, 4)]
+    return np.degrees(np.min(ds, axis=0))
+
+
+def _peel_boundary_slivers(points, tets, *node_masks, min_deg=5.0, rounds=3):
+    """Remove flat tets that sit on the boundary with two or more boundary faces.
+
+    gmsh keeps the boundary nodes we give it, and where four of them are nearly coplanar
+    (sharp rim corners) it can only join them by a flat tet, which its optimizer cannot
+    move. Such a tet with >= 2 faces on the boundary can be dropped: the boundary then
+    runs along its other faces, a change of (near) zero volume. Returns the new arrays
+    (unused nodes removed) and the number of tets peeled.
+    """
+    peeled = 0
+    for _ in range(rounds):
+        md = _min_dihedral(points, tets)
+        cand = np.nonzero(md < min_deg)[0]
+        if not len(cand):
+            break
+        faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
+        _, inv, cnt = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
+        nb = (cnt[inv.ravel()] == 1).reshape(4, -1).sum(axis=0)
+        drop = cand[nb[cand] >= 2]
+        if not len(drop):
+            break
+        keep = np.ones(len(tets), dtype=bool)
+        keep[drop] = False
+        tets = tets[keep]
+        peeled += len(drop)
+    used = np.unique(tets)
+    new = np.full(len(points), -1, dtype=np.int64)
+    new[used] = np.arange(len(used))
+    return (points[used], new[tets], *[m[used] for m in node_masks], peeled)
 
 
 def tet_quality(points, tets) -> dict:
@@ -399,46 +365,6 @@ def _triangles_of(gmsh):
     return P[used], new[T]
 
 
-def remesh_skin(v, t, mesh_size, source, *, chord_tol=0.3e-3, angle_deg=60.0):
-    """The skin patch remeshed by gmsh at ``mesh_size`` (finer where curved), outward oriented.
-
-    Its vertices lie on the input skin; its boundary loops follow the input's.
-    """
-    sizes, tree = _size_function(v, t, mesh_size, chord_tol)
-    gmsh = _gmsh_session()
-    try:
-        gmsh.model.add("skin")
-        s = gmsh.model.addDiscreteEntity(2)
-        gmsh.model.mesh.addNodes(2, s, np.arange(1, len(v) + 1, dtype=np.uint64), v.ravel())
-        gmsh.model.mesh.addElementsByType(s, 2, [], (t + 1).astype(np.uint64).ravel())
-        gmsh.model.mesh.classifySurfaces(math.radians(angle_deg), True, True, math.pi)
-        gmsh.model.mesh.createGeometry()
-        _set_size(gmsh, sizes, tree, mesh_size)
-        gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay
-        gmsh.model.mesh.generate(2)
-        P, T = _triangles_of(gmsh)
-    except InputError:
-        raise
-    except Exception as exc:  # gmsh raises plain Exception carrying its last error
-        raise InputError(source, f"gmsh failed to remesh the skin patch at mesh size {mesh_size * 1000:.2f} mm: {exc}") from None
-    finally:
-        gmsh.finalize()
-    if len(T) == 0:
-        raise InputError(source, f"mesh size {mesh_size * 1000:.2f} mm gave no surface triangles")
-    # make the orientation consistent (gmsh orients each classified surface on its own),
-    # then outward: per connected piece, agree with the nearest input triangles by area-weighted vote
-    T, comp = _orient_consistently(T, len(P), source)
-    fn_in = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    fn_in /= np.maximum(np.linalg.norm(fn_in, axis=1, keepdims=True), 1e-300)
-    _, near = cKDTree(v[t].mean(axis=1)).query(P[T].mean(axis=1))
-    fn = np.cross(P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]])
-    vote = np.bincount(comp, weights=np.einsum("ij,ij->i", fn, fn_in[near]))
-    flip = vote[comp] < 0
-    T[flip] = T[flip][:, [0, 2, 1]]
-    _check_patch(P, T, f"{source} (remeshed by gmsh at {mesh_size * 1000:.2f} mm)")
-    return P, T, sizes, tree
-
-
 def _gmsh_tetrahedralize(pts, tris, sizes, tree, mesh_size, source):
     """Tets inside the closed triangle surface (pts, tris), which gmsh keeps as it is."""
     gmsh = _gmsh_session()
@@ -479,8 +405,198 @@ def _gmsh_tetrahedralize(pts, tris, sizes, tree, mesh_size, source):
     return points, tets, boundary_tag
 
 
+# ----------------------------------------------------------------------------- radial chart
+
+
+@dataclass
+class _Chart:
+    """Directions from a centre ``c`` behind the patch, flattened azimuthal-equidistantly about ``axis``."""
+
+    c: np.ndarray
+    axis: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+
+    def to_param(self, x):
+        d = x - self.c
+        r = np.linalg.norm(d, axis=1)
+        s = d / np.maximum(r[:, None], 1e-300)
+        alpha = np.arccos(np.clip(s @ self.axis, -1.0, 1.0))
+        beta = np.arctan2(s @ self.e2, s @ self.e1)
+        return np.stack([alpha * np.cos(beta), alpha * np.sin(beta)], axis=1), r
+
+    def to_xyz(self, p, r):
+        alpha = np.linalg.norm(p, axis=1)
+        beta = np.arctan2(p[:, 1], p[:, 0])
+        s = (np.cos(alpha)[:, None] * self.axis
+             + np.sin(alpha)[:, None] * (np.cos(beta)[:, None] * self.e1 + np.sin(beta)[:, None] * self.e2))
+        return self.c + r[:, None] * s
+
+
+def _make_chart(v, t, thickness, source):
+    n, fn = _vertex_normals(v, t)
+    mean_n = fn.sum(axis=0)
+    if np.linalg.norm(mean_n) < 1e-12 * max(np.abs(fn).sum(), 1e-300):
+        raise InputError(source, "the skin patch has no dominant outward direction (it closes on itself)")
+    axis = mean_n / np.linalg.norm(mean_n)
+    size = float(np.ptp(v, axis=0).max())
+    cen = v.mean(axis=0)
+    # least-squares sphere; use its centre if it lies behind the patch at a sensible distance
+    A = np.c_[2.0 * v, np.ones(len(v))]
+    sol = np.linalg.lstsq(A, np.sum(v * v, axis=1), rcond=None)[0]
+    c = sol[:3]
+    R = float(np.sqrt(max(sol[3] + c @ c, 0.0)))
+    if not (np.isfinite(R) and (cen - c) @ axis > 0 and 0.25 * size <= R <= 5.0 * size):
+        c = cen - size * axis
+    tmp = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, tmp)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    chart = _Chart(c, axis, e1, e2)
+    p, r = chart.to_param(v)
+    if np.linalg.norm(p, axis=1).max() > 0.75 * math.pi:
+        raise InputError(source, "the skin patch wraps around too far (more than ~135 degrees from its mean "
+                                 "normal, seen from its centre of curvature); use a smaller patch")
+    return chart, p, r
+
+
+def _loops(t, source="skin"):
+    """Boundary loops as ordered vertex lists (following the triangles' edge direction)."""
+    uniq, cnt, directed, inv = surface_edges(t)
+    be = directed[(cnt == 1)[inv]]
+    nxt = {}
+    for a_, b_ in be:
+        if int(a_) in nxt:
+            raise InputError(source, f"boundary vertex {int(a_)} is pinched (two boundary loops touch there)")
+        nxt[int(a_)] = int(b_)
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, k = [], start
+        while k not in seen:
+            seen.add(k)
+            loop.append(k)
+            k = nxt[k]
+        loops.append(np.asarray(loop))
+    return loops
+
+
+def _polygon_area(q):
+    x, y = q[:, 0], q[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _ray_cast_outer(p_nodes, p_tri, r_tri):
+    """For 2D nodes, the largest r over all projected skin triangles containing them (nan if none)."""
+    out = np.full(len(p_nodes), -np.inf)
+    tree = cKDTree(p_nodes)
+    cent = p_tri.mean(axis=1)
+    rad = np.linalg.norm(p_tri - cent[:, None], axis=2).max(axis=1) * (1 + 1e-9)
+    cand = tree.query_ball_point(cent, rad)
+    ti = np.repeat(np.arange(len(p_tri)), [len(c) for c in cand])
+    ni = np.fromiter((k for c in cand for k in c), dtype=np.int64, count=len(ti))
+    if len(ti):
+        a_, b_, c_ = p_tri[ti, 0], p_tri[ti, 1], p_tri[ti, 2]
+        q = p_nodes[ni]
+        det = (b_[:, 0] - a_[:, 0]) * (c_[:, 1] - a_[:, 1]) - (c_[:, 0] - a_[:, 0]) * (b_[:, 1] - a_[:, 1])
+        ok = np.abs(det) > 1e-300
+        det = np.where(ok, det, 1.0)
+        l1 = ((q[:, 0] - a_[:, 0]) * (c_[:, 1] - a_[:, 1]) - (c_[:, 0] - a_[:, 0]) * (q[:, 1] - a_[:, 1])) / det
+        l2 = ((b_[:, 0] - a_[:, 0]) * (q[:, 1] - a_[:, 1]) - (q[:, 0] - a_[:, 0]) * (b_[:, 1] - a_[:, 1])) / det
+        l0 = 1.0 - l1 - l2
+        eps = 1e-9
+        hit = ok & (l0 >= -eps) & (l1 >= -eps) & (l2 >= -eps)
+        rr = l0 * r_tri[ti, 0] + l1 * r_tri[ti, 1] + l2 * r_tri[ti, 2]
+        np.maximum.at(out, ni[hit], rr[hit])
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def _envelope_surface(v, t, p, r, mesh_size, sizes, source):
+    """A gmsh triangulation of the patch's projected domain, lifted to the outer envelope of the skin.
+
+    Returns (2D nodes, triangles, outer radii, list of kept hole loops).
+    """
+    loops = _loops(t, source)
+    if not loops:
+        raise InputError(source, "the skin patch has no boundary (a closed surface is not a patch)")
+    areas = [abs(_polygon_area(p[lp])) for lp in loops]
+    outer = loops[int(np.argmax(areas))]
+    holes = []
+    p_tri, r_tri = p[t], r[t]
+    r_med = float(np.median(r))
+    for k, lp in enumerate(loops):
+        if lp is outer:
+            continue
+        q = p[lp]
+        # a hole stays open if the skin does not cover it when seen from the centre (open mouth)
+        qc = q.mean(axis=0)
+        samples = np.concatenate([qc[None], qc + 0.5 * (q - qc)])
+        if np.mean(np.isnan(_ray_cast_outer(samples, p_tri, r_tri))) > 0.5:
+            holes.append(lp)
+    import gmsh
+
+    h2 = mesh_size / r_med
+    ptree = cKDTree(p)
+
+    def size2d(dim, tag, x, y, z):
+        d, i = ptree.query((x, y))
+        return float(min(h2, sizes[i] / r_med + 0.3 * d))
+
+    gmsh.initialize([], readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.Verbosity", 0)
+        gmsh.model.add("domain")
+
+        def curve_loop(lp):
+            # keep boundary vertices about mesh_size/2 apart along the loop (3D arc length)
+            seg = np.linalg.norm(v[np.roll(lp, -1)] - v[lp], axis=1)
+            keep, acc = [0], 0.0
+            for i in range(1, len(lp)):
+                acc += seg[i - 1]
+                if acc >= 0.5 * sizes[lp[i]]:
+                    keep.append(i)
+                    acc = 0.0
+            ids = lp[keep]
+            if len(ids) < 3:
+                ids = lp
+            pts = [gmsh.model.geo.addPoint(p[i, 0], p[i, 1], 0.0, h2) for i in ids]
+            lines = [gmsh.model.geo.addLine(pts[i], pts[(i + 1) % len(pts)]) for i in range(len(pts))]
+            return gmsh.model.geo.addCurveLoop(lines)
+
+        cl = [curve_loop(outer)] + [curve_loop(h) for h in holes]
+        gmsh.model.geo.addPlaneSurface(cl)
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", h2)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)
+        gmsh.model.mesh.setSizeCallback(size2d)
+        gmsh.model.mesh.generate(2)
+        P2, T2 = _triangles_of(gmsh)
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(source, f"gmsh failed to mesh the projected skin patch at mesh size "
+                                 f"{mesh_size * 1000:.2f} mm: {exc}") from None
+    finally:
+        gmsh.finalize()
+    q2 = P2[:, :2]
+    if len(T2) == 0:
+        raise InputError(source, f"mesh size {mesh_size * 1000:.2f} mm gave no surface triangles")
+    r_out = _ray_cast_outer(q2, p_tri, r_tri)
+    miss = np.isnan(r_out)
+    if miss.any():  # nodes on the rim (rays graze the boundary): the largest radius of nearby skin vertices
+        _, nb = ptree.query(q2[miss], k=min(6, len(p)))
+        r_out[miss] = r[nb].max(axis=1)
+    return q2, T2, r_out, holes
+
+
 def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_size=0.005, skull=None,
-                     source="skin", smoothing_widths=(0.75, 1.0, 1.5, 2.0)) -> FleshMesh:
+                     source="skin") -> FleshMesh:
     """Tetrahedralize the flesh layer of ``thickness`` (m) under a skin patch at ``mesh_size`` (m).
 
     ``skin_triangles`` must be consistently wound with outward normals (away from the
@@ -508,16 +624,34 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
     remap[used] = np.arange(len(used))
     vs, ts = v[used], remap[t]
     size = float(np.ptp(vs, axis=0).max())
-    if mesh_size > size:
-        raise InputError(source, f"mesh size {mesh_size * 1000:.1f} mm is larger than the skin patch "
-                                 f"({size * 1000:.1f} mm): it would give no usable tetrahedra")
-    P, T, sizes, tree = remesh_skin(vs, ts, mesh_size, source)
-    w, sigma = _offset_surface(P, T, thickness, tuple(smoothing_widths), source)
-    pts, tris, labels, _ = closed_boundary(P, T, w)
+    if mesh_size > 0.5 * size:
+        raise InputError(source, f"mesh size {mesh_size * 1000:.1f} mm is too large for the skin patch "
+                                 f"({size * 1000:.1f} mm across): it would give no usable tetrahedra")
+    chart, p, r = _make_chart(vs, ts, thickness, source)
+    sizes, tree = _size_function(vs, ts, mesh_size, 0.3e-3)
+    q2, T2, r_out, _ = _envelope_surface(vs, ts, p, r, mesh_size, sizes, source)
+    r_in = r_out - thickness
+    if np.any(r_in <= 0.1 * r_out):
+        raise InputError(source, (
+            f"thickness {thickness * 1000:.1f} mm folds the offset (skull) surface over itself: the patch's "
+            f"centre of curvature is only {r_out.min() * 1000:.1f} mm behind the skin; use a smaller thickness"))
+    P_out = chart.to_xyz(q2, r_out)
+    P_in = chart.to_xyz(q2, r_in)
+    # outward orientation: the outer triangles must face away from the centre
+    fn = np.cross(P_out[T2[:, 1]] - P_out[T2[:, 0]], P_out[T2[:, 2]] - P_out[T2[:, 0]])
+    if np.einsum("ij,ij->i", fn, P_out[T2].mean(axis=1) - chart.c).sum() < 0:
+        T2 = T2[:, [0, 2, 1]]
+    _check_patch(P_out, T2, f"{source} (outer envelope at {mesh_size * 1000:.2f} mm)")
+    fo = np.cross(P_in[T2[:, 1]] - P_in[T2[:, 0]], P_in[T2[:, 2]] - P_in[T2[:, 0]])
+    fs = np.cross(P_out[T2[:, 1]] - P_out[T2[:, 0]], P_out[T2[:, 2]] - P_out[T2[:, 0]])
+    if np.any(np.einsum("ij,ij->i", fo, fs) <= 0):
+        raise InputError(source, f"thickness {thickness * 1000:.1f} mm folds the offset (skull) surface over itself "
+                                 f"({np.count_nonzero(np.einsum('ij,ij->i', fo, fs) <= 0)} offset triangles reverse)")
+    pts, tris, labels, _ = closed_boundary(P_out, T2, P_in, layers=max(1, int(round(thickness / mesh_size))))
     bad = self_intersections(pts, tris)
     if len(bad):
         names = {SKIN: "skin", SKULL: "offset (skull) surface", WALL: "side wall"}
-        kinds = sorted({tuple(sorted((names[labels[a]], names[labels[b]]))) for a, b in bad})
+        kinds = sorted({tuple(sorted((names[labels[a_]], names[labels[b_]]))) for a_, b_ in bad})
         c = pts[tris[bad[:, 0]]].mean(axis=(0, 1))
         raise InputError(source, (
             f"the flesh boundary intersects itself ({len(bad)} crossing triangle pairs: "
@@ -525,7 +659,7 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
             + f") near ({c[0] * 100:.1f}, {c[1] * 100:.1f}, {c[2] * 100:.1f}) cm: thickness "
             f"{thickness * 1000:.1f} mm is too large for the patch (the offset surface folds over itself)"))
     points, tets, tags = _gmsh_tetrahedralize(pts, tris, sizes, tree, mesh_size, source)
-    n_skin = len(P)
+    n_skin = len(P_out)
     skin_nodes = (tags >= 1) & (tags <= n_skin)
     skull_nodes = (tags > n_skin) & (tags <= 2 * n_skin)
     vol = tet_volumes(points, tets)
@@ -536,9 +670,12 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
     if np.all(vol < 0):  # a global orientation convention, not inversion
         tets = tets[:, [0, 2, 1, 3]]
         vol = -vol
+    points, tets, skull_nodes, skin_nodes, peeled = _peel_boundary_slivers(points, tets, skull_nodes, skin_nodes)
+    vol = tet_volumes(points, tets)
     if np.any(vol <= 1e-9 * scale):
         raise InputError(source, f"gmsh produced {np.count_nonzero(vol <= 1e-9 * scale)} zero-volume tetrahedra")
     q = tet_quality(points, tets)
+    q["peeled_boundary_slivers"] = peeled
     if q["num_inverted"]:
         raise InputError(source, f"gmsh produced {q['num_inverted']} inverted tetrahedra")
     return FleshMesh(points=points, tets=tets, skull_nodes=skull_nodes, quality=q, skin_side_nodes=skin_nodes,

@@ -120,6 +120,7 @@ def write_obj(path, vertices, triangles) -> None:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.writelines(f"v {x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in v)
             fh.writelines("f " + " ".join(str(int(i) + 1) for i in tri) + "\n" for tri in t)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

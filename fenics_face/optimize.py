@@ -55,7 +55,7 @@ class OptimizationSettings:
     min_relative_progress: float = 1e-3
     material_bound: float = 50.0           # mu, lambda stay within [1/b, b] x initial
 
-    def validate(self, source: str = "optimization settings") -> None:
+    def validate(self, source: str = "optimization settings:") -> None:
         checks = [
             ("force_threshold_n", self.force_threshold_n > 0, "must be > 0 N (a zero threshold keeps every candidate)"),
             ("sparsity", 0 <= self.sparsity < 1, "must lie in [0, 1)"),
@@ -71,9 +71,9 @@ class OptimizationSettings:
         for name, ok, why in checks:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
-                raise InputError(source, f"{name} = {value!r} {why}")
-        if self.max_control_nodes is not None and self.max_control_nodes < 1:
-            raise InputError(source, f"max_control_nodes = {self.max_control_nodes!r} must be >= 1")
+                raise InputError(f"{source} {name}", f"{value!r} {why}")
+        if self.max_control_nodes is not None and not self.max_control_nodes >= 1:
+            raise InputError(f"{source} max_control_nodes", f"{self.max_control_nodes!r} must be >= 1")
 
 
 @dataclass

@@ -82,13 +82,15 @@ class QuasiStaticSolver:
         return r
 
     def solve(self, forces: np.ndarray | None = None, *, u0: np.ndarray | None = None,
-              prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 1e-14,
+              prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 0.0,
               max_iterations: int = 50) -> SolveResult:
         """Equilibrium for dof-array forces (N) and prescribed constrained displacements (m).
 
         ``u0`` warm-starts Newton (its constrained entries are overwritten by ``prescribed``).
-        Converged when ||R_free|| <= rtol * scale + atol, scale = the larger of ||f|| and the
-        norm of the internal forces at the current iterate (reactions included).
+        Converged when ||R_free|| <= rtol * scale + atol (N), scale = the larger of ||f|| and
+        the norm of the internal forces at the current iterate (reactions included); both
+        scale with the load, so tiny loads are solved as accurately as large ones. With no
+        load at all the rest state is returned at once.
         """
         t0 = time.perf_counter()
         n = self.model.num_dofs
@@ -114,7 +116,7 @@ class QuasiStaticSolver:
             history.append(r_norm)
             if not math.isfinite(r_norm):
                 raise NewtonDiverged(f"residual became non-finite at Newton iteration {it}", history)
-            if r_norm <= rtol * scale + atol:
+            if r_norm <= rtol * scale + atol or r_norm == 0.0:
                 return SolveResult(u, it, history, time.perf_counter() - t0, self)
             if it == max_iterations:
                 break

@@ -8,10 +8,14 @@ builds the symmetric targets ``neutral + (L - neutral) + (R - neutral)``, and cu
 of the face area (vertices [0:9409], quads [0:9230]) around the mouth:
 
 * selection: whole quads whose four vertices lie inside the ellipsoid with semi-axes
-  (8.5, 6, 6) cm about (0, -4.5, 9.5) cm -- wider (x) and a little lower than the 6 cm
-  sphere of SOURCE.md, so the patch is comparable to the paper's Table 1 (3,288 surface
-  vertices, 13 cm box): it gives 3,287 vertices in a 12.6 cm box, with exactly two
-  boundary loops (outer rim, lip opening; a taller region would catch the nostrils);
+  (9, 7.5, 7.5) cm about (0, -5.5, 9) cm, minus the nose (|x| < 3 cm and y > -1 cm).
+  The box matches the paper's Table 1 (13 cm); the vertex count does not quite: the
+  result is 2,553 vertices in a 13.1 cm box (Table 1: 3,288 in 13 cm). The ICT mesh is
+  coarser on the lower face than the paper's; a 6-7 cm sphere reaches ~3,300 vertices
+  only by taking in the base of the nose (columella, nostrils, alae, ~1,000 dense
+  vertices), whose overhanging surfaces cannot be enveloped by the flesh volume
+  (fenics_face.flesh_mesh needs a patch that is a radial height field, apart from
+  hidden curls such as the inner lips). Two boundary loops: outer rim and lip opening;
 * cleanup: keep the largest edge-connected piece and drop quads that touch the rest
   only at a vertex (repeated until every vertex has a single fan), so the patch is one
   connected 2-manifold with boundary;
@@ -38,8 +42,11 @@ from fenics_face.obj_io import read_obj, triangulate  # noqa: E402
 
 FACE_VERTS = 9409
 FACE_QUADS = 9230
-CENTER_CM = np.array([0.0, -4.5, 9.5])
-SEMI_AXES_CM = np.array([8.5, 6.0, 6.0])
+CENTER_CM = np.array([0.0, -5.5, 9.0])
+SEMI_AXES_CM = np.array([9.0, 7.5, 7.5])
+#: the nose is left out: vertices with |x| < 3 cm and y > -1 cm (columella, nostrils, alae)
+NOSE_HALF_WIDTH_CM = 3.0
+NOSE_BASE_Y_CM = -1.0
 CM = 0.01
 
 
@@ -128,6 +135,7 @@ def boundary_loops(tris: np.ndarray) -> list[int]:
 def cut_patch(neutral_cm: np.ndarray, quads: np.ndarray):
     fv = neutral_cm[:FACE_VERTS]
     inside = np.sum(((fv - CENTER_CM) / SEMI_AXES_CM) ** 2, axis=1) < 1.0
+    inside &= ~((np.abs(fv[:, 0]) < NOSE_HALF_WIDTH_CM) & (fv[:, 1] > NOSE_BASE_Y_CM))
     q = quads[inside[quads].all(axis=1)]
     for _ in range(20):
         q = largest_component(q, FACE_VERTS)
@@ -183,6 +191,7 @@ def main(argv=None) -> int:
     os.close(fd)
     try:
         np.savez_compressed(tmp, **out)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, args.out)
     finally:
         if os.path.exists(tmp):

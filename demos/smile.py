@@ -1,0 +1,75 @@
+"""Smile and Frown on a real face: the paper's optimization, end to end.
+
+This demo reproduces Table 1 of "Example-based Data Optimization for Facial Simulation"
+on the ICT FaceKit mouth patch shipped in ``meshes/`` (about 3,300 skin vertices in a
+13 cm box, with two sculpted targets, Smile and Frown). Run it with
+
+    python demos/smile.py            # the full run
+    python demos/smile.py --quick    # a coarse, short version (under a minute)
+
+The steps:
+
+1. Read the scene (``meshes/ict_mouth.toml``): the neutral skin patch, the sculpted
+   targets, the tissue thickness, the node rules and the initial material (E = 60 kPa,
+   nu = 0.4).
+2. Build the flesh: gmsh tetrahedralizes the layer between the skin and an inward offset
+   (the skull), coarser than the skin. The skin is *embedded*: each skin vertex is
+   located in a tet and follows it by its barycentric weights. Nodes on the skull side
+   are fixed; every other node is a control candidate.
+3. Find the control nodes: on the model linearized at rest, a group-sparse force fit
+   keeps only a few nodes whose force exceeds a threshold (the paper's rule).
+4. Alternate Levenberg–Marquardt over the forces (per target, E_f) and over the per-tet
+   materials (both targets together, E_m, with the paper's tet-neighbour Laplacian),
+   relaxing the regularization each outer iteration. Each evaluation is a full
+   nonlinear quasi-static equilibrium; Jacobians reuse the factorized tangent.
+5. Report: the Table 1 row, error maps (cm), error against run time, and a result
+   folder (``--out``, default ``results/``) that playback and ParaView read.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scene", default=str(REPO / "meshes" / "ict_mouth.toml"), help="scene TOML")
+    parser.add_argument("--out", default="results", help="output folder (default: results/)")
+    parser.add_argument("--quick", action="store_true", help="coarse mesh, few iterations (< 1 min)")
+    args = parser.parse_args(argv)
+
+    from fenics_face.errors import FenicsFaceError
+    from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
+    from fenics_face.report import table1
+    from fenics_face.scene import load_scene
+
+    try:
+        # 1. the scene: skin, targets, flesh and material settings
+        scene = load_scene(args.scene)
+        print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
+
+        # 2. flesh mesh, FE model and embedded skin (a coarser mesh in quick mode)
+        setup = setup_face(scene, mesh_size=0.008 if args.quick else None)
+
+        # 3 + 4. control nodes, then alternating force / material optimization
+        overrides = dict(outer_iterations=1, force_iterations=4, material_iterations=2) if args.quick else {}
+        settings = settings_from_scene(scene, **overrides)
+        result = optimize_face(setup, settings)
+
+        # 5. reports
+        summary = write_outputs(Path(args.out), setup, result)
+    except FenicsFaceError as exc:
+        print(f"smile.py: error: {exc}", file=sys.stderr)
+        return 2
+    print()
+    print(table1(summary))
+    print(f"paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")
+    print(f"results written to {Path(args.out).resolve()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""Mesh outputs of a scene: mesh.json (counts + quality), mesh.xdmf/.h5, mesh.png; Table-1 style counts.
+
+All files are written atomically (temporary name in the same folder, then
+``os.replace``), so a failure never leaves a half-written output behind.
+``main_mesh(argv)`` is the ``fenics-face mesh SCENE.toml --out DIR`` command.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .flesh_mesh import write_xdmf
+
+__all__ = ["write_mesh_outputs", "format_counts_table", "main_mesh"]
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _plot_png(path: Path, scene, scene_mesh) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mesh = scene_mesh.mesh
+    cls = scene_mesh.node_classes
+    sv = scene.skin_vertices * 100.0
+    pts = mesh.points * 100.0
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.6))
+    for ax, (i, j, name_i, name_j) in zip(axes, [(0, 1, "x", "y"), (2, 1, "z", "y")]):
+        ax.triplot(sv[:, i], sv[:, j], scene.skin_triangles, color="0.75", lw=0.25, zorder=1)
+        f, c, fr = cls["fixed"], cls["control_candidates"], cls["free"]
+        ax.scatter(pts[c, i], pts[c, j], s=3, c="tab:orange", label=f"control candidates ({c.sum()})", zorder=2)
+        ax.scatter(pts[f, i], pts[f, j], s=3, c="tab:blue", label=f"fixed (skull layer, {f.sum()})", zorder=3)
+        if fr.any():
+            ax.scatter(pts[fr, i], pts[fr, j], s=3, c="tab:green", label=f"free ({fr.sum()})", zorder=2)
+        ax.set_xlabel(f"{name_i} (cm)")
+        ax.set_ylabel(f"{name_j} (cm)")
+        ax.set_aspect("equal")
+        ax.grid(True, lw=0.3)
+    axes[0].set_title("front view (skin patch in grey)")
+    axes[1].set_title("side view")
+    axes[0].legend(loc="lower left", fontsize=8, markerscale=3)
+    k = scene_mesh.counts
+    fig.suptitle(f"{scene.name}: {k['surface_vertices']} skin vertices, {k['nodes']} nodes, {k['tets']} tets, "
+                 f"{k['optimized_tets']} optimized tets, {k['size_cm']:.1f} cm")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    _atomic_write_bytes(path, buf.getvalue())
+
+
+def write_mesh_outputs(scene, scene_mesh, out_dir) -> dict:
+    """Write ``mesh.json``, ``mesh.xdmf`` (+ ``mesh.h5``) and ``mesh.png`` into ``out_dir``; return the counts."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(out, f"cannot create the output folder: {exc}") from None
+    if not out.is_dir():
+        raise InputError(out, "the output path exists and is not a folder")
+    mesh = scene_mesh.mesh
+    counts = dict(scene_mesh.counts)
+    q = {k: (float(v) if isinstance(v, (float, np.floating)) else int(v)) for k, v in mesh.quality.items()}
+    cls = scene_mesh.node_classes
+    info = {
+        "scene": scene.name,
+        "source": str(scene.source),
+        "counts": counts,
+        "units": {"size_cm": "cm", "min_volume_m3": "m^3", "dihedral": "deg",
+                  "thickness_m": "m", "mesh_size_m": "m", "max_skin_outside_mm": "mm"},
+        "quality": q,
+        "node_classes": {k: int(np.count_nonzero(v)) for k, v in cls.items()},
+        "moving_skin_vertices": int(np.count_nonzero(scene_mesh.moving)),
+        "max_skin_outside_mm": float(np.max(scene_mesh.skin_outside_m) * 1000.0),
+        "thickness_m": scene.thickness,
+        "mesh_size_m": scene.mesh_size,
+        "mesh_time_s": round(float(scene_mesh.mesh_time_s), 3),
+    }
+    data = (json.dumps(info, indent=2) + "\n").encode()
+    # all three outputs are prepared before the first is renamed into place where possible
+    write_xdmf(out / "mesh.xdmf", mesh, cls, scene_mesh.optimized)
+    _plot_png(out / "mesh.png", scene, scene_mesh)
+    _atomic_write_bytes(out / "mesh.json", data)
+    return counts
+
+
+def format_counts_table(counts: dict) -> str:
+    """The counts as in the paper's Table 1: ``#Verts #Nodes #Tetras #OT Size(cm)``."""
+    head = f"{'#Verts':>8} {'#Nodes':>8} {'#Tetras':>8} {'#OT':>8} {'Size(cm)':>9}"
+    row = (f"{counts['surface_vertices']:>8d} {counts['nodes']:>8d} {counts['tets']:>8d} "
+           f"{counts['optimized_tets']:>8d} {counts['size_cm']:>9.1f}")
+    return head + "\n" + row
+
+
+def main_mesh(argv=None) -> int:
+    """``fenics-face mesh SCENE.toml --out DIR``: build the scene mesh, write the outputs, print the table."""
+    from .scene import build_scene_mesh, load_scene
+
+    ap = argparse.ArgumentParser(prog="fenics-face mesh", description="Build the flesh mesh of a scene.")
+    ap.add_argument("scene", help="scene TOML file")
+    ap.add_argument("--out", required=True, help="output folder (mesh.json, mesh.xdmf/.h5, mesh.png)")
+    args = ap.parse_args(argv)
+    try:
+        scene = load_scene(args.scene)
+        sm = build_scene_mesh(scene)
+        counts = write_mesh_outputs(scene, sm, args.out)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_counts_table(counts))
+    q = sm.mesh.quality
+    print(f"min dihedral {q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
+          f"skin vertices at most {np.max(sm.skin_outside_m) * 1000:.2f} mm outside the tets, "
+          f"meshed in {sm.mesh_time_s:.1f} s")
+    print(f"wrote {Path(args.out) / 'mesh.json'}, mesh.xdmf (+ mesh.h5), mesh.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_mesh())

@@ -1,0 +1,393 @@
+"""The scene file (TOML): the skin patch, its targets, the flesh, node rules, material.
+
+Schema (strict: unknown keys and wrong types are errors naming file, section and key;
+paths are relative to the TOML file's folder; all lengths SI)::
+
+    name = "ict_mouth"
+    [skin]
+    file = "ict_mouth.npz"        # npz with `vertices`, `triangles` (+ target arrays); or
+    # obj = "neutral.obj"         # an OBJ/OBJ.gz (quads are fan-triangulated)
+    units = "m"                   # "m" | "cm" | "mm" (of the npz arrays or OBJ files)
+    [targets]                     # name -> npz key (skin.file) or OBJ path (skin.obj)
+    Smile = "smile"
+    [flesh]
+    thickness_m = 0.015
+    mesh_size_m = 0.0054          # gives the Table-1 size on the ICT patch
+    # skull = "skull.obj"         # not supported yet (an error says so)
+    [nodes]
+    fixed = "skull_layer"
+    control = "all"               # or "skin_side" with control_distance_m
+    control_distance_m = 0.01
+    optimized_distance_m = 0.02
+    moving_threshold_m = 1e-4
+    skin_tolerance_m = 0.002
+    [material]
+    youngs_modulus_pa = 60000.0
+    poisson_ratio = 0.4
+    density_kg_m3 = 1100.0
+    [objective]
+    normal_weight_m = 0.002       # m per unit normal change; 0 = positions only (no normals computed)
+    [optimization]                # any field of fenics_face.optimize.OptimizationSettings
+    force_threshold_n = 0.02
+    max_control_nodes = 130
+    outer_iterations = 3
+
+Only ``name``, ``[skin]`` and ``[targets]`` are required; the rest have the defaults
+shown.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .optimize import OptimizationSettings
+from .flesh_mesh import (FleshMesh, build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,
+                         optimized_tets)
+from .obj_io import read_obj, triangulate
+
+__all__ = ["Scene", "SceneMesh", "load_scene", "build_scene_mesh", "scene_from_arrays", "DEFAULTS"]
+
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def _optimization_spec() -> dict:
+    """[optimization] keys: every field of OptimizationSettings, typed by its default."""
+    spec = {}
+    for f in dataclasses.fields(OptimizationSettings):
+        default = f.default
+        kind = {bool: "bool", int: "int", float: "float"}.get(type(default), "int")  # None: optional int
+        spec[f.name] = (kind, default)
+    return spec
+
+
+# section -> key -> (type, default); type "float" accepts TOML ints too; None default = required/optional
+DEFAULTS = {
+    "flesh": {"thickness_m": ("float", 0.015), "mesh_size_m": ("float", 0.0054), "skull": ("str", None)},
+    "nodes": {
+        "fixed": ("str", "skull_layer"),
+        "control": ("str", "all"),
+        "control_distance_m": ("float", None),
+        "optimized_distance_m": ("float", 0.02),
+        "moving_threshold_m": ("float", 1e-4),
+        "skin_tolerance_m": ("float", 0.002),
+    },
+    "material": {"youngs_modulus_pa": ("float", 60000.0), "poisson_ratio": ("float", 0.4),
+                 "density_kg_m3": ("float", 1100.0)},
+    "objective": {"normal_weight_m": ("float", 0.002)},
+    # the optimizer's own settings (fenics_face.optimize.OptimizationSettings), names and defaults
+    "optimization": _optimization_spec(),
+}
+SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
+
+
+@dataclass
+class Scene:
+    """A validated scene. Lengths in m, moduli in Pa, density in kg/m^3."""
+
+    name: str
+    skin_vertices: np.ndarray  # (n, 3) m
+    skin_triangles: np.ndarray  # (m, 3) int64
+    targets: dict  # name -> (n, 3) m, same vertex order as skin_vertices
+    thickness: float = 0.015
+    mesh_size: float = 0.0054
+    skull: Path | None = None
+    fixed_rule: str = "skull_layer"
+    control_rule: str = "all"
+    control_distance: float | None = None
+    optimized_distance: float = 0.02
+    moving_threshold: float = 1e-4
+    skin_tolerance: float = 0.002
+    youngs_modulus: float = 60000.0
+    poisson_ratio: float = 0.4
+    density: float = 1100.0
+    normal_weight: float = 0.002   # m: weight of face normals in the objective (0: positions only)
+    optimization: dict = field(default_factory=lambda: {k: d for k, (_, d) in DEFAULTS["optimization"].items()})
+    source: Path | str = "scene"
+
+    def where(self, section: str, key: str) -> str:
+        """The InputError source naming a setting of this scene."""
+        return f"{self.source}: [{section}] {key}"
+
+
+@dataclass
+class SceneMesh:
+    """The flesh mesh of a scene with its node classes and regions."""
+
+    mesh: FleshMesh
+    node_classes: dict  # fixed / control_candidates / free: bool (N,)
+    optimized: np.ndarray  # bool (T,): tets whose material is optimized (#OT)
+    moving: np.ndarray  # bool (n,): skin vertices moved by some target
+    skin_outside_m: np.ndarray  # (n,) distance of each skin vertex outside the tets (0 inside), m
+    counts: dict
+    mesh_time_s: float
+
+
+# ----------------------------------------------------------------------------- validation helpers
+
+
+def _where(path, section, key=None):
+    return f"{path}: [{section}]" + (f" {key}" if key else "") if section else f"{path}: {key}"
+
+
+def _typed(path, section, key, value, kind):
+    src = _where(path, section, key)
+    if kind == "str":
+        if not isinstance(value, str):
+            raise InputError(src, f"must be a string, got {type(value).__name__} {value!r}")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise InputError(src, f"must be true or false, got {type(value).__name__} {value!r}")
+        return value
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(src, f"must be an integer, got {type(value).__name__} {value!r}")
+        return value
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(src, f"must be a number, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise InputError(src, f"must be finite, got {value!r}")
+        return value
+    raise AssertionError(kind)
+
+
+def _section(path, doc, name, spec):
+    raw = doc.get(name, {})
+    if not isinstance(raw, dict):
+        raise InputError(_where(path, None, name), f"must be a table [{name}], got {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(spec))
+    if unknown:
+        raise InputError(_where(path, name, unknown[0]),
+                         f"unknown key (known keys: {', '.join(sorted(spec))})")
+    out = {}
+    for key, (kind, default) in spec.items():
+        out[key] = _typed(path, name, key, raw[key], kind) if key in raw else default
+    return out
+
+
+def _positive(path, section, key, value):
+    if not value > 0:
+        raise InputError(_where(path, section, key), f"must be positive, got {value!r}")
+
+
+def _resolve(path: Path, section, key, rel: str) -> Path:
+    p = Path(rel)
+    if not p.is_absolute():
+        p = path.parent / p
+    if not p.is_file():
+        raise InputError(_where(path, section, key), f"file not found: {p}")
+    return p
+
+
+def _check_array(src, a, n=None):
+    a = np.asarray(a)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise InputError(src, f"must be an (n, 3) array, got shape {a.shape}")
+    if n is not None and len(a) != n:
+        raise InputError(src, f"has {len(a)} vertices, the neutral skin has {n} (vertex count differs)")
+    if not np.issubdtype(a.dtype, np.number):
+        raise InputError(src, f"must be numeric, got {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise InputError(src, f"contains NaN or infinite values ({np.count_nonzero(~np.isfinite(a).all(axis=1))} vertices)")
+    return a
+
+
+def validate_targets(skin_vertices, targets: dict, where) -> dict:
+    """Check each target against the neutral: count, finiteness, plausible vertex order.
+
+    ``where(name)`` gives the InputError source for target ``name``. A target whose
+    vertices move by more than half the patch size for more than 5% of the vertices is
+    taken to have a different vertex order.
+    """
+    n = len(skin_vertices)
+    size = float(np.ptp(skin_vertices, axis=0).max())
+    out = {}
+    if not targets:
+        raise InputError(where(None), "no targets given (need at least one)")
+    for name, arr in targets.items():
+        a = _check_array(where(name), arr, n)
+        d = np.linalg.norm(a - skin_vertices, axis=1)
+        far = d > 0.5 * size
+        if np.count_nonzero(far) > max(1, 0.05 * n):
+            raise InputError(where(name), (
+                f"{np.count_nonzero(far)} of {n} vertices move by more than half the patch size "
+                f"({0.5 * size * 100:.1f} cm; largest move {d.max() * 100:.1f} cm): vertex order differs from "
+                f"the neutral? (or the units are wrong)"))
+        out[str(name)] = a
+    return out
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_scene(path) -> Scene:
+    """Read and validate a scene TOML. Raises ``InputError`` naming file, section and key."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "scene file not found")
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, f"not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc}") from None
+    known_top = {"name", "skin", "targets", *DEFAULTS}
+    unknown = sorted(set(doc) - known_top)
+    if unknown:
+        raise InputError(_where(path, None, unknown[0]),
+                         f"unknown key or section (known: {', '.join(sorted(known_top))})")
+    if "name" not in doc:
+        raise InputError(_where(path, None, "name"), "missing (the scene needs a name)")
+    name = _typed(path, None, "name", doc["name"], "str")
+
+    # [skin]
+    if "skin" not in doc or not isinstance(doc["skin"], dict):
+        raise InputError(_where(path, "skin"), "missing table [skin] (with file = ... or obj = ...)")
+    skin = doc["skin"]
+    unknown = sorted(set(skin) - set(SKIN_KEYS))
+    if unknown:
+        raise InputError(_where(path, "skin", unknown[0]), f"unknown key (known keys: {', '.join(sorted(SKIN_KEYS))})")
+    for k, kind in SKIN_KEYS.items():
+        if k in skin:
+            _typed(path, "skin", k, skin[k], kind)
+    if ("file" in skin) == ("obj" in skin):
+        raise InputError(_where(path, "skin"), "give exactly one of file = \"....npz\" or obj = \"....obj\"")
+    units = skin.get("units", "m")
+    if units not in UNITS:
+        raise InputError(_where(path, "skin", "units"), f"must be one of {', '.join(UNITS)}, got {units!r}")
+    scale = UNITS[units]
+
+    raw_targets = doc.get("targets")
+    if not isinstance(raw_targets, dict) or not raw_targets:
+        raise InputError(_where(path, "targets"), "missing or empty table [targets] (name = npz key or OBJ path)")
+    for k, val in raw_targets.items():
+        _typed(path, "targets", k, val, "str")
+
+    if "file" in skin:
+        npz_path = _resolve(path, "skin", "file", skin["file"])
+        try:
+            with np.load(npz_path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as exc:  # zipfile / format errors
+            raise InputError(_where(path, "skin", "file"), f"cannot read npz {npz_path}: {exc}") from None
+        for k in ("vertices", "triangles"):
+            if k not in arrays:
+                raise InputError(_where(path, "skin", "file"), f"{npz_path} has no array {k!r}")
+        verts = _check_array(f"{npz_path}: vertices", arrays["vertices"]) * scale
+        tris = np.asarray(arrays["triangles"])
+        if tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer):
+            raise InputError(f"{npz_path}: triangles", f"must be an (m, 3) integer array, got {tris.shape} {tris.dtype}")
+        tgt = {}
+        for tname, key in raw_targets.items():
+            if key not in arrays:
+                raise InputError(_where(path, "targets", tname),
+                                 f"{npz_path} has no array {key!r} (it has {', '.join(sorted(arrays))})")
+            tgt[tname] = _check_array(_where(path, "targets", tname), arrays[key]) * scale
+    else:
+        obj_path = _resolve(path, "skin", "obj", skin["obj"])
+        v, polys = read_obj(obj_path)
+        verts = v * scale
+        tris = triangulate(polys)
+        tgt = {}
+        for tname, rel in raw_targets.items():
+            tp = _resolve(path, "targets", tname, rel)
+            tv, _ = read_obj(tp)
+            tgt[tname] = _check_array(_where(path, "targets", tname), tv, len(verts)) * scale
+    tris = tris.astype(np.int64)
+    if len(tris) == 0 or len(verts) == 0:
+        raise InputError(_where(path, "skin"), "the skin patch is empty")
+    if tris.min() < 0 or tris.max() >= len(verts):
+        raise InputError(_where(path, "skin"), f"triangle indices must lie in [0, {len(verts) - 1}]")
+    targets = validate_targets(verts, tgt, lambda tn: _where(path, "targets", tn))
+
+    fl = _section(path, doc, "flesh", DEFAULTS["flesh"])
+    nd = _section(path, doc, "nodes", DEFAULTS["nodes"])
+    mt = _section(path, doc, "material", DEFAULTS["material"])
+    ob = _section(path, doc, "objective", DEFAULTS["objective"])
+    op = _section(path, doc, "optimization", DEFAULTS["optimization"])
+    _positive(path, "flesh", "thickness_m", fl["thickness_m"])
+    _positive(path, "flesh", "mesh_size_m", fl["mesh_size_m"])
+    skull = None
+    if fl["skull"] is not None:
+        skull = _resolve(path, "flesh", "skull", fl["skull"])
+    if nd["fixed"] not in ("skull_layer",):
+        raise InputError(_where(path, "nodes", "fixed"), f"unknown rule {nd['fixed']!r} (known: 'skull_layer')")
+    if nd["control"] not in ("all", "skin_side"):
+        raise InputError(_where(path, "nodes", "control"), f"unknown rule {nd['control']!r} (known: 'all', 'skin_side')")
+    if nd["control"] == "skin_side":
+        if nd["control_distance_m"] is None:
+            raise InputError(_where(path, "nodes", "control_distance_m"), "required when control = \"skin_side\"")
+        _positive(path, "nodes", "control_distance_m", nd["control_distance_m"])
+    for k in ("optimized_distance_m", "moving_threshold_m", "skin_tolerance_m"):
+        if nd[k] < 0:
+            raise InputError(_where(path, "nodes", k), f"must not be negative, got {nd[k]!r}")
+    if not mt["youngs_modulus_pa"] > 0:
+        raise InputError(_where(path, "material", "youngs_modulus_pa"), f"must be positive, got {mt['youngs_modulus_pa']!r}")
+    if not -1.0 < mt["poisson_ratio"] < 0.5:
+        raise InputError(_where(path, "material", "poisson_ratio"), f"must lie in (-1, 0.5), got {mt['poisson_ratio']!r}")
+    _positive(path, "material", "density_kg_m3", mt["density_kg_m3"])
+    if ob["normal_weight_m"] < 0:
+        raise InputError(_where(path, "objective", "normal_weight_m"),
+                         f"must not be negative, got {ob['normal_weight_m']!r}")
+    OptimizationSettings(**op).validate(_where(path, "optimization"))
+
+    return Scene(
+        name=name, skin_vertices=verts, skin_triangles=tris, targets=targets,
+        thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull,
+        fixed_rule=nd["fixed"], control_rule=nd["control"], control_distance=nd["control_distance_m"],
+        optimized_distance=nd["optimized_distance_m"], moving_threshold=nd["moving_threshold_m"],
+        skin_tolerance=nd["skin_tolerance_m"],
+        youngs_modulus=mt["youngs_modulus_pa"], poisson_ratio=mt["poisson_ratio"], density=mt["density_kg_m3"],
+        normal_weight=ob["normal_weight_m"], optimization=dict(op), source=path,
+    )
+
+
+def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **settings) -> Scene:
+    """A Scene built in code (e.g. the analytic shell), validated like a TOML one."""
+    v = _check_array(f"{name}: skin vertices", skin_vertices)
+    t = np.asarray(skin_triangles, dtype=np.int64)
+    tg = validate_targets(v, targets, lambda tn: f"{name}: [targets] {tn}")
+    return Scene(name=name, skin_vertices=v, skin_triangles=t, targets=tg, source=name, **settings)
+
+
+# ----------------------------------------------------------------------------- meshing
+
+
+def build_scene_mesh(scene: Scene) -> SceneMesh:
+    """Flesh mesh + node classes + optimized region (+ a check that the skin lies in the tets)."""
+    t0 = time.perf_counter()
+    mesh = build_flesh_mesh(scene.skin_vertices, scene.skin_triangles, thickness=scene.thickness,
+                            mesh_size=scene.mesh_size, skull=scene.skull, source=f"{scene.source}: [flesh]")
+    classes = classify_nodes(mesh, fixed=scene.fixed_rule, control=scene.control_rule,
+                             control_distance=scene.control_distance, skin_vertices=scene.skin_vertices)
+    moving = moving_vertices(scene.skin_vertices, scene.targets, scene.moving_threshold)
+    opt = optimized_tets(mesh, scene.skin_vertices, moving, scene.optimized_distance)
+    outside = distance_outside(mesh.points, mesh.tets, scene.skin_vertices)
+    bad = outside > scene.skin_tolerance
+    if bad.any():
+        raise InputError(scene.where("nodes", "skin_tolerance_m"), (
+            f"{np.count_nonzero(bad)} skin vertices lie outside the tet mesh by more than "
+            f"{scene.skin_tolerance * 1000:.2f} mm (largest {outside.max() * 1000:.2f} mm); "
+            f"use a smaller [flesh] mesh_size_m or a larger tolerance"))
+    elapsed = time.perf_counter() - t0
+    size_cm = float(np.ptp(scene.skin_vertices[np.unique(scene.skin_triangles)], axis=0).max()) * 100.0
+    counts = {
+        "surface_vertices": int(len(scene.skin_vertices)),
+        "nodes": int(len(mesh.points)),
+        "tets": int(len(mesh.tets)),
+        "optimized_tets": int(np.count_nonzero(opt)),
+        "size_cm": round(size_cm, 2),
+    }
+    return SceneMesh(mesh=mesh, node_classes=classes, optimized=opt, moving=moving, skin_outside_m=outside,
+                     counts=counts, mesh_time_s=elapsed)

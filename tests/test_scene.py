@@ -1,0 +1,247 @@
+"""Scene TOML validation, scene meshing (the ICT patch at Table-1 size) and mesh outputs."""
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fenics_face.analytic_scene import analytic_target, shell_patch
+from fenics_face.errors import InputError
+from fenics_face.mesh_report import format_counts_table, main_mesh, write_mesh_outputs
+from fenics_face.obj_io import write_obj
+from fenics_face.scene import build_scene_mesh, load_scene, scene_from_arrays
+
+MESHES = Path(__file__).resolve().parent.parent / "meshes"
+ICT_TOML = MESHES / "ict_mouth.toml"
+TABLE1 = {"surface_vertices": 3288, "nodes": 3591, "tets": 12762, "optimized_tets": 6455, "size_cm": 13.0}
+
+SHELL_TOML = """name = "shell"
+[skin]
+file = "shell.npz"
+[targets]
+Bump = "bump"
+[flesh]
+thickness_m = 0.01
+mesh_size_m = 0.01
+[nodes]
+optimized_distance_m = 0.01
+[material]
+youngs_modulus_pa = 60000
+poisson_ratio = 0.4
+"""
+
+
+@pytest.fixture
+def shell_dir(tmp_path):
+    v, t = shell_patch()
+    np.savez(tmp_path / "shell.npz", vertices=v, triangles=t, bump=analytic_target(v))
+    (tmp_path / "scene.toml").write_text(SHELL_TOML)
+    return tmp_path
+
+
+def edit(d, old, new):
+    p = d / "scene.toml"
+    text = p.read_text()
+    assert old in text
+    p.write_text(text.replace(old, new))
+    return p
+
+
+def scene_error(path):
+    with pytest.raises(InputError) as ei:
+        load_scene(path)
+    return str(ei.value)
+
+
+# ----------------------------------------------------------------------------- the ICT scene
+
+
+@pytest.fixture(scope="module")
+def ict():
+    t0 = time.perf_counter()
+    scene = load_scene(ICT_TOML)
+    sm = build_scene_mesh(scene)
+    return scene, sm, time.perf_counter() - t0
+
+
+def test_ict_scene_loads_in_metres(ict):
+    scene, _, _ = ict
+    assert scene.name == "ict_mouth"
+    assert set(scene.targets) == {"Smile", "Frown"}
+    size = np.ptp(scene.skin_vertices, axis=0).max()
+    assert 0.11 < size < 0.14  # metres, not centimetres
+    smile = np.linalg.norm(scene.targets["Smile"] - scene.skin_vertices, axis=1).max()
+    assert smile == pytest.approx(0.0158, abs=5e-4)  # SOURCE.md: max smile move 1.58 cm
+    assert scene.youngs_modulus == 60000.0 and scene.poisson_ratio == 0.4
+    assert scene.optimization["outer_iterations"] == 3 and isinstance(scene.optimization["gamma_f"], float)
+
+
+def test_ict_counts_match_table1_within_25_percent(ict):
+    _, sm, seconds = ict
+    for key, ref in TABLE1.items():
+        assert abs(sm.counts[key] - ref) <= 0.25 * ref, (key, sm.counts[key], ref)
+    assert seconds < 20
+
+
+def test_ict_quality_and_skin_embedding(ict):
+    scene, sm, _ = ict
+    q = sm.mesh.quality
+    assert q["num_inverted"] == 0 and q["min_volume_m3"] > 0
+    # gmsh keeps the surface nodes it is given, so at the rim corners a few flat-ish tets
+    # remain (~4 deg at the scene size); slivers would be < 1 deg.
+    assert q["min_dihedral_deg"] > 2.0
+    assert sm.skin_outside_m.max() <= scene.skin_tolerance
+    c = sm.node_classes
+    assert np.array_equal(c["fixed"], sm.mesh.skull_nodes)
+    assert np.all(c["fixed"].astype(int) + c["control_candidates"] + c["free"] == 1)
+
+
+def test_mesh_outputs_and_cli(ict, tmp_path, capsys):
+    scene, sm, _ = ict
+    counts = write_mesh_outputs(scene, sm, tmp_path / "out")
+    out = tmp_path / "out"
+    assert sorted(f.name for f in out.iterdir()) == ["mesh.h5", "mesh.json", "mesh.png", "mesh.xdmf"]
+    info = json.loads((out / "mesh.json").read_text())
+    assert info["counts"] == counts == sm.counts
+    assert info["quality"]["num_inverted"] == 0
+    assert (out / "mesh.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = format_counts_table(counts)
+    assert table.splitlines()[0].split() == ["#Verts", "#Nodes", "#Tetras", "#OT", "Size(cm)"]
+    assert table.splitlines()[1].split()[:2] == [str(counts["surface_vertices"]), str(counts["nodes"])]
+    # the command: good scene -> table, bad scene -> message and exit code 2
+    assert main_mesh([str(ICT_TOML), "--out", str(tmp_path / "cli")]) == 0
+    assert "#Verts" in capsys.readouterr().out
+    assert main_mesh([str(tmp_path / "missing.toml"), "--out", str(tmp_path / "cli2")]) == 2
+    err = capsys.readouterr().err
+    assert "missing.toml" in err and "not found" in err and "Traceback" not in err
+
+
+def test_failed_output_leaves_nothing_half_written(ict, tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    scene, sm, _ = ict
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", boom)
+    with pytest.raises(RuntimeError):
+        write_mesh_outputs(scene, sm, tmp_path)
+    names = sorted(f.name for f in tmp_path.iterdir())
+    assert "mesh.png" not in names and "mesh.json" not in names
+    assert all(not n.startswith(".") for n in names)  # no temporary files left
+
+
+# ----------------------------------------------------------------------------- the shell scene
+
+
+def test_shell_scene_builds(shell_dir):
+    scene = load_scene(shell_dir / "scene.toml")
+    assert scene.mesh_size == 0.01 and scene.moving_threshold == 1e-4  # default
+    sm = build_scene_mesh(scene)
+    assert sm.counts["surface_vertices"] == 469
+    assert 0 < sm.counts["optimized_tets"] < sm.counts["tets"]
+    assert sm.counts["size_cm"] == pytest.approx(100 * 2 * 0.08 * np.sin(np.radians(35)), abs=0.1)
+
+
+def test_scene_from_arrays():
+    v, t = shell_patch()
+    s = scene_from_arrays("shell", v, t, {"Bump": analytic_target(v)}, thickness=0.01, mesh_size=0.01)
+    assert build_scene_mesh(s).counts["tets"] > 100
+
+
+def test_obj_scene_in_centimetres(tmp_path):
+    v, t = shell_patch()
+    write_obj(tmp_path / "neutral.obj", v * 100, t)
+    write_obj(tmp_path / "bump.obj", analytic_target(v) * 100, t)
+    (tmp_path / "scene.toml").write_text(
+        'name = "obj"\n[skin]\nobj = "neutral.obj"\nunits = "cm"\n[targets]\nBump = "bump.obj"\n')
+    s = load_scene(tmp_path / "scene.toml")
+    np.testing.assert_allclose(s.skin_vertices, v, atol=1e-15)
+    np.testing.assert_allclose(s.targets["Bump"], analytic_target(v), atol=1e-15)
+
+
+def test_skin_outside_the_tets_is_reported(shell_dir):
+    p = edit(shell_dir, "optimized_distance_m = 0.01", "optimized_distance_m = 0.01\nskin_tolerance_m = 1e-9")
+    with pytest.raises(InputError) as ei:
+        build_scene_mesh(load_scene(p))
+    assert "[nodes] skin_tolerance_m" in ei.value.source and "mm" in ei.value.problem
+
+
+def test_skull_in_scene_is_refused_clearly(shell_dir):
+    v, t = shell_patch()
+    write_obj(shell_dir / "skull.obj", 0.9 * v, t)
+    p = edit(shell_dir, "mesh_size_m = 0.01", 'mesh_size_m = 0.01\nskull = "skull.obj"')
+    with pytest.raises(InputError, match="not supported yet") as ei:
+        build_scene_mesh(load_scene(p))
+    assert "scene.toml: [flesh]" in str(ei.value)
+
+
+@pytest.mark.parametrize("old, new, where, problem", [
+    ('name = "shell"', 'name = "shell"\ncolour = "red"', "scene.toml: colour", "unknown key"),
+    ("thickness_m = 0.01", "thickness_m = 0.01\nthicknes_m = 0.02", "[flesh] thicknes_m", "unknown key"),
+    ("thickness_m = 0.01", 'thickness_m = "thick"', "[flesh] thickness_m", "must be a number"),
+    ("thickness_m = 0.01", "thickness_m = true", "[flesh] thickness_m", "must be a number"),
+    ("thickness_m = 0.01", "thickness_m = -0.01", "[flesh] thickness_m", "must be positive"),
+    ("thickness_m = 0.01", "thickness_m = 0", "[flesh] thickness_m", "must be positive"),
+    ("mesh_size_m = 0.01", "mesh_size_m = 0.0", "[flesh] mesh_size_m", "must be positive"),
+    ("poisson_ratio = 0.4", "poisson_ratio = 0.5", "[material] poisson_ratio", "(-1, 0.5)"),
+    ("poisson_ratio = 0.4", "poisson_ratio = -1.0", "[material] poisson_ratio", "(-1, 0.5)"),
+    ("youngs_modulus_pa = 60000", "youngs_modulus_pa = 0", "[material] youngs_modulus_pa", "must be positive"),
+    ("youngs_modulus_pa = 60000", "youngs_modulus_pa = -5.0", "[material] youngs_modulus_pa", "must be positive"),
+    ('file = "shell.npz"', 'file = "nothere.npz"', "[skin] file", "file not found"),
+    ('file = "shell.npz"', 'file = "shell.npz"\nunits = "inch"', "[skin] units", "must be one of"),
+    ('Bump = "bump"', 'Bump = "smile"', "[targets] Bump", "has no array 'smile'"),
+    ('Bump = "bump"', "Bump = 3", "[targets] Bump", "must be a string"),
+    ("[nodes]", '[nodes]\ncontrol = "skin_side"', "[nodes] control_distance_m", "required"),
+    ("[nodes]", '[nodes]\ncontrol = "some"', "[nodes] control", "unknown rule"),
+    ("[nodes]", '[nodes]\nfixed = "rim"', "[nodes] fixed", "unknown rule"),
+    ("[material]", "[optimization]\nforce_iterations = 2.5\n[material]", "[optimization] force_iterations",
+     "must be an integer"),
+    ("[material]", "[optimization]\ngamma_decay = 0.0\n[material]", "[optimization] gamma_decay", "(0, 1]"),
+    ("[material]", "[objective]\nnormal_weight_m = -1\n[material]", "[objective] normal_weight_m", "negative"),
+])
+def test_bad_settings_name_file_section_key(shell_dir, old, new, where, problem):
+    msg = scene_error(edit(shell_dir, old, new))
+    assert str(shell_dir / "scene.toml") in msg
+    assert where in msg and problem in msg
+
+
+def _rewrite_npz(d, **changes):
+    z = dict(np.load(d / "shell.npz"))
+    z.update(changes)
+    np.savez(d / "shell.npz", **z)
+    return d / "scene.toml"
+
+
+def test_target_vertex_count_differs(shell_dir):
+    v, _ = shell_patch()
+    msg = scene_error(_rewrite_npz(shell_dir, bump=v[:-5]))
+    assert "[targets] Bump" in msg and "vertex count differs" in msg
+
+
+def test_target_vertex_order_differs(shell_dir):
+    v, _ = shell_patch()
+    perm = np.random.default_rng(1).permutation(len(v))
+    msg = scene_error(_rewrite_npz(shell_dir, bump=analytic_target(v)[perm]))
+    assert "[targets] Bump" in msg and "vertex order differs from the neutral?" in msg
+
+
+def test_target_with_nan(shell_dir):
+    v, _ = shell_patch()
+    b = analytic_target(v)
+    b[7, 2] = np.nan
+    msg = scene_error(_rewrite_npz(shell_dir, bump=b))
+    assert "[targets] Bump" in msg and "NaN" in msg
+
+
+def test_missing_and_invalid_scene_files(tmp_path, shell_dir):
+    assert "scene file not found" in scene_error(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    assert "not valid TOML" in scene_error(bad)
+    msg = scene_error(edit(shell_dir, '[targets]\nBump = "bump"\n', ""))
+    assert "[targets]" in msg and "missing or empty" in msg
+    msg = scene_error(edit(shell_dir, 'name = "shell"\n', ""))
+    assert "scene.toml: name" in msg and "missing" in msg

@@ -51,8 +51,11 @@ def main(argv=None) -> int:
         scene = load_scene(args.scene)
         print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
 
-        # 2. flesh mesh, FE model and embedded skin (a coarser mesh in quick mode)
-        setup = setup_face(scene, mesh_size=0.008 if args.quick else None)
+        # 2. flesh mesh, FE model and embedded skin. Quick mode uses 8 mm tets, which
+        #    follow the curved skin less closely: skin vertices may then lie up to 4 mm
+        #    outside the tets (their barycentric weights are extrapolated).
+        coarse = dict(mesh_size=0.008, skin_tolerance=0.004) if args.quick else {}
+        setup = setup_face(scene, **coarse)
 
         # 3 + 4. control nodes, then alternating force / material optimization
         overrides = dict(outer_iterations=1, force_iterations=4, material_iterations=2) if args.quick else {}

@@ -44,10 +44,17 @@ def settings_from_scene(scene: Scene, **overrides) -> OptimizationSettings:
     return settings
 
 
-def setup_face(scene: Scene, *, mesh_size: float | None = None, log=print) -> FaceSetup:
-    """Mesh the flesh, build the FE model at the initial material, locate the skin."""
+def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: float | None = None,
+               log=print) -> FaceSetup:
+    """Mesh the flesh, build the FE model at the initial material, locate the skin.
+
+    ``mesh_size`` (m) and ``skin_tolerance`` (m) override the scene's: a coarser mesh
+    follows the curved skin less closely, so it needs a larger tolerance.
+    """
     if mesh_size is not None:
         scene = dataclasses.replace(scene, mesh_size=mesh_size)
+    if skin_tolerance is not None:
+        scene = dataclasses.replace(scene, skin_tolerance=skin_tolerance)
     t0 = time.perf_counter()
     scene_mesh = build_scene_mesh(scene)
     mesh = scene_mesh.mesh

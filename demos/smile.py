@@ -39,10 +39,13 @@ def main(argv=None) -> int:
     parser.add_argument("--scene", default=str(REPO / "meshes" / "ict_mouth.toml"), help="scene TOML")
     parser.add_argument("--out", default="results", help="output folder (default: results/)")
     parser.add_argument("--quick", action="store_true", help="coarse mesh, few iterations (< 1 min)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run from OUT/checkpoint.npz")
     args = parser.parse_args(argv)
 
     from fenics_face.errors import FenicsFaceError
     from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
+    from fenics_face.presets import QUICK_SETTINGS, quick_mesh
     from fenics_face.report import table1
     from fenics_face.scene import load_scene
 
@@ -54,19 +57,23 @@ def main(argv=None) -> int:
         # 2. flesh mesh, FE model and embedded skin. Quick mode uses 8 mm tets, which
         #    follow the curved skin less closely: skin vertices may then lie up to 4 mm
         #    outside the tets (their barycentric weights are extrapolated).
-        coarse = dict(mesh_size=0.008, skin_tolerance=0.004) if args.quick else {}
-        setup = setup_face(scene, **coarse)
+        setup = setup_face(scene, **(quick_mesh(scene) if args.quick else {}))
 
         # 3 + 4. control nodes, then alternating force / material optimization
-        overrides = dict(outer_iterations=1, force_iterations=4, material_iterations=2) if args.quick else {}
-        settings = settings_from_scene(scene, **overrides)
-        result = optimize_face(setup, settings)
+        #    (a checkpoint after each outer iteration: --resume continues an interrupted run)
+        settings = settings_from_scene(scene, **(QUICK_SETTINGS if args.quick else {}))
+        out = Path(args.out)
+        result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume)
 
         # 5. reports
-        summary = write_outputs(Path(args.out), setup, result)
+        summary = write_outputs(out, setup, result)
     except FenicsFaceError as exc:
         print(f"smile.py: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\nsmile.py: interrupted; run again with --resume to continue from {args.out}/checkpoint.npz",
+              file=sys.stderr)
+        return 130
     print()
     print(table1(summary))
     print(f"paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")

@@ -1,22 +1,87 @@
 """The ``fenics-face`` command line.
 
-    fenics-face solve MESH ...          one quasi-static solve on a tet mesh
-    fenics-face mesh SCENE.toml ...     build the flesh mesh of a scene, print Table 1 counts
-    fenics-face optimize SCENE.toml ... the paper's optimization, with its reports
-    fenics-face bench forward|...       benchmarks that print their figures
+    fenics-face solve MESH ...                           one quasi-static solve on a tet mesh
+    fenics-face mesh SCENE.toml --out DIR                the flesh mesh of a scene (mesh.json/.xdmf/.png),
+                                                         its Table 1 counts
+    fenics-face optimize SCENE.toml --out DIR            the paper's optimization (the steps of
+                                                         demos/smile.py): Table 1 row, error maps,
+                                                         error_vs_time.csv, result.npz/.xdmf
+    fenics-face play SCENE.toml --result DIR --out DIR   weight tracks played through an optimized face:
+                                                         playback.xdmf, frames/*.obj, playback.usda,
+                                                         playback_strip.png, playback.json
+    fenics-face bench forward|stability|lm|scale ...     benchmarks that print their figures
 
-Errors a user can cause (bad files, bad settings, a solve that cannot converge) print one
-line naming the file and the problem and exit with status 2; no traceback.
+``--help`` on each subcommand lists its options. Errors a user can cause (bad files, bad
+settings, a result from another scene, a solve that cannot converge) print one line naming
+the file (or setting) and the problem and exit with status 2; no traceback. Such errors are
+found before anything is written, so the output folder is left as it was.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from . import presets
 from .errors import FenicsFaceError, InputError
+
+#: ``--quick`` playback: frames per 0 -> 1 ramp of the default weight tracks (normal: half a second).
+QUICK_RAMP_FRAMES = 3
+PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.MODES
+BENCHMARKS = {
+    "forward": "fenics-face against the scikit-fem reference",
+    "stability": "stiff and extreme cases (writes DIR/stability.csv)",
+    "lm": "the Levenberg-Marquardt solvers (fenics_face.bench_lm)",
+    "scale": "run time against mesh size (fenics_face.bench_scale)",
+}
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def _check_out_dir(out: Path) -> None:
+    """Refuse an --out that cannot be a folder, before any work is done (nothing is created)."""
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "the output path exists and is not a folder")
+
+
+def _mesh_overrides(args, scene) -> dict:
+    """setup_face's mesh_size / skin_tolerance from --quick, --mesh-size-m, --skin-tolerance-m."""
+    kw = presets.quick_mesh(scene) if getattr(args, "quick", False) else {}
+    if args.mesh_size_m is not None:
+        kw["mesh_size"] = args.mesh_size_m
+    if args.skin_tolerance_m is not None:
+        kw["skin_tolerance"] = args.skin_tolerance_m
+    return kw
+
+
+def _add_mesh_size_options(p) -> None:
+    p.add_argument("--mesh-size-m", type=_positive_float, metavar="X",
+                   help="tet size (m) instead of the scene's [flesh] mesh_size_m")
+    p.add_argument("--skin-tolerance-m", type=_positive_float, metavar="X",
+                   help="largest distance (m) a skin vertex may lie outside the tets, instead of the "
+                        "scene's [nodes] skin_tolerance_m (a coarser mesh needs a larger one)")
 
 
 def _read_tet_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -72,16 +137,109 @@ def cmd_solve(args) -> int:
     return 0
 
 
+def cmd_mesh(args) -> int:
+    from .mesh_report import run_mesh
+
+    _check_out_dir(Path(args.out))
+    return run_mesh(args)
+
+
+def cmd_optimize(args) -> int:
+    """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports."""
+    from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
+    from .report import table1
+    from .scene import load_scene
+
+    out = Path(args.out)
+    _check_out_dir(out)
+    scene = load_scene(args.scene)
+    print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
+    overrides = dict(presets.QUICK_SETTINGS) if args.quick else {}
+    if args.outer_iterations is not None:
+        overrides["outer_iterations"] = args.outer_iterations
+    settings = settings_from_scene(scene, **overrides)     # checked before the (slow) meshing
+    setup = setup_face(scene, **_mesh_overrides(args, scene))
+    result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume)
+    summary = write_outputs(out, setup, result)
+    print()
+    print(table1(summary))
+    print(f"results written to {out}")
+    return 0
+
+
+def _result_file(path: str) -> Path:
+    p = Path(path)
+    return p if p.suffix == ".npz" else p / "result.npz"
+
+
+def cmd_play(args) -> int:
+    """Load scene + result, rebuild the mesh, check it is the result's, play the tracks, export."""
+    from .dynamics import DynamicsSettings
+    from .pipeline import setup_face
+    from .playback import load_weights_csv, play, ramps_in_turn, weight_matrix
+    from .result_io import load_result
+    from .scene import load_scene
+
+    out = Path(args.out)
+    _check_out_dir(out)
+    scene = load_scene(args.scene)
+    result_path = _result_file(args.result)
+    result = load_result(result_path)
+    names = list(result["targets"])
+    if args.weights:
+        source = str(args.weights)
+        tracks = load_weights_csv(args.weights)
+    else:
+        ramp = QUICK_RAMP_FRAMES if args.quick else max(1, round(0.5 * args.fps))
+        source = "default weights"
+        tracks = ramps_in_turn(names, ramp)
+    num_frames, _ = weight_matrix(tracks, names, None, source)   # checked before the (slow) meshing
+    print(f"scene {scene.name}, result {result_path} (targets {', '.join(names)}): "
+          f"{num_frames} frames at {args.fps:g} fps, {args.mode}"
+          + ("" if args.weights else ", each target 0 -> 1 -> 0 in turn"))
+    mesh_kw = _mesh_overrides(args, scene)
+    # without options, rebuild the mesh the result was optimized on (result.npz records it)
+    for key in ("mesh_size", "skin_tolerance"):
+        if key not in mesh_kw and f"{key}_m" in result:
+            mesh_kw[key] = float(result[f"{key}_m"])
+    setup = setup_face(scene, **mesh_kw)
+    try:
+        load_result(result_path, setup.model.points, setup.model.tets)
+    except InputError as exc:
+        raise InputError(exc.source, f"{exc.problem}; if it was optimized with --quick or --mesh-size-m, "
+                                     f"give play the same option") from None
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True)
+
+    def progress(k, n, row):
+        bar.set_postfix(substeps=row.get("substeps"), refresh=False)
+        bar.update(1)
+
+    try:
+        res = play(setup.model, setup.observation.sampler, scene.skin_triangles, result, tracks,
+                   fixed_nodes=np.flatnonzero(setup.scene_mesh.node_classes["fixed"]), fps=args.fps,
+                   mode=args.mode, num_frames=num_frames, settings=DynamicsSettings(density_kg_m3=scene.density),
+                   out_dir=out, progress=progress, source=source)
+    finally:
+        bar.close()
+    print(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
+          f"playback {res.wall_seconds:.1f} s")
+    print(f"wrote {out}/playback.xdmf (+ .h5), frames/frame_*.obj, playback.usda, playback_strip.png, "
+          f"playback.json")
+    return 0
+
+
 def cmd_bench(args) -> int:
-    if args.which == "forward":
-        from . import bench_forward
-
-        return bench_forward.main(args.rest)
-    if args.which == "stability":
-        from . import bench_stability
-
-        return bench_stability.main(args.rest)
-    raise InputError("bench", f"unknown benchmark {args.which!r}")
+    name = f"fenics_face.bench_{args.which}"
+    try:
+        module = importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name != name:
+            raise
+        raise InputError(f"bench {args.which}", f"not available in this installation (no module {name})") from None
+    return module.main(args.rest)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,10 +261,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the displacement (point data displacement_m) to this mesh file")
     p.set_defaults(func=cmd_solve)
 
+    from .mesh_report import add_mesh_arguments
+
+    p = sub.add_parser("mesh", help="build the flesh mesh of a scene, print its Table 1 counts",
+                       description="Tetrahedralize the flesh under a scene's skin (gmsh), classify the nodes, "
+                                   "write DIR/mesh.json (counts, quality), mesh.xdmf/.h5 and mesh.png, and "
+                                   "print the Table 1 counts.")
+    add_mesh_arguments(p)
+    p.set_defaults(func=cmd_mesh)
+
+    p = sub.add_parser("optimize", help="the paper's optimization of a scene, with its reports",
+                       description="Mesh the flesh, find the control nodes, alternate force / material "
+                                   "Levenberg-Marquardt (the steps of demos/smile.py) and write DIR/summary.json, "
+                                   "error_vs_time.csv/.png, error_map_*.png, result.npz and result.xdmf; print "
+                                   "the Table 1 row.")
+    p.add_argument("scene", help="scene TOML file")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--quick", action="store_true",
+                   help="a coarse, short run: tets of at least 8 mm (skin tolerance at least 4 mm), "
+                        f"{presets.QUICK_SETTINGS['outer_iterations']} outer iteration, "
+                        f"{presets.QUICK_SETTINGS['force_iterations']} force and {presets.QUICK_SETTINGS['material_iterations']} "
+                        "material LM iterations")
+    _add_mesh_size_options(p)
+    p.add_argument("--outer-iterations", type=_non_negative_int, metavar="N",
+                   help="outer force/material iterations instead of the scene's [optimization] outer_iterations")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run from DIR/checkpoint.npz (written after the control-node "
+                        "search and after each outer iteration); same scene and options required")
+    p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser("play", help="play weight tracks through an optimized face and export the animation",
+                       description="Rebuild the scene's mesh, check that the result was made on it, play the "
+                                   "weight tracks (control nodes prescribed at sum_i w_i d_i) and write DIR/"
+                                   "playback.xdmf/.h5, frames/frame_NNNN.obj, playback.usda (cm), "
+                                   "playback_strip.png and playback.json.")
+    p.add_argument("scene", help="scene TOML file the result was optimized on")
+    p.add_argument("--result", required=True, help="folder holding result.npz (from `fenics-face optimize`)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--weights", metavar="CSV",
+                   help="weight tracks: CSV with header frame,<target1>,... and keyframe rows (weights in "
+                        "[0, 1], frames from 1); default: each target ramps 0 -> 1 -> 0 in turn, half a "
+                        "second each way")
+    p.add_argument("--mode", choices=PLAY_MODES, default="dynamic",
+                   help="dynamic (backward Euler, default), dynamic_midpoint or quasi_static")
+    p.add_argument("--fps", type=_positive_float, default=24.0, help="frames per second (default 24)")
+    p.add_argument("--quick", action="store_true",
+                   help="the coarse mesh of `optimize --quick` (needed to replay its result) and "
+                        f"{QUICK_RAMP_FRAMES}-frame ramps in the default tracks")
+    _add_mesh_size_options(p)
+    p.set_defaults(func=cmd_play)
+
     p = sub.add_parser("bench", help="benchmarks that print their figures",
-                       description="Benchmarks: forward (fenics-face vs the scikit-fem reference), "
-                                   "stability (stiff and extreme cases, writes DIR/stability.csv).")
-    p.add_argument("which", choices=["forward", "stability"], help="which benchmark")
+                       description="Benchmarks: " + "; ".join(f"{k} ({v})" for k, v in BENCHMARKS.items()) + ".")
+    p.add_argument("which", choices=list(BENCHMARKS), help="which benchmark")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark (see its --help)")
     p.set_defaults(func=cmd_bench)
     return parser
@@ -117,12 +324,15 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except FenicsFaceError as exc:
-        print(f"fenics-face: error: {exc}", file=sys.stderr)
+    except (FenicsFaceError, ValueError) as exc:  # ValueError: settings a constructor rejects
+        message = " ".join(str(exc).split())      # one line, whatever the message holds
+        print(f"fenics-face: error: {message}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # settings rejected by a constructor (e.g. a Poisson ratio of 0.5)
-        print(f"fenics-face: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        hint = " (`fenics-face optimize ... --resume` continues from the last checkpoint)" \
+            if args.command == "optimize" else ""
+        print(f"\nfenics-face: interrupted{hint}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

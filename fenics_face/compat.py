@@ -24,8 +24,13 @@ import dolfinx.mesh
 DOLFINX_VERSION = dolfinx.__version__
 
 
-def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=MPI.COMM_WORLD) -> dolfinx.mesh.Mesh:
-    """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4)."""
+def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.mesh.Mesh:
+    """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4).
+
+    ``comm`` defaults to COMM_WORLD; only rank 0's arrays are used, and DOLFINx partitions
+    the cells over the ranks of ``comm``."""
+    if comm is None:
+        comm = MPI.COMM_WORLD
     domain = ufl.Mesh(ufl.VectorElement("Lagrange", ufl.tetrahedron, 1))
     x = np.ascontiguousarray(points, dtype=np.float64)
     cells = np.ascontiguousarray(tets, dtype=np.int64)
@@ -240,3 +245,69 @@ def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:
             function.x.array[:] = values
             function.x.scatter_forward()
             xdmf.write_function(function, float(t))
+
+
+# ======================================================================================
+# A mesh distributed over MPI ranks (fenics_face.parallel). DOLFINx 0.5.2 numbering:
+# "local" = owned entries first, then ghosts; cells, geometry nodes and P1 blocks each
+# have their own index map.
+# ======================================================================================
+
+def num_owned_cells(mesh) -> int:
+    return int(mesh.topology.index_map(mesh.topology.dim).size_local)
+
+
+def num_owned_blocks(V) -> int:
+    """Number of P1 nodes (blocks of 3 dofs) this rank owns; they come first locally."""
+    return int(V.dofmap.index_map.size_local)
+
+
+def num_local_blocks(V) -> int:
+    """Owned + ghost P1 nodes on this rank."""
+    im = V.dofmap.index_map
+    return int(im.size_local + im.num_ghosts)
+
+
+def local_block_input_nodes(mesh, V) -> np.ndarray:
+    """For each local (owned, then ghost) block of V, its node index in the input points.
+
+    Every local block belongs to a local (owned or ghost) cell, and a cell's P1 dofs and
+    geometry nodes are listed in the same order, so the cell-wise dofmaps give it.
+    """
+    geom = mesh.geometry.dofmap.array.reshape(-1, 4)
+    dofs = V.dofmap.list.array.reshape(-1, 4)
+    igi = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+    out = np.full(num_local_blocks(V), -1, dtype=np.int64)
+    out[dofs.ravel()] = igi[geom.ravel()]
+    return out
+
+
+def local_original_cell_index(mesh) -> np.ndarray:
+    """For each local cell (owned, then ghost), its row in the input tets array."""
+    tdim = mesh.topology.dim
+    im = mesh.topology.index_map(tdim)
+    n = im.size_local + im.num_ghosts
+    return np.asarray(mesh.topology.original_cell_index, dtype=np.int64)[:n]
+
+
+def num_owned_dg0_dofs(W) -> int:
+    return int(W.dofmap.index_map.size_local)
+
+
+def owned_cell_tree(mesh):
+    """Bounding-box tree of the cells this rank owns (ghost cells left out, so that a
+    point is found only by the ranks that own a cell containing it)."""
+    n = num_owned_cells(mesh)
+    return dolfinx.geometry.BoundingBoxTree(mesh, mesh.topology.dim,
+                                            entities=np.arange(n, dtype=np.int32))
+
+
+def function(space, name: str = "f") -> dolfinx.fem.Function:
+    f = dolfinx.fem.Function(space)
+    f.name = name
+    return f
+
+
+def function_vector(f: dolfinx.fem.Function):
+    """The PETSc (ghosted) vector of a Function; its local array is the owned part."""
+    return f.vector

@@ -100,8 +100,9 @@ def _check_patch(v: np.ndarray, t: np.ndarray, source: str) -> None:
     if np.any((t[:, 0] == t[:, 1]) | (t[:, 1] == t[:, 2]) | (t[:, 0] == t[:, 2])):
         raise InputError(source, "some triangles repeat a vertex (degenerate triangles)")
     area2 = np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
-    if np.any(area2 <= 1e-14 * max(np.ptp(v, axis=0).max(), 1e-300) ** 2):
-        raise InputError(source, f"{np.count_nonzero(area2 <= 0)} or more triangles have zero area")
+    flat = np.flatnonzero(area2 <= 1e-14 * max(np.ptp(v, axis=0).max(), 1e-300) ** 2)
+    if len(flat):
+        raise InputError(source, f"{len(flat)} triangle(s) have zero area, e.g. triangle {flat[0]}")
     uniq, cnt, directed, inv = surface_edges(t)
     if np.any(cnt > 2):
         bad = uniq[cnt > 2][0]

@@ -49,11 +49,12 @@ class FaceProblem:
     def __init__(self, model: FleshModel, solver: QuasiStaticSolver, observation: SkinObservation,
                  targets: dict[str, np.ndarray], *, optimized_tets: np.ndarray,
                  length_scale: float = 1e-3, force_scale: float | None = None,
-                 newton_rtol: float = 1e-10):
+                 newton_rtol: float = 1e-10, newton_max_iterations: int = 25):
         self.model = model
         self.solver = solver
         self.obs = observation
         self.newton_rtol = newton_rtol
+        self.newton_max_iterations = int(newton_max_iterations)
         self.length_scale = float(length_scale)
         self.residual_scale = 1.0 / (self.length_scale * np.sqrt(observation.num_vertices))
         if force_scale is None:
@@ -76,12 +77,61 @@ class FaceProblem:
         self.forward_solves = 0
 
     # ------------------------------------------------------------------ basics
-    def solve_target(self, target: TargetState, forces: np.ndarray) -> SolveResult:
-        """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u."""
-        result = self.solver.solve(forces, u0=target.u, rtol=self.newton_rtol)
+    def solve_target(self, target: TargetState, forces: np.ndarray,
+                     predictor: np.ndarray | None = None) -> SolveResult:
+        """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
+
+        ``predictor``: a first-order guess of the change from the last u (the tangent's
+        response to the change of forces or materials, from the kept factorization); Newton
+        then starts at u + predictor, and from u alone if that start fails.
+
+        From a warm start a failed Newton solve raises (an optimizer's trial point far from
+        the last one: the optimizer rejects it and takes a shorter step). From rest (no
+        last u), where large point forces can take Newton out of its basin, the load is
+        applied in increments instead (adaptive: an increment that fails is halved, down
+        to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
+        equilibrium): the same equilibrium, reached along a load path.
+        """
         self.forward_solves += 1
+        result = None
+        if predictor is not None and target.u is not None:
+            try:
+                result = self.solver.solve(forces, u0=target.u + predictor, rtol=self.newton_rtol,
+                                           max_iterations=self.newton_max_iterations)
+            except (SolverError, InputError):   # InputError: a non-finite predictor
+                result = None
+        if result is None:
+            try:
+                result = self.solver.solve(forces, u0=target.u, rtol=self.newton_rtol,
+                                           max_iterations=self.newton_max_iterations)
+            except SolverError:
+                if target.u is not None:
+                    raise
+                result = self._solve_by_load_steps(forces)
         self.newton_iterations += result.iterations
         return result
+
+    MAX_LOAD_HALVINGS = 6
+
+    def _solve_by_load_steps(self, forces: np.ndarray) -> SolveResult:
+        done, step, u = 0.0, 0.5, None
+        iterations = 0
+        while True:
+            trial = min(1.0, done + step)
+            try:
+                result = self.solver.solve(trial * forces, u0=u, rtol=self.newton_rtol,
+                                           max_iterations=self.newton_max_iterations)
+            except SolverError:
+                step *= 0.5
+                if step < 0.5 ** self.MAX_LOAD_HALVINGS:
+                    raise
+                continue
+            iterations += result.iterations
+            done, u = trial, result.u
+            if done >= 1.0:
+                result.iterations = iterations
+                return result
+            step = min(2.0 * step, 1.0 - done)
 
     def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
         return self.residual_scale * (self.obs(u) - target.y)
@@ -122,8 +172,10 @@ class FaceProblem:
             return f
 
         def residual(z):
+            # first-order predictor from the last Jacobian: du = K^-1 E (z - z_accepted) F0
+            predictor = state["X"] @ (z - state["z"]) if "X" in state else None
             try:
-                result = self.solve_target(target, forces_of(z))
+                result = self.solve_target(target, forces_of(z), predictor)
             except SolverError:
                 return np.full(self.obs.size, np.nan)   # LM rejects the step
             state["result"] = result
@@ -133,6 +185,7 @@ class FaceProblem:
             result = state["result"]
             target.u, target.result, target.forces = result.u, result, forces_of(z)
             X = result.factorization().solve_many(_unit_columns(self.model.num_dofs, dofs, self.force_scale))
+            state["X"], state["z"] = X, np.array(z, dtype=float)
             D = self.obs.jacobian(result.u)
             return self.residual_scale * np.asarray(D @ X)
 
@@ -148,9 +201,12 @@ class FaceProblem:
         def residual(p):
             self.model.set_material(self.material_from_parameters(p))
             parts, results = [], []
-            for t in targets:
+            blocks = state.get("blocks")
+            for i, t in enumerate(targets):
+                # first-order predictor from the last Jacobian: du = -K^-1 dR/dp (p - p_accepted)
+                predictor = None if blocks is None else -blocks[i][0].solve(blocks[i][1] @ (p - state["p"]))
                 try:
-                    result = self.solve_target(t, t.forces)
+                    result = self.solve_target(t, t.forces, predictor)
                 except SolverError:
                     return np.full(self.obs.size * len(targets), np.nan)
                 results.append(result)
@@ -171,6 +227,7 @@ class FaceProblem:
                 G = _zero_rows(G, constrained)
                 D = (self.residual_scale * self.obs.jacobian(result.u)).tocsr()
                 blocks.append((result.factorization(), G, D))
+            state["blocks"], state["p"] = blocks, np.array(p, dtype=float)
             m_each = self.obs.size
 
             def matvec(v):

@@ -166,19 +166,28 @@ class _Regularization:
 
 
 class _DenseModel:
-    """The linearization at x for a dense J: QR of A = [J; Γ] once, many damping values."""
+    """The linearization at x for a dense J: QR of A = [J; Γ] once, many damping values.
+
+    One Householder QR of the bordered matrix [A | b] gives both R and c = Qᵀb (its last
+    column) without forming Q; A = QR then gives ‖Aδ‖ = ‖Rδ‖, Aᵀb = Rᵀc and the column
+    norms of A as those of R, so nothing of size m is kept.
+    """
 
     def __init__(self, J: np.ndarray, r: np.ndarray, gamma_x: np.ndarray, reg: _Regularization):
-        self.A = np.vstack([J, reg.dense()])
         b = -np.concatenate([r, gamma_x])
-        self.gradient = -(self.A.T @ b)  # Jᵀr + ΓᵀΓx
-        q, self.R = np.linalg.qr(self.A, mode="reduced")
-        self.c = q.T @ b
+        bordered = np.column_stack([np.vstack([J, reg.dense()]), b])
+        n = J.shape[1]
+        R = np.linalg.qr(bordered, mode="r")
+        if R.shape[0] < n + 1:   # fewer rows than unknowns: pad R to square
+            R = np.vstack([R, np.zeros((n + 1 - R.shape[0], n + 1))])
+        self.R = R[:n, :n]
+        self.c = R[:n, n]
+        self.gradient = -(self.R.T @ self.c)  # Jᵀr + ΓᵀΓx = −Aᵀb
         self.jacobian_products = 0
 
     def nielsen_damping(self) -> float:
-        """τ·max diag(AᵀA), the largest squared column norm of [J; Γ]."""
-        return NIELSEN_TAU * float(np.max(np.sum(self.A * self.A, axis=0), initial=0.0))
+        """τ·max diag(AᵀA), the largest squared column norm of [J; Γ] (= that of R)."""
+        return NIELSEN_TAU * float(np.max(np.sum(self.R * self.R, axis=0), initial=0.0))
 
     def step(self, damping: float, forcing: float, max_inner: int) -> tuple[np.ndarray, int]:
         """The exact damped step: min ‖R δ − c‖² + λ‖δ‖² (``forcing`` is unused)."""
@@ -189,8 +198,8 @@ class _DenseModel:
         return delta, 0
 
     def predicted_reduction(self, delta: np.ndarray) -> float:
-        """L(0) − L(δ) = −gᵀδ − ½‖Aδ‖² for the Gauss–Newton model L."""
-        a_delta = self.A @ delta
+        """L(0) − L(δ) = −gᵀδ − ½‖Aδ‖² for the Gauss–Newton model L (‖Aδ‖ = ‖Rδ‖)."""
+        a_delta = self.R @ delta
         return float(-(self.gradient @ delta) - 0.5 * (a_delta @ a_delta))
 
 

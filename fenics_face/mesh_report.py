@@ -2,7 +2,8 @@
 
 All files are written atomically (temporary name in the same folder, then
 ``os.replace``), so a failure never leaves a half-written output behind.
-``main_mesh(argv)`` is the ``fenics-face mesh SCENE.toml --out DIR`` command.
+``run_mesh(args)`` is the ``fenics-face mesh SCENE.toml --out DIR`` command (registered in
+``fenics_face.cli``); ``main_mesh(argv)`` runs it on its own.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import numpy as np
 from .errors import InputError
 from .flesh_mesh import write_xdmf
 
-__all__ = ["write_mesh_outputs", "format_counts_table", "main_mesh"]
+__all__ = ["write_mesh_outputs", "format_counts_table", "add_mesh_arguments", "run_mesh", "main_mesh"]
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -114,21 +115,34 @@ def format_counts_table(counts: dict) -> str:
     return head + "\n" + row
 
 
-def main_mesh(argv=None) -> int:
-    """``fenics-face mesh SCENE.toml --out DIR``: build the scene mesh, write the outputs, print the table."""
-    from .scene import build_scene_mesh, load_scene
-
-    ap = argparse.ArgumentParser(prog="fenics-face mesh", description="Build the flesh mesh of a scene.")
+def add_mesh_arguments(ap: argparse.ArgumentParser) -> None:
+    """The options of ``fenics-face mesh`` (shared by ``main_mesh`` and ``fenics_face.cli``)."""
     ap.add_argument("scene", help="scene TOML file")
     ap.add_argument("--out", required=True, help="output folder (mesh.json, mesh.xdmf/.h5, mesh.png)")
-    args = ap.parse_args(argv)
-    try:
-        scene = load_scene(args.scene)
-        sm = build_scene_mesh(scene)
-        counts = write_mesh_outputs(scene, sm, args.out)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    ap.add_argument("--mesh-size-m", type=float, default=None, metavar="X",
+                    help="tet size (m) instead of the scene's [flesh] mesh_size_m")
+    ap.add_argument("--skin-tolerance-m", type=float, default=None, metavar="X",
+                    help="largest distance (m) a skin vertex may lie outside the tets, instead of the "
+                         "scene's [nodes] skin_tolerance_m (a coarser mesh needs a larger one)")
+
+
+def run_mesh(args) -> int:
+    """Build the scene mesh of ``args`` (from ``add_mesh_arguments``), write the outputs, print the
+    table. Raises ``InputError`` for bad input (the callers print it)."""
+    import dataclasses
+
+    from .scene import build_scene_mesh, load_scene
+
+    scene = load_scene(args.scene)
+    overrides = {}
+    if getattr(args, "mesh_size_m", None) is not None:
+        overrides["mesh_size"] = args.mesh_size_m
+    if getattr(args, "skin_tolerance_m", None) is not None:
+        overrides["skin_tolerance"] = args.skin_tolerance_m
+    if overrides:
+        scene = dataclasses.replace(scene, **overrides)
+    sm = build_scene_mesh(scene)
+    counts = write_mesh_outputs(scene, sm, args.out)
     print(format_counts_table(counts))
     q = sm.mesh.quality
     print(f"min dihedral {q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
@@ -136,6 +150,18 @@ def main_mesh(argv=None) -> int:
           f"meshed in {sm.mesh_time_s:.1f} s")
     print(f"wrote {Path(args.out) / 'mesh.json'}, mesh.xdmf (+ mesh.h5), mesh.png")
     return 0
+
+
+def main_mesh(argv=None) -> int:
+    """``fenics-face mesh SCENE.toml --out DIR``: build the scene mesh, write the outputs, print the table."""
+    ap = argparse.ArgumentParser(prog="fenics-face mesh", description="Build the flesh mesh of a scene.")
+    add_mesh_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        return run_mesh(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

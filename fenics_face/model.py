@@ -54,19 +54,65 @@ def _check_mesh(points: np.ndarray, tets: np.ndarray) -> None:
         raise InputError("mesh", f"tet indices must lie in [0, {len(points) - 1}]")
 
 
+def check_material(mu, lam, num_tets: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tet Lamé arrays as float64, or an InputError saying what is wrong with them."""
+    mu = np.asarray(mu, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    if mu.shape != (num_tets,) or lam.shape != (num_tets,):
+        raise InputError("material", f"mu and lambda need one value per tet ({num_tets})")
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(lam))):
+        raise InputError("material", "mu or lambda contains NaN or infinite values")
+    if np.any(mu <= 0) or np.any(lam <= -2.0 / 3.0 * mu):
+        raise InputError("material", "need mu > 0 and a positive bulk modulus (lambda > -2/3 mu)")
+    return mu, lam
+
+
+@dataclass(frozen=True)
+class FleshForms:
+    """The UFL forms of the flesh, all derived from the one energy (module docstring)."""
+
+    energy: object      # Pi(u; mu, lam)
+    residual: object    # dPi/du[v]
+    tangent: object     # d^2 Pi/du^2[v, du], from the unguarded energy
+    dR_dmu: object      # dR/dmu[v, dm], dm a DG0 trial function
+    dR_dlam: object     # dR/dlam[v, dm]
+
+
+def flesh_forms(mesh, V, W, u, mu, lam) -> FleshForms:
+    """The forms of FleshModel for displacement u in V and Lamé fields mu, lam in the DG0
+    space W; shared by the serial model and the MPI-distributed one (fenics_face.parallel)."""
+    dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": 1})
+    v = ufl.TestFunction(V)
+    du = ufl.TrialFunction(V)
+    dm = ufl.TrialFunction(W)
+    energy = internal_energy(u, mu, lam, dx)
+    residual = ufl.derivative(energy, u, v)
+    direct_energy = internal_energy(u, mu, lam, dx, small_strain_guard=False)
+    tangent = ufl.derivative(ufl.derivative(direct_energy, u, v), u, du)
+    return FleshForms(energy, residual, tangent,
+                      ufl.derivative(residual, mu, dm), ufl.derivative(residual, lam, dm))
+
+
 class FleshModel:
     """Neo-Hookean P1 tetrahedral flesh with per-tet mu, lambda in DG0 fields.
 
     Parameters are SI: points in m, Lamé parameters in Pa.
     """
 
-    def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material):
+    def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material, *, comm=None):
+        """``comm``: the MPI communicator of the mesh; None means COMM_WORLD. This model
+        is serial (NumPy dof arrays of the whole mesh): under mpirun pass MPI.COMM_SELF,
+        and use ``fenics_face.parallel`` for a mesh distributed over the ranks."""
         points = np.asarray(points, dtype=np.float64)
         tets = np.asarray(tets, dtype=np.int64)
         _check_mesh(points, tets)
         self.points = points
         self.tets = tets
-        self.mesh = compat.create_tet_mesh(points, tets)
+        self.mesh = compat.create_tet_mesh(points, tets, comm)
+        if self.mesh.comm.size > 1:
+            raise InputError("mpi", f"FleshModel is serial but its communicator has {self.mesh.comm.size} "
+                                    f"ranks: under mpirun pass comm=MPI.COMM_SELF, or use "
+                                    f"fenics_face.parallel for a distributed mesh (docs/mpi.md)")
         self.V = compat.vector_p1_space(self.mesh)
         self.W = compat.dg0_space(self.mesh)
         self.num_nodes = len(points)
@@ -90,16 +136,12 @@ class FleshModel:
         self.set_material(material)
 
         # --- the forms, all derived from the one energy ---
-        dx = ufl.dx(domain=self.mesh, metadata={"quadrature_degree": 1})
-        v = ufl.TestFunction(self.V)
-        du = ufl.TrialFunction(self.V)
-        dm = ufl.TrialFunction(self.W)
-        self.energy_expr = internal_energy(self.u, self.mu, self.lam, dx)
-        self.residual_expr = ufl.derivative(self.energy_expr, self.u, v)
-        direct_energy = internal_energy(self.u, self.mu, self.lam, dx, small_strain_guard=False)
-        self.tangent_expr = ufl.derivative(ufl.derivative(direct_energy, self.u, v), self.u, du)
-        self.dR_dmu_expr = ufl.derivative(self.residual_expr, self.mu, dm)
-        self.dR_dlam_expr = ufl.derivative(self.residual_expr, self.lam, dm)
+        forms = flesh_forms(self.mesh, self.V, self.W, self.u, self.mu, self.lam)
+        self.energy_expr = forms.energy
+        self.residual_expr = forms.residual
+        self.tangent_expr = forms.tangent
+        self.dR_dmu_expr = forms.dR_dmu
+        self.dR_dlam_expr = forms.dR_dlam
         self.energy_form = compat.compile_form(self.energy_expr)
         self.residual_form = compat.compile_form(self.residual_expr)
         self.tangent_form = compat.compile_form(self.tangent_expr)
@@ -127,14 +169,7 @@ class FleshModel:
 
     # ----- state -----
     def set_material(self, material: Material) -> None:
-        mu = np.asarray(material.mu, dtype=np.float64)
-        lam = np.asarray(material.lam, dtype=np.float64)
-        if mu.shape != (self.num_tets,) or lam.shape != (self.num_tets,):
-            raise InputError("material", f"mu and lambda need one value per tet ({self.num_tets})")
-        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(lam))):
-            raise InputError("material", "mu or lambda contains NaN or infinite values")
-        if np.any(mu <= 0) or np.any(lam <= -2.0 / 3.0 * mu):
-            raise InputError("material", "need mu > 0 and a positive bulk modulus (lambda > -2/3 mu)")
+        mu, lam = check_material(material.mu, material.lam, self.num_tets)
         compat.function_array(self.mu)[self.tet_to_dg0] = mu
         compat.function_array(self.lam)[self.tet_to_dg0] = lam
         self.material = Material(mu.copy(), lam.copy())

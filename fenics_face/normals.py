@@ -21,14 +21,21 @@ def _cross_matrix(a: np.ndarray) -> np.ndarray:
                      np.stack([-a[:, 1], a[:, 0], z], axis=1)], axis=1)
 
 
+def degenerate_triangles(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Indices of the triangles whose normal is undefined: zero area against the triangle's
+    own edges (sin of its angle at vertex 0 below 1e-12), or a zero-length edge."""
+    x = np.asarray(positions, dtype=np.float64)[np.asarray(triangles, dtype=np.int64)]
+    norm = np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
+    edges = np.linalg.norm(x[:, 1] - x[:, 0], axis=1) * np.linalg.norm(x[:, 2] - x[:, 0], axis=1)
+    return np.where(~(norm > 1e-12 * edges) | ~(edges > 0))[0]
+
+
 def face_normals(positions: np.ndarray, triangles: np.ndarray, *, source: str = "skin") -> np.ndarray:
     """Unit normals (T, 3) of the triangles. Degenerate triangles raise InputError."""
     x = positions[triangles]
     m = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
     norm = np.linalg.norm(m, axis=1)
-    # degenerate: area tiny against the triangle's own edges (sin of its angle < 1e-12)
-    edges = np.linalg.norm(x[:, 1] - x[:, 0], axis=1) * np.linalg.norm(x[:, 2] - x[:, 0], axis=1)
-    bad = np.where(~(norm > 1e-12 * edges) | ~(edges > 0))[0]
+    bad = degenerate_triangles(positions, triangles)
     if len(bad):
         raise InputError(source, f"{len(bad)} degenerate (zero-area) triangles, e.g. triangle {bad[0]}: "
                                  f"face normals are undefined there")

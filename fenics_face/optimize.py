@@ -25,10 +25,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 
+from . import checkpoint as checkpoint_io
 from .errors import InputError
 from .forward_maps import FaceProblem, TargetState
 from .levenberg_marquardt import JacobianOperator, levenberg_marquardt
@@ -43,6 +46,10 @@ class OptimizationSettings:
 
     force_threshold_n: float = 0.02        # N: the paper's control-node threshold
     max_control_nodes: int | None = None   # cap on control nodes per target
+    max_control_nodes_by_target: dict = field(default_factory=dict)  # per-target caps (override)
+    control_search: str = "greedy"         # "greedy" (group OMP) or "group_lasso" (IRLS)
+    search_batch: int = 10                 # candidates added per greedy round
+    search_normalized: bool = True         # greedy score relative to each node's response norm
     sparsity: float = 0.02                 # gamma_s as a fraction of its zero-solution bound
     sparsity_rounds: int = 6
     gamma_f: float = 1e-4                  # force regularization (scaled units)
@@ -74,6 +81,14 @@ class OptimizationSettings:
                 raise InputError(f"{source} {name}", f"{value!r} {why}")
         if self.max_control_nodes is not None and not self.max_control_nodes >= 1:
             raise InputError(f"{source} max_control_nodes", f"{self.max_control_nodes!r} must be >= 1")
+        for name, cap in self.max_control_nodes_by_target.items():
+            if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
+                raise InputError(f"{source} max_control_nodes_by_target {name}", f"{cap!r} must be an integer >= 1")
+        if self.control_search not in ("greedy", "group_lasso"):
+            raise InputError(f"{source} control_search",
+                             f"{self.control_search!r} is not a known search (known: 'greedy', 'group_lasso')")
+        if isinstance(self.search_batch, bool) or not isinstance(self.search_batch, int) or self.search_batch < 1:
+            raise InputError(f"{source} search_batch", f"{self.search_batch!r} must be an integer >= 1")
 
 
 @dataclass
@@ -108,7 +123,10 @@ class Optimizer:
     """Runs the pipeline on a FaceProblem. ``log`` receives one line of text per event."""
 
     def __init__(self, problem: FaceProblem, settings: OptimizationSettings,
-                 control_candidates: np.ndarray, log=print):
+                 control_candidates: np.ndarray, log=print, checkpoint: Path | str | None = None,
+                 resume: bool = False):
+        """``checkpoint``: a file written after the control search and each outer
+        iteration; with ``resume`` the run continues from it when it exists."""
         settings.validate()
         self.p = problem
         self.s = settings
@@ -119,7 +137,13 @@ class Optimizer:
         self.log = log
         self.progress: list[dict] = []
         self._t0 = time.perf_counter()
-        self._last_u: dict[str, np.ndarray] = {}
+        self._norms = None
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self.resume = bool(resume)
+        if self.resume and self.checkpoint is None:
+            raise InputError("resume", "needs a checkpoint file to resume from")
+        self._key = checkpoint_io.fingerprint(problem.model, {n: t.positions for n, t in problem.targets.items()},
+                                              settings)
 
     # ----------------------------------------------------------------- progress
     def _record(self, stage: str, target: TargetState, u: np.ndarray, objective: float) -> dict:
@@ -131,12 +155,111 @@ class Optimizer:
         return row
 
     # ----------------------------------------------------------------- step 1
-    def find_control_nodes(self, target: TargetState, rest_factorization) -> tuple[np.ndarray, np.ndarray]:
-        """Group-sparse linear force fit at rest; returns (control nodes, their scaled forces z)."""
+    def control_budget(self, name: str) -> int | None:
+        """The most control nodes target ``name`` may have (None: no cap)."""
+        return self.s.max_control_nodes_by_target.get(name, self.s.max_control_nodes)
+
+    def _rest_linearization(self, target: TargetState, rest_factorization):
+        """(D0, b, adjoint): the skin observation's Jacobian at rest, the scaled target
+        offset, and w -> F0 K0^-1 D0^T w restricted to the candidates' dofs."""
         p = self.p
         cand_dofs = p.control_dofs(self.candidates)
         D0 = (p.residual_scale * p.obs.jacobian(np.zeros(p.model.num_dofs))).tocsr()
         b = p.residual_scale * (target.y - p.rest_obs)
+        F0 = p.force_scale
+
+        def adjoint(w):
+            return F0 * rest_factorization.solve(D0.T @ w)[cand_dofs]
+
+        return D0, b, cand_dofs, adjoint
+
+    def find_control_nodes(self, target: TargetState, rest_factorization) -> tuple[np.ndarray, np.ndarray]:
+        """Sparse linear force fit at rest; returns (control nodes, their scaled forces z)."""
+        if self.s.control_search == "greedy":
+            idx, z = self._greedy_search(target, rest_factorization)
+        else:
+            idx, z = self._group_lasso_search(target, rest_factorization)
+        # the paper's rule: a control node is a candidate whose force exceeds the threshold
+        force_norms = self.p.force_scale * np.linalg.norm(z.reshape(-1, 3), axis=1)
+        keep = np.flatnonzero(force_norms > self.s.force_threshold_n)
+        budget = self.control_budget(target.name)
+        if budget is not None and len(keep) > budget:
+            keep = keep[np.argsort(-force_norms[keep])[:budget]]
+        if len(keep) == 0:
+            raise InputError("optimization settings",
+                             f"no candidate force exceeds force_threshold_n = {self.s.force_threshold_n:g} N "
+                             f"for target {target.name} (largest {force_norms.max():.3g} N); lower the threshold")
+        keep = np.sort(keep)
+        return self.candidates[idx[keep]], z.reshape(-1, 3)[keep].reshape(-1)
+
+    def _greedy_search(self, target: TargetState, rest_factorization):
+        """Group orthogonal matching pursuit on the rest linearization.
+
+        Each round adds the ``search_batch`` candidates whose nodal force would lower the
+        linear fit fastest (largest norm of the gradient block J0_j^T r), then refits the
+        forces on all chosen nodes by ridge least squares (the force LM's gamma_f). It
+        stops at the control-node budget or when a round lowers the fit cost by less than
+        ``min_relative_progress``.
+        """
+        p, s = self.p, self.s
+        D0, b, cand_dofs, adjoint = self._rest_linearization(target, rest_factorization)
+        n = p.model.num_dofs
+        budget = self.control_budget(target.name) or len(self.candidates)
+        budget = min(budget, len(self.candidates))
+        chosen = np.zeros(0, dtype=np.int64)     # indices into self.candidates
+        A = np.zeros((len(b), 0))                # J0 restricted to the chosen nodes' dofs
+        gram = np.zeros((0, 0))                  # A^T A, grown block by block
+        z = np.zeros(0)
+        r = -b
+        cost = 0.5 * float(b @ b)
+        norms = self._response_norms(D0, rest_factorization) if s.search_normalized else 1.0
+        while len(chosen) < budget:
+            score = np.linalg.norm(adjoint(r).reshape(-1, 3), axis=1) / norms
+            score[chosen] = -1.0
+            new = np.argsort(-score)[: min(s.search_batch, budget - len(chosen))]
+            cols = np.zeros((n, 3 * len(new)))
+            cols[p.control_dofs(self.candidates[new]), np.arange(3 * len(new))] = p.force_scale
+            A_new = D0 @ rest_factorization.solve_many(cols)
+            cross = A.T @ A_new
+            gram = np.block([[gram, cross], [cross.T, A_new.T @ A_new]])
+            A = np.hstack([A, A_new])
+            chosen = np.concatenate([chosen, new])
+            # ridge refit (the force LM's gamma_f): (A^T A + gamma_f I) z = A^T b; the ridge
+            # bounds the condition number, so the normal equations are safe here
+            z = scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram + max(s.gamma_f, 1e-12) * np.eye(len(gram))),
+                                       A.T @ b)
+            r = A @ z - b
+            new_cost = 0.5 * float(r @ r) + 0.5 * s.gamma_f * float(z @ z)
+            self.log(f"  control search {target.name}: {len(chosen)} nodes, linear fit cost {new_cost:.4g}")
+            if cost - new_cost < s.min_relative_progress * cost:
+                break
+            cost = new_cost
+        order = np.argsort(chosen)
+        return chosen[order], z.reshape(-1, 3)[order].reshape(-1)
+
+    def _response_norms(self, D0, rest_factorization, chunk: int = 300) -> np.ndarray:
+        """Per candidate, the Frobenius norm of its 3 columns of J0 = D0 K0^-1 E F0: how much
+        a unit force there moves the skin. Dividing the greedy score by it ranks nodes by
+        how well their response pattern matches the residual, not by how strong it is (so
+        deep nodes with broad, smooth responses compete with nodes right under the skin)."""
+        if self._norms is None:
+            p = self.p
+            n, k = p.model.num_dofs, len(self.candidates)
+            out = np.empty(k)
+            for a in range(0, k, chunk):
+                idx = np.arange(a, min(a + chunk, k))
+                cols = np.zeros((n, 3 * len(idx)))
+                cols[p.control_dofs(self.candidates[idx]), np.arange(3 * len(idx))] = p.force_scale
+                block = D0 @ rest_factorization.solve_many(cols)
+                out[idx] = np.sqrt(np.sum(block.reshape(len(block), -1, 3) ** 2, axis=(0, 2)))
+            self._norms = np.maximum(out, 1e-300)
+        return self._norms
+
+    def _group_lasso_search(self, target: TargetState, rest_factorization):
+        """Iteratively reweighted least squares for
+        1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j|| over every candidate."""
+        p = self.p
+        D0, b, cand_dofs, adjoint = self._rest_linearization(target, rest_factorization)
         F0 = p.force_scale
         n = p.model.num_dofs
 
@@ -145,11 +268,8 @@ class Optimizer:
             f[cand_dofs] = F0 * z
             return D0 @ rest_factorization.solve(f)
 
-        def rmatvec(w):
-            return F0 * rest_factorization.solve(D0.T @ w)[cand_dofs]
-
-        op = JacobianOperator((len(b), len(cand_dofs)), matvec, rmatvec)
-        g = rmatvec(b).reshape(-1, 3)
+        op = JacobianOperator((len(b), len(cand_dofs)), matvec, adjoint)
+        g = adjoint(b).reshape(-1, 3)
         gamma_s = self.s.sparsity * float(np.linalg.norm(g, axis=1).max())
         z = np.zeros(len(cand_dofs))
         weights = np.full(len(self.candidates), max(gamma_s, 1e-12))  # first round: ridge
@@ -165,16 +285,7 @@ class Optimizer:
             self.log(f"  control search {target.name}: round {round_ + 1}/{self.s.sparsity_rounds}, "
                      f"{int(np.sum(F0 * norms > self.s.force_threshold_n))} nodes above "
                      f"{self.s.force_threshold_n:g} N, fit cost {res.cost:.4g}")
-        force_norms = F0 * np.linalg.norm(z.reshape(-1, 3), axis=1)
-        chosen = np.flatnonzero(force_norms > self.s.force_threshold_n)
-        if self.s.max_control_nodes is not None and len(chosen) > self.s.max_control_nodes:
-            chosen = chosen[np.argsort(-force_norms[chosen])[: self.s.max_control_nodes]]
-        if len(chosen) == 0:
-            raise InputError("optimization settings",
-                             f"no candidate force exceeds force_threshold_n = {self.s.force_threshold_n:g} N "
-                             f"for target {target.name} (largest {force_norms.max():.3g} N); lower the threshold")
-        chosen = np.sort(chosen)
-        return self.candidates[chosen], z.reshape(-1, 3)[chosen].reshape(-1)
+        return np.arange(len(self.candidates)), z
 
     # ----------------------------------------------------------------- step 2
     def fit_forces(self, target: TargetState, z0: np.ndarray, gamma_f: float, outer: int) -> np.ndarray:
@@ -231,9 +342,36 @@ class Optimizer:
         return total
 
     # ----------------------------------------------------------------- driver
-    def run(self) -> OptimizationResult:
-        p, s = self.p, self.s
-        self._t0 = time.perf_counter()
+    def _save(self, outer_done: int, z_of: dict, previous: float, status: str = "", finished: bool = False):
+        if self.checkpoint is None:
+            return
+        m = self.p.model.material
+        targets = {t.name: {"control_nodes": t.control_nodes, "z": z_of[t.name], "forces": t.forces,
+                        "u": np.zeros(0) if t.u is None else t.u}
+                   for t in self.p.targets.values()}
+        checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
+            outer_done, finished, status, previous, time.perf_counter() - self._t0, m.mu, m.lam, targets,
+            self.progress))
+
+    def _restore(self, cp: "checkpoint_io.Checkpoint") -> dict:
+        p = self.p
+        if set(cp.targets) != set(p.targets):
+            raise InputError(self.checkpoint, f"holds targets {sorted(cp.targets)}, the scene {sorted(p.targets)}")
+        p.model.set_material(Material(cp.mu.copy(), cp.lam.copy()))
+        z_of = {}
+        for t in p.targets.values():
+            saved = cp.targets[t.name]
+            t.control_nodes = saved["control_nodes"].astype(np.int64)
+            t.forces, z_of[t.name] = saved["forces"].copy(), saved["z"].copy()
+            t.u = saved["u"].copy() if saved["u"].size else None
+        self.progress = list(cp.progress)
+        self._t0 = time.perf_counter() - cp.elapsed_seconds
+        self.log(f"resuming from {self.checkpoint}: {cp.outer_done} outer iteration(s) done"
+                 + (f", run had finished ({cp.status})" if cp.finished else ""))
+        return z_of
+
+    def _control_search(self) -> dict:
+        p = self.p
         rest = p.solver.solve(None)
         rest_fact = rest.factorization()
         z_of = {}
@@ -243,29 +381,49 @@ class Optimizer:
             # the linear fit, restricted to the control nodes, starts the nonlinear one
             t.forces = np.zeros(p.model.num_dofs)
             t.forces[p.control_dofs(t.control_nodes)] = p.force_scale * z_of[t.name]
-            u_lin = rest_fact.solve(t.forces)
-            self._record("control_search", t, u_lin, float("nan"))
+            t.u = None
+            self._record("control_search", t, rest_fact.solve(t.forces), float("nan"))
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
-        status = "max_outer_iterations"
-        previous = math.inf
-        for k in range(s.outer_iterations):
-            gamma_f = s.gamma_f * s.gamma_decay**k
-            gamma_m = s.gamma_m * s.gamma_decay**k
-            for t in p.targets.values():
-                z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
-            if s.optimize_materials and len(p.optimized_tets):
-                self.fit_materials(gamma_m, k)
-            cost = self.total_cost(gamma_f)
-            self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
-            if previous - cost < s.min_relative_progress * previous:
-                status = "no_progress"
-                break
-            previous = cost
-        if s.outer_iterations == 0:
-            for t in p.targets.values():
-                z_of[t.name] = self.fit_forces(t, z_of[t.name], s.gamma_f, 0)
+        return z_of
+
+    def run(self) -> OptimizationResult:
+        p, s = self.p, self.s
+        self._t0 = time.perf_counter()
+        cp = checkpoint_io.load(self.checkpoint, self._key) if self.resume else None
+        if cp is None:
+            z_of = self._control_search()
+            first, previous, status, finished = 0, math.inf, "max_outer_iterations", False
+            self._save(0, z_of, previous)
+        else:
+            z_of = self._restore(cp)
+            first, previous, status, finished = cp.outer_done, cp.previous_cost, cp.status, cp.finished
+            status = status or "max_outer_iterations"
+        if not finished:
+            for k in range(first, s.outer_iterations):
+                gamma_f = s.gamma_f * s.gamma_decay**k
+                gamma_m = s.gamma_m * s.gamma_decay**k
+                for t in p.targets.values():
+                    z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
+                if s.optimize_materials and len(p.optimized_tets):
+                    self.fit_materials(gamma_m, k)
+                cost = self.total_cost(gamma_f)
+                self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
+                stop = previous - cost < s.min_relative_progress * previous
+                if stop:
+                    status = "no_progress"
+                else:
+                    previous = cost
+                self._save(k + 1, z_of, previous, status if stop else "", finished=stop)
+                if stop:
+                    break
+            if s.outer_iterations == 0:
+                for t in p.targets.values():
+                    z_of[t.name] = self.fit_forces(t, z_of[t.name], s.gamma_f, 0)
+            self._save(max(s.outer_iterations, first), z_of, previous, status, finished=True)
         outcomes = {}
         for t in p.targets.values():
+            if t.u is None:    # resumed after the search only: no equilibrium yet
+                t.u = p.solve_target(t, t.forces).u
             dofs = p.control_dofs(t.control_nodes)
             pos = p.skin_positions(t.u)
             outcomes[t.name] = TargetOutcome(

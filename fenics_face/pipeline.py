@@ -73,9 +73,15 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     return FaceSetup(scene, scene_mesh, model, solver, observation, problem)
 
 
-def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print) -> OptimizationResult:
-    """Control-node search, then alternating force / material LM."""
-    return Optimizer(setup.problem, settings, setup.control_candidates, log=log).run()
+def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print,
+                  checkpoint: Path | None = None, resume: bool = False) -> OptimizationResult:
+    """Control-node search, then alternating force / material LM.
+
+    With ``checkpoint`` (a file, e.g. ``OUT/checkpoint.npz``) the state is saved after the
+    search and after each outer iteration; ``resume`` continues from it.
+    """
+    return Optimizer(setup.problem, settings, setup.control_candidates, log=log,
+                     checkpoint=checkpoint, resume=resume).run()
 
 
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
@@ -89,7 +95,8 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
     for name, o in result.targets.items():
         report.write_error_map(out / f"error_map_{name}.png", name, scene.skin_vertices, scene.skin_triangles,
                                scene.targets[name], o.skin_positions, o.errors_cm)
-    result_io.save_result(out / "result.npz", setup.model, result, scene.name)
+    result_io.save_result(out / "result.npz", setup.model, result, scene.name,
+                          mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance)
     result_io.write_result_xdmf(out, setup.model, result)
     summary = report.summary_dict(setup.scene_mesh.counts, result)
     report.write_summary(out, summary)   # last: its presence means the folder is complete

@@ -129,6 +129,20 @@ def weight_matrix(weights_by_target: dict, target_names, num_frames: int | None 
     return num_frames, W
 
 
+def ramps_in_turn(target_names, ramp_frames: int = 12) -> dict[str, list[tuple[float, float]]]:
+    """Default keyframe tracks: the targets one after the other, each ramping 0 -> 1 over
+    ``ramp_frames`` frames and back to 0 over as many (frame 1 is the rest pose); the whole
+    animation has ``1 + 2 * ramp_frames * len(target_names)`` frames."""
+    r = int(ramp_frames)
+    if r < 1:
+        raise InputError("ramp_frames", f"{ramp_frames!r} must be >= 1")
+    tracks = {}
+    for i, name in enumerate(target_names):
+        start = 1 + 2 * r * i
+        tracks[str(name)] = [(float(start), 0.0), (float(start + r), 1.0), (float(start + 2 * r), 0.0)]
+    return tracks
+
+
 # ---------------------------------------------------------------------------- result
 def targets_from_result(result) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{name: (control nodes, (k, 3) control displacements m)} from ``load_result``'s dict

@@ -24,12 +24,19 @@ def mesh_fingerprint(points: np.ndarray, tets: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
-def save_result(path: Path, model, result, scene_name: str) -> None:
+def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,
+                skin_tolerance: float | None = None) -> None:
+    """``mesh_size`` and ``skin_tolerance`` (m): how the mesh was built, so that playback
+    can rebuild the same mesh without being told."""
     arrays = {
         "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
         "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
         "target_names": np.array(list(result.targets)),
     }
+    if mesh_size is not None:
+        arrays["mesh_size_m"] = np.array(float(mesh_size))
+    if skin_tolerance is not None:
+        arrays["skin_tolerance_m"] = np.array(float(skin_tolerance))
     for i, o in enumerate(result.targets.values()):
         arrays[f"target{i}_control_nodes"] = o.control_nodes
         arrays[f"target{i}_forces_n"] = o.forces

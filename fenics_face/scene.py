@@ -61,8 +61,9 @@ def _optimization_spec() -> dict:
     """[optimization] keys: every field of OptimizationSettings, typed by its default."""
     spec = {}
     for f in dataclasses.fields(OptimizationSettings):
-        default = f.default
-        kind = {bool: "bool", int: "int", float: "float"}.get(type(default), "int")  # None: optional int
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        kind = {bool: "bool", int: "int", float: "float", str: "str", dict: "int_table"}.get(
+            type(default), "int")  # None: optional int
         spec[f.name] = (kind, default)
     return spec
 
@@ -150,6 +151,10 @@ def _typed(path, section, key, value, kind):
         if isinstance(value, bool) or not isinstance(value, int):
             raise InputError(src, f"must be an integer, got {type(value).__name__} {value!r}")
         return value
+    if kind == "int_table":   # a TOML table of name = integer
+        if not isinstance(value, dict):
+            raise InputError(src, f"must be a table of name = integer, got {type(value).__name__} {value!r}")
+        return {k: _typed(path, section, f"{key}.{k}", v, "int") for k, v in value.items()}
     if kind == "float":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(src, f"must be a number, got {type(value).__name__} {value!r}")
@@ -225,6 +230,33 @@ def validate_targets(skin_vertices, targets: dict, where) -> dict:
                 f"the neutral? (or the units are wrong)"))
         out[str(name)] = a
     return out
+
+
+def check_degenerate_triangles(skin_vertices, triangles, targets: dict, normal_weight: float,
+                               skin_where: str, where) -> None:
+    """Zero-area triangles: never allowed on the neutral skin (the flesh cannot be meshed
+    under them), and not on a target when the objective compares face normals
+    (``normal_weight > 0``: a degenerate triangle has no normal). ``where(name)`` gives the
+    InputError source for target ``name``; messages name the first bad triangle."""
+    from .normals import degenerate_triangles
+
+    def describe(bad):
+        i = int(bad[0])
+        return (f"{len(bad)} degenerate (zero-area) triangle(s), e.g. triangle {i} "
+                f"(vertices {', '.join(str(int(k)) for k in triangles[i])})")
+
+    bad = degenerate_triangles(skin_vertices, triangles)
+    if len(bad):
+        raise InputError(skin_where, f"{describe(bad)}: the flesh cannot be meshed under it"
+                                     + ("; face normals are undefined there" if normal_weight > 0 else ""))
+    if normal_weight > 0:
+        for name, pos in targets.items():
+            bad = degenerate_triangles(pos, triangles)
+            if len(bad):
+                raise InputError(where(name), (
+                    f"{describe(bad)} in this target: its face normals are undefined, and "
+                    f"[objective] normal_weight_m = {normal_weight:g} compares them "
+                    f"(fix the target, or set normal_weight_m = 0 to fit positions only)"))
 
 
 # ----------------------------------------------------------------------------- loading
@@ -340,7 +372,14 @@ def load_scene(path) -> Scene:
     if ob["normal_weight_m"] < 0:
         raise InputError(_where(path, "objective", "normal_weight_m"),
                          f"must not be negative, got {ob['normal_weight_m']!r}")
+    check_degenerate_triangles(verts, tris, targets, ob["normal_weight_m"],
+                               _where(path, "skin", "file" if "file" in skin else "obj"),
+                               lambda tn: _where(path, "targets", tn))
     OptimizationSettings(**op).validate(_where(path, "optimization"))
+    for tname in op["max_control_nodes_by_target"]:
+        if tname not in targets:
+            raise InputError(_where(path, "optimization", f"max_control_nodes_by_target.{tname}"),
+                             f"names no target (targets: {', '.join(targets)})")
 
     return Scene(
         name=name, skin_vertices=verts, skin_triangles=tris, targets=targets,
@@ -358,6 +397,8 @@ def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **sett
     v = _check_array(f"{name}: skin vertices", skin_vertices)
     t = np.asarray(skin_triangles, dtype=np.int64)
     tg = validate_targets(v, targets, lambda tn: f"{name}: [targets] {tn}")
+    check_degenerate_triangles(v, t, tg, settings.get("normal_weight", Scene.normal_weight),
+                               f"{name}: skin triangles", lambda tn: f"{name}: [targets] {tn}")
     return Scene(name=name, skin_vertices=v, skin_triangles=t, targets=tg, source=name, **settings)
 
 

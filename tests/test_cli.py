@@ -1,0 +1,253 @@
+"""The ``fenics-face`` command line end to end: help, mesh, optimize, play, and bad input.
+
+The commands run in-process through ``fenics_face.cli.main(argv)`` (one subprocess test
+runs the installed console script). The scene is a small spherical cap (127 skin
+vertices, about 200 nodes / 560 tets) with an analytic bump target, optimized with a
+handful of iterations, so the whole file takes well under a minute with a warm JIT cache.
+Bad input must give exit status 2, one line on stderr naming the file or setting and the
+problem, no traceback, and leave the output folder as it was.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fenics_face.analytic_scene import analytic_target, shell_patch
+from fenics_face.cli import PLAY_MODES, main
+from fenics_face.scene import load_scene
+
+SCENE = """name = "{name}"
+[skin]
+file = "shell.npz"
+[targets]
+Bump = "bump"
+[flesh]
+thickness_m = 0.01
+mesh_size_m = 0.012
+[nodes]
+optimized_distance_m = 0.01
+[objective]
+normal_weight_m = 0.002
+[optimization]
+outer_iterations = 1
+force_iterations = 2
+material_iterations = 1
+sparsity_rounds = 2
+"""
+
+
+def make_scene(folder: Path, *, name="shell", rings=6, edits=(), degenerate=None) -> Path:
+    """Write shell.npz + scene.toml into ``folder``; ``edits`` are (old, new) text replacements;
+    ``degenerate`` = "skin" | "target" collapses triangle 0 onto its first edge there."""
+    folder.mkdir(parents=True, exist_ok=True)
+    v, t = shell_patch(n=rings)
+    bump = analytic_target(v)
+    if degenerate is not None:
+        a, b, c = t[0]
+        arr = v if degenerate == "skin" else bump
+        arr[c] = 0.5 * (arr[a] + arr[b])
+    np.savez(folder / "shell.npz", vertices=v, triangles=t, bump=bump)
+    text = SCENE.format(name=name)
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    (folder / "scene.toml").write_text(text)
+    return folder / "scene.toml"
+
+
+def snapshot(folder: Path):
+    """Every path under ``folder`` (hidden files included) with its size; None if absent."""
+    if not folder.exists():
+        return None
+    return sorted((str(p.relative_to(folder)), p.stat().st_size) for p in folder.rglob("*"))
+
+
+def user_error(capsys, argv, out: Path, *needles) -> str:
+    """Run the command, expect a one-line user error naming ``needles``, and ``out`` untouched."""
+    before = snapshot(out)
+    capsys.readouterr()
+    assert main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("fenics-face: error: "), err
+    for needle in needles:
+        assert str(needle) in lines[0], (needle, lines[0])
+    assert snapshot(out) == before, "the output folder was changed"
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def optimized(tmp_path_factory):
+    """(scene.toml, result folder, stdout) of one `fenics-face optimize` run on the small shell."""
+    base = tmp_path_factory.mktemp("optimized")
+    scene = make_scene(base / "scene")
+    out = base / "result"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["optimize", str(scene), "--out", str(out), "--outer-iterations", "1"])
+    assert rc == 0
+    return scene, out, buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- help
+
+
+@pytest.mark.parametrize("command, option", [
+    (None, "optimize"), ("solve", "--fix-below"), ("mesh", "--mesh-size-m"), ("optimize", "--outer-iterations"),
+    ("play", "--weights"), ("bench", "stability"), ("bench lm", "--out"), ("bench scale", "--out")])
+def test_help_for_every_subcommand(capsys, command, option):
+    with pytest.raises(SystemExit) as exc:
+        main((command.split() if command else []) + ["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: fenics-face" + (f" {command}" if command else "")) and option in out
+
+
+def test_play_modes_match_playback():
+    from fenics_face.playback import MODES
+
+    assert set(PLAY_MODES) == set(MODES)
+
+
+# ----------------------------------------------------------------------------- the commands
+
+
+def test_mesh_writes_json_and_png(tmp_path, capsys):
+    scene = make_scene(tmp_path / "scene")
+    assert main(["mesh", str(scene), "--out", str(tmp_path / "mesh"), "--mesh-size-m", "0.014"]) == 0
+    info = json.loads((tmp_path / "mesh" / "mesh.json").read_text())
+    assert {"surface_vertices", "nodes", "tets", "optimized_tets", "size_cm"} <= set(info["counts"])
+    assert info["counts"]["surface_vertices"] == 127 and info["counts"]["tets"] > 100
+    assert info["mesh_size_m"] == 0.014                      # the override reached the mesher
+    assert (tmp_path / "mesh" / "mesh.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].split() == ["#Verts", "#Nodes", "#Tetras", "#OT", "Size(cm)"]
+
+
+def test_optimize_writes_the_reports(optimized):
+    _, out, stdout = optimized
+    summary = json.loads((out / "summary.json").read_text())
+    assert [t["name"] for t in summary["targets"]] == ["Bump"]
+    assert summary["targets"][0]["control_nodes"] > 0 and summary["mesh"]["surface_vertices"] == 127
+    rows = (out / "error_vs_time.csv").read_text().splitlines()
+    assert rows[0].startswith("wall_seconds,stage,target") and len(rows) > 1
+    assert set(np.load(out / "result.npz").files) >= {"points", "tets", "mu", "lam", "fingerprint"}
+    assert "#CN" in stdout and "Bump" in stdout            # the Table 1 row was printed
+
+
+def test_play_default_tracks(optimized, tmp_path, capsys):
+    scene, result, _ = optimized
+    out = tmp_path / "play"
+    assert main(["play", str(scene), "--result", str(result), "--out", str(out), "--quick",
+                 "--mode", "quasi_static"]) == 0
+    summary = json.loads((out / "playback.json").read_text())
+    assert {"frames", "max_penetration_mm", "wall_seconds"} <= set(summary)
+    # --quick: 3-frame ramps, 0 -> 1 -> 0: 7 frames, the middle one at full weight
+    assert [f["weights"]["Bump"] for f in summary["frames"]] == pytest.approx([0, 1 / 3, 2 / 3, 1, 2 / 3, 1 / 3, 0])
+    assert summary["mode"] == "quasi_static" and summary["max_penetration_mm"] == 0.0
+    assert len(list((out / "frames").glob("frame_*.obj"))) == 7
+    for name in ("playback.xdmf", "playback.h5", "playback.usda", "playback_strip.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert "7 frames" in capsys.readouterr().out
+
+
+def test_play_weights_csv(optimized, tmp_path):
+    scene, result, _ = optimized
+    csv = tmp_path / "w.csv"
+    csv.write_text("frame,Bump\n1,0\n4,0.6\n")
+    out = tmp_path / "play"
+    assert main(["play", str(scene), "--result", str(result), "--out", str(out), "--weights", str(csv),
+                 "--fps", "30"]) == 0
+    summary = json.loads((out / "playback.json").read_text())
+    assert [f["weights"]["Bump"] for f in summary["frames"]] == pytest.approx([0, 0.2, 0.4, 0.6])
+    assert summary["mode"] == "dynamic" and summary["fps"] == 30.0
+    assert all(np.isfinite(f["energy_j"]) for f in summary["frames"][1:])
+
+
+def test_console_script_reports_a_missing_scene(tmp_path):
+    exe = Path(sys.executable).with_name("fenics-face")
+    assert exe.is_file(), "the fenics-face console script is not installed in this environment"
+    proc = subprocess.run([str(exe), "optimize", str(tmp_path / "none.toml"), "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"fenics-face: error: {tmp_path / 'none.toml'}: scene file not found"]
+    assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("command, edits, where, problem", [
+    ("optimize", [("thickness_m = 0.01", "thickness_m = 0.01\nthicknes_m = 0.02")], "[flesh] thicknes_m",
+     "unknown key"),
+    ("mesh", [("thickness_m = 0.01", 'thickness_m = "thick"')], "[flesh] thickness_m", "must be a number"),
+    ("optimize", [('file = "shell.npz"', 'file = "nothere.npz"')], "[skin] file", "file not found"),
+    ("optimize", [("outer_iterations = 1", "outer_iterations = 1\nforce_threshold_n = 0.0")],
+     "[optimization] force_threshold_n", "must be > 0"),
+    ("optimize", [("outer_iterations = 1", "outer_iterations = 1\ngamma_f = -1e-4")],
+     "[optimization] gamma_f", "must be >= 0"),
+])
+def test_bad_scene_files(tmp_path, capsys, command, edits, where, problem):
+    scene = make_scene(tmp_path / "scene", edits=edits)
+    out = tmp_path / "out"
+    line = user_error(capsys, [command, scene, "--out", out], out, scene, where, problem)
+    if "nothere" in line:
+        assert "nothere.npz" in line
+
+
+@pytest.mark.parametrize("degenerate, where", [("skin", "[skin] file"), ("target", "[targets] Bump")])
+def test_degenerate_triangle_with_normals(tmp_path, capsys, degenerate, where):
+    scene = make_scene(tmp_path / "scene", degenerate=degenerate)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("an earlier run")
+    line = user_error(capsys, ["optimize", scene, "--out", out], out, scene, where,
+                      "degenerate (zero-area)", "triangle 0 ")
+    assert "nan" not in line.lower()
+
+
+def test_degenerate_target_triangle_without_normals_is_fine(tmp_path):
+    # positions only: the target's collapsed triangle has no normal, but none is needed
+    scene = make_scene(tmp_path, degenerate="target", edits=[("normal_weight_m = 0.002", "normal_weight_m = 0")])
+    assert load_scene(scene).normal_weight == 0
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("frame,Bump\n1,0\n3,nan\n", ["track 'Bump', line 3", "NaN"]),
+    ("frame,Bump\n1,0\n3,1.5\n", ["track 'Bump', line 3", "outside [0, 1]"]),
+    ("frame,Bump\n1,0\n3,0.5,1\n", ["line 3", "expected 2 columns, got 3"]),
+    ("frame,Smirk\n1,0\n3,1\n", ["track 'Smirk'", "unknown target", "Bump"]),
+])
+def test_bad_weights_csv(optimized, tmp_path, capsys, text, problem):
+    scene, result, _ = optimized
+    csv = tmp_path / "weights.csv"
+    csv.write_text(text)
+    out = tmp_path / "play"
+    user_error(capsys, ["play", scene, "--result", result, "--out", out, "--weights", csv], out, csv, *problem)
+
+
+def test_result_from_another_scene(optimized, tmp_path, capsys):
+    _, result, _ = optimized
+    other = make_scene(tmp_path / "other", name="other", rings=5)
+    out = tmp_path / "play"
+    out.mkdir()
+    (out / "keep.txt").write_text("an earlier playback")
+    user_error(capsys, ["play", other, "--result", result, "--out", out, "--mode", "quasi_static"], out,
+               result / "result.npz", "another scene or mesh", "'shell'")
+
+
+def test_missing_result(tmp_path, capsys):
+    scene = make_scene(tmp_path / "scene")
+    out = tmp_path / "play"
+    user_error(capsys, ["play", scene, "--result", tmp_path / "nothing", "--out", out], out,
+               tmp_path / "nothing" / "result.npz", "no optimization result")

@@ -1,0 +1,92 @@
+"""Resumable runs: interrupt the optimizer after an outer iteration, resume, compare."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fenics_face.errors import InputError
+from fenics_face.optimize import OptimizationSettings, Optimizer
+from slab_scene import make_problem, make_slab_scene
+
+SETTINGS = dict(force_threshold_n=0.01, outer_iterations=3, min_relative_progress=0.0,
+                force_iterations=3, material_iterations=2)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_slab_scene()
+
+
+def run(scene, **kw):
+    problem, candidates = make_problem(scene)
+    return Optimizer(problem, OptimizationSettings(**SETTINGS), candidates, log=kw.pop("log", lambda s: None),
+                     **kw).run()
+
+
+class Interrupt(KeyboardInterrupt):
+    pass
+
+
+def interrupt_after(outer: int):
+    def log(line):
+        if line.startswith(f"outer iteration {outer}/"):
+            raise Interrupt
+    return log
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(scene):
+    return run(scene)
+
+
+@pytest.mark.parametrize("outer", [1, 2])
+def test_resume_reaches_the_uninterrupted_result(scene, uninterrupted, tmp_path, outer):
+    cp = tmp_path / "checkpoint.npz"
+    with pytest.raises(Interrupt):
+        # the checkpoint of iteration `outer` is written right after its log line: the
+        # interrupt there loses that iteration, and the resumed run redoes it
+        run(scene, checkpoint=cp, log=interrupt_after(outer))
+    assert cp.exists()
+    resumed_lines = []
+    resumed = run(scene, checkpoint=cp, resume=True, log=resumed_lines.append)
+    assert any(line.startswith("resuming from") for line in resumed_lines)
+    # the resumed run starts at the interrupted iteration, not from scratch
+    assert not any("control search" in line for line in resumed_lines)
+    a, b = uninterrupted.targets["T"], resumed.targets["T"]
+    np.testing.assert_array_equal(a.control_nodes, b.control_nodes)
+    # the same operations on the same state: equal to round-off (serial MUMPS is deterministic)
+    np.testing.assert_allclose(b.forces, a.forces, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(resumed.material.mu, uninterrupted.material.mu, rtol=1e-12)
+    np.testing.assert_allclose(b.errors_cm, a.errors_cm, rtol=1e-9, atol=1e-15)
+    # the progress log continues the old one: wall time never goes back
+    times = [r["wall_seconds"] for r in resumed.progress]
+    assert times == sorted(times)
+    assert len(resumed.progress) == len(uninterrupted.progress)
+
+
+def test_resume_of_a_finished_run_only_rebuilds_the_result(scene, uninterrupted, tmp_path):
+    cp = tmp_path / "checkpoint.npz"
+    run(scene, checkpoint=cp)
+    lines = []
+    again = run(scene, checkpoint=cp, resume=True, log=lines.append)
+    assert not any(line.startswith(("  forces", "  materials")) for line in lines)
+    np.testing.assert_allclose(again.targets["T"].forces, uninterrupted.targets["T"].forces, rtol=1e-12, atol=1e-15)
+
+
+def test_checkpoint_of_other_settings_is_refused(scene, tmp_path):
+    cp = tmp_path / "checkpoint.npz"
+    with pytest.raises(Interrupt):
+        run(scene, checkpoint=cp, log=interrupt_after(1))
+    problem, candidates = make_problem(scene)
+    other = OptimizationSettings(**{**SETTINGS, "gamma_f": 1e-3})
+    with pytest.raises(InputError, match="another mesh, other targets or other optimization settings"):
+        Optimizer(problem, other, candidates, log=lambda s: None, checkpoint=cp, resume=True).run()
+
+
+def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
+    cp = tmp_path / "checkpoint.npz"
+    cp.write_bytes(b"not a checkpoint")
+    problem, candidates = make_problem(scene)
+    with pytest.raises(InputError, match="checkpoint.npz.*cannot be read"):
+        Optimizer(problem, OptimizationSettings(**SETTINGS), candidates, log=lambda s: None,
+                  checkpoint=cp, resume=True).run()

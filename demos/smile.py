@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,6 +50,11 @@ def main(argv=None) -> int:
     from fenics_face.report import table1
     from fenics_face.scene import load_scene
 
+    t0 = time.perf_counter()
+
+    def log(line: str) -> None:        # progress lines, stamped with the elapsed wall time
+        print(f"[{time.perf_counter() - t0:6.1f} s] {line}", flush=True)
+
     try:
         # 1. the scene: skin, targets, flesh and material settings
         scene = load_scene(args.scene)
@@ -57,13 +63,13 @@ def main(argv=None) -> int:
         # 2. flesh mesh, FE model and embedded skin. Quick mode uses 8 mm tets, which
         #    follow the curved skin less closely: skin vertices may then lie up to 4 mm
         #    outside the tets (their barycentric weights are extrapolated).
-        setup = setup_face(scene, **(quick_mesh(scene) if args.quick else {}))
+        setup = setup_face(scene, **(quick_mesh(scene) if args.quick else {}), log=log)
 
         # 3 + 4. control nodes, then alternating force / material optimization
         #    (a checkpoint after each outer iteration: --resume continues an interrupted run)
         settings = settings_from_scene(scene, **(QUICK_SETTINGS if args.quick else {}))
         out = Path(args.out)
-        result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume)
+        result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume, log=log)
 
         # 5. reports
         summary = write_outputs(out, setup, result)
@@ -76,7 +82,7 @@ def main(argv=None) -> int:
         return 130
     print()
     print(table1(summary))
-    print(f"paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")
+    print("paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")
     print(f"results written to {Path(args.out).resolve()}")
     return 0
 

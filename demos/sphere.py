@@ -1,22 +1,29 @@
 """Demo: a smile ramps in, then a rigid sphere presses into the cheek and leaves.
 
-Steps:
- 1. The face. With ``--result DIR`` (a folder holding ``result.npz`` and the
-    ``scene_arrays.npz`` this demo writes next to it) the optimization result is reused.
-    Otherwise a small synthetic "cheek" is made here: a 6 x 6 x 1.5 cm flesh slab (tets,
-    clamped at the bottom = skull) with an embedded skin grid 0.1 mm under its top, and a
-    "Smile" target sculpted by simulating known forces; the paper's optimizer then finds
-    the control nodes, their displacements and mu, lambda (about 2 s).
-    (The shipped-scene path, ``fenics_face.scene.load_scene``, is wired by
-    ``fenics-face play``; this demo does not depend on it.)
- 2. The animation (24 fps): the Smile weight ramps 0 -> 1 over frames 1-12 (keyframes), a
-    1 cm sphere comes down on the cheek (off the control nodes) at frames 12-20, presses
-    4 mm in, and leaves by frame 28.
- 3. Playback with dynamics (backward Euler, automatic substeps, penalty contact on the
-    embedded skin), then the exports: XDMF time series, one OBJ per frame, USD (cm),
-    a PNG strip and playback.json, all in ``--out`` (default results/sphere).
+Two faces:
 
-    python demos/sphere.py [--out DIR] [--quick] [--result DIR] [--mode dynamic|dynamic_midpoint|quasi_static]
+* the ICT face (``meshes/ict_mouth.toml``): give an optimization result of it,
+  ``--result DIR`` (``python demos/smile.py --out DIR``; ``--quick`` gives one in about a
+  minute). The scene's ``[playback]`` (the Smile ramps 0 -> 1 over half a second) and
+  ``[collider]`` (a 1.2 cm sphere comes onto the left cheek along the skin normal, presses
+  4 mm in and leaves; 36 frames at 24 fps) are played on the mesh the result was optimized
+  on -- the same code as ``fenics-face play meshes/ict_mouth.toml --result DIR``
+  (``fenics_face.play_scene``). ``--scene`` plays another scene's result.
+* without ``--result`` (or with a folder this demo wrote, holding ``scene_arrays.npz``): a
+  small synthetic "cheek", a 6 x 6 x 1.5 cm flesh slab (tets, clamped at the bottom =
+  skull) with an embedded skin grid 0.1 mm under its top and a "Smile" target sculpted by
+  simulating known forces; the paper's optimizer finds the control nodes, their
+  displacements and mu, lambda (about 2 s). The Smile weight ramps 0 -> 1 over frames
+  1-12, a 1 cm sphere comes down on the cheek (off the control nodes) at frames 12-20,
+  presses 4 mm in, and leaves by frame 28.
+
+Playback with dynamics (backward Euler, automatic substeps, penalty contact on the
+embedded skin), then the exports: XDMF time series, one OBJ per frame, USD (cm), a PNG
+strip (with sections through the dent) and playback.json, all in ``--out`` (default
+results/sphere).
+
+    python demos/sphere.py --result DIR [--scene SCENE.toml] [--out DIR] [--mode ...] [--fps F]
+    python demos/sphere.py [--out DIR] [--quick] [--mode dynamic|dynamic_midpoint|quasi_static]
 """
 from __future__ import annotations
 
@@ -27,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+ICT_SCENE = REPO / "meshes" / "ict_mouth.toml"
 EXTENT = ((0.0, 0.0, 0.0), (0.06, 0.06, 0.015))    # m
 YOUNGS_PA, POISSON = 6.0e4, 0.4
 
@@ -96,54 +105,92 @@ def optimize_cheek(out: Path):
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="results/sphere", help="output folder (default results/sphere)")
-    ap.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
-    ap.add_argument("--result", help="folder with result.npz + scene_arrays.npz to reuse")
-    ap.add_argument("--mode", default="dynamic", choices=["dynamic", "dynamic_midpoint", "quasi_static"])
-    ap.add_argument("--fps", type=float, default=24.0)
-    args = ap.parse_args(argv)
+def _progress(k, n, row):
+    w = ", ".join(f"{name} {x:.2f}" for name, x in row["weights"].items())
+    print(f"  frame {k:3d}/{n}: {w}, substeps {row['substeps']}, "
+          f"penetration {row['max_penetration_mm']:.3f} mm, {row['wall_seconds']:.2f} s", flush=True)
 
+
+def play_scene_result(scene_path, result_dir, out: Path, mode=None, fps=None):
+    """The scene path (e.g. the ICT face): the scene's [collider] and [playback] played on
+    its optimization result, through the code `fenics-face play` runs."""
+    from fenics_face.play_scene import prepare_playback
+    from fenics_face.scene import load_scene
+
+    print(f"1. the face: {scene_path} and the result in {result_dir}")
+    scene = load_scene(scene_path)
+    if scene.collider is None:
+        print("  (the scene has no [collider]: no sphere, the weights only)")
+    plan = prepare_playback(scene, result_dir, mode=mode, fps=fps)
+    print(f"2. the animation: {plan.describe()}")
+    print(f"3. playback ({plan.mode}, {plan.num_frames} frames at {plan.fps:g} fps)")
+    return plan.run(out, progress=_progress, log=lambda line: print(f"  {line}"))
+
+
+def play_cheek(result_dir, out: Path, quick: bool, mode=None, fps=None):
+    """The synthetic cheek: optimized here (or reused from ``result_dir``), its own tracks."""
     from fenics_face.dynamics import Sphere
-    from fenics_face.errors import FenicsFaceError
     from fenics_face.model import FleshModel, Material
     from fenics_face.playback import play
     from fenics_face.result_io import load_result
     from fenics_face.skin import build_sampling_operator
 
+    mode, fps = mode or "dynamic", fps or 24.0
+    print("1. the face (the synthetic cheek)")
+    src = Path(result_dir) if result_dir else optimize_cheek(out)
+    result = load_result(src / "result.npz")
+    arrays = np.load(src / "scene_arrays.npz")
+    model = FleshModel(result["points"], result["tets"], Material(result["mu"], result["lam"]))
+    sampler = build_sampling_operator(model, arrays["skin"])
+
+    print("2. the animation")
+    s = 2 if quick else 1                            # --quick: half the frames
+    r, top = 0.01, EXTENT[1][2]
+    cx, cy = 0.03, 0.052                             # the cheek, clear of the smile's control nodes
+    up, down = top + r + 0.008, top + r - 0.004
+    last = 28 // s
+    weights = {"Smile": [(1, 0.0), (12 // s, 1.0)]}
+    sphere = Sphere(r, [(1, (cx, cy, up)), (12 // s, (cx, cy, up)), (16 // s, (cx, cy, down)),
+                        (20 // s, (cx, cy, down)), (last, (cx, cy, up))])
+
+    print(f"3. playback ({mode}, {last} frames at {fps:g} fps)")
+    return play(model, sampler, arrays["triangles"], result, weights, fixed_nodes=arrays["fixed"],
+                fps=fps, mode=mode, sphere=sphere, num_frames=last, out_dir=out, progress=_progress)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="results/sphere", help="output folder (default results/sphere)")
+    ap.add_argument("--quick", action="store_true", help="synthetic cheek: fewer frames (a smoke run)")
+    ap.add_argument("--result", help="folder with result.npz: with scene_arrays.npz (written by this demo) the "
+                                     "synthetic cheek is replayed; otherwise an optimization result of --scene "
+                                     "(e.g. from `python demos/smile.py --out DIR`)")
+    ap.add_argument("--scene", help="scene TOML whose [collider] and [playback] are played on --result "
+                                    f"(default with a scene result: {ICT_SCENE.relative_to(REPO)})")
+    ap.add_argument("--mode", choices=["dynamic", "dynamic_midpoint", "quasi_static"],
+                    help="default: the scene's [playback] mode, else dynamic")
+    ap.add_argument("--fps", type=float, help="default: the scene's [playback] fps, else 24")
+    args = ap.parse_args(argv)
+
+    from fenics_face.errors import FenicsFaceError
+
     out = Path(args.out)
     t0 = time.perf_counter()
+    cheek = args.scene is None and (args.result is None or (Path(args.result) / "scene_arrays.npz").is_file())
     try:
-        print("1. the face")
-        src = Path(args.result) if args.result else optimize_cheek(out)
-        result = load_result(src / "result.npz")
-        arrays = np.load(src / "scene_arrays.npz")
-        model = FleshModel(result["points"], result["tets"], Material(result["mu"], result["lam"]))
-        sampler = build_sampling_operator(model, arrays["skin"])
-
-        print("2. the animation")
-        s = 2 if args.quick else 1                       # --quick: half the frames
-        r, top = 0.01, EXTENT[1][2]
-        cx, cy = 0.03, 0.052                             # the cheek, clear of the smile's control nodes
-        up, down = top + r + 0.008, top + r - 0.004
-        last = 28 // s
-        weights = {"Smile": [(1, 0.0), (12 // s, 1.0)]}
-        sphere = Sphere(r, [(1, (cx, cy, up)), (12 // s, (cx, cy, up)), (16 // s, (cx, cy, down)),
-                            (20 // s, (cx, cy, down)), (last, (cx, cy, up))])
-
-        print(f"3. playback ({args.mode}, {last} frames at {args.fps:g} fps)")
-        def progress(k, n, row):
-            print(f"  frame {k:3d}/{n}: smile {row['weights']['Smile']:.2f}, substeps {row['substeps']}, "
-                  f"penetration {row['max_penetration_mm']:.3f} mm, {row['wall_seconds']:.2f} s")
-        res = play(model, sampler, arrays["triangles"], result, weights, fixed_nodes=arrays["fixed"],
-                   fps=args.fps, mode=args.mode, sphere=sphere, num_frames=last, out_dir=out, progress=progress)
+        if args.scene is not None and args.result is None:
+            ap.error("--scene needs --result DIR (an optimization result of that scene)")
+        if cheek:
+            res = play_cheek(args.result, out, args.quick, args.mode, args.fps)
+        else:
+            res = play_scene_result(args.scene or ICT_SCENE, args.result, out, args.mode, args.fps)
     except FenicsFaceError as exc:
         print(f"sphere demo: error: {exc}", file=sys.stderr)
         return 2
-    print(f"max penetration {res.max_penetration_mm:.3f} mm (frames), {res.max_substep_penetration_mm:.3f} mm "
-          f"(substeps); penalty stiffness {res.penalty_stiffness_n_m3:.3g} N/m^3; playback {res.wall_seconds:.1f} s, "
-          f"total {time.perf_counter() - t0:.1f} s")
+    stiffness = f"{res.penalty_stiffness_n_m3:.3g} N/m^3" if res.penalty_stiffness_n_m3 else "none (no sphere)"
+    print(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm (frames), "
+          f"{res.max_substep_penetration_mm:.3f} mm (substeps); penalty stiffness {stiffness}; "
+          f"playback {res.wall_seconds:.1f} s, total {time.perf_counter() - t0:.1f} s")
     print(f"wrote {out}/playback.xdmf, frames/frame_*.obj, playback.usda, playback_strip.png, playback.json")
     return 0
 

@@ -269,8 +269,8 @@ def main(argv=None, prog: str | None = None) -> int:
     csv_path, png_path = write_outputs(Path(args.out), rows, title)
     print()
     print(to_text(rows))
-    print(f"(errors: per skin vertex, distance to the target, cm; set-up = meshing + FE model + skin "
-          f"location; peak RSS is the process' largest so far)")
+    print("(errors: per skin vertex, distance to the target, cm; set-up = meshing + FE model + skin "
+          "location; peak RSS is the process' largest so far)")
     print(f"wrote {csv_path} and {png_path}; total {time.perf_counter() - t0:.1f} s")
     return 0 if all(not r.status.startswith("error") for r in rows) else 1
 

@@ -6,7 +6,8 @@
     fenics-face optimize SCENE.toml --out DIR            the paper's optimization (the steps of
                                                          demos/smile.py): Table 1 row, error maps,
                                                          error_vs_time.csv, result.npz/.xdmf
-    fenics-face play SCENE.toml --result DIR --out DIR   weight tracks played through an optimized face:
+    fenics-face play SCENE.toml --result DIR --out DIR   weight tracks played through an optimized face
+                                                         (and the scene's [collider] sphere, if any):
                                                          playback.xdmf, frames/*.obj, playback.usda,
                                                          playback_strip.png, playback.json
     fenics-face bench forward|stability|lm|scale ...     benchmarks that print their figures
@@ -28,9 +29,8 @@ import numpy as np
 
 from . import presets
 from .errors import FenicsFaceError, InputError
+from .play_scene import QUICK_RAMP_FRAMES   # frames per 0 -> 1 ramp of --quick's default tracks
 
-#: ``--quick`` playback: frames per 0 -> 1 ramp of the default weight tracks (normal: half a second).
-QUICK_RAMP_FRAMES = 3
 PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.MODES
 BENCHMARKS = {
     "forward": "fenics-face against the scikit-fem reference",
@@ -57,6 +57,13 @@ def _non_negative_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
     return value
 
 
@@ -167,61 +174,35 @@ def cmd_optimize(args) -> int:
     return 0
 
 
-def _result_file(path: str) -> Path:
-    p = Path(path)
-    return p if p.suffix == ".npz" else p / "result.npz"
-
-
 def cmd_play(args) -> int:
-    """Load scene + result, rebuild the mesh, check it is the result's, play the tracks, export."""
-    from .dynamics import DynamicsSettings
-    from .pipeline import setup_face
-    from .playback import load_weights_csv, play, ramps_in_turn, weight_matrix
-    from .result_io import load_result
+    """Load scene + result, rebuild the mesh, check it is the result's, play the tracks, export
+    (fenics_face.play_scene, shared with demos/sphere.py)."""
+    from .play_scene import prepare_playback
     from .scene import load_scene
 
     out = Path(args.out)
     _check_out_dir(out)
     scene = load_scene(args.scene)
-    result_path = _result_file(args.result)
-    result = load_result(result_path)
-    names = list(result["targets"])
-    if args.weights:
-        source = str(args.weights)
-        tracks = load_weights_csv(args.weights)
-    else:
-        ramp = QUICK_RAMP_FRAMES if args.quick else max(1, round(0.5 * args.fps))
-        source = "default weights"
-        tracks = ramps_in_turn(names, ramp)
-    num_frames, _ = weight_matrix(tracks, names, None, source)   # checked before the (slow) meshing
-    print(f"scene {scene.name}, result {result_path} (targets {', '.join(names)}): "
-          f"{num_frames} frames at {args.fps:g} fps, {args.mode}"
-          + ("" if args.weights else ", each target 0 -> 1 -> 0 in turn"))
-    mesh_kw = _mesh_overrides(args, scene)
-    # without options, rebuild the mesh the result was optimized on (result.npz records it)
-    for key in ("mesh_size", "skin_tolerance"):
-        if key not in mesh_kw and f"{key}_m" in result:
-            mesh_kw[key] = float(result[f"{key}_m"])
-    setup = setup_face(scene, **mesh_kw)
-    try:
-        load_result(result_path, setup.model.points, setup.model.tets)
-    except InputError as exc:
-        raise InputError(exc.source, f"{exc.problem}; if it was optimized with --quick or --mesh-size-m, "
-                                     f"give play the same option") from None
+    # everything is checked before the (slow) meshing
+    plan = prepare_playback(scene, args.result, weights=args.weights, fps=args.fps, mode=args.mode,
+                            frames=args.frames, quick=args.quick, mesh_kw=_mesh_overrides(args, scene),
+                            use_collider=not args.no_collider)
+    print(plan.describe())
+    setup = plan.build()         # the mesh, checked against the result's, before anything is written
 
     from tqdm import tqdm
 
-    bar = tqdm(total=num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(total=plan.num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True)
 
     def progress(k, n, row):
-        bar.set_postfix(substeps=row.get("substeps"), refresh=False)
+        post = {"substeps": row.get("substeps")}
+        if plan.sphere is not None:
+            post["pen_mm"] = f"{row['max_penetration_mm']:.3f}"
+        bar.set_postfix(post, refresh=False)
         bar.update(1)
 
     try:
-        res = play(setup.model, setup.observation.sampler, scene.skin_triangles, result, tracks,
-                   fixed_nodes=np.flatnonzero(setup.scene_mesh.node_classes["fixed"]), fps=args.fps,
-                   mode=args.mode, num_frames=num_frames, settings=DynamicsSettings(density_kg_m3=scene.density),
-                   out_dir=out, progress=progress, source=source)
+        res = plan.run(out, progress=progress, setup=setup)
     finally:
         bar.close()
     print(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
@@ -292,7 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("play", help="play weight tracks through an optimized face and export the animation",
                        description="Rebuild the scene's mesh, check that the result was made on it, play the "
-                                   "weight tracks (control nodes prescribed at sum_i w_i d_i) and write DIR/"
+                                   "weight tracks (control nodes prescribed at sum_i w_i d_i; with the "
+                                   "scene's [collider], a rigid sphere pressing on the skin) and write DIR/"
                                    "playback.xdmf/.h5, frames/frame_NNNN.obj, playback.usda (cm), "
                                    "playback_strip.png and playback.json.")
     p.add_argument("scene", help="scene TOML file the result was optimized on")
@@ -300,11 +282,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--weights", metavar="CSV",
                    help="weight tracks: CSV with header frame,<target1>,... and keyframe rows (weights in "
-                        "[0, 1], frames from 1); default: each target ramps 0 -> 1 -> 0 in turn, half a "
-                        "second each way")
-    p.add_argument("--mode", choices=PLAY_MODES, default="dynamic",
-                   help="dynamic (backward Euler, default), dynamic_midpoint or quasi_static")
-    p.add_argument("--fps", type=_positive_float, default=24.0, help="frames per second (default 24)")
+                        "[0, 1], frames from 1); default: the scene's [playback.weights], else each target "
+                        "ramps 0 -> 1 -> 0 in turn, half a second each way")
+    p.add_argument("--mode", choices=PLAY_MODES, default=None,
+                   help="dynamic (backward Euler), dynamic_midpoint or quasi_static (default: the scene's "
+                        "[playback] mode, else dynamic)")
+    p.add_argument("--fps", type=_positive_float, default=None,
+                   help="frames per second (default: the scene's [playback] fps, else 24)")
+    p.add_argument("--frames", type=_positive_int, metavar="N",
+                   help="number of frames (default: the scene's [playback] frames, else up to the last "
+                        "keyframe of the weights and of the [collider] path)")
+    p.add_argument("--no-collider", action="store_true",
+                   help="leave out the scene's [collider] sphere (no contact is built)")
     p.add_argument("--quick", action="store_true",
                    help="the coarse mesh of `optimize --quick` (needed to replay its result) and "
                         f"{QUICK_RAMP_FRAMES}-frame ramps in the default tracks")

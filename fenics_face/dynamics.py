@@ -288,6 +288,9 @@ class FleshDynamics:
         self.u = np.zeros(n)
         self.v = np.zeros(n)
         self.t = 0.0
+        #: an extra external nodal load (dof array, N) on the free nodes, or None; playback
+        #: holds released control nodes with it (fenics_face.playback)
+        self.external_force: np.ndarray | None = None
         self._T = compat.create_petsc_matrix(model.tangent_form)
         self._fact = None
         self._bcs = {}
@@ -431,7 +434,7 @@ class FleshDynamics:
         cdofs = self.model.node_dofs(constrained_nodes)
         u, v = self.u, self.v
         quads = []
-        lin = -self.gravity_force
+        lin = -self.gravity_force if self.external_force is None else -(self.gravity_force + self.external_force)
         if scheme == "backward_euler":
             tstar = self.t + h
             y0 = u + h * v

@@ -30,6 +30,9 @@ from .observations import SkinObservation
 from .quasi_static import QuasiStaticSolver, SolveResult
 
 
+MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
+
+
 @dataclass
 class TargetState:
     """One sculpted target and the simulation that tries to reach it."""
@@ -75,10 +78,24 @@ class FaceProblem:
             for name, pos in targets.items()}
         self.newton_iterations = 0
         self.forward_solves = 0
+        self._last_evaluation: dict = {}
+
+    def accept_last_evaluation(self, target: TargetState | None = None) -> None:
+        """Make the last point a map evaluated the targets' current state: for ``target``
+        its forces and equilibrium (force map), or with None every target's equilibrium
+        (material map; the model already holds that point's material). The optimizer calls
+        it when LM accepts a point, so the state is the equilibrium LM judged, never a
+        re-solve that might land on another branch of the nonlinear problem."""
+        if target is not None:
+            result, forces = self._last_evaluation[target.name]
+            target.u, target.result, target.forces = result.u, result, forces
+            return
+        for t, result in zip(self.targets.values(), self._last_evaluation[MATERIALS]):
+            t.u, t.result = result.u, result
 
     # ------------------------------------------------------------------ basics
     def solve_target(self, target: TargetState, forces: np.ndarray,
-                     predictor: np.ndarray | None = None) -> SolveResult:
+                     predictor: np.ndarray | None = None, *, robust: bool = False) -> SolveResult:
         """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
 
         ``predictor``: a first-order guess of the change from the last u (the tangent's
@@ -86,9 +103,10 @@ class FaceProblem:
         then starts at u + predictor, and from u alone if that start fails.
 
         From a warm start a failed Newton solve raises (an optimizer's trial point far from
-        the last one: the optimizer rejects it and takes a shorter step). From rest (no
-        last u), where large point forces can take Newton out of its basin, the load is
-        applied in increments instead (adaptive: an increment that fails is halved, down
+        the last one: the optimizer rejects it and takes a shorter step), unless
+        ``robust``. From rest (no last u), or with ``robust``, where large point forces or a
+        changed material can take Newton out of its basin, the load is applied in
+        increments from rest instead (adaptive: an increment that fails is halved, down
         to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
         equilibrium): the same equilibrium, reached along a load path.
         """
@@ -105,7 +123,7 @@ class FaceProblem:
                 result = self.solver.solve(forces, u0=target.u, rtol=self.newton_rtol,
                                            max_iterations=self.newton_max_iterations)
             except SolverError:
-                if target.u is not None:
+                if target.u is not None and not robust:
                     raise
                 result = self._solve_by_load_steps(forces)
         self.newton_iterations += result.iterations
@@ -175,10 +193,13 @@ class FaceProblem:
             # first-order predictor from the last Jacobian: du = K^-1 E (z - z_accepted) F0
             predictor = state["X"] @ (z - state["z"]) if "X" in state else None
             try:
-                result = self.solve_target(target, forces_of(z), predictor)
+                result = self.solve_target(target, forces_of(z), predictor, robust="result" not in state)
             except SolverError:
+                if "result" not in state:     # the start point itself: nothing to fall back on
+                    raise
                 return np.full(self.obs.size, np.nan)   # LM rejects the step
             state["result"] = result
+            self._last_evaluation[target.name] = (result, forces_of(z))
             return self.scaled_residual(target, result.u)
 
         def jacobian(z):
@@ -206,12 +227,15 @@ class FaceProblem:
                 # first-order predictor from the last Jacobian: du = -K^-1 dR/dp (p - p_accepted)
                 predictor = None if blocks is None else -blocks[i][0].solve(blocks[i][1] @ (p - state["p"]))
                 try:
-                    result = self.solve_target(t, t.forces, predictor)
+                    result = self.solve_target(t, t.forces, predictor, robust="results" not in state)
                 except SolverError:
-                    return np.full(self.obs.size * len(targets), np.nan)
+                    if "results" not in state:     # the start point itself: nothing to fall back on
+                        raise
+                    return np.full(self.obs.size * len(targets), np.nan)   # LM rejects the step
                 results.append(result)
                 parts.append(self.scaled_residual(t, result.u))
             state["results"] = results
+            self._last_evaluation[MATERIALS] = results
             return np.concatenate(parts)
 
         def jacobian(p):

@@ -8,12 +8,11 @@ FaceKit files are in centimetres) and polygons as 0-based index arrays. Files en
 from __future__ import annotations
 
 import gzip
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .atomic_io import atomic_path
 from .errors import InputError
 
 __all__ = ["read_obj", "triangulate", "write_obj"]
@@ -114,15 +113,7 @@ def write_obj(path, vertices, triangles) -> None:
         raise InputError(path, "vertices contain NaN or infinite coordinates")
     if t.size and (t.ndim != 2 or t.min() < 0 or t.max() >= len(v)):
         raise InputError(path, "triangles must be an (m, k) array of indices into vertices")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8") as fh:
             fh.writelines(f"v {x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in v)
             fh.writelines("f " + " ".join(str(int(i) + 1) for i in tri) + "\n" for tri in t)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

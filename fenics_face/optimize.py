@@ -32,7 +32,7 @@ import scipy.linalg
 import scipy.sparse
 
 from . import checkpoint as checkpoint_io
-from .errors import InputError
+from .errors import InputError, SolverError
 from .forward_maps import FaceProblem, TargetState
 from .levenberg_marquardt import JacobianOperator, levenberg_marquardt
 from .model import Material
@@ -50,6 +50,7 @@ class OptimizationSettings:
     control_search: str = "greedy"         # "greedy" (group OMP) or "group_lasso" (IRLS)
     search_batch: int = 10                 # candidates added per greedy round
     search_normalized: bool = True         # greedy score relative to each node's response norm
+    search_ridge: float = 1e-4             # ridge of the search's linear fits (scaled units, like gamma_f)
     sparsity: float = 0.02                 # gamma_s as a fraction of its zero-solution bound
     sparsity_rounds: int = 6
     gamma_f: float = 1e-4                  # force regularization (scaled units)
@@ -67,6 +68,7 @@ class OptimizationSettings:
             ("force_threshold_n", self.force_threshold_n > 0, "must be > 0 N (a zero threshold keeps every candidate)"),
             ("sparsity", 0 <= self.sparsity < 1, "must lie in [0, 1)"),
             ("gamma_f", self.gamma_f >= 0, "must be >= 0"),
+            ("search_ridge", self.search_ridge >= 0, "must be >= 0"),
             ("gamma_m", self.gamma_m >= 0, "must be >= 0"),
             ("gamma_decay", 0 < self.gamma_decay <= 1, "must lie in (0, 1]"),
             ("outer_iterations", self.outer_iterations >= 0, "must be >= 0"),
@@ -195,11 +197,10 @@ class Optimizer:
     def _greedy_search(self, target: TargetState, rest_factorization):
         """Group orthogonal matching pursuit on the rest linearization.
 
-        Each round adds the ``search_batch`` candidates whose nodal force would lower the
-        linear fit fastest (largest norm of the gradient block J0_j^T r), then refits the
-        forces on all chosen nodes by ridge least squares (the force LM's gamma_f). It
-        stops at the control-node budget or when a round lowers the fit cost by less than
-        ``min_relative_progress``.
+        Each round adds the ``search_batch`` candidates whose nodal force alone would lower
+        the ridge-regularized linear fit the most, then refits the forces on all chosen
+        nodes by ridge least squares (``search_ridge``). It stops at the control-node
+        budget or when a round lowers the fit cost by less than ``min_relative_progress``.
         """
         p, s = self.p, self.s
         D0, b, cand_dofs, adjoint = self._rest_linearization(target, rest_factorization)
@@ -212,9 +213,16 @@ class Optimizer:
         z = np.zeros(0)
         r = -b
         cost = 0.5 * float(b @ b)
-        norms = self._response_norms(D0, rest_factorization) if s.search_normalized else 1.0
+        # score: the decrease of the ridge-regularized fit from adding node j alone,
+        # |g_j|^2 / (sigma_j^2 + gamma) with g_j = J0_j^T r and sigma_j^2 the mean squared
+        # column norm of J0_j; without normalization, |g_j|^2.
+        ridge = s.search_ridge
+        if s.search_normalized:
+            denominator = self._response_norms(D0, rest_factorization) ** 2 / 3.0 + ridge
+        else:
+            denominator = 1.0
         while len(chosen) < budget:
-            score = np.linalg.norm(adjoint(r).reshape(-1, 3), axis=1) / norms
+            score = np.sum(adjoint(r).reshape(-1, 3) ** 2, axis=1) / denominator
             score[chosen] = -1.0
             new = np.argsort(-score)[: min(s.search_batch, budget - len(chosen))]
             cols = np.zeros((n, 3 * len(new)))
@@ -224,12 +232,12 @@ class Optimizer:
             gram = np.block([[gram, cross], [cross.T, A_new.T @ A_new]])
             A = np.hstack([A, A_new])
             chosen = np.concatenate([chosen, new])
-            # ridge refit (the force LM's gamma_f): (A^T A + gamma_f I) z = A^T b; the ridge
+            # ridge refit: (A^T A + search_ridge I) z = A^T b; the ridge
             # bounds the condition number, so the normal equations are safe here
-            z = scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram + max(s.gamma_f, 1e-12) * np.eye(len(gram))),
+            z = scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram + max(ridge, 1e-12) * np.eye(len(gram))),
                                        A.T @ b)
             r = A @ z - b
-            new_cost = 0.5 * float(r @ r) + 0.5 * s.gamma_f * float(z @ z)
+            new_cost = 0.5 * float(r @ r) + 0.5 * ridge * float(z @ z)
             self.log(f"  control search {target.name}: {len(chosen)} nodes, linear fit cost {new_cost:.4g}")
             if cost - new_cost < s.min_relative_progress * cost:
                 break
@@ -292,15 +300,13 @@ class Optimizer:
         residual, jacobian, forces_of = self.p.force_map(target, target.control_nodes)
         stage = f"forces[{outer}]"
 
-        def callback(h):
+        def callback(h):      # LM accepted the point it evaluated last
+            self.p.accept_last_evaluation(target)
             self._record(stage, target, target.u, h["cost"])
 
         res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0,
                                   regularization=math.sqrt(gamma_f) if gamma_f > 0 else None,
                                   max_iterations=self.s.force_iterations, callback=callback)
-        target.forces = forces_of(res.x)
-        result = self.p.solve_target(target, target.forces)   # state at the best point
-        target.u, target.result = result.u, result
         self.log(f"  forces {target.name} (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status})")
         return res.x
 
@@ -317,7 +323,8 @@ class Optimizer:
         def step_filter(x, step):
             return np.clip(x + step, -bound, bound) - x
 
-        def callback(h):
+        def callback(h):      # LM accepted the point it evaluated last
+            p.accept_last_evaluation()
             for t in targets:
                 self._record(stage, t, t.u, h["cost"])
 
@@ -325,13 +332,24 @@ class Optimizer:
                                   regularization=math.sqrt(gamma_m) * L if gamma_m > 0 else None,
                                   max_iterations=self.s.material_iterations, callback=callback,
                                   step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60)
-        p.model.set_material(p.material_from_parameters(res.x))
-        for t in targets:
-            result = p.solve_target(t, t.forces)
-            t.u, t.result = result.u, result
+        p.model.set_material(p.material_from_parameters(res.x))   # the targets hold its equilibria
         self.log(f"  materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status}), "
                  f"{res.inner_iterations} CGLS iterations")
         return res.cost
+
+    def total_cost_of(self, kept: tuple, gamma_f: float) -> float:
+        """total_cost of a snapshot's state (its material must be the model's for u to be
+        an equilibrium; only the residuals and forces are used here)."""
+        total = 0.0
+        _, ts, _ = kept
+        for t in self.p.targets.values():
+            forces, u, _ = ts[t.name]
+            if u is None:
+                return math.inf
+            r = self.p.scaled_residual(t, u)
+            z = forces / self.p.force_scale
+            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
+        return total
 
     def total_cost(self, gamma_f: float) -> float:
         total = 0.0
@@ -370,6 +388,18 @@ class Optimizer:
                  + (f", run had finished ({cp.status})" if cp.finished else ""))
         return z_of
 
+    def _snapshot(self, z_of: dict) -> tuple:
+        ts = {t.name: (t.forces.copy(), None if t.u is None else t.u.copy(), t.result)
+              for t in self.p.targets.values()}
+        return self.p.model.material, ts, {k: v.copy() for k, v in z_of.items()}
+
+    def _restore_snapshot(self, kept: tuple) -> dict:
+        material, ts, z_of = kept
+        self.p.model.set_material(material)
+        for t in self.p.targets.values():
+            t.forces, t.u, t.result = ts[t.name]
+        return z_of
+
     def _control_search(self) -> dict:
         p = self.p
         rest = p.solver.solve(None)
@@ -402,15 +432,29 @@ class Optimizer:
             for k in range(first, s.outer_iterations):
                 gamma_f = s.gamma_f * s.gamma_decay**k
                 gamma_m = s.gamma_m * s.gamma_decay**k
-                for t in p.targets.values():
-                    z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
-                if s.optimize_materials and len(p.optimized_tets):
-                    self.fit_materials(gamma_m, k)
+                kept = self._snapshot(z_of)
+                try:
+                    for t in p.targets.values():
+                        z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
+                    if s.optimize_materials and len(p.optimized_tets):
+                        self.fit_materials(gamma_m, k)
+                except SolverError as exc:
+                    # keep the best state so far (the one this iteration started from)
+                    z_of = self._restore_snapshot(kept)
+                    status = f"solver_failed: {exc}"
+                    self.log(f"outer iteration {k + 1}: an equilibrium solve failed ({exc}); "
+                             f"stopping with the result of the previous iteration")
+                    break
                 cost = self.total_cost(gamma_f)
                 self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
                 stop = previous - cost < s.min_relative_progress * previous
                 if stop:
                     status = "no_progress"
+                    if cost > self.total_cost_of(kept, gamma_f):
+                        # each LM only lowers its own cost, but a smaller gamma_f can make the
+                        # sum larger: keep the better state
+                        z_of = self._restore_snapshot(kept)
+                        self.log(f"  outer iteration {k + 1} did not lower the cost; keeping the previous state")
                 else:
                     previous = cost
                 self._save(k + 1, z_of, previous, status if stop else "", finished=stop)
@@ -423,7 +467,7 @@ class Optimizer:
         outcomes = {}
         for t in p.targets.values():
             if t.u is None:    # resumed after the search only: no equilibrium yet
-                t.u = p.solve_target(t, t.forces).u
+                t.u = p.solve_target(t, t.forces, robust=True).u
             dofs = p.control_dofs(t.control_nodes)
             pos = p.skin_positions(t.u)
             outcomes[t.name] = TargetOutcome(

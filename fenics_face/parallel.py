@@ -41,9 +41,10 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import compat
-from .errors import (FenicsFaceError, InputError, LineSearchFailed, MaxIterationsReached,
+from .errors import (FenicsFaceError, InputError, MaxIterationsReached,
                      NewtonDiverged)
 from .model import _check_mesh, check_material, flesh_forms
+from .quasi_static import energy_line_search
 from .skin import _barycentric, _distance_to_tets
 
 ROOT = 0
@@ -369,23 +370,8 @@ class DistributedQuasiStaticSolver:
 
     def _line_search(self, u, du, r, f, history) -> np.ndarray:
         comm = self.model.comm
-        phi0 = self._potential(u, f)
-        slope = _dot(comm, r, du)
-        r0 = _norm(comm, r)
-        alpha = 1.0
-        for _ in range(30):
-            trial = u + alpha * du
-            phi = self._potential(trial, f)
-            if math.isfinite(phi):
-                if phi <= phi0 + 1e-4 * alpha * slope:
-                    return trial
-                # Near the solution the energy change drowns in round-off: judge by the residual.
-                if abs(phi - phi0) <= 1e-12 * max(abs(phi0), 1e-300) * 10 + 1e-14:
-                    if _norm(comm, self._residual(trial, f)) < r0:
-                        return trial
-            alpha *= 0.5
-        raise LineSearchFailed(
-            f"no step along the Newton direction lowered the energy (residual {r0:.3e} N)", history)
+        return energy_line_search(u, du, _dot(comm, r, du), _norm(comm, r), lambda v: self._potential(v, f),
+                                  lambda v: _norm(comm, self._residual(v, f)), history)
 
     def solve(self, forces_on_root=None, *, rtol: float = 1e-10, atol: float = 0.0,
               max_iterations: int = 50) -> DistributedSolveResult:

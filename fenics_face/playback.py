@@ -16,6 +16,20 @@ Weight tracks per target: a per-frame sequence (one weight per frame) or keyfram
 reads a CSV with header ``frame,<target1>,<target2>,...`` (its rows are keyframes; listing
 every frame makes it per-frame). Targets of the result without a track stay at 0.
 Units: SI (m, s); penetrations are reported in mm.
+
+Control nodes under the sphere: the control nodes are kinematic (prescribed), so a skin
+vertex in a tet with prescribed nodes cannot yield to the sphere and is pierced (on the
+synthetic slab, pressing 4 mm onto the Smile's control nodes gave 1.3-3.7 mm penetration).
+By default (``release_control_in_contact``) a control node is therefore *released* for the
+frames in which a skin vertex of one of its tets comes within ``CONTACT_RELEASE_MARGIN_M`` of
+the sphere's surface (checked at the start of each frame, against the sphere's path over the
+frame): its displacement constraint is replaced by the force that constraint was exerting
+when it let go (the node's internal-force reaction, held constant), so the node stays where
+it was -- the face keeps its expression -- until the sphere pushes it. When the sphere has
+gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRAMES`` frames
+(its offset from the path decays linearly), so its motion stays continuous. Per frame,
+``released_control_nodes`` counts them. The skull nodes are never released. Without a
+sphere nothing changes.
 """
 from __future__ import annotations
 
@@ -32,6 +46,11 @@ from .errors import InputError
 from .quasi_static import QuasiStaticSolver
 
 MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
+#: With a sphere: a control node is released (free) while a skin vertex of one of its tets
+#: comes within this distance (m) of the sphere's surface over the frame (see ``play``).
+CONTACT_RELEASE_MARGIN_M = 2e-3
+#: A released control node is blended back onto its prescribed path over this many frames.
+RELEASE_BLEND_FRAMES = 3
 
 
 # ---------------------------------------------------------------------------- weights
@@ -191,14 +210,15 @@ class PlaybackResult:
 def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
          mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,
-         source: str = "weights") -> PlaybackResult:
+         source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
     """Play weight tracks through the optimized face; optionally export to ``out_dir``.
 
     model: FleshModel (its material is set from ``result`` when that holds mu/lam);
     sampler: skin SamplingOperator; result: ``load_result`` dict or OptimizationResult;
     weights_by_target: {target: per-frame list | [(frame, w), ...]}, or a CSV path;
     fixed_nodes: skull nodes (input ids); mode: "quasi_static" | "dynamic" | "dynamic_midpoint";
-    progress(frame, num_frames, row) is called after each frame.
+    progress(frame, num_frames, row) is called after each frame;
+    release_control_in_contact: free the control nodes under the sphere (module docstring).
     """
     t_start = time.perf_counter()
     if mode not in MODES:
@@ -243,6 +263,38 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         a = x - k
         return (1 - a) * W[k] + a * W[k + 1]
 
+    # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
+    release = sphere is not None and release_control_in_contact and sampler is not None
+    if release:
+        Bx = sampler.matrix.tocsr()[0::3]                    # x rows: one per skin vertex
+        vertex_nodes = model.block_to_node[Bx.indices // 3]
+        vertex_ptr = Bx.indptr
+        control_all = np.unique(np.concatenate([nodes for nodes, _, _ in disp_dofs] + [np.zeros(0, np.int64)]))
+        control_all = np.setdiff1d(control_all, fixed)
+
+    def near_sphere(u_now, t0, t1):
+        """Control nodes of the tets whose skin vertices come within the margin of the
+        sphere's surface while its centre moves from c(t0) to c(t1)."""
+        x = sampler.positions(u_now)
+        c0, c1 = sphere.centre_at(t0, fps), sphere.centre_at(t1, fps)
+        seg = c1 - c0
+        a = np.clip(((x - c0) @ seg) / max(float(seg @ seg), 1e-300), 0.0, 1.0) if seg.any() else np.zeros(len(x))
+        dist = np.linalg.norm(x - (c0 + a[:, None] * seg), axis=1)
+        near = np.flatnonzero(dist < sphere.radius_m + CONTACT_RELEASE_MARGIN_M)
+        if len(near) == 0:
+            return np.zeros(0, dtype=np.int64)
+        nodes = np.concatenate([vertex_nodes[vertex_ptr[i]:vertex_ptr[i + 1]] for i in near])
+        return np.intersect1d(nodes, control_all)
+
+    blend = {}          # re-engaging node -> (offset (3,) m from its path, time s the blend began)
+    blend_time = RELEASE_BLEND_FRAMES / fps
+
+    def blend_offsets(tt):
+        p = np.zeros(n)
+        for node, (off, tb) in blend.items():
+            p[model.node_dofs([node])] = off * max(0.0, 1.0 - (tt - tb) / blend_time)
+        return p
+
     s = settings or DynamicsSettings()
     if mode == "dynamic_midpoint":
         s = DynamicsSettings(**{**s.__dict__, "scheme": "midpoint"})
@@ -257,6 +309,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     u = np.zeros(n)
     h_hint = None
     worst_sub = 0.0
+    released = np.zeros(0, dtype=np.int64)
+    hold = np.zeros(n)          # the held reaction forces of the released control nodes (N)
     for k in range(F):
         t = k / fps
         w_now = W[k]
@@ -265,6 +319,28 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         cn = constrained(active)
         t0 = time.perf_counter()
         row = {"frame": k + 1, "time_s": t, "weights": {nm: float(x) for nm, x in zip(names, w_now)}}
+        if release:
+            t_prev = (k - 1) / fps if k else t
+            now = np.intersect1d(near_sphere(u, t_prev, t), cn)
+            p_prev = prescribed(weights_at(t_prev)) + blend_offsets(t_prev)
+            for node in np.setdiff1d(released, now):           # the sphere has gone: blend back
+                dofs = model.node_dofs([node])
+                blend[int(node)] = ((u - p_prev)[dofs], t_prev)
+                hold[dofs] = 0.0
+            new_release = np.setdiff1d(now, released)
+            if len(new_release):                               # hold them with their reaction force
+                model.set_displacement(u)
+                f_int = model.internal_force()
+                dofs = model.node_dofs(new_release)
+                hold[dofs] = f_int[dofs]
+            for node in now:
+                blend.pop(int(node), None)
+            for node in [nd for nd, (_, tb) in blend.items() if t_prev - tb >= blend_time]:
+                del blend[node]
+            released = now
+            cn = np.setdiff1d(cn, released)
+            dyn.external_force = hold if len(released) else None
+            row["released_control_nodes"] = int(len(released))
         if mode == "quasi_static" and sphere is None:
             key = tuple(np.flatnonzero(active))
             if key not in solvers:
@@ -282,7 +358,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
             row.update(substeps=1, newton_iterations=info.newton_iterations)
         else:
             scheme = "static" if mode == "quasi_static" else None
-            adv = dyn.advance(t, lambda tt: prescribed(weights_at(tt)), cn, scheme=scheme, h_hint=h_hint)
+            adv = dyn.advance(t, lambda tt: prescribed(weights_at(tt)) + (blend_offsets(tt) if blend else 0.0),
+                              cn, scheme=scheme, h_hint=h_hint)
             if scheme == "static":
                 dyn.v[:] = 0.0
             h_hint = adv.last_step_s

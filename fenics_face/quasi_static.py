@@ -150,23 +150,33 @@ class QuasiStaticSolver:
         return du
 
     def _line_search(self, u, du, r, f, history) -> np.ndarray:
-        phi0 = self._potential(u, f)
-        slope = float(r @ du)  # directional derivative of the potential along du (< 0)
-        r0 = float(np.linalg.norm(r))
-        alpha = 1.0
-        for _ in range(30):
-            trial = u + alpha * du
-            phi = self._potential(trial, f)
-            if math.isfinite(phi):
-                if phi <= phi0 + 1e-4 * alpha * slope:
+        return energy_line_search(u, du, float(r @ du), float(np.linalg.norm(r)),
+                                  lambda v: self._potential(v, f),
+                                  lambda v: float(np.linalg.norm(self._residual(v, f))), history)
+
+
+def energy_line_search(u, du, slope: float, r0: float, potential, residual_norm, history):
+    """Backtracking (Armijo) on the potential along a descent direction du.
+
+    ``slope`` is the directional derivative r . du (< 0), ``r0`` the residual norm at u;
+    ``potential(v)`` and ``residual_norm(v)`` evaluate a trial point (serial or MPI-reduced).
+    Near the solution the energy change drowns in round-off; then a step that lowers the
+    residual norm is accepted instead.
+    """
+    phi0 = potential(u)
+    alpha = 1.0
+    for _ in range(30):
+        trial = u + alpha * du
+        phi = potential(trial)
+        if math.isfinite(phi):
+            if phi <= phi0 + 1e-4 * alpha * slope:
+                return trial
+            if abs(phi - phi0) <= 1e-12 * max(abs(phi0), 1e-300) * 10 + 1e-14:
+                if residual_norm(trial) < r0:
                     return trial
-                # Near the solution the energy change drowns in round-off: judge by the residual.
-                if abs(phi - phi0) <= 1e-12 * max(abs(phi0), 1e-300) * 10 + 1e-14:
-                    if np.linalg.norm(self._residual(trial, f)) < r0:
-                        return trial
-            alpha *= 0.5
-        raise LineSearchFailed(
-            f"no step along the Newton direction lowered the energy (residual {r0:.3e} N)", history)
+        alpha *= 0.5
+    raise LineSearchFailed(
+        f"no step along the Newton direction lowered the energy (residual {r0:.3e} N)", history)
 
 
 def _dof_array(values, n: int, what: str) -> np.ndarray:

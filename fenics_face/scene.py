@@ -31,9 +31,23 @@ paths are relative to the TOML file's folder; all lengths SI)::
     force_threshold_n = 0.02
     max_control_nodes = 130
     outer_iterations = 3
+    [collider]                    # optional: a rigid sphere pressing on the skin in playback
+    shape = "sphere"              # the only shape (optional key)
+    radius_m = 0.012
+    path = [[1, 0.05, -0.05, 0.1], [20, 0.05, -0.05, 0.09]]   # [frame, x, y, z] keyframes, m
+    # stiffness_n_m3 = 6e9        # penalty stiffness; default automatic (fenics_face.dynamics)
+    [playback]                    # optional: how `fenics-face play` animates the result
+    fps = 24.0
+    mode = "dynamic"              # "dynamic" | "dynamic_midpoint" | "quasi_static"
+    # frames = 36                 # default: the last keyframe of the weights and the path
+    [playback.weights]            # target -> [frame, weight] keyframes (weights in [0, 1])
+    Smile = [[1, 0.0], [12, 1.0]]
 
 Only ``name``, ``[skin]`` and ``[targets]`` are required; the rest have the defaults
-shown.
+shown. Without ``[collider]`` no contact is built (``Scene.collider`` is None); without
+``[playback]`` (``Scene.playback`` None) `play` uses its command-line defaults. Frames
+are numbered from 1 (frame f at t = (f - 1) / fps); keyframes are linearly interpolated
+and held before the first / after the last; their frame numbers must increase strictly.
 """
 from __future__ import annotations
 
@@ -52,7 +66,8 @@ from .flesh_mesh import (FleshMesh, build_flesh_mesh, classify_nodes, distance_o
                          optimized_tets)
 from .obj_io import read_obj, triangulate
 
-__all__ = ["Scene", "SceneMesh", "load_scene", "build_scene_mesh", "scene_from_arrays", "DEFAULTS"]
+__all__ = ["Scene", "SceneMesh", "ColliderSpec", "PlaybackSpec", "load_scene", "build_scene_mesh",
+           "scene_from_arrays", "DEFAULTS"]
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
@@ -86,6 +101,40 @@ DEFAULTS = {
     "optimization": _optimization_spec(),
 }
 SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
+#: [collider] and [playback] keys -> type ("keyframes"/"weights" are checked by their own helpers)
+COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
+PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights"}
+COLLIDER_SHAPES = ("sphere",)
+
+
+@dataclass(frozen=True)
+class ColliderSpec:
+    """The scene's [collider]: a kinematic rigid sphere (radius m, centre keyframes m)."""
+
+    radius_m: float
+    path: tuple                      # ((frame, (x, y, z)), ...), frames increasing from >= 1
+    stiffness_n_m3: float | None = None   # None: automatic penalty stiffness
+    shape: str = "sphere"
+
+    @property
+    def last_frame(self) -> int:
+        return int(math.ceil(self.path[-1][0]))
+
+
+@dataclass(frozen=True)
+class PlaybackSpec:
+    """The scene's [playback]: fps, mode, optional frame count, weight keyframes per target."""
+
+    fps: float | None = None
+    mode: str | None = None
+    frames: int | None = None
+    weights: dict | None = None      # target -> [(frame, weight), ...]; None: not given
+
+    @property
+    def last_frame(self) -> int | None:
+        if not self.weights:
+            return None
+        return int(math.ceil(max(k[-1][0] for k in self.weights.values())))
 
 
 @dataclass
@@ -111,6 +160,8 @@ class Scene:
     normal_weight: float = 0.002   # m: weight of face normals in the objective (0: positions only)
     optimization: dict = field(default_factory=lambda: {k: d for k, (_, d) in DEFAULTS["optimization"].items()})
     source: Path | str = "scene"
+    collider: ColliderSpec | None = None    # [collider]; None: no contact is built
+    playback: PlaybackSpec | None = None    # [playback]; None: the command line's defaults
 
     def where(self, section: str, key: str) -> str:
         """The InputError source naming a setting of this scene."""
@@ -259,6 +310,103 @@ def check_degenerate_triangles(skin_vertices, triangles, targets: dict, normal_w
                     f"(fix the target, or set normal_weight_m = 0 to fit positions only)"))
 
 
+def _table(path, doc, name, spec) -> dict | None:
+    """The raw optional table ``name`` (None if absent), its keys checked against ``spec``."""
+    if name not in doc:
+        return None
+    raw = doc[name]
+    if not isinstance(raw, dict):
+        raise InputError(_where(path, None, name), f"must be a table [{name}], got {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(spec))
+    if unknown:
+        raise InputError(_where(path, name, unknown[0]), f"unknown key (known keys: {', '.join(sorted(spec))})")
+    return raw
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _keyframes(path, section, key, value, width: int, what: str) -> list[tuple[float, tuple]]:
+    """[[frame, v1, ..., v_width], ...] -> [(frame, (v1, ...)), ...]: numbers, frames >= 1
+    and strictly increasing. ``what`` describes one row in messages, e.g. "[frame, x, y, z]"."""
+    src = _where(path, section, key)
+    if not isinstance(value, list) or not value:
+        raise InputError(src, f"must be a non-empty list of {what} keyframes, got {value!r}")
+    rows = []
+    for i, row in enumerate(value, start=1):
+        if not isinstance(row, list) or len(row) != width + 1:
+            raise InputError(src, f"keyframe {i}: must be {what}, got {row!r}")
+        if not all(_number(x) for x in row):
+            raise InputError(src, f"keyframe {i}: {row!r} must hold finite numbers only")
+        if row[0] < 1:
+            raise InputError(src, f"keyframe {i}: frame {row[0]!r} must be >= 1 (frames are numbered from 1)")
+        rows.append((float(row[0]), tuple(float(x) for x in row[1:])))
+    for i in range(1, len(rows)):
+        if not rows[i][0] > rows[i - 1][0]:
+            raise InputError(src, f"keyframe {i + 1}: frame {rows[i][0]:g} does not come after frame "
+                                  f"{rows[i - 1][0]:g} (frames must increase strictly)")
+    return rows
+
+
+def _load_collider(path, doc) -> ColliderSpec | None:
+    raw = _table(path, doc, "collider", COLLIDER_KEYS)
+    if raw is None:
+        return None
+    for key in ("radius_m", "path"):
+        if key not in raw:
+            raise InputError(_where(path, "collider", key), "missing (a [collider] needs radius_m and path)")
+    shape = _typed(path, "collider", "shape", raw["shape"], "str") if "shape" in raw else "sphere"
+    if shape not in COLLIDER_SHAPES:
+        raise InputError(_where(path, "collider", "shape"), f"unknown shape {shape!r} (known: {', '.join(COLLIDER_SHAPES)})")
+    radius = _typed(path, "collider", "radius_m", raw["radius_m"], "float")
+    _positive(path, "collider", "radius_m", radius)
+    stiffness = None
+    if "stiffness_n_m3" in raw:
+        stiffness = _typed(path, "collider", "stiffness_n_m3", raw["stiffness_n_m3"], "float")
+        _positive(path, "collider", "stiffness_n_m3", stiffness)
+    keys = _keyframes(path, "collider", "path", raw["path"], 3, "[frame, x, y, z] (metres)")
+    return ColliderSpec(radius_m=radius, path=tuple(keys), stiffness_n_m3=stiffness, shape=shape)
+
+
+def _load_playback(path, doc, targets) -> PlaybackSpec | None:
+    from .playback import MODES
+
+    raw = _table(path, doc, "playback", PLAYBACK_KEYS)
+    if raw is None:
+        return None
+    fps = mode = frames = weights = None
+    if "fps" in raw:
+        fps = _typed(path, "playback", "fps", raw["fps"], "float")
+        _positive(path, "playback", "fps", fps)
+    if "mode" in raw:
+        mode = _typed(path, "playback", "mode", raw["mode"], "str")
+        if mode not in MODES:
+            raise InputError(_where(path, "playback", "mode"), f"unknown mode {mode!r} (known: {', '.join(MODES)})")
+    if "frames" in raw:
+        frames = _typed(path, "playback", "frames", raw["frames"], "int")
+        if frames < 1:
+            raise InputError(_where(path, "playback", "frames"), f"must be >= 1, got {frames!r}")
+    if "weights" in raw:
+        table = raw["weights"]
+        if not isinstance(table, dict):
+            raise InputError(_where(path, "playback", "weights"),
+                             f"must be a table [playback.weights] of target = [[frame, weight], ...], "
+                             f"got {type(table).__name__}")
+        weights = {}
+        for name, value in table.items():
+            key = f"weights.{name}"
+            if name not in targets:
+                raise InputError(_where(path, "playback", key), f"names no target (targets: {', '.join(targets)})")
+            keys = _keyframes(path, "playback", key, value, 1, "[frame, weight]")
+            for i, (f, (w,)) in enumerate(keys, start=1):
+                if not 0.0 <= w <= 1.0:
+                    raise InputError(_where(path, "playback", key),
+                                     f"keyframe {i} (frame {f:g}): weight {w!r} lies outside [0, 1]")
+            weights[name] = [(f, w) for f, (w,) in keys]
+    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights)
+
+
 # ----------------------------------------------------------------------------- loading
 
 
@@ -274,7 +422,7 @@ def load_scene(path) -> Scene:
         raise InputError(path, f"not valid TOML: {exc}") from None
     except OSError as exc:
         raise InputError(path, f"cannot read: {exc}") from None
-    known_top = {"name", "skin", "targets", *DEFAULTS}
+    known_top = {"name", "skin", "targets", "collider", "playback", *DEFAULTS}
     unknown = sorted(set(doc) - known_top)
     if unknown:
         raise InputError(_where(path, None, unknown[0]),
@@ -380,6 +528,8 @@ def load_scene(path) -> Scene:
         if tname not in targets:
             raise InputError(_where(path, "optimization", f"max_control_nodes_by_target.{tname}"),
                              f"names no target (targets: {', '.join(targets)})")
+    collider = _load_collider(path, doc)
+    playback = _load_playback(path, doc, targets)
 
     return Scene(
         name=name, skin_vertices=verts, skin_triangles=tris, targets=targets,
@@ -389,6 +539,7 @@ def load_scene(path) -> Scene:
         skin_tolerance=nd["skin_tolerance_m"],
         youngs_modulus=mt["youngs_modulus_pa"], poisson_ratio=mt["poisson_ratio"], density=mt["density_kg_m3"],
         normal_weight=ob["normal_weight_m"], optimization=dict(op), source=path,
+        collider=collider, playback=playback,
     )
 
 

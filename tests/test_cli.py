@@ -146,11 +146,16 @@ def test_optimize_writes_the_reports(optimized):
 
 
 def test_play_default_tracks(optimized, tmp_path, capsys):
+    import fenics_face.dynamics as dynamics
+
     scene, result, _ = optimized
     out = tmp_path / "play"
+    before = dynamics.CONTACT_BUILDS
     assert main(["play", str(scene), "--result", str(result), "--out", str(out), "--quick",
                  "--mode", "quasi_static"]) == 0
+    assert dynamics.CONTACT_BUILDS == before        # the scene has no [collider]: no contact built
     summary = json.loads((out / "playback.json").read_text())
+    assert summary["contact"] is False and summary["penalty_stiffness_n_m3"] is None
     assert {"frames", "max_penetration_mm", "wall_seconds"} <= set(summary)
     # --quick: 3-frame ramps, 0 -> 1 -> 0: 7 frames, the middle one at full weight
     assert [f["weights"]["Bump"] for f in summary["frames"]] == pytest.approx([0, 1 / 3, 2 / 3, 1, 2 / 3, 1 / 3, 0])
@@ -172,6 +177,63 @@ def test_play_weights_csv(optimized, tmp_path):
     assert [f["weights"]["Bump"] for f in summary["frames"]] == pytest.approx([0, 0.2, 0.4, 0.6])
     assert summary["mode"] == "dynamic" and summary["fps"] == 30.0
     assert all(np.isfinite(f["energy_j"]) for f in summary["frames"][1:])
+
+
+def collider_sections(polar_deg=20.0, radius=0.01, press=0.003) -> str:
+    """[collider] + [playback] for the shell: a sphere coming down the normal at ``polar_deg``
+    from the pole (on the bump's flank), ``press`` (m) into the rest skin, and leaving; the Bump
+    ramps in first (frames 1-3)."""
+    a = np.radians(polar_deg)
+    n = np.array([np.sin(a), 0.0, np.cos(a)])
+    skin = 0.08 * n                                   # shell_patch: radius 0.08 m about the origin
+    up, down = skin + n * (radius + 0.003), skin + n * (radius - press)
+    key = lambda f, c: f"[{f}, {c[0]:.6f}, {c[1]:.6f}, {c[2]:.6f}]"
+    return (f"\n[collider]\nradius_m = {radius}\npath = [{key(1, up)}, {key(3, up)}, {key(6, down)}, "
+            f"{key(8, down)}, {key(10, up)}]\n[playback]\nfps = 24\n[playback.weights]\nBump = [[1, 0.0], [3, 1.0]]\n")
+
+
+def test_play_with_a_collider(optimized, tmp_path, capsys):
+    import fenics_face.dynamics as dynamics
+    from fenics_face.obj_io import read_obj
+
+    scene, result, _ = optimized
+    toml = scene.with_name("collider.toml")           # next to shell.npz: the same mesh as the result
+    toml.write_text(scene.read_text() + collider_sections())
+    out = tmp_path / "play"
+    before = dynamics.CONTACT_BUILDS
+    assert main(["play", str(toml), "--result", str(result), "--out", str(out)]) == 0
+    assert dynamics.CONTACT_BUILDS == before + 1
+    summary = json.loads((out / "playback.json").read_text())
+    assert {"frames", "max_penetration_mm", "wall_seconds"} <= set(summary)
+    assert len(summary["frames"]) == 10 and summary["contact"] is True     # the path's last keyframe
+    assert [f["weights"]["Bump"] for f in summary["frames"][:4]] == pytest.approx([0, 0.5, 1, 1])
+    assert summary["max_penetration_mm"] < 0.5                   # the issue's bar, at the defaults
+    assert summary["max_substep_penetration_mm"] < 0.5
+    assert "sphere of radius 1 cm" in capsys.readouterr().out
+    # the sphere really pushed the skin in: at frame 7 (pressed) the skin under it has moved
+    # more than 2 mm from where the Bump put it (frame 3); it comes back when the sphere has gone
+    pressed, before_press = (read_obj(out / "frames" / f"frame_{k:04d}.obj")[0] for k in (7, 3))
+    centre = np.array(summary["frames"][6]["sphere_centre_m"])
+    near = np.linalg.norm(before_press - centre, axis=1) < 0.01
+    assert np.linalg.norm(pressed - before_press, axis=1)[near].max() > 2e-3
+    assert np.all(np.isfinite(pressed))
+    # --no-collider: the same scene without the sphere, nothing built
+    out2 = tmp_path / "play2"
+    before = dynamics.CONTACT_BUILDS
+    assert main(["play", str(toml), "--result", str(result), "--out", str(out2), "--no-collider",
+                 "--frames", "4", "--mode", "quasi_static"]) == 0
+    assert dynamics.CONTACT_BUILDS == before
+    summary = json.loads((out2 / "playback.json").read_text())
+    assert len(summary["frames"]) == 4 and summary["contact"] is False and summary["mode"] == "quasi_static"
+
+
+def test_play_bad_collider(optimized, tmp_path, capsys):
+    scene, result, _ = optimized
+    toml = scene.with_name("bad_collider.toml")
+    toml.write_text(scene.read_text() + collider_sections().replace("[3, 1.0]", "[3, 1.5]"))
+    out = tmp_path / "play"
+    user_error(capsys, ["play", toml, "--result", result, "--out", out], out, toml, "[playback] weights.Bump",
+               "outside [0, 1]")
 
 
 def test_console_script_reports_a_missing_scene(tmp_path):

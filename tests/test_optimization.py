@@ -69,3 +69,31 @@ def test_threshold_above_every_force_says_so(scene):
     settings = OptimizationSettings(force_threshold_n=1e6, outer_iterations=1)
     with pytest.raises(InputError, match="force_threshold_n"):
         Optimizer(problem, settings, candidates, log=lambda s: None).run()
+
+
+def test_a_failed_solve_mid_run_keeps_the_previous_iteration(scene):
+    """A forward solve that fails beyond recovery (simulated here from the second outer
+    iteration on) stops the run with a status that says so, and the result is the state
+    at the end of the last completed iteration, not a traceback."""
+    from fenics_face.errors import MaxIterationsReached
+
+    problem, candidates = make_problem(scene)
+    lines = []
+    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=3, min_relative_progress=0.0)
+    optimizer = Optimizer(problem, settings, candidates, log=lines.append)
+    real_solve = problem.solve_target
+
+    def failing(target, forces, predictor=None, *, robust=False):
+        if any(line.startswith("outer iteration 1/") for line in lines):
+            raise MaxIterationsReached("simulated failure", [1.0])
+        return real_solve(target, forces, predictor, robust=robust)
+
+    problem.solve_target = failing
+    result = optimizer.run()
+    assert result.status.startswith("solver_failed") and "simulated failure" in result.status
+    assert any("stopping with the result of the previous iteration" in line for line in lines)
+    out = result.targets["T"]
+    # the state after outer iteration 1: finite, much better than the rest shape
+    assert np.all(np.isfinite(out.errors_cm))
+    initial = next(r for r in result.progress if r["stage"] == "initial")
+    assert out.mean_error_cm < 0.1 * initial["mean_error_cm"]

@@ -103,8 +103,8 @@ def _pressing_sphere(cx=CX, cy=CY):
 
 @pytest.mark.parametrize("where,smile", [((CX, CY), 0.0), ((0.012, 0.048), 1.0)])
 def test_sphere_penetration_stays_below_half_a_millimetre(setup, where, smile):
-    # Pressing on the centre with the target off, and off the control nodes with it on:
-    # kinematic (prescribed) control nodes cannot yield to the sphere (a known limit).
+    # Pressing on the centre with the target off, and off the control nodes with it on
+    # (onto the control nodes: test_sphere_on_control_nodes_releases_them).
     before = dynamics.CONTACT_BUILDS
     res = _play(setup, {"T": [(1, 0.0), (3, smile)]}, mode="dynamic", sphere=_pressing_sphere(*where),
                 num_frames=9)
@@ -137,7 +137,7 @@ def test_no_contact_force_when_the_sphere_is_away(setup):
 def test_fast_sphere_stays_finite(setup):
     r, z = 0.01, TOP + 0.01 - 0.003
     # from 2 mm above the skin to 3 mm into it while crossing 2 cm sideways, in one frame
-    # (at y = 5.2 cm, clear of the kinematic control nodes, which cannot yield)
+    # (at y = 5.2 cm, clear of the control nodes)
     fast = Sphere(r, [(1, (0.02, 0.052, z + 0.005)), (2, (0.04, 0.052, z))])
     res = _play(setup, {"T": [1.0, 1.0, 1.0]}, mode="dynamic", sphere=fast)
     assert np.all(np.isfinite(res.displacements))
@@ -203,3 +203,26 @@ def test_exports(setup, tmp_path):
     assert pts.GetTimeSamples() == [1.0, 2.0, 3.0] and stage.GetTimeCodesPerSecond() == FPS
     assert np.allclose(np.array(pts.Get(3)), 100 * res.skin_positions[2], atol=1e-4)   # cm, float32
     assert not list(tmp_path.glob(".*"))                 # no temporary files left behind
+
+
+def test_sphere_on_control_nodes_releases_them(setup):
+    # Pressing 4 mm right onto control nodes with the target on. Kinematic control nodes
+    # cannot yield, so the skin in their tets is pierced (measured 3.7 mm here); released
+    # under the sphere (held by their reaction force) they yield, and once the sphere has
+    # gone they blend back onto their path: the face ends exactly as without the sphere.
+    scene, opt, model, sampler = setup
+    node = opt.targets["T"].control_nodes[np.argmin(np.linalg.norm(
+        scene.points[opt.targets["T"].control_nodes, :2] - [0.012, 0.018], axis=1))]
+    cx, cy = scene.points[node, :2]
+    weights = {"T": [(1, 0.0), (3, 1.0)]}
+    pinned = _play(setup, weights, mode="dynamic", sphere=_pressing_sphere(cx, cy), num_frames=9,
+                   release_control_in_contact=False)
+    assert pinned.max_penetration_mm > 1.0                            # the defect the release fixes
+    res = _play(setup, weights, mode="dynamic", sphere=_pressing_sphere(cx, cy), num_frames=15)
+    assert res.max_penetration_mm < 0.5 and res.max_substep_penetration_mm < 0.5
+    assert max(f["released_control_nodes"] for f in res.frames) > 0
+    assert res.frames[-1]["released_control_nodes"] == 0
+    free = _play(setup, weights, mode="dynamic", num_frames=15)
+    assert np.linalg.norm(res.skin_positions[4] - free.skin_positions[4], axis=1).max() > 2.5e-3   # dented
+    # back on the path: 1e-7 m, far below the mm-scale motion (measured 3e-11 m)
+    assert np.abs(res.displacements[-1] - free.displacements[-1]).max() < 1e-7

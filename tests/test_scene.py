@@ -74,7 +74,11 @@ def test_ict_scene_loads_in_metres(ict):
     smile = np.linalg.norm(scene.targets["Smile"] - scene.skin_vertices, axis=1).max()
     assert smile == pytest.approx(0.0158, abs=5e-4)  # SOURCE.md: max smile move 1.58 cm
     assert scene.youngs_modulus == 60000.0 and scene.poisson_ratio == 0.4
-    assert scene.optimization["outer_iterations"] == 3 and isinstance(scene.optimization["gamma_f"], float)
+    # [optimization] values reach OptimizationSettings with their TOML types made right
+    assert isinstance(scene.optimization["outer_iterations"], int)
+    assert isinstance(scene.optimization["gamma_f"], float)
+    assert scene.optimization["max_control_nodes"] == 130                     # the paper's Smile count
+    assert scene.optimization["max_control_nodes_by_target"] == {"Frown": 53}  # and its Frown count
 
 
 def test_ict_counts_match_table1_within_25_percent(ict):
@@ -245,3 +249,97 @@ def test_missing_and_invalid_scene_files(tmp_path, shell_dir):
     assert "[targets]" in msg and "missing or empty" in msg
     msg = scene_error(edit(shell_dir, 'name = "shell"\n', ""))
     assert "scene.toml: name" in msg and "missing" in msg
+
+
+# ----------------------------------------------------------------------------- [collider] and [playback]
+
+COLLIDER = """
+[collider]
+radius_m = 0.01
+path = [[1, 0.0, 0.0, 0.095], [5, 0.0, 0.0, 0.087], [9, 0.0, 0.0, 0.095]]
+[playback]
+fps = 30
+mode = "quasi_static"
+[playback.weights]
+Bump = [[1, 0.0], [4, 1.0]]
+"""
+
+
+def with_sections(d, text=COLLIDER, old=None, new=None):
+    p = d / "scene.toml"
+    text = text if old is None else text.replace(old, new)
+    p.write_text(SHELL_TOML + text)
+    return p
+
+
+def test_collider_and_playback_sections(shell_dir):
+    s = load_scene(with_sections(shell_dir))
+    assert s.collider.radius_m == 0.01 and s.collider.shape == "sphere" and s.collider.stiffness_n_m3 is None
+    assert s.collider.path == ((1.0, (0.0, 0.0, 0.095)), (5.0, (0.0, 0.0, 0.087)), (9.0, (0.0, 0.0, 0.095)))
+    assert s.collider.last_frame == 9
+    assert s.playback.fps == 30.0 and s.playback.mode == "quasi_static" and s.playback.frames is None
+    assert s.playback.weights == {"Bump": [(1.0, 0.0), (4.0, 1.0)]} and s.playback.last_frame == 4
+    s = load_scene(with_sections(shell_dir, old="radius_m = 0.01", new="radius_m = 0.01\nstiffness_n_m3 = 1e9"))
+    assert s.collider.stiffness_n_m3 == 1e9
+
+
+def test_no_collider_section_builds_no_contact(shell_dir):
+    from fenics_face.play_scene import sphere_from_scene
+
+    s = load_scene(shell_dir / "scene.toml")
+    assert s.collider is None and s.playback is None and sphere_from_scene(s) is None
+    s = load_scene(with_sections(shell_dir, text=COLLIDER.split("[playback]")[0]))
+    assert s.collider is not None and s.playback is None
+    assert sphere_from_scene(s).centre_at(4 / 30, 30.0) == pytest.approx([0.0, 0.0, 0.087])
+
+
+@pytest.mark.parametrize("old, new, where, problem", [
+    ("radius_m = 0.01", "radius_m = 0.01\ncolour = 1", "[collider] colour", "unknown key"),
+    ("fps = 30", "fps = 30\nspeed = 2", "[playback] speed", "unknown key"),
+    ("radius_m = 0.01", 'radius_m = "big"', "[collider] radius_m", "must be a number"),
+    ("radius_m = 0.01", "radius_m = -0.01", "[collider] radius_m", "must be positive"),
+    ("radius_m = 0.01\n", "", "[collider] radius_m", "missing"),
+    ("radius_m = 0.01", 'radius_m = 0.01\nshape = "cube"', "[collider] shape", "unknown shape"),
+    ("radius_m = 0.01", "radius_m = 0.01\nstiffness_n_m3 = 0", "[collider] stiffness_n_m3", "must be positive"),
+    ("[5, 0.0, 0.0, 0.087]", "[1, 0.0, 0.0, 0.087]", "[collider] path", "keyframe 2: frame 1 does not come after"),
+    ("[9, 0.0, 0.0, 0.095]", "[4, 0.0, 0.0, 0.095]", "[collider] path", "must increase strictly"),
+    ("[5, 0.0, 0.0, 0.087]", "[5, 0.0, 0.087]", "[collider] path", "keyframe 2: must be [frame, x, y, z]"),
+    ("[5, 0.0, 0.0, 0.087]", '[5, 0.0, "a", 0.087]', "[collider] path", "finite numbers"),
+    ("[1, 0.0, 0.0, 0.095]", "[0, 0.0, 0.0, 0.095]", "[collider] path", "must be >= 1"),
+    ("path = [[1, 0.0, 0.0, 0.095], [5, 0.0, 0.0, 0.087], [9, 0.0, 0.0, 0.095]]", "path = 3", "[collider] path",
+     "non-empty list"),
+    ("fps = 30", "fps = 0", "[playback] fps", "must be positive"),
+    ("fps = 30", 'fps = "fast"', "[playback] fps", "must be a number"),
+    ('mode = "quasi_static"', 'mode = "slow"', "[playback] mode", "unknown mode"),
+    ('mode = "quasi_static"', "frames = 2.5", "[playback] frames", "must be an integer"),
+    ('mode = "quasi_static"', "frames = 0", "[playback] frames", "must be >= 1"),
+    ("[4, 1.0]", "[4, 1.5]", "[playback] weights.Bump", "weight 1.5 lies outside [0, 1]"),
+    ("[1, 0.0]", "[1, -0.1]", "[playback] weights.Bump", "outside [0, 1]"),
+    ("[4, 1.0]", "[1, 1.0]", "[playback] weights.Bump", "must increase strictly"),
+    ("Bump = [[", "Smirk = [[", "[playback] weights.Smirk", "names no target"),
+    ("Bump = [[1, 0.0], [4, 1.0]]", "Bump = 1.0", "[playback] weights.Bump", "non-empty list"),
+])
+def test_bad_collider_and_playback(shell_dir, old, new, where, problem):
+    assert old in COLLIDER, old
+    msg = scene_error(with_sections(shell_dir, old=old, new=new))
+    assert str(shell_dir / "scene.toml") in msg
+    assert where in msg and problem in msg, msg
+
+
+def test_collider_must_be_a_table(shell_dir):
+    (shell_dir / "scene.toml").write_text('collider = "sphere"\n' + SHELL_TOML)
+    assert "scene.toml: collider" in scene_error(shell_dir / "scene.toml")
+
+
+def test_ict_scene_has_a_sphere_on_the_cheek(ict):
+    scene, _, _ = ict
+    c, pb = scene.collider, scene.playback
+    assert 0.01 <= c.radius_m <= 0.015 and pb.fps == 24.0 and 30 <= pb.frames <= 40
+    assert pb.weights["Smile"][-1] == (13.0, 1.0)                  # the smile ramps in over 0.5 s
+    centres = np.array([xyz for _, xyz in c.path])
+    smile = scene.targets["Smile"]
+    gaps = [np.linalg.norm(smile - x, axis=1).min() - c.radius_m for x in centres]
+    assert min(gaps) == pytest.approx(-0.004, abs=2e-4)             # presses 4 mm into the smiled skin
+    assert gaps[0] > 0.005 and gaps[-1] > 0.005                     # starts and ends clear of it
+    assert np.linalg.norm(scene.skin_vertices - centres[0], axis=1).min() > c.radius_m
+    assert np.all(centres[:, 0] > 0.04)                             # on the cheek, not the mouth

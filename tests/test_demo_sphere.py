@@ -1,0 +1,44 @@
+"""``demos/sphere.py``: the synthetic cheek (its own optimization) and a scene's result
+played with the scene's [collider] / [playback] (the code path of ``fenics-face play``)."""
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import json
+from pathlib import Path
+
+from fenics_face.cli import main as cli_main
+from test_cli import collider_sections, make_scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_demo():
+    spec = importlib.util.spec_from_file_location("sphere_demo", REPO / "demos" / "sphere.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_synthetic_cheek_quick(tmp_path, capsys):
+    assert load_demo().main(["--quick", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "playback.json").read_text())
+    assert len(summary["frames"]) == 14 and summary["contact"] is True
+    assert summary["max_penetration_mm"] < 0.5
+    for name in ("playback.xdmf", "playback.usda", "playback_strip.png", "result.npz", "scene_arrays.npz"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert "14 frames, max penetration" in capsys.readouterr().out
+
+
+def test_scene_result_uses_the_scene_collider(tmp_path, capsys):
+    scene = make_scene(tmp_path / "scene")
+    scene.write_text(scene.read_text() + collider_sections())
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert cli_main(["optimize", str(scene), "--out", str(tmp_path / "result"), "--outer-iterations", "1"]) == 0
+    out = tmp_path / "play"
+    assert load_demo().main(["--scene", str(scene), "--result", str(tmp_path / "result"), "--out", str(out)]) == 0
+    summary = json.loads((out / "playback.json").read_text())
+    assert len(summary["frames"]) == 10 and summary["contact"] is True and summary["max_penetration_mm"] < 0.5
+    assert len(list((out / "frames").glob("frame_*.obj"))) == 10
+    assert "sphere of radius 1 cm" in capsys.readouterr().out

@@ -1,11 +1,12 @@
 """Smile and Frown on a real face: the paper's optimization, end to end.
 
 This demo reproduces Table 1 of "Example-based Data Optimization for Facial Simulation"
-on the ICT FaceKit mouth patch shipped in ``meshes/`` (about 3,300 skin vertices in a
-13 cm box, with two sculpted targets, Smile and Frown). Run it with
+on the ICT FaceKit mouth patch shipped in ``meshes/`` (2,553 skin vertices in a 13 cm
+box; the paper's has 3,288), with two sculpted targets, Smile and Frown. Run it with
 
-    python demos/smile.py            # the full run
-    python demos/smile.py --quick    # a coarse, short version (under a minute)
+    python demos/smile.py            # the full run (about 6 minutes on 2 cores)
+    python demos/smile.py --quick    # a coarse, short version (about 20 s)
+    python demos/smile.py --resume   # continue an interrupted run from its checkpoint
 
 The steps:
 
@@ -16,14 +17,17 @@ The steps:
    (the skull), coarser than the skin. The skin is *embedded*: each skin vertex is
    located in a tet and follows it by its barycentric weights. Nodes on the skull side
    are fixed; every other node is a control candidate.
-3. Find the control nodes: on the model linearized at rest, a group-sparse force fit
-   keeps only a few nodes whose force exceeds a threshold (the paper's rule).
+3. Find the control nodes: on the model linearized at rest, a greedy search adds, a few
+   at a time, the nodes whose force would lower the fit the most (up to the scene's
+   budget: 130 for Smile, 53 for Frown, the paper's counts); of those, the control
+   nodes are the ones whose force exceeds a threshold (the paper's rule).
 4. Alternate Levenberg–Marquardt over the forces (per target, E_f) and over the per-tet
    materials (both targets together, E_m, with the paper's tet-neighbour Laplacian),
    relaxing the regularization each outer iteration. Each evaluation is a full
    nonlinear quasi-static equilibrium; Jacobians reuse the factorized tangent.
 5. Report: the Table 1 row, error maps (cm), error against run time, and a result
-   folder (``--out``, default ``results/``) that playback and ParaView read.
+   folder (``--out``, default ``results/``) that playback (``demos/sphere.py --result``,
+   ``fenics-face play``) and ParaView read.
 """
 from __future__ import annotations
 

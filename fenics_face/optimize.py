@@ -1,24 +1,33 @@
 """The paper's optimization: sparse control nodes, then alternating force / material LM.
 
-1. Control nodes (per target). On the model linearized at rest (the paper's force
-   Jacobian "assuming we start from a rest pose"), a group-sparse force fit over all
-   control candidates: iteratively reweighted least squares for
-       1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j||      (z_j: the force on node j)
-   drives most nodal forces to zero. The control nodes are then the paper's rule: those
-   whose force magnitude exceeds ``force_threshold_n`` (at most ``max_control_nodes``,
-   the strongest kept).
+1. Control nodes (per target), on the model linearized at rest (the paper's force
+   Jacobian "assuming we start from a rest pose"), J0 = D0 K0^-1 E over all candidates:
+   - ``control_search = "greedy"`` (default): group orthogonal matching pursuit. Each
+     round adds the ``search_batch`` candidates whose force alone would lower the
+     ridge-regularized linear fit the most (|J0_j^T r|^2 / (sigma_j^2 + ridge), sigma_j
+     the size of node j's response, so deep nodes with broad, smooth responses compete
+     with nodes right under the skin), then refits all chosen forces; up to the target's
+     control-node budget;
+   - ``"group_lasso"``: iteratively reweighted least squares for
+       1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j||      (z_j: the force on node j).
+   The control nodes are then the paper's rule: those whose force magnitude exceeds
+   ``force_threshold_n`` (at most the budget, the strongest kept).
 2. Alternation, per outer iteration k with gamma_f,k = gamma_f * decay^k and likewise
    gamma_m,k:
      - force LM for each target:    E_f = 1/2 ||y - x(f)||^2 + 1/2 gamma_f ||f||^2;
      - material LM, all targets:    E_m = 1/2 ||y - x(p)||^2 + 1/2 gamma_m ||L p||^2,
        p = log of (mu, lambda) relative to the start, E = 60 kPa, nu = 0.4, on the
        optimized tets.
-   x(.) is the full nonlinear equilibrium (not one step). Stops after
-   ``outer_iterations`` or when an outer iteration improves the total cost by less than
-   ``min_relative_progress``.
+   x(.) is the full nonlinear equilibrium (not one step); the state kept is always the
+   equilibrium LM accepted. Stops after ``outer_iterations`` or when an outer iteration
+   improves the total cost by less than ``min_relative_progress`` (an iteration that made
+   it worse is undone). An equilibrium solve that fails beyond recovery stops the run
+   with the previous iteration's state and a ``solver_failed`` status.
 
 Every accepted LM iterate appends a row to the progress log (wall time, stage, target,
 max/mean vertex error in cm, objective), which is the error-against-run-time record.
+With a checkpoint file, the state is saved after the search and after each outer
+iteration, and ``resume`` continues from it (fenics_face.checkpoint).
 """
 from __future__ import annotations
 

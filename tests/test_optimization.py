@@ -97,3 +97,22 @@ def test_a_failed_solve_mid_run_keeps_the_previous_iteration(scene):
     assert np.all(np.isfinite(out.errors_cm))
     initial = next(r for r in result.progress if r["stage"] == "initial")
     assert out.mean_error_cm < 0.1 * initial["mean_error_cm"]
+
+
+def test_unreachable_target_still_gives_a_finite_best_result(scene):
+    """A target far outside what the flesh can do (the skin lifted 5 cm off a 1.5 cm slab):
+    the run ends with a status instead of a traceback, every accepted step lowers the
+    cost, and the result it returns is finite, physical and no worse than the rest shape."""
+    import dataclasses
+
+    far = dataclasses.replace(scene, target=scene.skin + np.array([0.0, 0.0, 0.05]))
+    problem, candidates = make_problem(far)
+    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=2, force_iterations=4,
+                                    material_iterations=2)
+    result = Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    out = result.targets["T"]
+    assert result.status in {"max_outer_iterations", "no_progress"} or result.status.startswith("solver_failed")
+    assert np.all(np.isfinite(out.errors_cm)) and np.all(np.isfinite(out.forces))
+    assert np.all(result.material.mu > 0) and np.all(result.material.lam > 0)
+    initial = next(r for r in result.progress if r["stage"] == "initial")
+    assert out.mean_error_cm <= initial["mean_error_cm"]

@@ -108,7 +108,9 @@ class FaceProblem:
         changed material can take Newton out of its basin, the load is applied in
         increments from rest instead (adaptive: an increment that fails is halved, down
         to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
-        equilibrium): the same equilibrium, reached along a load path.
+        equilibrium): an equilibrium reached along a load path. Near collapse the problem
+        can have several, and the load path may find another than a warm start would;
+        that is why the optimizer keeps the states LM accepted instead of re-solving them.
         """
         self.forward_solves += 1
         result = None

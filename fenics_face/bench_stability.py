@@ -15,7 +15,9 @@ Cases (all SI; meshes are structured boxes split 6 tets per hexahedron):
   downward traction on its tip face, nu = 0.3 ... 0.499, on meshes h, h/2, h/3. The
   tip deflection (mean over the tip face) is compared with the h/3 P1 solution and, when
   scikit-fem is installed, with a P2 linear-elastic solution on the h/2 mesh (locking of
-  P1 tetrahedra near incompressibility).
+  P1 tetrahedra near incompressibility). The h and h/2 meshes are solved again with a P2
+  displacement (``fenics_face.higher_order``, rows ``poisson P2 ...``) against the same
+  reference.
 * ``youngs``: a 0.02 x 0.02 x 0.01 m block clamped at its bottom with a top traction,
   E = 1e2 ... 1e9 Pa; loads scaled with E (2 % nominal strain: the dimensionless
   displacement must not depend on E) and a fixed 0.1 N load.
@@ -271,8 +273,55 @@ def p2_cantilever_tip(n: int, nu: float, E: float = FLESH_E) -> float | None:
     return float(uz.assemble(fb, u=fb.interpolate(u))) / area
 
 
-def poisson_sweep(levels=(3, 6, 9), ratios=POISSON_RATIOS, p2_level: int | None = 6) -> list[Row]:
-    """Cantilever at each nu on meshes (4n, n, n) for n in ``levels``; the last is the reference."""
+def _p2_tip_mean(model, points, tip, u_edges) -> float:
+    """Tip-face mean of u_z for a P2 field: on a straight triangle the mean of a quadratic
+    is the mean of its three edge-midpoint values (the vertex values have weight zero)."""
+    e = model.edge_index(tip.T.ravel(), np.roll(tip, -1, axis=1).T.ravel()).reshape(3, -1)
+    X = points[tip]
+    areas = 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)
+    return float((areas * u_edges[e, 2].mean(axis=0)).sum() / areas.sum())
+
+
+def _p2_cantilever_row(name: str, n: int, nu: float) -> Row:
+    """The nonlinear cantilever with P2 displacement (fenics_face.higher_order) on the
+    (4n, n, n) mesh, the tip load on the vertex nodes as for P1. min_J is that of the
+    vertex displacements (the P1 interpolant)."""
+    from .higher_order import P2FleshModel
+    from .model import Material
+
+    points, tets, fixed, tip = _cantilever(n)
+    row = Row(name)
+    t0 = time.perf_counter()
+    try:
+        model = P2FleshModel(points, tets, Material.uniform(len(tets), FLESH_E, nu))
+        res = model.solve(traction_forces(points, tip, CANTILEVER_LOAD_N), fixed, rtol=RTOL)
+    except SolverError as exc:
+        row.time_s = time.perf_counter() - t0
+        row.outcome = type(exc).__name__
+        row.iterations = max(len(exc.history) - 1, 0)
+        row.residual_N = exc.history[-1] if exc.history else math.nan
+        row.note = str(exc)[:120]
+        return row
+    row.time_s = time.perf_counter() - t0
+    row.iterations, row.residual_N = res.iterations, res.residual_history[-1]
+    if not (np.all(np.isfinite(res.u)) and np.all(np.isfinite(res.u_edges))):
+        row.outcome = "NaN"
+        return row
+    row.outcome = "converged"
+    row.max_disp_m = float(max(np.linalg.norm(res.u, axis=1).max(), np.linalg.norm(res.u_edges, axis=1).max()))
+    row.min_J = float(tet_jacobians(points, tets, res.u).min())
+    row.extra["tip_m"] = _p2_tip_mean(model, points, tip, res.u_edges)
+    row.extra["residual_history"] = list(res.residual_history)
+    return row
+
+
+def poisson_sweep(levels=(3, 6, 9), ratios=POISSON_RATIOS, p2_level: int | None = 6,
+                  p2_levels=None) -> list[Row]:
+    """Cantilever at each nu on meshes (4n, n, n) for n in ``levels``; the last is the reference.
+
+    ``p2_levels`` (default: the two coarsest levels) are solved again with a P2
+    displacement (rows ``poisson P2 ...``), compared with the same P2 linear reference."""
+    p2_levels = tuple(levels[:2]) if p2_levels is None else tuple(p2_levels)
     meshes = {n: _cantilever(n) for n in levels}
     n_ref = levels[-1]
     coarse = meshes[levels[0]][0]
@@ -313,6 +362,21 @@ def poisson_sweep(levels=(3, 6, 9), ratios=POISSON_RATIOS, p2_level: int | None 
                 if n == n_ref:
                     row.error_vs_reference = row.extra["error_vs_p2"]
                     row.reference = f"P2 linear h/{p2_level // levels[0]} tip"
+            row.note = "; ".join(notes)
+        for n in p2_levels:
+            h_mm = 1e3 * CANTILEVER[1][1] / n
+            row = _p2_cantilever_row(f"poisson P2 nu={nu} h={h_mm:.2f}mm", n, nu)
+            rows.append(row)
+            if not row.converged:
+                continue
+            notes = [f"P2 nonlinear; tip {1e3 * row.extra['tip_m']:.4f} mm"]
+            if p2 is not None:
+                row.extra["error_vs_p2"] = abs(row.extra["tip_m"] / p2 - 1.0)
+                row.error_vs_reference = row.extra["error_vs_p2"]
+                row.reference = f"P2 linear h/{p2_level // levels[0]} tip"
+                p1 = level_rows.get(n)
+                if p1 is not None and "error_vs_p2" in p1.extra:
+                    notes.append(f"P1 on this mesh {p1.extra['error_vs_p2']:.3g}")
             row.note = "; ".join(notes)
     return rows
 

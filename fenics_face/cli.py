@@ -123,14 +123,23 @@ def cmd_solve(args) -> int:
     fixed = np.flatnonzero(points[:, axis] <= level)
     if len(fixed) == 0:
         raise InputError("--fix-below", f"no node has {args.fix_below[0]} <= {level} m; nothing is fixed")
-    model = FleshModel(points, tets, Material.uniform(len(tets), args.youngs_modulus_pa, args.poisson_ratio))
+    material = Material.uniform(len(tets), args.youngs_modulus_pa, args.poisson_ratio)
     forces = np.zeros((len(points), 3))
     for x, y, z, fx, fy, fz in args.force or []:
         node = int(np.argmin(np.linalg.norm(points - [x, y, z], axis=1)))
         forces[node] += [fx, fy, fz]
-    solver = QuasiStaticSolver(model, fixed)
-    result = solver.solve(model.to_dofs(forces), rtol=args.rtol, max_iterations=args.max_iterations)
-    u = model.to_nodal(result.u)
+    if args.degree == 2:
+        from .higher_order import P2FleshModel
+
+        # P2 displacement on the same tets (against P1 locking); u is reported at the vertices
+        result = P2FleshModel(points, tets, material).solve(
+            forces, fixed, rtol=args.rtol, max_iterations=args.max_iterations)
+        u = result.u
+    else:
+        model = FleshModel(points, tets, material)
+        solver = QuasiStaticSolver(model, fixed)
+        result = solver.solve(model.to_dofs(forces), rtol=args.rtol, max_iterations=args.max_iterations)
+        u = model.to_nodal(result.u)
     print(f"converged in {result.iterations} Newton iterations, residual {result.residual_history[-1]:.3e} N, "
           f"{result.wall_seconds:.2f} s")
     print(f"largest displacement: {1e3 * np.linalg.norm(u, axis=1).max():.4f} mm")
@@ -239,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poisson-ratio", type=float, default=0.4, help="Poisson's ratio (default 0.4)")
     p.add_argument("--rtol", type=float, default=1e-10, help="relative residual tolerance (default 1e-10)")
     p.add_argument("--max-iterations", type=int, default=50, help="Newton iteration cap (default 50)")
+    p.add_argument("--degree", type=int, choices=(1, 2), default=1,
+                   help="polynomial degree of the displacement: 1 (P1, default) or 2 (P2 on the same tets, "
+                        "far less volumetric locking for nu near 0.5; slower; the output holds the vertex "
+                        "displacements)")
     p.add_argument("--out", help="write the displacement (point data displacement_m) to this mesh file")
     p.set_defaults(func=cmd_solve)
 

@@ -311,3 +311,44 @@ def function(space, name: str = "f") -> dolfinx.fem.Function:
 def function_vector(f: dolfinx.fem.Function):
     """The PETSc (ghosted) vector of a Function; its local array is the owned part."""
     return f.vector
+
+
+# ======================================================================================
+# Higher-order (P2) displacement on the P1 geometry mesh (fenics_face.higher_order).
+# DOLFINx 0.5.2 / basix: a tet's P2 dofs are its 4 vertex dofs (in the cell's vertex =
+# geometry-node order) followed by one dof per edge in the reference edge order below.
+# ======================================================================================
+
+#: Local vertex pairs of the reference tetrahedron's edges 0..5 (basix / UFC order).
+TET_REFERENCE_EDGES = np.array([[2, 3], [1, 3], [1, 2], [0, 3], [0, 2], [0, 1]], dtype=np.int64)
+
+
+def vector_lagrange_space(mesh, degree: int):
+    with _quiet_jit():
+        return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", int(degree)))
+
+
+def cell_geometry_input_nodes(mesh) -> np.ndarray:
+    """(num_local_cells, 4) input node index of each local cell's geometry nodes."""
+    n = mesh.topology.index_map(mesh.topology.dim).size_local
+    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[:n]
+    igi = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
+    return igi[geom]
+
+
+def cell_dof_blocks(V) -> np.ndarray:
+    """(num_local_cells, dofs_per_cell) block dofs of each local cell of V."""
+    n = V.mesh.topology.index_map(V.mesh.topology.dim).size_local
+    per_cell = V.dofmap.dof_layout.num_dofs
+    return np.asarray(V.dofmap.list.array, dtype=np.int64).reshape(-1, per_cell)[:n]
+
+
+def num_blocks(V) -> int:
+    """Number of blocks (nodes of 3 dofs) of V on this rank, owned + ghosts."""
+    im = V.dofmap.index_map
+    return int(im.size_local + im.num_ghosts)
+
+
+def block_coordinates(V) -> np.ndarray:
+    """(num_blocks, 3) coordinates of the interpolation point of each block of V."""
+    return np.asarray(V.tabulate_dof_coordinates(), dtype=np.float64)[:, :3]

@@ -78,10 +78,12 @@ class FleshForms:
     dR_dlam: object     # dR/dlam[v, dm]
 
 
-def flesh_forms(mesh, V, W, u, mu, lam) -> FleshForms:
+def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshForms:
     """The forms of FleshModel for displacement u in V and Lamé fields mu, lam in the DG0
-    space W; shared by the serial model and the MPI-distributed one (fenics_face.parallel)."""
-    dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": 1})
+    space W; shared by the serial model, the MPI-distributed one (fenics_face.parallel)
+    and the P2 model (fenics_face.higher_order, which passes a higher quadrature degree;
+    for P1, grad u is constant per tet and one point is exact)."""
+    dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": int(quadrature_degree)})
     v = ufl.TestFunction(V)
     du = ufl.TrialFunction(V)
     dm = ufl.TrialFunction(W)

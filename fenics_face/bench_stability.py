@@ -162,6 +162,15 @@ def face_mean(points: np.ndarray, tri: np.ndarray, values: np.ndarray) -> np.nda
 RETRY_ITERATIONS = 400
 
 
+def _record_failure(row, exc: SolverError, t0: float) -> None:
+    """Fill ``row`` for a solve that stopped with a named SolverError."""
+    row.time_s = time.perf_counter() - t0
+    row.outcome = type(exc).__name__
+    row.iterations = max(len(exc.history) - 1, 0)
+    row.residual_N = exc.history[-1] if exc.history else math.nan
+    row.note = str(exc)[:120]
+
+
 def _solve_row(name: str, model, fixed: np.ndarray, forces_nodal=None, *, prescribed_nodal=None,
                max_iterations: int = 50, retry: bool = True):
     """Solve once; returns (Row, u_nodal or None). Never lets a raw exception escape.
@@ -180,11 +189,7 @@ def _solve_row(name: str, model, fixed: np.ndarray, forces_nodal=None, *, prescr
         p = None if prescribed_nodal is None else model.to_dofs(prescribed_nodal)
         res = solver.solve(f, prescribed=p, rtol=RTOL, max_iterations=max_iterations)
     except SolverError as exc:
-        row.time_s = time.perf_counter() - t0
-        row.outcome = type(exc).__name__
-        row.iterations = max(len(exc.history) - 1, 0)
-        row.residual_N = exc.history[-1] if exc.history else math.nan
-        row.note = str(exc)[:120]
+        _record_failure(row, exc, t0)
         if retry and isinstance(exc, MaxIterationsReached):
             again, _ = _solve_row(name, model, fixed, forces_nodal, prescribed_nodal=prescribed_nodal,
                                   max_iterations=RETRY_ITERATIONS, retry=False)
@@ -296,11 +301,7 @@ def _p2_cantilever_row(name: str, n: int, nu: float) -> Row:
         model = P2FleshModel(points, tets, Material.uniform(len(tets), FLESH_E, nu))
         res = model.solve(traction_forces(points, tip, CANTILEVER_LOAD_N), fixed, rtol=RTOL)
     except SolverError as exc:
-        row.time_s = time.perf_counter() - t0
-        row.outcome = type(exc).__name__
-        row.iterations = max(len(exc.history) - 1, 0)
-        row.residual_N = exc.history[-1] if exc.history else math.nan
-        row.note = str(exc)[:120]
+        _record_failure(row, exc, t0)
         return row
     row.time_s = time.perf_counter() - t0
     row.iterations, row.residual_N = res.iterations, res.residual_history[-1]

@@ -44,7 +44,7 @@ import numpy as np
 
 from . import compat
 from .errors import InputError
-from .model import Material, _check_mesh, check_material, flesh_forms
+from .model import CompiledFlesh, Material, _check_mesh, flesh_forms
 from .quasi_static import QuasiStaticSolver, _dof_array
 
 #: Quadrature degree of the P2 forms (module docstring: why 4).
@@ -82,7 +82,7 @@ class _P2Solver(QuasiStaticSolver):
         self.free_mask[self.constrained_dofs] = False
 
 
-class P2FleshModel:
+class P2FleshModel(CompiledFlesh):
     """Neo-Hookean tetrahedral flesh with a P2 displacement on the straight P1 mesh.
 
     ``points`` (N, 3) m and ``tets`` (T, 4) as for FleshModel; ``material`` per input tet
@@ -188,37 +188,6 @@ class P2FleshModel:
         if np.any(idx >= len(self._edge_keys)) or np.any(self._edge_keys[np.minimum(idx, len(self._edge_keys) - 1)] != keys):
             raise InputError("edges", "some node pairs are not edges of the mesh")
         return idx
-
-    def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
-        """The 3 dofs of each given input vertex, as a flat array (node-major)."""
-        blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
-        return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
-
-    # ----- state and evaluations (the interface QuasiStaticSolver uses) -----
-    def set_material(self, material: Material) -> None:
-        mu, lam = check_material(material.mu, material.lam, self.num_tets)
-        compat.function_array(self.mu)[self.tet_to_dg0] = mu
-        compat.function_array(self.lam)[self.tet_to_dg0] = lam
-        self.material = Material(mu.copy(), lam.copy())
-
-    def set_displacement(self, u_dofs: np.ndarray) -> None:
-        compat.function_array(self.u)[:] = u_dofs
-        compat.scatter_forward(self.u)
-
-    def displacement(self) -> np.ndarray:
-        return compat.function_array(self.u).copy()
-
-    def energy(self) -> float:
-        return float(compat.assemble_scalar(self.energy_form))
-
-    def assemble_residual(self):
-        return compat.assemble_petsc_vector(self._b, self.residual_form)
-
-    def assemble_tangent(self, bcs=()):
-        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
-
-    def internal_force(self) -> np.ndarray:
-        return self.assemble_residual().getArray().copy()
 
     # ----- the forward solve -----
     def solver(self, fixed_nodes: np.ndarray) -> _P2Solver:

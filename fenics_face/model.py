@@ -95,7 +95,51 @@ def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshF
                       ufl.derivative(residual, mu, dm), ufl.derivative(residual, lam, dm))
 
 
-class FleshModel:
+class CompiledFlesh:
+    """State and evaluations shared by the P1 model and the P2 one (fenics_face.higher_order).
+
+    A subclass sets ``node_to_block``, ``num_tets``, ``tet_to_dg0``, the Functions ``u``,
+    ``mu``, ``lam``, the compiled ``energy_form``, ``residual_form``, ``tangent_form`` and
+    the PETSc vector ``_b`` and matrix ``_K`` they assemble into.
+    """
+
+    def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
+        """The 3 dofs of each given input node, as a flat array (node-major)."""
+        blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
+        return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
+
+    # ----- state -----
+    def set_material(self, material: Material) -> None:
+        mu, lam = check_material(material.mu, material.lam, self.num_tets)
+        compat.function_array(self.mu)[self.tet_to_dg0] = mu
+        compat.function_array(self.lam)[self.tet_to_dg0] = lam
+        self.material = Material(mu.copy(), lam.copy())
+
+    def set_displacement(self, u_dofs: np.ndarray) -> None:
+        compat.function_array(self.u)[:] = u_dofs
+        compat.scatter_forward(self.u)
+
+    def displacement(self) -> np.ndarray:
+        return compat.function_array(self.u).copy()
+
+    # ----- evaluations at the current displacement -----
+    def energy(self) -> float:
+        """Internal elastic energy (J) at the current displacement."""
+        return float(compat.assemble_scalar(self.energy_form))
+
+    def assemble_residual(self):
+        """PETSc vector of internal nodal forces dPi/du (N) at the current displacement."""
+        return compat.assemble_petsc_vector(self._b, self.residual_form)
+
+    def assemble_tangent(self, bcs=()):
+        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
+        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
+
+    def internal_force(self) -> np.ndarray:
+        return self.assemble_residual().getArray().copy()
+
+
+class FleshModel(CompiledFlesh):
     """Neo-Hookean P1 tetrahedral flesh with per-tet mu, lambda in DG0 fields.
 
     Parameters are SI: points in m, Lamé parameters in Pa.
@@ -163,41 +207,6 @@ class FleshModel:
     def to_nodal(self, dofs: np.ndarray) -> np.ndarray:
         """dof array -> (N, 3) nodal vectors in input order."""
         return np.asarray(dofs).reshape(-1, 3)[self.node_to_block]
-
-    def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
-        """The 3 dofs of each given input node, as a flat array (node-major)."""
-        blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
-        return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
-
-    # ----- state -----
-    def set_material(self, material: Material) -> None:
-        mu, lam = check_material(material.mu, material.lam, self.num_tets)
-        compat.function_array(self.mu)[self.tet_to_dg0] = mu
-        compat.function_array(self.lam)[self.tet_to_dg0] = lam
-        self.material = Material(mu.copy(), lam.copy())
-
-    def set_displacement(self, u_dofs: np.ndarray) -> None:
-        compat.function_array(self.u)[:] = u_dofs
-        compat.scatter_forward(self.u)
-
-    def displacement(self) -> np.ndarray:
-        return compat.function_array(self.u).copy()
-
-    # ----- evaluations at the current displacement -----
-    def energy(self) -> float:
-        """Internal elastic energy (J) at the current displacement."""
-        return float(compat.assemble_scalar(self.energy_form))
-
-    def assemble_residual(self):
-        """PETSc vector of internal nodal forces dPi/du (N) at the current displacement."""
-        return compat.assemble_petsc_vector(self._b, self.residual_form)
-
-    def assemble_tangent(self, bcs=()):
-        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
-        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
-
-    def internal_force(self) -> np.ndarray:
-        return self.assemble_residual().getArray().copy()
 
     def tangent_scipy(self) -> scipy.sparse.csr_matrix:
         return compat.petsc_to_scipy(self.assemble_tangent())

@@ -34,9 +34,13 @@ def test_summary_has_the_table1_fields(demo_out):
     assert 10.0 < summary["mesh"]["size_cm"] < 16.0            # the patch is about 13 cm across
     names = [t["name"] for t in summary["targets"]]
     assert names == ["Smile", "Frown"]
-    caps = {"Smile": 130, "Frown": 53}                           # meshes/ict_mouth.toml
+    # the search must find control nodes, and never more than the scene's budget per target
+    from fenics_face.scene import load_scene
+
+    opt = load_scene(REPO / "meshes" / "ict_mouth.toml").optimization
     for t in summary["targets"]:
-        assert 1 <= t["control_nodes"] <= caps[t["name"]]
+        cap = opt["max_control_nodes_by_target"].get(t["name"], opt["max_control_nodes"])
+        assert 1 <= t["control_nodes"] <= cap
         assert 0.0 < t["mean_error_cm"] < t["max_error_cm"]
     assert summary["wall_seconds"] > 0
 

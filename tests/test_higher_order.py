@@ -79,6 +79,8 @@ def test_affine_patch_test_nonlinear(box):
     u_exact = points @ A.T
     boundary = box_boundary_nodes(points)
     res = m.solve(None, boundary, prescribed_nodal=u_exact)
+    # the affine field is not the start (rest), so Newton must step; quadratic convergence
+    # from rest on this small strain takes a handful of steps
     assert 1 <= res.iterations <= 6
     scale = np.abs(u_exact).max()
     assert np.abs(res.u - u_exact).max() < 1e-10 * scale

@@ -80,7 +80,7 @@ def test_distributed_model_in_process_single_rank():
     from fenics_face.errors import InputError
 
     if MPI.COMM_WORLD.size != 1:
-        pytest.skip("run by pytest in one process")
+        pytest.skip("checks the single-rank path; pytest itself is running under mpirun here")
     prob = parallel.selftest_problem(cells=(3, 3, 2), num_skin=30)
     model = parallel.DistributedFleshModel(prob["points"], prob["tets"], prob["mu"], prob["lam"])
     nodal = np.arange(3 * len(prob["points"]), dtype=float).reshape(-1, 3)

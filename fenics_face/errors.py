@@ -44,3 +44,7 @@ class LineSearchFailed(SolverError):
 
 class MaxIterationsReached(SolverError):
     """The iteration cap was hit before the residual reached its tolerance."""
+
+
+class NewtonStalled(SolverError):
+    """The residual stopped falling (a solve asked to give up early when it does)."""

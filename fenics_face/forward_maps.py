@@ -10,9 +10,21 @@ with K the tangent at the converged u, D = d obs/du (sampling operator B and, wh
 the normals' Jacobian) and dR/dp from the UFL material derivative. Both reuse the MUMPS
 factorization of K kept from the converged solve: no refactorization per product.
 
+Displacement control (``displacement_map``; the optimizer's ``control_mode =
+"displacement"``): the control nodes are held at displacements d instead of pushed by
+forces; the free nodes find their equilibrium, and the forces are the reactions at the
+control nodes, f(d) = R_c(u(d)). With K_ff, K_fc the free/control blocks of the tangent,
+
+    du_f/dd = -K_ff^-1 K_fc,     df/dd = K_cc + K_cf du_f/dd,
+
+from the same kept factorization. It reaches the same equilibria as force control (each
+d has its f), but a point force that drives a node towards collapse is a limit point for
+force control (a small change of f, a large change of u: Newton fails, LM stalls) and
+not for displacement control; and playback drives exactly these displacements.
+
 The optimizer works in scaled, dimensionless variables: residuals are divided by
 ``length_scale * sqrt(n_skin_vertices)`` (so half the squared norm is half the mean
-squared error in units of length_scale^2), forces by ``force_scale`` (N), and materials
+squared error in units of length_scale^2), forces by ``force_scale`` (N), held displacements by ``length_scale`` (m), and materials
 are p = (log(mu / mu_0), log(lambda / lambda_0)) on the optimized tets (mu_0, lambda_0
 the initial material), which keeps them positive and is zero at the start.
 """
@@ -44,6 +56,7 @@ class TargetState:
     control_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     u: np.ndarray | None = None           # last equilibrium (dof array, m)
     result: SolveResult | None = None     # solve at the current parameters
+    held: bool = False                    # control nodes held at u (displacement control), forces their reactions
 
 
 class FaceProblem:
@@ -52,12 +65,18 @@ class FaceProblem:
     def __init__(self, model: FleshModel, solver: QuasiStaticSolver, observation: SkinObservation,
                  targets: dict[str, np.ndarray], *, optimized_tets: np.ndarray,
                  length_scale: float = 1e-3, force_scale: float | None = None,
-                 newton_rtol: float = 1e-10, newton_max_iterations: int = 25):
+                 newton_rtol: float = 1e-10, newton_max_iterations: int = 25,
+                 trial_stall_window: int = 8):
         self.model = model
         self.solver = solver
         self.obs = observation
         self.newton_rtol = newton_rtol
         self.newton_max_iterations = int(newton_max_iterations)
+        # An optimizer's trial point that is a good step converges from its predictor in a
+        # few quadratic Newton iterations; near collapse Newton wanders for its whole cap
+        # instead. A trial solve whose residual has not halved over this many iterations
+        # is a step too long: it is rejected at once, and LM takes a shorter one.
+        self.trial_stall_window = int(trial_stall_window)
         self.length_scale = float(length_scale)
         self.residual_scale = 1.0 / (self.length_scale * np.sqrt(observation.num_vertices))
         if force_scale is None:
@@ -78,6 +97,7 @@ class FaceProblem:
             for name, pos in targets.items()}
         self.newton_iterations = 0
         self.forward_solves = 0
+        self._held_solvers: dict[bytes, QuasiStaticSolver] = {}
         self._last_evaluation: dict = {}
 
     def accept_last_evaluation(self, target: TargetState | None = None) -> None:
@@ -91,12 +111,23 @@ class FaceProblem:
             target.u, target.result, target.forces = result.u, result, forces
             return
         for t, result in zip(self.targets.values(), self._last_evaluation[MATERIALS]):
-            t.u, t.result = result.u, result
+            self._adopt(t, result)
+
+    def _adopt(self, target: TargetState, result: SolveResult) -> None:
+        """``result`` becomes the target's state at unchanged forces (or, held, unchanged
+        control displacements: then the forces are the new reactions)."""
+        target.u, target.result = result.u, result
+        if target.held:
+            target.forces = self.reaction_forces(result.u, self.control_dofs(target.control_nodes))
 
     # ------------------------------------------------------------------ basics
-    def solve_target(self, target: TargetState, forces: np.ndarray,
-                     predictor: np.ndarray | None = None, *, robust: bool = False) -> SolveResult:
+    def solve_target(self, target: TargetState, forces: np.ndarray | None,
+                     predictor: np.ndarray | None = None, *, robust: bool = False,
+                     held: np.ndarray | None = None) -> SolveResult:
         """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
+
+        ``held``: a dof array (m) of the displacements at which the target's control nodes
+        are held (displacement control; ``forces`` is then None).
 
         ``predictor``: a first-order guess of the change from the last u (the tangent's
         response to the change of forces or materials, from the kept factorization); Newton
@@ -104,7 +135,7 @@ class FaceProblem:
 
         From a warm start a failed Newton solve raises (an optimizer's trial point far from
         the last one: the optimizer rejects it and takes a shorter step), unless
-        ``robust``. From rest (no last u), or with ``robust``, where large point forces or a
+        ``robust``; such a trial solve gives up as soon as it stalls (``trial_stall_window``). From rest (no last u), or with ``robust``, where large point forces or a
         changed material can take Newton out of its basin, the load is applied in
         increments from rest instead (adaptive: an increment that fails is halved, down
         to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
@@ -113,34 +144,40 @@ class FaceProblem:
         that is why the optimizer keeps the states LM accepted instead of re-solving them.
         """
         self.forward_solves += 1
+        solver = self.solver if held is None else self.held_solver(target.control_nodes)
         result = None
+        stall = None if robust or target.u is None else self.trial_stall_window
         if predictor is not None and target.u is not None:
             try:
-                result = self.solver.solve(forces, u0=target.u + predictor, rtol=self.newton_rtol,
-                                           max_iterations=self.newton_max_iterations)
+                result = solver.solve(forces, u0=target.u + predictor, prescribed=held,
+                                      rtol=self.newton_rtol, max_iterations=self.newton_max_iterations,
+                                      stall_window=stall)
             except (SolverError, InputError):   # InputError: a non-finite predictor
                 result = None
         if result is None:
             try:
-                result = self.solver.solve(forces, u0=target.u, rtol=self.newton_rtol,
-                                           max_iterations=self.newton_max_iterations)
+                result = solver.solve(forces, u0=target.u, prescribed=held, rtol=self.newton_rtol,
+                                      max_iterations=self.newton_max_iterations, stall_window=stall)
             except SolverError:
                 if target.u is not None and not robust:
                     raise
-                result = self._solve_by_load_steps(forces)
+                result = self._solve_by_load_steps(solver, forces, held)
         self.newton_iterations += result.iterations
         return result
 
     MAX_LOAD_HALVINGS = 6
 
-    def _solve_by_load_steps(self, forces: np.ndarray) -> SolveResult:
+    def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
+                             held: np.ndarray | None) -> SolveResult:
+        """The load (forces and held displacements together) in increments from rest."""
         done, step, u = 0.0, 0.5, None
         iterations = 0
         while True:
             trial = min(1.0, done + step)
             try:
-                result = self.solver.solve(trial * forces, u0=u, rtol=self.newton_rtol,
-                                           max_iterations=self.newton_max_iterations)
+                result = solver.solve(None if forces is None else trial * forces, u0=u,
+                                      prescribed=None if held is None else trial * held,
+                                      rtol=self.newton_rtol, max_iterations=self.newton_max_iterations)
             except SolverError:
                 step *= 0.5
                 if step < 0.5 ** self.MAX_LOAD_HALVINGS:
@@ -161,6 +198,33 @@ class FaceProblem:
 
     def control_dofs(self, nodes: np.ndarray) -> np.ndarray:
         return self.model.node_dofs(nodes)
+
+    def held_solver(self, nodes: np.ndarray) -> QuasiStaticSolver:
+        """The solver with ``nodes`` held (prescribed) besides the fixed ones (cached)."""
+        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        key = nodes.tobytes()
+        if key not in self._held_solvers:
+            if np.any(~self.solver.free_mask[self.control_dofs(nodes)]):
+                raise InputError("control nodes", "a control node is also fixed")
+            self._held_solvers[key] = QuasiStaticSolver(
+                self.model, np.concatenate([self.solver.constrained_nodes, nodes]))
+        return self._held_solvers[key]
+
+    def held_displacements(self, target: TargetState) -> np.ndarray:
+        """Dof array (m): the target's current u on its control nodes, zero elsewhere."""
+        dofs = self.control_dofs(target.control_nodes)
+        d = np.zeros(self.model.num_dofs)
+        d[dofs] = target.u[dofs]
+        return d
+
+    def reaction_forces(self, u: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+        """Dof array (N): the internal forces at ``dofs`` in state u, zero elsewhere: the
+        forces that hold nodes there (at an equilibrium of the other nodes)."""
+        self.model.set_displacement(u)
+        r = self.model.assemble_residual().getArray()
+        f = np.zeros(self.model.num_dofs)
+        f[dofs] = r[dofs]
+        return f
 
     # ------------------------------------------------------------------ materials
     def material_parameters(self) -> np.ndarray:
@@ -214,12 +278,73 @@ class FaceProblem:
 
         return residual, jacobian, forces_of
 
-    # ------------------------------------------------------------------ material map
-    def material_map(self):
-        """(residual, jacobian) callables of p (all targets stacked) for LM (operator J)."""
-        targets = list(self.targets.values())
+    # ------------------------------------------------------------------ displacement map
+    def displacement_map(self, target: TargetState, nodes: np.ndarray, gamma_f: float):
+        """(residual, jacobian) of z = d / length_scale, the held displacements of ``nodes``,
+        for LM (dense J). The residual is [scaled skin residual; sqrt(gamma_f) f(z) /
+        force_scale] with f the reactions, so that half its squared norm is the paper's E_f."""
+        dofs = self.control_dofs(nodes)
+        solver = self.held_solver(nodes)
+        weight = float(np.sqrt(gamma_f))
         state = {}
-        constrained = self.solver.constrained_dofs
+
+        def held_of(z):
+            d = np.zeros(self.model.num_dofs)
+            d[dofs] = self.length_scale * np.asarray(z, dtype=float)
+            return d
+
+        def residual(z):
+            predictor = state["X"] @ (z - state["z"]) if "X" in state else None
+            try:
+                result = self.solve_target(target, None, predictor, robust="result" not in state,
+                                           held=held_of(z))
+            except SolverError:
+                if "result" not in state:     # the start point itself: nothing to fall back on
+                    raise
+                return np.full(self.obs.size + len(dofs), np.nan)   # LM rejects the step
+            f = self.reaction_forces(result.u, dofs)
+            state["result"] = result
+            self._last_evaluation[target.name] = (result, f)
+            return np.concatenate([self.scaled_residual(target, result.u), weight * f[dofs] / self.force_scale])
+
+        def jacobian(z):
+            result = state["result"]
+            target.u, target.result, target.forces = result.u, result, self._last_evaluation[target.name][1]
+            self.model.set_displacement(result.u)
+            K = self.model.tangent_scipy()
+            K_c = K[dofs].toarray()                     # rows of the held dofs = columns (K symmetric)
+            rhs = -K_c.T
+            rhs[solver.constrained_dofs] = 0.0
+            X = result.factorization().solve_many(rhs)  # du/dd: -K_ff^-1 K_fc on the free dofs
+            X[dofs, np.arange(len(dofs))] = 1.0
+            X *= self.length_scale
+            state["X"], state["z"] = X, np.array(z, dtype=float)
+            D = self.obs.jacobian(result.u)
+            return np.vstack([self.residual_scale * np.asarray(D @ X),
+                              (weight / self.force_scale) * (K_c @ X)])
+
+        return residual, jacobian, held_of
+
+    # ------------------------------------------------------------------ material map
+    def material_map(self, gamma_f: float = 0.0):
+        """(residual, jacobian) callables of p (all targets stacked) for LM (operator J).
+
+        Per target the residual is its scaled skin residual, followed for a held target by
+        sqrt(gamma_f) f(p) / force_scale: its reactions change with the material, and they
+        are part of E_f, so the material step must see them (a free target's forces are
+        fixed here)."""
+        targets = list(self.targets.values())
+        weight = float(np.sqrt(gamma_f))
+        state = {}
+
+        def part(t, u):
+            r = self.scaled_residual(t, u)
+            if not t.held:
+                return r
+            dofs = self.control_dofs(t.control_nodes)
+            return np.concatenate([r, (weight / self.force_scale) * self.reaction_forces(u, dofs)[dofs]])
+
+        sizes = [self.obs.size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
 
         def residual(p):
             self.model.set_material(self.material_from_parameters(p))
@@ -227,15 +352,19 @@ class FaceProblem:
             blocks = state.get("blocks")
             for i, t in enumerate(targets):
                 # first-order predictor from the last Jacobian: du = -K^-1 dR/dp (p - p_accepted)
-                predictor = None if blocks is None else -blocks[i][0].solve(blocks[i][1] @ (p - state["p"]))
+                predictor = None if blocks is None else blocks[i].response(p - state["p"])
                 try:
-                    result = self.solve_target(t, t.forces, predictor, robust="results" not in state)
+                    if t.held:
+                        result = self.solve_target(t, None, predictor, robust="results" not in state,
+                                                   held=self.held_displacements(t))
+                    else:
+                        result = self.solve_target(t, t.forces, predictor, robust="results" not in state)
                 except SolverError:
                     if "results" not in state:     # the start point itself: nothing to fall back on
                         raise
-                    return np.full(self.obs.size * len(targets), np.nan)   # LM rejects the step
+                    return np.full(sum(sizes), np.nan)   # LM rejects the step
                 results.append(result)
-                parts.append(self.scaled_residual(t, result.u))
+                parts.append(part(t, result.u))
             state["results"] = results
             self._last_evaluation[MATERIALS] = results
             return np.concatenate(parts)
@@ -245,29 +374,66 @@ class FaceProblem:
             mu, lam = self.model.material.mu[ot], self.model.material.lam[ot]
             blocks = []
             for t, result in zip(targets, state["results"]):
-                t.u, t.result = result.u, result
+                self._adopt(t, result)
+                solver = self.held_solver(t.control_nodes) if t.held else self.solver
                 self.model.set_displacement(result.u)
                 dmu, dlam = self.model.material_sensitivities()
                 G = scipy.sparse.hstack([dmu[:, ot] @ scipy.sparse.diags(mu),
                                          dlam[:, ot] @ scipy.sparse.diags(lam)]).tocsr()
-                G = _zero_rows(G, constrained)
                 D = (self.residual_scale * self.obs.jacobian(result.u)).tocsr()
-                blocks.append((result.factorization(), G, D))
+                held = None
+                if t.held:
+                    dofs = self.control_dofs(t.control_nodes)
+                    held = (self.model.tangent_scipy()[dofs].tocsr(), G[dofs], weight / self.force_scale)
+                blocks.append(_MaterialLinearization(result.factorization(), _zero_rows(G, solver.constrained_dofs),
+                                                     D, solver.constrained_dofs, held))
             state["blocks"], state["p"] = blocks, np.array(p, dtype=float)
-            m_each = self.obs.size
+            offsets = np.concatenate([[0], np.cumsum(sizes)])
 
             def matvec(v):
-                return np.concatenate([-(D @ fact.solve(G @ v)) for fact, G, D in blocks])
+                return np.concatenate([b.matvec(v) for b in blocks])
 
             def rmatvec(w):
-                out = np.zeros(len(p))
-                for i, (fact, G, D) in enumerate(blocks):
-                    out -= G.T @ fact.solve(D.T @ w[i * m_each:(i + 1) * m_each])
-                return out
+                return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
 
-            return JacobianOperator((m_each * len(blocks), len(p)), matvec, rmatvec)
+            return JacobianOperator((int(offsets[-1]), len(p)), matvec, rmatvec)
 
         return residual, jacobian
+
+
+class _MaterialLinearization:
+    """One target's d(residual)/dp at an equilibrium, as products.
+
+    du/dp = -K^-1 G (G = dR/dp with the constrained rows zeroed, K the kept factorization);
+    the skin part is D du/dp; a held target adds its reactions' derivative
+    df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs)."""
+
+    def __init__(self, fact, G, D, constrained, held):
+        self.fact, self.G, self.D, self.constrained, self.held = fact, G, D, constrained, held
+
+    def response(self, v: np.ndarray) -> np.ndarray:
+        return -self.fact.solve(self.G @ v)
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        du = self.response(v)
+        skin = self.D @ du
+        if self.held is None:
+            return skin
+        K_c, G_c, w = self.held
+        return np.concatenate([skin, w * (G_c @ v + K_c @ du)])
+
+    def rmatvec(self, w: np.ndarray) -> np.ndarray:
+        m = self.D.shape[0]
+        rhs = self.D.T @ w[:m]
+        out = np.zeros(self.G.shape[1])
+        if self.held is not None:
+            K_c, G_c, weight = self.held
+            a = weight * w[m:]
+            out += G_c.T @ a
+            back = K_c.T @ a
+            back[self.constrained] = 0.0
+            rhs = rhs + back
+        return out - self.G.T @ self.fact.solve(rhs)
 
 
 def _unit_columns(n: int, dofs: np.ndarray, scale: float) -> np.ndarray:

@@ -25,7 +25,10 @@ augmented system [J; Γ; √λ I] δ = −[r; Γx; 0], never by forming JᵀJ:
 
 The damping follows Nielsen's rule: with gain ratio ρ = actual / predicted reduction,
 a step with ρ > 0 is accepted and λ ← λ·max(1/3, 1 − (2ρ − 1)³), ν ← 2; otherwise
-λ ← λ·ν, ν ← 2ν.  A trial point whose residual is non-finite is a rejected step.
+λ ← λ·ν, ν ← 2ν.  A trial point whose residual is non-finite is a rejected step; it
+marks how far the residual can be evaluated at all (for a forward map, a solve that
+failed), so the first step accepted after such a failure keeps its damping instead of
+shrinking it (Nielsen's shrink would propose the failing step length again at once).
 
 Call-order contract (callers rely on it to reuse a forward solve):
 ``jacobian(x) is called only right after residual(x) was evaluated at that same x``.
@@ -424,6 +427,7 @@ def levenberg_marquardt(
         entry["damping"] = damping
     nu = 2.0
     damping_at_accept = damping
+    failed_since_accept = False
     if not status and callback is not None and callback(dict(entry)) is True:
         status, message = "callback_stop", "callback requested a stop at the start point"
 
@@ -474,6 +478,8 @@ def levenberg_marquardt(
                 rho = actual / predicted
         elif r_new.shape != (m,):
             raise ValueError(f"residual(x) must return shape {(m,)}, got {r_new.shape}")
+        else:
+            failed_since_accept = True
 
         if rho > 0.0:
             cost_before = cost
@@ -492,7 +498,9 @@ def levenberg_marquardt(
             else:
                 products += model.jacobian_products
                 model = linearize()
-            damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            if not failed_since_accept:
+                damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            failed_since_accept = False
             nu = 2.0
             damping_at_accept = damping
             if callback is not None and callback(dict(entry)) is True and not status:

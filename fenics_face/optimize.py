@@ -15,6 +15,10 @@
 2. Alternation, per outer iteration k with gamma_f,k = gamma_f * decay^k and likewise
    gamma_m,k:
      - force LM for each target:    E_f = 1/2 ||y - x(f)||^2 + 1/2 gamma_f ||f||^2;
+       with ``control_mode = "displacement"`` the unknowns are the control nodes'
+       displacements d instead and f = f(d) their reactions (the same E_f; see
+       fenics_face.forward_maps): the control nodes are held while the materials change,
+       as playback holds them;
      - material LM, all targets:    E_m = 1/2 ||y - x(p)||^2 + 1/2 gamma_m ||L p||^2,
        p = log of (mu, lambda) relative to the start, E = 60 kPa, nu = 0.4, on the
        optimized tets.
@@ -57,6 +61,7 @@ class OptimizationSettings:
     max_control_nodes: int | None = None   # cap on control nodes per target
     max_control_nodes_by_target: dict = field(default_factory=dict)  # per-target caps (override)
     control_search: str = "greedy"         # "greedy" (group OMP) or "group_lasso" (IRLS)
+    control_mode: str = "force"            # "force" (the paper's unknowns) or "displacement" (held control nodes)
     search_batch: int = 10                 # candidates added per greedy round
     search_normalized: bool = True         # greedy score relative to each node's response norm
     search_ridge: float = 1e-4             # ridge of the search's linear fits (scaled units, like gamma_f)
@@ -98,6 +103,9 @@ class OptimizationSettings:
         if self.control_search not in ("greedy", "group_lasso"):
             raise InputError(f"{source} control_search",
                              f"{self.control_search!r} is not a known search (known: 'greedy', 'group_lasso')")
+        if self.control_mode not in ("force", "displacement"):
+            raise InputError(f"{source} control_mode",
+                             f"{self.control_mode!r} is not a known mode (known: 'force', 'displacement')")
         if isinstance(self.search_batch, bool) or not isinstance(self.search_batch, int) or self.search_batch < 1:
             raise InputError(f"{source} search_batch", f"{self.search_batch!r} must be an integer >= 1")
 
@@ -306,24 +314,31 @@ class Optimizer:
 
     # ----------------------------------------------------------------- step 2
     def fit_forces(self, target: TargetState, z0: np.ndarray, gamma_f: float, outer: int) -> np.ndarray:
-        residual, jacobian, forces_of = self.p.force_map(target, target.control_nodes)
+        """E_f for one target: LM over its scaled forces, or held displacements (the
+        regularization then sits in the residual, since f(d) is not linear)."""
+        if target.held:
+            residual, jacobian, _ = self.p.displacement_map(target, target.control_nodes, gamma_f)
+            regularization = None
+        else:
+            residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
+            regularization = math.sqrt(gamma_f) if gamma_f > 0 else None
         stage = f"forces[{outer}]"
 
         def callback(h):      # LM accepted the point it evaluated last
             self.p.accept_last_evaluation(target)
             self._record(stage, target, target.u, h["cost"])
 
-        res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0,
-                                  regularization=math.sqrt(gamma_f) if gamma_f > 0 else None,
+        res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0, regularization=regularization,
                                   max_iterations=self.s.force_iterations, callback=callback)
         self.log(f"  forces {target.name} (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status})")
         return res.x
 
-    def fit_materials(self, gamma_m: float, outer: int) -> float:
+    def fit_materials(self, gamma_m: float, outer: int, gamma_f: float = 0.0) -> float:
+        """E_m, all targets together (held targets add their gamma_f reaction term)."""
         p = self.p
         ot_tets = p.model.tets[p.optimized_tets]
         L = material_smoothness(ot_tets)
-        residual, jacobian = p.material_map()
+        residual, jacobian = p.material_map(gamma_f)
         p_init = p.material_parameters()
         bound = math.log(self.s.material_bound)
         targets = list(p.targets.values())
@@ -391,6 +406,7 @@ class Optimizer:
             t.control_nodes = saved["control_nodes"].astype(np.int64)
             t.forces, z_of[t.name] = saved["forces"].copy(), saved["z"].copy()
             t.u = saved["u"].copy() if saved["u"].size else None
+            t.held = self.s.control_mode == "displacement"
         self.progress = list(cp.progress)
         self._t0 = time.perf_counter() - cp.elapsed_seconds
         self.log(f"resuming from {self.checkpoint}: {cp.outer_done} outer iteration(s) done"
@@ -421,7 +437,14 @@ class Optimizer:
             t.forces = np.zeros(p.model.num_dofs)
             t.forces[p.control_dofs(t.control_nodes)] = p.force_scale * z_of[t.name]
             t.u = None
-            self._record("control_search", t, rest_fact.solve(t.forces), float("nan"))
+            u_linear = rest_fact.solve(t.forces)
+            if self.s.control_mode == "displacement":
+                # hold the control nodes where the fitted forces put them (the nonlinear
+                # equilibrium: a warm start for the held solves)
+                t.u = p.solve_target(t, t.forces, robust=True).u
+                t.held = True
+                z_of[t.name] = t.u[p.control_dofs(t.control_nodes)] / p.length_scale
+            self._record("control_search", t, u_linear, float("nan"))
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
 
@@ -446,7 +469,7 @@ class Optimizer:
                     for t in p.targets.values():
                         z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
                     if s.optimize_materials and len(p.optimized_tets):
-                        self.fit_materials(gamma_m, k)
+                        self.fit_materials(gamma_m, k, gamma_f)
                 except SolverError as exc:
                     # keep the best state so far (the one this iteration started from)
                     z_of = self._restore_snapshot(kept)
@@ -476,7 +499,13 @@ class Optimizer:
         outcomes = {}
         for t in p.targets.values():
             if t.u is None:    # resumed after the search only: no equilibrium yet
-                t.u = p.solve_target(t, t.forces, robust=True).u
+                if t.held:
+                    held = np.zeros(p.model.num_dofs)
+                    held[p.control_dofs(t.control_nodes)] = p.length_scale * z_of[t.name]
+                    t.u = p.solve_target(t, None, robust=True, held=held).u
+                    t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))
+                else:
+                    t.u = p.solve_target(t, t.forces, robust=True).u
             dofs = p.control_dofs(t.control_nodes)
             pos = p.skin_positions(t.u)
             outcomes[t.name] = TargetOutcome(

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import compat
-from .errors import InputError, LineSearchFailed, MaxIterationsReached, NewtonDiverged
+from .errors import InputError, LineSearchFailed, MaxIterationsReached, NewtonStalled, NewtonDiverged
 from .linear_solver import Factorization
 from .model import FleshModel
 
@@ -83,7 +83,7 @@ class QuasiStaticSolver:
 
     def solve(self, forces: np.ndarray | None = None, *, u0: np.ndarray | None = None,
               prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 0.0,
-              max_iterations: int = 50) -> SolveResult:
+              max_iterations: int = 50, stall_window: int | None = None) -> SolveResult:
         """Equilibrium for dof-array forces (N) and prescribed constrained displacements (m).
 
         ``u0`` warm-starts Newton (its constrained entries are overwritten by ``prescribed``).
@@ -91,6 +91,11 @@ class QuasiStaticSolver:
         the norm of the internal forces at the current iterate (reactions included); both
         scale with the load, so tiny loads are solved as accurately as large ones. With no
         load at all the rest state is returned at once.
+
+        ``stall_window``: give up (NewtonStalled) when the residual has not halved over that
+        many iterations. Converging Newton halves it every iteration or two; near a limit
+        point or through collapsing tets it wanders instead, and an optimizer's trial point
+        is better rejected at once than after the whole cap.
         """
         t0 = time.perf_counter()
         n = self.model.num_dofs
@@ -120,6 +125,10 @@ class QuasiStaticSolver:
                 return SolveResult(u, it, history, time.perf_counter() - t0, self)
             if it == max_iterations:
                 break
+            if stall_window is not None and it >= stall_window and r_norm > 0.5 * history[-1 - stall_window]:
+                raise NewtonStalled(
+                    f"Newton stalled: the residual {r_norm:.3e} N did not halve over {stall_window} "
+                    f"iterations", history)
             du = self._direction(r)
             u = self._line_search(u, du, r, f, history)
         raise MaxIterationsReached(

@@ -123,6 +123,54 @@ def create_petsc_vector(form):
     return dolfinx.fem.petsc.create_vector(form)
 
 
+def block_coupling_graph(V) -> scipy.sparse.csr_matrix:
+    """Serial (num_blocks x num_blocks) CSR pattern (sorted, values 1) of the block (node)
+    dofs of V that share a cell: the block sparsity of any bilinear form on V x V."""
+    cells = np.asarray(V.dofmap.list.array, dtype=np.int64).reshape(-1, V.dofmap.dof_layout.num_dofs)
+    n = num_blocks(V)
+    per_cell = cells.shape[1]
+    rows = np.repeat(cells, per_cell, axis=1).ravel()
+    cols = np.tile(cells, (1, per_cell)).ravel()
+    graph = scipy.sparse.csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
+    graph.sum_duplicates()
+    graph.sort_indices()
+    graph.data[:] = 1
+    return graph
+
+
+def create_constrained_symmetric_matrix(V, graph: scipy.sparse.csr_matrix,
+                                        constrained_blocks: np.ndarray) -> PETSc.Mat:
+    """A serial symmetric block matrix (PETSc SBAIJ, block size that of V, upper triangle
+    stored) for a symmetric bilinear form on V x V assembled with Dirichlet conditions on
+    ``constrained_blocks``, whose rows and columns are then identity.
+
+    Its pattern is ``graph`` (block_coupling_graph(V)) without the couplings of a
+    constrained block to any other block: those entries are zero after the Dirichlet
+    conditions, and dropping them from the pattern (rather than storing zeros) keeps
+    them out of the sparse factorization. The matrix ignores insertions outside this
+    pattern and below the diagonal, so the ordinary DOLFINx assembly (blocked insertion)
+    fills it; see assemble_petsc_matrix.
+    """
+    n = graph.shape[0]
+    bs = V.dofmap.index_map_bs
+    constrained = np.zeros(n, dtype=bool)
+    constrained[np.asarray(constrained_blocks, dtype=np.int64)] = True
+    upper = scipy.sparse.triu(graph, format="coo")
+    keep = ~(constrained[upper.row] | constrained[upper.col]) | (upper.row == upper.col)
+    pattern = scipy.sparse.csr_matrix((upper.data[keep], (upper.row[keep], upper.col[keep])), shape=(n, n))
+    pattern.sort_indices()
+    A = PETSc.Mat().createSBAIJ((bs * n, bs * n), bs, comm=PETSc.COMM_SELF,
+                                csr=(pattern.indptr.astype(PETSc.IntType),
+                                     pattern.indices.astype(PETSc.IntType)))
+    lgmap = PETSc.LGMap().create(np.arange(n, dtype=PETSc.IntType), bsize=bs, comm=PETSc.COMM_SELF)
+    A.setLGMap(lgmap, lgmap)
+    A.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATIONS, False)
+    A.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
+    A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    A.assemble()
+    return A
+
+
 def assemble_petsc_matrix(A, form, bcs=(), diagonal: float = 1.0):
     A.zeroEntries()
     dolfinx.fem.petsc.assemble_matrix(A, form, bcs=list(bcs), diagonal=diagonal)

@@ -103,6 +103,8 @@ class CompiledFlesh:
     the PETSc vector ``_b`` and matrix ``_K`` they assemble into.
     """
 
+    _block_graph = None  # block coupling pattern of V, made on first use
+
     def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
         """The 3 dofs of each given input node, as a flat array (node-major)."""
         blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
@@ -137,6 +139,21 @@ class CompiledFlesh:
 
     def internal_force(self) -> np.ndarray:
         return self.assemble_residual().getArray().copy()
+
+    # ----- the tangent of a constrained solve -----
+    def constrained_tangent_matrix(self, constrained_blocks: np.ndarray):
+        """A new PETSc matrix for the tangent with the given blocks (nodes) constrained:
+        symmetric block storage without the (zero) couplings of constrained blocks, which
+        assembles and factors about twice as fast as the full matrix of assemble_tangent.
+        Fill it with assemble_tangent_into(A, bcs) (bcs on the same blocks)."""
+        if self._block_graph is None:
+            self._block_graph = compat.block_coupling_graph(self.V)
+        return compat.create_constrained_symmetric_matrix(self.V, self._block_graph, constrained_blocks)
+
+    def assemble_tangent_into(self, A, bcs):
+        """The tangent (N/m) at the current displacement, assembled into a matrix from
+        constrained_tangent_matrix (bc rows/cols -> identity)."""
+        return compat.assemble_petsc_matrix(A, self.tangent_form, bcs)
 
 
 class FleshModel(CompiledFlesh):

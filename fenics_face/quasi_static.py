@@ -43,8 +43,7 @@ class SolveResult:
         """
         if self._factorization is None:
             self._solver.model.set_displacement(self.u)
-            K = self._solver.model.assemble_tangent(self._solver.bcs)
-            self._factorization = Factorization(K)
+            self._factorization = Factorization(self._solver.assemble_tangent(), copy=False)
         return self._factorization
 
 
@@ -66,8 +65,10 @@ class QuasiStaticSolver:
         self.bcs = [compat.dirichlet_bc_blocks(model.V, blocks, zero)]
         self.free_mask = np.ones(model.num_dofs, dtype=bool)
         self.free_mask[self.constrained_dofs] = False
-        # One factorization object for all Newton steps: the tangent keeps its sparsity
-        # pattern, so MUMPS redoes only the numerical factorization.
+        # One tangent matrix and one factorization object for all Newton steps: the
+        # tangent keeps its sparsity pattern, so MUMPS redoes only the numerical
+        # factorization. Made on first use (a subclass may extend the constraint set).
+        self._K = None
         self._newton = None
 
     # ------------------------------------------------------------------
@@ -126,8 +127,16 @@ class QuasiStaticSolver:
             f"Newton reached its cap of {max_iterations} iterations with residual {history[-1]:.3e} N "
             f"(tolerance {rtol:.1e} relative)", history)
 
+    def assemble_tangent(self, into=None):
+        """The tangent at the model's current displacement with the constrained rows and
+        columns set to identity, assembled into ``into`` or into a new matrix."""
+        if into is None:
+            blocks = np.unique(self.constrained_dofs // 3)
+            into = self.model.constrained_tangent_matrix(blocks)
+        return self.model.assemble_tangent_into(into, self.bcs)
+
     def _direction(self, r: np.ndarray) -> np.ndarray:
-        K = self.model.assemble_tangent(self.bcs)
+        K = self._K = self.assemble_tangent(self._K)
         if self._newton is None:
             self._newton = Factorization(K, copy=False)
         fact = self._newton

@@ -107,6 +107,7 @@ class QuasiStaticSolver:
 
         history: list[float] = []
         f_norm = float(np.linalg.norm(f))
+        phi = None  # potential at u, once a line search has evaluated it
         for it in range(max_iterations + 1):
             self.model.set_displacement(u)
             r_int = self.model.assemble_residual().getArray().copy()
@@ -122,7 +123,7 @@ class QuasiStaticSolver:
             if it == max_iterations:
                 break
             du = self._direction(r)
-            u = self._line_search(u, du, r, f, history)
+            u, phi = self._line_search(u, du, r, f, history, phi)
         raise MaxIterationsReached(
             f"Newton reached its cap of {max_iterations} iterations with residual {history[-1]:.3e} N "
             f"(tolerance {rtol:.1e} relative)", history)
@@ -158,31 +159,39 @@ class QuasiStaticSolver:
         du[self.constrained_dofs] = 0.0
         return du
 
-    def _line_search(self, u, du, r, f, history) -> np.ndarray:
-        return energy_line_search(u, du, float(r @ du), float(np.linalg.norm(r)),
-                                  lambda v: self._potential(v, f),
-                                  lambda v: float(np.linalg.norm(self._residual(v, f))), history)
+    def _line_search(self, u, du, r, f, history, phi0=None) -> tuple[np.ndarray, float]:
+        return backtrack_on_energy(u, du, float(r @ du), float(np.linalg.norm(r)),
+                                   lambda v: self._potential(v, f),
+                                   lambda v: float(np.linalg.norm(self._residual(v, f))), history, phi0)
 
 
 def energy_line_search(u, du, slope: float, r0: float, potential, residual_norm, history):
-    """Backtracking (Armijo) on the potential along a descent direction du.
+    """The accepted point of backtrack_on_energy."""
+    return backtrack_on_energy(u, du, slope, r0, potential, residual_norm, history)[0]
 
-    ``slope`` is the directional derivative r . du (< 0), ``r0`` the residual norm at u;
-    ``potential(v)`` and ``residual_norm(v)`` evaluate a trial point (serial or MPI-reduced).
-    Near the solution the energy change drowns in round-off; then a step that lowers the
-    residual norm is accepted instead.
+
+def backtrack_on_energy(u, du, slope: float, r0: float, potential, residual_norm, history,
+                        phi0: float | None = None) -> tuple[np.ndarray, float]:
+    """Backtracking (Armijo) on the potential along a descent direction du: the accepted
+    point and its potential (J), which the next line search can take as ``phi0``.
+
+    ``slope`` is the directional derivative r . du (< 0), ``r0`` the residual norm at u,
+    ``phi0`` the potential at u if known; ``potential(v)`` and ``residual_norm(v)``
+    evaluate a trial point (serial or MPI-reduced). Near the solution the energy change
+    drowns in round-off; then a step that lowers the residual norm is accepted instead.
     """
-    phi0 = potential(u)
+    if phi0 is None:
+        phi0 = potential(u)
     alpha = 1.0
     for _ in range(30):
         trial = u + alpha * du
         phi = potential(trial)
         if math.isfinite(phi):
             if phi <= phi0 + 1e-4 * alpha * slope:
-                return trial
+                return trial, phi
             if abs(phi - phi0) <= 1e-12 * max(abs(phi0), 1e-300) * 10 + 1e-14:
                 if residual_norm(trial) < r0:
-                    return trial
+                    return trial, phi
         alpha *= 0.5
     raise LineSearchFailed(
         f"no step along the Newton direction lowered the energy (residual {r0:.3e} N)", history)

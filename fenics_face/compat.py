@@ -138,6 +138,15 @@ def block_coupling_graph(V) -> scipy.sparse.csr_matrix:
     return graph
 
 
+def fully_constrained_blocks(V, bcs) -> np.ndarray:
+    """The blocks (nodes) of V all of whose components the DirichletBCs ``bcs`` fix, sorted."""
+    bs = V.dofmap.index_map_bs
+    dofs = [np.asarray(bc.dof_indices()[0], dtype=np.int64) for bc in bcs]
+    dofs = np.unique(np.concatenate(dofs)) if dofs else np.zeros(0, dtype=np.int64)
+    blocks, counts = np.unique(dofs // bs, return_counts=True)
+    return blocks[counts == bs]
+
+
 def create_constrained_symmetric_matrix(V, graph: scipy.sparse.csr_matrix,
                                         constrained_blocks: np.ndarray) -> PETSc.Mat:
     """A serial symmetric block matrix (PETSc SBAIJ, block size that of V, upper triangle

@@ -132,7 +132,7 @@ class QuasiStaticSolver:
         """The tangent at the model's current displacement with the constrained rows and
         columns set to identity, assembled into ``into`` or into a new matrix."""
         if into is None:
-            blocks = np.unique(self.constrained_dofs // 3)
+            blocks = compat.fully_constrained_blocks(self.model.V, self.bcs)
             into = self.model.constrained_tangent_matrix(blocks)
         return self.model.assemble_tangent_into(into, self.bcs)
 

@@ -912,3 +912,28 @@ def test_solver_rejects_bad_prescribed_and_u0(uniform_model, mesh_arrays):
             solver.solve(prescribed=bad)
         with pytest.raises(InputError):
             solver.solve(u0=bad)
+
+
+def test_newton_tangent_matrix_equals_the_full_tangent(uniform_model, mesh_arrays):
+    """The solver's symmetric block matrix (no couplings of constrained nodes) holds the
+    same operator as the full tangent assembled with the same boundary conditions."""
+    m = uniform_model
+    points, _ = mesh_arrays
+    bottom, _ = _bottom_top(points)
+    rng = np.random.default_rng(3)
+    solver = QuasiStaticSolver(m, bottom)
+    u = 1e-3 * rng.standard_normal(m.num_dofs)
+    u[solver.constrained_dofs] = 0.0
+    m.set_displacement(u)
+    K = solver.assemble_tangent()
+    assert K.getType() == "seqsbaij" and K.getBlockSize() == 3
+    full = PETSc.Mat()
+    K.convert("aij", full)
+    got = compat.petsc_to_scipy(full)
+    ref = compat.petsc_to_scipy(m.assemble_tangent(solver.bcs))
+    assert scipy.sparse.linalg.norm(got - ref) <= 1e-14 * scipy.sparse.linalg.norm(ref)
+    # constrained rows: identity, and only the node's own 3 x 3 block stored
+    rows = got[solver.constrained_dofs]
+    assert rows.nnz == 3 * len(solver.constrained_dofs)
+    np.testing.assert_array_equal(rows[:, solver.constrained_dofs].diagonal(), 1.0)
+    assert got.nnz < ref.nnz

@@ -104,10 +104,27 @@ def scatter_forward(f: dolfinx.fem.Function) -> None:
     f.x.scatter_forward()
 
 
+#: Added to DOLFINx's C flags for the form kernels. FFCx writes a derivative such as that
+#: of d**k once per component of grad u, as separate pow() calls; with errno semantics
+#: GCC must keep every call, without them it computes each once. The values are
+#: bit-identical (the same libm functions, called fewer times); the guarded residual
+#: kernel runs ~2x faster.
+KERNEL_EXTRA_CFLAGS = ("-fno-math-errno",)
+
+
+def _jit_params() -> dict:
+    import dolfinx.jit
+
+    flags = list(dolfinx.jit.get_parameters()["cffi_extra_compile_args"])
+    return {"cffi_extra_compile_args": flags + [f for f in KERNEL_EXTRA_CFLAGS if f not in flags]}
+
+
 def compile_form(expr):
-    """JIT-compile a UFL form (cached by FFCx in ~/.cache/fenics), quietly."""
+    """JIT-compile a UFL form (cached by FFCx in ~/.cache/fenics), quietly, with
+    DOLFINx's C flags (its defaults or the user's JIT configuration) plus
+    KERNEL_EXTRA_CFLAGS."""
     with _quiet_jit():
-        return dolfinx.fem.form(expr)
+        return dolfinx.fem.form(expr, jit_params=_jit_params())
 
 
 def assemble_scalar(form) -> float:

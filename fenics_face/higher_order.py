@@ -33,8 +33,16 @@ prescribed vertex displacement is extended to such edges as the mean of the two 
 i.e. the P1 interpolant, which keeps affine displacements exact. Point forces act on
 vertex nodes only.
 
-The optimizer and playback remain P1 (``fenics_face.model.FleshModel``); this model is for
-forward solves (``fenics-face solve MESH --degree 2``) and accuracy checks. Serial only.
+In playback the control nodes are prescribed too, but only the edges between *clamped*
+nodes (the fixed skull layer) are held (``clamped_nodes``): an edge node next to a
+driven control node stays free, as in the optimization, where forces act on the control
+vertices only; so the optimized equilibrium is reproduced at weight 1.
+
+Everything else is shared with P1 through ``CompiledFlesh``: the material sensitivities
+dR/dmu, dR/dlam (DG0 trial functions, so per tet), the node dofs the control forces act
+on. The skin is sampled with the P2 basis (``p2_basis``; fenics_face.skin). A scene asks
+for this model with ``[flesh] degree = 2`` (fenics_face.displacement_degree); the
+optimizer, playback and ``fenics-face solve MESH --degree 2`` use it. Serial only.
 """
 from __future__ import annotations
 
@@ -64,22 +72,46 @@ class P2Result:
     dofs: np.ndarray            # the full P2 dof array
 
 
-class _P2Solver(QuasiStaticSolver):
-    """QuasiStaticSolver whose constraint set also holds the edge nodes between
-    constrained vertices (Newton, line search and convergence test are inherited)."""
+def p2_basis(bary: np.ndarray) -> np.ndarray:
+    """Values (n, 10) of a straight tet's P2 Lagrange basis at points with barycentric
+    coordinates ``bary`` (n, 4), in DOLFINx's local dof order: the 4 vertex functions
+    l_i (2 l_i - 1), then 4 l_a l_b for the edges (a, b) of ``compat.TET_REFERENCE_EDGES``.
+    The basis sums to 1 and interpolates quadratics exactly (tests/test_p2_scene.py)."""
+    bary = np.asarray(bary, dtype=np.float64)
+    edges = compat.TET_REFERENCE_EDGES
+    return np.hstack([bary * (2.0 * bary - 1.0), 4.0 * bary[:, edges[:, 0]] * bary[:, edges[:, 1]]])
 
-    def __init__(self, model: "P2FleshModel", constrained_nodes: np.ndarray):
+
+class _P2Solver(QuasiStaticSolver):
+    """QuasiStaticSolver whose constraint set also holds the edge nodes between clamped
+    vertices (``clamped_nodes``; default: all the constrained ones). Newton, line search and
+    convergence test are inherited."""
+
+    def __init__(self, model: "P2FleshModel", constrained_nodes: np.ndarray,
+                 clamped_nodes: np.ndarray | None = None):
         super().__init__(model, constrained_nodes)       # the vertex nodes' dofs and bc
         import dolfinx.fem
 
-        self.constrained_edges = model.edges_between(self.constrained_nodes)
-        blocks = np.concatenate([model.node_to_block[self.constrained_nodes],
-                                 model.edge_to_block[self.constrained_edges]])
+        clamped = self.constrained_nodes if clamped_nodes is None else clamped_nodes
+        self.constrained_edges = model.edges_between(np.intersect1d(clamped, self.constrained_nodes))
+        blocks = model.constraint_blocks(self.constrained_nodes, clamped)
         self.constrained_blocks = blocks
         self.constrained_dofs = (3 * blocks[:, None] + np.arange(3)).reshape(-1)
         self.bcs = [compat.dirichlet_bc_blocks(model.V, blocks, dolfinx.fem.Function(model.V))]
         self.free_mask = np.ones(model.num_dofs, dtype=bool)
         self.free_mask[self.constrained_dofs] = False
+
+    def solve(self, forces=None, *, u0=None, prescribed=None, **kw):
+        """QuasiStaticSolver.solve; with ``prescribed``, Newton starts from ``u0`` with the
+        jump to the prescribed vertex values spread onto the edge nodes around them
+        (``P2FleshModel.lift_vertex_jump``): a vertex moved alone, its edge nodes left
+        behind, would distort its tets far more than the same move with P1."""
+        if prescribed is not None:
+            n = self.model.num_dofs
+            start = np.zeros(n) if u0 is None else _dof_array(u0, n, "initial displacement u0")
+            u0 = self.model.lift_vertex_jump(start, _dof_array(prescribed, n, "prescribed displacement"),
+                                             self.constrained_nodes)
+        return super().solve(forces, u0=u0, prescribed=prescribed, **kw)
 
 
 class P2FleshModel(CompiledFlesh):
@@ -88,8 +120,11 @@ class P2FleshModel(CompiledFlesh):
     ``points`` (N, 3) m and ``tets`` (T, 4) as for FleshModel; ``material`` per input tet
     (DG0 mu, lambda, Pa). Dof arrays are DOLFINx's blocked P2 order (3 * block + component);
     ``node_to_block`` gives each input vertex's block, ``edges`` (E, 2) lists the mesh edges
-    as sorted input node pairs and ``edge_to_block`` their edge-node blocks.
+    as sorted input node pairs and ``edge_to_block`` their edge-node blocks; ``block_to_node``
+    is the input vertex of each block (-1 for edge nodes).
     """
+
+    degree = 2
 
     def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material, *,
                  quadrature_degree: int = QUADRATURE_DEGREE, comm=None):
@@ -124,9 +159,11 @@ class P2FleshModel(CompiledFlesh):
         self.energy_form = compat.compile_form(forms.energy)
         self.residual_form = compat.compile_form(forms.residual)
         self.tangent_form = compat.compile_form(forms.tangent)
+        self.dR_dmu_expr, self.dR_dlam_expr = forms.dR_dmu, forms.dR_dlam
+        self._sensitivity_forms = None  # compiled on first use (material optimization only)
         self._K = compat.create_petsc_matrix(self.tangent_form)
         self._b = compat.create_petsc_vector(self.residual_form)
-        self._solvers: dict[bytes, _P2Solver] = {}
+        self._solvers: dict[tuple, _P2Solver] = {}
 
     # ----- numbering -----
     def _number_dofs(self) -> None:
@@ -151,6 +188,8 @@ class P2FleshModel(CompiledFlesh):
                                 rtol=0, atol=1e-12 * self._size())):
             raise RuntimeError("P2 dof layout is not vertices then reference edges (DOLFINx version?)")
         self._edge_keys = self.edges[:, 0] * self.num_nodes + self.edges[:, 1]
+        self.block_to_node = np.full(self.num_blocks, -1, dtype=np.int64)
+        self.block_to_node[self.node_to_block] = np.arange(self.num_nodes)
 
     def _size(self) -> float:
         return float(np.ptp(self.points, axis=0).max()) or 1.0
@@ -160,6 +199,26 @@ class P2FleshModel(CompiledFlesh):
         mask = np.zeros(self.num_nodes, dtype=bool)
         mask[np.asarray(nodes, dtype=np.int64)] = True
         return np.flatnonzero(mask[self.edges[:, 0]] & mask[self.edges[:, 1]])
+
+    def constraint_blocks(self, nodes: np.ndarray, clamped_nodes: np.ndarray | None = None) -> np.ndarray:
+        """Blocks held by a displacement constraint on ``nodes``: their vertex blocks and
+        the edge blocks between two ``clamped_nodes`` (default: ``nodes``; module docstring)."""
+        nodes = np.asarray(nodes, dtype=np.int64)
+        clamped = nodes if clamped_nodes is None else np.intersect1d(clamped_nodes, nodes)
+        return np.concatenate([self.node_to_block[nodes], self.edge_to_block[self.edges_between(clamped)]])
+
+    def lift_vertex_jump(self, u: np.ndarray, target: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """``u`` (dof array) with the vertices ``nodes`` moved to their values in ``target``
+        and every edge node moved by the mean of its two ends' moves (the P1 interpolant of
+        the jump: a Newton start that keeps the tets around the moved vertices straight)."""
+        u = np.array(u, dtype=np.float64)
+        jump = np.zeros((self.num_nodes, 3))
+        nodes = np.asarray(nodes, dtype=np.int64)
+        jump[nodes] = self.to_nodal(target)[nodes] - self.to_nodal(u)[nodes]
+        blocks = u.reshape(-1, 3)
+        blocks[self.node_to_block[nodes]] += jump[nodes]
+        blocks[self.edge_to_block] += 0.5 * (jump[self.edges[:, 0]] + jump[self.edges[:, 1]])
+        return u
 
     def to_dofs(self, nodal: np.ndarray, *, interpolate_edges: bool = False) -> np.ndarray:
         """(N, 3) vertex vectors -> P2 dof array. Edge nodes get zero (forces act on
@@ -190,14 +249,16 @@ class P2FleshModel(CompiledFlesh):
         return idx
 
     # ----- the forward solve -----
-    def solver(self, fixed_nodes: np.ndarray) -> _P2Solver:
-        """The Newton solver for this set of fixed vertex nodes (kept per set)."""
+    def solver(self, fixed_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None) -> _P2Solver:
+        """The Newton solver for this set of constrained vertex nodes (kept per set), with
+        the edges between ``clamped_nodes`` (default: all of them) held as well."""
         fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
         if len(fixed) and (fixed[0] < 0 or fixed[-1] >= self.num_nodes):
             raise InputError("fixed nodes", f"node ids must lie in [0, {self.num_nodes - 1}]")
-        key = fixed.tobytes()
+        clamped = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
+        key = (fixed.tobytes(), None if clamped is None else clamped.tobytes())
         if key not in self._solvers:
-            self._solvers[key] = _P2Solver(self, fixed)
+            self._solvers[key] = _P2Solver(self, fixed, clamped)
         return self._solvers[key]
 
     def solve(self, forces_nodal: np.ndarray | None, fixed_nodes: np.ndarray, *,

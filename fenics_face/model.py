@@ -99,14 +99,35 @@ class CompiledFlesh:
     """State and evaluations shared by the P1 model and the P2 one (fenics_face.higher_order).
 
     A subclass sets ``node_to_block``, ``num_tets``, ``tet_to_dg0``, the Functions ``u``,
-    ``mu``, ``lam``, the compiled ``energy_form``, ``residual_form``, ``tangent_form`` and
-    the PETSc vector ``_b`` and matrix ``_K`` they assemble into.
+    ``mu``, ``lam``, the compiled ``energy_form``, ``residual_form``, ``tangent_form``, the
+    PETSc vector ``_b`` and matrix ``_K`` they assemble into, the material-derivative forms
+    ``dR_dmu_expr``, ``dR_dlam_expr`` and ``_sensitivity_forms = None``.
     """
+
+    #: polynomial degree of the displacement (P2FleshModel: 2)
+    degree = 1
 
     def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
         """The 3 dofs of each given input node, as a flat array (node-major)."""
         blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
         return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
+
+    def constraint_blocks(self, nodes: np.ndarray, clamped_nodes: np.ndarray | None = None) -> np.ndarray:
+        """The blocks a displacement constraint on ``nodes`` holds: for P1 the nodes' own
+        blocks (P2 adds the edge nodes between ``clamped_nodes``; fenics_face.higher_order)."""
+        return self.node_to_block[np.asarray(nodes, dtype=np.int64)]
+
+    def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
+        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), input tet order."""
+        if self._sensitivity_forms is None:
+            self._sensitivity_forms = tuple(
+                compat.compile_form(e) for e in (self.dR_dmu_expr, self.dR_dlam_expr))
+            self._sensitivity_mats = tuple(compat.create_petsc_matrix(f) for f in self._sensitivity_forms)
+        out = []
+        for form, mat in zip(self._sensitivity_forms, self._sensitivity_mats):
+            compat.assemble_petsc_matrix(mat, form)
+            out.append(compat.petsc_to_scipy(mat)[:, self.tet_to_dg0].tocsr())
+        return out[0], out[1]
 
     # ----- state -----
     def set_material(self, material: Material) -> None:
@@ -210,18 +231,6 @@ class FleshModel(CompiledFlesh):
 
     def tangent_scipy(self) -> scipy.sparse.csr_matrix:
         return compat.petsc_to_scipy(self.assemble_tangent())
-
-    def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
-        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), input tet order."""
-        if self._sensitivity_forms is None:
-            self._sensitivity_forms = tuple(
-                compat.compile_form(e) for e in (self.dR_dmu_expr, self.dR_dlam_expr))
-            self._sensitivity_mats = tuple(compat.create_petsc_matrix(f) for f in self._sensitivity_forms)
-        out = []
-        for form, mat in zip(self._sensitivity_forms, self._sensitivity_mats):
-            compat.assemble_petsc_matrix(mat, form)
-            out.append(compat.petsc_to_scipy(mat)[:, self.tet_to_dg0].tocsr())
-        return out[0], out[1]
 
 
 def _function(space, name):

@@ -1,13 +1,16 @@
-"""The embedded (non-conforming) skin: sampling the P1 displacement at skin vertices.
+"""The embedded (non-conforming) skin: sampling the displacement at skin vertices.
 
 The skin surface is not part of the tet mesh; each skin vertex is located in a tet
 (bounding-box tree + exact point-in-cell test, through ``compat``) and carries the
 barycentric weights of that tet's four nodes. That gives the sparse sampling operator B
 with
 
-    x_s = X_s + B u          (skin positions, m; u the P1 displacement dof array)
+    x_s = X_s + B u          (skin positions, m; u the displacement dof array)
 
-and the same B serves every Jacobian (dx_s/dp = B du/dp). A vertex that lies just outside
+and the same B serves every Jacobian (dx_s/dp = B du/dp). For a P2 model (straight tets)
+B holds the ten P2 basis functions of the tet at the vertex instead, functions of the same
+barycentric coordinates (``fenics_face.higher_order.p2_basis``); u stays linear in the
+dofs, so B is still exact. A vertex that lies just outside
 the (coarser) tet mesh uses its nearest tet with extrapolated barycentric weights; the
 largest such distance is reported, and beyond ``tolerance`` the build fails with an
 InputError.
@@ -30,7 +33,7 @@ class SamplingOperator:
     matrix: scipy.sparse.csr_matrix
     rest_positions: np.ndarray      # (n, 3) skin vertices X_s, m
     cells: np.ndarray               # (n,) local DOLFINx cell holding (or nearest to) each vertex
-    weights: np.ndarray             # (n, 4) barycentric weights (extrapolated outside)
+    weights: np.ndarray             # (n, 4) barycentric weights (extrapolated outside); P1: B's values
     outside_distance: np.ndarray    # (n,) m, 0 for vertices inside the mesh
 
     @property
@@ -127,10 +130,17 @@ def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: floa
         raise InputError(source, f"skin vertex {worst} lies {dist[worst] * 1e3:.2f} mm outside the "
                                  f"tet mesh (tolerance {tolerance * 1e3:.2f} mm); the flesh volume does "
                                  f"not cover the skin")
-    blocks = compat.cell_block_dofs(model.V)[cells]            # (n, 4)
-    n = len(pts)
-    rows = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(4, axis=1)
+    if model.degree == 1:
+        blocks = compat.cell_block_dofs(model.V)[cells]            # (n, 4)
+        basis = bary
+    else:                                                          # P2: (n, 10)
+        from .higher_order import p2_basis
+
+        blocks = compat.cell_dof_blocks(model.V)[cells]
+        basis = p2_basis(bary)
+    n, k = basis.shape
+    rows = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
     cols = 3 * blocks[:, :, None] + np.arange(3)[None, None, :]
-    vals = np.broadcast_to(bary[:, :, None], (n, 4, 3))
+    vals = np.broadcast_to(basis[:, :, None], (n, k, 3))
     B = scipy.sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, model.num_dofs))
     return SamplingOperator(B, pts.copy(), cells, bary, dist)

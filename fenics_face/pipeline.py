@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .displacement_degree import build_model, build_solver
 from .forward_maps import FaceProblem
-from .model import FleshModel, Material
+from .model import CompiledFlesh, Material
 from .observations import SkinObservation
 from .optimize import OptimizationResult, OptimizationSettings, Optimizer
 from .quasi_static import QuasiStaticSolver
@@ -27,7 +28,7 @@ class FaceSetup:
 
     scene: Scene
     scene_mesh: SceneMesh
-    model: FleshModel
+    model: CompiledFlesh          # FleshModel (P1) or P2FleshModel, as the scene's [flesh] degree says
     solver: QuasiStaticSolver
     observation: SkinObservation
     problem: FaceProblem
@@ -61,13 +62,13 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     log(f"flesh mesh: {len(mesh.points)} nodes, {len(mesh.tets)} tets "
         f"({scene_mesh.counts['optimized_tets']} optimized), {time.perf_counter() - t0:.1f} s")
     material = Material.uniform(len(mesh.tets), scene.youngs_modulus, scene.poisson_ratio)
-    model = FleshModel(mesh.points, mesh.tets, material)
-    solver = QuasiStaticSolver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
+    model = build_model(mesh.points, mesh.tets, material, scene.degree)
+    solver = build_solver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight)
     problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized)
-    log(f"model ready: {model.num_dofs} dofs, skin sampled at {observation.num_vertices} vertices "
+    log(f"model ready: P{model.degree}, {model.num_dofs} dofs, skin sampled at {observation.num_vertices} vertices "
         f"(largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
         f"{time.perf_counter() - t0:.1f} s")
     return FaceSetup(scene, scene_mesh, model, solver, observation, problem)

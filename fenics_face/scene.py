@@ -13,6 +13,8 @@ paths are relative to the TOML file's folder; all lengths SI)::
     [flesh]
     thickness_m = 0.015
     mesh_size_m = 0.0054          # gives the Table-1 size on the ICT patch
+    degree = 1                    # displacement: 1 (P1) or 2 (P2 on the same tets, against
+                                  # locking at nu -> 0.5; slower: fenics_face.displacement_degree)
     # skull = "skull.obj"         # not supported yet (an error says so)
     [nodes]
     fixed = "skull_layer"
@@ -60,6 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .displacement_degree import check_degree
 from .errors import InputError
 from .optimize import OptimizationSettings
 from .flesh_mesh import (FleshMesh, build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,
@@ -85,7 +88,8 @@ def _optimization_spec() -> dict:
 
 # section -> key -> (type, default); type "float" accepts TOML ints too; None default = required/optional
 DEFAULTS = {
-    "flesh": {"thickness_m": ("float", 0.015), "mesh_size_m": ("float", 0.0054), "skull": ("str", None)},
+    "flesh": {"thickness_m": ("float", 0.015), "mesh_size_m": ("float", 0.0054), "skull": ("str", None),
+              "degree": ("int", 1)},
     "nodes": {
         "fixed": ("str", "skull_layer"),
         "control": ("str", "all"),
@@ -148,6 +152,7 @@ class Scene:
     thickness: float = 0.015
     mesh_size: float = 0.0054
     skull: Path | None = None
+    degree: int = 1                # displacement degree: 1 (P1) or 2 (P2)
     fixed_rule: str = "skull_layer"
     control_rule: str = "all"
     control_distance: float | None = None
@@ -498,6 +503,7 @@ def load_scene(path) -> Scene:
     op = _section(path, doc, "optimization", DEFAULTS["optimization"])
     _positive(path, "flesh", "thickness_m", fl["thickness_m"])
     _positive(path, "flesh", "mesh_size_m", fl["mesh_size_m"])
+    degree = check_degree(fl["degree"], _where(path, "flesh", "degree"))
     skull = None
     if fl["skull"] is not None:
         skull = _resolve(path, "flesh", "skull", fl["skull"])
@@ -533,7 +539,7 @@ def load_scene(path) -> Scene:
 
     return Scene(
         name=name, skin_vertices=verts, skin_triangles=tris, targets=targets,
-        thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull,
+        thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull, degree=degree,
         fixed_rule=nd["fixed"], control_rule=nd["control"], control_distance=nd["control_distance_m"],
         optimized_distance=nd["optimized_distance_m"], moving_threshold=nd["moving_threshold_m"],
         skin_tolerance=nd["skin_tolerance_m"],
@@ -548,6 +554,8 @@ def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **sett
     v = _check_array(f"{name}: skin vertices", skin_vertices)
     t = np.asarray(skin_triangles, dtype=np.int64)
     tg = validate_targets(v, targets, lambda tn: f"{name}: [targets] {tn}")
+    if "degree" in settings:
+        settings["degree"] = check_degree(settings["degree"], f"{name}: [flesh] degree")
     check_degenerate_triangles(v, t, tg, settings.get("normal_weight", Scene.normal_weight),
                                f"{name}: skin triangles", lambda tn: f"{name}: [targets] {tn}")
     return Scene(name=name, skin_vertices=v, skin_triangles=t, targets=tg, source=name, **settings)

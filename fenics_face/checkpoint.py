@@ -40,10 +40,14 @@ class Checkpoint:
 
 
 def fingerprint(model, targets: dict, settings) -> str:
-    """Hash of the mesh, the initial material, the target positions and the settings."""
+    """Hash of the mesh, the displacement degree, the target positions and the settings
+    (degree 1 adds nothing, so P1 checkpoints keep the fingerprint they always had)."""
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(model.points, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(model.tets, dtype=np.int64).tobytes())
+    degree = getattr(model, "degree", 1)
+    if degree != 1:
+        h.update(f"displacement degree {degree}".encode())
     for name in sorted(targets):
         h.update(name.encode())
         h.update(np.ascontiguousarray(targets[name], dtype=np.float64).tobytes())
@@ -80,7 +84,8 @@ def load(path: Path, key: str) -> Checkpoint | None:
     if int(data.get("format", -1)) != FORMAT:
         raise InputError(path, "is not a fenics-face checkpoint of this version; delete it to start afresh")
     if str(data["fingerprint"]) != key:
-        raise InputError(path, "was written for another mesh, other targets or other optimization settings; "
+        raise InputError(path, "was written for another mesh, other targets or other optimization settings "
+                               "(or another [flesh] degree); "
                                "delete it or run without --resume")
     names = [str(n) for n in data["target_names"]]
     targets = {n: {field: data[f"target{i}_{field}"] for field in ("control_nodes", "z", "forces", "u")}

@@ -5,7 +5,8 @@ Steps: read ``result.npz``; decide the weight tracks, frame count, fps, mode and
 (explicit arguments, i.e. command-line options, override the scene's ``[playback]`` and
 ``[collider]``; then the defaults); check the tracks (before the slow meshing); rebuild
 the mesh the result was optimized on (``result.npz`` records ``mesh_size_m`` and
-``skin_tolerance_m``), refuse a result made on another mesh; play
+``skin_tolerance_m``), refuse a result made on another mesh or with another displacement
+degree than the scene's ``[flesh] degree`` (checked before meshing); play
 (``fenics_face.playback.play``) and export into the output folder.
 
 Precedence of each choice:
@@ -88,7 +89,7 @@ class ScenePlayback:
 
         setup = setup_face(self.scene, **self.mesh_kw, log=log)
         try:
-            load_result(self.result_path, setup.model.points, setup.model.tets)
+            load_result(self.result_path, setup.model.points, setup.model.tets, degree=setup.model.degree)
         except InputError as exc:
             raise InputError(exc.source, f"{exc.problem}; if it was optimized with --quick or --mesh-size-m, "
                                          f"give play the same option") from None
@@ -114,11 +115,12 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     without meshing; ``mesh_kw``: setup_face overrides (mesh_size, skin_tolerance), filled
     from result.npz where not given."""
     from .playback import MODES, load_weights_csv, ramps_in_turn, weight_matrix
-    from .result_io import load_result
+    from .result_io import check_result_degree, load_result
 
     pb = scene.playback
     result_path = result_file(result)
     res = load_result(result_path)
+    check_result_degree(result_path, res, scene.degree, f"{scene.source}: [flesh] degree")
     names = list(res["targets"])
     fps = float(fps if fps is not None else (pb.fps if pb and pb.fps is not None else DEFAULT_FPS))
     if not (math.isfinite(fps) and fps > 0):

@@ -1,9 +1,12 @@
 """The optimization result on disk: what playback needs, and what ParaView shows.
 
-``result.npz`` holds, in SI units: the tet mesh (points m, tets), the optimized per-tet
-mu and lambda (Pa), and per target the control nodes, their forces (N) and displacements
-(m), plus a fingerprint of the scene so that a result is never replayed on another scene.
-``result.xdmf`` holds the displacement of each target, mu, lambda and the control nodes.
+``result.npz`` holds, in SI units: the tet mesh (points m, tets), the displacement degree
+(1: P1, 2: P2; a file without it is P1), the optimized per-tet mu and lambda (Pa), and per
+target the control nodes (vertices), their forces (N) and displacements (m), plus a
+fingerprint of the scene so that a result is never replayed on another scene or degree.
+``result.xdmf`` holds the displacement of each target (at the vertices; for P2 DOLFINx
+writes the vertex values), mu, lambda and the control nodes, and names the degree in the
+displacement's name.
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float 
     arrays = {
         "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
         "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
-        "target_names": np.array(list(result.targets)),
+        "target_names": np.array(list(result.targets)), "degree": np.array(int(model.degree)),
     }
     if mesh_size is not None:
         arrays["mesh_size_m"] = np.array(float(mesh_size))
@@ -46,8 +49,24 @@ def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float 
             np.savez_compressed(fh, **arrays)
 
 
-def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray | None = None) -> dict:
-    """Read result.npz; with points/tets given, refuse a result made on another mesh."""
+def result_degree(data: dict) -> int:
+    """The displacement degree a loaded result was optimized with (files without one: P1)."""
+    return int(data["degree"]) if "degree" in data else 1
+
+
+def check_result_degree(path, data: dict, degree: int, scene_source="the scene") -> None:
+    """Refuse a result optimized with another displacement degree than ``degree``."""
+    made = result_degree(data)
+    if made != int(degree):
+        raise InputError(path, f"this result was optimized with P{made} (degree {made}) displacement, but "
+                               f"{scene_source} asks for P{int(degree)}: set [flesh] degree = {made} in the "
+                               f"scene, or optimize again")
+
+
+def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray | None = None,
+                degree: int | None = None) -> dict:
+    """Read result.npz; with points/tets given, refuse a result made on another mesh, with
+    ``degree`` one made with another displacement degree."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no optimization result here (run `fenics-face optimize` first)")
@@ -61,6 +80,8 @@ def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray |
     if points is not None and str(data["fingerprint"]) != mesh_fingerprint(points, tets):
         raise InputError(path, f"this result was made for another scene or mesh "
                                f"(scene {str(data.get('scene_name', '?'))!r})")
+    if degree is not None:
+        check_result_degree(path, data, degree)
     targets = {}
     for i, name in enumerate(data["target_names"]):
         targets[str(name)] = {
@@ -81,7 +102,7 @@ def write_result_xdmf(folder: Path, model, result) -> None:
     scalar_dof_of_node = compat.original_node_to_block(model.mesh, W1, model.num_nodes)
     for name, o in result.targets.items():
         u = dolfinx.fem.Function(model.V)
-        u.name = f"displacement_{name}_m"
+        u.name = f"displacement_{name}_m" if model.degree == 1 else f"displacement_P{model.degree}_{name}_m"
         compat.function_array(u)[:] = o.u
         functions.append(u)
         c = dolfinx.fem.Function(W1)

@@ -22,7 +22,8 @@ direction). With y the step's unknown,
     bounded (no drift): use it to see the undamped oscillation (the energy test).
 
 Mass: M from the UFL kinetic energy (``forms.inertia``: 1/2 int rho |v|^2, differentiated
-twice with ``ufl.derivative``; consistent mass, degree-2 quadrature), density 1100 kg/m^3
+twice with ``ufl.derivative``; consistent mass, quadrature degree 2 for P1, 4 for a P2
+model, exact either way; everything here takes either model), density 1100 kg/m^3
 by default. Damping: optional Rayleigh D = alpha M + beta K_0 (K_0 the tangent at rest,
 so D stays positive definite). Gravity: a UFL body force rho g (``forms.inertia``); OFF by
 default, because the targets were optimized without gravity and switching it on would
@@ -248,15 +249,20 @@ class FleshDynamics:
     """State (u, v, t) of the flesh and its implicit time steps (module docstring)."""
 
     def __init__(self, model, settings: DynamicsSettings | None = None, *, sampler=None,
-                 skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0):
+                 skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0,
+                 clamped_nodes: np.ndarray | None = None):
+        """``model``: FleshModel or P2FleshModel. ``clamped_nodes`` (P2 only): the
+        constrained nodes between which edge nodes are held too (playback: the skull
+        layer); None holds the edges between any constrained nodes."""
         self.model = model
+        self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
         self.s = settings or DynamicsSettings()
         self.s.validate()
         self.fps = float(fps)
         import dolfinx.fem
 
         V, mesh = model.V, model.mesh
-        dxm = mass_measure(mesh)
+        dxm = mass_measure(mesh, 2 * model.degree)       # exact: rho v.w is of degree 2p
         self.rho = compat.constant(mesh, self.s.density_kg_m3)
         velocity = dolfinx.fem.Function(V)
         test, trial = ufl.TestFunction(V), ufl.TrialFunction(V)
@@ -322,9 +328,9 @@ class FleshDynamics:
             import dolfinx.fem
 
             zero = dolfinx.fem.Function(self.model.V)
-            blocks = self.model.node_to_block[constrained_nodes]
+            blocks = self.model.constraint_blocks(constrained_nodes, self.clamped_nodes)
             free = np.ones(self.model.num_dofs, dtype=bool)
-            free[self.model.node_dofs(constrained_nodes)] = False
+            free[(3 * blocks[:, None] + np.arange(3)).reshape(-1)] = False
             self._bcs[key] = ([compat.dirichlet_bc_blocks(self.model.V, blocks, zero)], free)
         return self._bcs[key]
 

@@ -30,6 +30,11 @@ gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRA
 (its offset from the path decays linearly), so its motion stays continuous. Per frame,
 ``released_control_nodes`` counts them. The skull nodes are never released. Without a
 sphere nothing changes.
+
+P2 results play the same way on a P2FleshModel (``[flesh] degree = 2``): the control
+nodes are vertices, and besides them only the edge nodes between skull nodes are held
+(``fixed_nodes`` are the clamped set); the edge nodes next to control nodes are free,
+as they were in the optimization.
 """
 from __future__ import annotations
 
@@ -43,7 +48,7 @@ import numpy as np
 
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from .errors import InputError
-from .quasi_static import QuasiStaticSolver
+from .displacement_degree import build_solver
 
 MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 #: With a sphere: a control node is released (free) while a skin vertex of one of its tets
@@ -213,7 +218,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
          source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
     """Play weight tracks through the optimized face; optionally export to ``out_dir``.
 
-    model: FleshModel (its material is set from ``result`` when that holds mu/lam);
+    model: FleshModel or P2FleshModel (its material is set from ``result`` when that holds
+    mu/lam; a result that records another displacement degree is refused);
     sampler: skin SamplingOperator; result: ``load_result`` dict or OptimizationResult;
     weights_by_target: {target: per-frame list | [(frame, w), ...]}, or a CSV path;
     fixed_nodes: skull nodes (input ids); mode: "quasi_static" | "dynamic" | "dynamic_midpoint";
@@ -225,6 +231,9 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         raise InputError("playback mode", f"{mode!r}; use one of {MODES}")
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
         raise InputError("fps", f"{fps!r} must be > 0")
+    if isinstance(result, dict) and "degree" in result and int(result["degree"]) != model.degree:
+        raise InputError("result", f"was optimized with P{int(result['degree'])} displacement, the model is "
+                                   f"P{model.degree}: set [flesh] degree = {int(result['degree'])} in the scene")
     if isinstance(result, dict) and "mu" in result:
         from .model import Material
         model.set_material(Material(np.asarray(result["mu"], float), np.asarray(result["lam"], float)))
@@ -301,8 +310,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     elif mode == "dynamic":
         s = DynamicsSettings(**{**s.__dict__, "scheme": "backward_euler"}) if s.scheme != "backward_euler" else s
     use_dynamics = mode != "quasi_static" or sphere is not None
-    dyn = FleshDynamics(model, s, sampler=sampler, skin_triangles=skin_triangles, sphere=sphere, fps=fps) \
-        if use_dynamics else None
+    dyn = FleshDynamics(model, s, sampler=sampler, skin_triangles=skin_triangles, sphere=sphere, fps=fps,
+                        clamped_nodes=fixed) if use_dynamics else None
     solvers = {}
     frames, U = [], np.zeros((F, n))
     centres = np.zeros((F, 3)) if sphere is not None else None
@@ -344,7 +353,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         if mode == "quasi_static" and sphere is None:
             key = tuple(np.flatnonzero(active))
             if key not in solvers:
-                solvers[key] = QuasiStaticSolver(model, cn)
+                solvers[key] = build_solver(model, cn, clamped_nodes=fixed)
             res = solvers[key].solve(None, u0=u, prescribed=prescribed(w_now))
             u = res.u
             row.update(substeps=1, newton_iterations=res.iterations)

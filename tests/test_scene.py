@@ -190,6 +190,12 @@ def test_skull_in_scene_is_refused_clearly(shell_dir):
     ("thickness_m = 0.01", "thickness_m = -0.01", "[flesh] thickness_m", "must be positive"),
     ("thickness_m = 0.01", "thickness_m = 0", "[flesh] thickness_m", "must be positive"),
     ("mesh_size_m = 0.01", "mesh_size_m = 0.0", "[flesh] mesh_size_m", "must be positive"),
+    ("mesh_size_m = 0.01", "mesh_size_m = 0.01\ndegree = 3", "[flesh] degree", "must be 1 (P1"),
+    ("mesh_size_m = 0.01", "mesh_size_m = 0.01\ndegree = 0", "[flesh] degree", "or 2 (P2"),
+    ("mesh_size_m = 0.01", "mesh_size_m = 0.01\ndegree = 2.0", "[flesh] degree", "must be an integer"),
+    ("mesh_size_m = 0.01", 'mesh_size_m = 0.01\ndegree = "2"', "[flesh] degree", "must be an integer"),
+    ("mesh_size_m = 0.01", "mesh_size_m = 0.01\ndegree = true", "[flesh] degree", "must be an integer"),
+    ("mesh_size_m = 0.01", "mesh_size_m = 0.01\ndegre = 2", "[flesh] degre", "unknown key"),
     ("poisson_ratio = 0.4", "poisson_ratio = 0.5", "[material] poisson_ratio", "(-1, 0.5)"),
     ("poisson_ratio = 0.4", "poisson_ratio = -1.0", "[material] poisson_ratio", "(-1, 0.5)"),
     ("youngs_modulus_pa = 60000", "youngs_modulus_pa = 0", "[material] youngs_modulus_pa", "must be positive"),
@@ -210,6 +216,17 @@ def test_bad_settings_name_file_section_key(shell_dir, old, new, where, problem)
     msg = scene_error(edit(shell_dir, old, new))
     assert str(shell_dir / "scene.toml") in msg
     assert where in msg and problem in msg
+
+
+def test_displacement_degree(shell_dir):
+    """[flesh] degree: 1 (P1) by default, 2 (P2) when asked; scene_from_arrays checks it too."""
+    assert load_scene(shell_dir / "scene.toml").degree == 1
+    assert load_scene(edit(shell_dir, "mesh_size_m = 0.01", "mesh_size_m = 0.01\ndegree = 2")).degree == 2
+    assert load_scene(edit(shell_dir, "degree = 2", "degree = 1")).degree == 1
+    v, t = shell_patch(n=4)
+    assert scene_from_arrays("arrays", v, t, {"B": analytic_target(v)}, degree=2).degree == 2
+    with pytest.raises(InputError, match=r"arrays: \[flesh\] degree"):
+        scene_from_arrays("arrays", v, t, {"B": analytic_target(v)}, degree=3)
 
 
 def _rewrite_npz(d, **changes):

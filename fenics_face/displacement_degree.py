@@ -32,9 +32,13 @@ def build_model(points: np.ndarray, tets: np.ndarray, material, degree: int = 1)
         from .model import FleshModel
 
         return FleshModel(points, tets, material)
+    from mpi4py import MPI
+
     from .higher_order import P2FleshModel
 
-    return P2FleshModel(points, tets, material)
+    # COMM_WORLD, like FleshModel's default: under mpirun the serial model stops with a
+    # clear error instead of every rank running the whole problem
+    return P2FleshModel(points, tets, material, comm=MPI.COMM_WORLD)
 
 
 def build_solver(model, constrained_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None):

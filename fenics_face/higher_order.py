@@ -136,7 +136,9 @@ class P2FleshModel(CompiledFlesh):
         self.points, self.tets = points, tets
         self.mesh = compat.create_tet_mesh(points, tets, MPI.COMM_SELF if comm is None else comm)
         if self.mesh.comm.size > 1:
-            raise InputError("mpi", "P2FleshModel is serial: pass comm=MPI.COMM_SELF")
+            raise InputError("mpi", f"P2FleshModel ([flesh] degree = 2) is serial but its communicator has "
+                                    f"{self.mesh.comm.size} ranks: run without mpirun, or pass "
+                                    f"comm=MPI.COMM_SELF (docs/mpi.md)")
         self.V = compat.vector_lagrange_space(self.mesh, 2)
         self.W = compat.dg0_space(self.mesh)
         self.num_nodes, self.num_tets = len(points), len(tets)

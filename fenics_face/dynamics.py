@@ -399,7 +399,7 @@ class FleshDynamics:
         y = y0.copy()
         history = []
         rtol, atol = self.s.newton_rtol, 1e-14
-        for it in range(self.s.max_newton_iterations + 1):
+        for it in range(cap + 1):
             g, scale = self._grad(y, quads, lin, free)
             gn = float(np.linalg.norm(g))
             history.append(gn)
@@ -430,6 +430,17 @@ class FleshDynamics:
                                    f"(residual {history[-1]:.3e} N)", history)
 
     # ------------------------------------------------------------------ one step
+    def _drive(self, y0, cdofs, values, constrained_nodes):
+        """The step's start: ``y0`` with the constrained vertex dofs at ``values``; for P2
+        the edge nodes follow the driven vertices (``P2FleshModel.lift_vertex_jump``: a
+        vertex moved alone would fold its tets)."""
+        if self.model.degree == 1:
+            y0[cdofs] = values
+            return y0
+        target = y0.copy()
+        target[cdofs] = values
+        return self.model.lift_vertex_jump(y0, target, constrained_nodes)
+
     def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
              scheme: str | None = None, max_iterations: int | None = None) -> StepInfo:
         """Advance (u, v, t) by h (s). ``prescribed``: dof array of u at t + h on the
@@ -447,18 +458,18 @@ class FleshDynamics:
             quads.append((self.M / h**2, y0.copy()))
             if self.D is not None:
                 quads.append((self.D / h, u))
-            y0[cdofs] = prescribed[cdofs]
+            y0 = self._drive(y0, cdofs, prescribed[cdofs], constrained_nodes)
         elif scheme == "midpoint":
             tstar = self.t + 0.5 * h
             y0 = u + 0.5 * h * v
             quads.append((4.0 * self.M / h**2, y0.copy()))
             if self.D is not None:
                 quads.append((2.0 * self.D / h, u))
-            y0[cdofs] = 0.5 * (u[cdofs] + prescribed[cdofs])
+            y0 = self._drive(y0, cdofs, 0.5 * (u[cdofs] + prescribed[cdofs]), constrained_nodes)
         elif scheme == "static":
             tstar = self.t + h
             y0 = u.copy()
-            y0[cdofs] = prescribed[cdofs]
+            y0 = self._drive(y0, cdofs, prescribed[cdofs], constrained_nodes)
         else:
             raise InputError("dynamics", f"unknown scheme {scheme!r}; use one of {SCHEMES}")
         if self.contact is not None:

@@ -228,8 +228,8 @@ def test_p2_scene_optimization_lowers_the_cost_and_records_the_degree(p2_run):
 
 def test_p2_playback_reproduces_the_optimized_shape(p2_run):
     """Quasi-static playback at weight 1 prescribes the control vertices only (edge nodes
-    next to them are free), so it lands on the optimized equilibrium; dynamic playback
-    with P2 runs too."""
+    next to them are free), so it lands on the optimized equilibrium; so does the static
+    first frame of dynamic playback."""
     from fenics_face.playback import play
 
     scene, setup, result, _ = p2_run
@@ -243,9 +243,13 @@ def test_p2_playback_reproduces_the_optimized_shape(p2_run):
     assert np.abs(o.u).max() > 1e-4
     assert np.abs(res.displacements[0] - o.u).max() < 1e-9 * np.abs(o.u).max()
     assert np.abs(res.skin_positions[0] - o.skin_positions).max() < 1e-9 * np.abs(o.u).max()
-    dyn = play(setup.model, sampler, scene.skin_triangles, result, {"Bump": [0.0, 0.5, 1.0]},
+    # dynamic: frame 1 is a static step from rest to weight 1 (it takes ~33 Newton steps, with
+    # the edge nodes lifted along with the driven vertices), frame 2 a dynamic step
+    dyn = play(setup.model, sampler, scene.skin_triangles, result, {"Bump": [1.0, 0.5]},
                fixed_nodes=fixed, mode="dynamic")
-    assert np.all(np.isfinite(dyn.displacements)) and np.abs(dyn.displacements[-1]).max() > 1e-5
+    assert np.abs(dyn.displacements[0] - o.u).max() < 1e-9 * np.abs(o.u).max()
+    assert np.all(np.isfinite(dyn.displacements[1]))
+    assert np.abs(dyn.displacements[1]).max() < 0.9 * np.abs(o.u).max()
 
 
 def test_playing_a_p2_result_on_a_p1_scene_is_refused(p2_run, tmp_path, capsys):

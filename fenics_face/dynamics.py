@@ -22,7 +22,8 @@ direction). With y the step's unknown,
     bounded (no drift): use it to see the undamped oscillation (the energy test).
 
 Mass: M from the UFL kinetic energy (``forms.inertia``: 1/2 int rho |v|^2, differentiated
-twice with ``ufl.derivative``; consistent mass, degree-2 quadrature), density 1100 kg/m^3
+twice with ``ufl.derivative``; consistent mass, quadrature degree 2 for P1, 4 for a P2
+model, exact either way; everything here takes either model), density 1100 kg/m^3
 by default. Damping: optional Rayleigh D = alpha M + beta K_0 (K_0 the tangent at rest,
 so D stays positive definite). Gravity: a UFL body force rho g (``forms.inertia``); OFF by
 default, because the targets were optimized without gravity and switching it on would
@@ -248,15 +249,20 @@ class FleshDynamics:
     """State (u, v, t) of the flesh and its implicit time steps (module docstring)."""
 
     def __init__(self, model, settings: DynamicsSettings | None = None, *, sampler=None,
-                 skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0):
+                 skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0,
+                 clamped_nodes: np.ndarray | None = None):
+        """``model``: FleshModel or P2FleshModel. ``clamped_nodes`` (P2 only): the
+        constrained nodes between which edge nodes are held too (playback: the skull
+        layer); None holds the edges between any constrained nodes."""
         self.model = model
+        self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
         self.s = settings or DynamicsSettings()
         self.s.validate()
         self.fps = float(fps)
         import dolfinx.fem
 
         V, mesh = model.V, model.mesh
-        dxm = mass_measure(mesh)
+        dxm = mass_measure(mesh, 2 * model.degree)       # exact: rho v.w is of degree 2p
         self.rho = compat.constant(mesh, self.s.density_kg_m3)
         velocity = dolfinx.fem.Function(V)
         test, trial = ufl.TestFunction(V), ufl.TrialFunction(V)
@@ -322,9 +328,9 @@ class FleshDynamics:
             import dolfinx.fem
 
             zero = dolfinx.fem.Function(self.model.V)
-            blocks = self.model.node_to_block[constrained_nodes]
+            blocks = self.model.constraint_blocks(constrained_nodes, self.clamped_nodes)
             free = np.ones(self.model.num_dofs, dtype=bool)
-            free[self.model.node_dofs(constrained_nodes)] = False
+            free[(3 * blocks[:, None] + np.arange(3)).reshape(-1)] = False
             self._bcs[key] = ([compat.dirichlet_bc_blocks(self.model.V, blocks, zero)], free)
         return self._bcs[key]
 
@@ -393,7 +399,7 @@ class FleshDynamics:
         y = y0.copy()
         history = []
         rtol, atol = self.s.newton_rtol, 1e-14
-        for it in range(self.s.max_newton_iterations + 1):
+        for it in range(cap + 1):
             g, scale = self._grad(y, quads, lin, free)
             gn = float(np.linalg.norm(g))
             history.append(gn)
@@ -424,6 +430,17 @@ class FleshDynamics:
                                    f"(residual {history[-1]:.3e} N)", history)
 
     # ------------------------------------------------------------------ one step
+    def _drive(self, y0, cdofs, values, constrained_nodes):
+        """The step's start: ``y0`` with the constrained vertex dofs at ``values``; for P2
+        the edge nodes follow the driven vertices (``P2FleshModel.lift_vertex_jump``: a
+        vertex moved alone would fold its tets)."""
+        if self.model.degree == 1:
+            y0[cdofs] = values
+            return y0
+        target = y0.copy()
+        target[cdofs] = values
+        return self.model.lift_vertex_jump(y0, target, constrained_nodes)
+
     def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
              scheme: str | None = None, max_iterations: int | None = None) -> StepInfo:
         """Advance (u, v, t) by h (s). ``prescribed``: dof array of u at t + h on the
@@ -441,18 +458,18 @@ class FleshDynamics:
             quads.append((self.M / h**2, y0.copy()))
             if self.D is not None:
                 quads.append((self.D / h, u))
-            y0[cdofs] = prescribed[cdofs]
+            y0 = self._drive(y0, cdofs, prescribed[cdofs], constrained_nodes)
         elif scheme == "midpoint":
             tstar = self.t + 0.5 * h
             y0 = u + 0.5 * h * v
             quads.append((4.0 * self.M / h**2, y0.copy()))
             if self.D is not None:
                 quads.append((2.0 * self.D / h, u))
-            y0[cdofs] = 0.5 * (u[cdofs] + prescribed[cdofs])
+            y0 = self._drive(y0, cdofs, 0.5 * (u[cdofs] + prescribed[cdofs]), constrained_nodes)
         elif scheme == "static":
             tstar = self.t + h
             y0 = u.copy()
-            y0[cdofs] = prescribed[cdofs]
+            y0 = self._drive(y0, cdofs, prescribed[cdofs], constrained_nodes)
         else:
             raise InputError("dynamics", f"unknown scheme {scheme!r}; use one of {SCHEMES}")
         if self.contact is not None:

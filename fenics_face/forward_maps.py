@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse
 
+from .displacement_degree import build_solver
 from .errors import InputError, SolverError
 from .levenberg_marquardt import JacobianOperator
 from .model import FleshModel, Material
@@ -206,8 +207,10 @@ class FaceProblem:
         if key not in self._held_solvers:
             if np.any(~self.solver.free_mask[self.control_dofs(nodes)]):
                 raise InputError("control nodes", "a control node is also fixed")
-            self._held_solvers[key] = QuasiStaticSolver(
-                self.model, np.concatenate([self.solver.constrained_nodes, nodes]))
+            # (P2: the edge nodes next to held control nodes stay free, as in playback)
+            self._held_solvers[key] = build_solver(
+                self.model, np.concatenate([self.solver.constrained_nodes, nodes]),
+                clamped_nodes=self.solver.constrained_nodes)
         return self._held_solvers[key]
 
     def held_displacements(self, target: TargetState) -> np.ndarray:

@@ -321,7 +321,9 @@ def levenberg_marquardt(
       ``rtol`` times the cost before it;
     * ``converged_step``: the proposed step has ‖δ‖ < rtol·(‖x‖ + rtol), so x
       cannot move by more than the tolerance (checked before evaluating the trial
-      point, which saves a residual evaluation; also stops at a zero gradient);
+      point, which saves a residual evaluation; also stops at a zero gradient). Not
+      when failed evaluations since the last accepted step made the damping that
+      short: then the short step is tried;
     * ``stalled``: λ grew past ``STALL_FACTOR`` times the damping of the last accepted
       step without an acceptance, or the step no longer changes x in floating point;
     * ``callback_stop``: ``callback`` returned True;
@@ -456,7 +458,8 @@ def levenberg_marquardt(
         iterations += 1
         step_norm = float(np.linalg.norm(delta))
         x_norm = float(np.linalg.norm(x))
-        if step_norm < rtol * (x_norm + rtol) or step_norm == 0.0:
+        # (a step shortened by failed evaluations is not a sign of convergence)
+        if (step_norm < rtol * (x_norm + rtol) and not failed_since_accept) or step_norm == 0.0:
             status = "converged_step"
             message = (f"step norm {step_norm:.3e} is below rtol*(|x|+rtol) = "
                        f"{rtol * (x_norm + rtol):.3e} (rtol={rtol:g})")

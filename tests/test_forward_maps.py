@@ -313,3 +313,110 @@ def test_optimized_tets_mask_or_indices_and_untouched_tets(scene):
     np.testing.assert_array_equal(mat.lam[~mask], m0.lam[~mask])
     problem.model.set_material(mat)
     np.testing.assert_allclose(problem.material_parameters(), p, rtol=0, atol=1e-15)
+
+
+# =============================================================================== displacement control
+
+
+def held_floor(problem, nodes, result):
+    """The observation error Newton's tolerance leaves in a held solve (as solver_floor)."""
+    model = problem.model
+    model.set_displacement(result.u)
+    r = model.internal_force()
+    r[problem.held_solver(nodes).constrained_dofs] = 0.0
+    du = result.factorization().solve(r)
+    return float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(result.u) @ du)))
+
+
+def test_displacement_map_taylor_order_two_and_reactions(scene):
+    problem, top = scene
+    target = problem.targets["raise"]
+    nodes = top[[2, 6, 12, 18, 22]]
+    dofs = problem.control_dofs(nodes)
+    rng = np.random.default_rng(30)
+    # hold the nodes where forces of a few % strain put them
+    f = np.zeros(problem.model.num_dofs)
+    f[dofs] = problem.force_scale * 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes))
+                                            + 0.3 * rng.standard_normal(3 * len(nodes)))
+    pushed = problem.solver.solve(f, rtol=1e-12)
+    z0 = pushed.u[dofs] / problem.length_scale
+    gamma_f = 0.3
+    target.control_nodes, target.held = nodes, True
+    residual, jacobian, held_of = problem.displacement_map(target, nodes, gamma_f)
+
+    r0 = residual(z0)
+    J = jacobian(z0)
+    m_obs = problem.obs.size
+    assert r0.shape == (m_obs + len(dofs),) and J.shape == (m_obs + len(dofs), len(dofs))
+    # held where the forces put them: the same equilibrium, and the reactions are the forces
+    np.testing.assert_allclose(target.u, pushed.u, rtol=0, atol=1e-9 * np.abs(pushed.u).max())
+    np.testing.assert_allclose(target.forces, f, rtol=0, atol=1e-8 * np.abs(f).max())
+    np.testing.assert_allclose(r0[:m_obs], problem.scaled_residual(target, pushed.u), rtol=0,
+                               atol=1e-8 * np.abs(r0[:m_obs]).max())
+    np.testing.assert_allclose(r0[m_obs:], np.sqrt(gamma_f) * f[dofs] / problem.force_scale, rtol=0,
+                               atol=1e-8 * np.abs(r0[m_obs:]).max())
+    np.testing.assert_array_equal(held_of(z0)[dofs], problem.length_scale * z0)
+    # both blocks of J are exercised
+    assert np.abs(J[:m_obs]).max() > 0 and np.abs(J[m_obs:]).max() > 0
+    assert 0.01 < max_strain(problem.model, target.u) < 0.1
+
+    floor = held_floor(problem, nodes, target.result)
+    v = np.abs(z0).mean() * rng.standard_normal(z0.size)
+    Jv = J @ v
+    rem, rem_wrong = [], []
+    for eps in TAYLOR_EPS:
+        d = residual(z0 + eps * v) - r0
+        rem.append(np.linalg.norm(d - eps * Jv))
+        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jv))
+    rem, orders = np.array(rem), orders_of(np.array(rem))
+    assert rem[-1] > 30 * floor, (rem, floor)
+    assert orders.min() >= 1.9, (rem, orders)
+    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+
+
+def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
+    """One target held at its control nodes (its reactions join the residual, weighted by
+    sqrt(gamma_f)), the other pushed by fixed forces."""
+    problem, top = loaded_scene
+    held = problem.targets["raise"]
+    nodes = top[[2, 6, 8, 12, 16, 18, 22]]
+    dofs = problem.control_dofs(nodes)
+    held.control_nodes = nodes
+    held.u = problem.solver.solve(held.forces).u
+    held.held = True
+    u_start, f_start = held.u.copy(), held.forces.copy()
+    gamma_f = 0.5
+    residual, jacobian = problem.material_map(gamma_f)
+    p0 = smooth_log_material(problem)
+    k = len(problem.optimized_tets)
+    r0 = residual(p0)
+    J = jacobian(p0)
+    m_obs = problem.obs.size
+    m = 2 * m_obs + len(dofs)
+    assert J.shape == (m, 2 * k) and r0.shape == (m,)
+    # the held nodes stay put; their forces are the new material's reactions
+    np.testing.assert_array_equal(held.u[dofs], u_start[dofs])
+    np.testing.assert_allclose(held.forces, problem.reaction_forces(held.u, dofs), rtol=0, atol=1e-14)
+    assert np.abs(held.forces[dofs] - f_start[dofs]).max() > 1e-3 * np.abs(f_start).max()
+    np.testing.assert_allclose(r0[m_obs:m_obs + len(dofs)],
+                               np.sqrt(gamma_f) * held.forces[dofs] / problem.force_scale, rtol=0, atol=1e-12)
+
+    rng = np.random.default_rng(31)
+    q = 0.5 * rng.standard_normal(2 * k)
+    w = rng.standard_normal(m)
+    Jq, Jtw = J.matvec(q), J.rmatvec(w)
+    lhs, rhs = w @ Jq, Jtw @ q
+    assert abs(lhs - rhs) <= 1e-10 * abs(lhs), (lhs, rhs)
+    assert np.abs(Jq[m_obs:m_obs + len(dofs)]).max() > 0      # the reaction block is used
+
+    floor = max(held_floor(problem, nodes, held.result),
+                solver_floor(problem, problem.targets["shear"].result, problem.targets["shear"].forces))
+    rem, rem_wrong = [], []
+    for eps in TAYLOR_EPS:
+        d = residual(p0 + eps * q) - r0
+        rem.append(np.linalg.norm(d - eps * Jq))
+        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jq))
+    rem, orders = np.array(rem), orders_of(np.array(rem))
+    assert rem[-1] > 30 * floor, (rem, floor)
+    assert orders.min() >= 1.9, (rem, orders)
+    assert orders_of(np.array(rem_wrong))[-1] < 1.2

@@ -345,6 +345,31 @@ def test_nan_region_is_rejected_and_run_still_converges():
     np.testing.assert_allclose(res.x, target, rtol=1e-10)
 
 
+def test_first_step_after_a_failed_evaluation_keeps_its_damping():
+    """An evaluator that fails (NaN) for any step longer than 1 from the last point it
+    evaluated, like a forward solve that fails for a too long optimizer step. After the
+    failures the accepted step's damping is kept, so the next step is as short and
+    succeeds at once; Nielsen's shrink by up to 3 would propose a failing length again."""
+    last = {"x": None}
+
+    def residual(x):
+        if last["x"] is not None and abs(float(x[0] - last["x"])) > 1.0:
+            return np.array([np.nan])
+        last["x"] = float(x[0])
+        return np.array([x[0] - 10.0])
+
+    res = levenberg_marquardt(residual, lambda x: np.array([[1.0]]), np.array([0.0]), rtol=1e-12,
+                              atol=0.0, initial_damping=1e-3, max_iterations=60)
+    h = res.history
+    assert res.iterations > res.accepted                      # failures happened
+    first = next(i for i in range(1, len(h)) if h[i]["iteration"] > h[i - 1]["iteration"] + 1)
+    # the step after the first post-failure acceptance: same damping, no failure between
+    assert h[first + 1]["iteration"] == h[first]["iteration"] + 1
+    assert h[first + 1]["damping"] == h[first]["damping"]
+    # and the run gets there: 10 units in steps of at most 1
+    assert abs(res.x[0] - 10.0) < 1e-6
+
+
 def test_non_finite_residual_at_x0_raises():
     with pytest.raises(ValueError, match="x0"):
         levenberg_marquardt(lambda x: np.array([np.nan, 1.0]), lambda x: np.eye(2),

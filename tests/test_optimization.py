@@ -14,11 +14,14 @@ def scene():
     return make_slab_scene()
 
 
-@pytest.fixture(scope="module")
-def recovered(scene):
+@pytest.fixture(scope="module", params=["force", "displacement"])
+def recovered(scene, request):
+    """The recovery run, with the paper's force unknowns and with held control nodes."""
     problem, candidates = make_problem(scene)
-    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4)
-    return Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4, control_mode=request.param)
+    result = Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    result.problem = problem
+    return result
 
 
 def test_recovery_reaches_the_target(recovered, scene):
@@ -49,6 +52,22 @@ def test_progress_log_is_monotone_within_each_lm_stage(recovered):
         assert all(b <= a * (1 + 1e-12) for a, b in zip(costs, costs[1:]))
 
 
+def test_reported_forces_hold_the_reported_equilibrium(recovered):
+    """In either mode the result is an equilibrium: the reported control forces (the
+    held nodes' reactions in displacement mode), applied as forces, give back the same u,
+    and the control displacements (what playback prescribes) are u at the control nodes."""
+    problem = recovered.problem
+    out = recovered.targets["T"]
+    dofs = problem.control_dofs(out.control_nodes)
+    f = np.zeros(problem.model.num_dofs)
+    f[dofs] = out.forces.reshape(-1)
+    u = problem.solver.solve(f, u0=out.u, rtol=1e-12).u
+    # Newton's relative tolerance 1e-10 on the forces: u agrees to ~1e-9 of its size
+    np.testing.assert_allclose(u, out.u, rtol=0, atol=1e-8 * np.abs(out.u).max())
+    np.testing.assert_array_equal(out.control_displacements, out.u[dofs].reshape(-1, 3))
+    assert np.abs(out.forces).max() > 0.0
+
+
 def test_materials_stay_physical(recovered):
     m = recovered.material
     assert np.all(np.isfinite(m.mu)) and np.all(m.mu > 0) and np.all(m.lam > 0)
@@ -57,7 +76,8 @@ def test_materials_stay_physical(recovered):
 
 
 @pytest.mark.parametrize("field,value", [("force_threshold_n", 0.0), ("gamma_f", -1.0), ("gamma_m", -0.1),
-                                         ("gamma_decay", 0.0), ("sparsity", float("nan"))])
+                                         ("gamma_decay", 0.0), ("sparsity", float("nan")),
+                                         ("control_mode", "torque")])
 def test_bad_settings_are_rejected_with_their_name(field, value):
     settings = OptimizationSettings(**{field: value})
     with pytest.raises(InputError, match=field):

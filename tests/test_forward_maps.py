@@ -95,6 +95,20 @@ def orders_of(rem):
     return np.log(rem[:-1] / rem[1:]) / np.log(TAYLOR_EPS[:-1] / TAYLOR_EPS[1:])
 
 
+def assert_taylor_order_two(residual, x0, r0, v, Jv, floor):
+    """|r(x0 + eps v) - r0 - eps J v| falls as eps^2 over TAYLOR_EPS, stays above the
+    Newton floor, and a 1 % wrong J v shows a first-order remainder (the check can fail)."""
+    rem, rem_wrong = [], []
+    for eps in TAYLOR_EPS:
+        d = residual(x0 + eps * v) - r0
+        rem.append(np.linalg.norm(d - eps * Jv))
+        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jv))
+    rem, orders = np.array(rem), orders_of(np.array(rem))
+    assert rem[-1] > 30 * floor, (rem, floor)        # eps range above the Newton floor
+    assert orders.min() >= 1.9, (rem, orders)
+    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+
+
 class CountFactorizations:
     """Counts Factorization constructions and refactorizations (monkeypatched methods)."""
 
@@ -153,16 +167,7 @@ def test_force_map_taylor_order_two(scene, monkeypatch):
 
     v = np.abs(z0).mean() * rng.standard_normal(z0.size)
     Jv = J @ v
-    rem, rem_wrong = [], []
-    for eps in TAYLOR_EPS:
-        d = residual(z0 + eps * v) - r0
-        rem.append(np.linalg.norm(d - eps * Jv))
-        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jv))
-    rem, orders = np.array(rem), orders_of(np.array(rem))
-    assert rem[-1] > 30 * floor, (rem, floor)        # eps range above the Newton floor
-    assert orders.min() >= 1.9, (rem, orders)
-    # the check can fail: a 1 % wrong Jacobian shows a first-order remainder
-    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+    assert_taylor_order_two(residual, z0, r0, v, Jv, floor)
 
 
 def test_force_map_residual_definition(scene):
@@ -197,10 +202,8 @@ def smooth_log_material(problem):
     return np.concatenate([log_mu, log_lam])
 
 
-@pytest.fixture
-def loaded_scene(scene):
-    """Targets with the forces (a few % strain) that the material map holds fixed."""
-    problem, top = scene
+def load_targets(problem, top):
+    """Forces of a few % strain on 7 top nodes, one direction per target (N)."""
     rng = np.random.default_rng(20)
     for target, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
         nodes = top[[2, 6, 8, 12, 16, 18, 22]]
@@ -208,6 +211,13 @@ def loaded_scene(scene):
         f[problem.control_dofs(nodes)] = 0.035 * (np.tile(direction, len(nodes))
                                                   + 0.3 * rng.standard_normal(3 * len(nodes)))
         target.forces = f
+
+
+@pytest.fixture
+def loaded_scene(scene):
+    """Targets with the forces (a few % strain) that the material map holds fixed."""
+    problem, top = scene
+    load_targets(problem, top)
     return problem, top
 
 
@@ -264,15 +274,7 @@ def test_material_map_taylor_order_two_and_adjoint(loaded_scene, monkeypatch):
 
     floor = max(solver_floor(problem, t.result, t.forces) for t in targets)
 
-    rem, rem_wrong = [], []
-    for eps in TAYLOR_EPS:
-        d = residual(p0 + eps * q) - r0
-        rem.append(np.linalg.norm(d - eps * Jq))
-        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jq))
-    rem, orders = np.array(rem), orders_of(np.array(rem))
-    assert rem[-1] > 30 * floor, (rem, floor)
-    assert orders.min() >= 1.9, (rem, orders)
-    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+    assert_taylor_order_two(residual, p0, r0, q, Jq, floor)
 
     # J stays valid after later residual evaluations (LM's CGLS reuses it at trial points)
     np.testing.assert_allclose(J.matvec(q), Jq, rtol=0, atol=1e-14 * np.abs(Jq).max())
@@ -363,15 +365,7 @@ def test_displacement_map_taylor_order_two_and_reactions(scene):
     floor = held_floor(problem, nodes, target.result)
     v = np.abs(z0).mean() * rng.standard_normal(z0.size)
     Jv = J @ v
-    rem, rem_wrong = [], []
-    for eps in TAYLOR_EPS:
-        d = residual(z0 + eps * v) - r0
-        rem.append(np.linalg.norm(d - eps * Jv))
-        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jv))
-    rem, orders = np.array(rem), orders_of(np.array(rem))
-    assert rem[-1] > 30 * floor, (rem, floor)
-    assert orders.min() >= 1.9, (rem, orders)
-    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+    assert_taylor_order_two(residual, z0, r0, v, Jv, floor)
 
 
 def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
@@ -411,12 +405,4 @@ def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
 
     floor = max(held_floor(problem, nodes, held.result),
                 solver_floor(problem, problem.targets["shear"].result, problem.targets["shear"].forces))
-    rem, rem_wrong = [], []
-    for eps in TAYLOR_EPS:
-        d = residual(p0 + eps * q) - r0
-        rem.append(np.linalg.norm(d - eps * Jq))
-        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jq))
-    rem, orders = np.array(rem), orders_of(np.array(rem))
-    assert rem[-1] > 30 * floor, (rem, floor)
-    assert orders.min() >= 1.9, (rem, orders)
-    assert orders_of(np.array(rem_wrong))[-1] < 1.2
+    assert_taylor_order_two(residual, p0, r0, q, Jq, floor)

@@ -23,7 +23,7 @@ from fenics_face.observations import SkinObservation
 from fenics_face.optimize import OptimizationSettings
 from fenics_face.skin import build_sampling_operator
 from test_cli import make_scene, user_error
-from test_forward_maps import (NORMAL_WEIGHT_M, TAYLOR_EPS, TOP_Z, orders_of, skin_grid, smooth_log_material,
+from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_taylor_order_two, load_targets, skin_grid, smooth_log_material,
                                solver_floor)
 
 
@@ -84,15 +84,6 @@ def p2_problem(box_mesh):
     return problem, top
 
 
-def _taylor(residual, x0, r0, direction, J_direction):
-    rem, rem_wrong = [], []
-    for eps in TAYLOR_EPS:
-        d = residual(x0 + eps * direction) - r0
-        rem.append(np.linalg.norm(d - eps * J_direction))
-        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * J_direction))
-    return np.array(rem), np.array(rem_wrong)
-
-
 def test_p2_force_map_taylor_order_two(p2_problem):
     problem, top = p2_problem
     target = problem.targets["raise"]
@@ -112,22 +103,12 @@ def test_p2_force_map_taylor_order_two(p2_problem):
 
     floor = solver_floor(problem, target.result, target.forces)
     v = np.abs(z0).mean() * rng.standard_normal(z0.size)
-    rem, rem_wrong = _taylor(residual, z0, r0, v, J @ v)
-    orders = orders_of(rem)
-    assert rem[-1] > 30 * floor, (rem, floor)
-    assert orders.min() >= 1.9, (rem, orders)
-    assert orders_of(rem_wrong)[-1] < 1.2
+    assert_taylor_order_two(residual, z0, r0, v, J @ v, floor)
 
 
 def test_p2_material_map_taylor_order_two_and_adjoint(p2_problem):
     problem, top = p2_problem
-    rng = np.random.default_rng(20)
-    for target, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
-        nodes = top[[2, 6, 8, 12, 16, 18, 22]]
-        f = np.zeros(problem.model.num_dofs)
-        f[problem.control_dofs(nodes)] = 0.035 * (np.tile(direction, len(nodes))
-                                                  + 0.3 * rng.standard_normal(3 * len(nodes)))
-        target.forces = f
+    load_targets(problem, top)
     targets = list(problem.targets.values())
     residual, jacobian = problem.material_map()
     p0 = smooth_log_material(problem)
@@ -140,6 +121,7 @@ def test_p2_material_map_taylor_order_two_and_adjoint(p2_problem):
     dmu, dlam = problem.model.material_sensitivities()
     assert dmu.shape == dlam.shape == (problem.model.num_dofs, problem.model.num_tets)
 
+    rng = np.random.default_rng(21)
     q = 0.5 * rng.standard_normal(2 * k)
     w = rng.standard_normal(m)
     Jq, Jtw = J.matvec(q), J.rmatvec(w)
@@ -148,11 +130,7 @@ def test_p2_material_map_taylor_order_two_and_adjoint(p2_problem):
     assert abs(lhs) > 1e-3 * np.linalg.norm(w) * np.linalg.norm(Jq)
 
     floor = max(solver_floor(problem, t.result, t.forces) for t in targets)
-    rem, rem_wrong = _taylor(residual, p0, r0, q, Jq)
-    orders = orders_of(rem)
-    assert rem[-1] > 30 * floor, (rem, floor)
-    assert orders.min() >= 1.9, (rem, orders)
-    assert orders_of(rem_wrong)[-1] < 1.2
+    assert_taylor_order_two(residual, p0, r0, q, Jq, floor)
 
 
 def test_checkpoint_fingerprint_names_the_degree(box_mesh):

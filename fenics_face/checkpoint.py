@@ -3,7 +3,8 @@
 The optimizer writes one checkpoint after the control-node search and one after each
 outer iteration: everything the next outer iteration starts from (per target the control
 nodes, the scaled forces z, the forces in N and the last equilibrium u in m; the per-tet
-mu and lambda in Pa; the previous total cost, the progress log and the elapsed wall time).
+mu and lambda in Pa; the previous total cost, the progress log, the elapsed wall time and
+the material LM's damping, which the next material stage starts from).
 Resuming from it repeats exactly what the uninterrupted run would have done next.
 
 The file is written atomically (``checkpoint.npz``), and carries a fingerprint of the
@@ -37,6 +38,7 @@ class Checkpoint:
     lam: np.ndarray                   # (tets,) Pa
     targets: dict                     # name -> dict(control_nodes, z, forces, u)
     progress: list
+    material_damping: float = float("nan")   # the material LM's last damping (NaN: none yet)
 
 
 def fingerprint(model, targets: dict, settings) -> str:
@@ -62,6 +64,7 @@ def save(path: Path, key: str, cp: Checkpoint) -> None:
         "status": np.array(cp.status), "previous_cost": np.array(cp.previous_cost),
         "elapsed_seconds": np.array(cp.elapsed_seconds), "mu": cp.mu, "lam": cp.lam,
         "target_names": np.array(list(cp.targets)), "progress": np.array(json.dumps(cp.progress)),
+        "material_damping": np.array(cp.material_damping),
     }
     for i, t in enumerate(cp.targets.values()):
         for field in ("control_nodes", "z", "forces", "u"):
@@ -92,4 +95,5 @@ def load(path: Path, key: str) -> Checkpoint | None:
                for i, n in enumerate(names)}
     return Checkpoint(int(data["outer_done"]), bool(data["finished"]), str(data["status"]),
                       float(data["previous_cost"]), float(data["elapsed_seconds"]),
-                      data["mu"], data["lam"], targets, json.loads(str(data["progress"])))
+                      data["mu"], data["lam"], targets, json.loads(str(data["progress"])),
+                      float(data["material_damping"]) if "material_damping" in data else float("nan"))

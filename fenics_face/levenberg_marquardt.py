@@ -318,7 +318,8 @@ def levenberg_marquardt(
 
     * ``converged_atol``: an accepted cost (or the cost at x0) is below ``atol``;
     * ``converged_rtol``: an accepted step lowered the cost by less than
-      ``rtol`` times the cost before it;
+      ``rtol`` times the cost before it (not a step that failed evaluations had
+      shortened);
     * ``converged_step``: the proposed step has ‖δ‖ < rtol·(‖x‖ + rtol), so x
       cannot move by more than the tolerance (checked before evaluating the trial
       point, which saves a residual evaluation; also stops at a zero gradient). Not
@@ -491,7 +492,7 @@ def levenberg_marquardt(
             entry = record(step_norm, damping)
             if cost < atol:
                 status, message = "converged_atol", f"cost {cost:.3e} fell below atol={atol:g}"
-            elif cost_before - cost < rtol * cost_before:
+            elif cost_before - cost < rtol * cost_before and not failed_since_accept:
                 status = "converged_rtol"
                 message = (f"cost reduced by less than rtol={rtol:g} relative "
                            f"over the last step")

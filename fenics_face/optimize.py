@@ -157,6 +157,10 @@ class Optimizer:
         self.progress: list[dict] = []
         self._t0 = time.perf_counter()
         self._norms = None
+        # the damping the last material LM ended with: the next one starts there (the
+        # free estimate of a first damping is far too small for this operator: its first
+        # steps of norm ~100 in log mu, log lambda all fail)
+        self._material_damping: float | None = None
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.resume = bool(resume)
         if self.resume and self.checkpoint is None:
@@ -355,7 +359,10 @@ class Optimizer:
         res = levenberg_marquardt(residual, jacobian, p_init, rtol=1e-4, atol=0.0,
                                   regularization=math.sqrt(gamma_m) * L if gamma_m > 0 else None,
                                   max_iterations=self.s.material_iterations, callback=callback,
-                                  step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60)
+                                  step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60,
+                                  initial_damping=self._material_damping)
+        if res.accepted:
+            self._material_damping = float(res.history[-1]["damping"])
         p.model.set_material(p.material_from_parameters(res.x))   # the targets hold its equilibria
         self.log(f"  materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status}), "
                  f"{res.inner_iterations} CGLS iterations")
@@ -393,7 +400,7 @@ class Optimizer:
                    for t in self.p.targets.values()}
         checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
             outer_done, finished, status, previous, time.perf_counter() - self._t0, m.mu, m.lam, targets,
-            self.progress))
+            self.progress, math.nan if self._material_damping is None else self._material_damping))
 
     def _restore(self, cp: "checkpoint_io.Checkpoint") -> dict:
         p = self.p
@@ -408,6 +415,7 @@ class Optimizer:
             t.u = saved["u"].copy() if saved["u"].size else None
             t.held = self.s.control_mode == "displacement"
         self.progress = list(cp.progress)
+        self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
         self._t0 = time.perf_counter() - cp.elapsed_seconds
         self.log(f"resuming from {self.checkpoint}: {cp.outer_done} outer iteration(s) done"
                  + (f", run had finished ({cp.status})" if cp.finished else ""))

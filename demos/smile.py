@@ -4,7 +4,7 @@ This demo reproduces Table 1 of "Example-based Data Optimization for Facial Simu
 on the ICT FaceKit mouth patch shipped in ``meshes/`` (2,553 skin vertices in a 13 cm
 box; the paper's has 3,288), with two sculpted targets, Smile and Frown. Run it with
 
-    python demos/smile.py            # the full run (about 6 minutes on 2 cores)
+    python demos/smile.py            # the full run (about 4 minutes on 2 cores)
     python demos/smile.py --quick    # a coarse, short version (about 20 s)
     python demos/smile.py --resume   # continue an interrupted run from its checkpoint
 
@@ -24,7 +24,10 @@ The steps:
 4. Alternate Levenberg–Marquardt over the forces (per target, E_f) and over the per-tet
    materials (both targets together, E_m, with the paper's tet-neighbour Laplacian),
    relaxing the regularization each outer iteration. Each evaluation is a full
-   nonlinear quasi-static equilibrium; Jacobians reuse the factorized tangent.
+   nonlinear quasi-static equilibrium; Jacobians reuse the factorized tangent. The
+   scene asks for displacement control: E_f is minimized over where the control nodes
+   are held, their forces being the reactions there (the same E_f, but every
+   equilibrium stays stable, and playback holds exactly these displacements).
 5. Report: the Table 1 row, error maps (cm), error against run time, and a result
    folder (``--out``, default ``results/``) that playback (``demos/sphere.py --result``,
    ``fenics-face play``) and ParaView read.

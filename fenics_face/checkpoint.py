@@ -23,6 +23,7 @@ import numpy as np
 
 from .atomic_io import atomic_path
 from .errors import InputError
+from .result_io import mesh_fingerprint, same_mesh
 
 FORMAT = 1
 
@@ -42,11 +43,11 @@ class Checkpoint:
 
 
 def fingerprint(model, targets: dict, settings) -> str:
-    """Hash of the mesh, the displacement degree, the target positions and the settings
-    (degree 1 adds nothing, so P1 checkpoints keep the fingerprint they always had)."""
+    """Hash of the mesh connectivity, the displacement degree, the target positions and
+    the settings (degree 1 adds nothing). The node coordinates are compared by ``load``
+    within SAME_MESH_TOLERANCE_M instead: they are not bit-reproducible."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(model.points, dtype=np.float64).tobytes())
-    h.update(np.ascontiguousarray(model.tets, dtype=np.int64).tobytes())
+    h.update(mesh_fingerprint(model.points, model.tets).encode())   # coordinates: load(points=)
     degree = getattr(model, "degree", 1)
     if degree != 1:
         h.update(f"displacement degree {degree}".encode())
@@ -57,7 +58,8 @@ def fingerprint(model, targets: dict, settings) -> str:
     return h.hexdigest()[:24]
 
 
-def save(path: Path, key: str, cp: Checkpoint) -> None:
+def save(path: Path, key: str, cp: Checkpoint, points: np.ndarray, tets: np.ndarray) -> None:
+    """Write ``cp`` atomically, with the key and the mesh (m) it belongs to."""
     arrays = {
         "format": np.array(FORMAT), "fingerprint": np.array(key),
         "outer_done": np.array(cp.outer_done), "finished": np.array(cp.finished),
@@ -65,6 +67,7 @@ def save(path: Path, key: str, cp: Checkpoint) -> None:
         "elapsed_seconds": np.array(cp.elapsed_seconds), "mu": cp.mu, "lam": cp.lam,
         "target_names": np.array(list(cp.targets)), "progress": np.array(json.dumps(cp.progress)),
         "material_damping": np.array(cp.material_damping),
+        "points": np.asarray(points, dtype=np.float64), "tets": np.asarray(tets, dtype=np.int64),
     }
     for i, t in enumerate(cp.targets.values()):
         for field in ("control_nodes", "z", "forces", "u"):
@@ -74,8 +77,9 @@ def save(path: Path, key: str, cp: Checkpoint) -> None:
             np.savez(fh, **arrays)
 
 
-def load(path: Path, key: str) -> Checkpoint | None:
-    """The checkpoint at ``path`` (None if there is none); refuses one of another run."""
+def load(path: Path, key: str, points: np.ndarray, tets: np.ndarray) -> Checkpoint | None:
+    """The checkpoint at ``path`` (None if there is none); refuses one of another run
+    (another key, or a mesh whose nodes differ by more than SAME_MESH_TOLERANCE_M)."""
     path = Path(path)
     if not path.exists():
         return None
@@ -86,7 +90,8 @@ def load(path: Path, key: str) -> Checkpoint | None:
         raise InputError(path, f"cannot be read as a checkpoint ({exc}); delete it to start afresh") from None
     if int(data.get("format", -1)) != FORMAT:
         raise InputError(path, "is not a fenics-face checkpoint of this version; delete it to start afresh")
-    if str(data["fingerprint"]) != key:
+    if str(data["fingerprint"]) != key or "points" not in data or \
+            not same_mesh(data["points"], data["tets"], points, tets):
         raise InputError(path, "was written for another mesh, other targets or other optimization settings "
                                "(or another [flesh] degree); "
                                "delete it or run without --resume")

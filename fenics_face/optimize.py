@@ -400,7 +400,8 @@ class Optimizer:
                    for t in self.p.targets.values()}
         checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
             outer_done, finished, status, previous, time.perf_counter() - self._t0, m.mu, m.lam, targets,
-            self.progress, math.nan if self._material_damping is None else self._material_damping))
+            self.progress, math.nan if self._material_damping is None else self._material_damping),
+            self.p.model.points, self.p.model.tets)
 
     def _restore(self, cp: "checkpoint_io.Checkpoint") -> dict:
         p = self.p
@@ -459,7 +460,8 @@ class Optimizer:
     def run(self) -> OptimizationResult:
         p, s = self.p, self.s
         self._t0 = time.perf_counter()
-        cp = checkpoint_io.load(self.checkpoint, self._key) if self.resume else None
+        m = p.model
+        cp = checkpoint_io.load(self.checkpoint, self._key, m.points, m.tets) if self.resume else None
         if cp is None:
             z_of = self._control_search()
             first, previous, status, finished = 0, math.inf, "max_outer_iterations", False

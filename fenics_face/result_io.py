@@ -20,11 +20,26 @@ from .atomic_io import atomic_directory_files, atomic_path
 from .errors import InputError
 
 
+#: node coordinates of the same mesh built twice may differ in the last bits (the skull
+#: offset's floating-point sums are not bit-reproducible run to run: seen, 2.8e-16 m on
+#: 570 of 1,820 nodes); two meshes are the same when their tets are and their nodes agree
+#: to this (m)
+SAME_MESH_TOLERANCE_M = 1e-9
+
+
 def mesh_fingerprint(points: np.ndarray, tets: np.ndarray) -> str:
+    """Hash of the connectivity and the node count (the coordinates: same_mesh)."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(points, dtype=np.float64).tobytes())
+    h.update(np.array(np.shape(points), dtype=np.int64).tobytes())
     h.update(np.ascontiguousarray(tets, dtype=np.int64).tobytes())
     return h.hexdigest()[:16]
+
+
+def same_mesh(points_a, tets_a, points_b, tets_b) -> bool:
+    """The same tets on nodes that agree to SAME_MESH_TOLERANCE_M."""
+    points_a, points_b = np.asarray(points_a), np.asarray(points_b)
+    return (points_a.shape == points_b.shape and np.array_equal(tets_a, tets_b)
+            and bool(np.all(np.abs(points_a - points_b) <= SAME_MESH_TOLERANCE_M)))
 
 
 def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,
@@ -77,7 +92,7 @@ def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray |
     needed = {"points", "tets", "mu", "lam", "fingerprint", "target_names"}
     if not needed <= set(data):
         raise InputError(path, f"missing entries {sorted(needed - set(data))}")
-    if points is not None and str(data["fingerprint"]) != mesh_fingerprint(points, tets):
+    if points is not None and not same_mesh(data["points"], data["tets"], points, tets):
         raise InputError(path, f"this result was made for another scene or mesh "
                                f"(scene {str(data.get('scene_name', '?'))!r})")
     if degree is not None:

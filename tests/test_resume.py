@@ -90,3 +90,34 @@ def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
     with pytest.raises(InputError, match="checkpoint.npz.*cannot be read"):
         Optimizer(problem, OptimizationSettings(**SETTINGS), candidates, log=lambda s: None,
                   checkpoint=cp, resume=True).run()
+
+
+@pytest.mark.parametrize("shift_m,accepted", [(3e-16, True), (1e-6, False)])
+def test_checkpoint_mesh_is_compared_within_round_off(scene, tmp_path, shift_m, accepted):
+    """The same mesh built again can differ in the last bits of its node coordinates
+    (seen: 2.8e-16 m): that is still the run's mesh; a micrometre is another mesh."""
+    import dataclasses
+
+    cp = tmp_path / "checkpoint.npz"
+    with pytest.raises(Interrupt):
+        run(scene, checkpoint=cp, log=interrupt_after(1))
+    moved = dataclasses.replace(scene, points=scene.points + shift_m * np.sign(scene.points - scene.points.mean(0)))
+    assert not np.array_equal(moved.points, scene.points)
+    if accepted:
+        lines = []
+        run(moved, checkpoint=cp, resume=True, log=lines.append)
+        assert any(line.startswith("resuming from") for line in lines)
+    else:
+        with pytest.raises(InputError, match="another mesh"):
+            run(moved, checkpoint=cp, resume=True)
+
+
+def test_result_files_compare_meshes_within_round_off(scene):
+    """What `fenics-face play` checks before replaying a result on a re-built mesh."""
+    from fenics_face.result_io import SAME_MESH_TOLERANCE_M, same_mesh
+
+    P, T = scene.points, scene.tets
+    assert same_mesh(P, T, P + 3e-16, T)
+    assert not same_mesh(P, T, P + 10 * SAME_MESH_TOLERANCE_M, T)
+    assert not same_mesh(P, T, P, T[:, [1, 0, 2, 3]])
+    assert not same_mesh(P, T, P[:-1], T)

@@ -109,6 +109,19 @@ def assert_taylor_order_two(residual, x0, r0, v, Jv, floor):
     assert orders_of(np.array(rem_wrong))[-1] < 1.2
 
 
+def assert_adjoint(J, seed):
+    """w.(J q) = (J^T w).q for random q, w (the same symmetric LDL^T factors serve both:
+    round-off times cond(K), far inside 1e-10 relative); returns (q, J q)."""
+    rng = np.random.default_rng(seed)
+    q = 0.5 * rng.standard_normal(J.shape[1])
+    w = rng.standard_normal(J.shape[0])
+    Jq, Jtw = J.matvec(q), J.rmatvec(w)
+    lhs, rhs = w @ Jq, Jtw @ q
+    assert abs(lhs - rhs) <= 1e-10 * abs(lhs), (lhs, rhs)
+    assert abs(lhs) > 1e-3 * np.linalg.norm(w) * np.linalg.norm(Jq)   # not small by cancellation
+    return q, Jq
+
+
 class CountFactorizations:
     """Counts Factorization constructions and refactorizations (monkeypatched methods)."""
 
@@ -395,12 +408,7 @@ def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
     np.testing.assert_allclose(r0[m_obs:m_obs + len(dofs)],
                                np.sqrt(gamma_f) * held.forces[dofs] / problem.force_scale, rtol=0, atol=1e-12)
 
-    rng = np.random.default_rng(31)
-    q = 0.5 * rng.standard_normal(2 * k)
-    w = rng.standard_normal(m)
-    Jq, Jtw = J.matvec(q), J.rmatvec(w)
-    lhs, rhs = w @ Jq, Jtw @ q
-    assert abs(lhs - rhs) <= 1e-10 * abs(lhs), (lhs, rhs)
+    q, Jq = assert_adjoint(J, seed=31)
     assert np.abs(Jq[m_obs:m_obs + len(dofs)]).max() > 0      # the reaction block is used
 
     floor = max(held_floor(problem, nodes, held.result),

@@ -23,8 +23,8 @@ from fenics_face.observations import SkinObservation
 from fenics_face.optimize import OptimizationSettings
 from fenics_face.skin import build_sampling_operator
 from test_cli import make_scene, user_error
-from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_taylor_order_two, load_targets, skin_grid, smooth_log_material,
-                               solver_floor)
+from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, load_targets,
+                               skin_grid, smooth_log_material, solver_floor)
 
 
 def _degree_edit(degree: int, poisson: float | None = None):
@@ -121,13 +121,7 @@ def test_p2_material_map_taylor_order_two_and_adjoint(p2_problem):
     dmu, dlam = problem.model.material_sensitivities()
     assert dmu.shape == dlam.shape == (problem.model.num_dofs, problem.model.num_tets)
 
-    rng = np.random.default_rng(21)
-    q = 0.5 * rng.standard_normal(2 * k)
-    w = rng.standard_normal(m)
-    Jq, Jtw = J.matvec(q), J.rmatvec(w)
-    lhs, rhs = w @ Jq, Jtw @ q
-    assert abs(lhs - rhs) <= 1e-10 * abs(lhs), (lhs, rhs)
-    assert abs(lhs) > 1e-3 * np.linalg.norm(w) * np.linalg.norm(Jq)
+    q, Jq = assert_adjoint(J, seed=21)
 
     floor = max(solver_floor(problem, t.result, t.forces) for t in targets)
     assert_taylor_order_two(residual, p0, r0, q, Jq, floor)

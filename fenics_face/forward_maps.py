@@ -24,7 +24,8 @@ not for displacement control; and playback drives exactly these displacements.
 
 The optimizer works in scaled, dimensionless variables: residuals are divided by
 ``length_scale * sqrt(n_skin_vertices)`` (so half the squared norm is half the mean
-squared error in units of length_scale^2), forces by ``force_scale`` (N), held displacements by ``length_scale`` (m), and materials
+squared error in units of length_scale^2), forces by ``force_scale`` (N), held
+displacements by ``length_scale`` (m), and materials
 are p = (log(mu / mu_0), log(lambda / lambda_0)) on the optimized tets (mu_0, lambda_0
 the initial material), which keeps them positive and is zero at the start.
 """
@@ -136,7 +137,8 @@ class FaceProblem:
 
         From a warm start a failed Newton solve raises (an optimizer's trial point far from
         the last one: the optimizer rejects it and takes a shorter step), unless
-        ``robust``; such a trial solve gives up as soon as it stalls (``trial_stall_window``). From rest (no last u), or with ``robust``, where large point forces or a
+        ``robust``; such a trial solve gives up as soon as it stalls (``trial_stall_window``).
+        From rest (no last u), or with ``robust``, where large point forces or a
         changed material can take Newton out of its basin, the load is applied in
         increments from rest instead (adaptive: an increment that fails is halved, down
         to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last

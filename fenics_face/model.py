@@ -170,6 +170,10 @@ class CompiledFlesh:
             self._block_graph = compat.block_coupling_graph(self.V)
         return compat.create_constrained_symmetric_matrix(self.V, self._block_graph, constrained_blocks)
 
+    def tangent_scipy(self) -> scipy.sparse.csr_matrix:
+        """The full tangent (no boundary conditions) at the current displacement, as CSR."""
+        return compat.petsc_to_scipy(self.assemble_tangent())
+
     def assemble_tangent_into(self, A, bcs):
         """The tangent (N/m) at the current displacement, assembled into a matrix from
         constrained_tangent_matrix (bc rows/cols -> identity)."""
@@ -245,8 +249,6 @@ class FleshModel(CompiledFlesh):
         """dof array -> (N, 3) nodal vectors in input order."""
         return np.asarray(dofs).reshape(-1, 3)[self.node_to_block]
 
-    def tangent_scipy(self) -> scipy.sparse.csr_matrix:
-        return compat.petsc_to_scipy(self.assemble_tangent())
 
 
 def _function(space, name):

@@ -23,8 +23,8 @@ from fenics_face.observations import SkinObservation
 from fenics_face.optimize import OptimizationSettings
 from fenics_face.skin import build_sampling_operator
 from test_cli import make_scene, user_error
-from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, load_targets,
-                               skin_grid, smooth_log_material, solver_floor)
+from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, held_floor,
+                               load_targets, skin_grid, smooth_log_material, solver_floor)
 
 
 def _degree_edit(degree: int, poisson: float | None = None):
@@ -104,6 +104,28 @@ def test_p2_force_map_taylor_order_two(p2_problem):
     floor = solver_floor(problem, target.result, target.forces)
     v = np.abs(z0).mean() * rng.standard_normal(z0.size)
     assert_taylor_order_two(residual, z0, r0, v, J @ v, floor)
+
+
+def test_p2_displacement_map_taylor_order_two(p2_problem):
+    """Displacement control on P2: the control vertices are held, their edge nodes free."""
+    problem, top = p2_problem
+    target = problem.targets["raise"]
+    nodes = top[[2, 6, 12, 18, 22]]
+    dofs = problem.control_dofs(nodes)
+    rng = np.random.default_rng(11)
+    f = np.zeros(problem.model.num_dofs)
+    f[dofs] = problem.force_scale * 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes))
+                                            + 0.3 * rng.standard_normal(3 * len(nodes)))
+    z0 = problem.solver.solve(f, rtol=1e-12).u[dofs] / problem.length_scale
+    target.control_nodes, target.held = nodes, True
+    residual, jacobian, _ = problem.displacement_map(target, nodes, 0.3)
+    r0 = residual(z0)
+    J = jacobian(z0)
+    assert J.shape == (problem.obs.size + len(dofs), len(dofs))
+    # held where the forces put them: the reactions are those forces
+    np.testing.assert_allclose(target.forces, f, rtol=0, atol=1e-8 * np.abs(f).max())
+    v = np.abs(z0).mean() * rng.standard_normal(z0.size)
+    assert_taylor_order_two(residual, z0, r0, v, J @ v, held_floor(problem, nodes, target.result))
 
 
 def test_p2_material_map_taylor_order_two_and_adjoint(p2_problem):

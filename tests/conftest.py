@@ -6,8 +6,13 @@ built with DOLFINx's ``create_box`` (serial), so they need no gmsh and no files.
 """
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
 
 #: Extent (m) and cell counts of the default box: a 2 cm x 2 cm x 1 cm slab of "flesh".
 BOX_EXTENT = ((0.0, 0.0, 0.0), (0.02, 0.02, 0.01))
@@ -57,3 +62,11 @@ def flesh_lame() -> tuple[float, float]:
     from fenics_face.forms import lame_from_youngs
 
     return lame_from_youngs(6.0e4, 0.4)
+
+
+def load_demo(name: str):
+    """demos/<name>.py imported as a module (the demos are scripts, not package modules)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_demo", REPO / "demos" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -3,27 +3,18 @@ issue lists exist and say what they should."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def load_demo():
-    spec = importlib.util.spec_from_file_location("smile_demo", REPO / "demos" / "smile.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import REPO, load_demo
 
 
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("smile")
-    assert load_demo().main(["--quick", "--out", str(out)]) == 0
+    assert load_demo("smile").main(["--quick", "--out", str(out)]) == 0
     return out
 
 
@@ -67,7 +58,7 @@ def test_all_outputs_are_written(demo_out):
 
 def test_resume_of_the_finished_run_gives_the_same_table(demo_out, capsys):
     before = json.loads((demo_out / "summary.json").read_text())
-    assert load_demo().main(["--quick", "--out", str(demo_out), "--resume"]) == 0
+    assert load_demo("smile").main(["--quick", "--out", str(demo_out), "--resume"]) == 0
     assert "resuming from" in capsys.readouterr().out
     after = json.loads((demo_out / "summary.json").read_text())
     for a, b in zip(before["targets"], after["targets"]):

@@ -3,26 +3,16 @@ played with the scene's [collider] / [playback] (the code path of ``fenics-face 
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import io
 import json
-from pathlib import Path
 
 from fenics_face.cli import main as cli_main
+from conftest import load_demo
 from test_cli import collider_sections, make_scene
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def load_demo():
-    spec = importlib.util.spec_from_file_location("sphere_demo", REPO / "demos" / "sphere.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_synthetic_cheek_quick(tmp_path, capsys):
-    assert load_demo().main(["--quick", "--out", str(tmp_path)]) == 0
+    assert load_demo("sphere").main(["--quick", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "playback.json").read_text())
     assert len(summary["frames"]) == 14 and summary["contact"] is True
     assert summary["max_penetration_mm"] < 0.5
@@ -37,7 +27,7 @@ def test_scene_result_uses_the_scene_collider(tmp_path, capsys):
     with contextlib.redirect_stdout(io.StringIO()):
         assert cli_main(["optimize", str(scene), "--out", str(tmp_path / "result"), "--outer-iterations", "1"]) == 0
     out = tmp_path / "play"
-    assert load_demo().main(["--scene", str(scene), "--result", str(tmp_path / "result"), "--out", str(out)]) == 0
+    assert load_demo("sphere").main(["--scene", str(scene), "--result", str(tmp_path / "result"), "--out", str(out)]) == 0
     summary = json.loads((out / "playback.json").read_text())
     assert len(summary["frames"]) == 10 and summary["contact"] is True and summary["max_penetration_mm"] < 0.5
     assert len(list((out / "frames").glob("frame_*.obj"))) == 10

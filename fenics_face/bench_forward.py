@@ -8,10 +8,13 @@ clamped at z = 0, uniform E = 60 kPa, nu = 0.4, with a point load of (0.3, 0.2, 
 the node nearest the centre of the top face, both implementations solve the same
 Neo-Hookean equilibrium from rest to the same relative residual tolerance (1e-10):
 
-* fenics-face: ``QuasiStaticSolver.solve`` (DOLFINx assembly, MUMPS LDL^T). The model is
-  built once (its forms are JIT-compiled then) and one untimed warm-up solve is made;
-  each timed run then builds a fresh solver (so MUMPS' symbolic analysis is included)
-  and solves from zero displacement.
+* fenics-face: ``QuasiStaticSolver.solve`` (DOLFINx assembly, MUMPS LDL^T; inexact
+  Newton: CG preconditioned by the factorization kept from an earlier iterate, see
+  fenics_face/quasi_static.py). The model is built once (its forms are JIT-compiled
+  then) and one untimed warm-up solve is made; each timed run then builds a fresh solver
+  (so MUMPS' symbolic analysis and the first factorization are included) and solves from
+  zero displacement. The same solver with every direction exact (plain Newton, one
+  factorization per iteration) is timed too, for comparison.
 * reference: ``tests/skfem_reference.py``, ``NeoHookeanReference.solve`` (NumPy
   assembly, SuperLU), its set-up likewise made once outside the timing.
 
@@ -126,10 +129,13 @@ def main(argv=None, prog: str | None = None) -> int:
     f_dofs = model.to_dofs(forces)
     QuasiStaticSolver(model, bottom).solve(f_dofs, rtol=RTOL)  # warm-up, untimed
 
-    def ff_solve():
-        return QuasiStaticSolver(model, bottom).solve(f_dofs, rtol=RTOL)
+    def ff_solve(inexact=True):
+        solver = QuasiStaticSolver(model, bottom)
+        solver.inexact_directions = inexact
+        return solver.solve(f_dofs, rtol=RTOL)
 
     ff_s, ff_res = best_of(R, ff_solve)
+    plain_s, plain_res = best_of(R, lambda: ff_solve(inexact=False))
 
     # ---- reference ----
     mu, lam = ref_mod.lame_from_young_poisson(YOUNGS_PA, POISSON)
@@ -144,8 +150,11 @@ def main(argv=None, prog: str | None = None) -> int:
     rel = float(np.linalg.norm(u_ff - u_ref) / np.linalg.norm(u_ref))
     print(f"fenics-face: model build {build_s:.2f} s (forms JIT-compiled, or loaded from the FFCx "
           f"cache; excluded below), then one untimed warm-up solve")
-    print(f"fenics-face solve: {ff_s:.3f} s, {ff_res.iterations} Newton iterations, "
+    print(f"fenics-face solve: {ff_s:.3f} s, {ff_res.iterations} Newton iterations "
+          f"({ff_res.factorizations} factorization(s), {ff_res.cg_iterations} preconditioned CG iterations), "
           f"final residual {ff_res.residual_history[-1]:.2e} N")
+    print(f"fenics-face plain Newton (every direction exact): {plain_s:.3f} s, {plain_res.iterations} "
+          f"iterations, {plain_res.factorizations} factorizations ({plain_s / ff_s:.2f}x the inexact time)")
     print(f"scikit-fem reference: set-up {ref_setup_s:.2f} s (excluded below)")
     print(f"scikit-fem solve: {ref_s:.3f} s, {ref_its} Newton iterations")
     print(f"solutions agree: relative L2 difference {rel:.2e} (max |u| = "

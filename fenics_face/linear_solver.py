@@ -1,11 +1,21 @@
-"""A kept sparse factorization (MUMPS through PETSc) to apply K^-1 to many right-hand sides.
+"""A kept sparse factorization (MUMPS through PETSc) to apply K^-1 to many right-hand sides,
+and conjugate gradients preconditioned by one.
 
 The optimizer differentiates the equilibrium through K(u*)^-1 many times per iteration;
 a `Factorization` factors once and then costs one forward/back substitution per product.
 MUMPS' symmetric factorization (LDL^T, PETSc "cholesky") is used: the tangent is
 symmetric, and it need not be positive definite away from the rest state.
+
+A factorization changes only when ``refactor()`` is called: changing the matrix's values
+in place does not refactor it behind the caller's back (PETSc would, on the next solve).
+So the factorization of an earlier tangent can precondition conjugate gradients on the
+current one (``preconditioned_cg``), which the Newton solver uses between refactorizations.
 """
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from petsc4py import PETSc
@@ -24,13 +34,17 @@ class Factorization:
         pc.setType("cholesky")
         pc.setFactorSolverType("mumps")
         self.ksp.setUp()
+        pc.setReusePreconditioner(True)   # frozen until refactor()
         self._x, self._b = self.A.createVecs()
         self.solves = 0
 
     def refactor(self) -> None:
         """Refactor after the matrix values changed in place (same sparsity pattern)."""
+        pc = self.ksp.getPC()
+        pc.setReusePreconditioner(False)
         self.ksp.setOperators(self.A)
         self.ksp.setUp()
+        pc.setReusePreconditioner(True)
 
     def inertia_negative(self) -> int:
         """Number of negative pivots (0 for a positive definite matrix)."""
@@ -74,3 +88,59 @@ class Factorization:
     def destroy(self) -> None:
         self.ksp.destroy()
         self.A.destroy()
+
+
+@dataclass
+class CGOutcome:
+    """Result of preconditioned_cg: ``x`` is None when it gave up, and ``reason`` says why."""
+
+    x: np.ndarray | None
+    iterations: int
+    reason: str       # "converged", "negative curvature", "indefinite preconditioner", "too slow"
+
+
+def preconditioned_cg(apply: Callable[[np.ndarray], np.ndarray], b: np.ndarray,
+                      preconditioner: Factorization, tol: float, max_iterations: int) -> CGOutcome:
+    """Solve A x = b to ||b - A x|| <= tol (absolute, in b's units) by conjugate gradients
+    from x = 0, preconditioned by ``preconditioner`` (the factorization of a nearby matrix).
+
+    ``apply(v)`` is A v, for A symmetric. CG needs A and the preconditioner positive
+    definite; it gives up (``x`` None) when a search direction has non-positive curvature
+    (A is not), when the preconditioned residual has a non-positive inner product (the
+    preconditioner is not), on a non-finite value, or when it has not converged after
+    ``max_iterations`` products, or will not by then at the rate its residual has fallen
+    so far (checked from the third iteration on). Every iterate of CG from zero on a
+    positive definite A is a descent direction for the quadratic x.Ax/2 - b.x.
+    """
+    x = np.zeros_like(b)
+    res = b.copy()
+    r0 = float(np.linalg.norm(res))
+    if r0 <= tol:
+        return CGOutcome(x, 0, "converged")
+    z = preconditioner.solve(res)
+    rz = float(res @ z)
+    if not (rz > 0.0 and math.isfinite(rz)):
+        return CGOutcome(None, 0, "indefinite preconditioner")
+    p = z
+    for i in range(1, max_iterations + 1):
+        Ap = apply(p)
+        pAp = float(p @ Ap)
+        if not (pAp > 0.0 and math.isfinite(pAp)):
+            return CGOutcome(None, i, "negative curvature")
+        alpha = rz / pAp
+        x += alpha * p
+        res -= alpha * Ap
+        rn = float(np.linalg.norm(res))
+        if rn <= tol:
+            return CGOutcome(x, i, "converged")
+        if i >= 3:
+            rate = (rn / r0) ** (1.0 / i)
+            if rate >= 1.0 or math.log(tol / r0) / math.log(rate) > max_iterations:
+                return CGOutcome(None, i, "too slow")
+        z = preconditioner.solve(res)
+        rz_new = float(res @ z)
+        if not (rz_new > 0.0 and math.isfinite(rz_new)):
+            return CGOutcome(None, i, "indefinite preconditioner")
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return CGOutcome(None, max_iterations, "too slow")

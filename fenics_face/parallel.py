@@ -678,6 +678,7 @@ def _serial_reference(prob, rtol):
     t = time.perf_counter()
     model = FleshModel(prob["points"], prob["tets"], Material(prob["mu"], prob["lam"]), comm=MPI.COMM_SELF)
     solver = QuasiStaticSolver(model, prob["fixed"])
+    solver.inexact_directions = False   # plain Newton, the distributed solver's path
     seconds["setup"] = time.perf_counter() - t
     t = time.perf_counter()
     res = solver.solve(model.to_dofs(prob["forces"]), rtol=rtol)

@@ -873,12 +873,20 @@ def test_newton_converges_quadratically(uniform_model, mesh_arrays):
     assert res is not None, "a moderate load must converge"
     h = np.asarray(res.residual_history)
     assert res.iterations <= 8
-    # Quadratic convergence: r_{k+1} <= C r_k^2 / r_0 with C = O(1) once r_k << r_0.
+    # Quadratic convergence: r_{k+1} <= C r_k^2 / r_0 with C = O(1) once r_k << r_0. The
+    # last step is left out: its (inexact) direction is solved only to half the
+    # convergence tolerance (quasi_static.py), so it stops at the tolerance by design.
     rel = h / h[0]
     floor = 1e3 * EPS  # below this the residual is round-off and no rate is defined
-    tail = [(a, b) for a, b in zip(rel[:-1], rel[1:]) if a < 1e-1 and b > floor]
+    tail = [(a, b) for a, b in zip(rel[:-2], rel[1:-1]) if a < 1e-1 and b > floor]
     assert tail, f"no asymptotic steps in history {h}"
     assert all(b <= 10.0 * a * a for a, b in tail), f"history {h}"
+    # ... and plain Newton (every direction exact) keeps the rate to the last step
+    solver.inexact_directions = False
+    exact = np.asarray(solver.solve(m.to_dofs(f)).residual_history)
+    rel = exact / exact[0]
+    tail = [(a, b) for a, b in zip(rel[:-1], rel[1:]) if a < 1e-1 and b > floor]
+    assert tail and all(b <= 10.0 * a * a for a, b in tail), f"history {exact}"
 
 
 def test_solver_rejects_bad_forces(uniform_model, mesh_arrays):

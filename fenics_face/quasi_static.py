@@ -149,8 +149,8 @@ class QuasiStaticSolver:
         self._kept = False
         self._counts = [0, 0]
         eta = self.ETA_MAX
-        alpha = 0.0  # the last line search's step length
-        r_int = None  # internal force at u, when a full step's test has assembled it
+        full_step = False  # the last step was a full Newton step (or its refinement)
+        r_int = None  # internal force at u, when testing the last step has assembled it
         for it in range(max_iterations + 1):
             if r_int is None:
                 r_int = self._internal_force(u)
@@ -175,7 +175,7 @@ class QuasiStaticSolver:
             # CG only while Newton is in its stride: the last step was a full one and
             # lowered the residual. Otherwise (far from the solution, through inversion,
             # near a limit point) each direction is exact, as in plain Newton.
-            in_stride = self.inexact_directions and alpha == 1.0 and r_norm < history[-2]
+            in_stride = self.inexact_directions and full_step and r_norm < history[-2]
             du = self._direction(r, max(eta * r_norm, 0.5 * target), inexact=in_stride)
             if in_stride:
                 # In stride a full step that halves the residual is taken without the
@@ -185,10 +185,16 @@ class QuasiStaticSolver:
                 r_trial = r_int - f
                 r_trial[self.constrained_dofs] = 0.0
                 if float(np.linalg.norm(r_trial)) <= 0.5 * r_norm:
-                    u, phi, alpha = trial, None, 1.0
+                    u, phi = trial, None
                     continue
             r_int = None
-            u, phi, alpha = self._line_search(u, du, r, f, history, phi)
+            if phi is None:
+                phi = self._potential(u, f)
+            trial, phi_trial, alpha = self._line_search(u, du, r, f, history, phi)
+            full_step = alpha == 1.0
+            if full_step and self.inexact_directions:
+                trial, phi_trial, r_int = self._refine_overshoot(u, du, float(r @ du), phi, f, trial, phi_trial)
+            u, phi = trial, phi_trial
         raise MaxIterationsReached(
             f"Newton reached its cap of {max_iterations} iterations with residual {history[-1]:.3e} N "
             f"(tolerance {rtol:.1e} relative)", history)
@@ -237,6 +243,36 @@ class QuasiStaticSolver:
             self._kept = False  # a shifted tangent's factorization preconditions nothing
         du[self.constrained_dofs] = 0.0
         return du
+
+    #: A full step whose energy slope at its end is above this fraction of the (absolute)
+    #: slope at its start has overshot the energy minimum along the direction (below).
+    OVERSHOOT_SLOPE = 0.1
+
+    def _refine_overshoot(self, u, du, slope0, phi0, f, trial, phi1):
+        """After a full step u -> trial = u + du that passed the Armijo test: if the energy
+        is rising again at its end (slope phi'(1) = R(trial).du > OVERSHOOT_SLOPE |phi'(0)|),
+        the minimum along du lies well inside the step, as after the first step of a point
+        load from rest; the cubic through phi(0), phi'(0), phi(1), phi'(1) estimates it
+        (Nocedal and Wright, Numerical Optimization, eq. 3.59), and that point is taken if
+        its energy is lower still. Returns (point, its potential, internal force there or
+        None). The internal force at ``trial`` is needed for phi'(1) and is the next
+        iteration's when ``trial`` is kept, so the test costs nothing unless it refines."""
+        r_int = self._internal_force(trial)
+        g = r_int - f
+        g[self.constrained_dofs] = 0.0
+        slope1 = float(g @ du)
+        if not (math.isfinite(slope1) and slope1 > self.OVERSHOOT_SLOPE * abs(slope0)):
+            return trial, phi1, r_int
+        d1 = slope0 + slope1 + 3.0 * (phi0 - phi1)
+        d2 = math.sqrt(max(d1 * d1 - slope0 * slope1, 0.0))
+        a = 1.0 - (slope1 + d2 - d1) / (slope1 - slope0 + 2.0 * d2)
+        if not (math.isfinite(a) and a <= 0.9):
+            return trial, phi1, r_int
+        inner = u + max(a, 0.1) * du
+        phi_inner = self._potential(inner, f)
+        if math.isfinite(phi_inner) and phi_inner < phi1:
+            return inner, phi_inner, None
+        return trial, phi1, r_int
 
     def _internal_force(self, u: np.ndarray) -> np.ndarray:
         self.model.set_displacement(u)

@@ -174,3 +174,38 @@ def test_when_cg_gives_up_the_solver_refactors_and_converges(slab):
     scale = np.linalg.norm(f)
     assert res.residual_history[-1] <= 1e-10 * max(scale, np.linalg.norm(model.internal_force()))
     np.testing.assert_allclose(res.u, default.u, rtol=0.0, atol=1e-6 * np.abs(default.u).max())
+
+
+def test_an_overshooting_full_step_is_pulled_back_to_the_energy_minimum(slab):
+    """The first Newton step of a point load from rest passes the Armijo test but ends
+    past the energy minimum along its direction; the cubic refinement lands near it.
+    (Three times the slab's load: about 1.2 N at one node.)"""
+    model, bottom, f = slab
+    f = 3.0 * f
+    solver = QuasiStaticSolver(model, bottom)
+    u0 = np.zeros(model.num_dofs)
+    r0 = solver._residual(u0, f)
+    du = solver._direction(r0, 0.0)
+
+    def phi(a):
+        return solver._potential(u0 + a * du, f)
+
+    def slope(a):
+        return float(solver._residual(u0 + a * du, f) @ du)
+
+    assert phi(1.0) < phi(0.0) + 1e-4 * slope(0.0)          # the full step passes Armijo ...
+    assert slope(1.0) > solver.OVERSHOOT_SLOPE * abs(slope(0.0))    # ... but overshoots
+    point, phi_point, r_int = solver._refine_overshoot(u0, du, slope(0.0), phi(0.0), f, u0 + du, phi(1.0))
+    a = float(np.dot(point, du) / np.dot(du, du))
+    np.testing.assert_allclose(point, a * du, rtol=0.0, atol=1e-15 * np.abs(du).max())
+    assert 0.1 <= a <= 0.9 and r_int is None
+    assert phi_point < phi(1.0)
+    assert phi_point == pytest.approx(phi(a), rel=1e3 * EPS)   # a recovered by projection
+    # near the minimum along du: the slope there is a small fraction of the initial one
+    assert abs(slope(a)) < 0.25 * abs(slope(0.0))
+    # and a step that does not overshoot is left alone (its internal force is handed on)
+    small = 0.05 * du
+    kept, phi_kept, r_kept = solver._refine_overshoot(u0, small, slope(0.0) * 0.05, phi(0.0), f,
+                                                      u0 + small, phi(0.05))
+    np.testing.assert_array_equal(kept, u0 + small)
+    np.testing.assert_allclose(r_kept, solver._internal_force(u0 + small), rtol=0, atol=0)

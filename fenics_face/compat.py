@@ -304,9 +304,17 @@ def scipy_to_petsc(A: scipy.sparse.csr_matrix):
     return M
 
 
-def add_subset_matrix(Y, X, alpha: float = 1.0) -> None:
-    """Y += alpha X for PETSc matrices, X's nonzero pattern a subset of Y's."""
-    Y.axpy(alpha, X, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+def add_upper_triangle(Y, X: scipy.sparse.csr_matrix) -> None:
+    """Y += X for a symmetric SciPy matrix X and a serial symmetric block matrix Y (PETSc
+    SBAIJ from create_constrained_symmetric_matrix), whose pattern must hold X's upper
+    triangle (Y ignores entries outside its pattern). Insertion is by rows of the upper
+    triangle (MatSetValuesCSR). (MatAXPY of an AIJ X into an SBAIJ Y, or a MatConvert of Y
+    before the insertion, gave wrong sums with PETSc 3.18.)"""
+    U = scipy.sparse.triu(X, format="csr")
+    U.sort_indices()
+    Y.setValuesCSR(U.indptr.astype(PETSc.IntType), U.indices.astype(PETSc.IntType), U.data,
+                   addv=PETSc.InsertMode.ADD_VALUES)
+    Y.assemble()
 
 
 def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:

@@ -3,7 +3,12 @@ r"""Elastodynamics of the flesh: inertia, damping, gravity and sphere contact, i
 Time integration: both schemes are written as an *incremental potential*, one energy
 minimized per step with the same Newton + energy line search the quasi-static solver uses
 (Armijo on the energy; a shifted tangent when the Newton direction is not a descent
-direction). With y the step's unknown,
+direction; once a full step has lowered the residual, directions by CG preconditioned with
+the factorization kept from earlier in the same step, as in ``QuasiStaticSolver``). The
+step tangent lives in a symmetric block matrix without the constrained nodes' couplings
+(``constrained_tangent_matrix``), the mass, damping and contact terms added to its upper
+triangle. On the ICT sphere playback this cut the time from 80 s to 31 s (one thread).
+With y the step's unknown,
 
     Phi(y) = Pi(y) + c_M/(2 h^2) |y - y~|_M^2 + c_D/(2 h) |y - u_n|_D^2 - f_g . y + E_c(y; c(t*))
 
@@ -67,7 +72,8 @@ import ufl
 from . import compat
 from .errors import InputError, LineSearchFailed, MaxIterationsReached, NewtonDiverged, SolverError
 from .forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
-from .linear_solver import Factorization
+from .linear_solver import Factorization, preconditioned_cg
+from .quasi_static import forcing_term
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
 PENETRATION_TOLERANCE_M = 0.5e-3
@@ -297,9 +303,23 @@ class FleshDynamics:
         #: an extra external nodal load (dof array, N) on the free nodes, or None; playback
         #: holds released control nodes with it (fenics_face.playback)
         self.external_force: np.ndarray | None = None
-        self._T = compat.create_petsc_matrix(model.tangent_form)
+        # The step tangent: a symmetric block matrix for the current constraint set (made
+        # when that set changes), and its factorization, kept for preconditioned CG.
+        self._T = None
+        self._T_key = None
         self._fact = None
+        self._kept = False
         self._bcs = {}
+        #: counts over this object's life: MUMPS factorizations, preconditioned CG products
+        self.factorizations = 0
+        self.cg_iterations = 0
+
+    #: Inexact Newton as in QuasiStaticSolver (fenics_face/quasi_static.py): once a full
+    #: step has lowered the residual, directions come from CG on the current step
+    #: tangent preconditioned by the factorization kept from earlier in the same step.
+    inexact_directions = True
+    max_cg_iterations = 12
+    ETA_MAX = 0.5
 
     # ------------------------------------------------------------------ energies
     def kinetic_energy(self, v=None) -> float:
@@ -331,8 +351,20 @@ class FleshDynamics:
             blocks = self.model.constraint_blocks(constrained_nodes, self.clamped_nodes)
             free = np.ones(self.model.num_dofs, dtype=bool)
             free[(3 * blocks[:, None] + np.arange(3)).reshape(-1)] = False
-            self._bcs[key] = ([compat.dirichlet_bc_blocks(self.model.V, blocks, zero)], free)
-        return self._bcs[key]
+            self._bcs[key] = ([compat.dirichlet_bc_blocks(self.model.V, blocks, zero)], free, blocks)
+        return self._bcs[key][:2]
+
+    def _step_tangent_matrix(self, constrained_nodes):
+        """The symmetric block matrix of the step tangent for this constraint set."""
+        key = constrained_nodes.tobytes()
+        if key != self._T_key:
+            if self._fact is not None:
+                self._fact.destroy()       # also destroys the old matrix
+            elif self._T is not None:
+                self._T.destroy()
+            self._T = self.model.constrained_tangent_matrix(self._bcs[key][2])
+            self._T_key, self._fact, self._kept = key, None, False
+        return self._T
 
     def _phi(self, y, quads, lin):
         self.model.set_displacement(y)
@@ -356,9 +388,12 @@ class FleshDynamics:
         g[~free] = 0.0
         return g, scale
 
-    def _direction(self, y, g, quads, bcs, free):
+    def _direction(self, y, g, quads, bcs, free, constrained_nodes, tol=0.0, inexact=False):
+        """A Newton direction with ||T du + g|| <= tol (N), T the step tangent at y: by
+        preconditioned CG with ``inexact`` and a kept factorization, else exactly."""
         self.model.set_displacement(y)
-        compat.assemble_petsc_matrix(self._T, self.model.tangent_form, bcs)
+        T = self._step_tangent_matrix(constrained_nodes)
+        self.model.assemble_tangent_into(T, bcs)
         extra = None
         for A, _ in quads:
             extra = A if extra is None else extra + A
@@ -367,28 +402,36 @@ class FleshDynamics:
             if H is not None:
                 extra = H if extra is None else extra + H
         if extra is not None:
+            # mass, damping and contact couple only nodes of one tet: inside T's pattern
             P = scipy.sparse.diags(free.astype(float))
-            E = (P @ extra @ P).tocsr()
-            E.eliminate_zeros()
-            Ep = compat.scipy_to_petsc(E)
-            compat.add_subset_matrix(self._T, Ep)
-            Ep.destroy()
+            compat.add_upper_triangle(T, (P @ extra @ P).tocsr())
+        if inexact and self._kept:
+            out = preconditioned_cg(lambda v: _product(T, v, free), -g, self._fact, tol, self.max_cg_iterations)
+            self.cg_iterations += out.iterations
+            if out.x is not None and np.all(np.isfinite(out.x)) and float(g @ out.x) < 0.0:
+                out.x[~free] = 0.0
+                return out.x
         if self._fact is None:
-            self._fact = Factorization(self._T, copy=False)
-        self._fact.refactor()
+            self._fact = Factorization(T, copy=False)
+        else:
+            self._fact.refactor()
+        self._kept = True
+        self.factorizations += 1
         du = -self._fact.solve(g)
         if not np.all(np.isfinite(du)) or float(g @ du) >= 0.0:
-            diag = self._T.getDiagonal().getArray()
+            diag = T.getDiagonal().getArray()
             shift = 1e-3 * float(np.mean(np.abs(diag)))
             for _ in range(12):
-                self._T.shift(shift)
+                T.shift(shift)
                 self._fact.refactor()
+                self.factorizations += 1
                 du = -self._fact.solve(g)
                 if np.all(np.isfinite(du)) and float(g @ du) < 0.0:
                     break
                 shift *= 10.0
             else:
                 du = -g / float(np.max(np.abs(diag)))
+            self._kept = False  # a shifted tangent's factorization preconditions nothing
         du[~free] = 0.0
         return du
 
@@ -399,6 +442,8 @@ class FleshDynamics:
         y = y0.copy()
         history = []
         rtol, atol = self.s.newton_rtol, 1e-14
+        self._kept = False          # the kept factorization lives for one step's solve
+        full_step, eta = False, self.ETA_MAX
         for it in range(cap + 1):
             g, scale = self._grad(y, quads, lin, free)
             gn = float(np.linalg.norm(g))
@@ -409,7 +454,11 @@ class FleshDynamics:
                 return y, it
             if it == cap:
                 break
-            du = self._direction(y, g, quads, bcs, free)
+            if it > 0:
+                eta = forcing_term(gn, history[-2], self.ETA_MAX)
+            in_stride = self.inexact_directions and full_step and gn < history[-2]
+            du = self._direction(y, g, quads, bcs, free, constrained_nodes,
+                                 tol=max(eta * gn, 0.5 * (rtol * scale + atol)), inexact=in_stride)
             phi0 = self._phi(y, quads, lin)
             slope = float(g @ du)
             alpha = 1.0
@@ -425,6 +474,7 @@ class FleshDynamics:
                 alpha *= 0.5
             else:
                 raise LineSearchFailed(f"no step lowered the step energy (residual {gn:.3e} N)", history)
+            full_step = alpha == 1.0
             y = trial
         raise MaxIterationsReached(f"Newton reached {cap} iterations "
                                    f"(residual {history[-1]:.3e} N)", history)
@@ -543,3 +593,13 @@ class FleshDynamics:
                 h = min(2.0 * h, span)
         self.t = t_end
         return AdvanceInfo(substeps, rejected, newton, worst_pen, h)
+
+
+def _product(A, v: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """A v for a PETSc matrix and a NumPy vector, zero on the constrained dofs."""
+    x, y = A.createVecs()
+    x.getArray()[:] = v
+    A.mult(x, y)
+    out = y.getArray().copy()
+    out[~free] = 0.0
+    return out

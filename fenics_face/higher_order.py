@@ -6,7 +6,8 @@ geometry mesh (the same ``compat.create_tet_mesh``; the tets stay straight) and 
 vector field on it: one displacement node per input vertex plus one per edge. Energy,
 residual and tangent are the very forms of ``fenics_face.model.flesh_forms`` (the one
 energy of ``fenics_face.forms``), only integrated with a higher quadrature degree, and the
-Newton solver is ``QuasiStaticSolver`` (exact tangent, MUMPS, the energy line search) with
+Newton solver is ``QuasiStaticSolver`` (exact tangent, MUMPS and CG preconditioned by it,
+the energy line search) with
 its constraint set extended to the edge nodes.
 
 Quadrature. grad u is linear on a P2 tet, so the integrands are no longer constant:

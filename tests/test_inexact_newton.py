@@ -209,3 +209,18 @@ def test_an_overshooting_full_step_is_pulled_back_to_the_energy_minimum(slab):
                                                       u0 + small, phi(0.05))
     np.testing.assert_array_equal(kept, u0 + small)
     np.testing.assert_allclose(r_kept, solver._internal_force(u0 + small), rtol=0, atol=0)
+
+
+def test_add_upper_triangle_adds_a_symmetric_matrix(slab):
+    model, bottom, _ = slab
+    solver = QuasiStaticSolver(model, bottom)
+    model.set_displacement(np.zeros(model.num_dofs))
+    Y = solver.assemble_tangent()
+    reference = _product(solver.assemble_tangent())
+    free = ~np.isin(np.arange(model.num_dofs), solver.constrained_dofs)
+    P = scipy.sparse.diags(free.astype(float))
+    X = (P @ (0.37 * model.tangent_scipy()) @ P).tocsr()      # symmetric, inside Y's pattern
+    compat.add_upper_triangle(Y, X)
+    v = _rhs(solver, seed=4)
+    np.testing.assert_allclose(_product(Y)(v), reference(v) + X @ v, rtol=0.0,
+                               atol=1e3 * EPS * np.abs(reference(v)).max())

@@ -226,3 +226,33 @@ def test_sphere_on_control_nodes_releases_them(setup):
     assert np.linalg.norm(res.skin_positions[4] - free.skin_positions[4], axis=1).max() > 2.5e-3   # dented
     # back on the path: 1e-7 m, far below the mm-scale motion (measured 3e-11 m)
     assert np.abs(res.displacements[-1] - free.displacements[-1]).max() < 1e-7
+
+
+def test_inexact_newton_steps_as_plain_newton_does(setup):
+    """One backward-Euler step into a sphere pressing 2 mm into the slab, from rest: the
+    inexact Newton (CG preconditioned by the kept factorization) reaches plain Newton's
+    step solution with fewer factorizations. Both stop at |g| <= rtol * scale; since the
+    step tangent T >= M / h^2 (the flesh tangent near rest is positive semidefinite, the
+    contact Hessian nearly so), the two differ by at most 2 rtol scale h^2 / lambda_min(M)
+    each (x2 for the nonlinearity)."""
+    import scipy.sparse.linalg
+
+    scene, opt, model, sampler = setup
+    sphere = Sphere(0.01, [(1, (CX, CY, TOP + 0.01 - 0.002))])
+    h = 1.0 / (4 * FPS)
+    runs = {}
+    for inexact in (True, False):
+        dyn = FleshDynamics(model, sampler=sampler, skin_triangles=scene.triangles, sphere=sphere, fps=FPS)
+        dyn.inexact_directions = inexact
+        info = dyn.step(h, np.zeros(model.num_dofs), np.unique(scene.fixed))
+        runs[inexact] = (dyn.u.copy(), dyn.factorizations, dyn.cg_iterations, info.newton_iterations, dyn)
+    (u_in, f_in, cg_in, it_in, dyn), (u_pl, f_pl, cg_pl, it_pl, _) = runs[True], runs[False]
+    assert it_pl >= 3 and f_pl == it_pl and cg_pl == 0
+    assert cg_in > 0 and f_in < f_pl
+    assert np.abs(u_pl).max() > 1e-3                        # the sphere pushed the skin in
+    model.set_displacement(u_pl)
+    scale = np.linalg.norm(model.internal_force())
+    lam_min_M = scipy.sparse.linalg.eigsh(dyn.M.tocsc(), k=1, sigma=0.0, return_eigenvectors=False)[0]
+    bound = 2.0 * 2.0 * dyn.s.newton_rtol * scale * h * h / lam_min_M
+    assert np.linalg.norm(u_in - u_pl) <= bound
+    assert bound < 1e-4 * np.abs(u_pl).max()                # not vacuous: ~0.1 um on ~2 mm

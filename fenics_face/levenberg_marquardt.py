@@ -51,6 +51,9 @@ __all__ = ["JacobianOperator", "LMResult", "levenberg_marquardt"]
 NIELSEN_TAU = 1e-3
 #: "stalled" once λ exceeds this factor times the damping of the last accepted step.
 STALL_FACTOR = 1e16
+#: A step too short to evaluate, made at a damping above the point's Nielsen estimate, is
+#: solved again with the damping divided by this (not below the estimate).
+DAMPING_RETRY_FACTOR = 10.0
 
 CONVERGED_STATUSES = ("converged_rtol", "converged_atol", "converged_step")
 
@@ -324,7 +327,10 @@ def levenberg_marquardt(
       cannot move by more than the tolerance (checked before evaluating the trial
       point, which saves a residual evaluation; also stops at a zero gradient). Not
       when failed evaluations since the last accepted step made the damping that
-      short: then the short step is tried;
+      short: then the short step is tried; and not while the damping exceeds the
+      point's Nielsen estimate (see ``initial_damping``): then the damping is divided
+      by ``DAMPING_RETRY_FACTOR`` (not below the estimate) and the step solved again,
+      which counts as no iteration;
     * ``stalled``: λ grew past ``STALL_FACTOR`` times the damping of the last accepted
       step without an acceptance, or the step no longer changes x in floating point;
     * ``callback_stop``: ``callback`` returned True;
@@ -429,6 +435,7 @@ def levenberg_marquardt(
             damping = NIELSEN_TAU
         entry["damping"] = damping
     nu = 2.0
+    damping_floor = math.inf if model is None else model.nielsen_damping()
     damping_at_accept = damping
     failed_since_accept = False
     if not status and callback is not None and callback(dict(entry)) is True:
@@ -459,8 +466,16 @@ def levenberg_marquardt(
         iterations += 1
         step_norm = float(np.linalg.norm(delta))
         x_norm = float(np.linalg.norm(x))
+        tiny = step_norm < rtol * (x_norm + rtol)
+        if tiny and step_norm > 0.0 and not failed_since_accept and damping > damping_floor:
+            # A step made short by a damping above this point's own estimate (one handed
+            # over from an earlier run, or grown by failures and kept) says nothing about
+            # convergence: lower the damping and solve again, at the cost of one step.
+            damping = max(damping_floor, damping / DAMPING_RETRY_FACTOR)
+            nu = 2.0
+            continue
         # (a step shortened by failed evaluations is not a sign of convergence)
-        if (step_norm < rtol * (x_norm + rtol) and not failed_since_accept) or step_norm == 0.0:
+        if (tiny and not failed_since_accept) or step_norm == 0.0:
             status = "converged_step"
             message = (f"step norm {step_norm:.3e} is below rtol*(|x|+rtol) = "
                        f"{rtol * (x_norm + rtol):.3e} (rtol={rtol:g})")
@@ -502,6 +517,7 @@ def levenberg_marquardt(
             else:
                 products += model.jacobian_products
                 model = linearize()
+                damping_floor = model.nielsen_damping()
             if not failed_since_accept:
                 damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             failed_since_accept = False

@@ -464,3 +464,20 @@ def test_start_below_atol_needs_no_jacobian():
     assert res.status == "converged_atol" and res.success
     assert res.iterations == 0 and res.jacobian_evaluations == 0 == rec.count("J")
     assert res.residual_evaluations == 1 and len(res.history) == 1
+
+
+@pytest.mark.parametrize("operator", [False, True], ids=["dense", "operator"])
+def test_a_large_handed_over_damping_is_lowered_not_taken_for_convergence(operator):
+    """A run started with a damping far above the point's own scale (as the optimizer hands
+    the last material LM's damping to the next) makes a first step far below the step
+    tolerance. That is not convergence: the damping is lowered and the run reaches the
+    minimum of r = x - 10 instead of stopping at x0 with no step."""
+    J = np.array([[1.0]])
+    jac = (lambda x: JacobianOperator((1, 1), lambda v: J @ v, lambda w: J.T @ w)) if operator else (lambda x: J)
+    res = levenberg_marquardt(lambda x: x - 10.0, jac, np.array([1.0]), rtol=1e-6, atol=0.0,
+                              initial_damping=1e12, max_iterations=60)
+    assert res.accepted >= 1
+    # it stops on the step test, ||step|| < rtol (|x| + rtol) ~ 1e-5; the damped steps
+    # before it shrink geometrically, so x lies within a few such steps of 10
+    assert abs(res.x[0] - 10.0) < 1e-4
+    assert res.success, res.message

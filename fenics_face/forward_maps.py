@@ -42,6 +42,7 @@ from .levenberg_marquardt import JacobianOperator
 from .model import FleshModel, Material
 from .observations import SkinObservation
 from .quasi_static import QuasiStaticSolver, SolveResult
+from .tet_geometry import shortest_edges, volume_ratios
 
 
 MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
@@ -68,8 +69,12 @@ class FaceProblem:
                  targets: dict[str, np.ndarray], *, optimized_tets: np.ndarray,
                  length_scale: float = 1e-3, force_scale: float | None = None,
                  newton_rtol: float = 1e-10, newton_max_iterations: int = 25,
-                 trial_stall_window: int = 8):
+                 trial_stall_window: int = 8, min_volume_ratio: float | None = None):
         self.model = model
+        # A trial equilibrium with a tet whose volume ratio J falls below this (and below
+        # the accepted state's smallest J) is rejected like a failed solve: None, no floor.
+        self.min_volume_ratio = min_volume_ratio
+        self._geometry = None
         self.solver = solver
         self.obs = observation
         self.newton_rtol = newton_rtol
@@ -193,6 +198,27 @@ class FaceProblem:
                 return result
             step = min(2.0 * step, 1.0 - done)
 
+    def smallest_volume_ratio(self, u: np.ndarray) -> float:
+        """The smallest tet volume ratio J = det F in state u (dof array, m)."""
+        return float(volume_ratios(self.model.points, self.model.tets, self.model.to_nodal(u)).min())
+
+    def collapses(self, target: TargetState, u: np.ndarray) -> bool:
+        """True when the trial state u would collapse a tet further than allowed: its
+        smallest J lies below ``min_volume_ratio`` and below that of the target's accepted
+        state (so a state already below the floor may still improve, never worsen)."""
+        if self.min_volume_ratio is None or target.u is None:
+            return False
+        j_trial = self.smallest_volume_ratio(u)
+        if j_trial >= self.min_volume_ratio:
+            return False
+        return j_trial < self.smallest_volume_ratio(target.u)
+
+    def node_lengths(self, nodes: np.ndarray) -> np.ndarray:
+        """(k,) m: the shortest rest edge of the tets around each of ``nodes``."""
+        if self._geometry is None:
+            self._geometry = shortest_edges(self.model.points, self.model.tets)
+        return self._geometry[np.asarray(nodes, dtype=np.int64)]
+
     def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
         return self.residual_scale * (self.obs(u) - target.y)
 
@@ -269,6 +295,8 @@ class FaceProblem:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
                 return np.full(self.obs.size, np.nan)   # LM rejects the step
+            if "result" in state and self.collapses(target, result.u):
+                return np.full(self.obs.size, np.nan)
             state["result"] = result
             self._last_evaluation[target.name] = (result, forces_of(z))
             return self.scaled_residual(target, result.u)
@@ -307,6 +335,8 @@ class FaceProblem:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
                 return np.full(self.obs.size + len(dofs), np.nan)   # LM rejects the step
+            if "result" in state and self.collapses(target, result.u):
+                return np.full(self.obs.size + len(dofs), np.nan)
             f = self.reaction_forces(result.u, dofs)
             state["result"] = result
             self._last_evaluation[target.name] = (result, f)
@@ -368,6 +398,8 @@ class FaceProblem:
                     if "results" not in state:     # the start point itself: nothing to fall back on
                         raise
                     return np.full(sum(sizes), np.nan)   # LM rejects the step
+                if "results" in state and self.collapses(t, result.u):
+                    return np.full(sum(sizes), np.nan)
                 results.append(result)
                 parts.append(part(t, result.u))
             state["results"] = results

@@ -76,6 +76,10 @@ class OptimizationSettings:
     optimize_materials: bool = True
     min_relative_progress: float = 1e-3
     material_bound: float = 50.0           # mu, lambda stay within [1/b, b] x initial
+    # Safeguards of the LM trial points (None: off); see Optimizer.fit_forces / fit_materials.
+    control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
+    material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
+    min_volume_ratio: float | None = None     # trial equilibria whose smallest tet J falls below this are rejected
 
     def validate(self, source: str = "optimization settings:") -> None:
         checks = [
@@ -91,6 +95,16 @@ class OptimizationSettings:
             ("sparsity_rounds", self.sparsity_rounds >= 1, "must be >= 1"),
             ("material_bound", self.material_bound > 1, "must be > 1"),
         ]
+        optional = [
+            ("control_step_limit", lambda v: v > 0, "must be > 0 (a fraction of the shortest tet edge) or None"),
+            ("material_step_limit", lambda v: v > 0, "must be > 0 (in log mu, log lambda) or None"),
+            ("min_volume_ratio", lambda v: v < 1, "must be < 1 (a tet volume ratio J) or None"),
+        ]
+        for name, ok, why in optional:
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                          and math.isfinite(value) and ok(value)):
+                raise InputError(f"{source} {name}", f"{value!r} {why}")
         for name, ok, why in checks:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
@@ -149,6 +163,7 @@ class Optimizer:
         settings.validate()
         self.p = problem
         self.s = settings
+        problem.min_volume_ratio = settings.min_volume_ratio
         self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
             else np.asarray(control_candidates, dtype=np.int64)
         if len(self.candidates) == 0:
@@ -320,9 +335,12 @@ class Optimizer:
     def fit_forces(self, target: TargetState, z0: np.ndarray, gamma_f: float, outer: int) -> np.ndarray:
         """E_f for one target: LM over its scaled forces, or held displacements (the
         regularization then sits in the residual, since f(d) is not linear)."""
+        step_filter = None
         if target.held:
             residual, jacobian, _ = self.p.displacement_map(target, target.control_nodes, gamma_f)
             regularization = None
+            if self.s.control_step_limit is not None:
+                step_filter = self._control_step_filter(target)
         else:
             residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
             regularization = math.sqrt(gamma_f) if gamma_f > 0 else None
@@ -333,9 +351,40 @@ class Optimizer:
             self._record(stage, target, target.u, h["cost"])
 
         res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0, regularization=regularization,
-                                  max_iterations=self.s.force_iterations, callback=callback)
+                                  max_iterations=self.s.force_iterations, callback=callback,
+                                  step_filter=step_filter)
         self.log(f"  forces {target.name} (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status})")
         return res.x
+
+    def _control_step_filter(self, target: TargetState):
+        """A trust region for held displacements z = d / length_scale: the step is scaled
+        down so that no control node moves by more than ``control_step_limit`` times the
+        shortest rest edge of its tets (a longer move can invert the tets next to it, where
+        the trial solve stalls)."""
+        limit = self.s.control_step_limit * self.p.node_lengths(target.control_nodes) / self.p.length_scale
+
+        def step_filter(x, step):
+            ratio = float(np.max(np.linalg.norm(step.reshape(-1, 3), axis=1) / limit))
+            return step if ratio <= 1.0 else step / ratio
+
+        return step_filter
+
+    def _material_step_filter(self):
+        """Steps of p = (log mu, log lambda): scaled down (keeping their direction) so that
+        no entry changes by more than ``material_step_limit``, then clipped to the material
+        bound. (On the ICT scene the first material steps have norms of ~40 over 13,000
+        unknowns; near collapsed tets such a change is where trial solves fail.)"""
+        bound = math.log(self.s.material_bound)
+        step_limit = self.s.material_step_limit
+
+        def step_filter(x, step):
+            if step_limit is not None:
+                largest = float(np.max(np.abs(step)))
+                if largest > step_limit:
+                    step = step * (step_limit / largest)
+            return np.clip(x + step, -bound, bound) - x
+
+        return step_filter
 
     def fit_materials(self, gamma_m: float, outer: int, gamma_f: float = 0.0) -> float:
         """E_m, all targets together (held targets add their gamma_f reaction term)."""
@@ -344,12 +393,9 @@ class Optimizer:
         L = material_smoothness(ot_tets)
         residual, jacobian = p.material_map(gamma_f)
         p_init = p.material_parameters()
-        bound = math.log(self.s.material_bound)
         targets = list(p.targets.values())
         stage = f"materials[{outer}]"
-
-        def step_filter(x, step):
-            return np.clip(x + step, -bound, bound) - x
+        step_filter = self._material_step_filter()
 
         def callback(h):      # LM accepted the point it evaluated last
             p.accept_last_evaluation()

@@ -1,0 +1,121 @@
+"""The optimizer's trial-point safeguards: tet volume ratios and edge lengths, the control-
+step trust region, the material step limit, the collapse floor, and their bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fenics_face.errors import InputError
+from fenics_face.optimize import OptimizationSettings, Optimizer
+from fenics_face.tet_geometry import shortest_edges, volume_ratios
+from slab_scene import make_problem, make_slab_scene
+
+# two tets sharing the face (1, 2, 3); node 4 is farther out, so its edges are longer
+POINTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
+TETS = np.array([[0, 1, 2, 3], [1, 3, 2, 4]])
+
+
+def test_volume_ratio_of_a_linear_map_is_its_determinant():
+    A = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.3], [0.2, 0.0, 0.7]])
+    u = POINTS @ A.T - POINTS + np.array([0.3, -1.0, 2.0])   # plus a translation
+    # det A from two 3x3 determinants: exact up to a few ulps of O(1) numbers
+    np.testing.assert_allclose(volume_ratios(POINTS, TETS, u), np.linalg.det(A), rtol=1e-12)
+
+
+def test_volume_ratio_is_negative_for_an_inverted_tet():
+    u = np.zeros_like(POINTS)
+    u[3, 2] = -2.0          # node 3 through the face (0, 1, 2): z = 1 -> -1
+    J = volume_ratios(POINTS, TETS, u)
+    assert J[0] == pytest.approx(-1.0, rel=1e-12)
+
+
+def test_shortest_edges_per_node():
+    h = shortest_edges(POINTS, TETS)
+    # tet 0 has unit edges at the origin; tet 1's shortest edge is sqrt(2) (1-3, 2-3, 1-2)
+    np.testing.assert_allclose(h, [1.0, 1.0, 1.0, 1.0, np.sqrt(2.0)], rtol=1e-15)
+
+
+@pytest.fixture(scope="module")
+def slab():
+    scene = make_slab_scene()
+    problem, candidates = make_problem(scene)
+    return scene, problem, candidates
+
+
+def _optimizer(slab, **settings):
+    scene, problem, candidates = slab
+    return Optimizer(problem, OptimizationSettings(control_mode="displacement", **settings), candidates,
+                     log=lambda s: None)
+
+
+def test_control_step_is_scaled_to_the_trust_region(slab):
+    opt = _optimizer(slab, control_step_limit=0.5)
+    target = opt.p.targets["T"]
+    nodes = slab[0].true_nodes
+    target.control_nodes = nodes
+    filt = opt._control_step_filter(target)
+    limit = 0.5 * opt.p.node_lengths(nodes) / opt.p.length_scale    # per node, scaled units
+    x = np.zeros(3 * len(nodes))
+    small = np.repeat(0.25 * limit, 3) / np.sqrt(3.0)                 # a quarter of the limit on every node
+    assert np.array_equal(filt(x, small), small)
+    big = 8.0 * small                                                 # twice the limit
+    out = filt(x, big)
+    ratio = np.linalg.norm(out.reshape(-1, 3), axis=1) / limit
+    # scaled as a whole: the same direction, the longest node move exactly at the limit
+    np.testing.assert_allclose(out, big / 2.0, rtol=1e-12)
+    assert ratio.max() == pytest.approx(1.0, rel=1e-12)
+
+
+def test_material_step_keeps_its_direction_and_the_bound(slab):
+    opt = _optimizer(slab, material_step_limit=0.5, material_bound=2.0)
+    filt = opt._material_step_filter()
+    step = np.array([2.0, -1.0, 0.25, 0.0])
+    np.testing.assert_allclose(filt(np.zeros(4), step), step / 4.0, rtol=1e-15)
+    # then clipped to log(2) ~ 0.693 from x = 0.6
+    np.testing.assert_allclose(filt(np.full(4, 0.6), step)[0], np.log(2.0) - 0.6, rtol=1e-12)
+    opt_off = _optimizer(slab, material_bound=2.0)
+    np.testing.assert_allclose(opt_off._material_step_filter()(np.zeros(4), step),
+                               np.clip(step, -np.log(2.0), np.log(2.0)), rtol=1e-15)
+
+
+def test_collapse_floor_rejects_only_a_worse_collapse(slab):
+    scene, problem, _ = slab
+    target = problem.targets["T"]
+    n = problem.model.num_dofs
+    target.u = np.zeros(n)
+    crush = np.zeros((len(scene.points), 3))
+    t0 = problem.model.tets[0]
+    # move one corner of tet 0 onto the centroid of the other three: J = 0 there
+    crush[t0[0]] = scene.points[t0[1:]].mean(axis=0) - scene.points[t0[0]]
+    u_crushed = problem.model.to_dofs(crush)
+    problem.min_volume_ratio = None
+    assert not problem.collapses(target, u_crushed)
+    problem.min_volume_ratio = 0.1
+    assert problem.collapses(target, u_crushed)
+    assert not problem.collapses(target, 0.5 * u_crushed)       # J ~ 0.5 stays above the floor
+    # a state already below the floor may be kept or improved, not worsened
+    target.u = u_crushed.copy()
+    assert not problem.collapses(target, 0.9 * u_crushed)
+    assert problem.collapses(target, 1.1 * u_crushed)
+    target.u = None
+    problem.min_volume_ratio = None
+
+
+@pytest.mark.parametrize("name, bad", [("control_step_limit", 0.0), ("control_step_limit", float("nan")),
+                                       ("material_step_limit", -1.0), ("min_volume_ratio", 1.0),
+                                       ("min_volume_ratio", True)])
+def test_bad_safeguard_settings_name_the_setting(name, bad):
+    with pytest.raises(InputError, match=name):
+        OptimizationSettings(**{name: bad}).validate("scene.toml: [optimization]")
+
+
+def test_recovery_with_every_safeguard_on(slab):
+    """The safeguards shorten steps but do not stop LM reaching an exactly reachable target."""
+    scene = make_slab_scene()
+    problem, candidates = make_problem(scene)
+    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4, control_mode="displacement",
+                                    control_step_limit=0.5, material_step_limit=1.0, min_volume_ratio=0.05)
+    out = Optimizer(problem, settings, candidates, log=lambda s: None).run().targets["T"]
+    # the bar of test_optimization's recovery run (10 um mean, ~1 % of the 1 mm-scale motion)
+    assert out.mean_error_cm < 1e-3
+    assert out.max_error_cm < 1e-2

@@ -28,6 +28,13 @@
    it worse is undone). An equilibrium solve that fails beyond recovery stops the run
    with the previous iteration's state and a ``solver_failed`` status.
 
+LM trial points (settings, all off by default): ``control_step_limit`` scales a held-
+displacement step so that no control node moves by more than that fraction of the
+shortest rest edge of its tets; ``material_step_limit`` caps the change of any log mu or
+log lambda per step; ``min_volume_ratio`` rejects a trial equilibrium whose smallest tet
+volume ratio J falls below it (and below the accepted state's). A rejected trial counts
+as a failed evaluation, and LM retries with a shorter step.
+
 Every accepted LM iterate appends a row to the progress log (wall time, stage, target,
 max/mean vertex error in cm, objective), which is the error-against-run-time record.
 With a checkpoint file, the state is saved after the search and after each outer

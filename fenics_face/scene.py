@@ -81,7 +81,7 @@ def _optimization_spec() -> dict:
     for f in dataclasses.fields(OptimizationSettings):
         default = f.default_factory() if f.default is dataclasses.MISSING else f.default
         kind = {bool: "bool", int: "int", float: "float", str: "str", dict: "int_table"}.get(
-            type(default), "int")  # None: optional int
+            type(default), "float" if "float" in str(f.type) else "int")  # None: optional, by annotation
         spec[f.name] = (kind, default)
     return spec
 

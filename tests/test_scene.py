@@ -77,6 +77,10 @@ def test_ict_scene_loads_in_metres(ict):
     # [optimization] values reach OptimizationSettings with their TOML types made right
     assert isinstance(scene.optimization["outer_iterations"], int)
     assert isinstance(scene.optimization["gamma_f"], float)
+    # optional safeguards (None by default) are typed by their annotation: 0.5 is no integer
+    assert scene.optimization["control_step_limit"] == 0.5
+    assert scene.optimization["material_step_limit"] == 1.0
+    assert scene.optimization["min_volume_ratio"] is None
     assert scene.optimization["max_control_nodes"] == 130                     # the paper's Smile count
     assert scene.optimization["max_control_nodes_by_target"] == {"Frown": 53}  # and its Frown count
 
@@ -210,6 +214,10 @@ def test_skull_in_scene_is_refused_clearly(shell_dir):
     ("[material]", "[optimization]\nforce_iterations = 2.5\n[material]", "[optimization] force_iterations",
      "must be an integer"),
     ("[material]", "[optimization]\ngamma_decay = 0.0\n[material]", "[optimization] gamma_decay", "(0, 1]"),
+    ("[material]", '[optimization]\ncontrol_step_limit = "half"\n[material]', "[optimization] control_step_limit",
+     "must be a number"),
+    ("[material]", "[optimization]\nmaterial_step_limit = -1\n[material]", "[optimization] material_step_limit",
+     "must be > 0"),
     ("[material]", "[objective]\nnormal_weight_m = -1\n[material]", "[objective] normal_weight_m", "negative"),
 ])
 def test_bad_settings_name_file_section_key(shell_dir, old, new, where, problem):

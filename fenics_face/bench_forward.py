@@ -18,7 +18,7 @@ Neo-Hookean equilibrium from rest to the same relative residual tolerance (1e-10
 * reference: ``tests/skfem_reference.py``, ``NeoHookeanReference.solve`` (NumPy
   assembly, SuperLU), its set-up likewise made once outside the timing.
 
-Every timed quantity is the best of ``--repeats`` runs (the machine may be shared). Then,
+Every timed quantity is the best of ``--repeats`` runs (default 5; the machine may be shared). Then,
 at the fenics-face solution: one back-substitution with the kept factorization, a batched
 solve of ``--columns`` right-hand sides (cost per column), and the material sensitivity
 dR/dmu (its assembly, then one product G @ v followed by one back-substitution).
@@ -85,7 +85,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                     "tests/ folder and scikit-fem (test extras).")
     p.add_argument("--size-m", type=float, default=DEFAULT_SIZE_M,
                    help=f"gmsh mesh size h in m (default {DEFAULT_SIZE_M}: ~13,700 tets)")
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per quantity, best kept (default 3)")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per quantity, best kept (default 5)")
     p.add_argument("--columns", type=int, default=100,
                    help="right-hand sides in the batched solve (default 100)")
     return p

@@ -307,11 +307,22 @@ def scipy_to_petsc(A: scipy.sparse.csr_matrix):
 def add_upper_triangle(Y, X: scipy.sparse.csr_matrix) -> None:
     """Y += X for a symmetric SciPy matrix X and a serial symmetric block matrix Y (PETSc
     SBAIJ from create_constrained_symmetric_matrix), whose pattern must hold X's upper
-    triangle (Y ignores entries outside its pattern). Insertion is by rows of the upper
+    triangle (ValueError otherwise). Insertion is by rows of the upper
     triangle (MatSetValuesCSR). (MatAXPY of an AIJ X into an SBAIJ Y, or a MatConvert of Y
     before the insertion, gave wrong sums with PETSc 3.18.)"""
     U = scipy.sparse.triu(X, format="csr")
+    U.eliminate_zeros()
     U.sort_indices()
+    # Y drops insertions outside its pattern (DOLFINx's assembly relies on that); here
+    # one would be lost silently, so check the block pattern first.
+    bs = Y.getBlockSize()
+    ia, ja = Y.getRowIJ(symmetric=False, compressed=True)
+    n = len(ia) - 1
+    pattern = scipy.sparse.csr_matrix((np.ones(len(ja)), ja, ia), shape=(n, n))
+    coo = U.tocoo()
+    wanted = scipy.sparse.csr_matrix((np.ones(coo.nnz), (coo.row // bs, coo.col // bs)), shape=(n, n))
+    if (wanted - wanted.multiply(pattern)).count_nonzero():
+        raise ValueError("add_upper_triangle: X has entries outside the pattern of Y")
     Y.setValuesCSR(U.indptr.astype(PETSc.IntType), U.indices.astype(PETSc.IntType), U.data,
                    addv=PETSc.InsertMode.ADD_VALUES)
     Y.assemble()

@@ -7,23 +7,30 @@ Newton directions solve K(u) du = -R with the exact tangent (``ufl.derivative`` 
 residual), an inexact Newton method:
 
 * the first direction of a solve factors K (MUMPS LDL^T);
-* each later one is found by conjugate gradients on the current K, preconditioned by the
-  factorization kept from an earlier iterate of the same solve, to the relative linear
-  tolerance eta_k of Eisenstat and Walker's choice 2 (eta_k = (|R_k| / |R_k-1|)^2, with
-  their safeguard, at most ETA_MAX) but never tighter than half the convergence
-  tolerance: loose far from the solution, where an exact direction is wasted, and tight
-  near it, so convergence stays quadratic. Each CG iteration costs one back-substitution
-  and one product with K, a small fraction of a refactorization;
-* when CG gives up (the tangent or the kept factorization is not positive definite, or
-  CG would need more than ``max_cg_iterations`` products), the current K is factored: that
-  direction is exact and the new factorization preconditions the directions after it.
+* while Newton is in its stride (the last step was a full one and lowered the residual),
+  the next direction is found by conjugate gradients on the current K, preconditioned by
+  the factorization kept from an earlier iterate of the same solve, to the relative linear
+  tolerance eta_k of Eisenstat and Walker's choice 2 (eta_k = (|R_k| / |R_k-1|)^2, at most
+  ETA_MAX; ``forcing_term``) but never tighter than half the convergence tolerance: loose
+  far from the solution, where an exact direction is wasted, and tight near it, so
+  convergence stays quadratic. Each CG iteration costs one back-substitution and one
+  product with K, a small fraction of a refactorization;
+* out of stride (a step cut back by the line search, a residual that rose: inversion,
+  limit points), and when CG gives up (the tangent or the kept factorization is not
+  positive definite, or CG would need more than ``max_cg_iterations`` products), the
+  current K is factored: that direction is exact and the new factorization preconditions
+  the directions after it.
 
 The kept factorization lives for one solve only, so a solve's result depends on its
 inputs alone, not on what the solver solved before.
 
 Each step is accepted by a backtracking line search on the total potential Pi(u) - f.u
 (Armijo), or, once the energy change is lost in round-off near the solution, on the
-residual norm. A non-descent direction (the tangent can be indefinite far from rest) is
+residual norm; in stride, a full step that halves the residual is taken without the
+energy test, and a full step that overshoots the energy minimum along its direction is
+pulled back to the cubic interpolant's minimizer (``_refine_overshoot``).
+``inexact_directions = False`` gives plain Newton: every direction exact, the plain line
+search. A non-descent direction (the tangent can be indefinite far from rest) is
 replaced by one from a shifted tangent. The solver never returns NaN: it converges or
 raises one of the SolverError subclasses, each saying why.
 """

@@ -224,3 +224,10 @@ def test_add_upper_triangle_adds_a_symmetric_matrix(slab):
     v = _rhs(solver, seed=4)
     np.testing.assert_allclose(_product(Y)(v), reference(v) + X @ v, rtol=0.0,
                                atol=1e3 * EPS * np.abs(reference(v)).max())
+
+    # an entry outside Y's pattern (two nodes of no common tet) is an error, not lost
+    far = scipy.sparse.csr_matrix(([1.0, 1.0], ([int(np.flatnonzero(free)[0]), int(np.flatnonzero(free)[-1])],
+                                                [int(np.flatnonzero(free)[-1]), int(np.flatnonzero(free)[0])])),
+                                  shape=X.shape)
+    with pytest.raises(ValueError, match="outside the pattern"):
+        compat.add_upper_triangle(Y, far)

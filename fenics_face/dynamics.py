@@ -307,6 +307,7 @@ class FleshDynamics:
         # when that set changes), and its factorization, kept for preconditioned CG.
         self._T = None
         self._T_key = None
+        self._Tv = None
         self._fact = None
         self._kept = False
         self._bcs = {}
@@ -363,6 +364,7 @@ class FleshDynamics:
             elif self._T is not None:
                 self._T.destroy()
             self._T = self.model.constrained_tangent_matrix(self._bcs[key][2])
+            self._Tv = self._T.createVecs()       # work vectors for products with T
             self._T_key, self._fact, self._kept = key, None, False
         return self._T
 
@@ -406,7 +408,8 @@ class FleshDynamics:
             P = scipy.sparse.diags(free.astype(float))
             compat.add_upper_triangle(T, (P @ extra @ P).tocsr())
         if inexact and self._kept:
-            out = preconditioned_cg(lambda v: _product(T, v, free), -g, self._fact, tol, self.max_cg_iterations)
+            out = preconditioned_cg(lambda v: _product(T, self._Tv, v, free), -g, self._fact, tol,
+                                    self.max_cg_iterations)
             self.cg_iterations += out.iterations
             if out.x is not None and np.all(np.isfinite(out.x)) and float(g @ out.x) < 0.0:
                 out.x[~free] = 0.0
@@ -595,9 +598,10 @@ class FleshDynamics:
         return AdvanceInfo(substeps, rejected, newton, worst_pen, h)
 
 
-def _product(A, v: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """A v for a PETSc matrix and a NumPy vector, zero on the constrained dofs."""
-    x, y = A.createVecs()
+def _product(A, work, v: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """A v for a PETSc matrix and a NumPy vector, zero on the constrained dofs; ``work``
+    is a pair of PETSc vectors of A's sizes."""
+    x, y = work
     x.getArray()[:] = v
     A.mult(x, y)
     out = y.getArray().copy()

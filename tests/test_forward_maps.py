@@ -343,6 +343,17 @@ def held_floor(problem, nodes, result):
     return float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(result.u) @ du)))
 
 
+def pushed_start(problem, nodes, rng):
+    """(forces f, their equilibrium, its control displacements z0 in length scales): the
+    control nodes pushed by forces of about 0.12 force scales (a few % strain), mostly up."""
+    dofs = problem.control_dofs(nodes)
+    f = np.zeros(problem.model.num_dofs)
+    f[dofs] = problem.force_scale * 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes))
+                                            + 0.3 * rng.standard_normal(3 * len(nodes)))
+    pushed = problem.solver.solve(f, rtol=1e-12)
+    return f, pushed, pushed.u[dofs] / problem.length_scale
+
+
 def test_displacement_map_taylor_order_two_and_reactions(scene):
     problem, top = scene
     target = problem.targets["raise"]
@@ -350,11 +361,7 @@ def test_displacement_map_taylor_order_two_and_reactions(scene):
     dofs = problem.control_dofs(nodes)
     rng = np.random.default_rng(30)
     # hold the nodes where forces of a few % strain put them
-    f = np.zeros(problem.model.num_dofs)
-    f[dofs] = problem.force_scale * 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes))
-                                            + 0.3 * rng.standard_normal(3 * len(nodes)))
-    pushed = problem.solver.solve(f, rtol=1e-12)
-    z0 = pushed.u[dofs] / problem.length_scale
+    f, pushed, z0 = pushed_start(problem, nodes, rng)
     gamma_f = 0.3
     target.control_nodes, target.held = nodes, True
     residual, jacobian, held_of = problem.displacement_map(target, nodes, gamma_f)

@@ -24,7 +24,7 @@ from fenics_face.optimize import OptimizationSettings
 from fenics_face.skin import build_sampling_operator
 from test_cli import make_scene, user_error
 from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, held_floor,
-                               load_targets, skin_grid, smooth_log_material, solver_floor)
+                               load_targets, pushed_start, skin_grid, smooth_log_material, solver_floor)
 
 
 def _degree_edit(degree: int, poisson: float | None = None):
@@ -113,10 +113,7 @@ def test_p2_displacement_map_taylor_order_two(p2_problem):
     nodes = top[[2, 6, 12, 18, 22]]
     dofs = problem.control_dofs(nodes)
     rng = np.random.default_rng(11)
-    f = np.zeros(problem.model.num_dofs)
-    f[dofs] = problem.force_scale * 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes))
-                                            + 0.3 * rng.standard_normal(3 * len(nodes)))
-    z0 = problem.solver.solve(f, rtol=1e-12).u[dofs] / problem.length_scale
+    f, _, z0 = pushed_start(problem, nodes, rng)
     target.control_nodes, target.held = nodes, True
     residual, jacobian, _ = problem.displacement_map(target, nodes, 0.3)
     r0 = residual(z0)

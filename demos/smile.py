@@ -52,6 +52,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from fenics_face.errors import FenicsFaceError
+    from fenics_face.health import format_health, from_summary
     from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
     from fenics_face.presets import QUICK_SETTINGS, quick_mesh
     from fenics_face.report import table1
@@ -89,6 +90,7 @@ def main(argv=None) -> int:
         return 130
     print()
     print(table1(summary))
+    print(format_health(from_summary(summary)))    # min J, crushed tets, forces, materials: is it flesh?
     print("paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")
     print(f"results written to {Path(args.out).resolve()}")
     return 0

@@ -124,7 +124,19 @@ def play_scene_result(scene_path, result_dir, out: Path, mode=None, fps=None):
     plan = prepare_playback(scene, result_dir, mode=mode, fps=fps)
     print(f"2. the animation: {plan.describe()}")
     print(f"3. playback ({plan.mode}, {plan.num_frames} frames at {plan.fps:g} fps)")
-    return plan.run(out, progress=_progress, log=lambda line: print(f"  {line}"))
+    setup = plan.build(log=lambda line: print(f"  {line}"))
+    res = plan.run(out, progress=_progress, setup=setup)
+    # 4. does playback reproduce the fit? each target at weight 1, quasi-static, against the
+    #    skin the optimizer reported for it
+    from fenics_face.playback import weight_one_gap
+
+    fixed = np.flatnonzero(setup.scene_mesh.node_classes["fixed"])
+    for name in plan.result["targets"]:
+        if "skin_m" in plan.result["targets"][name]:
+            gap = weight_one_gap(setup.model, setup.observation.sampler, plan.result, fixed, name)
+            print(f"4. {name} at weight 1 against the optimized equilibrium: max skin difference {gap * 1e3:.2e} mm")
+    print(f"   largest number of substeps in a frame: {max(r['substeps'] for r in res.frames)}")
+    return res
 
 
 def play_cheek(result_dir, out: Path, quick: bool, mode=None, fps=None):

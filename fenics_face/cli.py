@@ -10,6 +10,8 @@
                                                          (and the scene's [collider] sphere, if any):
                                                          playback.xdmf, frames/*.obj, playback.usda,
                                                          playback_strip.png, playback.json
+    fenics-face check RESULT_DIR                         the health report of a result: min J, inverted
+                                                         and crushed tets, forces, materials
     fenics-face bench forward|stability|lm|scale ...     benchmarks that print their figures
 
 ``--help`` on each subcommand lists its options. Errors a user can cause (bad files, bad
@@ -162,6 +164,7 @@ def cmd_mesh(args) -> int:
 
 def cmd_optimize(args) -> int:
     """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports."""
+    from .health import format_health, from_summary
     from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
     from .report import table1
     from .scene import load_scene
@@ -179,8 +182,22 @@ def cmd_optimize(args) -> int:
     summary = write_outputs(out, setup, result)
     print()
     print(table1(summary))
+    print(format_health(from_summary(summary)))
     print(f"results written to {out}")
     return 0
+
+
+def cmd_check(args) -> int:
+    """The health report of a result folder; exit status 1 when the state is not plausible flesh."""
+    from .health import format_health, problems, result_file_health
+    from .play_scene import result_file
+    from .result_io import load_result
+
+    path = result_file(args.result)
+    report = result_file_health(load_result(path), source=path)
+    print(f"{path}:")
+    print(format_health(report))
+    return 1 if problems(report) else 0
 
 
 def cmd_play(args) -> int:
@@ -312,6 +329,14 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{QUICK_RAMP_FRAMES}-frame ramps in the default tracks")
     _add_mesh_size_options(p)
     p.set_defaults(func=cmd_play)
+
+    p = sub.add_parser("check", help="the health report of an optimization result",
+                       description="Is the result a plausible piece of flesh? Prints per target the smallest "
+                                   "tet volume ratio J, the inverted (J <= 0) and crushed (J < 0.3) tets, the "
+                                   "largest control force (N), the skin's Laplacian error ratio, and the "
+                                   "material ranges (Pa); exit status 1 when something is not plausible.")
+    p.add_argument("result", help="a result folder (or its result.npz)")
+    p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("bench", help="benchmarks that print their figures",
                        description="Benchmarks: " + "; ".join(f"{k} ({v})" for k, v in BENCHMARKS.items()) + ".")

@@ -1,14 +1,20 @@
 """The forward maps x(f) and x(p) of the paper and their exact Jacobians.
 
-For one target, x(f) solves the quasi-static equilibrium R(u) = dPi/du(u) - E f = 0 with
-forces f (N) on the control nodes (E injects them into the dof vector), then observes the
-embedded skin: x = obs(u). Differentiating the equilibrium,
+For one target, x(f) solves the quasi-static equilibrium R(u) = dPi/du(u) - P a = 0 with
+forces a (N) at the control sites (P, ``control_loads``: point forces on the sites' nodes,
+or kernel body forces around them), then observes the embedded skin: x = obs(u).
+Differentiating the equilibrium,
 
-    dx/df = D K^-1 E,            dx/dp = -D K^-1 dR/dp,
+    dx/da = D K^-1 P,            dx/dp = -D K^-1 dR/dp,
 
 with K the tangent at the converged u, D = d obs/du (sampling operator B and, when used,
-the normals' Jacobian) and dR/dp from the UFL material derivative. Both reuse the MUMPS
-factorization of K kept from the converged solve: no refactorization per product.
+the normals' and the Laplacian's Jacobians) and dR/dp from the UFL material derivative
+chained with the material parameterization (``material_parameters``). Both reuse the
+MUMPS factorization of K kept from the converged solve: no refactorization per product.
+
+The residual the optimizer sees is the scaled observation error followed, when the
+formulation asks for it, by the volume barrier's rows (``volume_barrier``), whose exact
+Jacobian joins D; trial states with a tet at the barrier's floor are rejected.
 
 Displacement control (``displacement_map``; the optimizer's ``control_mode =
 "displacement"``): the control nodes are held at displacements d instead of pushed by
@@ -17,17 +23,16 @@ control nodes, f(d) = R_c(u(d)). With K_ff, K_fc the free/control blocks of the 
 
     du_f/dd = -K_ff^-1 K_fc,     df/dd = K_cc + K_cf du_f/dd,
 
-from the same kept factorization. It reaches the same equilibria as force control (each
-d has its f), but a point force that drives a node towards collapse is a limit point for
-force control (a small change of f, a large change of u: Newton fails, LM stalls) and
+from the same kept factorization. It reaches the same equilibria as point-force control
+(each d has its f), but a point force that drives a node towards collapse is a limit point
+for force control (a small change of f, a large change of u: Newton fails, LM stalls) and
 not for displacement control; and playback drives exactly these displacements.
 
 The optimizer works in scaled, dimensionless variables: residuals are divided by
 ``length_scale * sqrt(n_skin_vertices)`` (so half the squared norm is half the mean
 squared error in units of length_scale^2), forces by ``force_scale`` (N), held
-displacements by ``length_scale`` (m), and materials
-are p = (log(mu / mu_0), log(lambda / lambda_0)) on the optimized tets (mu_0, lambda_0
-the initial material), which keeps them positive and is zero at the start.
+displacements by ``length_scale`` (m); the material unknowns p are those of
+``self.materials`` on the optimized tets.
 """
 from __future__ import annotations
 
@@ -36,13 +41,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse
 
+from .control_loads import ControlLoads
 from .displacement_degree import build_solver
 from .errors import InputError, SolverError
 from .levenberg_marquardt import JacobianOperator
+from .material_parameters import MaterialParameters
 from .model import FleshModel, Material
 from .observations import SkinObservation
 from .quasi_static import QuasiStaticSolver, SolveResult
 from .tet_geometry import shortest_edges, volume_ratios
+from .volume_barrier import VolumeBarrier
 
 
 MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
@@ -106,6 +114,11 @@ class FaceProblem:
         self.forward_solves = 0
         self._held_solvers: dict[bytes, QuasiStaticSolver] = {}
         self._last_evaluation: dict = {}
+        # the formulation (fenics_face.optimize.configure sets it from the settings): the
+        # paper's point forces and free log mu, log lambda, no barrier
+        self.loads = ControlLoads(model, solver.constrained_dofs, 0.0)
+        self.materials = MaterialParameters(self.initial_material, self.optimized_tets)
+        self.barrier: VolumeBarrier | None = None
 
     def accept_last_evaluation(self, target: TargetState | None = None) -> None:
         """Make the last point a map evaluated the targets' current state: for ``target``
@@ -117,8 +130,11 @@ class FaceProblem:
             result, forces = self._last_evaluation[target.name]
             target.u, target.result, target.forces = result.u, result, forces
             return
-        for t, result in zip(self.targets.values(), self._last_evaluation[MATERIALS]):
+        results, forces = self._last_evaluation[MATERIALS]
+        for i, (t, result) in enumerate(zip(self.targets.values(), results)):
             self._adopt(t, result)
+            if forces is not None:
+                t.forces = forces[i]
 
     def _adopt(self, target: TargetState, result: SolveResult) -> None:
         """``result`` becomes the target's state at unchanged forces (or, held, unchanged
@@ -202,10 +218,12 @@ class FaceProblem:
         """The smallest tet volume ratio J = det F in state u (dof array, m)."""
         return float(volume_ratios(self.model.points, self.model.tets, self.model.to_nodal(u)).min())
 
-    def collapses(self, target: TargetState, u: np.ndarray) -> bool:
-        """True when the trial state u would collapse a tet further than allowed: its
-        smallest J lies below ``min_volume_ratio`` and below that of the target's accepted
-        state (so a state already below the floor may still improve, never worsen)."""
+    def rejects(self, target: TargetState, u: np.ndarray) -> bool:
+        """True when the trial state u is not admissible: a tet at or below the volume
+        barrier's floor, or (``min_volume_ratio``) a smallest J below that floor and below
+        the target's accepted state's (a state already below it may improve, never worsen)."""
+        if self.barrier is not None and not self.barrier.admissible(u):
+            return True
         if self.min_volume_ratio is None or target.u is None:
             return False
         j_trial = self.smallest_volume_ratio(u)
@@ -220,7 +238,28 @@ class FaceProblem:
         return self._geometry[np.asarray(nodes, dtype=np.int64)]
 
     def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
-        return self.residual_scale * (self.obs(u) - target.y)
+        """[residual_scale (obs(u) - y) ; volume barrier rows]: half its squared norm is the
+        fit term of E_f and E_m."""
+        r = self.residual_scale * (self.obs(u) - target.y)
+        if self.barrier is None:
+            return r
+        return np.concatenate([r, self.barrier.residual(u)])
+
+    @property
+    def residual_size(self) -> int:
+        return self.obs.size + (0 if self.barrier is None else self.barrier.size)
+
+    def residual_jacobian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
+        """d scaled_residual / du at u (sparse, residual_size x dofs)."""
+        D = self.residual_scale * self.obs.jacobian(u)
+        if self.barrier is None:
+            return scipy.sparse.csr_matrix(D)
+        return scipy.sparse.vstack([D, self.barrier.jacobian(u)]).tocsr()
+
+    def watch_barrier(self, states) -> None:
+        """Fix the volume barrier's rows for the next least-squares run (VolumeBarrier.select)."""
+        if self.barrier is not None:
+            self.barrier.select(states)
 
     def skin_positions(self, u: np.ndarray) -> np.ndarray:
         return self.obs.sampler.positions(u)
@@ -259,44 +298,37 @@ class FaceProblem:
 
     # ------------------------------------------------------------------ materials
     def material_parameters(self) -> np.ndarray:
-        """p = [log(mu / mu_0); log(lambda / lambda_0)] on the optimized tets."""
-        m, m0 = self.model.material, self.initial_material
-        ot = self.optimized_tets
-        return np.concatenate([np.log(m.mu[ot] / m0.mu[ot]), np.log(m.lam[ot] / m0.lam[ot])])
+        """The material unknowns p of the current material (``self.materials``)."""
+        return self.materials.of_material(self.model.material)
 
     def material_from_parameters(self, p: np.ndarray) -> Material:
-        ot = self.optimized_tets
-        k = len(ot)
-        mu = self.initial_material.mu.copy()
-        lam = self.initial_material.lam.copy()
-        mu[ot] *= np.exp(p[:k])
-        lam[ot] *= np.exp(p[k:])
-        return Material(mu, lam)
+        return self.materials.material(p)
 
     # ------------------------------------------------------------------ force map
     def force_map(self, target: TargetState, nodes: np.ndarray):
-        """(residual, jacobian) callables of z = f / force_scale on ``nodes`` for LM (dense J)."""
+        """(residual, jacobian, forces_of) of z = a / force_scale, the forces (N) of the
+        control sites ``nodes`` (point forces or kernel loads: ``self.loads``), for LM
+        (dense J). forces_of(z) is the load dof array (N)."""
         dofs = self.control_dofs(nodes)
         if np.any(~self.solver.free_mask[dofs]):
             raise InputError("control nodes", "a control node is also fixed; forces there would do nothing")
+        P = self.loads.operator(nodes)
         state = {}
 
         def forces_of(z):
-            f = np.zeros(self.model.num_dofs)
-            f[dofs] = self.force_scale * z
-            return f
+            return P @ (self.force_scale * np.asarray(z, dtype=float))
 
         def residual(z):
-            # first-order predictor from the last Jacobian: du = K^-1 E (z - z_accepted) F0
+            # first-order predictor from the last Jacobian: du = K^-1 P (z - z_accepted) F0
             predictor = state["X"] @ (z - state["z"]) if "X" in state else None
             try:
                 result = self.solve_target(target, forces_of(z), predictor, robust="result" not in state)
             except SolverError:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
-                return np.full(self.obs.size, np.nan)   # LM rejects the step
-            if "result" in state and self.collapses(target, result.u):
-                return np.full(self.obs.size, np.nan)
+                return np.full(self.residual_size, np.nan)   # LM rejects the step
+            if "result" in state and self.rejects(target, result.u):
+                return np.full(self.residual_size, np.nan)
             state["result"] = result
             self._last_evaluation[target.name] = (result, forces_of(z))
             return self.scaled_residual(target, result.u)
@@ -304,17 +336,16 @@ class FaceProblem:
         def jacobian(z):
             result = state["result"]
             target.u, target.result, target.forces = result.u, result, forces_of(z)
-            X = result.factorization().solve_many(_unit_columns(self.model.num_dofs, dofs, self.force_scale))
+            X = result.factorization().solve_many(self.force_scale * P.toarray())
             state["X"], state["z"] = X, np.array(z, dtype=float)
-            D = self.obs.jacobian(result.u)
-            return self.residual_scale * np.asarray(D @ X)
+            return np.asarray(self.residual_jacobian(result.u) @ X)
 
         return residual, jacobian, forces_of
 
     # ------------------------------------------------------------------ displacement map
     def displacement_map(self, target: TargetState, nodes: np.ndarray, gamma_f: float):
         """(residual, jacobian) of z = d / length_scale, the held displacements of ``nodes``,
-        for LM (dense J). The residual is [scaled skin residual; sqrt(gamma_f) f(z) /
+        for LM (dense J). The residual is [scaled residual; sqrt(gamma_f) f(z) /
         force_scale] with f the reactions, so that half its squared norm is the paper's E_f."""
         dofs = self.control_dofs(nodes)
         solver = self.held_solver(nodes)
@@ -334,9 +365,9 @@ class FaceProblem:
             except SolverError:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
-                return np.full(self.obs.size + len(dofs), np.nan)   # LM rejects the step
-            if "result" in state and self.collapses(target, result.u):
-                return np.full(self.obs.size + len(dofs), np.nan)
+                return np.full(self.residual_size + len(dofs), np.nan)   # LM rejects the step
+            if "result" in state and self.rejects(target, result.u):
+                return np.full(self.residual_size + len(dofs), np.nan)
             f = self.reaction_forces(result.u, dofs)
             state["result"] = result
             self._last_evaluation[target.name] = (result, f)
@@ -354,23 +385,37 @@ class FaceProblem:
             X[dofs, np.arange(len(dofs))] = 1.0
             X *= self.length_scale
             state["X"], state["z"] = X, np.array(z, dtype=float)
-            D = self.obs.jacobian(result.u)
-            return np.vstack([self.residual_scale * np.asarray(D @ X),
+            return np.vstack([np.asarray(self.residual_jacobian(result.u) @ X),
                               (weight / self.force_scale) * (K_c @ X)])
 
         return residual, jacobian, held_of
 
     # ------------------------------------------------------------------ material map
-    def material_map(self, gamma_f: float = 0.0):
+    def material_map(self, gamma_f: float = 0.0, *, with_forces: bool = False):
         """(residual, jacobian) callables of p (all targets stacked) for LM (operator J).
 
-        Per target the residual is its scaled skin residual, followed for a held target by
+        Per target the residual is its scaled residual, followed for a held target by
         sqrt(gamma_f) f(p) / force_scale: its reactions change with the material, and they
         are part of E_f, so the material step must see them (a free target's forces are
-        fixed here)."""
+        fixed here).
+
+        ``with_forces``: the unknowns are x = [z of each target (its sites' forces / force_scale,
+        in target order); p], forces and materials in one least-squares problem (force
+        control only): dx/dz_t = D K^-1 P_t force_scale joins the same products, at no extra
+        solve."""
         targets = list(self.targets.values())
         weight = float(np.sqrt(gamma_f))
         state = {}
+        loads, offset = [], 0          # per target: (first index in x, count, force_scale * P)
+        if with_forces:
+            if any(t.held for t in targets):
+                raise InputError("optimization settings", "forces and materials are fitted together only "
+                                                          "with control_mode = \"force\"")
+            for t in targets:
+                P = self.force_scale * self.loads.operator(t.control_nodes)
+                loads.append((offset, P.shape[1], P.tocsr()))
+                offset += P.shape[1]
+        num_forces = offset
 
         def part(t, u):
             r = self.scaled_residual(t, u)
@@ -379,52 +424,64 @@ class FaceProblem:
             dofs = self.control_dofs(t.control_nodes)
             return np.concatenate([r, (weight / self.force_scale) * self.reaction_forces(u, dofs)[dofs]])
 
-        sizes = [self.obs.size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
+        sizes = [self.residual_size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
 
-        def residual(p):
-            self.model.set_material(self.material_from_parameters(p))
-            parts, results = [], []
+        def forces_at(i, x):
+            if not with_forces:
+                return targets[i].forces
+            first, count, P = loads[i]
+            return P @ x[first:first + count]
+
+        def residual(x):
+            self.model.set_material(self.material_from_parameters(x[num_forces:]))
+            parts, results, forces = [], [], []
             blocks = state.get("blocks")
             for i, t in enumerate(targets):
-                # first-order predictor from the last Jacobian: du = -K^-1 dR/dp (p - p_accepted)
-                predictor = None if blocks is None else blocks[i].response(p - state["p"])
+                # first-order predictor from the last Jacobian: du = K^-1 (P dz - dR/dp dp)
+                predictor = None if blocks is None else blocks[i].response(x - state["x"])
+                f = forces_at(i, x)
                 try:
                     if t.held:
                         result = self.solve_target(t, None, predictor, robust="results" not in state,
                                                    held=self.held_displacements(t))
                     else:
-                        result = self.solve_target(t, t.forces, predictor, robust="results" not in state)
+                        result = self.solve_target(t, f, predictor, robust="results" not in state)
                 except SolverError:
                     if "results" not in state:     # the start point itself: nothing to fall back on
                         raise
                     return np.full(sum(sizes), np.nan)   # LM rejects the step
-                if "results" in state and self.collapses(t, result.u):
+                if "results" in state and self.rejects(t, result.u):
                     return np.full(sum(sizes), np.nan)
                 results.append(result)
+                forces.append(f)
                 parts.append(part(t, result.u))
             state["results"] = results
-            self._last_evaluation[MATERIALS] = results
+            self._last_evaluation[MATERIALS] = (results, forces if with_forces else None)
             return np.concatenate(parts)
 
-        def jacobian(p):
+        def jacobian(x):
             ot = self.optimized_tets
-            mu, lam = self.model.material.mu[ot], self.model.material.lam[ot]
+            dmu_da, dlam_da, dmu_db, dlam_db = self.materials.derivatives(x[num_forces:])
             blocks = []
-            for t, result in zip(targets, state["results"]):
+            for i, (t, result) in enumerate(zip(targets, state["results"])):
                 self._adopt(t, result)
+                if with_forces:
+                    t.forces = forces_at(i, x)
                 solver = self.held_solver(t.control_nodes) if t.held else self.solver
                 self.model.set_displacement(result.u)
-                dmu, dlam = self.model.material_sensitivities()
-                G = scipy.sparse.hstack([dmu[:, ot] @ scipy.sparse.diags(mu),
-                                         dlam[:, ot] @ scipy.sparse.diags(lam)]).tocsr()
-                D = (self.residual_scale * self.obs.jacobian(result.u)).tocsr()
+                dmu, dlam = (m[:, ot] for m in self.model.material_sensitivities())
+                G = scipy.sparse.hstack([dmu @ scipy.sparse.diags(dmu_da) + dlam @ scipy.sparse.diags(dlam_da),
+                                         dmu @ scipy.sparse.diags(dmu_db) + dlam @ scipy.sparse.diags(dlam_db)]
+                                        ).tocsr()
+                D = self.residual_jacobian(result.u)
                 held = None
                 if t.held:
                     dofs = self.control_dofs(t.control_nodes)
                     held = (self.model.tangent_scipy()[dofs].tocsr(), G[dofs], weight / self.force_scale)
                 blocks.append(_MaterialLinearization(result.factorization(), _zero_rows(G, solver.constrained_dofs),
-                                                     D, solver.constrained_dofs, held))
-            state["blocks"], state["p"] = blocks, np.array(p, dtype=float)
+                                                     D, solver.constrained_dofs, held,
+                                                     loads[i] if with_forces else None, num_forces))
+            state["blocks"], state["x"] = blocks, np.array(x, dtype=float)
             offsets = np.concatenate([[0], np.cumsum(sizes)])
 
             def matvec(v):
@@ -433,23 +490,33 @@ class FaceProblem:
             def rmatvec(w):
                 return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
 
-            return JacobianOperator((int(offsets[-1]), len(p)), matvec, rmatvec)
+            return JacobianOperator((int(offsets[-1]), len(x)), matvec, rmatvec)
 
         return residual, jacobian
 
 
 class _MaterialLinearization:
-    """One target's d(residual)/dp at an equilibrium, as products.
+    """One target's d(residual)/dx at an equilibrium, as products, x = [forces z; p].
 
-    du/dp = -K^-1 G (G = dR/dp with the constrained rows zeroed, K the kept factorization);
-    the skin part is D du/dp; a held target adds its reactions' derivative
+    du/dp = -K^-1 G (G = dR/dp with the constrained rows zeroed, K the kept factorization),
+    du/dz = K^-1 P (P: force_scale times the target's load columns, when its forces are
+    unknowns too); the skin part is D du; a held target adds its reactions' derivative
     df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs)."""
 
-    def __init__(self, fact, G, D, constrained, held):
+    def __init__(self, fact, G, D, constrained, held, load=None, num_forces=0):
         self.fact, self.G, self.D, self.constrained, self.held = fact, G, D, constrained, held
+        self.load, self.num_forces = load, num_forces       # (first, count, P) of this target's z
+
+    def _rhs(self, v: np.ndarray) -> np.ndarray:
+        """P v_z - G v_p: the load change that moves the equilibrium by K^-1 of it."""
+        rhs = -(self.G @ v[self.num_forces:])
+        if self.load is not None:
+            first, count, P = self.load
+            rhs = rhs + P @ v[first:first + count]
+        return rhs
 
     def response(self, v: np.ndarray) -> np.ndarray:
-        return -self.fact.solve(self.G @ v)
+        return self.fact.solve(self._rhs(v))
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         du = self.response(v)
@@ -457,26 +524,25 @@ class _MaterialLinearization:
         if self.held is None:
             return skin
         K_c, G_c, w = self.held
-        return np.concatenate([skin, w * (G_c @ v + K_c @ du)])
+        return np.concatenate([skin, w * (G_c @ v[self.num_forces:] + K_c @ du)])
 
     def rmatvec(self, w: np.ndarray) -> np.ndarray:
         m = self.D.shape[0]
         rhs = self.D.T @ w[:m]
-        out = np.zeros(self.G.shape[1])
+        out = np.zeros(self.num_forces + self.G.shape[1])
         if self.held is not None:
             K_c, G_c, weight = self.held
             a = weight * w[m:]
-            out += G_c.T @ a
+            out[self.num_forces:] += G_c.T @ a
             back = K_c.T @ a
             back[self.constrained] = 0.0
             rhs = rhs + back
-        return out - self.G.T @ self.fact.solve(rhs)
-
-
-def _unit_columns(n: int, dofs: np.ndarray, scale: float) -> np.ndarray:
-    E = np.zeros((n, len(dofs)))
-    E[dofs, np.arange(len(dofs))] = scale
-    return E
+        adjoint = self.fact.solve(rhs)
+        out[self.num_forces:] -= self.G.T @ adjoint
+        if self.load is not None:
+            first, count, P = self.load
+            out[first:first + count] += P.T @ adjoint
+        return out
 
 
 def _zero_rows(A: scipy.sparse.csr_matrix, rows: np.ndarray) -> scipy.sparse.csr_matrix:

@@ -14,11 +14,11 @@ Each step solves the damped, linearized problem
     min_δ ‖J δ + r‖² + ‖Γ (x + δ)‖² + λ ‖δ‖²
 
 i.e. the damping matrix is D = I (no Marquardt column scaling, on both paths, so the
-two paths solve the same subproblem).  It is solved as a least-squares problem on the
-augmented system [J; Γ; √λ I] δ = −[r; Γx; 0], never by forming JᵀJ:
+two paths solve the same subproblem):
 
-* dense path: one QR of [J; Γ] per Jacobian, then a small (2n × n) least-squares
-  solve per damping value;
+* dense path: the n × n Gram matrix JᵀJ + ΓᵀΓ and its eigendecomposition once per
+  Jacobian, then O(n²) per damping value (``_DenseModel`` says what that costs in
+  accuracy);
 * operator path: CGLS written here, matrix-free, one J·v and one Jᵀ·w per inner
   iteration and nothing more (the gradient Jᵀr is computed once per Jacobian and
   reused by every damping value tried at that point).
@@ -172,41 +172,37 @@ class _Regularization:
 
 
 class _DenseModel:
-    """The linearization at x for a dense J: QR of A = [J; Γ] once, many damping values.
+    """The linearization at x for a dense J: the Gram matrix once, many damping values.
 
-    One Householder QR of the bordered matrix [A | b] gives both R and c = Qᵀb (its last
-    column) without forming Q; A = QR then gives ‖Aδ‖ = ‖Rδ‖, Aᵀb = Rᵀc and the column
-    norms of A as those of R, so nothing of size m is kept.
+    G = JᵀJ + ΓᵀΓ (n × n, one BLAS-3 product: m n² flops, where a QR of the m × n matrix
+    costs 2 m n² at BLAS-2 speed) and its eigendecomposition G = V Λ Vᵀ; each damping value
+    then costs O(n²): δ = −V (Λ + λ)⁻¹ Vᵀ g. Forming G squares the condition number, so
+    directions with σ² below ~eps·σ_max² are resolved only to round-off; the damping λ
+    dominates them, and a step they spoil is rejected by its gain ratio like any other.
     """
 
     def __init__(self, J: np.ndarray, r: np.ndarray, gamma_x: np.ndarray, reg: _Regularization):
-        b = -np.concatenate([r, gamma_x])
-        bordered = np.column_stack([np.vstack([J, reg.dense()]), b])
-        n = J.shape[1]
-        R = np.linalg.qr(bordered, mode="r")
-        if R.shape[0] < n + 1:   # fewer rows than unknowns: pad R to square
-            R = np.vstack([R, np.zeros((n + 1 - R.shape[0], n + 1))])
-        self.R = R[:n, :n]
-        self.c = R[:n, n]
-        self.gradient = -(self.R.T @ self.c)  # Jᵀr + ΓᵀΓx = −Aᵀb
+        gamma = reg.dense()
+        gram = J.T @ J + gamma.T @ gamma
+        self.gradient = J.T @ r + gamma.T @ gamma_x     # Jᵀr + ΓᵀΓx
+        self.diagonal = np.diag(gram).copy()
+        eigenvalues, self.V = np.linalg.eigh(0.5 * (gram + gram.T))
+        self.eigenvalues = np.maximum(eigenvalues, 0.0)
+        self.g_v = self.V.T @ self.gradient
         self.jacobian_products = 0
 
     def nielsen_damping(self) -> float:
-        """τ·max diag(AᵀA), the largest squared column norm of [J; Γ] (= that of R)."""
-        return NIELSEN_TAU * float(np.max(np.sum(self.R * self.R, axis=0), initial=0.0))
+        """τ·max diag(JᵀJ + ΓᵀΓ), the largest squared column norm of [J; Γ]."""
+        return NIELSEN_TAU * float(np.max(self.diagonal, initial=0.0))
 
     def step(self, damping: float, forcing: float, max_inner: int) -> tuple[np.ndarray, int]:
-        """The exact damped step: min ‖R δ − c‖² + λ‖δ‖² (``forcing`` is unused)."""
-        n = self.R.shape[1]
-        system = np.vstack([self.R, math.sqrt(damping) * np.eye(n)])
-        rhs = np.concatenate([self.c, np.zeros(n)])
-        delta = np.linalg.lstsq(system, rhs, rcond=None)[0]
-        return delta, 0
+        """The exact damped step: (G + λI) δ = −g (``forcing`` is unused)."""
+        return -(self.V @ (self.g_v / (self.eigenvalues + damping))), 0
 
     def predicted_reduction(self, delta: np.ndarray) -> float:
-        """L(0) − L(δ) = −gᵀδ − ½‖Aδ‖² for the Gauss–Newton model L (‖Aδ‖ = ‖Rδ‖)."""
-        a_delta = self.R @ delta
-        return float(-(self.gradient @ delta) - 0.5 * (a_delta @ a_delta))
+        """L(0) − L(δ) = −gᵀδ − ½ δᵀGδ for the Gauss–Newton model L."""
+        d_v = self.V.T @ delta
+        return float(-(self.gradient @ delta) - 0.5 * (d_v @ (self.eigenvalues * d_v)))
 
 
 class _OperatorModel:

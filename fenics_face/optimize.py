@@ -54,10 +54,13 @@ import scipy.sparse
 from . import checkpoint as checkpoint_io
 from .errors import InputError, SolverError
 from .forward_maps import FaceProblem, TargetState
+from .control_loads import ControlLoads
 from .levenberg_marquardt import JacobianOperator, levenberg_marquardt
+from .material_parameters import KINDS as MATERIAL_KINDS, MaterialParameters
 from .model import Material
 from .observations import vertex_errors_cm
 from .tet_laplacian import material_smoothness
+from .volume_barrier import VolumeBarrier
 
 
 @dataclass
@@ -69,6 +72,9 @@ class OptimizationSettings:
     max_control_nodes_by_target: dict = field(default_factory=dict)  # per-target caps (override)
     control_search: str = "greedy"         # "greedy" (group OMP) or "group_lasso" (IRLS)
     control_mode: str = "force"            # "force" (the paper's unknowns) or "displacement" (held control nodes)
+    control_load: str = "point"            # force mode: "point" (the paper's nodal forces) or "kernel" (body force
+                                           # over a Wendland kernel of radius control_radius_m; fenics_face.control_loads)
+    control_radius_m: float = 0.01         # m: the kernel radius (control_load = "kernel")
     search_batch: int = 10                 # candidates added per greedy round
     search_normalized: bool = True         # greedy score relative to each node's response norm
     search_ridge: float = 1e-4             # ridge of the search's linear fits (scaled units, like gamma_f)
@@ -81,8 +87,19 @@ class OptimizationSettings:
     force_iterations: int = 8              # LM iterations per force subproblem
     material_iterations: int = 6           # LM iterations per material subproblem
     optimize_materials: bool = True
+    joint_fit: bool = False                # True: forces and materials in one LM per outer iteration (force
+                                           # mode); False: the paper's alternation of E_f and E_m
     min_relative_progress: float = 1e-3
-    material_bound: float = 50.0           # mu, lambda stay within [1/b, b] x initial
+    material_bound: float = 50.0           # mu (and for lame_log lambda) stay within [1/b, b] x initial
+    material_parameterization: str = "lame_log"   # "lame_log" (free log mu, log lambda) or "soft_tissue"
+                                                  # (mu within material_bound, nu in [poisson_min, poisson_max])
+    poisson_min: float = 0.3
+    poisson_max: float = 0.49
+    # The volume barrier (fenics_face.volume_barrier): 0 = off; else the weight of one residual
+    # per tet, (J_a - J)^2 / ((J_a - J_f)(J - J_f)) below J_a = barrier_j_active, states with J <= J_f rejected
+    barrier_weight: float = 0.0
+    barrier_j_active: float = 0.5
+    barrier_j_floor: float = 0.3
     # Safeguards of the LM trial points (None: off); see Optimizer.fit_forces / fit_materials.
     control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
     material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
@@ -101,6 +118,15 @@ class OptimizationSettings:
             ("material_iterations", self.material_iterations >= 1, "must be >= 1"),
             ("sparsity_rounds", self.sparsity_rounds >= 1, "must be >= 1"),
             ("material_bound", self.material_bound > 1, "must be > 1"),
+            ("control_radius_m", self.control_radius_m > 0,
+             "must be a positive length in m (the kernel radius; control_load = \"point\" for point forces)"),
+            ("poisson_min", -1 < self.poisson_min < self.poisson_max, "must lie in (-1, poisson_max)"),
+            ("poisson_max", self.poisson_min < self.poisson_max < 0.5, "must lie in (poisson_min, 0.5)"),
+            ("barrier_weight", self.barrier_weight >= 0, "must be >= 0 (0: no volume barrier)"),
+            ("barrier_j_floor", 0 <= self.barrier_j_floor < self.barrier_j_active,
+             "must lie in [0, barrier_j_active) (a tet volume ratio J)"),
+            ("barrier_j_active", self.barrier_j_floor < self.barrier_j_active < 1,
+             "must lie in (barrier_j_floor, 1) (a tet volume ratio J)"),
         ]
         optional = [
             ("control_step_limit", lambda v: v > 0, "must be > 0 (a fraction of the shortest tet edge) or None"),
@@ -127,6 +153,17 @@ class OptimizationSettings:
         if self.control_mode not in ("force", "displacement"):
             raise InputError(f"{source} control_mode",
                              f"{self.control_mode!r} is not a known mode (known: 'force', 'displacement')")
+        if self.control_load not in ("point", "kernel"):
+            raise InputError(f"{source} control_load",
+                             f"{self.control_load!r} is not a known load (known: 'point', 'kernel')")
+        if self.control_load == "kernel" and self.control_mode != "force":
+            raise InputError(f"{source} control_load",
+                             "kernel loads are forces: they need control_mode = \"force\"")
+        if self.joint_fit and self.control_mode != "force":
+            raise InputError(f"{source} joint_fit", "fits forces and materials together: needs control_mode = \"force\"")
+        if self.material_parameterization not in MATERIAL_KINDS:
+            raise InputError(f"{source} material_parameterization",
+                             f"{self.material_parameterization!r} is not known (known: {', '.join(MATERIAL_KINDS)})")
         if isinstance(self.search_batch, bool) or not isinstance(self.search_batch, int) or self.search_batch < 1:
             raise InputError(f"{source} search_batch", f"{self.search_batch!r} must be an integer >= 1")
 
@@ -135,7 +172,7 @@ class OptimizationSettings:
 class TargetOutcome:
     name: str
     control_nodes: np.ndarray        # input node ids
-    forces: np.ndarray               # (k, 3) N on the control nodes
+    forces: np.ndarray               # (k, 3) N at the control sites (point forces, kernel totals or reactions)
     control_displacements: np.ndarray  # (k, 3) m: what playback prescribes at weight 1
     u: np.ndarray                    # dof array, m
     skin_positions: np.ndarray       # (n, 3) m
@@ -157,6 +194,22 @@ class OptimizationResult:
     progress: list[dict] = field(default_factory=list)
     wall_seconds: float = 0.0
     status: str = ""
+    control: dict = field(default_factory=dict)   # how the sites act: control_mode, control_load, control_radius_m
+
+
+def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
+    """Give ``problem`` the formulation the settings ask for: its control loads, material
+    parameterization, volume barrier and trial-state floor."""
+    radius = settings.control_radius_m if settings.control_load == "kernel" else 0.0
+    problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, radius)
+    problem.materials = MaterialParameters(problem.initial_material, problem.optimized_tets,
+                                           kind=settings.material_parameterization, bound=settings.material_bound,
+                                           nu_range=(settings.poisson_min, settings.poisson_max))
+    problem.barrier = None
+    if settings.barrier_weight > 0:
+        problem.barrier = VolumeBarrier(problem.model, j_active=settings.barrier_j_active,
+                                        j_floor=settings.barrier_j_floor, weight=settings.barrier_weight)
+    problem.min_volume_ratio = settings.min_volume_ratio
 
 
 class Optimizer:
@@ -170,7 +223,7 @@ class Optimizer:
         settings.validate()
         self.p = problem
         self.s = settings
-        problem.min_volume_ratio = settings.min_volume_ratio
+        configure(problem, settings)
         self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
             else np.asarray(control_candidates, dtype=np.int64)
         if len(self.candidates) == 0:
@@ -179,6 +232,7 @@ class Optimizer:
         self.progress: list[dict] = []
         self._t0 = time.perf_counter()
         self._norms = None
+        self._loads = None   # the candidates' load operator (_candidate_loads)
         # the damping the last material LM ended with: the next one starts there (the
         # free estimate of a first damping is far too small for this operator: its first
         # steps of norm ~100 in log mu, log lambda all fail)
@@ -205,18 +259,33 @@ class Optimizer:
         return self.s.max_control_nodes_by_target.get(name, self.s.max_control_nodes)
 
     def _rest_linearization(self, target: TargetState, rest_factorization):
-        """(D0, b, adjoint): the skin observation's Jacobian at rest, the scaled target
-        offset, and w -> F0 K0^-1 D0^T w restricted to the candidates' dofs."""
+        """(D0, b, adjoint): the Jacobian of the skin positions (the sampling operator B, scaled),
+        the scaled offset of the target's positions from rest, and w -> F0 P^T K0^-1 D0^T w
+        over the candidates' load columns. The search fits positions only: which sites
+        can move the skin where the sculpt goes (normals and Laplacian rows would triple
+        its cost and change little in that choice)."""
         p = self.p
-        cand_dofs = p.control_dofs(self.candidates)
-        D0 = (p.residual_scale * p.obs.jacobian(np.zeros(p.model.num_dofs))).tocsr()
-        b = p.residual_scale * (target.y - p.rest_obs)
+        sampler = p.obs.sampler
+        D0 = (p.residual_scale * sampler.matrix).tocsr()
+        b = p.residual_scale * (target.positions - sampler.rest_positions).reshape(-1)
         F0 = p.force_scale
+        P = self._candidate_loads()
 
         def adjoint(w):
-            return F0 * rest_factorization.solve(D0.T @ w)[cand_dofs]
+            return F0 * (P.T @ rest_factorization.solve(D0.T @ w))
 
-        return D0, b, cand_dofs, adjoint
+        return D0, b, adjoint
+
+    def _candidate_loads(self):
+        """The load operator of every candidate site (dofs x 3 candidates), made once."""
+        if self._loads is None:
+            self._loads = self.p.loads.operator(self.candidates)
+        return self._loads
+
+    def _load_columns(self, idx: np.ndarray) -> np.ndarray:
+        """F0 times the dense load columns of candidates ``idx``."""
+        cols = (3 * np.asarray(idx)[:, None] + np.arange(3)).reshape(-1)
+        return self.p.force_scale * self._candidate_loads()[:, cols].toarray()
 
     def find_control_nodes(self, target: TargetState, rest_factorization) -> tuple[np.ndarray, np.ndarray]:
         """Sparse linear force fit at rest; returns (control nodes, their scaled forces z)."""
@@ -246,8 +315,7 @@ class Optimizer:
         budget or when a round lowers the fit cost by less than ``min_relative_progress``.
         """
         p, s = self.p, self.s
-        D0, b, cand_dofs, adjoint = self._rest_linearization(target, rest_factorization)
-        n = p.model.num_dofs
+        D0, b, adjoint = self._rest_linearization(target, rest_factorization)
         budget = self.control_budget(target.name) or len(self.candidates)
         budget = min(budget, len(self.candidates))
         chosen = np.zeros(0, dtype=np.int64)     # indices into self.candidates
@@ -268,9 +336,7 @@ class Optimizer:
             score = np.sum(adjoint(r).reshape(-1, 3) ** 2, axis=1) / denominator
             score[chosen] = -1.0
             new = np.argsort(-score)[: min(s.search_batch, budget - len(chosen))]
-            cols = np.zeros((n, 3 * len(new)))
-            cols[p.control_dofs(self.candidates[new]), np.arange(3 * len(new))] = p.force_scale
-            A_new = D0 @ rest_factorization.solve_many(cols)
+            A_new = D0 @ rest_factorization.solve_many(self._load_columns(new))
             cross = A.T @ A_new
             gram = np.block([[gram, cross], [cross.T, A_new.T @ A_new]])
             A = np.hstack([A, A_new])
@@ -288,21 +354,25 @@ class Optimizer:
         order = np.argsort(chosen)
         return chosen[order], z.reshape(-1, 3)[order].reshape(-1)
 
-    def _response_norms(self, D0, rest_factorization, chunk: int = 300) -> np.ndarray:
-        """Per candidate, the Frobenius norm of its 3 columns of J0 = D0 K0^-1 E F0: how much
+    #: probes of the randomized estimate of the candidates' response norms (_response_norms)
+    NORM_PROBES = 192
+
+    def _response_norms(self, D0, rest_factorization) -> np.ndarray:
+        """Per candidate, the Frobenius norm of its 3 columns of J0 = D0 K0^-1 P F0: how much
         a unit force there moves the skin. Dividing the greedy score by it ranks nodes by
         how well their response pattern matches the residual, not by how strong it is (so
-        deep nodes with broad, smooth responses compete with nodes right under the skin)."""
+        deep nodes with broad, smooth responses compete with nodes right under the skin).
+
+        Estimated, not computed column by column (3 solves per candidate): with Y = K0^-1
+        D0^T W for NORM_PROBES Gaussian columns W, ||J0_j||_F^2 = E ||F0 P_j^T Y||^2 /
+        NORM_PROBES (Hutchinson), to about sqrt(2 / (3 NORM_PROBES)) ~ 6 % relative, from a
+        fixed seed: the same on every run."""
         if self._norms is None:
-            p = self.p
-            n, k = p.model.num_dofs, len(self.candidates)
-            out = np.empty(k)
-            for a in range(0, k, chunk):
-                idx = np.arange(a, min(a + chunk, k))
-                cols = np.zeros((n, 3 * len(idx)))
-                cols[p.control_dofs(self.candidates[idx]), np.arange(3 * len(idx))] = p.force_scale
-                block = D0 @ rest_factorization.solve_many(cols)
-                out[idx] = np.sqrt(np.sum(block.reshape(len(block), -1, 3) ** 2, axis=(0, 2)))
+            rng = np.random.default_rng(20261216)
+            W = rng.standard_normal((D0.shape[0], self.NORM_PROBES))
+            Y = rest_factorization.solve_many(np.asarray(D0.T @ W))
+            R = self.p.force_scale * (self._candidate_loads().T @ Y)        # (3 candidates, probes)
+            out = np.sqrt(np.sum(R.reshape(-1, 3, self.NORM_PROBES) ** 2, axis=(1, 2)) / self.NORM_PROBES)
             self._norms = np.maximum(out, 1e-300)
         return self._norms
 
@@ -310,19 +380,17 @@ class Optimizer:
         """Iteratively reweighted least squares for
         1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j|| over every candidate."""
         p = self.p
-        D0, b, cand_dofs, adjoint = self._rest_linearization(target, rest_factorization)
+        D0, b, adjoint = self._rest_linearization(target, rest_factorization)
         F0 = p.force_scale
-        n = p.model.num_dofs
+        P = self._candidate_loads()
 
         def matvec(z):
-            f = np.zeros(n)
-            f[cand_dofs] = F0 * z
-            return D0 @ rest_factorization.solve(f)
+            return D0 @ rest_factorization.solve(P @ (F0 * z))
 
-        op = JacobianOperator((len(b), len(cand_dofs)), matvec, adjoint)
+        op = JacobianOperator((len(b), P.shape[1]), matvec, adjoint)
         g = adjoint(b).reshape(-1, 3)
         gamma_s = self.s.sparsity * float(np.linalg.norm(g, axis=1).max())
-        z = np.zeros(len(cand_dofs))
+        z = np.zeros(P.shape[1])
         weights = np.full(len(self.candidates), max(gamma_s, 1e-12))  # first round: ridge
         for round_ in range(self.s.sparsity_rounds):
             gamma_diag = np.sqrt(np.repeat(weights, 3))
@@ -343,6 +411,7 @@ class Optimizer:
         """E_f for one target: LM over its scaled forces, or held displacements (the
         regularization then sits in the residual, since f(d) is not linear)."""
         step_filter = None
+        self.p.watch_barrier([target.u])
         if target.held:
             residual, jacobian, _ = self.p.displacement_map(target, target.control_nodes, gamma_f)
             regularization = None
@@ -376,33 +445,17 @@ class Optimizer:
 
         return step_filter
 
-    def _material_step_filter(self):
-        """Steps of p = (log mu, log lambda): scaled down (keeping their direction) so that
-        no entry changes by more than ``material_step_limit``, then clipped to the material
-        bound. (On the ICT scene the first material steps have norms of ~40 over 13,000
-        unknowns; near collapsed tets such a change is where trial solves fail.)"""
-        bound = math.log(self.s.material_bound)
-        step_limit = self.s.material_step_limit
-
-        def step_filter(x, step):
-            if step_limit is not None:
-                largest = float(np.max(np.abs(step)))
-                if largest > step_limit:
-                    step = step * (step_limit / largest)
-            return np.clip(x + step, -bound, bound) - x
-
-        return step_filter
-
     def fit_materials(self, gamma_m: float, outer: int, gamma_f: float = 0.0) -> float:
         """E_m, all targets together (held targets add their gamma_f reaction term)."""
         p = self.p
         ot_tets = p.model.tets[p.optimized_tets]
         L = material_smoothness(ot_tets)
+        targets = list(p.targets.values())
+        p.watch_barrier([t.u for t in targets])
         residual, jacobian = p.material_map(gamma_f)
         p_init = p.material_parameters()
-        targets = list(p.targets.values())
         stage = f"materials[{outer}]"
-        step_filter = self._material_step_filter()
+        step_filter = p.materials.step_filter(self.s.material_step_limit)
 
         def callback(h):      # LM accepted the point it evaluated last
             p.accept_last_evaluation()
@@ -421,25 +474,72 @@ class Optimizer:
                  f"{res.inner_iterations} CGLS iterations")
         return res.cost
 
+    def fit_jointly(self, z_of: dict, gamma_f: float, gamma_m: float, outer: int) -> dict:
+        """E_f + E_m over every target's forces and the materials in one LM (operator J):
+        1/2 ||y - x(z, p)||^2 + 1/2 gamma_f ||z||^2 + 1/2 gamma_m ||L p||^2."""
+        p = self.p
+        targets = list(p.targets.values())
+        p.watch_barrier([t.u for t in targets])
+        residual, jacobian = p.material_map(with_forces=True)
+        sizes = [len(z_of[t.name]) for t in targets]
+        num_forces = int(sum(sizes))
+        x0 = np.concatenate([z_of[t.name] for t in targets] + [p.material_parameters()])
+        L = material_smoothness(p.model.tets[p.optimized_tets])
+        regularization = scipy.sparse.block_diag(
+            [math.sqrt(gamma_f) * scipy.sparse.identity(num_forces), math.sqrt(gamma_m) * L], format="csr")
+        material_filter = p.materials.step_filter(self.s.material_step_limit)
+
+        def step_filter(x, step):
+            out = step.copy()
+            out[num_forces:] = material_filter(x[num_forces:], step[num_forces:])
+            return out
+
+        stage = f"joint[{outer}]"
+
+        def callback(h):      # LM accepted the point it evaluated last
+            p.accept_last_evaluation()
+            for t in targets:
+                self._record(stage, t, t.u, h["cost"])
+
+        res = levenberg_marquardt(residual, jacobian, x0, rtol=1e-4, atol=0.0, regularization=regularization,
+                                  max_iterations=self.s.material_iterations, callback=callback,
+                                  step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60,
+                                  initial_damping=self._material_damping)
+        if res.accepted:
+            self._material_damping = float(res.history[-1]["damping"])
+        p.model.set_material(p.material_from_parameters(res.x[num_forces:]))
+        self.log(f"  forces and materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} "
+                 f"({res.status}), {res.inner_iterations} CGLS iterations")
+        bounds = np.cumsum([0] + sizes)
+        return {t.name: res.x[bounds[i]:bounds[i + 1]].copy() for i, t in enumerate(targets)}
+
+    def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The control sites' forces / force_scale: the unknowns z (force mode) or the held
+        nodes' reactions (displacement mode), which gamma_f ||f||^2 penalizes."""
+        if target.held:
+            return forces[self.p.control_dofs(target.control_nodes)] / self.p.force_scale
+        return np.asarray(z, dtype=float)
+
     def total_cost_of(self, kept: tuple, gamma_f: float) -> float:
         """total_cost of a snapshot's state (its material must be the model's for u to be
         an equilibrium; only the residuals and forces are used here)."""
         total = 0.0
-        _, ts, _ = kept
+        _, ts, z_of = kept
         for t in self.p.targets.values():
             forces, u, _ = ts[t.name]
             if u is None:
                 return math.inf
             r = self.p.scaled_residual(t, u)
-            z = forces / self.p.force_scale
+            z = self._scaled_site_forces(t, forces, z_of[t.name])
             total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
         return total
 
-    def total_cost(self, gamma_f: float) -> float:
+    def total_cost(self, gamma_f: float, z_of: dict) -> float:
+        """Sum over the targets of E_f at the current state (the barrier rows included)."""
         total = 0.0
         for t in self.p.targets.values():
             r = self.p.scaled_residual(t, t.u)
-            z = t.forces / self.p.force_scale
+            z = self._scaled_site_forces(t, t.forces, z_of[t.name])
             total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
         return total
 
@@ -497,13 +597,26 @@ class Optimizer:
             t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
             # the linear fit, restricted to the control nodes, starts the nonlinear one
             t.forces = np.zeros(p.model.num_dofs)
-            t.forces[p.control_dofs(t.control_nodes)] = p.force_scale * z_of[t.name]
             t.u = None
+            t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
             u_linear = rest_fact.solve(t.forces)
+            # the nonlinear equilibrium of the linear fit starts the fit; where it would
+            # crush a tet to the volume barrier's floor, the forces are scaled down until not
+            result = p.solve_target(t, t.forces, robust=True)
+            scaled = 0
+            while p.rejects(t, result.u):
+                scaled += 1
+                if scaled > 20:
+                    raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear "
+                                                              f"fit's forces crush a tet past the volume barrier")
+                z_of[t.name] = 0.7 * z_of[t.name]
+                t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
+                result = p.solve_target(t, t.forces, robust=True)
+            if scaled:
+                self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to keep every tet above the barrier")
+            t.u, t.result = result.u, result
             if self.s.control_mode == "displacement":
-                # hold the control nodes where the fitted forces put them (the nonlinear
-                # equilibrium: a warm start for the held solves)
-                t.u = p.solve_target(t, t.forces, robust=True).u
+                # hold the control nodes where the fitted forces put them
                 t.held = True
                 z_of[t.name] = t.u[p.control_dofs(t.control_nodes)] / p.length_scale
             self._record("control_search", t, u_linear, float("nan"))
@@ -529,10 +642,13 @@ class Optimizer:
                 gamma_m = s.gamma_m * s.gamma_decay**k
                 kept = self._snapshot(z_of)
                 try:
-                    for t in p.targets.values():
-                        z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
-                    if s.optimize_materials and len(p.optimized_tets):
-                        self.fit_materials(gamma_m, k, gamma_f)
+                    if s.joint_fit and s.optimize_materials and len(p.optimized_tets):
+                        z_of = self.fit_jointly(z_of, gamma_f, gamma_m, k)
+                    else:
+                        for t in p.targets.values():
+                            z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
+                        if s.optimize_materials and len(p.optimized_tets):
+                            self.fit_materials(gamma_m, k, gamma_f)
                 except SolverError as exc:
                     # keep the best state so far (the one this iteration started from)
                     z_of = self._restore_snapshot(kept)
@@ -540,7 +656,7 @@ class Optimizer:
                     self.log(f"outer iteration {k + 1}: an equilibrium solve failed ({exc}); "
                              f"stopping with the result of the previous iteration")
                     break
-                cost = self.total_cost(gamma_f)
+                cost = self.total_cost(gamma_f, z_of)
                 self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
                 stop = previous - cost < s.min_relative_progress * previous
                 if stop:
@@ -571,8 +687,11 @@ class Optimizer:
                     t.u = p.solve_target(t, t.forces, robust=True).u
             dofs = p.control_dofs(t.control_nodes)
             pos = p.skin_positions(t.u)
+            site_forces = p.force_scale * self._scaled_site_forces(t, t.forces, z_of[t.name])
             outcomes[t.name] = TargetOutcome(
-                t.name, t.control_nodes.copy(), t.forces[dofs].reshape(-1, 3).copy(),
+                t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
                 t.u[dofs].reshape(-1, 3).copy(), t.u.copy(), pos, vertex_errors_cm(pos, t.positions))
+        control = {"control_mode": s.control_mode, "control_load": s.control_load,
+                   "control_radius_m": float(p.loads.radius)}
         return OptimizationResult(outcomes, p.model.material, self.progress,
-                                  time.perf_counter() - self._t0, status)
+                                  time.perf_counter() - self._t0, status, control)

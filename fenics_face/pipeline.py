@@ -66,7 +66,7 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     solver = build_solver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
-    observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight)
+    observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
     problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized)
     log(f"model ready: P{model.degree}, {model.num_dofs} dofs, skin sampled at {observation.num_vertices} vertices "
         f"(largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
@@ -86,19 +86,26 @@ def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print
 
 
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
-    """summary.json, error_vs_time.csv/png, error maps, result.npz and result.xdmf under ``out``."""
-    from . import report, result_io
+    """summary.json (Table 1 row and health report), error_vs_time.csv/png, error maps,
+    result.npz and result.xdmf under ``out``."""
+    from . import health, report, result_io
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    scene = setup.scene
+    scene, model = setup.scene, setup.model
+    mu_start = setup.problem.initial_material.mu
+    state = {name: (np.asarray(o.u).reshape(-1, 3)[model.node_to_block], o.forces, scene.targets[name],
+                    o.skin_positions) for name, o in result.targets.items()}
+    checked = health.health_report(model.points, model.tets, scene.skin_vertices, scene.skin_triangles, state,
+                                   result.material.mu, result.material.lam, mu_start)
     report.write_progress(out, result.progress)
     for name, o in result.targets.items():
         report.write_error_map(out / f"error_map_{name}.png", name, scene.skin_vertices, scene.skin_triangles,
                                scene.targets[name], o.skin_positions, o.errors_cm)
-    result_io.save_result(out / "result.npz", setup.model, result, scene.name,
-                          mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance)
-    result_io.write_result_xdmf(out, setup.model, result)
-    summary = report.summary_dict(setup.scene_mesh.counts, result)
+    result_io.save_result(out / "result.npz", model, result, scene.name,
+                          mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance,
+                          skin=(scene.skin_vertices, scene.skin_triangles, scene.targets), mu_start=mu_start)
+    result_io.write_result_xdmf(out, model, result)
+    summary = report.summary_dict(setup.scene_mesh.counts, result, checked)
     report.write_summary(out, summary)   # last: its presence means the folder is complete
     return summary

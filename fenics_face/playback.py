@@ -10,6 +10,12 @@ set fixed + active control nodes, warm-started from the previous frame) or follo
 implicit dynamics of ``fenics_face.dynamics`` (``mode="dynamic"``: backward Euler, or
 ``"dynamic_midpoint"``), with inertia and an optional colliding sphere.
 
+Kernel control (``control_load = "kernel"`` in the optimization): the sites are body-force
+loads, not nodes, so a target at weight w_i applies w_i times its optimized loads
+(``driving_loads``), held over each frame's substeps; only the skull is prescribed. At
+weight 1 the quasi-static state is the optimized equilibrium, and the sphere pushes on
+free flesh (no control node to release).
+
 Frames are numbered from 1 (as in animation packages): frame f is at t = (f - 1) / fps.
 Weight tracks per target: a per-frame sequence (one weight per frame) or keyframes
 [(frame, weight), ...] interpolated linearly and held outside; ``load_weights_csv``
@@ -56,6 +62,8 @@ MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 CONTACT_RELEASE_MARGIN_M = 2e-3
 #: A released control node is blended back onto its prescribed path over this many frames.
 RELEASE_BLEND_FRAMES = 3
+#: weight_one_gap ramps 0 -> 1 over this many quasi-static frames.
+WEIGHT_ONE_FRAMES = 4
 
 
 # ---------------------------------------------------------------------------- weights
@@ -186,6 +194,44 @@ def targets_from_result(result) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
+    """For a result whose control sites are kernel loads (``control_load = "kernel"``): per
+    target the load dof array (N) its sites apply at weight 1 (``control_loads``). None for
+    a result whose sites are played as displacements (point forces, held nodes: the paper's
+    playback)."""
+    control = {k: result[k] for k in ("control_load", "control_radius_m") if k in result} \
+        if isinstance(result, dict) else dict(getattr(result, "control", {}))
+    if str(control.get("control_load", "point")) != "kernel":
+        return None
+    from .control_loads import ControlLoads
+
+    loads = ControlLoads(model, model.node_dofs(np.asarray(fixed_nodes, dtype=np.int64)),
+                         float(control["control_radius_m"]))
+    targets = result["targets"] if isinstance(result, dict) else result.targets
+    out = {}
+    for name, t in targets.items():
+        nodes, forces = (t["control_nodes"], t["forces_n"]) if isinstance(t, dict) else (t.control_nodes, t.forces)
+        forces = np.asarray(forces, dtype=float).reshape(-1, 3)
+        if len(forces) != len(nodes) or not np.all(np.isfinite(forces)):
+            raise InputError(f"result: target {name!r}", "control sites and forces do not match or are not finite")
+        out[str(name)] = loads.loads(np.asarray(nodes, dtype=np.int64), forces)
+    return out
+
+
+def weight_one_gap(model, sampler, result, fixed_nodes, name: str) -> float:
+    """Largest distance (m) between the skin of target ``name`` at weight 1 (every other
+    target at 0), solved quasi-statically as playback drives it, and the skin the optimizer
+    reported for it (``target<i>_skin_m`` of result.npz): how exactly playback reproduces the fit.
+    The weight ramps over WEIGHT_ONE_FRAMES quasi-static frames, each warm-started from the last."""
+    data = result["targets"][name] if isinstance(result, dict) else result.targets[name]
+    fitted = data["skin_m"] if isinstance(data, dict) else data.skin_positions
+    names = list(result["targets"] if isinstance(result, dict) else result.targets)
+    ramp = {n: [(1, 1.0 / WEIGHT_ONE_FRAMES * (n == name)), (WEIGHT_ONE_FRAMES, float(n == name))] for n in names}
+    played = play(model, sampler, None, result, ramp, fixed_nodes=fixed_nodes, mode="quasi_static",
+                  num_frames=WEIGHT_ONE_FRAMES)
+    return float(np.linalg.norm(played.skin_positions[-1] - np.asarray(fitted), axis=1).max())
+
+
 @dataclass
 class PlaybackResult:
     frames: list[dict]                 # per frame: frame, time_s, weights, max_penetration_mm, ...
@@ -247,9 +293,14 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     F, W = weight_matrix(weights_by_target, names, num_frames, source)
     fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
     n = model.num_dofs
+    # kernel sites drive the face by their loads (the sphere then pushes free flesh);
+    # otherwise the control nodes are held at w_i times their displacements
+    loads = driving_loads(model, result, fixed)
     disp_dofs = []
     for name in names:
         nodes, d = targets[name]
+        if loads is not None:
+            nodes, d = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
         dofs = model.node_dofs(nodes)
         disp_dofs.append((nodes, dofs, d.reshape(-1)))
 
@@ -259,6 +310,12 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
             if wi != 0.0:
                 np.add.at(p, dofs, wi * d)
         return p
+
+    def driving(w):
+        """The control loads (N) at weights w (None when the sites are displacements)."""
+        if loads is None:
+            return None
+        return sum(wi * loads[name] for wi, name in zip(w, names))
 
     def constrained(active):
         parts = [fixed] + [disp_dofs[i][0] for i in np.flatnonzero(active)]
@@ -273,7 +330,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         return (1 - a) * W[k] + a * W[k + 1]
 
     # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
-    release = sphere is not None and release_control_in_contact and sampler is not None
+    release = sphere is not None and release_control_in_contact and sampler is not None and loads is None
     if release:
         Bx = sampler.matrix.tocsr()[0::3]                    # x rows: one per skin vertex
         vertex_nodes = model.block_to_node[Bx.indices // 3]
@@ -350,11 +407,13 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
             cn = np.setdiff1d(cn, released)
             dyn.external_force = hold if len(released) else None
             row["released_control_nodes"] = int(len(released))
+        if loads is not None and dyn is not None:
+            dyn.external_force = driving(w_now)     # held over the frame's substeps
         if mode == "quasi_static" and sphere is None:
             key = tuple(np.flatnonzero(active))
             if key not in solvers:
                 solvers[key] = build_solver(model, cn, clamped_nodes=fixed)
-            res = solvers[key].solve(None, u0=u, prescribed=prescribed(w_now))
+            res = solvers[key].solve(driving(w_now), u0=u, prescribed=prescribed(w_now))
             u = res.u
             row.update(substeps=1, newton_iterations=res.iterations)
         elif k == 0:

@@ -25,8 +25,12 @@ def _pyplot():
     return plt
 
 
-def summary_dict(counts: dict, result) -> dict:
-    return {
+def summary_dict(counts: dict, result, health: dict | None = None) -> dict:
+    """The Table 1 row; with ``health`` (``fenics_face.health.health_report``) its figures
+    join each target (min_J, inverted_tets, tets_below_J_0_3, largest_control_force_n,
+    laplacian_error_ratio) and the top level (mu_pa, lambda_pa, nu, mu_over_start as
+    [min, max], and health_problems: the list of implausible figures, empty when healthy)."""
+    summary = {
         "mesh": {k: counts[k] for k in ("surface_vertices", "nodes", "tets", "optimized_tets", "size_cm")},
         "targets": [{"name": o.name, "control_nodes": int(len(o.control_nodes)),
                      "max_error_cm": round(o.max_error_cm, 6), "mean_error_cm": round(o.mean_error_cm, 6)}
@@ -34,6 +38,14 @@ def summary_dict(counts: dict, result) -> dict:
         "wall_seconds": round(result.wall_seconds, 3),
         "status": result.status,
     }
+    if health is not None:
+        from .health import problems
+
+        for entry in summary["targets"]:
+            entry.update(health["targets"][entry["name"]])
+        summary.update(health["material"])
+        summary["health_problems"] = problems(health)
+    return summary
 
 
 def table1(summary: dict) -> str:
@@ -81,18 +93,27 @@ def write_progress(out: Path, rows: list[dict]) -> None:
 
 def write_error_map(path: Path, name: str, rest: np.ndarray, triangles: np.ndarray,
                     target: np.ndarray, simulated: np.ndarray, errors_cm: np.ndarray) -> None:
-    """Figure 1 style: target, simulated (coloured by displacement, cm), error map (cm)."""
+    """Figure 1 style: target, simulated (coloured by displacement, cm), error map (cm), and
+    the surface-detail error |L x_sim - L y| (mm; ``surface_laplacian``) on interior vertices."""
     plt = _pyplot()
     import matplotlib.tri as mtri
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 5))
+    from .surface_laplacian import interior_vertices, laplacian_error_ratio, uniform_laplacian
+
+    fig, axes = plt.subplots(1, 4, figsize=(20, 5))
     disp_t = 100 * np.linalg.norm(target - rest, axis=1)
     disp_s = 100 * np.linalg.norm(simulated - rest, axis=1)
     vmax = float(max(disp_t.max(), disp_s.max(), 1e-12))
+    detail = np.zeros(len(rest))
+    detail[interior_vertices(triangles, len(rest))] = 1e3 * np.linalg.norm(
+        uniform_laplacian(triangles, len(rest)) @ (simulated - target), axis=1)
+    ratio = laplacian_error_ratio(rest, target, simulated, triangles)
     panels = [(target, disp_t, f"{name}: sculpted target", "displacement (cm)", "viridis", vmax),
               (simulated, disp_s, f"{name}: simulated", "displacement (cm)", "viridis", vmax),
               (simulated, errors_cm, f"error: max {errors_cm.max():.3f} cm, mean {errors_cm.mean():.4f} cm",
-               "error (cm)", "inferno", float(max(errors_cm.max(), 1e-12)))]
+               "error (cm)", "inferno", float(max(errors_cm.max(), 1e-12))),
+              (simulated, detail, f"surface detail error |L x - L y| (ratio {ratio:.2f})", "(mm)", "magma",
+               float(max(np.quantile(detail, 0.99), 1e-12)))]
     for ax, (pos, values, title, label, cmap, top) in zip(axes, panels):
         tri = mtri.Triangulation(100 * pos[:, 0], 100 * pos[:, 1], triangles)
         pc = ax.tripcolor(tri, values, shading="gouraud", cmap=cmap, vmin=0.0, vmax=top)

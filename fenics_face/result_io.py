@@ -43,9 +43,15 @@ def same_mesh(points_a, tets_a, points_b, tets_b) -> bool:
 
 
 def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,
-                skin_tolerance: float | None = None) -> None:
+                skin_tolerance: float | None = None, skin: tuple | None = None,
+                mu_start: np.ndarray | None = None) -> None:
     """``mesh_size`` and ``skin_tolerance`` (m): how the mesh was built, so that playback
-    can rebuild the same mesh without being told."""
+    can rebuild the same mesh without being told. ``skin``: (rest positions (n, 3) m,
+    triangles, {target: sculpted positions (n, 3) m}) and ``mu_start`` (Pa per tet, the
+    material the fit started from), so that ``fenics-face check`` can judge the result from
+    its folder alone. The result's ``control`` (how the
+    control sites act: ``control_mode``, ``control_load``, ``control_radius_m``) is kept too,
+    so that playback drives them the same way."""
     arrays = {
         "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
         "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
@@ -55,10 +61,20 @@ def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float 
         arrays["mesh_size_m"] = np.array(float(mesh_size))
     if skin_tolerance is not None:
         arrays["skin_tolerance_m"] = np.array(float(skin_tolerance))
+    for key, value in getattr(result, "control", {}).items():
+        arrays[key] = np.array(value)
+    if skin is not None:
+        arrays["skin_rest_m"], arrays["skin_triangles"] = np.asarray(skin[0]), np.asarray(skin[1])
+    if mu_start is not None:
+        arrays["mu_start_pa"] = np.asarray(mu_start)
     for i, o in enumerate(result.targets.values()):
         arrays[f"target{i}_control_nodes"] = o.control_nodes
         arrays[f"target{i}_forces_n"] = o.forces
         arrays[f"target{i}_control_displacements_m"] = o.control_displacements
+        arrays[f"target{i}_vertex_displacements_m"] = np.asarray(o.u).reshape(-1, 3)[model.node_to_block]
+        arrays[f"target{i}_skin_m"] = o.skin_positions
+        if skin is not None:
+            arrays[f"target{i}_sculpt_m"] = np.asarray(skin[2][o.name])
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
@@ -104,6 +120,9 @@ def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray |
             "forces_n": data[f"target{i}_forces_n"],
             "control_displacements_m": data[f"target{i}_control_displacements_m"],
         }
+        for key in ("vertex_displacements_m", "skin_m", "sculpt_m"):
+            if f"target{i}_{key}" in data:
+                targets[str(name)][key] = data[f"target{i}_{key}"]
     data["targets"] = targets
     return data
 

@@ -29,6 +29,7 @@ paths are relative to the TOML file's folder; all lengths SI)::
     density_kg_m3 = 1100.0
     [objective]
     normal_weight_m = 0.002       # m per unit normal change; 0 = positions only (no normals computed)
+    laplacian_weight = 0.0        # weight of the skin's graph Laplacian (fenics_face.observations); 0 = none
     [optimization]                # any field of fenics_face.optimize.OptimizationSettings
     force_threshold_n = 0.02
     max_control_nodes = 130
@@ -100,7 +101,7 @@ DEFAULTS = {
     },
     "material": {"youngs_modulus_pa": ("float", 60000.0), "poisson_ratio": ("float", 0.4),
                  "density_kg_m3": ("float", 1100.0)},
-    "objective": {"normal_weight_m": ("float", 0.002)},
+    "objective": {"normal_weight_m": ("float", 0.002), "laplacian_weight": ("float", 0.0)},
     # the optimizer's own settings (fenics_face.optimize.OptimizationSettings), names and defaults
     "optimization": _optimization_spec(),
 }
@@ -163,6 +164,7 @@ class Scene:
     poisson_ratio: float = 0.4
     density: float = 1100.0
     normal_weight: float = 0.002   # m: weight of face normals in the objective (0: positions only)
+    laplacian_weight: float = 0.0  # weight of the skin's graph Laplacian in the objective (0: none)
     optimization: dict = field(default_factory=lambda: {k: d for k, (_, d) in DEFAULTS["optimization"].items()})
     source: Path | str = "scene"
     collider: ColliderSpec | None = None    # [collider]; None: no contact is built
@@ -523,13 +525,17 @@ def load_scene(path) -> Scene:
     if not -1.0 < mt["poisson_ratio"] < 0.5:
         raise InputError(_where(path, "material", "poisson_ratio"), f"must lie in (-1, 0.5), got {mt['poisson_ratio']!r}")
     _positive(path, "material", "density_kg_m3", mt["density_kg_m3"])
-    if ob["normal_weight_m"] < 0:
-        raise InputError(_where(path, "objective", "normal_weight_m"),
-                         f"must not be negative, got {ob['normal_weight_m']!r}")
+    for key in ("normal_weight_m", "laplacian_weight"):
+        if ob[key] < 0:
+            raise InputError(_where(path, "objective", key), f"must not be negative, got {ob[key]!r}")
     check_degenerate_triangles(verts, tris, targets, ob["normal_weight_m"],
                                _where(path, "skin", "file" if "file" in skin else "obj"),
                                lambda tn: _where(path, "targets", tn))
     OptimizationSettings(**op).validate(_where(path, "optimization"))
+    patch_size = float(np.ptp(verts[np.unique(tris)], axis=0).max())
+    if op["control_load"] == "kernel" and op["control_radius_m"] > patch_size:
+        raise InputError(_where(path, "optimization", "control_radius_m"),
+                         f"{op['control_radius_m']!r} m is larger than the skin patch ({patch_size:.3f} m across)")
     for tname in op["max_control_nodes_by_target"]:
         if tname not in targets:
             raise InputError(_where(path, "optimization", f"max_control_nodes_by_target.{tname}"),
@@ -544,7 +550,8 @@ def load_scene(path) -> Scene:
         optimized_distance=nd["optimized_distance_m"], moving_threshold=nd["moving_threshold_m"],
         skin_tolerance=nd["skin_tolerance_m"],
         youngs_modulus=mt["youngs_modulus_pa"], poisson_ratio=mt["poisson_ratio"], density=mt["density_kg_m3"],
-        normal_weight=ob["normal_weight_m"], optimization=dict(op), source=path,
+        normal_weight=ob["normal_weight_m"], laplacian_weight=ob["laplacian_weight"], optimization=dict(op),
+        source=path,
         collider=collider, playback=playback,
     )
 

@@ -258,6 +258,17 @@ def test_console_script_reports_a_missing_scene(tmp_path):
      "[optimization] force_threshold_n", "must be > 0"),
     ("optimize", [("outer_iterations = 1", "outer_iterations = 1\ngamma_f = -1e-4")],
      "[optimization] gamma_f", "must be >= 0"),
+] + [("optimize", [("outer_iterations = 1", f'outer_iterations = 1\ncontrol_load = "kernel"\n'
+                                            f'control_radius_m = {radius}')],
+      "[optimization] control_radius_m", problem)
+     for radius, problem in (("0.0", "must be a positive length"), ("-0.01", "must be a positive length"),
+                             ("nan", "must be finite"), ("1.0", "larger than the skin patch"))
+] + [("optimize", [("outer_iterations = 1", f"outer_iterations = 1\nbarrier_weight = 1.0\n{edit}")], key, problem)
+     for edit, key, problem in (
+         ("barrier_j_floor = 0.6", "[optimization] barrier_j_floor", "must lie in [0, barrier_j_active)"),
+         ("barrier_j_floor = -0.1", "[optimization] barrier_j_floor", "must lie in [0, barrier_j_active)"),
+         ("barrier_j_active = 1.5", "[optimization] barrier_j_active", "must lie in (barrier_j_floor, 1)"),
+         ("barrier_j_active = nan", "[optimization] barrier_j_active", "must be finite"))
 ])
 def test_bad_scene_files(tmp_path, capsys, command, edits, where, problem):
     scene = make_scene(tmp_path / "scene", edits=edits)
@@ -313,3 +324,81 @@ def test_missing_result(tmp_path, capsys):
     out = tmp_path / "play"
     user_error(capsys, ["play", scene, "--result", tmp_path / "nothing", "--out", out], out,
                tmp_path / "nothing" / "result.npz", "no optimization result")
+
+
+# ----------------------------------------------------------------------------- the sound formulation
+
+SOUND = ('outer_iterations = 1\ncontrol_load = "kernel"\ncontrol_radius_m = 0.015\n'
+         'material_parameterization = "soft_tissue"\nmaterial_bound = 10.0\nbarrier_weight = 1.0')
+
+
+@pytest.fixture(scope="module")
+def optimized_kernel(tmp_path_factory):
+    """(scene.toml, result folder, stdout) of `fenics-face optimize` with kernel loads, the
+    soft-tissue material map, the volume barrier and the Laplacian term."""
+    base = tmp_path_factory.mktemp("kernel")
+    scene = make_scene(base / "scene", edits=[("outer_iterations = 1", SOUND),
+                                               ("normal_weight_m = 0.002", "normal_weight_m = 0.002\n"
+                                                                           "laplacian_weight = 5.0")])
+    out = base / "result"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["optimize", str(scene), "--out", str(out)])
+    assert rc == 0
+    return scene, out, buf.getvalue()
+
+
+def test_optimize_reports_the_health_of_its_states(optimized_kernel, capsys):
+    _, out, stdout = optimized_kernel
+    summary = json.loads((out / "summary.json").read_text())
+    t = summary["targets"][0]
+    assert {"min_J", "inverted_tets", "tets_below_J_0_3", "largest_control_force_n",
+            "laplacian_error_ratio"} <= set(t)
+    assert t["inverted_tets"] == 0 and t["tets_below_J_0_3"] == 0 and t["min_J"] > 0.3
+    assert 0.0 < t["laplacian_error_ratio"] < 1.0 and t["largest_control_force_n"] > 0.0
+    assert summary["health_problems"] == []
+    assert 0.3 <= summary["nu"][0] <= summary["nu"][1] <= 0.49
+    assert 0.1 <= summary["mu_over_start"][0] <= summary["mu_over_start"][1] <= 10.0
+    assert "min J" in stdout and "healthy" in stdout
+    # `check` prints the same from the folder alone, exit status 0 for a healthy state
+    capsys.readouterr()
+    assert main(["check", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"min J {t['min_J']:.3f}" in printed and "healthy" in printed
+
+
+def test_check_says_loudly_that_a_state_is_inverted(optimized_kernel, tmp_path, capsys):
+    _, out, _ = optimized_kernel
+    data = dict(np.load(out / "result.npz"))
+    u = data["target0_vertex_displacements_m"].copy()
+    tet = data["tets"][0]
+    p = data["points"]
+    # move one corner through the opposite face: the tet turns inside out
+    face = p[tet[1:]].mean(axis=0)
+    u[tet[0]] = 2.0 * (face - p[tet[0]]) + u[tet[1:]].mean(axis=0)
+    data["target0_vertex_displacements_m"] = u
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    np.savez(bad / "result.npz", **data)
+    capsys.readouterr()
+    assert main(["check", str(bad)]) == 1
+    printed = capsys.readouterr().out
+    assert "WARNING" in printed and "INVERTED" in printed
+
+
+def test_check_refuses_a_folder_without_a_result(tmp_path, capsys):
+    user_error(capsys, ["check", tmp_path], tmp_path, tmp_path / "result.npz", "no optimization result")
+
+
+def test_play_a_kernel_result_reproduces_the_optimized_equilibrium(optimized_kernel, tmp_path):
+    """Kernel sites are played as loads: at weight 1 the quasi-static state is the one the
+    optimizer accepted (Newton's tolerance apart)."""
+    from fenics_face.play_scene import play_scene
+
+    scene, result, _ = optimized_kernel
+    data = np.load(result / "result.npz")
+    res = play_scene(scene, result, weights={"Bump": [(1, 0.0), (3, 1.0)]}, mode="quasi_static", frames=3,
+                     use_collider=False, log=lambda s: None)
+    skin = res.skin_positions[-1]
+    gap = np.linalg.norm(skin - data["target0_skin_m"], axis=1).max()
+    assert gap < 1e-8, gap           # m: far below 0.01 mm

@@ -421,3 +421,34 @@ def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
     floor = max(held_floor(problem, nodes, held.result),
                 solver_floor(problem, problem.targets["shear"].result, problem.targets["shear"].forces))
     assert_taylor_order_two(residual, p0, r0, q, Jq, floor)
+
+
+# =============================================================================== joint map
+
+
+def test_joint_map_taylor_order_two_and_adjoint(loaded_scene):
+    """Forces (kernel loads) and materials as one unknown vector x = [z per target; p]."""
+    from fenics_face.control_loads import ControlLoads
+
+    problem, top = loaded_scene
+    problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.006)
+    nodes = top[[6, 12, 18]]
+    rng = np.random.default_rng(41)
+    zs = []
+    for t, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
+        t.control_nodes = nodes
+        zs.append(0.3 * (np.tile(direction, len(nodes)) + 0.3 * rng.standard_normal(3 * len(nodes))))
+    residual, jacobian = problem.material_map(with_forces=True)
+    x0 = np.concatenate(zs + [smooth_log_material(problem)])
+    r0 = residual(x0)
+    J = jacobian(x0)
+    assert J.shape == (2 * problem.obs.size, len(x0))
+    # the state the optimizer keeps: each target's loads are its sites' forces at x0
+    for t, z in zip(problem.targets.values(), zs):
+        np.testing.assert_allclose(t.forces, problem.loads.loads(nodes, problem.force_scale * z.reshape(-1, 3)),
+                                   rtol=1e-14, atol=1e-16)
+    q, Jq = assert_adjoint(J, 42)
+    v = np.concatenate([0.1 * rng.standard_normal(sum(len(z) for z in zs)),
+                        0.2 * rng.standard_normal(len(x0) - sum(len(z) for z in zs))])
+    floor = max(solver_floor(problem, t.result, t.forces) for t in problem.targets.values())
+    assert_taylor_order_two(residual, x0, r0, v, J.matvec(v), floor)

@@ -136,3 +136,22 @@ def test_unreachable_target_still_gives_a_finite_best_result(scene):
     assert np.all(result.material.mu > 0) and np.all(result.material.lam > 0)
     initial = next(r for r in result.progress if r["stage"] == "initial")
     assert out.mean_error_cm <= initial["mean_error_cm"]
+
+
+@pytest.mark.parametrize("load", ["point", "kernel"])
+def test_response_norm_estimate_is_within_its_statistical_error(scene, load):
+    """The randomized response norms against the exact ones (3 solves per candidate): the
+    estimator's relative standard deviation is about sqrt(2 / (3 probes)) ~ 6 % here, so
+    the mean error stays under 2 sigma and no candidate is off by more than 5 sigma."""
+    problem, candidates = make_problem(scene)
+    settings = OptimizationSettings(force_threshold_n=0.01, control_load=load, control_radius_m=0.01)
+    opt = Optimizer(problem, settings, candidates, log=lambda s: None)
+    fact = problem.solver.solve(None).factorization()
+    D0 = (problem.residual_scale * problem.obs.sampler.matrix).tocsr()
+    estimate = opt._response_norms(D0, fact)
+    idx = np.arange(len(opt.candidates))
+    exact = np.sqrt(np.sum((D0 @ fact.solve_many(opt._load_columns(idx))).reshape(D0.shape[0], -1, 3) ** 2,
+                           axis=(0, 2)))
+    rel = np.abs(estimate / exact - 1.0)
+    sigma = np.sqrt(2.0 / (3 * Optimizer.NORM_PROBES))
+    assert rel.mean() < 2 * sigma and rel.max() < 5 * sigma, (rel.mean(), rel.max(), sigma)

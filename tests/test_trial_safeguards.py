@@ -68,13 +68,13 @@ def test_control_step_is_scaled_to_the_trust_region(slab):
 
 def test_material_step_keeps_its_direction_and_the_bound(slab):
     opt = _optimizer(slab, material_step_limit=0.5, material_bound=2.0)
-    filt = opt._material_step_filter()
+    filt = opt.p.materials.step_filter(opt.s.material_step_limit)
     step = np.array([2.0, -1.0, 0.25, 0.0])
     np.testing.assert_allclose(filt(np.zeros(4), step), step / 4.0, rtol=1e-15)
     # then clipped to log(2) ~ 0.693 from x = 0.6
     np.testing.assert_allclose(filt(np.full(4, 0.6), step)[0], np.log(2.0) - 0.6, rtol=1e-12)
     opt_off = _optimizer(slab, material_bound=2.0)
-    np.testing.assert_allclose(opt_off._material_step_filter()(np.zeros(4), step),
+    np.testing.assert_allclose(opt_off.p.materials.step_filter(None)(np.zeros(4), step),
                                np.clip(step, -np.log(2.0), np.log(2.0)), rtol=1e-15)
 
 
@@ -89,14 +89,14 @@ def test_collapse_floor_rejects_only_a_worse_collapse(slab):
     crush[t0[0]] = scene.points[t0[1:]].mean(axis=0) - scene.points[t0[0]]
     u_crushed = problem.model.to_dofs(crush)
     problem.min_volume_ratio = None
-    assert not problem.collapses(target, u_crushed)
+    assert not problem.rejects(target, u_crushed)
     problem.min_volume_ratio = 0.1
-    assert problem.collapses(target, u_crushed)
-    assert not problem.collapses(target, 0.5 * u_crushed)       # J ~ 0.5 stays above the floor
+    assert problem.rejects(target, u_crushed)
+    assert not problem.rejects(target, 0.5 * u_crushed)       # J ~ 0.5 stays above the floor
     # a state already below the floor may be kept or improved, not worsened
     target.u = u_crushed.copy()
-    assert not problem.collapses(target, 0.9 * u_crushed)
-    assert problem.collapses(target, 1.1 * u_crushed)
+    assert not problem.rejects(target, 0.9 * u_crushed)
+    assert problem.rejects(target, 1.1 * u_crushed)
     target.u = None
     problem.min_volume_ratio = None
 

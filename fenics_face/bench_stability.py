@@ -16,7 +16,7 @@ Cases (all SI; meshes are structured boxes split 6 tets per hexahedron):
   tip deflection (mean over the tip face) is compared with the h/3 P1 solution and, when
   scikit-fem is installed, with a P2 linear-elastic solution on the h/2 mesh (locking of
   P1 tetrahedra near incompressibility). The h and h/2 meshes are solved again with a P2
-  displacement (``fenics_face.higher_order``, rows ``poisson P2 ...``) against the same
+  displacement (``FleshModel(degree=2)``, rows ``poisson P2 ...``) against the same
   reference.
 * ``youngs``: a 0.02 x 0.02 x 0.01 m block clamped at its bottom with a top traction,
   E = 1e2 ... 1e9 Pa; loads scaled with E (2 % nominal strain: the dimensionless
@@ -278,40 +278,47 @@ def p2_cantilever_tip(n: int, nu: float, E: float = FLESH_E) -> float | None:
     return float(uz.assemble(fb, u=fb.interpolate(u))) / area
 
 
-def _p2_tip_mean(model, points, tip, u_edges) -> float:
-    """Tip-face mean of u_z for a P2 field: on a straight triangle the mean of a quadratic
-    is the mean of its three edge-midpoint values (the vertex values have weight zero)."""
-    e = model.edge_index(tip.T.ravel(), np.roll(tip, -1, axis=1).T.ravel()).reshape(3, -1)
+def _tip_mean(model, points, tip, u_dofs) -> float:
+    """Tip-face mean of u_z for a field of degree <= 2: on a straight triangle the mean of a
+    quadratic is the mean of its three edge-midpoint values (sampled through the skin
+    sampling operator, i.e. the model's own basis)."""
+    from .skin import build_sampling_operator
+
     X = points[tip]
+    midpoints = 0.5 * (X + np.roll(X, -1, axis=1))                        # (T, 3 edges, 3)
+    sampler = build_sampling_operator(model, midpoints.reshape(-1, 3))
+    sampled = sampler.gather(sampler.positions(u_dofs))
+    uz = (sampled - midpoints.reshape(-1, 3))[:, 2].reshape(-1, 3).mean(axis=1)
     areas = 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)
-    return float((areas * u_edges[e, 2].mean(axis=0)).sum() / areas.sum())
+    return float((areas * uz).sum() / areas.sum())
 
 
 def _p2_cantilever_row(name: str, n: int, nu: float) -> Row:
-    """The nonlinear cantilever with P2 displacement (fenics_face.higher_order) on the
-    (4n, n, n) mesh, the tip load on the vertex nodes as for P1. min_J is that of the
-    vertex displacements (the P1 interpolant)."""
-    from .higher_order import P2FleshModel
-    from .model import Material
+    """The nonlinear cantilever with P2 displacement (FleshModel degree 2) on the (4n, n, n)
+    mesh, the tip load on the vertex nodes as for P1. min_J is that of the vertex
+    displacements (the P1 interpolant); max_disp is over every node (edges included)."""
+    from .model import FleshModel, Material
+    from .quasi_static import QuasiStaticSolver
 
     points, tets, fixed, tip = _cantilever(n)
     row = Row(name)
     t0 = time.perf_counter()
     try:
-        model = P2FleshModel(points, tets, Material.uniform(len(tets), FLESH_E, nu))
-        res = model.solve(traction_forces(points, tip, CANTILEVER_LOAD_N), fixed, rtol=RTOL)
+        model = FleshModel(points, tets, Material.uniform(len(tets), FLESH_E, nu), degree=2)
+        f = model.to_dofs(traction_forces(points, tip, CANTILEVER_LOAD_N))
+        res = QuasiStaticSolver(model, fixed).solve(f, rtol=RTOL)
     except SolverError as exc:
         _record_failure(row, exc, t0)
         return row
     row.time_s = time.perf_counter() - t0
     row.iterations, row.residual_N = res.iterations, res.residual_history[-1]
-    if not (np.all(np.isfinite(res.u)) and np.all(np.isfinite(res.u_edges))):
+    if not np.all(np.isfinite(res.u)):
         row.outcome = "NaN"
         return row
     row.outcome = "converged"
-    row.max_disp_m = float(max(np.linalg.norm(res.u, axis=1).max(), np.linalg.norm(res.u_edges, axis=1).max()))
-    row.min_J = float(tet_jacobians(points, tets, res.u).min())
-    row.extra["tip_m"] = _p2_tip_mean(model, points, tip, res.u_edges)
+    row.max_disp_m = float(np.linalg.norm(res.u.reshape(-1, 3), axis=1).max())
+    row.min_J = float(tet_jacobians(points, tets, model.to_nodal(res.u)).min())
+    row.extra["tip_m"] = _tip_mean(model, points, tip, res.u)
     row.extra["residual_history"] = list(res.residual_history)
     return row
 

@@ -128,18 +128,11 @@ def cmd_solve(args) -> int:
     for x, y, z, fx, fy, fz in args.force or []:
         node = int(np.argmin(np.linalg.norm(points - [x, y, z], axis=1)))
         forces[node] += [fx, fy, fz]
-    if args.degree == 2:
-        from .higher_order import P2FleshModel
-
-        # P2 displacement on the same tets (against P1 locking); u is reported at the vertices
-        result = P2FleshModel(points, tets, material).solve(
-            forces, fixed, rtol=args.rtol, max_iterations=args.max_iterations)
-        u = result.u
-    else:
-        model = FleshModel(points, tets, material)
-        solver = QuasiStaticSolver(model, fixed)
-        result = solver.solve(model.to_dofs(forces), rtol=args.rtol, max_iterations=args.max_iterations)
-        u = model.to_nodal(result.u)
+    # P2 displacement on the same tets (against P1 locking); u is reported at the vertices
+    model = FleshModel(points, tets, material, degree=args.degree)
+    result = QuasiStaticSolver(model, fixed).solve(model.to_dofs(forces), rtol=args.rtol,
+                                                   max_iterations=args.max_iterations)
+    u = model.to_nodal(result.u)
     print(f"converged in {result.iterations} Newton iterations, residual {result.residual_history[-1]:.3e} N, "
           f"{result.wall_seconds:.2f} s")
     print(f"largest displacement: {1e3 * np.linalg.norm(u, axis=1).max():.4f} mm")

@@ -1,8 +1,11 @@
 """Everything that depends on the DOLFINx version lives here (written for DOLFINx 0.5.2).
 
 Newer DOLFINx renamed much of this API (``functionspace``, ``bb_tree``, ``Function.x``
-layout, ``create_matrix`` signatures...). The rest of fenics-face calls only these
-helpers, so a port to a newer DOLFINx touches this file alone.
+layout, ``create_matrix`` signatures...). The rest of fenics-face reaches DOLFINx only
+through these helpers, so a port to a newer DOLFINx touches this file alone.
+
+Local numbering (DOLFINx 0.5.2): on each rank, "local" entities are the owned ones first,
+then the ghosts; cells, vertices, geometry nodes and dofs each have their own index map.
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.
     """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4).
 
     ``comm`` defaults to COMM_WORLD; only rank 0's arrays are used, and DOLFINx partitions
-    the cells over the ranks of ``comm``."""
+    the cells over the ranks of ``comm`` (ghost cells on shared facets)."""
     if comm is None:
         comm = MPI.COMM_WORLD
     domain = ufl.Mesh(ufl.VectorElement("Lagrange", ufl.tetrahedron, 1))
@@ -51,9 +54,9 @@ def _quiet_jit():
         logging.disable(logging.NOTSET)
 
 
-def vector_p1_space(mesh):
+def vector_lagrange_space(mesh, degree: int):
     with _quiet_jit():
-        return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", 1))
+        return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", int(degree)))
 
 
 def scalar_p1_space(mesh):
@@ -66,33 +69,111 @@ def dg0_space(mesh):
         return dolfinx.fem.FunctionSpace(mesh, ("DG", 0))
 
 
-def original_node_to_block(mesh, V, num_nodes: int) -> np.ndarray:
-    """For each of the ``num_nodes`` input nodes (as given to create_tet_mesh), the block
-    (node) dof of V, or -1 for a node that no cell uses (DOLFINx drops those).
+# ----------------------------------------------------------------------------- numbering
 
-    P1 dofs and geometry nodes sit on the same vertices in the same local order, so the
-    cell-wise dofmaps give the correspondence.
-    """
-    tdim = mesh.topology.dim
-    num_cells = mesh.topology.index_map(tdim).size_local
-    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[:num_cells]
-    dofs = V.dofmap.list.array.reshape(-1, 4)[:num_cells]
-    igi = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
-    out = np.full(num_nodes, -1, dtype=np.int64)
-    out[igi[geom.ravel()]] = dofs.ravel()
-    return out
+def num_local_entities(mesh, dim: int) -> int:
+    """Owned + ghost entities of dimension ``dim`` on this rank (created on first use)."""
+    mesh.topology.create_entities(dim)
+    im = mesh.topology.index_map(dim)
+    return int(im.size_local + im.num_ghosts)
+
+
+def num_local_cells(mesh) -> int:
+    """Owned + ghost cells on this rank."""
+    return num_local_entities(mesh, mesh.topology.dim)
+
+
+def num_owned_cells(mesh) -> int:
+    return int(mesh.topology.index_map(mesh.topology.dim).size_local)
+
+
+def cell_input_nodes(mesh) -> np.ndarray:
+    """(num_local_cells, 4): the input node index (row of the points given to
+    create_tet_mesh) of each local cell's geometry nodes, in the cell's vertex order."""
+    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[: num_local_cells(mesh)]
+    return np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)[geom]
+
+
+def cell_vertices(mesh) -> np.ndarray:
+    """(num_local_cells, 4) local topology vertices of each local cell (the order of its
+    geometry nodes, for the P1 coordinate map)."""
+    return np.asarray(mesh.topology.connectivity(mesh.topology.dim, 0).array, dtype=np.int64).reshape(-1, 4)
+
+
+def entity_vertices(mesh, dim: int) -> np.ndarray:
+    """(num_local_entities, dim + 1) local vertices of each local entity of dimension
+    ``dim`` (the entities are created on first use)."""
+    mesh.topology.create_connectivity(dim, 0)
+    return np.asarray(mesh.topology.connectivity(dim, 0).array, dtype=np.int64).reshape(-1, dim + 1)
 
 
 def original_cell_index(mesh) -> np.ndarray:
-    """For each local cell of the DOLFINx mesh, its row in the input tets array."""
-    tdim = mesh.topology.dim
-    n = mesh.topology.index_map(tdim).size_local
-    return np.asarray(mesh.topology.original_cell_index, dtype=np.int64)[:n]
+    """For each local cell (owned, then ghost), its row in the input tets array."""
+    return np.asarray(mesh.topology.original_cell_index, dtype=np.int64)[: num_local_cells(mesh)]
 
 
-def dg0_cell_dofs(W) -> np.ndarray:
-    """DG0 dof of each local cell."""
-    return W.dofmap.list.array.reshape(-1)
+def original_node_to_block(mesh, V, num_nodes: int) -> np.ndarray:
+    """For each of the ``num_nodes`` input nodes, the block (node) dof of the P1 space V,
+    or -1 for a node that no local cell uses (P1 dofs and geometry nodes sit on the same
+    vertices in the same local order)."""
+    dofs = V.dofmap.list.array.reshape(-1, 4)[: num_local_cells(mesh)]
+    out = np.full(num_nodes, -1, dtype=np.int64)
+    out[cell_input_nodes(mesh).ravel()] = dofs.ravel()
+    return out
+
+
+def cell_dofs(V) -> np.ndarray:
+    """(num_local_cells, dofs per cell) block dofs of each local cell of V."""
+    per_cell = V.dofmap.dof_layout.num_dofs
+    return np.asarray(V.dofmap.list.array, dtype=np.int64).reshape(-1, per_cell)[: num_local_cells(V.mesh)]
+
+
+def entity_dofs(V, dim: int) -> list:
+    """For each entity of dimension ``dim`` of the reference cell, the local (cell) block
+    dofs of V that belong to it (basix's layout of V's element)."""
+    return [list(d) for d in V.element.basix_element.entity_dofs[dim]]
+
+
+def num_entity_dofs(V, dim: int) -> int:
+    """Block dofs of V per entity of dimension ``dim``."""
+    return int(V.dofmap.dof_layout.num_entity_dofs(dim))
+
+
+def num_owned_blocks(V) -> int:
+    """Blocks (nodes of 3 dofs) of V this rank owns; they come first locally."""
+    return int(V.dofmap.index_map.size_local)
+
+
+def num_local_blocks(V) -> int:
+    """Owned + ghost blocks of V on this rank."""
+    im = V.dofmap.index_map
+    return int(im.size_local + im.num_ghosts)
+
+
+def owned_range(V) -> tuple[int, int]:
+    """(global index of this rank's first owned block of V, number of owned blocks)."""
+    im = V.dofmap.index_map
+    return int(im.local_range[0]), int(im.size_local)
+
+
+def block_coordinates(V) -> np.ndarray:
+    """(num_local_blocks, 3) coordinates of the interpolation point of each block of V."""
+    return np.asarray(V.tabulate_dof_coordinates(), dtype=np.float64)[:, :3]
+
+
+def locate_blocks(V, dim: int, entities: np.ndarray) -> np.ndarray:
+    """The local block dofs of V on the closure of the given local entities of dimension
+    ``dim`` (sorted, unique)."""
+    return np.asarray(dolfinx.fem.locate_dofs_topological(V, dim, np.asarray(entities, dtype=np.int32)),
+                      dtype=np.int64)
+
+
+# ----------------------------------------------------------------------------- functions
+
+def function(space, name: str = "f") -> dolfinx.fem.Function:
+    f = dolfinx.fem.Function(space)
+    f.name = name
+    return f
 
 
 def function_array(f: dolfinx.fem.Function) -> np.ndarray:
@@ -101,7 +182,31 @@ def function_array(f: dolfinx.fem.Function) -> np.ndarray:
 
 
 def scatter_forward(f: dolfinx.fem.Function) -> None:
+    """Ghost values of f from their owners."""
     f.x.scatter_forward()
+
+
+def interpolate(target: dolfinx.fem.Function, source: dolfinx.fem.Function) -> None:
+    """target = the interpolant of ``source`` (a Function on the same mesh) in target's space."""
+    target.interpolate(source)
+
+
+def basis_values(V, reference_points: np.ndarray) -> np.ndarray:
+    """(n, dofs per cell) values of V's scalar basis at points (n, 3) of the reference
+    tetrahedron (basix tabulation), in the local dof order of V's cells."""
+    element = V.element
+    if element.needs_dof_transformations:
+        raise NotImplementedError("basis values of an element with dof transformations")
+    return element.basix_element.tabulate(0, np.asarray(reference_points, dtype=np.float64))[0, :, :, 0]
+
+
+def constant(mesh, value):
+    """A dolfinx Constant (scalar or vector) on ``mesh``, updatable through ``.value``."""
+    return dolfinx.fem.Constant(mesh, np.asarray(value, dtype=PETSc.ScalarType))
+
+
+def set_constant(c, value) -> None:
+    c.value = np.asarray(value, dtype=PETSc.ScalarType)
 
 
 #: Added to DOLFINx's C flags for the form kernels. FFCx writes a derivative such as that
@@ -127,9 +232,11 @@ def compile_form(expr):
         return dolfinx.fem.form(expr, jit_params=_jit_params())
 
 
+# ----------------------------------------------------------------------------- assembly
+
 def assemble_scalar(form) -> float:
-    local = dolfinx.fem.assemble_scalar(form)
-    return form.mesh.comm.allreduce(local, op=MPI.SUM) if hasattr(form, "mesh") else local
+    """A functional summed over the ranks of its mesh."""
+    return form.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(form), op=MPI.SUM)
 
 
 def create_petsc_matrix(form):
@@ -140,64 +247,9 @@ def create_petsc_vector(form):
     return dolfinx.fem.petsc.create_vector(form)
 
 
-def block_coupling_graph(V) -> scipy.sparse.csr_matrix:
-    """Serial (num_blocks x num_blocks) CSR pattern (sorted, values 1) of the block (node)
-    dofs of V that share a cell: the block sparsity of any bilinear form on V x V."""
-    cells = np.asarray(V.dofmap.list.array, dtype=np.int64).reshape(-1, V.dofmap.dof_layout.num_dofs)
-    n = num_blocks(V)
-    per_cell = cells.shape[1]
-    rows = np.repeat(cells, per_cell, axis=1).ravel()
-    cols = np.tile(cells, (1, per_cell)).ravel()
-    graph = scipy.sparse.csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
-    graph.sum_duplicates()
-    graph.sort_indices()
-    graph.data[:] = 1
-    return graph
-
-
-def fully_constrained_blocks(V, bcs) -> np.ndarray:
-    """The blocks (nodes) of V all of whose components the DirichletBCs ``bcs`` fix, sorted."""
-    bs = V.dofmap.index_map_bs
-    dofs = [np.asarray(bc.dof_indices()[0], dtype=np.int64) for bc in bcs]
-    dofs = np.unique(np.concatenate(dofs)) if dofs else np.zeros(0, dtype=np.int64)
-    blocks, counts = np.unique(dofs // bs, return_counts=True)
-    return blocks[counts == bs]
-
-
-def create_constrained_symmetric_matrix(V, graph: scipy.sparse.csr_matrix,
-                                        constrained_blocks: np.ndarray) -> PETSc.Mat:
-    """A serial symmetric block matrix (PETSc SBAIJ, block size that of V, upper triangle
-    stored) for a symmetric bilinear form on V x V assembled with Dirichlet conditions on
-    ``constrained_blocks``, whose rows and columns are then identity.
-
-    Its pattern is ``graph`` (block_coupling_graph(V)) without the couplings of a
-    constrained block to any other block: those entries are zero after the Dirichlet
-    conditions, and dropping them from the pattern (rather than storing zeros) keeps
-    them out of the sparse factorization. The matrix ignores insertions outside this
-    pattern and below the diagonal, so the ordinary DOLFINx assembly (blocked insertion)
-    fills it; see assemble_petsc_matrix.
-    """
-    n = graph.shape[0]
-    bs = V.dofmap.index_map_bs
-    constrained = np.zeros(n, dtype=bool)
-    constrained[np.asarray(constrained_blocks, dtype=np.int64)] = True
-    upper = scipy.sparse.triu(graph, format="coo")
-    keep = ~(constrained[upper.row] | constrained[upper.col]) | (upper.row == upper.col)
-    pattern = scipy.sparse.csr_matrix((upper.data[keep], (upper.row[keep], upper.col[keep])), shape=(n, n))
-    pattern.sort_indices()
-    A = PETSc.Mat().createSBAIJ((bs * n, bs * n), bs, comm=PETSc.COMM_SELF,
-                                csr=(pattern.indptr.astype(PETSc.IntType),
-                                     pattern.indices.astype(PETSc.IntType)))
-    lgmap = PETSc.LGMap().create(np.arange(n, dtype=PETSc.IntType), bsize=bs, comm=PETSc.COMM_SELF)
-    A.setLGMap(lgmap, lgmap)
-    A.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATIONS, False)
-    A.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
-    A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-    A.assemble()
-    return A
-
-
 def assemble_petsc_matrix(A, form, bcs=(), diagonal: float = 1.0):
+    """Assemble into A (zeroed first), with bc rows and columns set to ``diagonal`` times
+    the identity, and finalize it."""
     A.zeroEntries()
     dolfinx.fem.petsc.assemble_matrix(A, form, bcs=list(bcs), diagonal=diagonal)
     A.assemble()
@@ -205,6 +257,7 @@ def assemble_petsc_matrix(A, form, bcs=(), diagonal: float = 1.0):
 
 
 def assemble_petsc_vector(b, form):
+    """Assemble into b (zeroed first) and add the ghost contributions to their owners."""
     with b.localForm() as loc:
         loc.set(0.0)
     dolfinx.fem.petsc.assemble_vector(b, form)
@@ -212,45 +265,65 @@ def assemble_petsc_vector(b, form):
     return b
 
 
-def dirichlet_bc_blocks(V, blocks: np.ndarray, values: dolfinx.fem.Function):
-    """A DirichletBC fixing all components of the given block (node) dofs to ``values``."""
+def assemble_vector_array(form) -> np.ndarray:
+    """A linear form assembled into a NumPy array of the owned dofs."""
+    vec = assemble_petsc_vector(create_petsc_vector(form), form)
+    out = vec.getArray().copy()
+    vec.destroy()
+    return out
+
+
+def assemble_scipy_matrix(form) -> scipy.sparse.csr_matrix:
+    """A bilinear form assembled (no boundary conditions) as a SciPy CSR matrix (one rank)."""
+    A = dolfinx.fem.petsc.assemble_matrix(form)
+    A.assemble()
+    out = petsc_to_scipy(A)
+    A.destroy()
+    return out
+
+
+def dirichlet_bc_blocks(blocks: np.ndarray, values: dolfinx.fem.Function):
+    """A DirichletBC fixing all components of the given local block dofs of values' space."""
     return dolfinx.fem.dirichletbc(values, np.asarray(blocks, dtype=np.int32))
 
 
 def petsc_to_scipy(A) -> scipy.sparse.csr_matrix:
-    """A serial PETSc AIJ matrix as a SciPy CSR matrix (a copy)."""
+    """This rank's rows of a PETSc AIJ matrix as a SciPy CSR matrix (a copy), with global
+    column indices; on one rank, the whole matrix."""
     indptr, indices, data = A.getValuesCSR()
-    return scipy.sparse.csr_matrix((data.copy(), indices.copy(), indptr.copy()), shape=A.getSize())
+    rows = A.getLocalSize()[0]
+    return scipy.sparse.csr_matrix((data.copy(), indices.copy(), indptr.copy()), shape=(rows, A.getSize()[1]))
 
 
-def bounding_box_tree(mesh):
-    return dolfinx.geometry.BoundingBoxTree(mesh, mesh.topology.dim)
+# ----------------------------------------------------------------------------- geometry
+
+def owned_cell_tree(mesh):
+    """Bounding-box tree of the cells this rank owns (ghost cells left out, so that a
+    point is found only by the ranks that own a cell containing it)."""
+    n = num_owned_cells(mesh)
+    return dolfinx.geometry.BoundingBoxTree(mesh, mesh.topology.dim, entities=np.arange(n, dtype=np.int32))
 
 
 def cells_containing(mesh, tree, points: np.ndarray):
-    """For each point, the local cells whose closure contains it (an adjacency list)."""
+    """For each point, the cells of ``tree`` whose closure contains it (an adjacency list)."""
     candidates = dolfinx.geometry.compute_collisions(tree, points)
     return dolfinx.geometry.compute_colliding_cells(mesh, candidates, points)
 
 
 def closest_cells(mesh, tree, points: np.ndarray) -> np.ndarray:
-    """For each point, the nearest local cell."""
+    """For each point, the nearest owned cell."""
     midpoint_tree = dolfinx.geometry.create_midpoint_tree(
-        mesh, mesh.topology.dim, np.arange(mesh.topology.index_map(mesh.topology.dim).size_local, dtype=np.int32))
-    return dolfinx.geometry.compute_closest_entity(tree, midpoint_tree, mesh, points)
+        mesh, mesh.topology.dim, np.arange(num_owned_cells(mesh), dtype=np.int32))
+    return np.asarray(dolfinx.geometry.compute_closest_entity(tree, midpoint_tree, mesh, points), dtype=np.int64)
 
 
 def cell_vertex_coordinates(mesh) -> np.ndarray:
-    """(num_cells, 4, 3) coordinates of each local cell's geometry nodes."""
-    n = mesh.topology.index_map(mesh.topology.dim).size_local
-    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[:n]
+    """(num_local_cells, 4, 3) coordinates of each local cell's geometry nodes."""
+    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[: num_local_cells(mesh)]
     return mesh.geometry.x[geom]
 
 
-def cell_block_dofs(V) -> np.ndarray:
-    """(num_cells, 4) block dofs of each local cell (same local order as the geometry)."""
-    return V.dofmap.list.array.reshape(-1, 4)
-
+# ----------------------------------------------------------------------------- output
 
 def write_xdmf_functions(path, mesh, functions) -> None:
     """One XDMF (+ .h5) file with the mesh and P1 / DG0 functions (written at t = 0)."""
@@ -260,72 +333,6 @@ def write_xdmf_functions(path, mesh, functions) -> None:
         xdmf.write_mesh(mesh)
         for f in functions:
             xdmf.write_function(f, 0.0)
-
-
-# ======================================================================================
-# Playback with dynamics (fenics_face.dynamics / playback / animation_export).
-# Added by the playback work; everything below is DOLFINx 0.5.2 / petsc4py API.
-# ======================================================================================
-
-def constant(mesh, value):
-    """A dolfinx Constant (scalar or vector) on ``mesh``, updatable through ``.value``."""
-    return dolfinx.fem.Constant(mesh, np.asarray(value, dtype=PETSc.ScalarType))
-
-
-def set_constant(c, value) -> None:
-    c.value = np.asarray(value, dtype=PETSc.ScalarType)
-
-
-def assemble_vector_array(form) -> np.ndarray:
-    """A linear form assembled into a NumPy dof array (serial)."""
-    vec = dolfinx.fem.petsc.assemble_vector(form)
-    vec.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-    out = vec.getArray().copy()
-    vec.destroy()
-    return out
-
-
-def assemble_scipy_matrix(form) -> scipy.sparse.csr_matrix:
-    """A bilinear form assembled (no boundary conditions) as a SciPy CSR matrix."""
-    A = dolfinx.fem.petsc.assemble_matrix(form)
-    A.assemble()
-    out = petsc_to_scipy(A)
-    A.destroy()
-    return out
-
-
-def scipy_to_petsc(A: scipy.sparse.csr_matrix):
-    """A SciPy CSR matrix as a serial PETSc AIJ matrix (a copy)."""
-    A = scipy.sparse.csr_matrix(A)
-    A.sort_indices()
-    M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(PETSc.IntType),
-                                                 A.indices.astype(PETSc.IntType), A.data))
-    M.assemble()
-    return M
-
-
-def add_upper_triangle(Y, X: scipy.sparse.csr_matrix) -> None:
-    """Y += X for a symmetric SciPy matrix X and a serial symmetric block matrix Y (PETSc
-    SBAIJ from create_constrained_symmetric_matrix), whose pattern must hold X's upper
-    triangle (ValueError otherwise). Insertion is by rows of the upper
-    triangle (MatSetValuesCSR). (MatAXPY of an AIJ X into an SBAIJ Y, or a MatConvert of Y
-    before the insertion, gave wrong sums with PETSc 3.18.)"""
-    U = scipy.sparse.triu(X, format="csr")
-    U.eliminate_zeros()
-    U.sort_indices()
-    # Y drops insertions outside its pattern (DOLFINx's assembly relies on that); here
-    # one would be lost silently, so check the block pattern first.
-    bs = Y.getBlockSize()
-    ia, ja = Y.getRowIJ(symmetric=False, compressed=True)
-    n = len(ia) - 1
-    pattern = scipy.sparse.csr_matrix((np.ones(len(ja)), ja, ia), shape=(n, n))
-    coo = U.tocoo()
-    wanted = scipy.sparse.csr_matrix((np.ones(coo.nnz), (coo.row // bs, coo.col // bs)), shape=(n, n))
-    if (wanted - wanted.multiply(pattern)).count_nonzero():
-        raise ValueError("add_upper_triangle: X has entries outside the pattern of Y")
-    Y.setValuesCSR(U.indptr.astype(PETSc.IntType), U.indices.astype(PETSc.IntType), U.data,
-                   addv=PETSc.InsertMode.ADD_VALUES)
-    Y.assemble()
 
 
 def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:
@@ -338,110 +345,3 @@ def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:
             function.x.array[:] = values
             function.x.scatter_forward()
             xdmf.write_function(function, float(t))
-
-
-# ======================================================================================
-# A mesh distributed over MPI ranks (fenics_face.parallel). DOLFINx 0.5.2 numbering:
-# "local" = owned entries first, then ghosts; cells, geometry nodes and P1 blocks each
-# have their own index map.
-# ======================================================================================
-
-def num_owned_cells(mesh) -> int:
-    return int(mesh.topology.index_map(mesh.topology.dim).size_local)
-
-
-def num_owned_blocks(V) -> int:
-    """Number of P1 nodes (blocks of 3 dofs) this rank owns; they come first locally."""
-    return int(V.dofmap.index_map.size_local)
-
-
-def num_local_blocks(V) -> int:
-    """Owned + ghost P1 nodes on this rank."""
-    im = V.dofmap.index_map
-    return int(im.size_local + im.num_ghosts)
-
-
-def local_block_input_nodes(mesh, V) -> np.ndarray:
-    """For each local (owned, then ghost) block of V, its node index in the input points.
-
-    Every local block belongs to a local (owned or ghost) cell, and a cell's P1 dofs and
-    geometry nodes are listed in the same order, so the cell-wise dofmaps give it.
-    """
-    geom = mesh.geometry.dofmap.array.reshape(-1, 4)
-    dofs = V.dofmap.list.array.reshape(-1, 4)
-    igi = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
-    out = np.full(num_local_blocks(V), -1, dtype=np.int64)
-    out[dofs.ravel()] = igi[geom.ravel()]
-    return out
-
-
-def local_original_cell_index(mesh) -> np.ndarray:
-    """For each local cell (owned, then ghost), its row in the input tets array."""
-    tdim = mesh.topology.dim
-    im = mesh.topology.index_map(tdim)
-    n = im.size_local + im.num_ghosts
-    return np.asarray(mesh.topology.original_cell_index, dtype=np.int64)[:n]
-
-
-def num_owned_dg0_dofs(W) -> int:
-    return int(W.dofmap.index_map.size_local)
-
-
-def owned_cell_tree(mesh):
-    """Bounding-box tree of the cells this rank owns (ghost cells left out, so that a
-    point is found only by the ranks that own a cell containing it)."""
-    n = num_owned_cells(mesh)
-    return dolfinx.geometry.BoundingBoxTree(mesh, mesh.topology.dim,
-                                            entities=np.arange(n, dtype=np.int32))
-
-
-def function(space, name: str = "f") -> dolfinx.fem.Function:
-    f = dolfinx.fem.Function(space)
-    f.name = name
-    return f
-
-
-def function_vector(f: dolfinx.fem.Function):
-    """The PETSc (ghosted) vector of a Function; its local array is the owned part."""
-    return f.vector
-
-
-# ======================================================================================
-# Higher-order (P2) displacement on the P1 geometry mesh (fenics_face.higher_order).
-# DOLFINx 0.5.2 / basix: a tet's P2 dofs are its 4 vertex dofs (in the cell's vertex =
-# geometry-node order) followed by one dof per edge in the reference edge order below.
-# ======================================================================================
-
-#: Local vertex pairs of the reference tetrahedron's edges 0..5 (basix / UFC order).
-TET_REFERENCE_EDGES = np.array([[2, 3], [1, 3], [1, 2], [0, 3], [0, 2], [0, 1]], dtype=np.int64)
-
-
-def vector_lagrange_space(mesh, degree: int):
-    with _quiet_jit():
-        return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", int(degree)))
-
-
-def cell_geometry_input_nodes(mesh) -> np.ndarray:
-    """(num_local_cells, 4) input node index of each local cell's geometry nodes."""
-    n = mesh.topology.index_map(mesh.topology.dim).size_local
-    geom = mesh.geometry.dofmap.array.reshape(-1, 4)[:n]
-    igi = np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)
-    return igi[geom]
-
-
-def cell_dof_blocks(V) -> np.ndarray:
-    """(num_local_cells, dofs_per_cell) block dofs of each local cell of V."""
-    n = V.mesh.topology.index_map(V.mesh.topology.dim).size_local
-    per_cell = V.dofmap.dof_layout.num_dofs
-    return np.asarray(V.dofmap.list.array, dtype=np.int64).reshape(-1, per_cell)[:n]
-
-
-def num_blocks(V) -> int:
-    """Number of blocks (nodes of 3 dofs) of V on this rank, owned + ghosts."""
-    im = V.dofmap.index_map
-    return int(im.size_local + im.num_ghosts)
-
-
-def block_coordinates(V) -> np.ndarray:
-    """(num_blocks, 3) coordinates of the interpolation point of each block of V."""
-    return np.asarray(V.tabulate_dof_coordinates(), dtype=np.float64)[:, :3]

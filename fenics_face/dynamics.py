@@ -1,14 +1,13 @@
 r"""Elastodynamics of the flesh: inertia, damping, gravity and sphere contact, implicit in time.
 
 Time integration: both schemes are written as an *incremental potential*, one energy
-minimized per step with the same Newton + energy line search the quasi-static solver uses
-(Armijo on the energy; a shifted tangent when the Newton direction is not a descent
-direction; once a full step has lowered the residual, directions by CG preconditioned with
-the factorization kept from earlier in the same step, as in ``QuasiStaticSolver``). The
-step tangent lives in a symmetric block matrix without the constrained nodes' couplings
-(``constrained_tangent_matrix``), the mass, damping and contact terms added to its upper
-triangle. On the ICT sphere playback this cut the time from 80 s to 31 s (one thread).
-With y the step's unknown,
+minimized per step (``StepPotential``) by the Newton of the quasi-static solver
+(``fenics_face.newton``: inexact directions, CG preconditioned with the factorization kept
+from earlier in the same step, once a full step has lowered the residual; a shifted
+tangent when a direction is not a descent one; backtracking on the energy, without the
+full-step rules). The step tangent lives in the symmetric block matrix of the constrained
+tangent (``Constraints.tangent_matrix``), the mass, damping and contact terms added to its
+upper triangle. One rank only. With y the step's unknown,
 
     Phi(y) = Pi(y) + c_M/(2 h^2) |y - y~|_M^2 + c_D/(2 h) |y - u_n|_D^2 - f_g . y + E_c(y; c(t*))
 
@@ -70,10 +69,11 @@ import scipy.sparse
 import ufl
 
 from . import compat
-from .errors import InputError, LineSearchFailed, MaxIterationsReached, NewtonDiverged, SolverError
+from .constraints import Constraints
+from .errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
 from .forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
-from .linear_solver import Factorization, preconditioned_cg
-from .quasi_static import forcing_term
+from .newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent
+from .symmetric_matrix import add_upper_triangle
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
 PENETRATION_TOLERANCE_M = 0.5e-3
@@ -236,13 +236,6 @@ class SkinSphereContact:
 
 
 @dataclass
-class StepInfo:
-    newton_iterations: int
-    max_increment_m: float       # largest nodal displacement change over the step (free nodes)
-    max_penetration_m: float
-
-
-@dataclass
 class AdvanceInfo:
     substeps: int
     rejected: int
@@ -257,20 +250,21 @@ class FleshDynamics:
     def __init__(self, model, settings: DynamicsSettings | None = None, *, sampler=None,
                  skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0,
                  clamped_nodes: np.ndarray | None = None):
-        """``model``: FleshModel or P2FleshModel. ``clamped_nodes`` (P2 only): the
-        constrained nodes between which edge nodes are held too (playback: the skull
-        layer); None holds the edges between any constrained nodes."""
+        """``model``: a FleshModel on one rank. ``clamped_nodes`` (P2): the constrained nodes
+        between which edge nodes are held too (playback: the skull layer); None holds the
+        edges between any constrained nodes (fenics_face.constraints)."""
+        if model.comm.size > 1:
+            raise InputError("mpi", f"the dynamics run on one rank; the model's communicator has "
+                                    f"{model.comm.size} (docs/mpi.md)")
         self.model = model
         self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
         self.s = settings or DynamicsSettings()
         self.s.validate()
         self.fps = float(fps)
-        import dolfinx.fem
-
         V, mesh = model.V, model.mesh
         dxm = mass_measure(mesh, 2 * model.degree)       # exact: rho v.w is of degree 2p
         self.rho = compat.constant(mesh, self.s.density_kg_m3)
-        velocity = dolfinx.fem.Function(V)
+        velocity = compat.function(V, "velocity")
         test, trial = ufl.TestFunction(V), ufl.TrialFunction(V)
         self.M = compat.assemble_scipy_matrix(compat.compile_form(mass_form(velocity, self.rho, dxm, test, trial)))
         n = model.num_dofs
@@ -303,24 +297,25 @@ class FleshDynamics:
         #: an extra external nodal load (dof array, N) on the free nodes, or None; playback
         #: holds released control nodes with it (fenics_face.playback)
         self.external_force: np.ndarray | None = None
-        # The step tangent: a symmetric block matrix for the current constraint set (made
-        # when that set changes), and its factorization, kept for preconditioned CG.
+        # The constraints of each constraint set met so far, and the step tangent's matrix
+        # for the current one (made when the set changes).
+        self._constraints: dict[bytes, Constraints] = {}
         self._T = None
         self._T_key = None
-        self._Tv = None
-        self._fact = None
-        self._kept = False
-        self._bcs = {}
+        #: Newton for the step potential: inexact directions, backtracking on the energy
+        self.newton = Newton(TangentDescent(), EnergySearch(full_step_rules=False))
         #: counts over this object's life: MUMPS factorizations, preconditioned CG products
         self.factorizations = 0
         self.cg_iterations = 0
 
-    #: Inexact Newton as in QuasiStaticSolver (fenics_face/quasi_static.py): once a full
-    #: step has lowered the residual, directions come from CG on the current step
-    #: tangent preconditioned by the factorization kept from earlier in the same step.
-    inexact_directions = True
-    max_cg_iterations = 12
-    ETA_MAX = 0.5
+    @property
+    def inexact_directions(self) -> bool:
+        """True (the default): inexact Newton directions; False: every direction exact."""
+        return self.newton.descent.inexact
+
+    @inexact_directions.setter
+    def inexact_directions(self, value: bool) -> None:
+        self.newton.descent.inexact = bool(value)
 
     # ------------------------------------------------------------------ energies
     def kinetic_energy(self, v=None) -> float:
@@ -343,191 +338,66 @@ class FleshDynamics:
         return self.contact.max_penetration(self.u if u is None else u)
 
     # ------------------------------------------------------------------ the step potential
-    def _bc_for(self, constrained_nodes):
-        key = constrained_nodes.tobytes()
-        if key not in self._bcs:
-            import dolfinx.fem
+    def constraints(self, constrained_nodes: np.ndarray) -> Constraints:
+        """The Constraints of this set of constrained nodes (kept per set)."""
+        nodes = np.unique(np.asarray(constrained_nodes, dtype=np.int64))
+        key = nodes.tobytes()
+        if key not in self._constraints:
+            self._constraints[key] = Constraints(self.model, nodes, self.clamped_nodes)
+        return self._constraints[key]
 
-            zero = dolfinx.fem.Function(self.model.V)
-            blocks = self.model.constraint_blocks(constrained_nodes, self.clamped_nodes)
-            free = np.ones(self.model.num_dofs, dtype=bool)
-            free[(3 * blocks[:, None] + np.arange(3)).reshape(-1)] = False
-            self._bcs[key] = ([compat.dirichlet_bc_blocks(self.model.V, blocks, zero)], free, blocks)
-        return self._bcs[key][:2]
-
-    def _step_tangent_matrix(self, constrained_nodes):
+    def step_tangent_matrix(self, constraints: Constraints):
         """The symmetric block matrix of the step tangent for this constraint set."""
-        key = constrained_nodes.tobytes()
+        key = constraints.nodes.tobytes()
         if key != self._T_key:
-            if self._fact is not None:
-                self._fact.destroy()       # also destroys the old matrix
-            elif self._T is not None:
+            if self._T is not None:
                 self._T.destroy()
-            self._T = self.model.constrained_tangent_matrix(self._bcs[key][2])
-            self._Tv = self._T.createVecs()       # work vectors for products with T
-            self._T_key, self._fact, self._kept = key, None, False
+            self._T, self._T_key = constraints.tangent_matrix(), key
         return self._T
 
-    def _phi(self, y, quads, lin):
-        self.model.set_displacement(y)
-        e = self.model.energy() + float(lin @ y)
-        for A, c in quads:
-            d = y - c
-            e += 0.5 * float(d @ (A @ d))
-        if self.contact is not None:
-            e += self.contact.energy(y)
-        return e
-
-    def _grad(self, y, quads, lin, free):
-        self.model.set_displacement(y)
-        f_int = self.model.assemble_residual().getArray().copy()
-        g = f_int + lin
-        for A, c in quads:
-            g += A @ (y - c)
-        if self.contact is not None:
-            g += self.contact.gradient(y)
-        scale = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(g - f_int)))
-        g[~free] = 0.0
-        return g, scale
-
-    def _direction(self, y, g, quads, bcs, free, constrained_nodes, tol=0.0, inexact=False):
-        """A Newton direction with ||T du + g|| <= tol (N), T the step tangent at y: by
-        preconditioned CG with ``inexact`` and a kept factorization, else exactly."""
-        self.model.set_displacement(y)
-        T = self._step_tangent_matrix(constrained_nodes)
-        self.model.assemble_tangent_into(T, bcs)
-        extra = None
-        for A, _ in quads:
-            extra = A if extra is None else extra + A
-        if self.contact is not None:
-            H = self.contact.hessian(y)
-            if H is not None:
-                extra = H if extra is None else extra + H
-        if extra is not None:
-            # mass, damping and contact couple only nodes of one tet: inside T's pattern
-            P = scipy.sparse.diags(free.astype(float))
-            compat.add_upper_triangle(T, (P @ extra @ P).tocsr())
-        if inexact and self._kept:
-            out = preconditioned_cg(lambda v: _product(T, self._Tv, v, free), -g, self._fact, tol,
-                                    self.max_cg_iterations)
-            self.cg_iterations += out.iterations
-            if out.x is not None and np.all(np.isfinite(out.x)) and float(g @ out.x) < 0.0:
-                out.x[~free] = 0.0
-                return out.x
-        if self._fact is None:
-            self._fact = Factorization(T, copy=False)
-        else:
-            self._fact.refactor()
-        self._kept = True
-        self.factorizations += 1
-        du = -self._fact.solve(g)
-        if not np.all(np.isfinite(du)) or float(g @ du) >= 0.0:
-            diag = T.getDiagonal().getArray()
-            shift = 1e-3 * float(np.mean(np.abs(diag)))
-            for _ in range(12):
-                T.shift(shift)
-                self._fact.refactor()
-                self.factorizations += 1
-                du = -self._fact.solve(g)
-                if np.all(np.isfinite(du)) and float(g @ du) < 0.0:
-                    break
-                shift *= 10.0
-            else:
-                du = -g / float(np.max(np.abs(diag)))
-            self._kept = False  # a shifted tangent's factorization preconditions nothing
-        du[~free] = 0.0
-        return du
-
-    def minimize(self, y0, quads, lin, constrained_nodes, max_iterations=None):
-        """Newton + energy line search on Phi over the free dofs; returns (y, iterations)."""
-        bcs, free = self._bc_for(constrained_nodes)
-        cap = max_iterations or self.s.max_newton_iterations
-        y = y0.copy()
-        history = []
-        rtol, atol = self.s.newton_rtol, 1e-14
-        self._kept = False          # the kept factorization lives for one step's solve
-        full_step, eta = False, self.ETA_MAX
-        for it in range(cap + 1):
-            g, scale = self._grad(y, quads, lin, free)
-            gn = float(np.linalg.norm(g))
-            history.append(gn)
-            if not math.isfinite(gn):
-                raise NewtonDiverged(f"residual became non-finite at Newton iteration {it}", history)
-            if gn <= rtol * scale + atol:
-                return y, it
-            if it == cap:
-                break
-            if it > 0:
-                eta = forcing_term(gn, history[-2], self.ETA_MAX)
-            in_stride = self.inexact_directions and full_step and gn < history[-2]
-            du = self._direction(y, g, quads, bcs, free, constrained_nodes,
-                                 tol=max(eta * gn, 0.5 * (rtol * scale + atol)), inexact=in_stride)
-            phi0 = self._phi(y, quads, lin)
-            slope = float(g @ du)
-            alpha = 1.0
-            for _ in range(30):
-                trial = y + alpha * du
-                phi = self._phi(trial, quads, lin)
-                if math.isfinite(phi):
-                    if phi <= phi0 + 1e-4 * alpha * slope:
-                        break
-                    if abs(phi - phi0) <= 1e-11 * max(abs(phi0), 1e-300) + 1e-14:
-                        if np.linalg.norm(self._grad(trial, quads, lin, free)[0]) < gn:
-                            break
-                alpha *= 0.5
-            else:
-                raise LineSearchFailed(f"no step lowered the step energy (residual {gn:.3e} N)", history)
-            full_step = alpha == 1.0
-            y = trial
-        raise MaxIterationsReached(f"Newton reached {cap} iterations "
-                                   f"(residual {history[-1]:.3e} N)", history)
-
     # ------------------------------------------------------------------ one step
-    def _drive(self, y0, cdofs, values, constrained_nodes):
-        """The step's start: ``y0`` with the constrained vertex dofs at ``values``; for P2
-        the edge nodes follow the driven vertices (``P2FleshModel.lift_vertex_jump``: a
-        vertex moved alone would fold its tets)."""
-        if self.model.degree == 1:
-            y0[cdofs] = values
-            return y0
-        target = y0.copy()
-        target[cdofs] = values
-        return self.model.lift_vertex_jump(y0, target, constrained_nodes)
-
     def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
-             scheme: str | None = None, max_iterations: int | None = None) -> StepInfo:
-        """Advance (u, v, t) by h (s). ``prescribed``: dof array of u at t + h on the
-        constrained nodes (other entries ignored). ``scheme`` defaults to the settings'; "static"
-        solves equilibrium at t + h (no inertia)."""
+             scheme: str | None = None, max_iterations: int | None = None) -> NewtonResult:
+        """Advance (u, v, t) by h (s); returns the Newton result of the step's minimization.
+        ``prescribed``: dof array of u at t + h on the constrained nodes (other entries
+        ignored). ``scheme`` defaults to the settings'; "static" solves equilibrium at t + h
+        (no inertia)."""
         scheme = scheme or self.s.scheme
-        constrained_nodes = np.unique(np.asarray(constrained_nodes, dtype=np.int64))
-        cdofs = self.model.node_dofs(constrained_nodes)
+        constraints = self.constraints(constrained_nodes)
+        cdofs = constraints.vertex_dofs
         u, v = self.u, self.v
         quads = []
         lin = -self.gravity_force if self.external_force is None else -(self.gravity_force + self.external_force)
+        target = np.zeros_like(u)
         if scheme == "backward_euler":
             tstar = self.t + h
             y0 = u + h * v
             quads.append((self.M / h**2, y0.copy()))
             if self.D is not None:
                 quads.append((self.D / h, u))
-            y0 = self._drive(y0, cdofs, prescribed[cdofs], constrained_nodes)
+            target[cdofs] = prescribed[cdofs]
         elif scheme == "midpoint":
             tstar = self.t + 0.5 * h
             y0 = u + 0.5 * h * v
             quads.append((4.0 * self.M / h**2, y0.copy()))
             if self.D is not None:
                 quads.append((2.0 * self.D / h, u))
-            y0 = self._drive(y0, cdofs, 0.5 * (u[cdofs] + prescribed[cdofs]), constrained_nodes)
+            target[cdofs] = 0.5 * (u[cdofs] + prescribed[cdofs])
         elif scheme == "static":
             tstar = self.t + h
             y0 = u.copy()
-            y0 = self._drive(y0, cdofs, prescribed[cdofs], constrained_nodes)
+            target[cdofs] = prescribed[cdofs]
         else:
             raise InputError("dynamics", f"unknown scheme {scheme!r}; use one of {SCHEMES}")
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
-        y, its = self.minimize(y0, quads, lin, constrained_nodes, max_iterations)
+        problem = StepPotential(self, constraints, quads, lin)
+        result = self.newton.run(problem, constraints.start(y0, target), rtol=self.s.newton_rtol, atol=1e-14,
+                                 max_iterations=max_iterations or self.s.max_newton_iterations)
+        self.factorizations += result.factorizations
+        self.cg_iterations += result.cg_iterations
+        result.raise_on_failure()
+        y = result.u
         if scheme == "midpoint":
             u_new = 2.0 * y - u
             v_new = 2.0 * (u_new - u) / h - v
@@ -539,12 +409,13 @@ class FleshDynamics:
             v_new[cdofs] = (prescribed[cdofs] - u[cdofs]) / h   # the prescribed (secant) velocity
         if not (np.all(np.isfinite(u_new)) and np.all(np.isfinite(v_new))):
             raise NewtonDiverged("the step produced non-finite displacements")
-        free = np.ones(len(u), dtype=bool)
-        free[cdofs] = False
-        inc = np.linalg.norm((u_new - u).reshape(-1, 3), axis=1)[free.reshape(-1, 3)[:, 0]]
         self.u, self.v, self.t = u_new, v_new, self.t + h
-        pen = self.skin_penetration() if self.contact is not None else 0.0
-        return StepInfo(its, float(inc.max(initial=0.0)), pen)
+        return result
+
+    def max_increment(self, u_before: np.ndarray, constrained_nodes: np.ndarray) -> float:
+        """The largest nodal displacement change (m) of the free nodes from ``u_before`` to u."""
+        free = self.constraints(constrained_nodes).free.reshape(-1, 3)[:, 0]
+        return float(np.linalg.norm((self.u - u_before).reshape(-1, 3), axis=1)[free].max(initial=0.0))
 
     # ------------------------------------------------------------------ adaptive substeps
     def advance(self, t_end: float, prescribed_at, constrained_nodes, *, scheme: str | None = None,
@@ -577,8 +448,9 @@ class FleshDynamics:
             saved = (self.u.copy(), self.v.copy(), self.t)
             try:
                 info = self.step(h, prescribed_at(self.t + h), constrained_nodes, scheme)
-                ok = info.max_increment_m <= self.max_step_m
-                newton += info.newton_iterations
+                increment = self.max_increment(saved[0], constrained_nodes)
+                ok = increment <= self.max_step_m
+                newton += info.iterations
             except SolverError:
                 ok, info = False, None
             if not ok:
@@ -591,19 +463,63 @@ class FleshDynamics:
                         f"(Newton failures or free nodes moving more than {self.max_step_m * 1e3:.2f} mm per step)")
                 continue
             substeps += 1
-            worst_pen = max(worst_pen, info.max_penetration_m)
-            if info.newton_iterations <= 4 and info.max_increment_m < 0.5 * self.max_step_m:
+            worst_pen = max(worst_pen, self.skin_penetration())
+            if info.iterations <= 4 and increment < 0.5 * self.max_step_m:
                 h = min(2.0 * h, span)
         self.t = t_end
         return AdvanceInfo(substeps, rejected, newton, worst_pen, h)
 
 
-def _product(A, work, v: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """A v for a PETSc matrix and a NumPy vector, zero on the constrained dofs; ``work``
-    is a pair of PETSc vectors of A's sizes."""
-    x, y = work
-    x.getArray()[:] = v
-    A.mult(x, y)
-    out = y.getArray().copy()
-    out[~free] = 0.0
-    return out
+class StepPotential:
+    """The incremental potential Phi(y) of one time step (module docstring) as an energy
+    problem for fenics_face.newton: ``quads`` are pairs (A, c) of terms 1/2 |y - c|_A^2,
+    ``lin`` a linear term lin . y."""
+
+    def __init__(self, dynamics: FleshDynamics, constraints: Constraints, quads, lin):
+        self.model = dynamics.model
+        self.comm = self.model.comm
+        self.constraints = constraints
+        self.free = constraints.free
+        self.quads, self.lin, self.contact = quads, lin, dynamics.contact
+        self._dynamics = dynamics
+
+    def potential(self, y) -> float:
+        self.model.set_displacement(y)
+        e = self.model.energy() + float(self.lin @ y)
+        for A, c in self.quads:
+            d = y - c
+            e += 0.5 * float(d @ (A @ d))
+        if self.contact is not None:
+            e += self.contact.energy(y)
+        return e
+
+    def gradient(self, y) -> Gradient:
+        """dPhi/dy, zero on the held dofs; scale: the larger of the internal forces' norm
+        and that of the other terms."""
+        self.model.set_displacement(y)
+        f_int = self.model.internal_force()
+        g = f_int + self.lin
+        for A, c in self.quads:
+            g += A @ (y - c)
+        if self.contact is not None:
+            g += self.contact.gradient(y)
+        scale = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(g - f_int)))
+        g[~self.free] = 0.0
+        return Gradient(g, scale)
+
+    def tangent(self, y):
+        """The step tangent at y: the flesh tangent plus the quadratic terms' matrices and
+        the contact Hessian (all coupling only nodes of one tet: inside its pattern)."""
+        self.model.set_displacement(y)
+        T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
+        extra = None
+        for A, _ in self.quads:
+            extra = A if extra is None else extra + A
+        if self.contact is not None:
+            H = self.contact.hessian(y)
+            if H is not None:
+                extra = H if extra is None else extra + H
+        if extra is not None:
+            P = scipy.sparse.diags(self.free.astype(float))
+            add_upper_triangle(T, (P @ extra @ P).tocsr())
+        return T

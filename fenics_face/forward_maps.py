@@ -36,12 +36,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse
 
-from .displacement_degree import build_solver
 from .errors import InputError, SolverError
 from .levenberg_marquardt import JacobianOperator
 from .model import FleshModel, Material
+from .newton import NewtonResult
 from .observations import SkinObservation
-from .quasi_static import QuasiStaticSolver, SolveResult
+from .quasi_static import QuasiStaticSolver
 from .tet_geometry import shortest_edges, volume_ratios
 
 
@@ -58,7 +58,7 @@ class TargetState:
     forces: np.ndarray                    # dof array, N (non-zero on control nodes only)
     control_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     u: np.ndarray | None = None           # last equilibrium (dof array, m)
-    result: SolveResult | None = None     # solve at the current parameters
+    result: NewtonResult | None = None     # solve at the current parameters
     held: bool = False                    # control nodes held at u (displacement control), forces their reactions
 
 
@@ -120,7 +120,7 @@ class FaceProblem:
         for t, result in zip(self.targets.values(), self._last_evaluation[MATERIALS]):
             self._adopt(t, result)
 
-    def _adopt(self, target: TargetState, result: SolveResult) -> None:
+    def _adopt(self, target: TargetState, result: NewtonResult) -> None:
         """``result`` becomes the target's state at unchanged forces (or, held, unchanged
         control displacements: then the forces are the new reactions)."""
         target.u, target.result = result.u, result
@@ -130,7 +130,7 @@ class FaceProblem:
     # ------------------------------------------------------------------ basics
     def solve_target(self, target: TargetState, forces: np.ndarray | None,
                      predictor: np.ndarray | None = None, *, robust: bool = False,
-                     held: np.ndarray | None = None) -> SolveResult:
+                     held: np.ndarray | None = None) -> NewtonResult:
         """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
 
         ``held``: a dof array (m) of the displacements at which the target's control nodes
@@ -176,7 +176,7 @@ class FaceProblem:
     MAX_LOAD_HALVINGS = 6
 
     def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
-                             held: np.ndarray | None) -> SolveResult:
+                             held: np.ndarray | None) -> NewtonResult:
         """The load (forces and held displacements together) in increments from rest."""
         done, step, u = 0.0, 0.5, None
         iterations = 0
@@ -236,7 +236,7 @@ class FaceProblem:
             if np.any(~self.solver.free_mask[self.control_dofs(nodes)]):
                 raise InputError("control nodes", "a control node is also fixed")
             # (P2: the edge nodes next to held control nodes stay free, as in playback)
-            self._held_solvers[key] = build_solver(
+            self._held_solvers[key] = QuasiStaticSolver(
                 self.model, np.concatenate([self.solver.constrained_nodes, nodes]),
                 clamped_nodes=self.solver.constrained_nodes)
         return self._held_solvers[key]

@@ -22,9 +22,15 @@ from petsc4py import PETSc
 
 
 class Factorization:
-    """Owns a copy of a symmetric PETSc matrix and its MUMPS LDL^T factorization."""
+    """Owns (a copy of, with ``copy``) a symmetric PETSc matrix and its MUMPS LDL^T
+    factorization; on one rank or distributed. The KSP has the options prefix
+    ``fenics_face_``, so PETSc options such as ``-fenics_face_mat_mumps_icntl_14 80`` (in
+    PETSC_OPTIONS) reach MUMPS."""
+
+    OPTIONS_PREFIX = "fenics_face_"
 
     def __init__(self, A: PETSc.Mat, *, copy: bool = True):
+        self._owns_matrix = copy
         self.A = A.duplicate(copy=True) if copy else A
         self.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         self.ksp = PETSc.KSP().create(self.A.getComm())
@@ -33,6 +39,8 @@ class Factorization:
         pc = self.ksp.getPC()
         pc.setType("cholesky")
         pc.setFactorSolverType("mumps")
+        self.ksp.setOptionsPrefix(self.OPTIONS_PREFIX)
+        self.ksp.setFromOptions()
         self.ksp.setUp()
         pc.setReusePreconditioner(True)   # frozen until refactor()
         self._x, self._b = self.A.createVecs()
@@ -47,12 +55,12 @@ class Factorization:
         pc.setReusePreconditioner(True)
 
     def inertia_negative(self) -> int:
-        """Number of negative pivots (0 for a positive definite matrix)."""
+        """Number of negative pivots (0 for a positive definite matrix), over all ranks."""
         F = self.ksp.getPC().getFactorMatrix()
         return int(F.getMumpsInfog(12))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """x = A^-1 rhs for a NumPy vector (or the columns of a 2-D array)."""
+        """x = A^-1 rhs for a NumPy vector of this rank's rows (or the columns of a 2-D array)."""
         rhs = np.asarray(rhs, dtype=np.float64)
         if rhs.ndim == 2:
             return np.column_stack([self.solve(c) for c in rhs.T])
@@ -65,17 +73,19 @@ class Factorization:
         return self._x.getArray().copy()
 
     def solve_many(self, rhs: np.ndarray) -> np.ndarray:
-        """X = A^-1 R for a dense (n, k) NumPy array, all columns in one MUMPS call."""
+        """X = A^-1 R for a dense (n, k) NumPy array of this rank's rows, all columns in one
+        MUMPS call."""
         rhs = np.asarray(rhs, dtype=np.float64)
         n, k = rhs.shape
         if k == 0:
             return np.zeros((n, 0))
         comm = self.A.getComm()
-        B = PETSc.Mat().createDense((n, k), comm=comm)
+        sizes = ((n, PETSc.DECIDE), (PETSc.DECIDE, k))
+        B = PETSc.Mat().createDense(sizes, comm=comm)
         B.setUp()
         B.getDenseArray()[:] = rhs
         B.assemble()
-        X = PETSc.Mat().createDense((n, k), comm=comm)
+        X = PETSc.Mat().createDense(sizes, comm=comm)
         X.setUp()
         X.assemble()
         self.ksp.getPC().getFactorMatrix().matSolve(B, X)
@@ -86,8 +96,10 @@ class Factorization:
         return out
 
     def destroy(self) -> None:
+        """Free the factorization (and the matrix, if it is this object's copy)."""
         self.ksp.destroy()
-        self.A.destroy()
+        if self._owns_matrix:
+            self.A.destroy()
 
 
 @dataclass
@@ -100,7 +112,8 @@ class CGOutcome:
 
 
 def preconditioned_cg(apply: Callable[[np.ndarray], np.ndarray], b: np.ndarray,
-                      preconditioner: Factorization, tol: float, max_iterations: int) -> CGOutcome:
+                      preconditioner: Factorization, tol: float, max_iterations: int,
+                      dot: Callable[[np.ndarray, np.ndarray], float] = np.dot) -> CGOutcome:
     """Solve A x = b to ||b - A x|| <= tol (absolute, in b's units) by conjugate gradients
     from x = 0, preconditioned by ``preconditioner`` (the factorization of a nearby matrix).
 
@@ -111,26 +124,27 @@ def preconditioned_cg(apply: Callable[[np.ndarray], np.ndarray], b: np.ndarray,
     ``max_iterations`` products, or will not by then at the rate its residual has fallen
     so far (checked from the third iteration on). Every iterate of CG from zero on a
     positive definite A is a descent direction for the quadratic x.Ax/2 - b.x.
+    ``dot(a, b)`` is the inner product of two vectors (over all ranks, for distributed ones).
     """
     x = np.zeros_like(b)
     res = b.copy()
-    r0 = float(np.linalg.norm(res))
+    r0 = math.sqrt(dot(res, res))
     if r0 <= tol:
         return CGOutcome(x, 0, "converged")
     z = preconditioner.solve(res)
-    rz = float(res @ z)
+    rz = float(dot(res, z))
     if not (rz > 0.0 and math.isfinite(rz)):
         return CGOutcome(None, 0, "indefinite preconditioner")
     p = z
     for i in range(1, max_iterations + 1):
         Ap = apply(p)
-        pAp = float(p @ Ap)
+        pAp = float(dot(p, Ap))
         if not (pAp > 0.0 and math.isfinite(pAp)):
             return CGOutcome(None, i, "negative curvature")
         alpha = rz / pAp
         x += alpha * p
         res -= alpha * Ap
-        rn = float(np.linalg.norm(res))
+        rn = math.sqrt(dot(res, res))
         if rn <= tol:
             return CGOutcome(x, i, "converged")
         if i >= 3:
@@ -138,7 +152,7 @@ def preconditioned_cg(apply: Callable[[np.ndarray], np.ndarray], b: np.ndarray,
             if rate >= 1.0 or math.log(tol / r0) / math.log(rate) > max_iterations:
                 return CGOutcome(None, i, "too slow")
         z = preconditioner.solve(res)
-        rz_new = float(res @ z)
+        rz_new = float(dot(res, z))
         if not (rz_new > 0.0 and math.isfinite(rz_new)):
             return CGOutcome(None, i, "indefinite preconditioner")
         p = z + (rz_new / rz) * p

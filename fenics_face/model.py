@@ -1,4 +1,5 @@
-"""The flesh as a finite-element model: P1 displacement, per-tet Lamé fields, compiled forms.
+"""The flesh as a finite-element model: a Lagrange displacement of degree 1 or 2 on straight
+tets, per-tet Lamé fields, compiled forms, on one MPI rank or many.
 
 Everything here is derived from the single energy in ``fenics_face.forms``:
 
@@ -11,21 +12,44 @@ The tangent is the second derivative of the same energy written without the smal
 guards (``small_strain_guard=False``): the guards only remove round-off from the O(strain)
 energy and residual values, the tangent's entries are O(1), and that kernel is ~3x cheaper.
 
-Arrays handed in and out use the caller's numbering: node i of the input mesh, tet e of
-the input tets. Vectors over displacement dofs are "dof arrays" in DOLFINx's blocked
-order (3 * block + component); ``to_dofs``/``to_nodal`` convert.
+Degree (a scene's ``[flesh] degree``). P1 (``degree=1``, the default) is fast but locks as
+nu -> 0.5 (docs/stability.md); P2 (``degree=2``) puts a quadratic displacement on the same
+straight tets: one node per vertex and one per edge. Point forces act on vertex nodes.
+
+Quadrature. For P1, grad u is constant per tet and one point is exact. For P2, grad u is
+linear on a tet: degree 4 integrates exactly the linear-elastic stiffness (degree 2) and
+the first two nonlinear corrections of the tangent (degrees 3 and 4), and the energy
+through its quartic terms; what is left is O(strain^3) relative to the O(1) tangent (the
+degree FFCx would estimate for the log terms is far higher and buys nothing at facial
+strains; docs/stability.md). All forms use the same rule, so the residual is the exact
+derivative of the discrete energy the line search decreases.
+
+Ranks. DOLFINx partitions the mesh over ``comm``; each rank holds the cells it owns and a
+layer of ghost cells. A *dof array* is the rank's owned displacement dofs in DOLFINx's
+blocked order (3 * block + component), the local part of DOLFINx's PETSc vectors; ghost
+values follow from their owners (``set_displacement``, ``with_ghosts``). On one rank owned
+is all, and a dof array holds the whole mesh. Arrays in the caller's numbering -- points,
+tets, per-tet material, (N, 3) nodal vectors, node ids -- are the whole mesh's and the same
+on every rank; the methods that return them (``to_nodal``) are collective.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 import ufl
+from mpi4py import MPI
 
 from . import compat
 from .errors import InputError
 from fenics_face.forms import internal_energy
+
+#: Displacement degrees a model can have.
+DEGREES = (1, 2)
+#: Quadrature degree of the forms per displacement degree (module docstring: why).
+QUADRATURE_DEGREE = {1: 1, 2: 4}
 
 
 @dataclass(frozen=True)
@@ -43,15 +67,11 @@ class Material:
         return cls(np.full(num_tets, mu), np.full(num_tets, lam))
 
 
-def _check_mesh(points: np.ndarray, tets: np.ndarray) -> None:
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise InputError("mesh", f"points must be a non-empty (N, 3) array, got shape {points.shape}")
-    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
-        raise InputError("mesh", f"tets must be a non-empty (T, 4) array, got shape {tets.shape}")
-    if not np.all(np.isfinite(points)):
-        raise InputError("mesh", "points contain NaN or infinite coordinates")
-    if tets.min() < 0 or tets.max() >= len(points):
-        raise InputError("mesh", f"tet indices must lie in [0, {len(points) - 1}]")
+def check_degree(degree, source: str = "degree") -> int:
+    """``degree`` as an int, or an InputError naming ``source``."""
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or int(degree) not in DEGREES:
+        raise InputError(source, f"must be 1 (P1, linear displacement) or 2 (P2, quadratic), got {degree!r}")
+    return int(degree)
 
 
 def check_material(mu, lam, num_tets: int) -> tuple[np.ndarray, np.ndarray]:
@@ -67,6 +87,22 @@ def check_material(mu, lam, num_tets: int) -> tuple[np.ndarray, np.ndarray]:
     return mu, lam
 
 
+def _checked_mesh(points, tets) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(points, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InputError("mesh", f"points must be a non-empty (N, 3) array, got shape {points.shape}")
+    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
+        raise InputError("mesh", f"tets must be a non-empty (T, 4) array, got shape {tets.shape}")
+    if not np.all(np.isfinite(points)):
+        raise InputError("mesh", "points contain NaN or infinite coordinates")
+    if tets.min() < 0 or tets.max() >= len(points):
+        raise InputError("mesh", f"tet indices must lie in [0, {len(points) - 1}]")
+    if len(np.unique(tets)) != len(points):
+        raise InputError("mesh", "some nodes belong to no tet; remove unused nodes first")
+    return points, tets
+
+
 @dataclass(frozen=True)
 class FleshForms:
     """The UFL forms of the flesh, all derived from the one energy (module docstring)."""
@@ -80,9 +116,7 @@ class FleshForms:
 
 def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshForms:
     """The forms of FleshModel for displacement u in V and Lamé fields mu, lam in the DG0
-    space W; shared by the serial model, the MPI-distributed one (fenics_face.parallel)
-    and the P2 model (fenics_face.higher_order, which passes a higher quadrature degree;
-    for P1, grad u is constant per tet and one point is exact)."""
+    space W, integrated with the given quadrature degree (QUADRATURE_DEGREE)."""
     dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": int(quadrature_degree)})
     v = ufl.TestFunction(V)
     du = ufl.TrialFunction(V)
@@ -95,165 +129,189 @@ def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshF
                       ufl.derivative(residual, mu, dm), ufl.derivative(residual, lam, dm))
 
 
-class CompiledFlesh:
-    """State and evaluations shared by the P1 model and the P2 one (fenics_face.higher_order).
+class FleshModel:
+    """Neo-Hookean tetrahedral flesh: a degree-``degree`` Lagrange displacement ``u`` in V,
+    per-tet mu, lambda in the DG0 space W, on a mesh distributed over ``comm``.
 
-    A subclass sets ``node_to_block``, ``num_tets``, ``tet_to_dg0``, the Functions ``u``,
-    ``mu``, ``lam``, the compiled ``energy_form``, ``residual_form``, ``tangent_form``, the
-    PETSc vector ``_b`` and matrix ``_K`` they assemble into, the material-derivative forms
-    ``dR_dmu_expr``, ``dR_dlam_expr`` and ``_sensitivity_forms = None``.
+    ``points`` (N, 3) m and ``tets`` (T, 4), the same on every rank; ``material`` per
+    input tet (Pa); ``comm`` None means COMM_WORLD. Numbering (module docstring): dof
+    arrays are this rank's owned dofs, ``num_dofs`` long; ``node_to_block`` is the local
+    block (owned or ghost) of each input node, -1 where the node is not on this rank;
+    ``block_to_node`` the input node of each local block, -1 for the edge blocks of P2.
     """
 
-    _block_graph = None  # block coupling pattern of V, made on first use
-    #: polynomial degree of the displacement (P2FleshModel: 2)
-    degree = 1
+    def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material, *, degree: int = 1,
+                 comm=None):
+        self.degree = check_degree(degree)
+        self.points, self.tets = _checked_mesh(points, tets)
+        self.num_nodes, self.num_tets = len(self.points), len(self.tets)
+        self.mesh = compat.create_tet_mesh(self.points, self.tets, comm)
+        self.comm = self.mesh.comm
+        self.V = compat.vector_lagrange_space(self.mesh, self.degree)
+        self.W = compat.dg0_space(self.mesh)
+        self._number()
+
+        self.u = compat.function(self.V, "displacement")
+        self.mu = compat.function(self.W, "mu")
+        self.lam = compat.function(self.W, "lambda")
+        self.set_material(material)
+
+        forms = flesh_forms(self.mesh, self.V, self.W, self.u, self.mu, self.lam,
+                            quadrature_degree=QUADRATURE_DEGREE[self.degree])
+        self.energy_form = compat.compile_form(forms.energy)
+        self.residual_form = compat.compile_form(forms.residual)
+        self.tangent_form = compat.compile_form(forms.tangent)
+        self._sensitivity_exprs = (forms.dR_dmu, forms.dR_dlam)
+        self._sensitivity = None    # compiled on first use: a scene without material optimization never needs them
+        self._K = None              # the full tangent's matrix, made on first use
+        self._b = compat.create_petsc_vector(self.residual_form)
+
+    # ----- numbering -----
+    def _number(self) -> None:
+        """Input node <-> local vertex <-> block of V, and input tet <-> local cell <-> DG0
+        dof, from DOLFINx's geometry, topology and dof layout (each cell's geometry nodes
+        are its vertices, in the same order)."""
+        mesh, V = self.mesh, self.V
+        cell_nodes = compat.cell_input_nodes(mesh)                        # (C, 4) input nodes
+        vertex_dofs = [d[0] for d in compat.entity_dofs(V, 0)]            # local dof of each cell vertex
+        self.num_owned_blocks = compat.num_owned_blocks(V)
+        self.num_dofs = 3 * self.num_owned_blocks
+        self.node_to_block = np.full(self.num_nodes, -1, dtype=np.int64)
+        self.node_to_block[cell_nodes.ravel()] = compat.cell_dofs(V)[:, vertex_dofs].ravel()
+        self.node_to_vertex = np.full(self.num_nodes, -1, dtype=np.int64)
+        self.node_to_vertex[cell_nodes.ravel()] = compat.cell_vertices(mesh)[: len(cell_nodes)].ravel()
+        self.block_to_node = np.full(compat.num_local_blocks(V), -1, dtype=np.int64)
+        here = np.flatnonzero(self.node_to_block >= 0)
+        self.block_to_node[self.node_to_block[here]] = here
+        owned = here[self.node_to_block[here] < self.num_owned_blocks]
+        self._owned_nodes, self._owned_node_blocks = owned, self.node_to_block[owned]
+        self.cell_tets = compat.original_cell_index(mesh)                 # input tet of each local cell
+        self._cell_dg0 = compat.cell_dofs(self.W)[:, 0]
+        self._tet_of_dg0 = np.empty(len(self._cell_dg0), dtype=np.int64)
+        self._tet_of_dg0[self._cell_dg0] = self.cell_tets
+
+    @functools.cached_property
+    def block_graph(self) -> scipy.sparse.csr_matrix:
+        """The block coupling pattern of V (symmetric_matrix.block_coupling_graph)."""
+        from .symmetric_matrix import block_coupling_graph
+
+        return block_coupling_graph(self.V)
 
     def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
-        """The 3 dofs of each given input node, as a flat array (node-major)."""
+        """The dofs (3 each, node-major) of those of the given input nodes this rank owns
+        (on one rank: of all of them)."""
         blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
+        blocks = blocks[(blocks >= 0) & (blocks < self.num_owned_blocks)]
         return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
 
-    def constraint_blocks(self, nodes: np.ndarray, clamped_nodes: np.ndarray | None = None) -> np.ndarray:
-        """The blocks a displacement constraint on ``nodes`` holds: for P1 the nodes' own
-        blocks (P2 adds the edge nodes between ``clamped_nodes``; fenics_face.higher_order)."""
-        return self.node_to_block[np.asarray(nodes, dtype=np.int64)]
+    def to_dofs(self, nodal: np.ndarray, *, interpolate: bool = False) -> np.ndarray:
+        """(N, 3) vertex vectors in input node order -> dof array. The other nodes of a P2
+        field (the edges) get zero (forces act on vertices only) or, with ``interpolate``,
+        the P1 interpolant of the vertex values (the mean of the edge's ends)."""
+        nodal = np.asarray(nodal, dtype=np.float64).reshape(self.num_nodes, 3)
+        if interpolate and self.degree > 1:
+            vertex, nodes, blocks, field = self._p1_interpolation
+            compat.function_array(vertex).reshape(-1, 3)[blocks] = nodal[nodes]
+            compat.interpolate(field, vertex)
+            return compat.function_array(field)[: self.num_dofs].copy()
+        out = np.zeros((self.num_owned_blocks, 3))
+        out[self._owned_node_blocks] = nodal[self._owned_nodes]
+        return out.reshape(-1)
 
-    def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
-        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), input tet order."""
-        if self._sensitivity_forms is None:
-            self._sensitivity_forms = tuple(
-                compat.compile_form(e) for e in (self.dR_dmu_expr, self.dR_dlam_expr))
-            self._sensitivity_mats = tuple(compat.create_petsc_matrix(f) for f in self._sensitivity_forms)
-        out = []
-        for form, mat in zip(self._sensitivity_forms, self._sensitivity_mats):
-            compat.assemble_petsc_matrix(mat, form)
-            out.append(compat.petsc_to_scipy(mat)[:, self.tet_to_dg0].tocsr())
-        return out[0], out[1]
+    @functools.cached_property
+    def _p1_interpolation(self):
+        """(a P1 vector Function on the mesh, the input nodes on this rank, their blocks in
+        its space, a Function of V): the work space of to_dofs(..., interpolate=True). The P1
+        values are set on owned and ghost blocks alike, from the whole mesh's nodal array."""
+        vertex = compat.function(compat.vector_lagrange_space(self.mesh, 1), "vertex values")
+        blocks = compat.original_node_to_block(self.mesh, vertex.function_space, self.num_nodes)
+        nodes = np.flatnonzero(blocks >= 0)
+        return vertex, nodes, blocks[nodes], compat.function(self.V, "interpolant")
+
+    def to_nodal(self, dofs: np.ndarray) -> np.ndarray:
+        """dof array -> (N, 3) vertex values in input node order, on every rank (collective)."""
+        out = np.zeros((self.num_nodes, 3))
+        out[self._owned_nodes] = np.asarray(dofs).reshape(-1, 3)[self._owned_node_blocks]
+        if self.comm.size > 1:
+            self.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
+        return out
+
+    def with_ghosts(self, dofs: np.ndarray) -> np.ndarray:
+        """A dof array extended by this rank's ghost values (owned, then ghost entries: the
+        layout of ``u.x.array``; collective); on one rank, ``dofs`` itself."""
+        if self.comm.size == 1:
+            return dofs
+        values = compat.function_array(self._ghosted)
+        values[: self.num_dofs] = dofs
+        compat.scatter_forward(self._ghosted)
+        return values.copy()
+
+    @functools.cached_property
+    def _ghosted(self):
+        """The work Function of with_ghosts."""
+        return compat.function(self.V, "ghosted")
 
     # ----- state -----
     def set_material(self, material: Material) -> None:
         mu, lam = check_material(material.mu, material.lam, self.num_tets)
-        compat.function_array(self.mu)[self.tet_to_dg0] = mu
-        compat.function_array(self.lam)[self.tet_to_dg0] = lam
+        compat.function_array(self.mu)[self._cell_dg0] = mu[self.cell_tets]
+        compat.function_array(self.lam)[self._cell_dg0] = lam[self.cell_tets]
         self.material = Material(mu.copy(), lam.copy())
 
     def set_displacement(self, u_dofs: np.ndarray) -> None:
-        compat.function_array(self.u)[:] = u_dofs
+        """The displacement (dof array, m); the ghosts follow from their owners."""
+        compat.function_array(self.u)[: self.num_dofs] = u_dofs
         compat.scatter_forward(self.u)
 
     def displacement(self) -> np.ndarray:
-        return compat.function_array(self.u).copy()
+        return compat.function_array(self.u)[: self.num_dofs].copy()
 
     # ----- evaluations at the current displacement -----
     def energy(self) -> float:
-        """Internal elastic energy (J) at the current displacement."""
+        """Internal elastic energy (J) at the current displacement (collective)."""
         return float(compat.assemble_scalar(self.energy_form))
 
     def assemble_residual(self):
         """PETSc vector of internal nodal forces dPi/du (N) at the current displacement."""
         return compat.assemble_petsc_vector(self._b, self.residual_form)
 
-    def assemble_tangent(self, bcs=()):
-        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
-        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
-
     def internal_force(self) -> np.ndarray:
+        """The internal nodal forces dPi/du (N) as a dof array."""
         return self.assemble_residual().getArray().copy()
 
-    # ----- the tangent of a constrained solve -----
-    def constrained_tangent_matrix(self, constrained_blocks: np.ndarray):
-        """A new PETSc matrix for the tangent with the given blocks (nodes) constrained:
-        symmetric block storage without the (zero) couplings of constrained blocks, which
-        assembles and factors about twice as fast as the full matrix of assemble_tangent.
-        Fill it with assemble_tangent_into(A, bcs) (bcs on the same blocks)."""
-        if self._block_graph is None:
-            self._block_graph = compat.block_coupling_graph(self.V)
-        return compat.create_constrained_symmetric_matrix(self.V, self._block_graph, constrained_blocks)
+    def assemble_tangent(self, bcs=()):
+        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
+        if self._K is None:
+            self._K = compat.create_petsc_matrix(self.tangent_form)
+        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
 
     def tangent_scipy(self) -> scipy.sparse.csr_matrix:
-        """The full tangent (no boundary conditions) at the current displacement, as CSR."""
+        """The full tangent (no boundary conditions) at the current displacement, as CSR:
+        this rank's rows (one rank: the whole matrix)."""
         return compat.petsc_to_scipy(self.assemble_tangent())
 
-    def assemble_tangent_into(self, A, bcs):
-        """The tangent (N/m) at the current displacement, assembled into a matrix from
-        constrained_tangent_matrix (bc rows/cols -> identity)."""
-        return compat.assemble_petsc_matrix(A, self.tangent_form, bcs)
+    def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
+        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), this rank's
+        dofs, all tets in input order (a product with a per-tet vector is this rank's
+        part of dR/dp . d; the transpose products of the ranks add up)."""
+        if self._sensitivity is None:
+            forms = tuple(compat.compile_form(e) for e in self._sensitivity_exprs)
+            self._sensitivity = tuple((f, compat.create_petsc_matrix(f)) for f in forms)
+        out = []
+        for form, mat in self._sensitivity:
+            compat.assemble_petsc_matrix(mat, form)
+            rows = compat.petsc_to_scipy(mat)          # columns: global DG0 dofs
+            out.append(scipy.sparse.csr_matrix((rows.data, self._tet_of_global_dg0[rows.indices], rows.indptr),
+                                               shape=(self.num_dofs, self.num_tets)))
+        return out[0], out[1]
 
-
-class FleshModel(CompiledFlesh):
-    """Neo-Hookean P1 tetrahedral flesh with per-tet mu, lambda in DG0 fields.
-
-    Parameters are SI: points in m, Lamé parameters in Pa.
-    """
-
-    def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material, *, comm=None):
-        """``comm``: the MPI communicator of the mesh; None means COMM_WORLD. This model
-        is serial (NumPy dof arrays of the whole mesh): under mpirun pass MPI.COMM_SELF,
-        and use ``fenics_face.parallel`` for a mesh distributed over the ranks."""
-        points = np.asarray(points, dtype=np.float64)
-        tets = np.asarray(tets, dtype=np.int64)
-        _check_mesh(points, tets)
-        self.points = points
-        self.tets = tets
-        self.mesh = compat.create_tet_mesh(points, tets, comm)
-        if self.mesh.comm.size > 1:
-            raise InputError("mpi", f"FleshModel is serial but its communicator has {self.mesh.comm.size} "
-                                    f"ranks: under mpirun pass comm=MPI.COMM_SELF, or use "
-                                    f"fenics_face.parallel for a distributed mesh (docs/mpi.md)")
-        self.V = compat.vector_p1_space(self.mesh)
-        self.W = compat.dg0_space(self.mesh)
-        self.num_nodes = len(points)
-        self.num_tets = len(tets)
-        self.num_dofs = 3 * self.num_nodes
-
-        self.node_to_block = compat.original_node_to_block(self.mesh, self.V, self.num_nodes)
-        if np.any(self.node_to_block < 0):
-            raise InputError("mesh", "some nodes belong to no tet; remove unused nodes first")
-        self.block_to_node = np.empty_like(self.node_to_block)
-        self.block_to_node[self.node_to_block] = np.arange(self.num_nodes)
-        # DG0 dof of each input tet
-        cell_original = compat.original_cell_index(self.mesh)
-        cell_dofs = compat.dg0_cell_dofs(self.W)
-        self.tet_to_dg0 = np.empty(self.num_tets, dtype=np.int64)
-        self.tet_to_dg0[cell_original] = cell_dofs[: len(cell_original)]
-
-        self.u = _function(self.V, "displacement")
-        self.mu = _function(self.W, "mu")
-        self.lam = _function(self.W, "lambda")
-        self.set_material(material)
-
-        # --- the forms, all derived from the one energy ---
-        forms = flesh_forms(self.mesh, self.V, self.W, self.u, self.mu, self.lam)
-        self.energy_expr = forms.energy
-        self.residual_expr = forms.residual
-        self.tangent_expr = forms.tangent
-        self.dR_dmu_expr = forms.dR_dmu
-        self.dR_dlam_expr = forms.dR_dlam
-        self.energy_form = compat.compile_form(self.energy_expr)
-        self.residual_form = compat.compile_form(self.residual_expr)
-        self.tangent_form = compat.compile_form(self.tangent_expr)
-        self._sensitivity_forms = None  # compiled on first use: a scene without material optimization never needs them
-
-        self._K = compat.create_petsc_matrix(self.tangent_form)
-        self._b = compat.create_petsc_vector(self.residual_form)
-
-    # ----- numbering -----
-    def to_dofs(self, nodal: np.ndarray) -> np.ndarray:
-        """(N, 3) nodal vectors in input order -> dof array."""
-        nodal = np.asarray(nodal, dtype=np.float64).reshape(self.num_nodes, 3)
-        out = np.empty((self.num_nodes, 3))
-        out[self.node_to_block] = nodal
-        return out.reshape(-1)
-
-    def to_nodal(self, dofs: np.ndarray) -> np.ndarray:
-        """dof array -> (N, 3) nodal vectors in input order."""
-        return np.asarray(dofs).reshape(-1, 3)[self.node_to_block]
-
-
-
-def _function(space, name):
-    import dolfinx.fem
-
-    f = dolfinx.fem.Function(space)
-    f.name = name
-    return f
+    @functools.cached_property
+    def _tet_of_global_dg0(self) -> np.ndarray:
+        """The input tet of every global DG0 dof: a rank's rows of a V x W matrix reach the
+        cells of other ranks that are not its ghosts (collective on first use)."""
+        first, owned = compat.owned_range(self.W)
+        mine = (np.arange(first, first + owned), self._tet_of_dg0[:owned])
+        out = np.empty(self.num_tets, dtype=np.int64)
+        for index, tets in (self.comm.allgather(mine) if self.comm.size > 1 else [mine]):
+            out[index] = tets
+        return out

@@ -11,10 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
-from .displacement_degree import build_model, build_solver
+from .errors import InputError
 from .forward_maps import FaceProblem
-from .model import CompiledFlesh, Material
+from .model import FleshModel, Material
 from .observations import SkinObservation
 from .optimize import OptimizationResult, OptimizationSettings, Optimizer
 from .quasi_static import QuasiStaticSolver
@@ -28,7 +29,7 @@ class FaceSetup:
 
     scene: Scene
     scene_mesh: SceneMesh
-    model: CompiledFlesh          # FleshModel (P1) or P2FleshModel, as the scene's [flesh] degree says
+    model: FleshModel             # of the degree the scene's [flesh] degree says
     solver: QuasiStaticSolver
     observation: SkinObservation
     problem: FaceProblem
@@ -52,6 +53,9 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     ``mesh_size`` (m) and ``skin_tolerance`` (m) override the scene's: a coarser mesh
     follows the curved skin less closely, so it needs a larger tolerance.
     """
+    if MPI.COMM_WORLD.size > 1:
+        raise InputError("mpi", f"the optimizer and playback run on one process, not under mpirun "
+                                f"({MPI.COMM_WORLD.size} ranks); docs/mpi.md")
     if mesh_size is not None:
         scene = dataclasses.replace(scene, mesh_size=mesh_size)
     if skin_tolerance is not None:
@@ -62,8 +66,8 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     log(f"flesh mesh: {len(mesh.points)} nodes, {len(mesh.tets)} tets "
         f"({scene_mesh.counts['optimized_tets']} optimized), {time.perf_counter() - t0:.1f} s")
     material = Material.uniform(len(mesh.tets), scene.youngs_modulus, scene.poisson_ratio)
-    model = build_model(mesh.points, mesh.tets, material, scene.degree)
-    solver = build_solver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
+    model = FleshModel(mesh.points, mesh.tets, material, degree=scene.degree)
+    solver = QuasiStaticSolver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight)

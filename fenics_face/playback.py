@@ -31,10 +31,10 @@ gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRA
 ``released_control_nodes`` counts them. The skull nodes are never released. Without a
 sphere nothing changes.
 
-P2 results play the same way on a P2FleshModel (``[flesh] degree = 2``): the control
-nodes are vertices, and besides them only the edge nodes between skull nodes are held
-(``fixed_nodes`` are the clamped set); the edge nodes next to control nodes are free,
-as they were in the optimization.
+P2 results play the same way on a degree-2 FleshModel (``[flesh] degree = 2``): the
+control nodes are vertices, and besides them only the edge nodes between skull nodes are
+held (``fixed_nodes`` are the clamped set; fenics_face.constraints); the edge nodes next to
+control nodes are free, as they were in the optimization.
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ import numpy as np
 
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from .errors import InputError
-from .displacement_degree import build_solver
+from .quasi_static import QuasiStaticSolver
 
 MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 #: With a sphere: a control node is released (free) while a skin vertex of one of its tets
@@ -218,7 +218,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
          source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
     """Play weight tracks through the optimized face; optionally export to ``out_dir``.
 
-    model: FleshModel or P2FleshModel (its material is set from ``result`` when that holds
+    model: a FleshModel of either degree (its material is set from ``result`` when that holds
     mu/lam; a result that records another displacement degree is refused);
     sampler: skin SamplingOperator; result: ``load_result`` dict or OptimizationResult;
     weights_by_target: {target: per-frame list | [(frame, w), ...]}, or a CSV path;
@@ -353,7 +353,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         if mode == "quasi_static" and sphere is None:
             key = tuple(np.flatnonzero(active))
             if key not in solvers:
-                solvers[key] = build_solver(model, cn, clamped_nodes=fixed)
+                solvers[key] = QuasiStaticSolver(model, cn, clamped_nodes=fixed)
             res = solvers[key].solve(None, u0=u, prescribed=prescribed(w_now))
             u = res.u
             row.update(substeps=1, newton_iterations=res.iterations)
@@ -364,7 +364,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
             info = dyn.step(1.0 / fps, prescribed(w_now), cn, scheme="static", max_iterations=200)
             dyn.t, dyn.v = 0.0, np.zeros(n)
             u = dyn.u
-            row.update(substeps=1, newton_iterations=info.newton_iterations)
+            row.update(substeps=1, newton_iterations=info.iterations)
         else:
             scheme = "static" if mode == "quasi_static" else None
             adv = dyn.advance(t, lambda tt: prescribed(weights_at(tt)) + (blend_offsets(tt) if blend else 0.0),

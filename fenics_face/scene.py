@@ -14,7 +14,7 @@ paths are relative to the TOML file's folder; all lengths SI)::
     thickness_m = 0.015
     mesh_size_m = 0.0054          # gives the Table-1 size on the ICT patch
     degree = 1                    # displacement: 1 (P1) or 2 (P2 on the same tets, against
-                                  # locking at nu -> 0.5; slower: fenics_face.displacement_degree)
+                                  # locking at nu -> 0.5; slower: fenics_face.model)
     # skull = "skull.obj"         # not supported yet (an error says so)
     [nodes]
     fixed = "skull_layer"
@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .displacement_degree import check_degree
+from .model import check_degree
 from .errors import InputError
 from .optimize import OptimizationSettings
 from .flesh_mesh import (FleshMesh, build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,

@@ -1,19 +1,22 @@
 """The embedded (non-conforming) skin: sampling the displacement at skin vertices.
 
 The skin surface is not part of the tet mesh; each skin vertex is located in a tet
-(bounding-box tree + exact point-in-cell test, through ``compat``) and carries the
-barycentric weights of that tet's four nodes. That gives the sparse sampling operator B
-with
+(bounding-box tree + exact point-in-cell test, through ``compat``), and the basis of the
+model's displacement space is tabulated (basix) at the vertex's reference coordinates in
+that tet. That gives the sparse sampling operator B with
 
     x_s = X_s + B u          (skin positions, m; u the displacement dof array)
 
-and the same B serves every Jacobian (dx_s/dp = B du/dp). For a P2 model (straight tets)
-B holds the ten P2 basis functions of the tet at the vertex instead, functions of the same
-barycentric coordinates (``fenics_face.higher_order.p2_basis``); u stays linear in the
-dofs, so B is still exact. A vertex that lies just outside
-the (coarser) tet mesh uses its nearest tet with extrapolated barycentric weights; the
-largest such distance is reported, and beyond ``tolerance`` the build fails with an
-InputError.
+for any degree (P1: the tet's four barycentric weights; P2: its ten quadratic basis
+functions), and the same B serves every Jacobian (dx_s/dp = B du/dp). A vertex that lies
+just outside the (coarser) tet mesh uses its nearest tet with extrapolated reference
+coordinates; the largest such distance is reported, and beyond ``tolerance`` the build
+fails with an InputError.
+
+Distributed, each rank samples the skin vertices in the cells it owns (a vertex on a rank
+interface goes to the lowest rank, one outside the mesh to the rank with the nearest cell):
+its B has the rows of those vertices and columns over its local dofs (owned, then ghost),
+and ``gather`` puts per-vertex values of all ranks together in input order.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
+from mpi4py import MPI
 
 from . import compat
 from .errors import InputError
@@ -28,21 +32,33 @@ from .errors import InputError
 
 @dataclass
 class SamplingOperator:
-    """B (3 n_skin x n_dofs, CSR) and how each skin vertex was located."""
+    """B and how each skin vertex this rank samples was located (one rank: all of them)."""
 
-    matrix: scipy.sparse.csr_matrix
+    matrix: scipy.sparse.csr_matrix  # B, (3 n x local dofs); one rank: (3 n_skin x num_dofs)
     rest_positions: np.ndarray      # (n, 3) skin vertices X_s, m
     cells: np.ndarray               # (n,) local DOLFINx cell holding (or nearest to) each vertex
-    weights: np.ndarray             # (n, 4) barycentric weights (extrapolated outside); P1: B's values
+    weights: np.ndarray             # (n, 4) barycentric coordinates in that cell (extrapolated outside)
     outside_distance: np.ndarray    # (n,) m, 0 for vertices inside the mesh
-
-    @property
-    def max_outside_distance(self) -> float:
-        return float(self.outside_distance.max(initial=0.0))
+    indices: np.ndarray             # (n,) index of each vertex in the skin array given to the build
+    num_points: int                 # skin vertices over all ranks
+    max_outside_distance: float     # m, over all ranks
+    model: object
 
     def positions(self, u_dofs: np.ndarray) -> np.ndarray:
-        """Deformed skin positions (n, 3), m."""
-        return self.rest_positions + (self.matrix @ u_dofs).reshape(-1, 3)
+        """Deformed positions (n, 3), m, of this rank's skin vertices."""
+        return self.rest_positions + (self.matrix @ self.model.with_ghosts(u_dofs)).reshape(-1, 3)
+
+    def gather(self, values: np.ndarray) -> np.ndarray:
+        """Per-vertex values (n, ...) of every rank -> (num_points, ...) in input order, on
+        every rank (collective)."""
+        values = np.asarray(values)
+        comm = self.model.comm
+        if comm.size == 1:
+            return values
+        out = np.zeros((self.num_points,) + values.shape[1:], dtype=values.dtype)
+        for index, part in comm.allgather((self.indices, values)):
+            out[index] = part
+        return out
 
 
 def _barycentric(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -99,7 +115,8 @@ def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> float:
 
 def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,
                             source: str = "skin") -> SamplingOperator:
-    """Locate skin vertices (n, 3), m, in the model's tet mesh and build B.
+    """Locate skin vertices (n, 3), m (the same on every rank) in the model's tet mesh and
+    build B (collective).
 
     Raises InputError (naming ``source``) if a vertex lies more than ``tolerance`` (m)
     outside the tet mesh.
@@ -109,38 +126,61 @@ def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: floa
         raise InputError(source, f"skin vertices must be a non-empty (n, 3) array, got {pts.shape}")
     if not np.all(np.isfinite(pts)):
         raise InputError(source, "skin vertices contain NaN or infinite coordinates")
-    mesh = model.mesh
-    tree = compat.bounding_box_tree(mesh)
-    colliding = compat.cells_containing(mesh, tree, pts)
-    cells = np.full(len(pts), -1, dtype=np.int64)
-    for i in range(len(pts)):
-        links = colliding.links(i)
-        if len(links):
-            cells[i] = links[0]
-    missing = np.where(cells < 0)[0]
+    mesh, comm = model.mesh, model.comm
+    n = len(pts)
+    has_cells = compat.num_owned_cells(mesh) > 0
+    cells = np.full(n, -1, dtype=np.int64)
+    if has_cells:
+        tree = compat.owned_cell_tree(mesh)
+        colliding = compat.cells_containing(mesh, tree, pts)
+        for i in range(n):
+            links = colliding.links(i)
+            if len(links):
+                cells[i] = links[0]
+    owner = _lowest_rank(comm, cells >= 0)
+    distance = np.zeros(n)
+    missing = np.flatnonzero(owner == comm.size)
     if len(missing):
-        cells[missing] = compat.closest_cells(mesh, tree, pts[missing])
-    coords = compat.cell_vertex_coordinates(mesh)[cells]
-    bary = _barycentric(coords, pts)
-    dist = np.zeros(len(pts))
-    if len(missing):
-        dist[missing] = _distance_to_tets(coords[missing], pts[missing], bary[missing])
-    worst = int(np.argmax(dist))
-    if dist[worst] > tolerance:
-        raise InputError(source, f"skin vertex {worst} lies {dist[worst] * 1e3:.2f} mm outside the "
+        # outside the mesh: the nearest owned cell over all ranks, extrapolated weights
+        near = np.full(len(missing), -1, dtype=np.int64)
+        dist = np.full(len(missing), np.inf)
+        if has_cells:
+            near = compat.closest_cells(mesh, tree, pts[missing])
+            coords = compat.cell_vertex_coordinates(mesh)[near]
+            dist = _distance_to_tets(coords, pts[missing], _barycentric(coords, pts[missing]))
+        best = dist.copy()
+        if comm.size > 1:
+            comm.Allreduce(MPI.IN_PLACE, best, op=MPI.MIN)
+        owner[missing] = _lowest_rank(comm, dist == best)
+        cells[missing] = near
+        distance[missing] = best
+    worst = int(np.argmax(distance))
+    if distance[worst] > tolerance:
+        raise InputError(source, f"skin vertex {worst} lies {distance[worst] * 1e3:.2f} mm outside the "
                                  f"tet mesh (tolerance {tolerance * 1e3:.2f} mm); the flesh volume does "
                                  f"not cover the skin")
-    if model.degree == 1:
-        blocks = compat.cell_block_dofs(model.V)[cells]            # (n, 4)
-        basis = bary
-    else:                                                          # P2: (n, 10)
-        from .higher_order import p2_basis
-
-        blocks = compat.cell_dof_blocks(model.V)[cells]
-        basis = p2_basis(bary)
-    n, k = basis.shape
-    rows = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
+    mine = np.flatnonzero(owner == comm.rank)
+    cells = cells[mine]
+    blocks = compat.cell_dofs(model.V)[cells]
+    m, k = blocks.shape
+    bary, basis = np.zeros((0, 4)), np.zeros((0, k))
+    if m:
+        bary = _barycentric(compat.cell_vertex_coordinates(mesh)[cells], pts[mine])
+        # the reference coordinates of a point in an affine tet are its barycentric
+        # coordinates of vertices 1..3 (DOLFINx maps reference vertex i to geometry node i)
+        basis = compat.basis_values(model.V, bary[:, 1:])
+    rows = (3 * np.arange(m)[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
     cols = 3 * blocks[:, :, None] + np.arange(3)[None, None, :]
-    vals = np.broadcast_to(basis[:, :, None], (n, k, 3))
-    B = scipy.sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n, model.num_dofs))
-    return SamplingOperator(B, pts.copy(), cells, bary, dist)
+    vals = np.broadcast_to(basis[:, :, None], (m, k, 3))
+    B = scipy.sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())),
+                                shape=(3 * m, 3 * compat.num_local_blocks(model.V)))
+    return SamplingOperator(B, pts[mine].copy(), cells, bary, distance[mine], mine, n,
+                            float(distance.max(initial=0.0)), model)
+
+
+def _lowest_rank(comm, found: np.ndarray) -> np.ndarray:
+    """For each point, the lowest rank on which ``found`` holds (comm.size where none)."""
+    claim = np.where(found, comm.rank, comm.size).astype(np.int64)
+    if comm.size > 1:
+        comm.Allreduce(MPI.IN_PLACE, claim, op=MPI.MIN)
+    return claim

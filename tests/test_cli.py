@@ -313,3 +313,26 @@ def test_missing_result(tmp_path, capsys):
     out = tmp_path / "play"
     user_error(capsys, ["play", scene, "--result", tmp_path / "nothing", "--out", out], out,
                tmp_path / "nothing" / "result.npz", "no optimization result")
+
+
+def test_cli_solve_degree_2(tmp_path, capsys):
+    """`fenics-face solve MESH --degree 2` runs the P2 model and writes vertex displacements
+    that are much larger than P1's at nu = 0.49 (less locking)."""
+    import meshio
+
+    from fenics_face import bench_stability as bs
+
+    points, tets, fixed, tip = bs._cantilever(2)
+    mesh = tmp_path / "cantilever.vtu"
+    meshio.write(mesh, meshio.Mesh(points, [("tetra", tets)]))
+    tips = {}
+    for degree in (1, 2):
+        out = tmp_path / f"u{degree}.vtu"
+        argv = ["solve", str(mesh), "--fix-below", "x", "0.0", "--force", "0.1", "0.0125", "0.0125",
+                "0", "0", "-0.01", "--poisson-ratio", "0.49", "--degree", str(degree), "--out", str(out)]
+        assert main(argv) == 0
+        u = meshio.read(out).point_data["displacement_m"]
+        assert np.all(u[fixed] == 0.0)
+        tips[degree] = np.abs(u[:, 2]).max()
+    assert tips[2] > 3 * tips[1]
+    assert "converged" in capsys.readouterr().out

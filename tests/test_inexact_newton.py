@@ -1,4 +1,5 @@
-"""Inexact Newton in QuasiStaticSolver: preconditioned CG with a kept factorization.
+"""Inexact Newton (fenics_face.newton, as QuasiStaticSolver uses it): preconditioned CG
+with a kept factorization.
 
 What is checked, and against what:
 
@@ -25,7 +26,9 @@ from petsc4py import PETSc
 from fenics_face import compat
 from fenics_face.linear_solver import Factorization, preconditioned_cg
 from fenics_face.model import FleshModel, Material
-from fenics_face.quasi_static import QuasiStaticSolver, forcing_term
+from fenics_face.newton import forcing_term
+from fenics_face.quasi_static import Equilibrium, QuasiStaticSolver
+from fenics_face.symmetric_matrix import add_upper_triangle
 
 from conftest import make_box_mesh
 
@@ -46,10 +49,11 @@ def slab():
 
 
 def _tangents(model, bottom, u):
-    """(solver, K at rest, K at u) with the solver's constraints (PETSc SBAIJ)."""
+    """(solver, K at rest, K at u) with the solver's constraints (PETSc SBAIJ); K at rest is
+    a copy, K at u the solver's own matrix."""
     solver = QuasiStaticSolver(model, bottom)
     model.set_displacement(np.zeros(model.num_dofs))
-    K0 = solver.assemble_tangent()
+    K0 = solver.assemble_tangent().duplicate(copy=True)
     model.set_displacement(u)
     K = solver.assemble_tangent()
     return solver, K0, K
@@ -168,7 +172,7 @@ def test_when_cg_gives_up_the_solver_refactors_and_converges(slab):
     model, bottom, f = slab
     default = QuasiStaticSolver(model, bottom).solve(f)
     strict = QuasiStaticSolver(model, bottom)
-    strict.max_cg_iterations = 1
+    strict.newton.descent.max_cg_iterations = 1
     res = strict.solve(f)
     assert res.factorizations > default.factorizations
     scale = np.linalg.norm(f)
@@ -183,44 +187,47 @@ def test_an_overshooting_full_step_is_pulled_back_to_the_energy_minimum(slab):
     model, bottom, f = slab
     f = 3.0 * f
     solver = QuasiStaticSolver(model, bottom)
+    problem = Equilibrium(solver, f)
+    search = solver.newton.search
     u0 = np.zeros(model.num_dofs)
-    r0 = solver._residual(u0, f)
-    du = solver._direction(r0, 0.0)
+    g0 = problem.gradient(u0)
+    solver.newton.descent.start()
+    du = solver.newton.descent(problem, u0, g0.g, np.linalg.norm(g0.g), None, 0.0, in_stride=False)
 
     def phi(a):
-        return solver._potential(u0 + a * du, f)
+        return problem.potential(u0 + a * du)
 
     def slope(a):
-        return float(solver._residual(u0 + a * du, f) @ du)
+        return float(problem.gradient(u0 + a * du).g @ du)
 
     assert phi(1.0) < phi(0.0) + 1e-4 * slope(0.0)          # the full step passes Armijo ...
-    assert slope(1.0) > solver.OVERSHOOT_SLOPE * abs(slope(0.0))    # ... but overshoots
-    point, phi_point, r_int = solver._refine_overshoot(u0, du, slope(0.0), phi(0.0), f, u0 + du, phi(1.0))
+    assert slope(1.0) > search.OVERSHOOT_SLOPE * abs(slope(0.0))    # ... but overshoots
+    step = search.refine_overshoot(problem, u0, du, slope(0.0), phi(0.0), u0 + du, phi(1.0))
+    point, phi_point = step.u, step.potential
     a = float(np.dot(point, du) / np.dot(du, du))
     np.testing.assert_allclose(point, a * du, rtol=0.0, atol=1e-15 * np.abs(du).max())
-    assert 0.1 <= a <= 0.9 and r_int is None
+    assert 0.1 <= a <= 0.9 and step.gradient is None and step.full
     assert phi_point < phi(1.0)
     assert phi_point == pytest.approx(phi(a), rel=1e3 * EPS)   # a recovered by projection
     # near the minimum along du: the slope there is a small fraction of the initial one
     assert abs(slope(a)) < 0.25 * abs(slope(0.0))
-    # and a step that does not overshoot is left alone (its internal force is handed on)
+    # and a step that does not overshoot is left alone (its gradient is handed on)
     small = 0.05 * du
-    kept, phi_kept, r_kept = solver._refine_overshoot(u0, small, slope(0.0) * 0.05, phi(0.0), f,
-                                                      u0 + small, phi(0.05))
-    np.testing.assert_array_equal(kept, u0 + small)
-    np.testing.assert_allclose(r_kept, solver._internal_force(u0 + small), rtol=0, atol=0)
+    kept = search.refine_overshoot(problem, u0, small, slope(0.0) * 0.05, phi(0.0), u0 + small, phi(0.05))
+    np.testing.assert_array_equal(kept.u, u0 + small)
+    np.testing.assert_allclose(kept.gradient.g, problem.gradient(u0 + small).g, rtol=0, atol=0)
 
 
 def test_add_upper_triangle_adds_a_symmetric_matrix(slab):
     model, bottom, _ = slab
     solver = QuasiStaticSolver(model, bottom)
     model.set_displacement(np.zeros(model.num_dofs))
-    Y = solver.assemble_tangent()
+    Y = solver.assemble_tangent().duplicate(copy=True)
     reference = _product(solver.assemble_tangent())
     free = ~np.isin(np.arange(model.num_dofs), solver.constrained_dofs)
     P = scipy.sparse.diags(free.astype(float))
     X = (P @ (0.37 * model.tangent_scipy()) @ P).tocsr()      # symmetric, inside Y's pattern
-    compat.add_upper_triangle(Y, X)
+    add_upper_triangle(Y, X)
     v = _rhs(solver, seed=4)
     np.testing.assert_allclose(_product(Y)(v), reference(v) + X @ v, rtol=0.0,
                                atol=1e3 * EPS * np.abs(reference(v)).max())
@@ -230,4 +237,4 @@ def test_add_upper_triangle_adds_a_symmetric_matrix(slab):
                                                 [int(np.flatnonzero(free)[-1]), int(np.flatnonzero(free)[0])])),
                                   shape=X.shape)
     with pytest.raises(ValueError, match="outside the pattern"):
-        compat.add_upper_triangle(Y, far)
+        add_upper_triangle(Y, far)

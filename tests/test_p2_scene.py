@@ -4,7 +4,7 @@ path with its result and playback, the degree check of results, and the locking 
 removes at nu = 0.49 on the scene path.
 
 The Taylor tests mirror tests/test_forward_maps.py (same box, skin grid, forces, eps range
-and margins) with a P2FleshModel; see that module's docstring for why the eps range and
+and margins) with a degree-2 FleshModel; see that module's docstring for why the eps range and
 the solver floor are what they are.
 """
 from __future__ import annotations
@@ -17,10 +17,10 @@ from fenics_face import compat
 from fenics_face.checkpoint import fingerprint
 from fenics_face.errors import InputError
 from fenics_face.forward_maps import FaceProblem
-from fenics_face.higher_order import P2FleshModel, p2_basis
 from fenics_face.model import FleshModel, Material
 from fenics_face.observations import SkinObservation
 from fenics_face.optimize import OptimizationSettings
+from fenics_face.quasi_static import QuasiStaticSolver
 from fenics_face.skin import build_sampling_operator
 from test_cli import make_scene, user_error
 from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, held_floor,
@@ -41,7 +41,7 @@ def test_p2_sampling_is_exact_for_quadratic_fields():
     """B u at embedded points equals a quadratic field whose P2 interpolant is u (a wrong
     edge order or a P1 weight would miss by O(h^2 |f''|)); the basis sums to one."""
     points, tets = make_box_mesh()
-    model = P2FleshModel(points, tets, Material.uniform(len(tets), 6e4, 0.4))
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6e4, 0.4), degree=2)
     skin = np.random.default_rng(0).uniform([0.0, 0.0, 0.0], [0.02, 0.02, 0.01], size=(60, 3))
     sampler = build_sampling_operator(model, skin)
     assert sampler.matrix.shape == (3 * len(skin), model.num_dofs)
@@ -56,8 +56,9 @@ def test_p2_sampling_is_exact_for_quadratic_fields():
     # the vertex values alone (a P1 sampling) are off by much more than round-off
     p1 = build_sampling_operator(FleshModel(points, tets, model.material), skin)
     assert np.abs(p1.positions(field(points).reshape(-1)) - skin - field(skin)).max() > 1e6 * error
-    bary = np.random.default_rng(1).dirichlet(np.ones(4), size=20)
-    np.testing.assert_allclose(p2_basis(bary).sum(axis=1), 1.0, rtol=0, atol=1e-15)
+    # the ten basis values of each vertex's tet (B's x rows) sum to one
+    np.testing.assert_allclose(np.asarray(sampler.matrix[0::3].sum(axis=1)).ravel(), 1.0, rtol=0, atol=1e-15)
+    assert np.all(np.diff(sampler.matrix[0::3].indptr) == 10)
 
 
 # =============================================================================== Taylor tests
@@ -67,9 +68,9 @@ def test_p2_sampling_is_exact_for_quadratic_fields():
 def p2_problem(box_mesh):
     """The box of tests/test_forward_maps.py with a P2 model; skin 0.1 mm below the top."""
     points, tets = (np.array(a) for a in box_mesh)
-    model = P2FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4), degree=2)
     bottom = np.flatnonzero(points[:, 2] < 1e-9)
-    solver = model.solver(bottom)
+    solver = QuasiStaticSolver(model, bottom)
     skin, tris = skin_grid(z=TOP_Z - 1e-4)
     obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
     bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
@@ -80,7 +81,8 @@ def p2_problem(box_mesh):
     top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
     top = top[np.lexsort(points[top, :2].T)]
     # the clamp holds the bottom vertices and the edge nodes between them
-    assert len(solver.constrained_dofs) > 3 * len(bottom) and len(solver.constrained_edges) > len(bottom)
+    held_edges = len(solver.constraints.blocks) - len(bottom)
+    assert len(solver.constrained_dofs) > 3 * len(bottom) and held_edges > len(bottom)
     return problem, top
 
 
@@ -99,7 +101,8 @@ def test_p2_force_map_taylor_order_two(p2_problem):
     f = target.forces
     assert np.count_nonzero(f) == 3 * len(nodes)
     np.testing.assert_array_equal(f[problem.model.node_dofs(nodes)], problem.force_scale * z0)
-    assert np.abs(target.u[problem.model.edge_to_block * 3]).max() > 0   # edge nodes do move
+    edge_blocks = np.flatnonzero(problem.model.block_to_node < 0)
+    assert len(edge_blocks) and np.abs(target.u[edge_blocks * 3]).max() > 0   # edge nodes do move
 
     floor = solver_floor(problem, target.result, target.forces)
     v = np.abs(z0).mean() * rng.standard_normal(z0.size)
@@ -152,7 +155,7 @@ def test_checkpoint_fingerprint_names_the_degree(box_mesh):
     settings = OptimizationSettings()
     targets = {"T": np.zeros((3, 3))}
     p1 = fingerprint(FleshModel(points, tets, material), targets, settings)
-    p2 = fingerprint(P2FleshModel(points, tets, material), targets, settings)
+    p2 = fingerprint(FleshModel(points, tets, material, degree=2), targets, settings)
     assert p1 != p2
     assert p1 == fingerprint(FleshModel(points, tets, material), targets, settings)
 
@@ -195,12 +198,24 @@ def test_p2_scene_optimization_lowers_the_cost_and_records_the_degree(p2_run):
     from fenics_face.result_io import load_result
 
     scene, setup, result, out = p2_run
-    assert scene.degree == 2 and isinstance(setup.model, P2FleshModel)
+    assert scene.degree == 2 and setup.model.degree == 2
     fixed = np.flatnonzero(setup.scene_mesh.node_classes["fixed"])
     # the skull layer's Dirichlet set holds the edge nodes between fixed vertices as well
-    edges = setup.model.edges_between(fixed)
-    assert len(edges) > 0
-    assert not setup.solver.free_mask[3 * setup.model.edge_to_block[edges]].any()
+    is_fixed = np.zeros(setup.model.num_nodes, dtype=bool)
+    is_fixed[fixed] = True
+    edges = np.unique(np.sort(setup.model.tets[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2),
+                              axis=1), axis=0)
+    between = edges[is_fixed[edges].all(axis=1)]
+    assert len(between) > 0
+    midpoints = 0.5 * setup.model.points[between].sum(axis=1)
+    xb = compat.block_coordinates(setup.model.V)
+    edge_blocks = np.flatnonzero(setup.model.block_to_node < 0)
+    held = edge_blocks[~setup.solver.free_mask[3 * edge_blocks]]
+    # the held edge nodes are exactly those at the midpoints of the edges between fixed vertices
+    from scipy.spatial import cKDTree
+
+    distance, index = cKDTree(xb[held]).query(midpoints)
+    assert distance.max() < 1e-12 and len(np.unique(index)) == len(held) == len(between)
     o = result.targets["Bump"]
     assert len(o.u) == setup.model.num_dofs
     assert np.all(o.u[setup.solver.constrained_dofs] == 0.0)

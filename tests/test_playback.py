@@ -8,7 +8,7 @@ import pytest
 
 import fenics_face.dynamics as dynamics
 from conftest import box_boundary_nodes, make_box_mesh
-from fenics_face.dynamics import DynamicsSettings, FleshDynamics, Sphere
+from fenics_face.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
 from fenics_face.errors import InputError
 from fenics_face.model import FleshModel, Material
 from fenics_face.optimize import OptimizationSettings, Optimizer
@@ -123,9 +123,8 @@ def test_no_contact_force_when_the_sphere_is_away(setup):
     without = FleshDynamics(model)
     u = opt.targets["T"].u
     constrained = np.unique(np.concatenate([scene.fixed, opt.targets["T"].control_nodes]))
-    bcs, free = with_s._bc_for(constrained)
-    g1, _ = with_s._grad(u, [], np.zeros(model.num_dofs), free)
-    g0, _ = without._grad(u, [], np.zeros(model.num_dofs), free)
+    g1 = StepPotential(with_s, with_s.constraints(constrained), [], np.zeros(model.num_dofs)).gradient(u).g
+    g0 = StepPotential(without, without.constraints(constrained), [], np.zeros(model.num_dofs)).gradient(u).g
     assert np.abs(g1).max() > 0.0
     assert np.array_equal(g1, g0)                         # <.>_+ is exactly zero: identical
     assert with_s.contact.energy(u) == 0.0
@@ -245,7 +244,7 @@ def test_inexact_newton_steps_as_plain_newton_does(setup):
         dyn = FleshDynamics(model, sampler=sampler, skin_triangles=scene.triangles, sphere=sphere, fps=FPS)
         dyn.inexact_directions = inexact
         info = dyn.step(h, np.zeros(model.num_dofs), np.unique(scene.fixed))
-        runs[inexact] = (dyn.u.copy(), dyn.factorizations, dyn.cg_iterations, info.newton_iterations, dyn)
+        runs[inexact] = (dyn.u.copy(), dyn.factorizations, dyn.cg_iterations, info.iterations, dyn)
     (u_in, f_in, cg_in, it_in, dyn), (u_pl, f_pl, cg_pl, it_pl, _) = runs[True], runs[False]
     assert it_pl >= 3 and f_pl == it_pl and cg_pl == 0
     assert cg_in > 0 and f_in < f_pl

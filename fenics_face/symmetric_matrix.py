@@ -1,0 +1,81 @@
+"""Symmetric block matrices (PETSc SBAIJ, upper triangle stored) for constrained tangents.
+
+A tangent assembled with Dirichlet conditions has identity rows and columns at the held
+blocks, so their couplings to every other block are zero. Storing only the upper triangle
+and leaving those couplings out of the pattern (rather than storing zeros) keeps them out
+of the sparse factorization: such a matrix assembles and factors about twice as fast as
+DOLFINx's full AIJ matrix. One rank only (the pattern is built from the local dofmap).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+from petsc4py import PETSc
+
+from . import compat
+
+
+def block_coupling_graph(V) -> scipy.sparse.csr_matrix:
+    """(num_blocks x num_blocks) CSR pattern (sorted, values 1) of the block (node) dofs of
+    V that share a cell: the block sparsity of any bilinear form on V x V."""
+    cells = compat.cell_dofs(V)
+    n = compat.num_local_blocks(V)
+    per_cell = cells.shape[1]
+    rows = np.repeat(cells, per_cell, axis=1).ravel()
+    cols = np.tile(cells, (1, per_cell)).ravel()
+    graph = scipy.sparse.csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
+    graph.sum_duplicates()
+    graph.sort_indices()
+    graph.data[:] = 1
+    return graph
+
+
+def constrained_symmetric_matrix(graph: scipy.sparse.csr_matrix, block_size: int,
+                                 constrained_blocks: np.ndarray) -> PETSc.Mat:
+    """A serial SBAIJ matrix for a symmetric bilinear form with the pattern ``graph``
+    (block_coupling_graph) assembled with Dirichlet conditions on ``constrained_blocks``:
+    the couplings of a constrained block to any other block are left out. The matrix
+    ignores insertions outside its pattern and below the diagonal, so the ordinary
+    DOLFINx assembly (blocked insertion) fills it (compat.assemble_petsc_matrix)."""
+    n = graph.shape[0]
+    bs = int(block_size)
+    constrained = np.zeros(n, dtype=bool)
+    constrained[np.asarray(constrained_blocks, dtype=np.int64)] = True
+    upper = scipy.sparse.triu(graph, format="coo")
+    keep = ~(constrained[upper.row] | constrained[upper.col]) | (upper.row == upper.col)
+    pattern = scipy.sparse.csr_matrix((upper.data[keep], (upper.row[keep], upper.col[keep])), shape=(n, n))
+    pattern.sort_indices()
+    A = PETSc.Mat().createSBAIJ((bs * n, bs * n), bs, comm=PETSc.COMM_SELF,
+                                csr=(pattern.indptr.astype(PETSc.IntType),
+                                     pattern.indices.astype(PETSc.IntType)))
+    lgmap = PETSc.LGMap().create(np.arange(n, dtype=PETSc.IntType), bsize=bs, comm=PETSc.COMM_SELF)
+    A.setLGMap(lgmap, lgmap)
+    A.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATIONS, False)
+    A.setOption(PETSc.Mat.Option.IGNORE_LOWER_TRIANGULAR, True)
+    A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    A.assemble()
+    return A
+
+
+def add_upper_triangle(Y, X: scipy.sparse.csr_matrix) -> None:
+    """Y += X for a symmetric SciPy matrix X and a symmetric block matrix Y (from
+    constrained_symmetric_matrix), whose pattern must hold X's upper triangle (ValueError
+    otherwise). Insertion is by rows of the upper triangle (MatSetValuesCSR). (MatAXPY of
+    an AIJ X into an SBAIJ Y, or a MatConvert of Y before the insertion, gave wrong sums
+    with PETSc 3.18.)"""
+    U = scipy.sparse.triu(X, format="csr")
+    U.eliminate_zeros()
+    U.sort_indices()
+    # Y drops insertions outside its pattern (DOLFINx's assembly relies on that); here
+    # one would be lost silently, so check the block pattern first.
+    bs = Y.getBlockSize()
+    ia, ja = Y.getRowIJ(symmetric=False, compressed=True)
+    n = len(ia) - 1
+    pattern = scipy.sparse.csr_matrix((np.ones(len(ja)), ja, ia), shape=(n, n))
+    coo = U.tocoo()
+    wanted = scipy.sparse.csr_matrix((np.ones(coo.nnz), (coo.row // bs, coo.col // bs)), shape=(n, n))
+    if (wanted - wanted.multiply(pattern)).count_nonzero():
+        raise ValueError("add_upper_triangle: X has entries outside the pattern of Y")
+    Y.setValuesCSR(U.indptr.astype(PETSc.IntType), U.indices.astype(PETSc.IntType), U.data,
+                   addv=PETSc.InsertMode.ADD_VALUES)
+    Y.assemble()

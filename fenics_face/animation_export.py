@@ -23,16 +23,14 @@ import numpy as np
 from . import compat
 from .atomic_io import atomic_directory_files, atomic_path, write_json
 from .obj_io import write_obj
+from .xdmf_output import write_xdmf_time_series
 
 
 def write_xdmf(folder: Path, model, result) -> None:
-    import dolfinx.fem
-
-    u = dolfinx.fem.Function(model.V)
-    u.name = "displacement_m"
+    u = compat.function(model.V, "displacement_m")
     times = [r["time_s"] for r in result.frames]
     with atomic_directory_files(folder) as tmp:
-        compat.write_xdmf_time_series(tmp / "playback.xdmf", model.mesh, u, result.displacements, times)
+        write_xdmf_time_series(tmp / "playback.xdmf", model.mesh, u, result.displacements, times)
 
 
 def write_objs(folder: Path, result, triangles) -> None:

@@ -209,27 +209,15 @@ def set_constant(c, value) -> None:
     c.value = np.asarray(value, dtype=PETSc.ScalarType)
 
 
-#: Added to DOLFINx's C flags for the form kernels. FFCx writes a derivative such as that
-#: of d**k once per component of grad u, as separate pow() calls; with errno semantics
-#: GCC must keep every call, without them it computes each once. The values are
-#: bit-identical (the same libm functions, called fewer times); the guarded residual
-#: kernel runs ~2x faster.
-KERNEL_EXTRA_CFLAGS = ("-fno-math-errno",)
-
-
-def _jit_params() -> dict:
+def compile_form(expr, extra_cflags=()):
+    """JIT-compile a UFL form (cached by FFCx in ~/.cache/fenics), quietly, with DOLFINx's
+    C flags (its defaults or the user's JIT configuration) plus ``extra_cflags``."""
     import dolfinx.jit
 
     flags = list(dolfinx.jit.get_parameters()["cffi_extra_compile_args"])
-    return {"cffi_extra_compile_args": flags + [f for f in KERNEL_EXTRA_CFLAGS if f not in flags]}
-
-
-def compile_form(expr):
-    """JIT-compile a UFL form (cached by FFCx in ~/.cache/fenics), quietly, with
-    DOLFINx's C flags (its defaults or the user's JIT configuration) plus
-    KERNEL_EXTRA_CFLAGS."""
+    flags += [f for f in extra_cflags if f not in flags]
     with _quiet_jit():
-        return dolfinx.fem.form(expr, jit_params=_jit_params())
+        return dolfinx.fem.form(expr, jit_params={"cffi_extra_compile_args": flags})
 
 
 # ----------------------------------------------------------------------------- assembly
@@ -323,25 +311,9 @@ def cell_vertex_coordinates(mesh) -> np.ndarray:
     return mesh.geometry.x[geom]
 
 
-# ----------------------------------------------------------------------------- output
-
-def write_xdmf_functions(path, mesh, functions) -> None:
-    """One XDMF (+ .h5) file with the mesh and P1 / DG0 functions (written at t = 0)."""
+def xdmf_file(comm, path):
+    """An XDMF (+ .h5) file open for writing, a context manager with ``write_mesh(mesh)``
+    and ``write_function(f, t)``."""
     import dolfinx.io
 
-    with dolfinx.io.XDMFFile(mesh.comm, str(path), "w") as xdmf:
-        xdmf.write_mesh(mesh)
-        for f in functions:
-            xdmf.write_function(f, 0.0)
-
-
-def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:
-    """XDMF (+ .h5) with the mesh once and ``function`` set to each array at each time (s)."""
-    import dolfinx.io
-
-    with dolfinx.io.XDMFFile(mesh.comm, str(path), "w") as xdmf:
-        xdmf.write_mesh(mesh)
-        for values, t in zip(arrays, times):
-            function.x.array[:] = values
-            function.x.scatter_forward()
-            xdmf.write_function(function, float(t))
+    return dolfinx.io.XDMFFile(comm, str(path), "w")

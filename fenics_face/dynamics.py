@@ -71,6 +71,7 @@ import ufl
 from . import compat
 from .constraints import Constraints
 from .errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
+from .form_compiler import compile_form
 from .forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
 from .newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent
 from .symmetric_matrix import add_upper_triangle
@@ -266,13 +267,13 @@ class FleshDynamics:
         self.rho = compat.constant(mesh, self.s.density_kg_m3)
         velocity = compat.function(V, "velocity")
         test, trial = ufl.TestFunction(V), ufl.TrialFunction(V)
-        self.M = compat.assemble_scipy_matrix(compat.compile_form(mass_form(velocity, self.rho, dxm, test, trial)))
+        self.M = compat.assemble_scipy_matrix(compile_form(mass_form(velocity, self.rho, dxm, test, trial)))
         n = model.num_dofs
         self.gravity_force = np.zeros(n)
         if self.s.gravity_m_s2 is not None and np.any(np.asarray(self.s.gravity_m_s2) != 0):
             g = compat.constant(mesh, np.asarray(self.s.gravity_m_s2, dtype=float))
             self.gravity_force = compat.assemble_vector_array(
-                compat.compile_form(gravity_load(model.u, self.rho, g, dxm, test)))
+                compile_form(gravity_load(model.u, self.rho, g, dxm, test)))
         self.D = None
         if self.s.rayleigh_alpha_per_s > 0 or self.s.rayleigh_beta_s > 0:
             u_keep = model.displacement()

@@ -44,6 +44,7 @@ from mpi4py import MPI
 
 from . import compat
 from .errors import InputError
+from .form_compiler import compile_form
 from fenics_face.forms import internal_energy
 
 #: Displacement degrees a model can have.
@@ -158,9 +159,9 @@ class FleshModel:
 
         forms = flesh_forms(self.mesh, self.V, self.W, self.u, self.mu, self.lam,
                             quadrature_degree=QUADRATURE_DEGREE[self.degree])
-        self.energy_form = compat.compile_form(forms.energy)
-        self.residual_form = compat.compile_form(forms.residual)
-        self.tangent_form = compat.compile_form(forms.tangent)
+        self.energy_form = compile_form(forms.energy)
+        self.residual_form = compile_form(forms.residual)
+        self.tangent_form = compile_form(forms.tangent)
         self._sensitivity_exprs = (forms.dR_dmu, forms.dR_dlam)
         self._sensitivity = None    # compiled on first use: a scene without material optimization never needs them
         self._K = None              # the full tangent's matrix, made on first use
@@ -295,7 +296,7 @@ class FleshModel:
         dofs, all tets in input order (a product with a per-tet vector is this rank's
         part of dR/dp . d; the transpose products of the ranks add up)."""
         if self._sensitivity is None:
-            forms = tuple(compat.compile_form(e) for e in self._sensitivity_exprs)
+            forms = tuple(compile_form(e) for e in self._sensitivity_exprs)
             self._sensitivity = tuple((f, compat.create_petsc_matrix(f)) for f in forms)
         out = []
         for form, mat in self._sensitivity:

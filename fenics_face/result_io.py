@@ -18,6 +18,7 @@ import numpy as np
 from . import compat
 from .atomic_io import atomic_directory_files, atomic_path
 from .errors import InputError
+from .xdmf_output import write_xdmf_functions
 
 
 #: node coordinates of the same mesh built twice may differ in the last bits (the skull
@@ -110,18 +111,15 @@ def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray |
 
 def write_result_xdmf(folder: Path, model, result) -> None:
     """result.xdmf/.h5: u per target (m), mu and lambda (Pa), control nodes (0/1 per target)."""
-    import dolfinx.fem
-
     functions = []
     W1 = compat.scalar_p1_space(model.mesh)
     scalar_dof_of_node = compat.original_node_to_block(model.mesh, W1, model.num_nodes)
     for name, o in result.targets.items():
-        u = dolfinx.fem.Function(model.V)
-        u.name = f"displacement_{name}_m" if model.degree == 1 else f"displacement_P{model.degree}_{name}_m"
+        u = compat.function(model.V, f"displacement_{name}_m" if model.degree == 1
+                            else f"displacement_P{model.degree}_{name}_m")
         compat.function_array(u)[:] = o.u
         functions.append(u)
-        c = dolfinx.fem.Function(W1)
-        c.name = f"control_nodes_{name}"
+        c = compat.function(W1, f"control_nodes_{name}")
         flags = np.zeros(model.num_nodes)
         flags[o.control_nodes] = 1.0
         compat.function_array(c)[scalar_dof_of_node] = flags
@@ -129,4 +127,4 @@ def write_result_xdmf(folder: Path, model, result) -> None:
     model.set_material(result.material)
     functions += [model.mu, model.lam]
     with atomic_directory_files(folder) as tmp:
-        compat.write_xdmf_functions(tmp / "result.xdmf", model.mesh, functions)
+        write_xdmf_functions(tmp / "result.xdmf", model.mesh, functions)

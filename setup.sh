@@ -2,7 +2,9 @@
 # fenics-face set-up, then run the demo or the tests.
 #
 #   bash setup.sh demo   # set up, then: python demos/smile.py
-#   bash setup.sh test   # set up, then: pytest
+#   bash setup.sh test   # set up, then: pytest, and the model and solver tests again under
+#                        # mpirun -n 2 (MPI_TESTS below; skipped when mpirun is missing)
+#   bash setup.sh test ARGS   # set up, then: pytest ARGS (serial only)
 #   bash setup.sh        # set up only
 #
 # Set-up is idempotent: it installs only what is missing.
@@ -45,9 +47,32 @@ if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, skfem, 
 fi
 .venv/bin/python -c "import dolfinx; assert dolfinx.__version__.startswith('0.5'), dolfinx.__version__"
 
+# The model and solver tests, written for any number of ranks (DOLFINx's CI runs its tests
+# the same way).
+MPI_TESTS="tests/test_flesh_model.py tests/test_distributed.py tests/test_newton_stall.py"
+
+mpi_tests() {
+  local mpirun opts
+  mpirun=$(command -v mpirun || true)
+  if [ -z "$mpirun" ]; then echo "setup: mpirun not found; the MPI tests are skipped"; return 0; fi
+  opts="-n 2"
+  if "$mpirun" --version 2>&1 | grep -q "Open MPI"; then
+    opts="$opts --oversubscribe"                       # CI machines may have fewer slots than ranks
+    if [ "$(id -u)" -eq 0 ]; then opts="$opts --allow-run-as-root"; fi   # containers run as root
+  fi
+  echo "setup: mpirun $opts pytest $MPI_TESTS"
+  # one thread per rank; Docker's restricted ptrace breaks Open MPI's shared-memory single
+  # copy; a rank left waiting in a collective ends at the timeout instead of hanging CI
+  OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 OMPI_MCA_btl_vader_single_copy_mechanism=none \
+    timeout 900 "$mpirun" $opts .venv/bin/python -m pytest -q -p no:cacheprovider $MPI_TESTS
+}
+
 case "${1:-}" in
   demo) shift; exec .venv/bin/python demos/smile.py "$@" ;;
-  test) shift; exec .venv/bin/python -m pytest -q "$@" ;;
+  test) shift
+    if [ $# -gt 0 ]; then exec .venv/bin/python -m pytest -q "$@"; fi
+    .venv/bin/python -m pytest -q
+    mpi_tests ;;
   "") echo "setup: done" ;;
   *) echo "usage: bash setup.sh [demo|test] [args...]" >&2; exit 2 ;;
 esac

@@ -2,7 +2,8 @@
 
 Box 2 x 2 x 1 cm, bottom clamped, E = 60 kPa, nu = 0.4. A converging solve must be
 untouched by the option; a solve far outside Newton's basin must stop as soon as its
-residual fails to halve over the window, with NewtonStalled and its history."""
+residual fails to halve over the window, with NewtonStalled and its history. Runs on one
+rank or many (CI also runs it under mpirun -n 2)."""
 from __future__ import annotations
 
 import numpy as np
@@ -30,13 +31,16 @@ def test_a_converging_solve_is_unchanged_by_the_stall_window(box):
     plain = solver.solve(f)
     watched = solver.solve(f, stall_window=2)
     assert watched.iterations == plain.iterations >= 2
-    np.testing.assert_array_equal(watched.u, plain.u)
+    if model.comm.size == 1:
+        np.testing.assert_array_equal(watched.u, plain.u)
+    else:   # distributed MUMPS does not repeat its sums in the same order: equal to round-off
+        np.testing.assert_allclose(watched.u, plain.u, rtol=0, atol=1e-12 * np.abs(plain.u).max())
 
 
 def test_a_solve_out_of_its_basin_gives_up_at_the_window(box):
     model, solver, _, centre = box
     f = np.zeros(model.num_dofs)
-    f[model.node_dofs([centre])[2]] = -100.0   # N into the block at one node: crushes its tets
+    f[model.node_dofs([centre])[2::3]] = -100.0   # N into the block at one node: crushes its tets
     window = 3
     with pytest.raises(NewtonStalled) as info:
         solver.solve(f, stall_window=window, max_iterations=50)

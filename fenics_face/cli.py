@@ -111,6 +111,8 @@ def _read_tet_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cmd_solve(args) -> int:
+    """One equilibrium of a tet mesh file; under mpirun, on the mesh distributed over the
+    ranks (rank 0 prints and writes)."""
     import meshio
 
     from .atomic_io import atomic_path
@@ -133,8 +135,11 @@ def cmd_solve(args) -> int:
     result = QuasiStaticSolver(model, fixed).solve(model.to_dofs(forces), rtol=args.rtol,
                                                    max_iterations=args.max_iterations)
     u = model.to_nodal(result.u)
-    print(f"converged in {result.iterations} Newton iterations, residual {result.residual_history[-1]:.3e} N, "
-          f"{result.wall_seconds:.2f} s")
+    if model.comm.rank != 0:
+        return 0
+    ranks = f" on {model.comm.size} ranks" if model.comm.size > 1 else ""
+    print(f"converged in {result.iterations} Newton iterations{ranks}, residual "
+          f"{result.residual_history[-1]:.3e} N, {result.wall_seconds:.2f} s")
     print(f"largest displacement: {1e3 * np.linalg.norm(u, axis=1).max():.4f} mm")
     if args.out:
         out = Path(args.out)

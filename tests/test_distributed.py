@@ -164,3 +164,32 @@ def test_input_errors_are_raised_on_every_rank(pair):
         bad[:] = np.nan                       # one rank's part only: every rank must refuse it
     with pytest.raises(InputError, match="NaN"):
         solver.solve(bad)
+
+
+def test_cli_solve_runs_distributed(tmp_path_factory):
+    """`fenics-face solve` on every rank: rank 0 writes the vertex displacements, which are
+    the one-rank solution's."""
+    import meshio
+
+    from fenics_face.cli import main
+
+    prob = slab_problem()
+    folder = COMM.bcast(str(tmp_path_factory.mktemp("solve")) if COMM.rank == 0 else None)
+    mesh, out = f"{folder}/slab.vtu", f"{folder}/u.vtu"
+    if COMM.rank == 0:
+        meshio.write(mesh, meshio.Mesh(prob["points"], [("tetra", prob["tets"])]))
+    COMM.Barrier()
+    top_centre = [0.02, 0.02, EXTENT[1][2]]
+    force = [0.3, 0.2, -1.0]
+    assert main(["solve", mesh, "--fix-below", "z", "0.0", "--force", *map(str, top_centre + force),
+                 "--degree", "2", "--out", out]) == 0
+    COMM.Barrier()
+    u = meshio.read(out).point_data["displacement_m"]
+    model = FleshModel(prob["points"], prob["tets"], Material.uniform(len(prob["tets"]), 6e4, 0.4),
+                       degree=2, comm=MPI.COMM_SELF)
+    forces = np.zeros_like(prob["points"])
+    forces[np.argmin(np.linalg.norm(prob["points"] - top_centre, axis=1))] = force
+    res = QuasiStaticSolver(model, prob["fixed"]).solve(model.to_dofs(forces))
+    expected = model.to_nodal(res.u)
+    assert np.abs(expected).max() > 1e-4
+    assert np.abs(u - expected).max() <= TOLERANCE * np.abs(expected).max()

@@ -64,7 +64,7 @@ mpi_tests() {
   # one thread per rank; Docker's restricted ptrace breaks Open MPI's shared-memory single
   # copy; a rank left waiting in a collective ends at the timeout instead of hanging CI
   OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 OMPI_MCA_btl_vader_single_copy_mechanism=none \
-    timeout 900 "$mpirun" $opts .venv/bin/python -m pytest -q -p no:cacheprovider $MPI_TESTS
+    timeout 900 "$mpirun" $opts .venv/bin/python -m pytest -q -p no:cacheprovider --color=no $MPI_TESTS
 }
 
 case "${1:-}" in

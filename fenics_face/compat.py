@@ -24,9 +24,6 @@ import dolfinx.fem.petsc
 import dolfinx.geometry
 import dolfinx.mesh
 
-DOLFINX_VERSION = dolfinx.__version__
-
-
 def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.mesh.Mesh:
     """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4).
 
@@ -203,10 +200,6 @@ def basis_values(V, reference_points: np.ndarray) -> np.ndarray:
 def constant(mesh, value):
     """A dolfinx Constant (scalar or vector) on ``mesh``, updatable through ``.value``."""
     return dolfinx.fem.Constant(mesh, np.asarray(value, dtype=PETSc.ScalarType))
-
-
-def set_constant(c, value) -> None:
-    c.value = np.asarray(value, dtype=PETSc.ScalarType)
 
 
 def compile_form(expr, extra_cflags=()):

@@ -102,8 +102,10 @@ def test_the_mesh_is_split_when_run_on_several_ranks(pair):
 
 
 def test_forward_solve_agrees(pair):
-    _, (dist, _, res_d, _), (serial, _, res_s, _) = pair
+    prob, (dist, solver, res_d, _), (serial, _, res_s, _) = pair
     assert res_d.iterations == res_s.iterations >= 3              # nonlinear, the same path
+    assert np.all(res_d.u[solver.constrained_dofs] == 0.0)
+    assert np.all(dist.to_nodal(res_d.u)[prob["fixed"]] == 0.0)
     assert np.abs(res_s.u).max() > 1e-4
     assert _rel(res_d.u, _serial_dofs(dist, serial, res_s.u)) <= TOLERANCE
     assert _rel(dist.to_nodal(res_d.u), serial.to_nodal(res_s.u)) <= TOLERANCE

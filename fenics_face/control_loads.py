@@ -23,6 +23,7 @@ import ufl
 from scipy.spatial import cKDTree
 
 from . import compat
+from .form_compiler import compile_form
 from .errors import InputError
 from fenics_face.forms.control import load_form, wendland_c2
 
@@ -55,7 +56,7 @@ class ControlLoads:
             v, db = ufl.TestFunction(V), ufl.TrialFunction(V)
             dx = ufl.dx(domain=self.model.mesh, metadata={"quadrature_degree": 2 * self.model.degree})
             form = ufl.derivative(load_form(self.model.u, b, dx, v), b, db)
-            self._mass = compat.assemble_scipy_matrix(compat.compile_form(form))
+            self._mass = compat.assemble_scipy_matrix(compile_form(form))
             ones_x = np.zeros(self.model.num_dofs)
             ones_x[0::3] = 1.0
             self._lumped = (self._mass @ ones_x)[0::3]

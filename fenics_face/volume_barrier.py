@@ -18,6 +18,7 @@ import scipy.sparse
 import ufl
 
 from . import compat
+from .form_compiler import compile_form
 from .errors import InputError
 from .tet_geometry import volume_ratios
 from fenics_face.forms.control import volume_barrier
@@ -42,10 +43,10 @@ class VolumeBarrier:
         q, du = ufl.TestFunction(W), ufl.TrialFunction(model.V)
         dx = ufl.dx(domain=model.mesh, metadata={"quadrature_degree": 2 * (model.degree - 1)})
         density = volume_barrier(model.u, self.j_active, self.j_floor) * q * dx
-        self._residual_form = compat.compile_form(density)
-        self._jacobian_form = compat.compile_form(ufl.derivative(density, model.u, du))
-        volumes = compat.assemble_vector_array(compat.compile_form(q * ufl.dx(domain=model.mesh)))
-        self._scale = self.weight / volumes[model.tet_to_dg0]      # per input tet
+        self._residual_form = compile_form(density)
+        self._jacobian_form = compile_form(ufl.derivative(density, model.u, du))
+        volumes = compat.assemble_vector_array(compile_form(q * ufl.dx(domain=model.mesh)))
+        self._scale = self.weight / volumes[model.dg0_of_tet]      # per input tet
         self.rows = np.zeros(0, dtype=np.int64)                    # input tets with a row
 
     def volume_ratios(self, u: np.ndarray) -> np.ndarray:
@@ -74,7 +75,7 @@ class VolumeBarrier:
         if not self.size:
             return np.zeros(0)
         self.model.set_displacement(u)
-        r = compat.assemble_vector_array(self._residual_form)[self.model.tet_to_dg0]
+        r = compat.assemble_vector_array(self._residual_form)[self.model.dg0_of_tet]
         return (self._scale * r)[self.rows]
 
     def jacobian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
@@ -83,5 +84,5 @@ class VolumeBarrier:
             return scipy.sparse.csr_matrix((0, self.model.num_dofs))
         self.model.set_displacement(u)
         A = compat.assemble_scipy_matrix(self._jacobian_form)
-        dg0 = self.model.tet_to_dg0[self.rows]
+        dg0 = self.model.dg0_of_tet[self.rows]
         return (scipy.sparse.diags(self._scale[self.rows]) @ A[dg0]).tocsr()

@@ -35,7 +35,7 @@ def test_shell_patch_and_target():
 
 def test_shell_meshes_quickly_with_few_tets(shell):
     v, t, mesh, seconds = shell
-    assert seconds < 5.0
+    assert seconds < 10.0   # on a shared 2-core machine; about 3 s when it is quiet
     assert 100 <= len(mesh.tets) <= 5000
     assert mesh.points.shape[1] == 3 and mesh.tets.dtype == np.int64
     assert len(np.unique(mesh.tets)) == len(mesh.points)  # no unused nodes
@@ -47,20 +47,67 @@ def test_mesh_size_scales_the_mesh(shell):
     assert len(fine.tets) > 1.8 * len(coarse.tets)
 
 
+def exact_distance(points, v, t):
+    """Distance (m) from each point to the triangle surface (v, t), by brute force over all triangles."""
+    from fenics_face.surface_distance import closest_point_on_triangles
+
+    best = np.full(len(points), np.inf)
+    for tri in t:
+        a, b, c = (np.broadcast_to(v[k], points.shape) for k in tri)
+        q = closest_point_on_triangles(points, a, b, c)
+        best = np.minimum(best, np.linalg.norm(points - q, axis=1))
+    return best
+
+
+def boundary_nodes(mesh):
+    from fenics_face.flesh_mesh import boundary_faces
+
+    on = np.zeros(len(mesh.points), dtype=bool)
+    on[boundary_faces(mesh.tets).ravel()] = True
+    return on
+
+
+def chordal_error(v, t, radius):
+    """Largest gap (m) between a triangulated sphere and the sphere: e^2 / (8 R) for the longest edge e."""
+    e = np.concatenate([v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 1]], v[t[:, 0]] - v[t[:, 2]]])
+    return float(np.linalg.norm(e, axis=1).max()) ** 2 / (8.0 * radius)
+
+
 def test_quality_no_inverted_tets(shell):
-    _, _, mesh, _ = shell
+    v, _, mesh, _ = shell
     vol = tet_volumes(mesh.points, mesh.tets)
     assert np.all(vol > 0)  # positively oriented, none degenerate
     q = tet_quality(mesh.points, mesh.tets)
     assert q["num_inverted"] == 0 and mesh.quality["num_inverted"] == 0
-    # A smooth shell meshed by gmsh's Delaunay + optimizer: well-shaped tets; 10 deg leaves
-    # margin over the ~20 deg seen, and catches slivers (which go to ~0 deg).
-    assert q["min_dihedral_deg"] > 10.0
-    assert q["min_radius_ratio"] > 0.1
+    # the quality bars of every shipped scene
+    assert q["min_dihedral_deg"] >= 5.0 and q["min_radius_ratio"] >= 0.1 and q["meets_quality_bars"]
     assert mesh.quality["min_volume_m3"] == pytest.approx(vol.min())
-    # volume of the layer: spherical shell sector between R - T and R
-    cap = 2 * np.pi * (1 - np.cos(np.radians(35)))
-    assert vol.sum() == pytest.approx(cap * (R ** 3 - (R - T) ** 3) / 3, rel=0.05)
+    hist = mesh.quality["histogram"]
+    assert sum(hist["min_dihedral_deg"]["counts"]) == sum(hist["radius_ratio"]["counts"]) == len(mesh.tets)
+    assert hist["min_dihedral_deg"]["counts"][0] == 0 and hist["radius_ratio"]["counts"][0] == 0
+    # volume of the layer: points behind the cap (or within the skin margin in front of it) no
+    # farther than T from it, and beyond the rim only within the rim margin of the rim wall
+    # (fenics_face.flesh_region), integrated over the meridian half-plane (weight 2 pi rho)
+    m_rim, m_skin = 0.5 * H, 0.5 * mesh.settings["grid_spacing_m"]
+    alpha, step = np.radians(35.0), 5e-5
+    rho, z = np.meshgrid(np.arange(step / 2, R + H, step), np.arange(0.0, R + H, step), indexing="ij")
+    r, theta = np.hypot(rho, z), np.arctan2(rho, z)
+    on_cap = theta <= alpha
+    rim = np.array([R * np.sin(alpha), R * np.cos(alpha)])        # the rim circle, in the half-plane
+    rel = np.stack([rho - rim[0], z - rim[1]], axis=-1)
+    n_rim = rim / R                                                 # the cap's normal at the rim
+    along = rel @ n_rim
+    lateral = np.abs(rel @ np.array([n_rim[1], -n_rim[0]]))
+    d = np.where(on_cap, np.abs(r - R), np.hypot(along, lateral))
+    behind = np.where(on_cap, r < R, along < 0)
+    inside = (behind | (d <= m_skin)) & (d <= T) & (on_cap | (lateral <= m_rim))
+    region = float(np.sum(2 * np.pi * rho[inside]) * step * step)
+    sector = 2 * np.pi * (1 - np.cos(alpha)) * (R ** 3 - (R - T) ** 3) / 3
+    # the tets hold at least the shell sector under the skin; the margins, narrower than a tet,
+    # are followed only in part (the tet faces cut the region's rim edges); and the tets' outer
+    # faces, chords of ~H on radius R, bulge out of it by no more than their chordal error
+    chord = H ** 2 / (8 * R)
+    assert sector <= vol.sum() <= region + 2 * np.pi * (1 - np.cos(alpha)) * R ** 2 * chord
 
 
 def test_quality_detects_an_inverted_tet():
@@ -69,26 +116,35 @@ def test_quality_detects_an_inverted_tet():
     assert tet_quality(p, np.array([[0, 2, 1, 3]]))["num_inverted"] == 1
     assert tet_quality(p, np.array([[0, 1, 2, 3]]))["min_dihedral_deg"] == pytest.approx(
         np.degrees(np.arccos(1 / np.sqrt(3))))
+    sliver = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.01]])
+    qs = tet_quality(sliver, np.array([[0, 1, 2, 3]]))
+    assert qs["min_dihedral_deg"] < 5.0 and qs["min_radius_ratio"] < 0.1 and not qs["meets_quality_bars"]
 
 
-def test_skin_lies_in_the_tets_and_skull_is_the_inner_layer(shell):
-    v, _, mesh, _ = shell
+def test_skin_lies_in_the_tets_and_skull_is_the_offset(shell):
+    v, t, mesh, _ = shell
     assert distance_outside(mesh.points, mesh.tets, v).max() < 1e-3
+    d = exact_distance(mesh.points, v, t)
+    # skull nodes are exactly at the thickness from the skin (put there by the mesher) ...
+    assert np.all(np.abs(d[mesh.skull_nodes] - T) < 1e-12)
+    # ... and they are exactly the boundary nodes at that distance: the layer closest to the skull
+    assert np.array_equal(mesh.skull_nodes, boundary_nodes(mesh) & (np.abs(d - T) < 1e-12))
     r = np.linalg.norm(mesh.points, axis=1)
-    # skull nodes lie on the inner sphere (R - T, up to the envelope's chordal error) ...
-    assert np.all(np.abs(r[mesh.skull_nodes] - (R - T)) < 5e-4)
-    # ... and they are exactly the layer of nodes closest to the skull
-    assert np.array_equal(mesh.skull_nodes, r < R - T + 5e-4)
-    assert np.all(np.abs(r[mesh.skin_side_nodes] - R) < 5e-4)
+    cap = mesh.points[:, 2] / np.maximum(r, 1e-300) >= np.cos(np.radians(35.0))
+    assert np.all(np.abs(r[mesh.skull_nodes & cap] - (R - T)) < chordal_error(v, t, R) + 1e-9)
+    # skin-side nodes lie within one grid spacing of the skin
+    assert mesh.skin_side_nodes.sum() > 0.5 * mesh.skull_nodes.sum()
+    assert np.all(d[mesh.skin_side_nodes] <= mesh.settings["grid_spacing_m"] + 1e-12)
 
 
-def test_distance_outside_measures_outside_points(shell):
-    _, _, mesh, _ = shell
-    q = np.array([[0, 0, R - T / 2], [0, 0, R + 0.003], [0, 0, R - T - 0.002]])
-    d = distance_outside(mesh.points, mesh.tets, q)
+def test_distance_outside_measures_outside_points(box_mesh):
+    points, tets = box_mesh   # the 2 x 2 x 1 cm box
+    q = np.array([[0.01, 0.01, 0.005], [0.01, 0.01, 0.013], [0.01, -0.002, 0.005], [0.023, 0.024, 0.005]])
+    d = distance_outside(points, tets, q)
     assert d[0] == 0.0
-    assert d[1] == pytest.approx(0.003, abs=2e-4)
-    assert d[2] == pytest.approx(0.002, abs=2e-4)
+    assert d[1] == pytest.approx(0.003, abs=1e-12)
+    assert d[2] == pytest.approx(0.002, abs=1e-12)
+    assert d[3] == pytest.approx(0.005, abs=1e-12)
 
 
 def test_node_classes_default(shell):
@@ -190,10 +246,10 @@ def test_nan_vertices():
     assert "NaN" in _err(v, t)
 
 
-def test_thickness_that_folds_the_offset_surface():
+def test_thickness_larger_than_the_patch():
     v, t = shell_patch(radius=R, n=6)
     problem = _err(v, t, thickness=0.95 * R, mesh_size=H)
-    assert "thickness 76.0 mm folds the offset (skull) surface" in problem
+    assert "thickness 76.0 mm is larger than the patch allows" in problem
 
 
 @pytest.mark.parametrize("kw, text", [
@@ -206,11 +262,6 @@ def test_thickness_that_folds_the_offset_surface():
 def test_bad_sizes(kw, text):
     v, t = shell_patch(n=4)
     assert text in _err(v, t, **kw)
-
-
-def test_skull_surface_not_supported_yet():
-    v, t = shell_patch(n=4)
-    assert "not supported yet" in _err(v, t, skull=(v, t))
 
 
 def test_self_intersection_detector():

@@ -1,8 +1,8 @@
 """The ``fenics-face`` command line.
 
     fenics-face solve MESH ...                           one quasi-static solve on a tet mesh
-    fenics-face mesh SCENE.toml --out DIR                the flesh mesh of a scene (mesh.json/.xdmf/.png),
-                                                         its Table 1 counts
+    fenics-face mesh SCENE.toml --out DIR                the flesh mesh of a scene, made anew (mesh.json/
+                                                         .xdmf/.png, flesh.npz), its Table 1 counts
     fenics-face optimize SCENE.toml --out DIR            the paper's optimization (the steps of
                                                          demos/smile.py): Table 1 row, error maps,
                                                          error_vs_time.csv, result.npz/.xdmf
@@ -258,9 +258,11 @@ def build_parser() -> argparse.ArgumentParser:
     from .mesh_report import add_mesh_arguments
 
     p = sub.add_parser("mesh", help="build the flesh mesh of a scene, print its Table 1 counts",
-                       description="Tetrahedralize the flesh under a scene's skin (gmsh), classify the nodes, "
-                                   "write DIR/mesh.json (counts, quality), mesh.xdmf/.h5 and mesh.png, and "
-                                   "print the Table 1 counts.")
+                       description="Tetrahedralize the flesh under a scene's skin anew (gmsh; the stored meshes "
+                                   "of [flesh] meshes are not used, but compared with), classify the nodes, "
+                                   "write DIR/mesh.json (counts, quality and its histogram), mesh.xdmf/.h5, "
+                                   "mesh.png and flesh.npz (the mesh in the stored format), and print the "
+                                   "Table 1 counts.")
     add_mesh_arguments(p)
     p.set_defaults(func=cmd_mesh)
 

@@ -50,7 +50,7 @@ from .flesh_region import flesh_field
 from .isosurface import zero_level_surface
 from .surface_distance import SurfaceDistance, closest_point_on_triangles
 from .tet_quality import (MIN_DIHEDRAL_DEG, MIN_RADIUS_RATIO, improve_quality, quality_histogram, tet_measures,
-                          tet_quality, tet_volumes)
+                          tet_quality, tet_score, tet_volumes)
 
 __all__ = [
     "FleshMesh",
@@ -259,15 +259,27 @@ def _crossing_depth(v, t, pairs):
 
 
 def _check_no_crossing(v, t, source, what, contact_depth=0.0):
-    """A surface that crosses itself is refused, unless every crossing is a contact, no deeper than
-    ``contact_depth`` (m): the ICT lips, pressed together, overlap by 0.14 mm. Returns the number
-    of contact pairs and their largest depth (m)."""
+    """A surface that crosses itself is refused, unless every crossing is a contact: two sheets facing
+    each other (normals more than 120 deg apart) that overlap by no more than ``contact_depth`` (m),
+    as the ICT lips, pressed together, do by 0.14 mm. Returns the number of contact pairs and their
+    largest depth (m)."""
     bad = self_intersections(v, t)
     if not len(bad):
         return 0, 0.0
     depth = _crossing_depth(v, t, bad)
+    P = v[t]
+    fn = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    facing = np.einsum("ij,ij->i", fn[bad[:, 0]], fn[bad[:, 1]]) < -0.5      # two sheets pressed together
+    depth = np.where(facing, depth, np.inf)
     if depth.max() > contact_depth:
         k = int(np.argmax(depth))
+        if not np.isfinite(depth[k]):
+            c = v[t[bad[k]]].mean(axis=(0, 1)) * 100.0
+            raise InputError(source, (
+                f"the {what} intersects itself ({len(bad)} crossing triangle pairs, {np.count_nonzero(~facing)} "
+                f"of them passing through each other rather than pressed together, e.g. triangles {bad[k, 0]} "
+                f"and {bad[k, 1]} near ({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) cm)"))
         c = v[t[bad[k]]].mean(axis=(0, 1)) * 100.0
         raise InputError(source, (
             f"the {what} intersects itself ({len(bad)} crossing triangle pairs, up to {depth.max() * 1000:.2f} mm "
@@ -501,6 +513,23 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
         return out
 
     points, moved = improve_quality(points, tets, np.ones(len(points), dtype=bool), project=project_some)
+    points, tets, on_skull, skin_side, peeled2 = _peel_boundary_slivers(points, tets, on_skull, skin_side)
+    peeled += peeled2
+    bad = tet_score(points, tets) < 1.0
+    if bad.any():
+        # last resort: a sliver pressed flat onto the skull by its four skull nodes cannot be mended
+        # along the skull; its skull nodes leave the skull (they become flesh nodes next to it)
+        released = np.zeros(len(points), dtype=bool)
+        released[np.unique(tets[bad])] = True
+        released &= on_skull
+        on_skull = on_skull & ~released
+        points, moved2 = improve_quality(points, tets, np.ones(len(points), dtype=bool), project=project_some)
+        moved += moved2
+        points, tets, on_skull, skin_side, peeled2 = _peel_boundary_slivers(points, tets, on_skull, skin_side)
+        peeled += peeled2
+        released_n = int(np.count_nonzero(released))
+    else:
+        released_n = 0
     vol = tet_volumes(points, tets)
     scale = mesh_size ** 3
     if np.any(vol <= 1e-9 * scale):
@@ -510,6 +539,7 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
     q["histogram"] = quality_histogram(points, tets)
     q["peeled_boundary_slivers"] = int(peeled)
     q["nodes_moved_for_quality"] = int(moved)
+    q["skull_nodes_released_for_quality"] = released_n
     settings = {"mesher": MESHER_VERSION, "mesh_size_m": mesh_size,
                 "thickness_m": thickness, "grid_spacing_m": spacing, "skull": skull is not None,
                 "skin_contact_pairs": contacts[0], "skin_contact_depth_m": contacts[1],

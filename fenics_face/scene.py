@@ -11,11 +11,15 @@ paths are relative to the TOML file's folder; all lengths SI)::
     [targets]                     # name -> npz key (skin.file) or OBJ path (skin.obj)
     Smile = "smile"
     [flesh]
-    thickness_m = 0.015
-    mesh_size_m = 0.0054          # gives the Table-1 size on the ICT patch
+    thickness_m = 0.015           # no skull surface: the skull is the skin's inward offset by this
+    mesh_size_m = 0.0048          # gives the Table-1 size on the ICT patch
     degree = 1                    # displacement: 1 (P1) or 2 (P2 on the same tets, against
                                   # locking at nu -> 0.5; slower: fenics_face.displacement_degree)
-    # skull = "skull.obj"         # not supported yet (an error says so)
+    # skull = "skull.obj"         # or .npz (vertices, triangles), in [skin] units, normals towards
+                                  # the skin: the flesh is the region between it and the skin
+    meshes = ["flesh_4.8mm.npz"]  # stored meshes (fenics_face.shipped_mesh): the one made at the
+                                  # scene's mesh size is used instead of meshing (same on every machine)
+    max_tets = 1000000            # a mesh size asking for more tets is refused
     [nodes]
     fixed = "skull_layer"
     control = "all"               # or "skin_side" with control_distance_m
@@ -65,12 +69,12 @@ import numpy as np
 from .displacement_degree import check_degree
 from .errors import InputError
 from .optimize import OptimizationSettings
-from .flesh_mesh import (FleshMesh, build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,
-                         optimized_tets)
+from .flesh_mesh import (DEFAULT_MAX_TETS, FleshMesh, build_flesh_mesh, classify_nodes, distance_outside,
+                         moving_vertices, optimized_tets)
 from .obj_io import read_obj, triangulate
 
 __all__ = ["Scene", "SceneMesh", "ColliderSpec", "PlaybackSpec", "load_scene", "build_scene_mesh",
-           "scene_from_arrays", "DEFAULTS"]
+           "flesh_mesh_of", "read_surface", "scene_from_arrays", "DEFAULTS"]
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
@@ -88,8 +92,8 @@ def _optimization_spec() -> dict:
 
 # section -> key -> (type, default); type "float" accepts TOML ints too; None default = required/optional
 DEFAULTS = {
-    "flesh": {"thickness_m": ("float", 0.015), "mesh_size_m": ("float", 0.0054), "skull": ("str", None),
-              "degree": ("int", 1)},
+    "flesh": {"thickness_m": ("float", 0.015), "mesh_size_m": ("float", 0.0048), "skull": ("str", None),
+              "degree": ("int", 1), "meshes": ("str_list", ()), "max_tets": ("int", DEFAULT_MAX_TETS)},
     "nodes": {
         "fixed": ("str", "skull_layer"),
         "control": ("str", "all"),
@@ -150,8 +154,11 @@ class Scene:
     skin_triangles: np.ndarray  # (m, 3) int64
     targets: dict  # name -> (n, 3) m, same vertex order as skin_vertices
     thickness: float = 0.015
-    mesh_size: float = 0.0054
-    skull: Path | None = None
+    mesh_size: float = 0.0048
+    skull: Path | None = None      # the skull surface's file ([flesh] skull), if any
+    skull_surface: tuple | None = None   # (vertices (k, 3) m, triangles (l, 3) int64) of that file
+    meshes: tuple = ()             # stored flesh meshes ([flesh] meshes, fenics_face.shipped_mesh)
+    max_tets: int = DEFAULT_MAX_TETS
     degree: int = 1                # displacement degree: 1 (P1) or 2 (P2)
     fixed_rule: str = "skull_layer"
     control_rule: str = "all"
@@ -184,6 +191,7 @@ class SceneMesh:
     skin_outside_m: np.ndarray  # (n,) distance of each skin vertex outside the tets (0 inside), m
     counts: dict
     mesh_time_s: float
+    stored: Path | None = None  # the stored mesh used (None: meshed now)
 
 
 # ----------------------------------------------------------------------------- validation helpers
@@ -207,6 +215,10 @@ def _typed(path, section, key, value, kind):
         if isinstance(value, bool) or not isinstance(value, int):
             raise InputError(src, f"must be an integer, got {type(value).__name__} {value!r}")
         return value
+    if kind == "str_list":
+        if not isinstance(value, list) or not all(isinstance(x, str) for x in value):
+            raise InputError(src, f"must be a list of strings, got {value!r}")
+        return tuple(value)
     if kind == "int_table":   # a TOML table of name = integer
         if not isinstance(value, dict):
             raise InputError(src, f"must be a table of name = integer, got {type(value).__name__} {value!r}")
@@ -415,8 +427,35 @@ def _load_playback(path, doc, targets) -> PlaybackSpec | None:
 # ----------------------------------------------------------------------------- loading
 
 
-def load_scene(path) -> Scene:
-    """Read and validate a scene TOML. Raises ``InputError`` naming file, section and key."""
+def read_surface(path: Path, scale: float, where: str) -> tuple:
+    """(vertices m, triangles int64) of a surface file: OBJ/OBJ.gz (quads fan-triangulated) or
+    .npz with ``vertices`` and ``triangles``; ``scale``: metres per file unit."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in ("vertices", "triangles") if k in z.files}
+        except Exception as exc:
+            raise InputError(where, f"cannot read npz {path}: {exc}") from None
+        for k in ("vertices", "triangles"):
+            if k not in arrays:
+                raise InputError(where, f"{path} has no array {k!r}")
+        v, tris = arrays["vertices"], np.asarray(arrays["triangles"])
+    else:
+        v, polys = read_obj(path)
+        tris = triangulate(polys)
+    v = _check_array(f"{path}: vertices", v) * scale
+    if tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer) or len(tris) == 0:
+        raise InputError(f"{path}: triangles", f"must be a non-empty (m, 3) integer array, got {tris.shape} {tris.dtype}")
+    tris = tris.astype(np.int64)
+    if tris.min() < 0 or tris.max() >= len(v):
+        raise InputError(f"{path}: triangles", f"indices must lie in [0, {len(v) - 1}]")
+    return v, tris
+
+
+def load_scene(path, *, stored_meshes: bool = True) -> Scene:
+    """Read and validate a scene TOML. Raises ``InputError`` naming file, section and key.
+    ``stored_meshes=False`` leaves ``[flesh] meshes`` out (to make them anew)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "scene file not found")
@@ -504,9 +543,13 @@ def load_scene(path) -> Scene:
     _positive(path, "flesh", "thickness_m", fl["thickness_m"])
     _positive(path, "flesh", "mesh_size_m", fl["mesh_size_m"])
     degree = check_degree(fl["degree"], _where(path, "flesh", "degree"))
-    skull = None
+    skull = skull_surface = None
     if fl["skull"] is not None:
         skull = _resolve(path, "flesh", "skull", fl["skull"])
+        skull_surface = read_surface(skull, scale, _where(path, "flesh", "skull"))
+    meshes = tuple(_resolve(path, "flesh", "meshes", m) for m in fl["meshes"]) if stored_meshes else ()
+    if fl["max_tets"] < 1:
+        raise InputError(_where(path, "flesh", "max_tets"), f"must be >= 1, got {fl['max_tets']!r}")
     if nd["fixed"] not in ("skull_layer",):
         raise InputError(_where(path, "nodes", "fixed"), f"unknown rule {nd['fixed']!r} (known: 'skull_layer')")
     if nd["control"] not in ("all", "skin_side"):
@@ -539,7 +582,8 @@ def load_scene(path) -> Scene:
 
     return Scene(
         name=name, skin_vertices=verts, skin_triangles=tris, targets=targets,
-        thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull, degree=degree,
+        thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull, skull_surface=skull_surface,
+        meshes=meshes, max_tets=fl["max_tets"], degree=degree,
         fixed_rule=nd["fixed"], control_rule=nd["control"], control_distance=nd["control_distance_m"],
         optimized_distance=nd["optimized_distance_m"], moving_threshold=nd["moving_threshold_m"],
         skin_tolerance=nd["skin_tolerance_m"],
@@ -564,11 +608,30 @@ def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **sett
 # ----------------------------------------------------------------------------- meshing
 
 
-def build_scene_mesh(scene: Scene) -> SceneMesh:
-    """Flesh mesh + node classes + optimized region (+ a check that the skin lies in the tets)."""
-    t0 = time.perf_counter()
+def flesh_mesh_of(scene: Scene, *, remesh: bool = False) -> tuple[FleshMesh, Path | None]:
+    """The scene's flesh mesh and the stored file it came from: the stored mesh made at the scene's
+    mesh size (``[flesh] meshes``, checked against the skin and the settings), else (or with
+    ``remesh``) a new one from ``build_flesh_mesh``."""
+    from .shipped_mesh import load_flesh_mesh, select_stored_mesh
+
+    where = scene.where("flesh", "meshes")
+    if not remesh and scene.meshes:
+        chosen = select_stored_mesh(scene.meshes, scene.mesh_size, scene.thickness, scene.skull_surface is not None,
+                                    where)
+        if chosen is not None:
+            return load_flesh_mesh(chosen, scene.skin_vertices, scene.skin_triangles, scene.skull_surface), chosen
     mesh = build_flesh_mesh(scene.skin_vertices, scene.skin_triangles, thickness=scene.thickness,
-                            mesh_size=scene.mesh_size, skull=scene.skull, source=f"{scene.source}: [flesh]")
+                            mesh_size=scene.mesh_size, skull=scene.skull_surface, max_tets=scene.max_tets,
+                            source=f"{scene.source}: [flesh]",
+                            skull_source=scene.where("flesh", "skull") if scene.skull is not None else None)
+    return mesh, None
+
+
+def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
+    """Flesh mesh (stored or new, ``flesh_mesh_of``) + node classes + optimized region (+ a check
+    that the skin lies in the tets)."""
+    t0 = time.perf_counter()
+    mesh, stored = flesh_mesh_of(scene, remesh=remesh)
     classes = classify_nodes(mesh, fixed=scene.fixed_rule, control=scene.control_rule,
                              control_distance=scene.control_distance, skin_vertices=scene.skin_vertices)
     moving = moving_vertices(scene.skin_vertices, scene.targets, scene.moving_threshold)
@@ -576,10 +639,12 @@ def build_scene_mesh(scene: Scene) -> SceneMesh:
     outside = distance_outside(mesh.points, mesh.tets, scene.skin_vertices)
     bad = outside > scene.skin_tolerance
     if bad.any():
+        what = f"the stored mesh {stored}" if stored is not None else "the tet mesh"
         raise InputError(scene.where("nodes", "skin_tolerance_m"), (
-            f"{np.count_nonzero(bad)} skin vertices lie outside the tet mesh by more than "
+            f"{np.count_nonzero(bad)} skin vertices lie outside {what} by more than "
             f"{scene.skin_tolerance * 1000:.2f} mm (largest {outside.max() * 1000:.2f} mm); "
-            f"use a smaller [flesh] mesh_size_m or a larger tolerance"))
+            + ("it does not fit the scene's skin: regenerate it" if stored is not None else
+               "use a smaller [flesh] mesh_size_m or a larger tolerance")))
     elapsed = time.perf_counter() - t0
     size_cm = float(np.ptp(scene.skin_vertices[np.unique(scene.skin_triangles)], axis=0).max()) * 100.0
     counts = {
@@ -590,4 +655,4 @@ def build_scene_mesh(scene: Scene) -> SceneMesh:
         "size_cm": round(size_cm, 2),
     }
     return SceneMesh(mesh=mesh, node_classes=classes, optimized=opt, moving=moving, skin_outside_m=outside,
-                     counts=counts, mesh_time_s=elapsed)
+                     counts=counts, mesh_time_s=elapsed, stored=stored)

@@ -270,3 +270,124 @@ def test_self_intersection_detector():
     assert len(self_intersections(pts, tris)) == 1
     pts[3:, 2] += 1.0  # lift the second triangle clear of the first
     assert len(self_intersections(pts, tris)) == 0
+
+
+# ----------------------------------------------------------------------------- overhangs and skull surfaces
+
+
+def overhang_patch(rings=16, radius=0.04, height=0.015, width=0.015, bend=70.0):
+    """A disc of skin (``radius``, m) with a nose-like bump of ``height`` (a mesa, steep-sided,
+    z = height / (1 + (r / width)^6)) bent sideways by the shear x -> x + bend z^2, so that one
+    flank overhangs (faces down) as the nose base does, while the bump stays thicker than a
+    tet. The shear is a bijection of space, so the skin cannot cross itself."""
+    from scipy.spatial import Delaunay
+
+    pts = [(0.0, 0.0)]
+    for k in range(1, rings + 1):
+        for j in range(6 * k):
+            phi = 2 * np.pi * j / (6 * k)
+            pts.append((k / rings * radius * np.cos(phi), k / rings * radius * np.sin(phi)))
+    p = np.asarray(pts)
+    t = Delaunay(p).simplices.astype(np.int64)
+    z = height / (1.0 + (np.sum(p * p, axis=1) / width ** 2) ** 3)
+    v = np.c_[p[:, 0] + bend * z ** 2, p[:, 1], z]
+    fp = np.cross(np.c_[p[t[:, 1]] - p[t[:, 0]], np.zeros(len(t))], np.c_[p[t[:, 2]] - p[t[:, 0]], np.zeros(len(t))])
+    t[fp[:, 2] < 0] = t[fp[:, 2] < 0][:, [0, 2, 1]]     # wound upward in the flat disc: outward normals
+    return v, t
+
+
+def test_offset_follows_an_overhang():
+    v, t = overhang_patch()
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    assert fn[:, 2].min() < -0.3        # an overhang: part of the skin faces away from the mean normal
+    assert len(self_intersections(v, t)) == 0
+    mesh = build_flesh_mesh(v, t, thickness=T, mesh_size=0.006, source="overhang")
+    q = mesh.quality
+    assert q["meets_quality_bars"] and q["min_dihedral_deg"] >= 5.0 and q["min_radius_ratio"] >= 0.1
+    # every skin vertex embedded within the scene's default skin tolerance (2 mm)
+    assert distance_outside(mesh.points, mesh.tets, v).max() <= 0.002
+    d = exact_distance(mesh.points, v, t)
+    assert np.all(np.abs(d[mesh.skull_nodes] - T) < 1e-12)
+    assert np.array_equal(mesh.skull_nodes, boundary_nodes(mesh) & (np.abs(d - T) < 1e-12))
+    # no node deeper than the thickness: the offset does not fold through the skin
+    assert d.max() <= T + 1e-12
+
+
+def skull_cap(radius=R - T, half_angle_deg=45.0, rings=14):
+    """A skull surface under the shell: a concentric cap wider than the skin's (normals outward)."""
+    return shell_patch(radius=radius, half_angle_deg=half_angle_deg, n=rings)
+
+
+def test_explicit_skull_surface():
+    v, t = shell_patch(radius=R)
+    kv, kt = skull_cap()
+    mesh = build_flesh_mesh(v, t, skull=(kv, kt), mesh_size=H, source="shell", skull_source="skull.npz")
+    assert mesh.settings["skull"] and mesh.settings["thickness_m"] is None
+    assert mesh.quality["meets_quality_bars"]
+    assert distance_outside(mesh.points, mesh.tets, v).max() <= 0.002   # the default skin tolerance
+    dk = exact_distance(mesh.points, kv, kt)
+    # the skull-side nodes lie exactly on the given skull surface, and are all the boundary nodes there
+    assert mesh.skull_nodes.sum() > 20 and np.all(dk[mesh.skull_nodes] < 1e-12)
+    assert np.array_equal(mesh.skull_nodes, boundary_nodes(mesh) & (dk < 1e-12))
+    # the flesh lies between the skin and the skull: no node behind the skull sphere
+    r = np.linalg.norm(mesh.points, axis=1)
+    assert r.min() >= R - T - chordal_error(kv, kt, R - T) - 1e-12
+
+
+def test_skull_crossing_the_skin():
+    v, t = shell_patch(radius=R, n=8)
+    kv, kt = skull_cap(rings=8)
+    kv = kv + [0.03, 0.0, 0.0]              # moved sideways: behind the skin's pole, in front of its +x rim
+    with pytest.raises(InputError) as ei:
+        build_flesh_mesh(v, t, skull=(kv, kt), mesh_size=H, source="patch.npz", skull_source="skull.npz")
+    assert ei.value.source == "skull.npz" and "the skull crosses the skin" in ei.value.problem
+
+
+def test_skull_outside_the_skin():
+    v, t = shell_patch(radius=R, n=8)
+    kv, kt = skull_cap(radius=R + T, rings=8)   # a cap in front of the skin
+    with pytest.raises(InputError) as ei:
+        build_flesh_mesh(v, t, skull=(kv, kt), mesh_size=H, source="patch.npz", skull_source="skull.npz")
+    assert ei.value.source == "skull.npz" and "the skull lies outside the skin" in ei.value.problem
+
+
+def test_skull_wound_inward_is_outside():
+    v, t = shell_patch(radius=R, n=8)
+    kv, kt = skull_cap(rings=8)
+    with pytest.raises(InputError, match="the skull lies outside the skin"):
+        build_flesh_mesh(v, t, skull=(kv, kt[:, ::-1]), mesh_size=H, skull_source="skull.npz")
+
+
+def test_self_intersecting_skin():
+    v, t = shell_patch(radius=R, n=8)
+    v = v.copy()
+    a = int(np.argmax(v[:, 0]))           # a rim vertex, pulled across the cap to 2 mm in front of the pole:
+    v[a] = [0.0, 0.0, R + 0.002]          # its triangles dip behind the skin (sagitta 3.3 mm) and come out
+    problem = _err(v, t, thickness=T, mesh_size=H)
+    assert "the skin intersects itself" in problem and "crossing triangle pairs" in problem
+
+
+def test_too_many_tets():
+    v, t = shell_patch(radius=R, n=6)
+    problem = _err(v, t, thickness=T, mesh_size=H, max_tets=100)
+    assert "would give about" in problem and "more than the limit of 100 ([flesh] max_tets)" in problem
+
+
+def test_hole_narrower_than_the_mesh_size():
+    v, t = shell_patch(radius=R, n=8)
+    at_pole = np.flatnonzero((t == 0).any(axis=1))[0]       # one triangle at the pole missing
+    problem = _err(v, np.delete(t, at_pole, axis=0), thickness=T, mesh_size=H)
+    assert "the skin has a hole" in problem and "narrower than the mesh size 10.0 mm" in problem
+    assert "closed rim" in problem
+
+
+def test_wide_hole_goes_through_the_flesh():
+    v, t = shell_patch(radius=R, n=12)
+    polar = np.degrees(np.arccos(v[:, 2] / R))
+    keep = ~(polar[t] < 12.0).all(axis=1)                   # an opening about 3 cm across at the pole
+    mesh = build_flesh_mesh(v, t[keep], thickness=T, mesh_size=H, source="open")
+    assert mesh.quality["meets_quality_bars"]
+    # the opening's wall goes down to the skull: points under the hole's centre are outside the flesh
+    centre = np.array([[0.0, 0.0, R - 0.3 * T], [0.0, 0.0, R - 0.7 * T]])
+    assert np.all(distance_outside(mesh.points, mesh.tets, centre) > 0.005)

@@ -85,41 +85,73 @@ def test_ict_scene_loads_in_metres(ict):
     assert scene.optimization["max_control_nodes_by_target"] == {"Frown": 53}  # and its Frown count
 
 
-def test_ict_counts_match_table1_within_25_percent(ict):
-    _, sm, seconds = ict
-    for key, ref in TABLE1.items():
-        assert abs(sm.counts[key] - ref) <= 0.25 * ref, (key, sm.counts[key], ref)
-    assert seconds < 20
+TABLE1_KEYS = ("surface_vertices", "nodes", "tets", "size_cm")   # the issue's bars: 10 % on these four
+
+
+def test_ict_uses_its_stored_mesh_within_table1(ict):
+    scene, sm, seconds = ict
+    assert sm.stored == MESHES / "ict_mouth_flesh_4.8mm.npz"
+    for key in TABLE1_KEYS:
+        assert abs(sm.counts[key] - TABLE1[key]) <= 0.10 * TABLE1[key], (key, sm.counts[key], TABLE1[key])
+    assert seconds < 10       # loading, not meshing
 
 
 def test_ict_quality_and_skin_embedding(ict):
     scene, sm, _ = ict
     q = sm.mesh.quality
     assert q["num_inverted"] == 0 and q["min_volume_m3"] > 0
-    # gmsh keeps the surface nodes it is given, so at the rim corners a few flat-ish tets
-    # remain (~4 deg at the scene size); slivers would be < 1 deg.
-    assert q["min_dihedral_deg"] > 2.0
+    assert q["min_dihedral_deg"] >= 5.0 and q["min_radius_ratio"] >= 0.1 and q["meets_quality_bars"]
     assert sm.skin_outside_m.max() <= scene.skin_tolerance
     c = sm.node_classes
     assert np.array_equal(c["fixed"], sm.mesh.skull_nodes)
     assert np.all(c["fixed"].astype(int) + c["control_candidates"] + c["free"] == 1)
 
 
+def test_regenerated_ict_mesh_is_within_table1_and_the_quality_bars(ict):
+    """The stored mesh can be made again (on another machine gmsh's nodes differ a little, so
+    the bars, not the arrays, are what must hold)."""
+    scene, _, _ = ict
+    sm = build_scene_mesh(scene, remesh=True)
+    assert sm.stored is None
+    for key in TABLE1_KEYS:
+        assert abs(sm.counts[key] - TABLE1[key]) <= 0.10 * TABLE1[key], (key, sm.counts[key], TABLE1[key])
+    assert sm.mesh.quality["meets_quality_bars"]
+    assert sm.skin_outside_m.max() <= scene.skin_tolerance
+
+
+@pytest.mark.parametrize("toml, size_m", [("ict_mouth.toml", 0.008), ("ict_face.toml", 0.008),
+                                          ("ict_mouth_skull.toml", 0.008)])
+def test_every_shipped_scene_has_a_stored_mesh_of_the_quality_bars(toml, size_m):
+    import dataclasses
+
+    scene = load_scene(MESHES / toml)
+    sm = build_scene_mesh(dataclasses.replace(scene, mesh_size=size_m,
+                                              skin_tolerance=max(scene.skin_tolerance, 0.5 * size_m)))
+    assert sm.stored is not None and sm.stored.parent == MESHES
+    assert sm.mesh.quality["meets_quality_bars"]
+    assert sm.mesh.skull_nodes.any() and sm.mesh.skin_side_nodes.any()
+
+
 def test_mesh_outputs_and_cli(ict, tmp_path, capsys):
     scene, sm, _ = ict
     counts = write_mesh_outputs(scene, sm, tmp_path / "out")
     out = tmp_path / "out"
-    assert sorted(f.name for f in out.iterdir()) == ["mesh.h5", "mesh.json", "mesh.png", "mesh.xdmf"]
+    assert sorted(f.name for f in out.iterdir()) == ["flesh.npz", "mesh.h5", "mesh.json", "mesh.png", "mesh.xdmf"]
     info = json.loads((out / "mesh.json").read_text())
     assert info["counts"] == counts == sm.counts
     assert info["quality"]["num_inverted"] == 0
+    hist = info["quality"]["histogram"]
+    assert sum(hist["min_dihedral_deg"]["counts"]) == counts["tets"] == sum(hist["radius_ratio"]["counts"])
+    assert info["stored_mesh"] == str(MESHES / "ict_mouth_flesh_4.8mm.npz")
     assert (out / "mesh.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = format_counts_table(counts)
     assert table.splitlines()[0].split() == ["#Verts", "#Nodes", "#Tetras", "#OT", "Size(cm)"]
     assert table.splitlines()[1].split()[:2] == [str(counts["surface_vertices"]), str(counts["nodes"])]
     # the command: good scene -> table, bad scene -> message and exit code 2
-    assert main_mesh([str(ICT_TOML), "--out", str(tmp_path / "cli")]) == 0
-    assert "#Verts" in capsys.readouterr().out
+    assert main_mesh([str(ICT_TOML), "--out", str(tmp_path / "cli"), "--mesh-size-m", "0.008",
+                      "--skin-tolerance-m", "0.004"]) == 0
+    printed = capsys.readouterr().out
+    assert "#Verts" in printed and "stored mesh" in printed and "ict_mouth_flesh_8mm.npz" in printed
     assert main_mesh([str(tmp_path / "missing.toml"), "--out", str(tmp_path / "cli2")]) == 2
     err = capsys.readouterr().err
     assert "missing.toml" in err and "not found" in err and "Traceback" not in err
@@ -177,13 +209,110 @@ def test_skin_outside_the_tets_is_reported(shell_dir):
     assert "[nodes] skin_tolerance_m" in ei.value.source and "mm" in ei.value.problem
 
 
-def test_skull_in_scene_is_refused_clearly(shell_dir):
-    v, t = shell_patch()
-    write_obj(shell_dir / "skull.obj", 0.9 * v, t)
-    p = edit(shell_dir, "mesh_size_m = 0.01", 'mesh_size_m = 0.01\nskull = "skull.obj"')
-    with pytest.raises(InputError, match="not supported yet") as ei:
+def test_skull_surface_in_a_scene(shell_dir):
+    """[flesh] skull: an OBJ in the [skin] units (here cm), normals towards the skin."""
+    kv, kt = shell_patch(radius=0.07, half_angle_deg=45.0, n=10)
+    write_obj(shell_dir / "skull.obj", kv * 100.0, kt)
+    p = edit(shell_dir, 'file = "shell.npz"', 'file = "shell.npz"\nunits = "m"')
+    text = p.read_text().replace("units = \"m\"", "units = \"m\"")
+    p.write_text(text.replace("mesh_size_m = 0.01", 'mesh_size_m = 0.01\nskull = "skull.obj"'))
+    with pytest.raises(InputError, match="scene.toml: \\[flesh\\] skull"):
+        build_scene_mesh(load_scene(p))           # a skull 100x too large (cm read as m) lies outside
+    (shell_dir / "skull.obj").unlink()
+    write_obj(shell_dir / "skull.obj", kv, kt)
+    scene = load_scene(p)
+    assert scene.skull == shell_dir / "skull.obj"
+    np.testing.assert_allclose(scene.skull_surface[0], kv, atol=1e-12)
+    sm = build_scene_mesh(scene)
+    assert sm.mesh.settings["skull"] and sm.mesh.quality["meets_quality_bars"]
+    r = np.linalg.norm(sm.mesh.points[sm.mesh.skull_nodes], axis=1)
+    assert np.all(r <= 0.07 + 1e-9)     # on the skull cap (its triangles lie inside the sphere)
+
+
+def _stored(shell_dir, tmp_path):
+    """The shell scene meshed by `fenics-face mesh`; its flesh.npz copied next to the scene and listed."""
+    import shutil
+
+    assert main_mesh([str(shell_dir / "scene.toml"), "--out", str(tmp_path / "m")]) == 0
+    shutil.copy(tmp_path / "m" / "flesh.npz", shell_dir / "flesh.npz")
+    return edit(shell_dir, "mesh_size_m = 0.01", 'mesh_size_m = 0.01\nmeshes = ["flesh.npz"]')
+
+
+def test_stored_mesh_is_used_and_equals_the_one_written(shell_dir, tmp_path):
+    p = _stored(shell_dir, tmp_path)
+    fresh = build_scene_mesh(load_scene(p), remesh=True)
+    sm = build_scene_mesh(load_scene(p))
+    assert sm.stored == shell_dir / "flesh.npz"
+    np.testing.assert_array_equal(sm.mesh.tets, fresh.mesh.tets)
+    np.testing.assert_array_equal(sm.mesh.points, fresh.mesh.points)
+    np.testing.assert_array_equal(sm.mesh.skull_nodes, fresh.mesh.skull_nodes)
+    assert sm.counts == fresh.counts
+    # another mesh size: no stored mesh for it, so the scene is meshed
+    import dataclasses
+
+    other = build_scene_mesh(dataclasses.replace(load_scene(p), mesh_size=0.012, skin_tolerance=0.004))
+    assert other.stored is None and len(other.mesh.tets) < len(sm.mesh.tets)
+
+
+def _corrupt(path, **changes):
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    np.savez(path, **arrays)
+    return arrays
+
+
+@pytest.mark.parametrize("change, problem", [
+    ("nan", "points are NaN or infinite"),
+    ("inverted", "zero or negative volume"),
+    ("mask", "skull_nodes must be a boolean array of length"),
+    ("index", "tets index nodes outside"),
+    ("missing", "not a stored flesh mesh: no array 'tets'"),
+    ("no_skull_nodes", "no node is marked as a skull node"),
+])
+def test_stored_mesh_is_validated(shell_dir, tmp_path, change, problem):
+    p = _stored(shell_dir, tmp_path)
+    f = shell_dir / "flesh.npz"
+    with np.load(f) as z:
+        pts, tets, skull = z["points"].copy(), z["tets"].copy(), z["skull_nodes"].copy()
+    if change == "nan":
+        pts[3, 1] = np.nan
+        _corrupt(f, points=pts)
+    elif change == "inverted":
+        tets[5] = tets[5][[0, 2, 1, 3]]
+        _corrupt(f, tets=tets)
+    elif change == "mask":
+        _corrupt(f, skull_nodes=skull[:-1])
+    elif change == "index":
+        tets[0, 0] = len(pts)
+        _corrupt(f, tets=tets)
+    elif change == "no_skull_nodes":
+        _corrupt(f, skull_nodes=np.zeros_like(skull))
+    else:
+        with np.load(f) as z:
+            arrays = {k: z[k] for k in z.files if k != "tets"}
+        np.savez(f, **arrays)
+    with pytest.raises(InputError) as ei:
         build_scene_mesh(load_scene(p))
-    assert "scene.toml: [flesh]" in str(ei.value)
+    assert ei.value.source == str(f) and problem in ei.value.problem
+
+
+def test_stored_mesh_of_another_skin_or_thickness(shell_dir, tmp_path):
+    p = _stored(shell_dir, tmp_path)
+    with np.load(shell_dir / "shell.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["vertices"] = arrays["vertices"].copy()
+    arrays["vertices"][0, 2] += 1e-4                     # the skin was edited after meshing
+    np.savez(shell_dir / "shell.npz", **arrays)
+    with pytest.raises(InputError) as ei:
+        build_scene_mesh(load_scene(p))
+    assert ei.value.source == str(shell_dir / "flesh.npz") and "another skin" in ei.value.problem
+    arrays["vertices"][0, 2] -= 1e-4
+    np.savez(shell_dir / "shell.npz", **arrays)
+    edit(shell_dir, "thickness_m = 0.01", "thickness_m = 0.012")
+    with pytest.raises(InputError) as ei:
+        build_scene_mesh(load_scene(p))
+    assert "[flesh] meshes" in ei.value.source and "thickness 10.00 mm" in ei.value.problem
 
 
 @pytest.mark.parametrize("old, new, where, problem", [

@@ -313,3 +313,83 @@ def test_missing_result(tmp_path, capsys):
     out = tmp_path / "play"
     user_error(capsys, ["play", scene, "--result", tmp_path / "nothing", "--out", out], out,
                tmp_path / "nothing" / "result.npz", "no optimization result")
+
+
+# ----------------------------------------------------------------------------- skull surfaces and the mesher's bad input
+
+
+def skull_scene(folder: Path, *, radius=0.07, shift=(0.0, 0.0, 0.0), flip=False, edits=()) -> Path:
+    """The shell scene over an explicit skull: a concentric cap (radius m, wider than the skin's)."""
+    scene = make_scene(folder, edits=[("thickness_m = 0.01", 'skull = "skull.npz"'), *edits])
+    kv, kt = shell_patch(radius=radius, half_angle_deg=45.0, n=8)
+    np.savez(folder / "skull.npz", vertices=kv + np.asarray(shift), triangles=kt[:, ::-1] if flip else kt)
+    return scene
+
+
+def test_explicit_skull_scene_end_to_end(tmp_path, capsys):
+    scene = skull_scene(tmp_path / "scene")
+    out = tmp_path / "result"
+    assert main(["optimize", str(scene), "--out", str(out), "--outer-iterations", "1"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mesh"]["tets"] > 100
+    play = tmp_path / "play"
+    assert main(["play", str(scene), "--result", str(out), "--out", str(play), "--mode", "quasi_static",
+                 "--frames", "3"]) == 0
+    assert len(json.loads((play / "playback.json").read_text())["frames"]) == 3
+
+
+def _edit_skin(folder: Path, how: str) -> None:
+    with np.load(folder / "shell.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    t = arrays["triangles"]
+    if how == "hole":              # one triangle at the pole left out: a hole narrower than a tet
+        arrays["triangles"] = np.delete(t, np.flatnonzero((t == 0).any(axis=1))[0], axis=0)
+    elif how == "flipped":         # one triangle wound the other way
+        t = t.copy()
+        t[3] = t[3][::-1]
+        arrays["triangles"] = t
+    elif how == "nonmanifold":     # a third triangle on the edge of triangle 0
+        v = arrays["vertices"]
+        arrays["vertices"] = np.vstack([v, v[t[0]].mean(axis=0) + [0, 0, 0.01]])
+        for k in ("bump",):
+            arrays[k] = np.vstack([arrays[k], arrays["vertices"][-1]])
+        arrays["triangles"] = np.vstack([t, [t[0, 0], t[0, 1], len(v)]])
+    elif how == "crossing":        # a rim vertex pulled across the cap to 2 mm in front of the pole
+        v = arrays["vertices"].copy()
+        a = int(np.argmax(v[:, 0]))
+        v[a] = [0.0, 0.0, 0.082]
+        arrays["vertices"] = v
+        arrays["bump"] = arrays["bump"].copy()
+        arrays["bump"][a] = v[a]
+    np.savez(folder / "shell.npz", **arrays)
+
+
+@pytest.mark.parametrize("case, needles", [
+    ("skull_crossing", ["[flesh] skull", "the skull crosses the skin"]),
+    ("skull_outside", ["[flesh] skull", "the skull lies outside the skin"]),
+    ("skull_inward", ["[flesh] skull", "the skull lies outside the skin"]),
+    ("self_intersecting", ["[flesh]", "the skin intersects itself"]),
+    ("nonmanifold", ["[flesh]", "non-manifold"]),
+    ("flipped", ["[flesh]", "not consistently oriented"]),
+    ("thick", ["[flesh]", "thickness 60.0 mm is larger than the patch allows"]),
+    ("too_many_tets", ["[flesh]", "would give about", "more than the limit of 50 ([flesh] max_tets)"]),
+    ("hole", ["[flesh]", "the skin has a hole", "needs a closed rim"]),
+])
+def test_mesher_bad_input(tmp_path, capsys, case, needles):
+    folder = tmp_path / "scene"
+    if case == "skull_crossing":
+        scene = skull_scene(folder, shift=(0.03, 0.0, 0.0))
+    elif case == "skull_outside":
+        scene = skull_scene(folder, radius=0.09)
+    elif case == "skull_inward":
+        scene = skull_scene(folder, flip=True)
+    else:
+        edits = {"thick": [("thickness_m = 0.01", "thickness_m = 0.06")],
+                 "too_many_tets": [("mesh_size_m = 0.012", "mesh_size_m = 0.012\nmax_tets = 50")]}.get(case, [])
+        scene = make_scene(folder, edits=edits, rings=8)
+        if case in ("hole", "flipped", "nonmanifold"):
+            _edit_skin(folder, case)
+        elif case == "self_intersecting":
+            _edit_skin(folder, "crossing")
+    out = tmp_path / "out"
+    user_error(capsys, ["mesh", scene, "--out", out], out, scene, *needles)

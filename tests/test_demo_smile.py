@@ -21,7 +21,7 @@ def demo_out(tmp_path_factory):
 def test_summary_has_the_table1_fields(demo_out):
     summary = json.loads((demo_out / "summary.json").read_text())
     assert set(summary["mesh"]) == {"surface_vertices", "nodes", "tets", "optimized_tets", "size_cm"}
-    assert summary["mesh"]["surface_vertices"] == 2553
+    assert summary["mesh"]["surface_vertices"] == 3369        # the ICT mouth patch with the nose base
     assert 10.0 < summary["mesh"]["size_cm"] < 16.0            # the patch is about 13 cm across
     names = [t["name"] for t in summary["targets"]]
     assert names == ["Smile", "Frown"]

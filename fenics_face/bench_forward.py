@@ -2,6 +2,7 @@
 
     python -m fenics_face.bench_forward [--size-m H] [--repeats N] [--columns K]
     fenics-face bench forward [...]
+    fenics-face bench forward --scene meshes/ict_face.toml [--repeats N]   # a scene's row
 
 On a gmsh box of 0.1 x 0.1 x 0.02 m (default mesh size 4.3 mm: ~3,200 nodes, ~13,700 tets),
 clamped at z = 0, uniform E = 60 kPa, nu = 0.4, with a point load of (0.3, 0.2, -1.0) N on
@@ -25,6 +26,12 @@ dR/dmu (its assembly, then one product G @ v followed by one back-substitution).
 
 The reference lives in the repository's tests/ folder and needs scikit-fem (the ``test``
 extra), so this benchmark runs from a source checkout only.
+
+``--scene SCENE.toml`` times the same quantities on a scene's flesh mesh instead (its
+stored mesh, or a new one), without the reference: the skull nodes clamped, the scene's
+material, and a 0.5 N point load on the free node nearest the skin vertex that the
+scene's first target moves most, along that move. It prints one row (nodes, tets, dofs,
+solve, back-substitution, one sensitivity product) and the process's peak memory.
 """
 from __future__ import annotations
 
@@ -88,12 +95,77 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help="timed runs per quantity, best kept (default 5)")
     p.add_argument("--columns", type=int, default=100,
                    help="right-hand sides in the batched solve (default 100)")
+    p.add_argument("--scene", default=None, metavar="TOML",
+                   help="time a scene's flesh mesh instead (no reference): its forward solve, one "
+                        "sensitivity product and the peak memory, e.g. meshes/ict_face.toml")
     return p
+
+
+def run_scene(scene_path, repeats: int) -> int:
+    """The forward row of a scene (module docstring)."""
+    import resource
+
+    from .model import FleshModel, Material
+    from .quasi_static import QuasiStaticSolver
+    from .scene import build_scene_mesh, load_scene
+
+    scene = load_scene(scene_path)
+    t0 = time.perf_counter()
+    sm = build_scene_mesh(scene)
+    mesh_s = time.perf_counter() - t0
+    points, tets = sm.mesh.points, sm.mesh.tets
+    fixed = np.flatnonzero(sm.node_classes["fixed"])
+    name, target = next(iter(scene.targets.items()))
+    move = target - scene.skin_vertices
+    k = int(np.argmax(np.linalg.norm(move, axis=1)))
+    free = np.flatnonzero(~sm.node_classes["fixed"])
+    node = int(free[np.argmin(np.linalg.norm(points[free] - scene.skin_vertices[k], axis=1))])
+    forces = np.zeros((len(points), 3))
+    forces[node] = 0.5 * move[k] / np.linalg.norm(move[k])
+    model = FleshModel(points, tets, Material.uniform(len(tets), scene.youngs_modulus, scene.poisson_ratio))
+    f_dofs = model.to_dofs(forces)
+    QuasiStaticSolver(model, fixed).solve(f_dofs, rtol=RTOL)          # warm-up (JIT), untimed
+    solve_s, res = best_of(repeats, lambda: QuasiStaticSolver(model, fixed).solve(f_dofs, rtol=RTOL))
+    fact = res.factorization()
+    rng = np.random.default_rng(0)
+    mask = np.ones(model.num_dofs, dtype=bool)
+    mask[model.node_dofs(fixed)] = False
+    rhs = rng.standard_normal(model.num_dofs) * mask
+    back_s, _ = best_of(repeats, lambda: fact.solve(rhs))
+    model.set_displacement(res.u)
+    model.material_sensitivities()                                     # JIT warm-up
+    sens_s, (G_mu, _) = best_of(repeats, model.material_sensitivities)
+    v = rng.standard_normal(len(tets))
+
+    def product():
+        r = G_mu @ v
+        r[~mask] = 0.0
+        return -fact.solve(r)
+
+    prod_s, _ = best_of(repeats, product)
+    peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+    where = f"stored mesh {sm.stored.name}" if sm.stored is not None else "meshed now"
+    print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, {len(points)} nodes, {len(tets)} tets, "
+          f"{model.num_dofs} dofs ({where}, {mesh_s:.1f} s); 0.5 N on node {node}, along {name}'s largest move")
+    print(f"timings: best of {repeats} runs each")
+    print(f"forward solve: {solve_s:.3f} s, {res.iterations} Newton iterations ({res.factorizations} "
+          f"factorization(s), {res.cg_iterations} CG iterations), largest displacement "
+          f"{1e3 * np.linalg.norm(model.to_nodal(res.u), axis=1).max():.3f} mm")
+    print(f"one back-substitution: {back_s * 1e3:.3f} ms; dR/dmu, dR/dlam assembly {sens_s * 1e3:.1f} ms; "
+          f"one sensitivity product (G @ v, then one back-substitution) {prod_s * 1e3:.3f} ms")
+    print(f"peak memory of the process: {peak_gb:.2f} GB")
+    print(f"row: | {scene.name} | {len(points):,} nodes, {len(tets):,} tets | solve {solve_s:.3f} s | "
+          f"sensitivity product {prod_s * 1e3:.2f} ms | peak {peak_gb:.2f} GB |")
+    return 0
 
 
 def main(argv=None, prog: str | None = None) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
+    if args.scene is not None:
+        if args.repeats < 1:
+            parser.error("--repeats must be at least 1")
+        return run_scene(args.scene, args.repeats)
     if not (args.size_m > 0.0 and np.isfinite(args.size_m)):
         parser.error("--size-m must be a positive length in m")
     if args.repeats < 1:

@@ -59,7 +59,8 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     t0 = time.perf_counter()
     scene_mesh = build_scene_mesh(scene)
     mesh = scene_mesh.mesh
-    log(f"flesh mesh: {len(mesh.points)} nodes, {len(mesh.tets)} tets "
+    origin = f"stored {scene_mesh.stored.name}" if scene_mesh.stored is not None else "meshed now"
+    log(f"flesh mesh ({origin}): {len(mesh.points)} nodes, {len(mesh.tets)} tets "
         f"({scene_mesh.counts['optimized_tets']} optimized), {time.perf_counter() - t0:.1f} s")
     material = Material.uniform(len(mesh.tets), scene.youngs_modulus, scene.poisson_ratio)
     model = build_model(mesh.points, mesh.tets, material, scene.degree)

@@ -42,15 +42,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .flesh_region import flesh_field
 from .isosurface import zero_level_surface
 from .surface_distance import SurfaceDistance, closest_point_on_triangles
-from .tet_quality import (MIN_DIHEDRAL_DEG, MIN_RADIUS_RATIO, improve_quality, quality_histogram, tet_measures,
-                          tet_quality, tet_score, tet_volumes)
+from .tet_quality import improve_quality, quality_histogram, tet_measures, tet_quality, tet_score, tet_volumes
 
 __all__ = [
     "FleshMesh",

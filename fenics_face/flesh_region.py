@@ -45,9 +45,6 @@ class FleshField:
     touches_border: bool       # the region reaches the grid's border (unbounded behind the skin)
     volume_m3: float           # of the closed region
 
-    def points(self, idx):
-        return self.origin + self.spacing * np.asarray(idx, dtype=np.float64)
-
 
 def grid_for(lo, hi, spacing, pad):
     """(origin, shape) of a grid of ``spacing`` covering [lo - pad, hi + pad]."""
@@ -72,9 +69,9 @@ def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: fl
     skin_margin = 0.5 * spacing if skin_margin is None else float(skin_margin)
     reach = float(depth if depth is not None else thickness)
     close_r = 0.5 * mesh_size
-    pad = 0.5 * reach + close_r + 3 * spacing
-    lo, hi = skin.v.min(axis=0), skin.v.max(axis=0)
-    origin, shape = grid_for(lo, hi, spacing, pad + 0.5 * reach)
+    # the grid covers the skin's box widened by the depth, the closing radius and a border
+    pad = reach + max(close_r, rim_margin) + 3 * spacing
+    origin, shape = grid_for(skin.v.min(axis=0), skin.v.max(axis=0), spacing, pad)
     idx = np.indices(shape).reshape(3, -1).T
     x = origin + spacing * idx
     d, q, side, rim, nrm = skin.query(x, upper_bound=reach + rim_margin + 2 * spacing)

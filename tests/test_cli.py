@@ -34,6 +34,7 @@ thickness_m = 0.01
 mesh_size_m = 0.012
 [nodes]
 optimized_distance_m = 0.01
+skin_tolerance_m = 0.006          # half the mesh size, the rule of --quick and bench scale
 [objective]
 normal_weight_m = 0.002
 [optimization]
@@ -393,3 +394,11 @@ def test_mesher_bad_input(tmp_path, capsys, case, needles):
             _edit_skin(folder, "crossing")
     out = tmp_path / "out"
     user_error(capsys, ["mesh", scene, "--out", out], out, scene, *needles)
+
+
+def test_bench_forward_on_a_scene(tmp_path, capsys):
+    scene = make_scene(tmp_path / "scene")
+    assert main(["bench", "forward", "--scene", str(scene), "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "forward solve:" in out and "one sensitivity product" in out and "peak memory" in out
+    assert out.strip().splitlines()[-1].startswith("row: | shell |")

@@ -3,8 +3,9 @@
 ``shell_patch`` is a spherical cap (part of a sphere of ``radius`` about the origin,
 around the +z axis) with outward normals (away from the centre); ``analytic_target``
 pushes it out by a smooth bump along the normal that vanishes at the rim. Meshed with
-``build_flesh_mesh(v, t, thickness=0.01, mesh_size=0.01)`` it gives a few hundred
-nodes / about a thousand tets in well under a second.
+``build_flesh_mesh(v, t, thickness=0.01, mesh_size=0.01)`` it gives about 220 nodes /
+600 tets in a few seconds. A concentric ``shell_patch`` of smaller radius and wider
+angle is an analytic skull surface under it (``build_flesh_mesh(..., skull=(kv, kt))``).
 """
 from __future__ import annotations
 

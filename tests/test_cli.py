@@ -2,7 +2,9 @@
 
 The commands run in-process through ``fenics_face.cli.main(argv)`` (one subprocess test
 runs the installed console script). The scene is a small spherical cap (127 skin
-vertices, about 200 nodes / 560 tets) with an analytic bump target, optimized with a
+vertices, about 200 nodes / 600 tets: 1 cm tets in 1 cm of flesh; at 1.2 cm the
+mesher gives 155 nodes, one tet through, on which the fit inverts tets and the P2
+playback test finds another equilibrium) with an analytic bump target, optimized with a
 handful of iterations, so the whole file takes well under a minute with a warm JIT cache.
 Bad input must give exit status 2, one line on stderr naming the file or setting and the
 problem, no traceback, and leave the output folder as it was.
@@ -31,10 +33,10 @@ file = "shell.npz"
 Bump = "bump"
 [flesh]
 thickness_m = 0.01
-mesh_size_m = 0.012
+mesh_size_m = 0.01
 [nodes]
 optimized_distance_m = 0.01
-skin_tolerance_m = 0.006          # half the mesh size, the rule of --quick and bench scale
+skin_tolerance_m = 0.005          # half the mesh size, the rule of --quick and bench scale
 [objective]
 normal_weight_m = 0.002
 [optimization]
@@ -386,7 +388,7 @@ def test_mesher_bad_input(tmp_path, capsys, case, needles):
         scene = skull_scene(folder, flip=True)
     else:
         edits = {"thick": [("thickness_m = 0.01", "thickness_m = 0.06")],
-                 "too_many_tets": [("mesh_size_m = 0.012", "mesh_size_m = 0.012\nmax_tets = 50")]}.get(case, [])
+                 "too_many_tets": [("mesh_size_m = 0.01", "mesh_size_m = 0.01\nmax_tets = 50")]}.get(case, [])
         scene = make_scene(folder, edits=edits, rings=8)
         if case in ("hole", "flipped", "nonmanifold"):
             _edit_skin(folder, case)

@@ -28,7 +28,9 @@ from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_ta
 
 
 def _degree_edit(degree: int, poisson: float | None = None):
-    edits = [("mesh_size_m = 0.012\n", f"mesh_size_m = 0.012\ndegree = {degree}\n")]
+    # 9 mm tets (281 nodes): at the CLI scene's 10 mm the P2 fit inverts tets (min J -2.3) and
+    # playback from rest cannot reach that state; p2_run checks that the fit does not
+    edits = [("mesh_size_m = 0.01\n", f"mesh_size_m = 0.009\ndegree = {degree}\n")]
     if poisson is not None:
         edits.append(("[objective]", f"[material]\npoisson_ratio = {poisson}\n[objective]"))
     return edits
@@ -173,6 +175,11 @@ def p2_run(tmp_path_factory):
     result = optimize_face(setup, settings_from_scene(scene), log=lambda *a: None,
                            checkpoint=out / "checkpoint.npz")
     write_outputs(out, setup, result)
+    # playback reproduces the optimized state only where that equilibrium is not crushed
+    from fenics_face.tet_geometry import volume_ratios
+
+    u = setup.model.to_nodal(result.targets["Bump"].u)[:len(setup.model.points)]
+    assert volume_ratios(setup.model.points, setup.model.tets, u).min() > 0.2
     return scene, setup, result, out
 
 

@@ -32,11 +32,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SCENE = REPO / "meshes" / "ict_mouth.toml"
 DEFAULT_SIZES_M = (0.012, 0.0075, 0.0054, 0.004, 0.003)   # ~3.5k ... ~49k tets (ICT, Smile)
 CSV_COLUMNS = ("mesh_size_m", "skin_tolerance_m", "nodes", "tets", "optimized_tets", "control_nodes",
-               "max_error_cm", "mean_error_cm", "setup_seconds", "optimize_seconds", "total_seconds",
+               "max_error_cm", "mean_error_cm", "min_J", "inverted_tets", "tets_below_J_0_3", "max_stretch",
+               "laplacian_error_ratio", "setup_seconds", "optimize_seconds", "total_seconds",
                "forward_solves", "newton_iterations", "peak_rss_mb", "status")
 
 
@@ -50,6 +53,11 @@ class ScaleRow:
     control_nodes: int = 0
     max_error_cm: float = math.nan
     mean_error_cm: float = math.nan
+    min_J: float = math.nan                 # the health of the fitted state (fenics_face.health)
+    inverted_tets: int = 0
+    tets_below_J_0_3: int = 0
+    max_stretch: float = math.nan
+    laplacian_error_ratio: float = math.nan
     setup_seconds: float = math.nan
     optimize_seconds: float = math.nan
     forward_solves: int = 0
@@ -96,6 +104,7 @@ def run_scale(scene, sizes_m, *, target: str | None = "Smile", outer_iterations:
     fails with a user-facing error gets a row with that error as its status.
     """
     from .errors import FenicsFaceError
+    from .health import target_health
     from .pipeline import optimize_face, settings_from_scene, setup_face
 
     scene = single_target_scene(scene, target)
@@ -122,6 +131,12 @@ def run_scale(scene, sizes_m, *, target: str | None = "Smile", outer_iterations:
             outcome = result.targets[name]
             row.control_nodes = int(len(outcome.control_nodes))
             row.max_error_cm, row.mean_error_cm = outcome.max_error_cm, outcome.mean_error_cm
+            model = setup.model
+            h_ = target_health(model.points, model.tets, np.asarray(outcome.u).reshape(-1, 3)[model.node_to_block],
+                               outcome.forces, scene.skin_vertices, scene.targets[name], outcome.skin_positions,
+                               scene.skin_triangles)
+            for key in ("min_J", "inverted_tets", "tets_below_J_0_3", "max_stretch", "laplacian_error_ratio"):
+                setattr(row, key, h_[key])
             row.forward_solves = int(setup.problem.forward_solves)
             row.newton_iterations = int(setup.problem.newton_iterations)
             row.status = result.status
@@ -129,7 +144,9 @@ def run_scale(scene, sizes_m, *, target: str | None = "Smile", outer_iterations:
             row.status = f"error: {exc}"
         row.peak_rss_mb = _peak_rss_mb()
         log(f"  {row.tets} tets, {row.control_nodes} control nodes, error max/mean "
-            f"{row.max_error_cm:.3f}/{row.mean_error_cm:.4f} cm, set-up {row.setup_seconds:.1f} s, "
+            f"{row.max_error_cm:.3f}/{row.mean_error_cm:.4f} cm, min J {row.min_J:.3f} ({row.inverted_tets} "
+            f"inverted, {row.tets_below_J_0_3} below 0.3), largest stretch {row.max_stretch:.2f}, "
+            f"Laplacian error ratio {row.laplacian_error_ratio:.3f}, set-up {row.setup_seconds:.1f} s, "
             f"optimization {row.optimize_seconds:.1f} s, peak RSS {row.peak_rss_mb:.0f} MB ({row.status})")
         rows.append(row)
         del setup, result
@@ -157,14 +174,15 @@ def to_csv(rows: list[ScaleRow]) -> str:
 
 def to_text(rows: list[ScaleRow]) -> str:
     head = ["size (mm)", "skin tol (mm)", "nodes", "tets", "#OT", "#CN", "max err (cm)", "mean err (cm)",
-            "set-up (s)", "optimize (s)", "total (s)", "fwd solves", "peak RSS (MB)", "status"]
+            "min J", "inverted", "J<0.3", "stretch", "lap ratio", "set-up (s)", "optimize (s)", "total (s)", "fwd solves", "peak RSS (MB)", "status"]
 
     def f(v, spec):
         return "-" if isinstance(v, float) and math.isnan(v) else format(v, spec)
 
     table = [[f(r.mesh_size_m * 1e3, ".2f"), f(r.skin_tolerance_m * 1e3, ".2f"), str(r.nodes), str(r.tets),
               str(r.optimized_tets), str(r.control_nodes), f(r.max_error_cm, ".3f"), f(r.mean_error_cm, ".4f"),
-              f(r.setup_seconds, ".1f"), f(r.optimize_seconds, ".1f"), f(r.total_seconds, ".1f"),
+              f(r.min_J, ".3f"), str(r.inverted_tets), str(r.tets_below_J_0_3), f(r.max_stretch, ".2f"),
+              f(r.laplacian_error_ratio, ".3f"), f(r.setup_seconds, ".1f"), f(r.optimize_seconds, ".1f"), f(r.total_seconds, ".1f"),
               str(r.forward_solves), f(r.peak_rss_mb, ".0f"), r.status] for r in rows]
     widths = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(head)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths))]

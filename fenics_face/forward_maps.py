@@ -13,8 +13,9 @@ chained with the material parameterization (``material_parameters``). Both reuse
 MUMPS factorization of K kept from the converged solve: no refactorization per product.
 
 The residual the optimizer sees is the scaled observation error followed, when the
-formulation asks for it, by the volume barrier's rows (``volume_barrier``), whose exact
-Jacobian joins D; trial states with a tet at the barrier's floor are rejected.
+formulation asks for it, by the tet barrier's rows (``tet_barrier``: crushed and torn
+tets), whose exact Jacobian joins D; trial states with a tet at a barrier's limit are
+rejected.
 
 Displacement control (``displacement_map``; the optimizer's ``control_mode =
 "displacement"``): the control nodes are held at displacements d instead of pushed by
@@ -50,7 +51,7 @@ from .newton import NewtonResult
 from .observations import SkinObservation
 from .quasi_static import QuasiStaticSolver
 from .tet_geometry import shortest_edges, volume_ratios
-from .volume_barrier import VolumeBarrier
+from .tet_barrier import TetBarrier
 
 
 MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
@@ -118,7 +119,7 @@ class FaceProblem:
         # paper's point forces and free log mu, log lambda, no barrier
         self.loads = ControlLoads(model, solver.constrained_dofs, 0.0)
         self.materials = MaterialParameters(self.initial_material, self.optimized_tets)
-        self.barrier: VolumeBarrier | None = None
+        self.barrier: TetBarrier | None = None
 
     def accept_last_evaluation(self, target: TargetState | None = None) -> None:
         """Make the last point a map evaluated the targets' current state: for ``target``
@@ -219,8 +220,8 @@ class FaceProblem:
         return float(volume_ratios(self.model.points, self.model.tets, self.model.to_nodal(u)).min())
 
     def rejects(self, target: TargetState, u: np.ndarray) -> bool:
-        """True when the trial state u is not admissible: a tet at or below the volume
-        barrier's floor, or (``min_volume_ratio``) a smallest J below that floor and below
+        """True when the trial state u is not admissible: a tet at the tet barrier's floor
+        (crushed) or limit (torn), or (``min_volume_ratio``) a smallest J below that floor and below
         the target's accepted state's (a state already below it may improve, never worsen)."""
         if self.barrier is not None and not self.barrier.admissible(u):
             return True
@@ -238,7 +239,7 @@ class FaceProblem:
         return self._geometry[np.asarray(nodes, dtype=np.int64)]
 
     def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
-        """[residual_scale (obs(u) - y) ; volume barrier rows]: half its squared norm is the
+        """[residual_scale (obs(u) - y) ; tet barrier rows]: half its squared norm is the
         fit term of E_f and E_m."""
         r = self.residual_scale * (self.obs(u) - target.y)
         if self.barrier is None:
@@ -257,7 +258,7 @@ class FaceProblem:
         return scipy.sparse.vstack([D, self.barrier.jacobian(u)]).tocsr()
 
     def watch_barrier(self, states) -> None:
-        """Fix the volume barrier's rows for the next least-squares run (VolumeBarrier.select)."""
+        """Fix the tet barrier's rows for the next least-squares run (TetBarrier.select)."""
         if self.barrier is not None:
             self.barrier.select(states)
 

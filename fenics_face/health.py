@@ -1,7 +1,8 @@
 """Is a fitted state a plausible piece of flesh? The health report of an optimization result.
 
 Per target: the smallest tet volume ratio J = det F (corner-based, ``tet_geometry``), the
-number of inverted tets (J <= 0) and of crushed ones (J < CRUSHED_J), the largest control
+number of inverted tets (J <= 0) and of crushed ones (J < CRUSHED_J), the largest principal
+stretch and the number of torn tets (stretched beyond TORN_STRETCH), the largest control
 force (N), how lumpy the skin is against the sculpt (``surface_laplacian``), and the
 largest flesh displacement against the sculpt's largest skin move (flesh under a skin
 moves less than it, or little more: a node far beyond is flesh the fit has torn loose). For the
@@ -14,10 +15,12 @@ from __future__ import annotations
 import numpy as np
 
 from .surface_laplacian import laplacian_error_ratio
-from .tet_geometry import volume_ratios
+from .tet_geometry import largest_stretches, volume_ratios
 
 #: a tet whose volume ratio falls below this is crushed (70 % of its volume gone)
 CRUSHED_J = 0.3
+#: a tet stretched beyond this in some direction is torn
+TORN_STRETCH = 3.0
 #: a flesh node moving more than this times the sculpt's largest skin move is implausible
 FLESH_OVER_SKIN = 1.5
 #: soft tissue: nu inside this range (P1 tets lock towards 0.5), mu within this factor of its start
@@ -25,8 +28,9 @@ NU_RANGE = (0.3, 0.49)
 MU_FACTOR = 10.0
 
 
-TARGET_KEYS = ("min_J", "inverted_tets", "tets_below_J_0_3", "largest_control_force_n", "laplacian_error_ratio",
-               "max_flesh_displacement_m", "max_sculpt_displacement_m")
+TARGET_KEYS = ("min_J", "inverted_tets", "tets_below_J_0_3", "max_stretch", "tets_above_stretch_3",
+               "largest_control_force_n", "laplacian_error_ratio", "max_flesh_displacement_m",
+               "max_sculpt_displacement_m")
 MATERIAL_KEYS = ("mu_pa", "lambda_pa", "nu", "mu_over_start")
 
 
@@ -37,11 +41,14 @@ def _span(a) -> list[float]:
 def target_health(points, tets, u_nodal, forces, rest_skin, target_skin, simulated_skin, skin_triangles) -> dict:
     """Health figures of one target's state (lengths m, forces N)."""
     J = volume_ratios(points, tets, u_nodal)
+    stretch = largest_stretches(points, tets, u_nodal)
     f = np.linalg.norm(np.asarray(forces).reshape(-1, 3), axis=1)
     return {
         "min_J": float(J.min()),
         "inverted_tets": int(np.count_nonzero(J <= 0.0)),
         "tets_below_J_0_3": int(np.count_nonzero(J < CRUSHED_J)),
+        "max_stretch": float(stretch.max()),
+        "tets_above_stretch_3": int(np.count_nonzero(stretch > TORN_STRETCH)),
         "largest_control_force_n": float(f.max(initial=0.0)),
         "laplacian_error_ratio": laplacian_error_ratio(rest_skin, target_skin, simulated_skin, skin_triangles),
         "max_flesh_displacement_m": float(np.linalg.norm(u_nodal, axis=1).max()),
@@ -64,6 +71,9 @@ def problems(health: dict) -> list[str]:
         if h["tets_below_J_0_3"]:
             out.append(f"{name}: {h['tets_below_J_0_3']} tets are crushed below J = {CRUSHED_J} "
                        f"(min J = {h['min_J']:.3f})")
+        if h["tets_above_stretch_3"]:
+            out.append(f"{name}: {h['tets_above_stretch_3']} tets are torn, stretched beyond {TORN_STRETCH:g} x "
+                       f"(largest stretch {h['max_stretch']:.2f})")
         if h["max_flesh_displacement_m"] > FLESH_OVER_SKIN * h["max_sculpt_displacement_m"]:
             out.append(f"{name}: a flesh node moves {100 * h['max_flesh_displacement_m']:.2f} cm, more than "
                        f"{FLESH_OVER_SKIN:g} x the sculpt's largest skin move "
@@ -83,7 +93,8 @@ def format_health(health: dict) -> str:
     lines = []
     for name, h in health["targets"].items():
         lines.append(f"{name}: min J {h['min_J']:.3f}, inverted tets {h['inverted_tets']}, tets below J = "
-                     f"{CRUSHED_J} {h['tets_below_J_0_3']}, largest control force {h['largest_control_force_n']:.3g} N, "
+                     f"{CRUSHED_J} {h['tets_below_J_0_3']}, largest stretch {h['max_stretch']:.2f}, "
+                     f"largest control force {h['largest_control_force_n']:.3g} N, "
                      f"Laplacian error ratio {h['laplacian_error_ratio']:.3f}, largest flesh move "
                      f"{100 * h['max_flesh_displacement_m']:.2f} cm (sculpt {100 * h['max_sculpt_displacement_m']:.2f} cm)")
     m = health["material"]

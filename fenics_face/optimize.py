@@ -60,7 +60,7 @@ from .material_parameters import KINDS as MATERIAL_KINDS, MaterialParameters
 from .model import Material
 from .observations import vertex_errors_cm
 from .tet_laplacian import material_smoothness
-from .volume_barrier import VolumeBarrier
+from .tet_barrier import TetBarrier
 
 
 @dataclass
@@ -95,11 +95,15 @@ class OptimizationSettings:
                                                   # (mu within material_bound, nu in [poisson_min, poisson_max])
     poisson_min: float = 0.3
     poisson_max: float = 0.49
-    # The volume barrier (fenics_face.volume_barrier): 0 = off; else the weight of one residual
-    # per tet, (J_a - J)^2 / ((J_a - J_f)(J - J_f)) below J_a = barrier_j_active, states with J <= J_f rejected
+    # The tet barriers (fenics_face.tet_barrier): 0 = off; else the weight of two residuals per
+    # tet, one growing as its volume ratio J falls from barrier_j_active to barrier_j_floor
+    # (crushed), one as its isochoric stretch grows from that of a volume-keeping stretch
+    # barrier_stretch_active to barrier_stretch_limit (torn); states beyond are rejected
     barrier_weight: float = 0.0
     barrier_j_active: float = 0.5
     barrier_j_floor: float = 0.3
+    barrier_stretch_active: float = 2.0
+    barrier_stretch_limit: float = 3.0
     # Safeguards of the LM trial points (None: off); see Optimizer.fit_forces / fit_materials.
     control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
     material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
@@ -122,11 +126,15 @@ class OptimizationSettings:
              "must be a positive length in m (the kernel radius; control_load = \"point\" for point forces)"),
             ("poisson_min", -1 < self.poisson_min < self.poisson_max, "must lie in (-1, poisson_max)"),
             ("poisson_max", self.poisson_min < self.poisson_max < 0.5, "must lie in (poisson_min, 0.5)"),
-            ("barrier_weight", self.barrier_weight >= 0, "must be >= 0 (0: no volume barrier)"),
+            ("barrier_weight", self.barrier_weight >= 0, "must be >= 0 (0: no tet barriers)"),
             ("barrier_j_floor", 0 <= self.barrier_j_floor < self.barrier_j_active,
              "must lie in [0, barrier_j_active) (a tet volume ratio J)"),
             ("barrier_j_active", self.barrier_j_floor < self.barrier_j_active < 1,
              "must lie in (barrier_j_floor, 1) (a tet volume ratio J)"),
+            ("barrier_stretch_active", 1 < self.barrier_stretch_active < self.barrier_stretch_limit,
+             "must lie in (1, barrier_stretch_limit) (a stretch)"),
+            ("barrier_stretch_limit", self.barrier_stretch_active < self.barrier_stretch_limit,
+             "must be above barrier_stretch_active (a stretch)"),
         ]
         optional = [
             ("control_step_limit", lambda v: v > 0, "must be > 0 (a fraction of the shortest tet edge) or None"),
@@ -199,7 +207,7 @@ class OptimizationResult:
 
 def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
     """Give ``problem`` the formulation the settings ask for: its control loads, material
-    parameterization, volume barrier and trial-state floor."""
+    parameterization, tet barriers and trial-state floor."""
     radius = settings.control_radius_m if settings.control_load == "kernel" else 0.0
     problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, radius)
     problem.materials = MaterialParameters(problem.initial_material, problem.optimized_tets,
@@ -207,8 +215,10 @@ def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
                                            nu_range=(settings.poisson_min, settings.poisson_max))
     problem.barrier = None
     if settings.barrier_weight > 0:
-        problem.barrier = VolumeBarrier(problem.model, j_active=settings.barrier_j_active,
-                                        j_floor=settings.barrier_j_floor, weight=settings.barrier_weight)
+        problem.barrier = TetBarrier(problem.model, weight=settings.barrier_weight,
+                                     j_active=settings.barrier_j_active, j_floor=settings.barrier_j_floor,
+                                     stretch_active=settings.barrier_stretch_active,
+                                     stretch_limit=settings.barrier_stretch_limit)
     problem.min_volume_ratio = settings.min_volume_ratio
 
 
@@ -601,14 +611,14 @@ class Optimizer:
             t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
             u_linear = rest_fact.solve(t.forces)
             # the nonlinear equilibrium of the linear fit starts the fit; where it would
-            # crush a tet to the volume barrier's floor, the forces are scaled down until not
+            # crush or tear a tet past the tet barrier, the forces are scaled down until not
             result = p.solve_target(t, t.forces, robust=True)
             scaled = 0
             while p.rejects(t, result.u):
                 scaled += 1
                 if scaled > 20:
                     raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear "
-                                                              f"fit's forces crush a tet past the volume barrier")
+                                                              f"fit's forces crush or tear a tet past the tet barrier")
                 z_of[t.name] = 0.7 * z_of[t.name]
                 t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
                 result = p.solve_target(t, t.forces, robust=True)

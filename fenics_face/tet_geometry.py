@@ -1,7 +1,10 @@
 """Per-tet and per-node geometry the optimizer's safeguards need (NumPy only, m).
 
-``volume_ratios``: J = det F of each tet from its four corners, deformed over rest signed
-volume (exact for P1; for P2 the straight-corner value, which is what collapses first).
+``deformation_gradients``: F of each tet from its four corners (exact for P1; for P2 the
+straight-corner value, which is what collapses or tears first); ``volume_ratios``: J = det F;
+``isochoric_stretch``: I1_bar = tr(F^T F) / J^(2/3), 3 for a rigid motion, lambda^2 + 2/lambda
+for a volume-keeping stretch lambda (``stretch_invariant``); ``largest_stretches``: the
+largest principal stretch of each tet.
 ``shortest_edges``: per node, the shortest rest edge of the tets around it, the length a
 held control node may move in one optimizer step before its smallest tet can invert.
 """
@@ -10,12 +13,40 @@ from __future__ import annotations
 import numpy as np
 
 
+def deformation_gradients(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) F per tet for corner displacements u_nodal (N, 3) m."""
+    X = points[tets]
+    x = X + u_nodal[tets]
+    rest = np.transpose(X[:, 1:] - X[:, :1], (0, 2, 1))          # columns: rest edges
+    now = np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))
+    return now @ np.linalg.inv(rest)
+
+
 def volume_ratios(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
     """J per tet for corner displacements u_nodal (N, 3) m: deformed / rest signed volume."""
     X = points[tets]
     x = X + u_nodal[tets]
     rest = np.linalg.det(X[:, 1:] - X[:, :1])
     return np.linalg.det(x[:, 1:] - x[:, :1]) / rest
+
+
+def stretch_invariant(stretch: float) -> float:
+    """I1_bar of a volume-keeping uniaxial stretch lambda: lambda^2 + 2 / lambda."""
+    return float(stretch) ** 2 + 2.0 / float(stretch)
+
+
+def isochoric_stretch(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
+    """I1_bar = tr(F^T F) / J^(2/3) per tet (inf where J <= 0)."""
+    F = deformation_gradients(points, tets, u_nodal)
+    J = np.linalg.det(F)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.einsum("kij,kij->k", F, F) / np.cbrt(J) ** 2
+    return np.where(J > 0, out, np.inf)
+
+
+def largest_stretches(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
+    """The largest principal stretch (largest singular value of F) per tet."""
+    return np.linalg.svd(deformation_gradients(points, tets, u_nodal), compute_uv=False)[:, 0]
 
 
 def shortest_edges(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

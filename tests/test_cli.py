@@ -361,7 +361,7 @@ SOUND = ('outer_iterations = 1\ncontrol_load = "kernel"\ncontrol_radius_m = 0.01
 @pytest.fixture(scope="module")
 def optimized_kernel(tmp_path_factory):
     """(scene.toml, result folder, stdout) of `fenics-face optimize` with kernel loads, the
-    soft-tissue material map, the volume barrier and the Laplacian term."""
+    soft-tissue material map, the tet barriers and the Laplacian term."""
     base = tmp_path_factory.mktemp("kernel")
     scene = make_scene(base / "scene", edits=[("outer_iterations = 1", SOUND),
                                                ("normal_weight_m = 0.002", "normal_weight_m = 0.002\n"

@@ -10,11 +10,14 @@ set fixed + active control nodes, warm-started from the previous frame) or follo
 implicit dynamics of ``fenics_face.dynamics`` (``mode="dynamic"``: backward Euler, or
 ``"dynamic_midpoint"``), with inertia and an optional colliding sphere.
 
-Kernel control (``control_load = "kernel"`` in the optimization): the sites are body-force
-loads, not nodes, so a target at weight w_i applies w_i times its optimized loads
-(``driving_loads``), held over each frame's substeps; only the skull is prescribed. At
-weight 1 the quasi-static state is the optimized equilibrium, and the sphere pushes on
-free flesh (no control node to release).
+Kernel control (``control_load = "kernel"`` in the optimization): each site is a mesh node
+with a body-force load spread around it. A target at weight w_i holds the site nodes at w_i
+times their optimized displacements, as above, and applies w_i times the part of their
+loads that acts on the other nodes (``driving_loads``), held over each frame's substeps; at
+weight 1 that is the optimized equilibrium exactly. Holding the sites matters: loaded from
+rest by the loads alone, a fitted smile can snap to another equilibrium of the same loads
+(measured on the ICT Smile: a collapsed mouth corner, 2 cm away on the skin), while the
+held sites keep the flesh on the fitted branch.
 
 Frames are numbered from 1 (as in animation packages): frame f is at t = (f - 1) / fps.
 Weight tracks per target: a per-frame sequence (one weight per frame) or keyframes
@@ -63,7 +66,7 @@ CONTACT_RELEASE_MARGIN_M = 2e-3
 #: A released control node is blended back onto its prescribed path over this many frames.
 RELEASE_BLEND_FRAMES = 3
 #: weight_one_gap ramps 0 -> 1 over this many quasi-static frames.
-WEIGHT_ONE_FRAMES = 4
+WEIGHT_ONE_FRAMES = 20
 
 
 # ---------------------------------------------------------------------------- weights
@@ -196,9 +199,9 @@ def targets_from_result(result) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
     """For a result whose control sites are kernel loads (``control_load = "kernel"``): per
-    target the load dof array (N) its sites apply at weight 1 (``control_loads``). None for
-    a result whose sites are played as displacements (point forces, held nodes: the paper's
-    playback)."""
+    target the load dof array (N) its sites apply at weight 1 on the nodes other than the
+    sites themselves (those are held: module docstring). None for a result whose sites are
+    nodal forces or held nodes (the paper's playback: displacements only)."""
     control = {k: result[k] for k in ("control_load", "control_radius_m") if k in result} \
         if isinstance(result, dict) else dict(getattr(result, "control", {}))
     if str(control.get("control_load", "point")) != "kernel":
@@ -211,10 +214,13 @@ def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
     out = {}
     for name, t in targets.items():
         nodes, forces = (t["control_nodes"], t["forces_n"]) if isinstance(t, dict) else (t.control_nodes, t.forces)
+        nodes = np.asarray(nodes, dtype=np.int64)
         forces = np.asarray(forces, dtype=float).reshape(-1, 3)
         if len(forces) != len(nodes) or not np.all(np.isfinite(forces)):
             raise InputError(f"result: target {name!r}", "control sites and forces do not match or are not finite")
-        out[str(name)] = loads.loads(np.asarray(nodes, dtype=np.int64), forces)
+        f = loads.loads(nodes, forces)
+        f[model.node_dofs(nodes)] = 0.0           # the sites are held: their own share is a reaction
+        out[str(name)] = f
     return out
 
 
@@ -293,14 +299,12 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     F, W = weight_matrix(weights_by_target, names, num_frames, source)
     fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
     n = model.num_dofs
-    # kernel sites drive the face by their loads (the sphere then pushes free flesh);
-    # otherwise the control nodes are held at w_i times their displacements
+    # the control nodes are held at w_i times their displacements; kernel sites add their
+    # loads on the flesh around them (module docstring)
     loads = driving_loads(model, result, fixed)
     disp_dofs = []
     for name in names:
         nodes, d = targets[name]
-        if loads is not None:
-            nodes, d = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
         dofs = model.node_dofs(nodes)
         disp_dofs.append((nodes, dofs, d.reshape(-1)))
 
@@ -330,7 +334,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         return (1 - a) * W[k] + a * W[k + 1]
 
     # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
-    release = sphere is not None and release_control_in_contact and sampler is not None and loads is None
+    release = sphere is not None and release_control_in_contact and sampler is not None
     if release:
         Bx = sampler.matrix.tocsr()[0::3]                    # x rows: one per skin vertex
         vertex_nodes = model.block_to_node[Bx.indices // 3]
@@ -408,7 +412,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
             dyn.external_force = hold if len(released) else None
             row["released_control_nodes"] = int(len(released))
         if loads is not None and dyn is not None:
-            dyn.external_force = driving(w_now)     # held over the frame's substeps
+            # the kernel loads, held over the frame's substeps, with the released nodes' reactions
+            dyn.external_force = driving(w_now) + (hold if release and len(released) else 0.0)
         if mode == "quasi_static" and sphere is None:
             key = tuple(np.flatnonzero(active))
             if key not in solvers:

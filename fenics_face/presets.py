@@ -4,8 +4,8 @@ from __future__ import annotations
 #: ``--quick`` (demo, ``fenics-face optimize|play``): 8 mm tets follow the curved skin less
 #: closely, so skin vertices may lie up to 4 mm outside them (extrapolated weights).
 QUICK_MESH = {"mesh_size": 0.008, "skin_tolerance": 0.004}          # m
-#: ``--quick``: one short outer iteration.
-QUICK_SETTINGS = {"outer_iterations": 1, "force_iterations": 4, "material_iterations": 2}
+#: ``--quick``: two short outer iterations.
+QUICK_SETTINGS = {"outer_iterations": 2, "force_iterations": 4, "material_iterations": 6}
 
 
 def quick_mesh(scene) -> dict:

@@ -33,6 +33,9 @@ def test_summary_has_the_table1_fields(demo_out):
         cap = opt["max_control_nodes_by_target"].get(t["name"], opt["max_control_nodes"])
         assert 1 <= t["control_nodes"] <= cap
         assert 0.0 < t["mean_error_cm"] < t["max_error_cm"]
+        # even the quick fit is a plausible piece of flesh (fenics_face.health)
+        assert t["inverted_tets"] == 0 and t["tets_below_J_0_3"] == 0 and t["tets_above_stretch_3"] == 0
+    assert summary["health_problems"] == []
     assert summary["wall_seconds"] > 0
 
 

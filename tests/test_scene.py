@@ -77,9 +77,13 @@ def test_ict_scene_loads_in_metres(ict):
     # [optimization] values reach OptimizationSettings with their TOML types made right
     assert isinstance(scene.optimization["outer_iterations"], int)
     assert isinstance(scene.optimization["gamma_f"], float)
-    # optional safeguards (None by default) are typed by their annotation: 0.5 is no integer
-    assert scene.optimization["control_step_limit"] == 0.5
-    assert scene.optimization["material_step_limit"] == 1.0
+    # optional safeguards (None by default) are typed by their annotation
+    assert scene.optimization["control_step_limit"] is None
+    assert isinstance(scene.optimization["material_step_limit"], float) and scene.optimization["material_step_limit"] == 1.0
+    # the shipped formulation (docs/physics.md)
+    assert scene.optimization["control_load"] == "kernel" and scene.optimization["control_radius_m"] == 0.01
+    assert scene.optimization["material_parameterization"] == "soft_tissue" and scene.optimization["joint_fit"] is True
+    assert scene.laplacian_weight == 15.0
     assert scene.optimization["min_volume_ratio"] is None
     assert scene.optimization["max_control_nodes"] == 130                     # the paper's Smile count
     assert scene.optimization["max_control_nodes_by_target"] == {"Frown": 53}  # and its Frown count

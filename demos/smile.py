@@ -52,11 +52,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from fenics_face.errors import FenicsFaceError
-    from fenics_face.health import format_health, from_summary
+    from fenics_face.io.health import format_health, from_summary
     from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
     from fenics_face.presets import QUICK_SETTINGS, quick_mesh
-    from fenics_face.report import table1
-    from fenics_face.scene import load_scene
+    from fenics_face.io.report import table1
+    from fenics_face.scene.scene_file import load_scene
 
     t0 = time.perf_counter()
 

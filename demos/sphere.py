@@ -8,7 +8,7 @@ Two faces:
   ``[collider]`` (a 1.2 cm sphere comes onto the left cheek along the skin normal, presses
   4 mm in and leaves; 36 frames at 24 fps) are played on the mesh the result was optimized
   on -- the same code as ``fenics-face play meshes/ict_mouth.toml --result DIR``
-  (``fenics_face.play_scene``). ``--scene`` plays another scene's result.
+  (``fenics_face.playback.play_scene``). ``--scene`` plays another scene's result.
 * without ``--result`` (or with a folder this demo wrote, holding ``scene_arrays.npz``): a
   small synthetic "cheek", a 6 x 6 x 1.5 cm flesh slab (tets, clamped at the bottom =
   skull) with an embedded skin grid 0.1 mm under its top and a "Smile" target sculpted by
@@ -45,9 +45,9 @@ def make_cheek(cells=(10, 10, 3), skin_n=24, seed=0):
     from mpi4py import MPI
     import dolfinx.mesh
 
-    from fenics_face.model import FleshModel, Material
-    from fenics_face.quasi_static import QuasiStaticSolver
-    from fenics_face.skin import build_sampling_operator
+    from fenics_face.fem.model import FleshModel, Material
+    from fenics_face.solvers.quasi_static import QuasiStaticSolver
+    from fenics_face.fem.skin_sampling import build_sampling_operator
 
     mesh = dolfinx.mesh.create_box(MPI.COMM_SELF, [list(EXTENT[0]), list(EXTENT[1])], list(cells),
                                    dolfinx.mesh.CellType.tetrahedron)
@@ -77,13 +77,13 @@ def make_cheek(cells=(10, 10, 3), skin_n=24, seed=0):
 
 
 def optimize_cheek(out: Path):
-    from fenics_face.forward_maps import FaceProblem
-    from fenics_face.model import FleshModel, Material
-    from fenics_face.observations import SkinObservation
-    from fenics_face.optimize import OptimizationSettings, Optimizer
-    from fenics_face.quasi_static import QuasiStaticSolver
-    from fenics_face.result_io import save_result
-    from fenics_face.skin import build_sampling_operator
+    from fenics_face.optimize.forward_maps import FaceProblem
+    from fenics_face.fem.model import FleshModel, Material
+    from fenics_face.optimize.observations import SkinObservation
+    from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+    from fenics_face.solvers.quasi_static import QuasiStaticSolver
+    from fenics_face.io.result_files import save_result
+    from fenics_face.fem.skin_sampling import build_sampling_operator
 
     points, tets, skin, tri, fixed, target = make_cheek()
     model = FleshModel(points, tets, Material.uniform(len(tets), YOUNGS_PA, POISSON))
@@ -98,7 +98,7 @@ def optimize_cheek(out: Path):
     print(f"  optimized Smile: {len(o.control_nodes)} control nodes, max/mean error "
           f"{o.max_error_cm:.4f}/{o.mean_error_cm:.5f} cm, {result.wall_seconds:.1f} s")
     save_result(out / "result.npz", model, result, "synthetic cheek")
-    from fenics_face.atomic_io import atomic_path
+    from fenics_face.io.atomic_files import atomic_path
     with atomic_path(out / "scene_arrays.npz") as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, skin=skin, triangles=tri, fixed=fixed)
@@ -114,8 +114,8 @@ def _progress(k, n, row):
 def play_scene_result(scene_path, result_dir, out: Path, mode=None, fps=None):
     """The scene path (e.g. the ICT face): the scene's [collider] and [playback] played on
     its optimization result, through the code `fenics-face play` runs."""
-    from fenics_face.play_scene import prepare_playback
-    from fenics_face.scene import load_scene
+    from fenics_face.playback.play_scene import prepare_playback
+    from fenics_face.scene.scene_file import load_scene
 
     print(f"1. the face: {scene_path} and the result in {result_dir}")
     scene = load_scene(scene_path)
@@ -128,7 +128,7 @@ def play_scene_result(scene_path, result_dir, out: Path, mode=None, fps=None):
     res = plan.run(out, progress=_progress, setup=setup)
     # 4. does playback reproduce the fit? each target at weight 1, quasi-static, against the
     #    skin the optimizer reported for it
-    from fenics_face.playback import weight_one_gap
+    from fenics_face.playback.player import weight_one_gap
 
     fixed = np.flatnonzero(setup.scene_mesh.node_classes["fixed"])
     for name in plan.result["targets"]:
@@ -141,11 +141,11 @@ def play_scene_result(scene_path, result_dir, out: Path, mode=None, fps=None):
 
 def play_cheek(result_dir, out: Path, quick: bool, mode=None, fps=None):
     """The synthetic cheek: optimized here (or reused from ``result_dir``), its own tracks."""
-    from fenics_face.dynamics import Sphere
-    from fenics_face.model import FleshModel, Material
-    from fenics_face.playback import play
-    from fenics_face.result_io import load_result
-    from fenics_face.skin import build_sampling_operator
+    from fenics_face.playback.dynamics import Sphere
+    from fenics_face.fem.model import FleshModel, Material
+    from fenics_face.playback.player import play
+    from fenics_face.io.result_files import load_result
+    from fenics_face.fem.skin_sampling import build_sampling_operator
 
     mode, fps = mode or "dynamic", fps or 24.0
     print("1. the face (the synthetic cheek)")

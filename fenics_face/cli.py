@@ -31,14 +31,14 @@ import numpy as np
 
 from . import presets
 from .errors import FenicsFaceError, InputError
-from .play_scene import QUICK_RAMP_FRAMES   # frames per 0 -> 1 ramp of --quick's default tracks
+from .playback.play_scene import QUICK_RAMP_FRAMES   # frames per 0 -> 1 ramp of --quick's default tracks
 
-PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.MODES
+PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.player.MODES
 BENCHMARKS = {
     "forward": "fenics-face against the scikit-fem reference",
     "stability": "stiff and extreme cases (writes DIR/stability.csv)",
-    "lm": "the Levenberg-Marquardt solvers (fenics_face.bench_lm)",
-    "scale": "run time against mesh size (fenics_face.bench_scale)",
+    "lm": "the Levenberg-Marquardt solvers (fenics_face.bench.lm)",
+    "scale": "run time against mesh size (fenics_face.bench.scale)",
 }
 
 
@@ -117,9 +117,9 @@ def cmd_solve(args) -> int:
     ranks (rank 0 prints and writes)."""
     import meshio
 
-    from .atomic_io import atomic_path
-    from .model import FleshModel, Material
-    from .quasi_static import QuasiStaticSolver
+    from .io.atomic_files import atomic_path
+    from .fem.model import FleshModel, Material
+    from .solvers.quasi_static import QuasiStaticSolver
 
     points, tets = _read_tet_mesh(Path(args.mesh))
     axis = "xyz".index(args.fix_below[0])
@@ -154,7 +154,7 @@ def cmd_solve(args) -> int:
 
 
 def cmd_mesh(args) -> int:
-    from .mesh_report import run_mesh
+    from .io.mesh_report import run_mesh
 
     _check_out_dir(Path(args.out))
     return run_mesh(args)
@@ -162,10 +162,10 @@ def cmd_mesh(args) -> int:
 
 def cmd_optimize(args) -> int:
     """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports."""
-    from .health import format_health, from_summary
+    from .io.health import format_health, from_summary
     from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
-    from .report import table1
-    from .scene import load_scene
+    from .io.report import table1
+    from .scene.scene_file import load_scene
 
     out = Path(args.out)
     _check_out_dir(out)
@@ -187,9 +187,9 @@ def cmd_optimize(args) -> int:
 
 def cmd_check(args) -> int:
     """The health report of a result folder; exit status 1 when the state is not plausible flesh."""
-    from .health import format_health, problems, result_file_health
-    from .play_scene import result_file
-    from .result_io import load_result
+    from .io.health import format_health, problems, result_file_health
+    from .playback.play_scene import result_file
+    from .io.result_files import load_result
 
     path = result_file(args.result)
     report = result_file_health(load_result(path), source=path)
@@ -200,9 +200,9 @@ def cmd_check(args) -> int:
 
 def cmd_play(args) -> int:
     """Load scene + result, rebuild the mesh, check it is the result's, play the tracks, export
-    (fenics_face.play_scene, shared with demos/sphere.py)."""
-    from .play_scene import prepare_playback
-    from .scene import load_scene
+    (fenics_face.playback.play_scene, shared with demos/sphere.py)."""
+    from .playback.play_scene import prepare_playback
+    from .scene.scene_file import load_scene
 
     out = Path(args.out)
     _check_out_dir(out)
@@ -237,14 +237,7 @@ def cmd_play(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    name = f"fenics_face.bench_{args.which}"
-    try:
-        module = importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        if exc.name != name:
-            raise
-        raise InputError(f"bench {args.which}", f"not available in this installation (no module {name})") from None
-    return module.main(args.rest)
+    return importlib.import_module(f"fenics_face.bench.{args.which}").main(args.rest)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -270,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the displacement (point data displacement_m) to this mesh file")
     p.set_defaults(func=cmd_solve)
 
-    from .mesh_report import add_mesh_arguments
+    from .io.mesh_report import add_mesh_arguments
 
     p = sub.add_parser("mesh", help="build the flesh mesh of a scene, print its Table 1 counts",
                        description="Tetrahedralize the flesh under a scene's skin anew (gmsh; the stored meshes "

@@ -14,13 +14,13 @@ import numpy as np
 from mpi4py import MPI
 
 from .errors import InputError
-from .forward_maps import FaceProblem
-from .model import FleshModel, Material
-from .observations import SkinObservation
-from .optimize import OptimizationResult, OptimizationSettings, Optimizer
-from .quasi_static import QuasiStaticSolver
-from .scene import Scene, SceneMesh, build_scene_mesh
-from .skin import build_sampling_operator
+from .optimize.forward_maps import FaceProblem
+from .fem.model import FleshModel, Material
+from .optimize.observations import SkinObservation
+from .optimize.optimizer import OptimizationResult, OptimizationSettings, Optimizer
+from .solvers.quasi_static import QuasiStaticSolver
+from .scene.scene_file import Scene, SceneMesh, build_scene_mesh
+from .fem.skin_sampling import build_sampling_operator
 
 
 @dataclass
@@ -93,7 +93,7 @@ def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
     """summary.json (Table 1 row and health report), error_vs_time.csv/png, error maps,
     result.npz and result.xdmf under ``out``."""
-    from . import health, report, result_io
+    from .io import health, report, result_files
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -107,10 +107,10 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
     for name, o in result.targets.items():
         report.write_error_map(out / f"error_map_{name}.png", name, scene.skin_vertices, scene.skin_triangles,
                                scene.targets[name], o.skin_positions, o.errors_cm)
-    result_io.save_result(out / "result.npz", model, result, scene.name,
+    result_files.save_result(out / "result.npz", model, result, scene.name,
                           mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance,
                           skin=(scene.skin_vertices, scene.skin_triangles, scene.targets), mu_start=mu_start)
-    result_io.write_result_xdmf(out, model, result)
+    result_files.write_result_xdmf(out, model, result)
     summary = report.summary_dict(setup.scene_mesh.counts, result, checked)
     report.write_summary(out, summary)   # last: its presence means the folder is complete
     return summary

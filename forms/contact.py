@@ -12,7 +12,7 @@ point out along the sphere's normal with pressure kappa * depth.
 
 ``penalty_density`` is the integrand; ``sphere_penalty_energy`` the form over a surface
 measure (e.g. ``ufl.ds`` of the flesh's outer facets, or ``ufl.dx`` of a skin surface
-mesh). ``fenics_face.dynamics`` uses the same law, vertex-sampled on the embedded skin
+mesh). ``fenics_face.playback.dynamics`` uses the same law, vertex-sampled on the embedded skin
 (see its docstring for why); residual and tangent come from ``ufl.derivative``.
 """
 from __future__ import annotations

@@ -7,7 +7,7 @@ r"""Inertia and body forces of the flesh, written in UFL (pure functions, no ass
 ``rho`` is the density (kg/m^3, default DENSITY_KG_M3 = 1100, soft tissue), ``g`` the
 gravitational acceleration vector (m/s^2). The mass integrand is quadratic in P1 fields,
 so the caller should integrate it with quadrature degree >= 2 (``mass_measure``) to get
-the exact consistent mass matrix. Assembly lives in ``fenics_face.dynamics``.
+the exact consistent mass matrix. Assembly lives in ``fenics_face.playback.dynamics``.
 """
 from __future__ import annotations
 

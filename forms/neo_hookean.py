@@ -114,7 +114,7 @@ def energy_density(u, mu, lam, *, small_strain_guard: bool = True):
     O(strain^2) and O(strain) sums of O(1) terms in the direct form. ``False`` gives the
     same function written directly; its second derivative (the tangent) is O(1) at rest
     and has no such cancellation, and it compiles to a kernel about 3x cheaper, so the
-    tangent is derived from it (see ``fenics_face.model``).
+    tangent is derived from it (see ``fenics_face.fem.model``).
     """
     H = ufl.grad(u)
     if not small_strain_guard:

@@ -11,7 +11,7 @@ the face area (vertices [0:9409], quads [0:9230]) and writes it with the targets
 (``meshes/ict_mouth.npz`` or ``meshes/ict_face.npz``); then meshes the flesh of the
 region's scene (``meshes/ict_mouth.toml``, ``meshes/ict_face.toml``, and for the mouth
 also ``meshes/ict_mouth_skull.toml``) at each mesh size of ``STORED_MESHES`` and writes
-the stored meshes those scenes list in ``[flesh] meshes`` (fenics_face.shipped_mesh), so
+the stored meshes those scenes list in ``[flesh] meshes`` (fenics_face.scene.shipped_mesh), so
 that every machine uses the same flesh mesh. ``--meshes-only`` remakes the meshes from the
 shipped skin files (no ICT data needed).
 
@@ -45,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fenics_face.errors import InputError  # noqa: E402
-from fenics_face.obj_io import read_obj, triangulate  # noqa: E402
+from fenics_face.scene.obj_io import read_obj, triangulate  # noqa: E402
 
 FACE_VERTS = 9409
 FACE_QUADS = 9230
@@ -172,9 +172,9 @@ def make_stored_meshes(region: str) -> None:
     """Mesh each scene of ``region`` at the sizes of REGIONS and write the stored meshes."""
     import dataclasses
 
-    from fenics_face.mesh_report import format_counts_table
-    from fenics_face.scene import build_scene_mesh, load_scene
-    from fenics_face.shipped_mesh import save_flesh_mesh
+    from fenics_face.io.mesh_report import format_counts_table
+    from fenics_face.scene.scene_file import build_scene_mesh, load_scene
+    from fenics_face.scene.shipped_mesh import save_flesh_mesh
 
     for toml, files in REGIONS[region][1].items():
         scene = load_scene(HERE / toml, stored_meshes=False)

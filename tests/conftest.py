@@ -1,7 +1,7 @@
 """Shared fixtures for the fenics-face tests: small tetrahedral meshes as plain NumPy arrays.
 
 Meshes are returned as ``(points, tets)``: points (N, 3) float64 in metres, tets (T, 4)
-int64 node indices, the same input format ``fenics_face.model.FleshModel`` takes. They are
+int64 node indices, the same input format ``fenics_face.fem.model.FleshModel`` takes. They are
 built with DOLFINx's ``create_box`` (serial), so they need no gmsh and no files.
 """
 from __future__ import annotations

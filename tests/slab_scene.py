@@ -12,11 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from conftest import make_box_mesh
-from fenics_face.forward_maps import FaceProblem
-from fenics_face.model import FleshModel, Material
-from fenics_face.observations import SkinObservation
-from fenics_face.quasi_static import QuasiStaticSolver
-from fenics_face.skin import build_sampling_operator
+from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from fenics_face.fem.skin_sampling import build_sampling_operator
 
 EXTENT = ((0.0, 0.0, 0.0), (0.06, 0.06, 0.015))
 CELLS = (10, 10, 3)

@@ -16,19 +16,14 @@ wrong numbering), so none of the agreement tests passes vacuously.
 """
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import scipy.sparse
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # skfem_reference lives next to this file
+from fenics_face.bench.skfem_reference import NeoHookeanReference, gmsh_box_mesh, lame_from_young_poisson
 
-from skfem_reference import NeoHookeanReference, gmsh_box_mesh, lame_from_young_poisson  # noqa: E402
-
-from fenics_face.model import FleshModel, Material  # noqa: E402
-from fenics_face.quasi_static import QuasiStaticSolver  # noqa: E402
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
 LX, LY, LZ = 0.04, 0.04, 0.015  # box (m)
 H_MESH = 0.0035  # gmsh mesh size (m): ~900 nodes, ~3,400 tets

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from fenics_face import bench_lm
-from fenics_face.bench_lm import Trace, compare_solvers, level_table, speed_ratio, summary_table
-from fenics_face.tet_laplacian import material_smoothness
+from fenics_face.bench import lm as bench_lm
+from fenics_face.bench.lm import Trace, compare_solvers, level_table, speed_ratio, summary_table
+from fenics_face.optimize.tet_laplacian import material_smoothness
 from slab_scene import make_problem, make_slab_scene
 
 GAMMA_F = 1e-4

@@ -6,10 +6,10 @@ import csv
 import numpy as np
 import pytest
 
-from fenics_face import bench_scale
-from fenics_face.analytic_scene import analytic_target, shell_patch
+from fenics_face.bench import scale as bench_scale
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
-from fenics_face.scene import scene_from_arrays
+from fenics_face.scene.scene_file import scene_from_arrays
 
 
 @pytest.fixture(scope="module")

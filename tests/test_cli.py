@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fenics_face.analytic_scene import analytic_target, shell_patch
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.cli import PLAY_MODES, main
-from fenics_face.scene import load_scene
+from fenics_face.scene.scene_file import load_scene
 
 SCENE = """name = "{name}"
 [skin]
@@ -117,7 +117,7 @@ def test_help_for_every_subcommand(capsys, command, option):
 
 
 def test_play_modes_match_playback():
-    from fenics_face.playback import MODES
+    from fenics_face.playback.player import MODES
 
     assert set(PLAY_MODES) == set(MODES)
 
@@ -149,7 +149,7 @@ def test_optimize_writes_the_reports(optimized):
 
 
 def test_play_default_tracks(optimized, tmp_path, capsys):
-    import fenics_face.dynamics as dynamics
+    import fenics_face.playback.dynamics as dynamics
 
     scene, result, _ = optimized
     out = tmp_path / "play"
@@ -196,8 +196,8 @@ def collider_sections(polar_deg=20.0, radius=0.01, press=0.003) -> str:
 
 
 def test_play_with_a_collider(optimized, tmp_path, capsys):
-    import fenics_face.dynamics as dynamics
-    from fenics_face.obj_io import read_obj
+    import fenics_face.playback.dynamics as dynamics
+    from fenics_face.scene.obj_io import read_obj
 
     scene, result, _ = optimized
     toml = scene.with_name("collider.toml")           # next to shell.npz: the same mesh as the result
@@ -334,7 +334,7 @@ def test_cli_solve_degree_2(tmp_path, capsys):
     that are much larger than P1's at nu = 0.49 (less locking)."""
     import meshio
 
-    from fenics_face import bench_stability as bs
+    from fenics_face.bench import stability as bs
 
     points, tets, fixed, tip = bs._cantilever(2)
     mesh = tmp_path / "cantilever.vtu"
@@ -419,7 +419,7 @@ def test_check_refuses_a_folder_without_a_result(tmp_path, capsys):
 def test_play_a_kernel_result_reproduces_the_optimized_equilibrium(optimized_kernel, tmp_path):
     """Kernel sites are played as loads: at weight 1 the quasi-static state is the one the
     optimizer accepted (Newton's tolerance apart)."""
-    from fenics_face.play_scene import play_scene
+    from fenics_face.playback.play_scene import play_scene
 
     scene, result, _ = optimized_kernel
     data = np.load(result / "result.npz")

@@ -1,4 +1,4 @@
-"""Control loads (fenics_face.control_loads): point forces and kernel body forces.
+"""Control loads (fenics_face.optimize.control_loads): point forces and kernel body forces.
 
 A kernel load of 1 N integrates to 1 N (the columns of its operator sum to 1 per
 component, away from the clamp), is zero beyond its radius, converges as the mesh is
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from conftest import make_box_mesh
-from fenics_face.control_loads import ControlLoads
+from fenics_face.optimize.control_loads import ControlLoads
 from fenics_face.errors import InputError
-from fenics_face.model import FleshModel, Material
-from fenics_face.quasi_static import QuasiStaticSolver
-from fenics_face.tet_geometry import volume_ratios
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from fenics_face.fem.tet_geometry import volume_ratios
 from test_forward_maps import assert_taylor_order_two, scene, solver_floor  # noqa: F401
 
 EXTENT = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.015))     # m: a slab of flesh, clamped at z = 0

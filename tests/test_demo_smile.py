@@ -26,7 +26,7 @@ def test_summary_has_the_table1_fields(demo_out):
     names = [t["name"] for t in summary["targets"]]
     assert names == ["Smile", "Frown"]
     # the search must find control nodes, and never more than the scene's budget per target
-    from fenics_face.scene import load_scene
+    from fenics_face.scene.scene_file import load_scene
 
     opt = load_scene(REPO / "meshes" / "ict_mouth.toml").optimization
     for t in summary["targets"]:

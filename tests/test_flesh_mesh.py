@@ -4,9 +4,9 @@ import time
 import numpy as np
 import pytest
 
-from fenics_face.analytic_scene import analytic_target, shell_patch
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
-from fenics_face.flesh_mesh import (build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,
+from fenics_face.scene.flesh_mesh import (build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,
                                     optimized_tets, self_intersections, tet_quality, tet_volumes, write_xdmf)
 
 R, T, H = 0.08, 0.01, 0.01  # shell radius, flesh thickness, mesh size (m)
@@ -49,7 +49,7 @@ def test_mesh_size_scales_the_mesh(shell):
 
 def exact_distance(points, v, t):
     """Distance (m) from each point to the triangle surface (v, t), by brute force over all triangles."""
-    from fenics_face.surface_distance import closest_point_on_triangles
+    from fenics_face.scene.surface_distance import closest_point_on_triangles
 
     best = np.full(len(points), np.inf)
     for tri in t:
@@ -60,7 +60,7 @@ def exact_distance(points, v, t):
 
 
 def boundary_nodes(mesh):
-    from fenics_face.flesh_mesh import boundary_faces
+    from fenics_face.scene.flesh_mesh import boundary_faces
 
     on = np.zeros(len(mesh.points), dtype=bool)
     on[boundary_faces(mesh.tets).ravel()] = True
@@ -87,7 +87,7 @@ def test_quality_no_inverted_tets(shell):
     assert hist["min_dihedral_deg"]["counts"][0] == 0 and hist["radius_ratio"]["counts"][0] == 0
     # volume of the layer: points behind the cap (or within the skin margin in front of it) no
     # farther than T from it, and beyond the rim only within the rim margin of the rim wall
-    # (fenics_face.flesh_region), integrated over the meridian half-plane (weight 2 pi rho)
+    # (fenics_face.scene.flesh_region), integrated over the meridian half-plane (weight 2 pi rho)
     m_rim, m_skin = 0.5 * H, 0.5 * mesh.settings["grid_spacing_m"]
     alpha, step = np.radians(35.0), 5e-5
     rho, z = np.meshgrid(np.arange(step / 2, R + H, step), np.arange(0.0, R + H, step), indexing="ij")

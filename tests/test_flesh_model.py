@@ -1,4 +1,4 @@
-"""The flesh model of either degree (fenics_face.model.FleshModel) on one rank or many:
+"""The flesh model of either degree (fenics_face.fem.model.FleshModel) on one rank or many:
 numbering, constraints from DOLFINx's topology, rest state, the energy's derivatives, the
 affine patch test, and that P2 removes P1's volumetric locking.
 
@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from fenics_face import bench_stability as bs
-from fenics_face import compat
-from fenics_face.model import FleshModel, Material
-from fenics_face.newton import dot, norm
-from fenics_face.quasi_static import QuasiStaticSolver
+from fenics_face.bench import stability as bs
+from fenics_face.fem import compat
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.solvers.newton import dot, norm
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
 from conftest import BOX_EXTENT, box_boundary_nodes, make_box_mesh
 
@@ -174,7 +174,7 @@ def test_affine_patch_test_nonlinear(box, degree):
 
 
 def test_p2_removes_most_of_the_locking_at_nu_049():
-    """nu = 0.49 cantilever (bench_stability's), 2 and 4 elements through the thickness.
+    """nu = 0.49 cantilever (bench.stability's), 2 and 4 elements through the thickness.
     Reference: P2 linear elasticity (scikit-fem). P1 is 85 % / 68 % too stiff; the nonlinear
     P2 solution on the coarse mesh is 4.5 % off (P2 still converges in h), and against a
     P2 linear solution on the same mesh it differs only by the geometric nonlinearity

@@ -30,7 +30,7 @@ import dolfinx.fem
 import dolfinx.fem.petsc
 import dolfinx.mesh
 
-from fenics_face import compat
+from fenics_face.fem import compat
 from fenics_face.errors import InputError, SolverError
 from fenics_face.forms import (
     J_MIN,
@@ -40,8 +40,8 @@ from fenics_face.forms import (
     log_jacobian,
     volume_change,
 )
-from fenics_face.model import FleshModel, Material
-from fenics_face.quasi_static import QuasiStaticSolver
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
 EPS = np.finfo(np.float64).eps
 MU, LAM = lame_from_youngs(6.0e4, 0.4)  # typical flesh: E = 60 kPa, nu = 0.4

@@ -1,4 +1,4 @@
-"""Taylor tests of the scaled forward maps of fenics_face.forward_maps (the optimizer's r, J).
+"""Taylor tests of the scaled forward maps of fenics_face.optimize.forward_maps (the optimizer's r, J).
 
 Scene: the default 2 x 2 x 1 cm box (75 nodes, 192 tets), bottom clamped, E = 60 kPa,
 nu = 0.4; the skin is a 5 x 5 grid 0.1 mm below the top face, triangulated, observed with
@@ -19,14 +19,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import fenics_face.linear_solver as linear_solver
+import fenics_face.solvers.linear_solver as linear_solver
 from conftest import BOX_EXTENT
-from fenics_face.forward_maps import FaceProblem
-from fenics_face.levenberg_marquardt import JacobianOperator
-from fenics_face.model import FleshModel, Material
-from fenics_face.observations import SkinObservation
-from fenics_face.quasi_static import QuasiStaticSolver
-from fenics_face.skin import build_sampling_operator
+from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.solvers.levenberg_marquardt import JacobianOperator
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from fenics_face.fem.skin_sampling import build_sampling_operator
 
 TOP_Z = BOX_EXTENT[1][2]
 NORMAL_WEIGHT_M = 0.002
@@ -428,7 +428,7 @@ def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
 
 def test_joint_map_taylor_order_two_and_adjoint(loaded_scene):
     """Forces (kernel loads) and materials as one unknown vector x = [z per target; p]."""
-    from fenics_face.control_loads import ControlLoads
+    from fenics_face.optimize.control_loads import ControlLoads
 
     problem, top = loaded_scene
     problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.006)

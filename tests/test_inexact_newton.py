@@ -1,4 +1,4 @@
-"""Inexact Newton (fenics_face.newton, as QuasiStaticSolver uses it): preconditioned CG
+"""Inexact Newton (fenics_face.solvers.newton, as QuasiStaticSolver uses it): preconditioned CG
 with a kept factorization.
 
 What is checked, and against what:
@@ -23,12 +23,12 @@ import pytest
 import scipy.sparse.linalg
 from petsc4py import PETSc
 
-from fenics_face import compat
-from fenics_face.linear_solver import Factorization, preconditioned_cg
-from fenics_face.model import FleshModel, Material
-from fenics_face.newton import forcing_term
-from fenics_face.quasi_static import Equilibrium, QuasiStaticSolver
-from fenics_face.symmetric_matrix import add_upper_triangle
+from fenics_face.fem import compat
+from fenics_face.solvers.linear_solver import Factorization, preconditioned_cg
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.solvers.newton import forcing_term
+from fenics_face.solvers.quasi_static import Equilibrium, QuasiStaticSolver
+from fenics_face.fem.symmetric_matrix import add_upper_triangle
 
 from conftest import make_box_mesh
 

@@ -1,4 +1,4 @@
-"""Tests for fenics_face.levenberg_marquardt against scipy.optimize.least_squares.
+"""Tests for fenics_face.solvers.levenberg_marquardt against scipy.optimize.least_squares.
 
 No FEniCS here: the module is plain NumPy; scipy is used only as the reference and to
 build sparse test problems.
@@ -13,7 +13,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.optimize import least_squares
 
-from fenics_face.levenberg_marquardt import (
+from fenics_face.solvers.levenberg_marquardt import (
     CONVERGED_STATUSES,
     JacobianOperator,
     LMResult,

@@ -1,4 +1,4 @@
-"""The material unknowns (fenics_face.material_parameters) and the material map over them.
+"""The material unknowns (fenics_face.optimize.material_parameters) and the material map over them.
 
 soft_tissue: every p, however large, gives mu within the bound of its start and nu inside
 its range (the map cannot leave soft tissue); p -> material -> p is the identity; the
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.material_parameters import MaterialParameters
-from fenics_face.model import Material
+from fenics_face.optimize.material_parameters import MaterialParameters
+from fenics_face.fem.model import Material
 from test_forward_maps import (TAYLOR_EPS, assert_adjoint, assert_taylor_order_two,  # noqa: F401
                                load_targets, loaded_scene, scene, smooth_log_material)
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import NewtonStalled, SolverError
-from fenics_face.model import FleshModel, Material
-from fenics_face.quasi_static import QuasiStaticSolver
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
 
 @pytest.fixture

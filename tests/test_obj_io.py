@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.obj_io import read_obj, triangulate, write_obj
+from fenics_face.scene.obj_io import read_obj, triangulate, write_obj
 
 QUAD_OBJ = """# a unit square as one quad plus a triangle
 v 0 0 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.optimize import OptimizationSettings, Optimizer
+from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
 from slab_scene import make_problem, make_slab_scene
 
 

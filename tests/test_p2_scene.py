@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from conftest import make_box_mesh
-from fenics_face import compat
-from fenics_face.checkpoint import fingerprint
+from fenics_face.fem import compat
+from fenics_face.optimize.checkpoint import fingerprint
 from fenics_face.errors import InputError
-from fenics_face.forward_maps import FaceProblem
-from fenics_face.model import FleshModel, Material
-from fenics_face.observations import SkinObservation
-from fenics_face.optimize import OptimizationSettings
-from fenics_face.quasi_static import QuasiStaticSolver
-from fenics_face.skin import build_sampling_operator
+from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.optimize.optimizer import OptimizationSettings
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from fenics_face.fem.skin_sampling import build_sampling_operator
 from test_cli import make_scene, user_error
 from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, held_floor,
                                load_targets, pushed_start, skin_grid, smooth_log_material, solver_floor)
@@ -169,7 +169,7 @@ def test_checkpoint_fingerprint_names_the_degree(box_mesh):
 def p2_run(tmp_path_factory):
     """A degree-2 shell scene optimized through the pipeline (setup_face ... write_outputs)."""
     from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
-    from fenics_face.scene import load_scene
+    from fenics_face.scene.scene_file import load_scene
 
     base = tmp_path_factory.mktemp("p2run")
     scene = load_scene(make_scene(base / "scene", edits=_degree_edit(2)))
@@ -179,7 +179,7 @@ def p2_run(tmp_path_factory):
                            checkpoint=out / "checkpoint.npz")
     write_outputs(out, setup, result)
     # playback reproduces the optimized state only where that equilibrium is not crushed
-    from fenics_face.tet_geometry import volume_ratios
+    from fenics_face.fem.tet_geometry import volume_ratios
 
     u = setup.model.to_nodal(result.targets["Bump"].u)[:len(setup.model.points)]
     assert volume_ratios(setup.model.points, setup.model.tets, u).min() > 0.2
@@ -202,7 +202,7 @@ def test_p2_checkpoint_resumes_the_finished_run(p2_run):
 
 
 def test_p2_scene_optimization_lowers_the_cost_and_records_the_degree(p2_run):
-    from fenics_face.result_io import load_result
+    from fenics_face.io.result_files import load_result
 
     scene, setup, result, out = p2_run
     assert scene.degree == 2 and setup.model.degree == 2
@@ -243,7 +243,7 @@ def test_p2_playback_reproduces_the_optimized_shape(p2_run):
     """Quasi-static playback at weight 1 prescribes the control vertices only (edge nodes
     next to them are free), so it lands on the optimized equilibrium; so does the static
     first frame of dynamic playback."""
-    from fenics_face.playback import play
+    from fenics_face.playback.player import play
 
     scene, setup, result, _ = p2_run
     fixed = np.flatnonzero(setup.scene_mesh.node_classes["fixed"])
@@ -266,8 +266,8 @@ def test_p2_playback_reproduces_the_optimized_shape(p2_run):
 
 
 def test_playing_a_p2_result_on_a_p1_scene_is_refused(p2_run, tmp_path, capsys):
-    from fenics_face.play_scene import prepare_playback
-    from fenics_face.scene import load_scene
+    from fenics_face.playback.play_scene import prepare_playback
+    from fenics_face.scene.scene_file import load_scene
 
     _, _, _, out = p2_run
     p1_scene = load_scene(make_scene(tmp_path / "p1"))
@@ -287,7 +287,7 @@ def test_p2_scene_locks_less_than_p1_at_nu_049(tmp_path):
     Measured: mean skin displacement ratio nu 0.49 / 0.3 of 0.83 (P1) and 1.21 (P2);
     at nu = 0.49 P1 moves the skin 41 % less than P2."""
     from fenics_face.pipeline import setup_face
-    from fenics_face.scene import load_scene
+    from fenics_face.scene.scene_file import load_scene
 
     moved = {}
     for nu in (0.3, 0.49):

@@ -6,15 +6,15 @@ import json
 import numpy as np
 import pytest
 
-import fenics_face.dynamics as dynamics
+import fenics_face.playback.dynamics as dynamics
 from conftest import box_boundary_nodes, make_box_mesh
-from fenics_face.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
+from fenics_face.playback.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
 from fenics_face.errors import InputError
-from fenics_face.model import FleshModel, Material
-from fenics_face.optimize import OptimizationSettings, Optimizer
-from fenics_face.playback import load_weights_csv, play, weight_matrix
-from fenics_face.quasi_static import QuasiStaticSolver
-from fenics_face.skin import build_sampling_operator
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.playback.player import load_weights_csv, play, weight_matrix
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from fenics_face.fem.skin_sampling import build_sampling_operator
 from slab_scene import EXTENT, POISSON, YOUNGS_PA, make_problem, make_slab_scene
 
 FPS = 24.0

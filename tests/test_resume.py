@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.optimize import OptimizationSettings, Optimizer
+from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
 from slab_scene import make_problem, make_slab_scene
 
 SETTINGS = dict(force_threshold_n=0.01, outer_iterations=3, min_relative_progress=0.0,
@@ -114,7 +114,7 @@ def test_checkpoint_mesh_is_compared_within_round_off(scene, tmp_path, shift_m, 
 
 def test_result_files_compare_meshes_within_round_off(scene):
     """What `fenics-face play` checks before replaying a result on a re-built mesh."""
-    from fenics_face.result_io import SAME_MESH_TOLERANCE_M, same_mesh
+    from fenics_face.io.result_files import SAME_MESH_TOLERANCE_M, same_mesh
 
     P, T = scene.points, scene.tets
     assert same_mesh(P, T, P + 3e-16, T)

@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fenics_face.analytic_scene import analytic_target, shell_patch
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
-from fenics_face.mesh_report import format_counts_table, main_mesh, write_mesh_outputs
-from fenics_face.obj_io import write_obj
-from fenics_face.scene import build_scene_mesh, load_scene, scene_from_arrays
+from fenics_face.io.mesh_report import format_counts_table, main_mesh, write_mesh_outputs
+from fenics_face.scene.obj_io import write_obj
+from fenics_face.scene.scene_file import build_scene_mesh, load_scene, scene_from_arrays
 
 MESHES = Path(__file__).resolve().parent.parent / "meshes"
 ICT_TOML = MESHES / "ict_mouth.toml"
@@ -438,7 +438,7 @@ def test_collider_and_playback_sections(shell_dir):
 
 
 def test_no_collider_section_builds_no_contact(shell_dir):
-    from fenics_face.play_scene import sphere_from_scene
+    from fenics_face.playback.play_scene import sphere_from_scene
 
     s = load_scene(shell_dir / "scene.toml")
     assert s.collider is None and s.playback is None and sphere_from_scene(s) is None

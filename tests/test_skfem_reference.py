@@ -1,6 +1,6 @@
 """Self-verification of the independent scikit-fem Neo-Hookean reference.
 
-These tests establish that ``tests/skfem_reference.py`` is itself correct
+These tests establish that ``fenics_face/bench/skfem_reference.py`` is itself correct
 (closed-form solutions, Taylor remainder tests, linear-elastic limit, Newton
 solve), so that comparing the FEniCSx implementation against it is meaningful.
 """
@@ -14,7 +14,7 @@ from skfem import Basis, BilinearForm, ElementTetP1, ElementVector, asm
 from skfem.helpers import ddot, sym_grad, trace, eye
 from skfem.models.elasticity import linear_elasticity
 
-from skfem_reference import (
+from fenics_face.bench.skfem_reference import (
     NeoHookeanReference,
     d_minus_log1p,
     det3,

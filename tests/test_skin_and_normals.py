@@ -1,5 +1,5 @@
-"""The embedded skin: sampling operator B (fenics_face.skin), face normals and their exact
-Jacobian (fenics_face.normals), and the stacked observation (fenics_face.observations).
+"""The embedded skin: sampling operator B (fenics_face.fem.skin_sampling), face normals and their exact
+Jacobian (fenics_face.optimize.normals), and the stacked observation (fenics_face.optimize.observations).
 
 References used:
 
@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import scipy.sparse
 
-import fenics_face.observations as observations_module
+import fenics_face.optimize.observations as observations_module
 from conftest import BOX_EXTENT
 from fenics_face.errors import InputError
-from fenics_face.normals import face_normals, normals_jacobian
-from fenics_face.observations import SkinObservation
-from fenics_face.skin import build_sampling_operator
+from fenics_face.optimize.normals import face_normals, normals_jacobian
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.fem.skin_sampling import build_sampling_operator
 
 EPS = np.finfo(np.float64).eps
 LO, HI = np.asarray(BOX_EXTENT[0]), np.asarray(BOX_EXTENT[1])
@@ -30,7 +30,7 @@ LO, HI = np.asarray(BOX_EXTENT[0]), np.asarray(BOX_EXTENT[1])
 
 @pytest.fixture(scope="module")
 def model(box_mesh):
-    from fenics_face.model import FleshModel, Material
+    from fenics_face.fem.model import FleshModel, Material
 
     points, tets = box_mesh
     return FleshModel(np.array(points), np.array(tets), Material.uniform(len(tets), 6.0e4, 0.4))

@@ -1,4 +1,4 @@
-"""Numerical-stability cases of the forward solver and the force LM (fenics_face.bench_stability).
+"""Numerical-stability cases of the forward solver and the force LM (fenics_face.bench.stability).
 
 Each case must end either converged (no NaN) or with a specific SolverError; never a raw
 exception, never NaN. The meshes are the benchmark's, made coarser so the file runs in
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fenics_face import bench_stability as bs
+from fenics_face.bench import stability as bs
 from fenics_face.forms import J_MIN
 
 SOLVER_ERRORS = {"NewtonDiverged", "LineSearchFailed", "MaxIterationsReached"}

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from fenics_face.analytic_scene import shell_patch
-from fenics_face.flesh_mesh import surface_edges
-from fenics_face.isosurface import zero_level_surface
-from fenics_face.surface_distance import SurfaceDistance, closest_point_on_triangles
-from fenics_face.tet_quality import improve_quality, tet_quality, tet_score
+from fenics_face.scene.analytic_scene import shell_patch
+from fenics_face.scene.flesh_mesh import surface_edges
+from fenics_face.scene.isosurface import zero_level_surface
+from fenics_face.scene.surface_distance import SurfaceDistance, closest_point_on_triangles
+from fenics_face.scene.tet_quality import improve_quality, tet_quality, tet_score
 
 R = 0.08
 
@@ -88,7 +88,7 @@ def test_zero_level_surface_of_a_sphere():
 
 
 def test_improve_quality_mends_bad_tets_and_keeps_fixed_nodes(box_mesh):
-    from fenics_face.tet_quality import tet_volumes
+    from fenics_face.scene.tet_quality import tet_volumes
 
     pts0, tets = np.array(box_mesh[0]), np.array(box_mesh[1])
     centre = np.array([0.01, 0.01, 0.005])                       # an interior node of the 2 x 2 x 1 cm box

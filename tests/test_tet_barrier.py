@@ -1,4 +1,4 @@
-"""The tet barriers (fenics_face.tet_barrier, forms.control.crush_barrier / tear_barrier).
+"""The tet barriers (fenics_face.optimize.tet_barrier, forms.control.crush_barrier / tear_barrier).
 
 On the 2 x 2 x 1 cm box (192 tets): the rows are their formulas per tet (P1: F constant
 per tet, one quadrature point exact), zero outside their active ranges; the Jacobian passes
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.model import FleshModel, Material
-from fenics_face.tet_barrier import TetBarrier
-from fenics_face.tet_geometry import (deformation_gradients, isochoric_stretch, largest_stretches,
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.optimize.tet_barrier import TetBarrier
+from fenics_face.fem.tet_geometry import (deformation_gradients, isochoric_stretch, largest_stretches,
                                       stretch_invariant, volume_ratios)
 from test_forward_maps import TAYLOR_EPS, assert_taylor_order_two, scene, solver_floor  # noqa: F401
 

@@ -1,4 +1,4 @@
-"""The paper's tet smoothness operator (fenics_face.tet_laplacian).
+"""The paper's tet smoothness operator (fenics_face.optimize.tet_laplacian).
 
 L_ii = number of vertex-neighbour tets of tet i (tets sharing >= 1 node with it), L_ij = -1
 for each such neighbour, 0 otherwise; material_smoothness = blockdiag(L, L). Checked
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse
 
-from fenics_face.tet_laplacian import material_smoothness, vertex_neighbour_laplacian
+from fenics_face.optimize.tet_laplacian import material_smoothness, vertex_neighbour_laplacian
 
 # Five tets over 14 nodes, chosen so that neighbours share 3, 1 and 1 nodes and one tet
 # shares nothing. Shared nodes: t0-t1 {1, 2, 3}; t1-t2 {4}; t0-t4 {0}; t2-t4 {5}; t3 none.

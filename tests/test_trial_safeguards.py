@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.optimize import OptimizationSettings, Optimizer
-from fenics_face.tet_geometry import shortest_edges, volume_ratios
+from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.fem.tet_geometry import shortest_edges, volume_ratios
 from slab_scene import make_problem, make_slab_scene
 
 # two tets sharing the face (1, 2, 3); node 4 is farther out, so its edges are longer

@@ -1,0 +1,325 @@
+"""The flesh as a finite-element model: a Lagrange displacement of degree 1 or 2 on straight
+tets, per-tet Lamé fields, compiled forms, on one MPI rank or many.
+
+Everything here is derived from the single energy in ``fenics_face.forms``:
+
+    energy    Pi(u; mu, lam) = int Psi dx
+    residual  R = dPi/du[v]                 (ufl.derivative)
+    tangent   K = dR/du[du]                 (ufl.derivative)
+    material  dR/dmu[dm], dR/dlam[dl]       (ufl.derivative, DG0 trial functions)
+
+The tangent is the second derivative of the same energy written without the small-strain
+guards (``small_strain_guard=False``): the guards only remove round-off from the O(strain)
+energy and residual values, the tangent's entries are O(1), and that kernel is ~3x cheaper.
+
+Degree (a scene's ``[flesh] degree``). P1 (``degree=1``, the default) is fast but locks as
+nu -> 0.5 (docs/stability.md); P2 (``degree=2``) puts a quadratic displacement on the same
+straight tets: one node per vertex and one per edge. Point forces act on vertex nodes.
+
+Quadrature. For P1, grad u is constant per tet and one point is exact. For P2, grad u is
+linear on a tet: degree 4 integrates exactly the linear-elastic stiffness (degree 2) and
+the first two nonlinear corrections of the tangent (degrees 3 and 4), and the energy
+through its quartic terms; what is left is O(strain^3) relative to the O(1) tangent (the
+degree FFCx would estimate for the log terms is far higher and buys nothing at facial
+strains; docs/stability.md). All forms use the same rule, so the residual is the exact
+derivative of the discrete energy the line search decreases.
+
+Ranks. DOLFINx partitions the mesh over ``comm``; each rank holds the cells it owns and a
+layer of ghost cells. A *dof array* is the rank's owned displacement dofs in DOLFINx's
+blocked order (3 * block + component), the local part of DOLFINx's PETSc vectors; ghost
+values follow from their owners (``set_displacement``, ``with_ghosts``). On one rank owned
+is all, and a dof array holds the whole mesh. Arrays in the caller's numbering -- points,
+tets, per-tet material, (N, 3) nodal vectors, node ids -- are the whole mesh's and the same
+on every rank; the methods that return them (``to_nodal``) are collective.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import ufl
+from mpi4py import MPI
+
+from . import compat
+from ..errors import InputError
+from .form_compiler import compile_form
+from fenics_face.forms import internal_energy
+
+#: Displacement degrees a model can have.
+DEGREES = (1, 2)
+#: Quadrature degree of the forms per displacement degree (module docstring: why).
+QUADRATURE_DEGREE = {1: 1, 2: 4}
+
+
+@dataclass(frozen=True)
+class Material:
+    """Per-tet Lamé parameters (Pa), in input tet order."""
+
+    mu: np.ndarray
+    lam: np.ndarray
+
+    @classmethod
+    def uniform(cls, num_tets: int, youngs_modulus: float, poisson_ratio: float) -> "Material":
+        from fenics_face.forms import lame_from_youngs
+
+        mu, lam = lame_from_youngs(youngs_modulus, poisson_ratio)
+        return cls(np.full(num_tets, mu), np.full(num_tets, lam))
+
+
+def check_degree(degree, source: str = "degree") -> int:
+    """``degree`` as an int, or an InputError naming ``source``."""
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or int(degree) not in DEGREES:
+        raise InputError(source, f"must be 1 (P1, linear displacement) or 2 (P2, quadratic), got {degree!r}")
+    return int(degree)
+
+
+def check_material(mu, lam, num_tets: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tet Lamé arrays as float64, or an InputError saying what is wrong with them."""
+    mu = np.asarray(mu, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    if mu.shape != (num_tets,) or lam.shape != (num_tets,):
+        raise InputError("material", f"mu and lambda need one value per tet ({num_tets})")
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(lam))):
+        raise InputError("material", "mu or lambda contains NaN or infinite values")
+    if np.any(mu <= 0) or np.any(lam <= -2.0 / 3.0 * mu):
+        raise InputError("material", "need mu > 0 and a positive bulk modulus (lambda > -2/3 mu)")
+    return mu, lam
+
+
+def _checked_mesh(points, tets) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(points, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InputError("mesh", f"points must be a non-empty (N, 3) array, got shape {points.shape}")
+    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
+        raise InputError("mesh", f"tets must be a non-empty (T, 4) array, got shape {tets.shape}")
+    if not np.all(np.isfinite(points)):
+        raise InputError("mesh", "points contain NaN or infinite coordinates")
+    if tets.min() < 0 or tets.max() >= len(points):
+        raise InputError("mesh", f"tet indices must lie in [0, {len(points) - 1}]")
+    if len(np.unique(tets)) != len(points):
+        raise InputError("mesh", "some nodes belong to no tet; remove unused nodes first")
+    return points, tets
+
+
+@dataclass(frozen=True)
+class FleshForms:
+    """The UFL forms of the flesh, all derived from the one energy (module docstring)."""
+
+    energy: object      # Pi(u; mu, lam)
+    residual: object    # dPi/du[v]
+    tangent: object     # d^2 Pi/du^2[v, du], from the unguarded energy
+    dR_dmu: object      # dR/dmu[v, dm], dm a DG0 trial function
+    dR_dlam: object     # dR/dlam[v, dm]
+
+
+def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshForms:
+    """The forms of FleshModel for displacement u in V and Lamé fields mu, lam in the DG0
+    space W, integrated with the given quadrature degree (QUADRATURE_DEGREE)."""
+    dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": int(quadrature_degree)})
+    v = ufl.TestFunction(V)
+    du = ufl.TrialFunction(V)
+    dm = ufl.TrialFunction(W)
+    energy = internal_energy(u, mu, lam, dx)
+    residual = ufl.derivative(energy, u, v)
+    direct_energy = internal_energy(u, mu, lam, dx, small_strain_guard=False)
+    tangent = ufl.derivative(ufl.derivative(direct_energy, u, v), u, du)
+    return FleshForms(energy, residual, tangent,
+                      ufl.derivative(residual, mu, dm), ufl.derivative(residual, lam, dm))
+
+
+class FleshModel:
+    """Neo-Hookean tetrahedral flesh: a degree-``degree`` Lagrange displacement ``u`` in V,
+    per-tet mu, lambda in the DG0 space W, on a mesh distributed over ``comm``.
+
+    ``points`` (N, 3) m and ``tets`` (T, 4), the same on every rank; ``material`` per
+    input tet (Pa); ``comm`` None means COMM_WORLD. Numbering (module docstring): dof
+    arrays are this rank's owned dofs, ``num_dofs`` long; ``node_to_block`` is the local
+    block (owned or ghost) of each input node, -1 where the node is not on this rank;
+    ``block_to_node`` the input node of each local block, -1 for the edge blocks of P2.
+    """
+
+    def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material, *, degree: int = 1,
+                 comm=None):
+        self.degree = check_degree(degree)
+        self.points, self.tets = _checked_mesh(points, tets)
+        self.num_nodes, self.num_tets = len(self.points), len(self.tets)
+        self.mesh = compat.create_tet_mesh(self.points, self.tets, comm)
+        self.comm = self.mesh.comm
+        self.V = compat.vector_lagrange_space(self.mesh, self.degree)
+        self.W = compat.dg0_space(self.mesh)
+        self._number()
+
+        self.u = compat.function(self.V, "displacement")
+        self.mu = compat.function(self.W, "mu")
+        self.lam = compat.function(self.W, "lambda")
+        self.set_material(material)
+
+        forms = flesh_forms(self.mesh, self.V, self.W, self.u, self.mu, self.lam,
+                            quadrature_degree=QUADRATURE_DEGREE[self.degree])
+        self.energy_form = compile_form(forms.energy)
+        self.residual_form = compile_form(forms.residual)
+        self.tangent_form = compile_form(forms.tangent)
+        self._sensitivity_exprs = (forms.dR_dmu, forms.dR_dlam)
+        self._sensitivity = None    # compiled on first use: a scene without material optimization never needs them
+        self._K = None              # the full tangent's matrix, made on first use
+        self._b = compat.create_petsc_vector(self.residual_form)
+
+    # ----- numbering -----
+    def _number(self) -> None:
+        """Input node <-> local vertex <-> block of V, and input tet <-> local cell <-> DG0
+        dof, from DOLFINx's geometry, topology and dof layout (each cell's geometry nodes
+        are its vertices, in the same order)."""
+        mesh, V = self.mesh, self.V
+        cell_nodes = compat.cell_input_nodes(mesh)                        # (C, 4) input nodes
+        vertex_dofs = [d[0] for d in compat.entity_dofs(V, 0)]            # local dof of each cell vertex
+        self.num_owned_blocks = compat.num_owned_blocks(V)
+        self.num_dofs = 3 * self.num_owned_blocks
+        self.node_to_block = np.full(self.num_nodes, -1, dtype=np.int64)
+        self.node_to_block[cell_nodes.ravel()] = compat.cell_dofs(V)[:, vertex_dofs].ravel()
+        self.node_to_vertex = np.full(self.num_nodes, -1, dtype=np.int64)
+        self.node_to_vertex[cell_nodes.ravel()] = compat.cell_vertices(mesh)[: len(cell_nodes)].ravel()
+        self.block_to_node = np.full(compat.num_local_blocks(V), -1, dtype=np.int64)
+        here = np.flatnonzero(self.node_to_block >= 0)
+        self.block_to_node[self.node_to_block[here]] = here
+        owned = here[self.node_to_block[here] < self.num_owned_blocks]
+        self._owned_nodes, self._owned_node_blocks = owned, self.node_to_block[owned]
+        self.cell_tets = compat.original_cell_index(mesh)                 # input tet of each local cell
+        self._cell_dg0 = compat.cell_dofs(self.W)[:, 0]
+        self._tet_of_dg0 = np.empty(len(self._cell_dg0), dtype=np.int64)
+        self._tet_of_dg0[self._cell_dg0] = self.cell_tets
+
+    @functools.cached_property
+    def dg0_of_tet(self) -> np.ndarray:
+        """The local DG0 dof of each input tet (-1 for a tet whose cell is not on this rank)."""
+        out = np.full(self.num_tets, -1, dtype=np.int64)
+        out[self.cell_tets] = self._cell_dg0
+        return out
+
+    @functools.cached_property
+    def block_graph(self) -> scipy.sparse.csr_matrix:
+        """The block coupling pattern of V (symmetric_matrix.block_coupling_graph)."""
+        from .symmetric_matrix import block_coupling_graph
+
+        return block_coupling_graph(self.V)
+
+    def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
+        """The dofs (3 each, node-major) of those of the given input nodes this rank owns
+        (on one rank: of all of them)."""
+        blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
+        blocks = blocks[(blocks >= 0) & (blocks < self.num_owned_blocks)]
+        return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
+
+    def to_dofs(self, nodal: np.ndarray, *, interpolate: bool = False) -> np.ndarray:
+        """(N, 3) vertex vectors in input node order -> dof array. The other nodes of a P2
+        field (the edges) get zero (forces act on vertices only) or, with ``interpolate``,
+        the P1 interpolant of the vertex values (the mean of the edge's ends)."""
+        nodal = np.asarray(nodal, dtype=np.float64).reshape(self.num_nodes, 3)
+        if interpolate and self.degree > 1:
+            vertex, nodes, blocks, field = self._p1_interpolation
+            compat.function_array(vertex).reshape(-1, 3)[blocks] = nodal[nodes]
+            compat.interpolate(field, vertex)
+            return compat.function_array(field)[: self.num_dofs].copy()
+        out = np.zeros((self.num_owned_blocks, 3))
+        out[self._owned_node_blocks] = nodal[self._owned_nodes]
+        return out.reshape(-1)
+
+    @functools.cached_property
+    def _p1_interpolation(self):
+        """(a P1 vector Function on the mesh, the input nodes on this rank, their blocks in
+        its space, a Function of V): the work space of to_dofs(..., interpolate=True). The P1
+        values are set on owned and ghost blocks alike, from the whole mesh's nodal array."""
+        vertex = compat.function(compat.vector_lagrange_space(self.mesh, 1), "vertex values")
+        blocks = compat.original_node_to_block(self.mesh, vertex.function_space, self.num_nodes)
+        nodes = np.flatnonzero(blocks >= 0)
+        return vertex, nodes, blocks[nodes], compat.function(self.V, "interpolant")
+
+    def to_nodal(self, dofs: np.ndarray) -> np.ndarray:
+        """dof array -> (N, 3) vertex values in input node order, on every rank (collective)."""
+        out = np.zeros((self.num_nodes, 3))
+        out[self._owned_nodes] = np.asarray(dofs).reshape(-1, 3)[self._owned_node_blocks]
+        if self.comm.size > 1:
+            self.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
+        return out
+
+    def with_ghosts(self, dofs: np.ndarray) -> np.ndarray:
+        """A dof array extended by this rank's ghost values (owned, then ghost entries: the
+        layout of ``u.x.array``; collective); on one rank, ``dofs`` itself."""
+        if self.comm.size == 1:
+            return dofs
+        values = compat.function_array(self._ghosted)
+        values[: self.num_dofs] = dofs
+        compat.scatter_forward(self._ghosted)
+        return values.copy()
+
+    @functools.cached_property
+    def _ghosted(self):
+        """The work Function of with_ghosts."""
+        return compat.function(self.V, "ghosted")
+
+    # ----- state -----
+    def set_material(self, material: Material) -> None:
+        mu, lam = check_material(material.mu, material.lam, self.num_tets)
+        compat.function_array(self.mu)[self._cell_dg0] = mu[self.cell_tets]
+        compat.function_array(self.lam)[self._cell_dg0] = lam[self.cell_tets]
+        self.material = Material(mu.copy(), lam.copy())
+
+    def set_displacement(self, u_dofs: np.ndarray) -> None:
+        """The displacement (dof array, m); the ghosts follow from their owners."""
+        compat.function_array(self.u)[: self.num_dofs] = u_dofs
+        compat.scatter_forward(self.u)
+
+    def displacement(self) -> np.ndarray:
+        return compat.function_array(self.u)[: self.num_dofs].copy()
+
+    # ----- evaluations at the current displacement -----
+    def energy(self) -> float:
+        """Internal elastic energy (J) at the current displacement (collective)."""
+        return float(compat.assemble_scalar(self.energy_form))
+
+    def assemble_residual(self):
+        """PETSc vector of internal nodal forces dPi/du (N) at the current displacement."""
+        return compat.assemble_petsc_vector(self._b, self.residual_form)
+
+    def internal_force(self) -> np.ndarray:
+        """The internal nodal forces dPi/du (N) as a dof array."""
+        return self.assemble_residual().getArray().copy()
+
+    def assemble_tangent(self, bcs=()):
+        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
+        if self._K is None:
+            self._K = compat.create_petsc_matrix(self.tangent_form)
+        return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
+
+    def tangent_scipy(self) -> scipy.sparse.csr_matrix:
+        """The full tangent (no boundary conditions) at the current displacement, as CSR:
+        this rank's rows (one rank: the whole matrix)."""
+        return compat.petsc_to_scipy(self.assemble_tangent())
+
+    def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
+        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), this rank's
+        dofs, all tets in input order (a product with a per-tet vector is this rank's
+        part of dR/dp . d; the transpose products of the ranks add up)."""
+        if self._sensitivity is None:
+            forms = tuple(compile_form(e) for e in self._sensitivity_exprs)
+            self._sensitivity = tuple((f, compat.create_petsc_matrix(f)) for f in forms)
+        out = []
+        for form, mat in self._sensitivity:
+            compat.assemble_petsc_matrix(mat, form)
+            rows = compat.petsc_to_scipy(mat)          # columns: global DG0 dofs
+            out.append(scipy.sparse.csr_matrix((rows.data, self._tet_of_global_dg0[rows.indices], rows.indptr),
+                                               shape=(self.num_dofs, self.num_tets)))
+        return out[0], out[1]
+
+    @functools.cached_property
+    def _tet_of_global_dg0(self) -> np.ndarray:
+        """The input tet of every global DG0 dof: a rank's rows of a V x W matrix reach the
+        cells of other ranks that are not its ghosts (collective on first use)."""
+        first, owned = compat.owned_range(self.W)
+        mine = (np.arange(first, first + owned), self._tet_of_dg0[:owned])
+        out = np.empty(self.num_tets, dtype=np.int64)
+        for index, tets in (self.comm.allgather(mine) if self.comm.size > 1 else [mine]):
+            out[index] = tets
+        return out

@@ -1,0 +1,186 @@
+"""The embedded (non-conforming) skin: sampling the displacement at skin vertices.
+
+The skin surface is not part of the tet mesh; each skin vertex is located in a tet
+(bounding-box tree + exact point-in-cell test, through ``compat``), and the basis of the
+model's displacement space is tabulated (basix) at the vertex's reference coordinates in
+that tet. That gives the sparse sampling operator B with
+
+    x_s = X_s + B u          (skin positions, m; u the displacement dof array)
+
+for any degree (P1: the tet's four barycentric weights; P2: its ten quadratic basis
+functions), and the same B serves every Jacobian (dx_s/dp = B du/dp). A vertex that lies
+just outside the (coarser) tet mesh uses its nearest tet with extrapolated reference
+coordinates; the largest such distance is reported, and beyond ``tolerance`` the build
+fails with an InputError.
+
+Distributed, each rank samples the skin vertices in the cells it owns (a vertex on a rank
+interface goes to the lowest rank, one outside the mesh to the rank with the nearest cell):
+its B has the rows of those vertices and columns over its local dofs (owned, then ghost),
+and ``gather`` puts per-vertex values of all ranks together in input order.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+from mpi4py import MPI
+
+from . import compat
+from ..errors import InputError
+
+
+@dataclass
+class SamplingOperator:
+    """B and how each skin vertex this rank samples was located (one rank: all of them)."""
+
+    matrix: scipy.sparse.csr_matrix  # B, (3 n x local dofs); one rank: (3 n_skin x num_dofs)
+    rest_positions: np.ndarray      # (n, 3) skin vertices X_s, m
+    cells: np.ndarray               # (n,) local DOLFINx cell holding (or nearest to) each vertex
+    weights: np.ndarray             # (n, 4) barycentric coordinates in that cell (extrapolated outside)
+    outside_distance: np.ndarray    # (n,) m, 0 for vertices inside the mesh
+    indices: np.ndarray             # (n,) index of each vertex in the skin array given to the build
+    num_points: int                 # skin vertices over all ranks
+    max_outside_distance: float     # m, over all ranks
+    model: object
+
+    def positions(self, u_dofs: np.ndarray) -> np.ndarray:
+        """Deformed positions (n, 3), m, of this rank's skin vertices."""
+        return self.rest_positions + (self.matrix @ self.model.with_ghosts(u_dofs)).reshape(-1, 3)
+
+    def gather(self, values: np.ndarray) -> np.ndarray:
+        """Per-vertex values (n, ...) of every rank -> (num_points, ...) in input order, on
+        every rank (collective)."""
+        values = np.asarray(values)
+        comm = self.model.comm
+        if comm.size == 1:
+            return values
+        out = np.zeros((self.num_points,) + values.shape[1:], dtype=values.dtype)
+        for index, part in comm.allgather((self.indices, values)):
+            out[index] = part
+        return out
+
+
+def _barycentric(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates of points (n,3) in tets with vertices (n,4,3)."""
+    T = np.transpose(vertices[:, 1:] - vertices[:, :1], (0, 2, 1))  # (n, 3, 3) columns = edges
+    lam = np.linalg.solve(T, (points - vertices[:, 0])[..., None])[..., 0]
+    return np.column_stack([1.0 - lam.sum(axis=1), lam])
+
+
+def _distance_to_tets(vertices: np.ndarray, points: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Distance from each point to its tet (0 when inside), by projection onto the faces."""
+    dist = np.zeros(len(points))
+    outside = np.where(bary.min(axis=1) < -1e-12)[0]
+    faces = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
+    for i in outside:
+        best = np.inf
+        for f in faces:
+            best = min(best, _point_triangle_distance(points[i], vertices[i, list(f)]))
+        dist[i] = best
+    return dist
+
+
+def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> float:
+    """Euclidean distance from p to the closed triangle tri (3, 3)."""
+    a, b, c = tri
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = ab @ ap, ac @ ap
+    if d1 <= 0 and d2 <= 0:
+        return float(np.linalg.norm(ap))
+    bp = p - b
+    d3, d4 = ab @ bp, ac @ bp
+    if d3 >= 0 and d4 <= d3:
+        return float(np.linalg.norm(bp))
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        v = d1 / (d1 - d3)
+        return float(np.linalg.norm(p - (a + v * ab)))
+    cp = p - c
+    d5, d6 = ab @ cp, ac @ cp
+    if d6 >= 0 and d5 <= d6:
+        return float(np.linalg.norm(cp))
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        w = d2 / (d2 - d6)
+        return float(np.linalg.norm(p - (a + w * ac)))
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return float(np.linalg.norm(p - (b + w * (c - b))))
+    denom = 1.0 / (va + vb + vc)
+    v, w = vb * denom, vc * denom
+    return float(np.linalg.norm(p - (a + ab * v + ac * w)))
+
+
+def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,
+                            source: str = "skin") -> SamplingOperator:
+    """Locate skin vertices (n, 3), m (the same on every rank) in the model's tet mesh and
+    build B (collective).
+
+    Raises InputError (naming ``source``) if a vertex lies more than ``tolerance`` (m)
+    outside the tet mesh.
+    """
+    pts = np.ascontiguousarray(skin_vertices, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise InputError(source, f"skin vertices must be a non-empty (n, 3) array, got {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise InputError(source, "skin vertices contain NaN or infinite coordinates")
+    mesh, comm = model.mesh, model.comm
+    n = len(pts)
+    has_cells = compat.num_owned_cells(mesh) > 0
+    cells = np.full(n, -1, dtype=np.int64)
+    if has_cells:
+        tree = compat.owned_cell_tree(mesh)
+        colliding = compat.cells_containing(mesh, tree, pts)
+        for i in range(n):
+            links = colliding.links(i)
+            if len(links):
+                cells[i] = links[0]
+    owner = _lowest_rank(comm, cells >= 0)
+    distance = np.zeros(n)
+    missing = np.flatnonzero(owner == comm.size)
+    if len(missing):
+        # outside the mesh: the nearest owned cell over all ranks, extrapolated weights
+        near = np.full(len(missing), -1, dtype=np.int64)
+        dist = np.full(len(missing), np.inf)
+        if has_cells:
+            near = compat.closest_cells(mesh, tree, pts[missing])
+            coords = compat.cell_vertex_coordinates(mesh)[near]
+            dist = _distance_to_tets(coords, pts[missing], _barycentric(coords, pts[missing]))
+        best = dist.copy()
+        if comm.size > 1:
+            comm.Allreduce(MPI.IN_PLACE, best, op=MPI.MIN)
+        owner[missing] = _lowest_rank(comm, dist == best)
+        cells[missing] = near
+        distance[missing] = best
+    worst = int(np.argmax(distance))
+    if distance[worst] > tolerance:
+        raise InputError(source, f"skin vertex {worst} lies {distance[worst] * 1e3:.2f} mm outside the "
+                                 f"tet mesh (tolerance {tolerance * 1e3:.2f} mm); the flesh volume does "
+                                 f"not cover the skin")
+    mine = np.flatnonzero(owner == comm.rank)
+    cells = cells[mine]
+    blocks = compat.cell_dofs(model.V)[cells]
+    m, k = blocks.shape
+    bary, basis = np.zeros((0, 4)), np.zeros((0, k))
+    if m:
+        bary = _barycentric(compat.cell_vertex_coordinates(mesh)[cells], pts[mine])
+        # the reference coordinates of a point in an affine tet are its barycentric
+        # coordinates of vertices 1..3 (DOLFINx maps reference vertex i to geometry node i)
+        basis = compat.basis_values(model.V, bary[:, 1:])
+    rows = (3 * np.arange(m)[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
+    cols = 3 * blocks[:, :, None] + np.arange(3)[None, None, :]
+    vals = np.broadcast_to(basis[:, :, None], (m, k, 3))
+    B = scipy.sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())),
+                                shape=(3 * m, 3 * compat.num_local_blocks(model.V)))
+    return SamplingOperator(B, pts[mine].copy(), cells, bary, distance[mine], mine, n,
+                            float(distance.max(initial=0.0)), model)
+
+
+def _lowest_rank(comm, found: np.ndarray) -> np.ndarray:
+    """For each point, the lowest rank on which ``found`` holds (comm.size where none)."""
+    claim = np.where(found, comm.rank, comm.size).astype(np.int64)
+    if comm.size > 1:
+        comm.Allreduce(MPI.IN_PLACE, claim, op=MPI.MIN)
+    return claim

@@ -1,0 +1,149 @@
+"""The optimization result on disk: what playback needs, and what ParaView shows.
+
+``result.npz`` holds, in SI units: the tet mesh (points m, tets), the displacement degree
+(1: P1, 2: P2; a file without it is P1), the optimized per-tet mu and lambda (Pa), and per
+target the control nodes (vertices), their forces (N) and displacements (m), plus a
+fingerprint of the scene so that a result is never replayed on another scene or degree.
+``result.xdmf`` holds the displacement of each target (at the vertices; for P2 DOLFINx
+writes the vertex values), mu, lambda and the control nodes, and names the degree in the
+displacement's name.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from ..fem import compat
+from .atomic_files import atomic_directory_files, atomic_path
+from ..errors import InputError
+from ..fem.xdmf_output import write_xdmf_functions
+
+
+#: node coordinates of the same mesh built twice may differ in the last bits (the skull
+#: offset's floating-point sums are not bit-reproducible run to run: seen, 2.8e-16 m on
+#: 570 of 1,820 nodes); two meshes are the same when their tets are and their nodes agree
+#: to this (m)
+SAME_MESH_TOLERANCE_M = 1e-9
+
+
+def mesh_fingerprint(points: np.ndarray, tets: np.ndarray) -> str:
+    """Hash of the connectivity and the node count (the coordinates: same_mesh)."""
+    h = hashlib.sha256()
+    h.update(np.array(np.shape(points), dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(tets, dtype=np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def same_mesh(points_a, tets_a, points_b, tets_b) -> bool:
+    """The same tets on nodes that agree to SAME_MESH_TOLERANCE_M."""
+    points_a, points_b = np.asarray(points_a), np.asarray(points_b)
+    return (points_a.shape == points_b.shape and np.array_equal(tets_a, tets_b)
+            and bool(np.all(np.abs(points_a - points_b) <= SAME_MESH_TOLERANCE_M)))
+
+
+def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,
+                skin_tolerance: float | None = None, skin: tuple | None = None,
+                mu_start: np.ndarray | None = None) -> None:
+    """``mesh_size`` and ``skin_tolerance`` (m): how the mesh was built, so that playback
+    can rebuild the same mesh without being told. ``skin``: (rest positions (n, 3) m,
+    triangles, {target: sculpted positions (n, 3) m}) and ``mu_start`` (Pa per tet, the
+    material the fit started from), so that ``fenics-face check`` can judge the result from
+    its folder alone. The result's ``control`` (how the
+    control sites act: ``control_mode``, ``control_load``, ``control_radius_m``) is kept too,
+    so that playback drives them the same way."""
+    arrays = {
+        "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
+        "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
+        "target_names": np.array(list(result.targets)), "degree": np.array(int(model.degree)),
+    }
+    if mesh_size is not None:
+        arrays["mesh_size_m"] = np.array(float(mesh_size))
+    if skin_tolerance is not None:
+        arrays["skin_tolerance_m"] = np.array(float(skin_tolerance))
+    for key, value in getattr(result, "control", {}).items():
+        arrays[key] = np.array(value)
+    if skin is not None:
+        arrays["skin_rest_m"], arrays["skin_triangles"] = np.asarray(skin[0]), np.asarray(skin[1])
+    if mu_start is not None:
+        arrays["mu_start_pa"] = np.asarray(mu_start)
+    for i, o in enumerate(result.targets.values()):
+        arrays[f"target{i}_control_nodes"] = o.control_nodes
+        arrays[f"target{i}_forces_n"] = o.forces
+        arrays[f"target{i}_control_displacements_m"] = o.control_displacements
+        arrays[f"target{i}_vertex_displacements_m"] = np.asarray(o.u).reshape(-1, 3)[model.node_to_block]
+        arrays[f"target{i}_skin_m"] = o.skin_positions
+        if skin is not None:
+            arrays[f"target{i}_sculpt_m"] = np.asarray(skin[2][o.name])
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+
+def result_degree(data: dict) -> int:
+    """The displacement degree a loaded result was optimized with (files without one: P1)."""
+    return int(data["degree"]) if "degree" in data else 1
+
+
+def check_result_degree(path, data: dict, degree: int, scene_source="the scene") -> None:
+    """Refuse a result optimized with another displacement degree than ``degree``."""
+    made = result_degree(data)
+    if made != int(degree):
+        raise InputError(path, f"this result was optimized with P{made} (degree {made}) displacement, but "
+                               f"{scene_source} asks for P{int(degree)}: set [flesh] degree = {made} in the "
+                               f"scene, or optimize again")
+
+
+def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray | None = None,
+                degree: int | None = None) -> dict:
+    """Read result.npz; with points/tets given, refuse a result made on another mesh, with
+    ``degree`` one made with another displacement degree."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no optimization result here (run `fenics-face optimize` first)")
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except Exception as exc:  # a truncated or foreign file
+        raise InputError(path, f"not a readable result file ({exc})") from None
+    needed = {"points", "tets", "mu", "lam", "fingerprint", "target_names"}
+    if not needed <= set(data):
+        raise InputError(path, f"missing entries {sorted(needed - set(data))}")
+    if points is not None and not same_mesh(data["points"], data["tets"], points, tets):
+        raise InputError(path, f"this result was made for another scene or mesh "
+                               f"(scene {str(data.get('scene_name', '?'))!r})")
+    if degree is not None:
+        check_result_degree(path, data, degree)
+    targets = {}
+    for i, name in enumerate(data["target_names"]):
+        targets[str(name)] = {
+            "control_nodes": data[f"target{i}_control_nodes"],
+            "forces_n": data[f"target{i}_forces_n"],
+            "control_displacements_m": data[f"target{i}_control_displacements_m"],
+        }
+        for key in ("vertex_displacements_m", "skin_m", "sculpt_m"):
+            if f"target{i}_{key}" in data:
+                targets[str(name)][key] = data[f"target{i}_{key}"]
+    data["targets"] = targets
+    return data
+
+
+def write_result_xdmf(folder: Path, model, result) -> None:
+    """result.xdmf/.h5: u per target (m), mu and lambda (Pa), control nodes (0/1 per target)."""
+    functions = []
+    W1 = compat.scalar_p1_space(model.mesh)
+    scalar_dof_of_node = compat.original_node_to_block(model.mesh, W1, model.num_nodes)
+    for name, o in result.targets.items():
+        u = compat.function(model.V, f"displacement_{name}_m" if model.degree == 1
+                            else f"displacement_P{model.degree}_{name}_m")
+        compat.function_array(u)[:] = o.u
+        functions.append(u)
+        c = compat.function(W1, f"control_nodes_{name}")
+        flags = np.zeros(model.num_nodes)
+        flags[o.control_nodes] = 1.0
+        compat.function_array(c)[scalar_dof_of_node] = flags
+        functions.append(c)
+    model.set_material(result.material)
+    functions += [model.mu, model.lam]
+    with atomic_directory_files(folder) as tmp:
+        write_xdmf_functions(tmp / "result.xdmf", model.mesh, functions)

@@ -1,0 +1,105 @@
+"""How a control site's force acts on the flesh: a point force, or a kernel body force.
+
+A control site is a mesh vertex c. Its unknown is a force a (N, 3 components); its load on
+the flesh is P_c a, P_c a (dofs x 3) block of the load operator:
+
+* ``radius_m = 0``: the paper's point force, on the site's own dofs (P_c = unit columns);
+* ``radius_m = r > 0``: a body-force density spread over the Wendland C^2 kernel of radius
+  r around c (``fenics_face.forms.control``), normalized so that it integrates to a. The
+  density is interpolated into the displacement space (its nodal values phi_i at the
+  dof coordinates) and loaded by the UFL form int b . v dx, i.e. P_c = M (phi / m.phi) x I3
+  with M the consistent mass matrix of that form (assembled once) and m its row sums.
+
+Kernel loads converge, as the mesh is refined, to the continuum body force sum_k a_k phi_k:
+the fitted equilibrium does too. A point force has no continuum limit in 3-D (its
+displacement is singular at the node), which is why refinement concentrates its strain.
+Rows at constrained dofs are zero (a load there does nothing).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+import ufl
+from scipy.spatial import cKDTree
+
+from ..fem import compat
+from ..fem.form_compiler import compile_form
+from ..errors import InputError
+from fenics_face.forms.control import load_form, wendland_c2
+
+
+class ControlLoads:
+    """The load operator of control sites on ``model`` (module docstring)."""
+
+    def __init__(self, model, constrained_dofs: np.ndarray, radius_m: float = 0.0):
+        radius_m = float(radius_m)
+        if not (np.isfinite(radius_m) and radius_m >= 0.0):
+            raise InputError("control_radius_m", f"must be a finite length >= 0 m, got {radius_m!r}")
+        self.model = model
+        self.radius = radius_m
+        self.free = np.ones(model.num_dofs)
+        self.free[np.asarray(constrained_dofs, dtype=np.int64)] = 0.0
+        self._mass = None        # M of int b . v dx, on first use
+        self._lumped = None      # its row sums per block (m^3)
+        self._coordinates = None
+
+    @property
+    def is_point(self) -> bool:
+        return self.radius == 0.0
+
+    def _kernel_setup(self):
+        if self._mass is None:
+            import dolfinx.fem
+
+            V = self.model.V
+            b = dolfinx.fem.Function(V)
+            v, db = ufl.TestFunction(V), ufl.TrialFunction(V)
+            dx = ufl.dx(domain=self.model.mesh, metadata={"quadrature_degree": 2 * self.model.degree})
+            form = ufl.derivative(load_form(self.model.u, b, dx, v), b, db)
+            self._mass = compat.assemble_scipy_matrix(compile_form(form))
+            ones_x = np.zeros(self.model.num_dofs)
+            ones_x[0::3] = 1.0
+            self._lumped = (self._mass @ ones_x)[0::3]
+            self._coordinates = compat.block_coordinates(V)
+            self._tree = cKDTree(self._coordinates)
+        return self._mass
+
+    def kernel_weights(self, sites: np.ndarray) -> scipy.sparse.csr_matrix:
+        """(blocks x k): the kernel's nodal values phi_i / (m . phi) per site (1/m^3), so that
+        the interpolated density of a unit force integrates to 1 N."""
+        self._kernel_setup()
+        centres = self.model.points[np.asarray(sites, dtype=np.int64)]
+        rows, cols, vals = [], [], []
+        for k, (c, near) in enumerate(zip(centres, self._tree.query_ball_point(centres, self.radius))):
+            near = np.asarray(near, dtype=np.int64)
+            s = np.linalg.norm(self._coordinates[near] - c, axis=1) / self.radius
+            w = wendland_c2(np.minimum(s, 1.0))
+            total = float(self._lumped[near] @ w)
+            if not total > 0.0:
+                raise InputError("control_radius_m", f"the kernel of radius {self.radius * 1e3:.2f} mm around "
+                                                     f"site {int(sites[k])} covers no flesh")
+            rows.append(near)
+            cols.append(np.full(len(near), k))
+            vals.append(w / total)
+        shape = (len(self._coordinates), len(centres))
+        if not rows:
+            return scipy.sparse.csr_matrix(shape)
+        return scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                       shape=shape)
+
+    def operator(self, sites: np.ndarray) -> scipy.sparse.csc_matrix:
+        """P (dofs x 3k, column 3 j + c: the load of 1 N in direction c at site j), zero rows
+        at constrained dofs."""
+        sites = np.asarray(sites, dtype=np.int64)
+        n, k = self.model.num_dofs, len(sites)
+        if self.is_point:
+            dofs = self.model.node_dofs(sites)
+            P = scipy.sparse.csc_matrix((np.ones(3 * k), (dofs, np.arange(3 * k))), shape=(n, 3 * k))
+        else:
+            phi = scipy.sparse.kron(self.kernel_weights(sites), scipy.sparse.identity(3), format="csr")
+            P = (self._kernel_setup() @ phi).tocsc()
+        return (scipy.sparse.diags(self.free) @ P).tocsc()
+
+    def loads(self, sites: np.ndarray, forces: np.ndarray) -> np.ndarray:
+        """Dof array (N) of the forces (k, 3) N at ``sites``."""
+        return self.operator(sites) @ np.asarray(forces, dtype=np.float64).reshape(-1)

@@ -1,0 +1,552 @@
+"""The forward maps x(f) and x(p) of the paper and their exact Jacobians.
+
+For one target, x(f) solves the quasi-static equilibrium R(u) = dPi/du(u) - P a = 0 with
+forces a (N) at the control sites (P, ``control_loads``: point forces on the sites' nodes,
+or kernel body forces around them), then observes the embedded skin: x = obs(u).
+Differentiating the equilibrium,
+
+    dx/da = D K^-1 P,            dx/dp = -D K^-1 dR/dp,
+
+with K the tangent at the converged u, D = d obs/du (sampling operator B and, when used,
+the normals' and the Laplacian's Jacobians) and dR/dp from the UFL material derivative
+chained with the material parameterization (``material_parameters``). Both reuse the
+MUMPS factorization of K kept from the converged solve: no refactorization per product.
+
+The residual the optimizer sees is the scaled observation error followed, when the
+formulation asks for it, by the tet barrier's rows (``tet_barrier``: crushed and torn
+tets), whose exact Jacobian joins D; trial states with a tet at a barrier's limit are
+rejected.
+
+Displacement control (``displacement_map``; the optimizer's ``control_mode =
+"displacement"``): the control nodes are held at displacements d instead of pushed by
+forces; the free nodes find their equilibrium, and the forces are the reactions at the
+control nodes, f(d) = R_c(u(d)). With K_ff, K_fc the free/control blocks of the tangent,
+
+    du_f/dd = -K_ff^-1 K_fc,     df/dd = K_cc + K_cf du_f/dd,
+
+from the same kept factorization. It reaches the same equilibria as point-force control
+(each d has its f), but a point force that drives a node towards collapse is a limit point
+for force control (a small change of f, a large change of u: Newton fails, LM stalls) and
+not for displacement control; and playback drives exactly these displacements.
+
+The optimizer works in scaled, dimensionless variables: residuals are divided by
+``length_scale * sqrt(n_skin_vertices)`` (so half the squared norm is half the mean
+squared error in units of length_scale^2), forces by ``force_scale`` (N), held
+displacements by ``length_scale`` (m); the material unknowns p are those of
+``self.materials`` on the optimized tets.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse
+
+from .control_loads import ControlLoads
+from ..errors import InputError, SolverError
+from ..solvers.levenberg_marquardt import JacobianOperator
+from .material_parameters import MaterialParameters
+from ..fem.model import FleshModel, Material
+from ..solvers.newton import NewtonResult
+from .observations import SkinObservation
+from ..solvers.quasi_static import QuasiStaticSolver
+from ..fem.tet_geometry import shortest_edges, volume_ratios
+from .tet_barrier import TetBarrier
+
+
+MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
+
+
+@dataclass
+class TargetState:
+    """One sculpted target and the simulation that tries to reach it."""
+
+    name: str
+    positions: np.ndarray                 # (n, 3) target skin positions, m
+    y: np.ndarray                         # stacked target observation
+    forces: np.ndarray                    # dof array, N (non-zero on control nodes only)
+    control_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    u: np.ndarray | None = None           # last equilibrium (dof array, m)
+    result: NewtonResult | None = None     # solve at the current parameters
+    held: bool = False                    # control nodes held at u (displacement control), forces their reactions
+
+
+class FaceProblem:
+    """Model + solver + skin observation + targets, with the scaled forward maps."""
+
+    def __init__(self, model: FleshModel, solver: QuasiStaticSolver, observation: SkinObservation,
+                 targets: dict[str, np.ndarray], *, optimized_tets: np.ndarray,
+                 length_scale: float = 1e-3, force_scale: float | None = None,
+                 newton_rtol: float = 1e-10, newton_max_iterations: int = 25,
+                 trial_stall_window: int = 8, min_volume_ratio: float | None = None):
+        self.model = model
+        # A trial equilibrium with a tet whose volume ratio J falls below this (and below
+        # the accepted state's smallest J) is rejected like a failed solve: None, no floor.
+        self.min_volume_ratio = min_volume_ratio
+        self._geometry = None
+        self.solver = solver
+        self.obs = observation
+        self.newton_rtol = newton_rtol
+        self.newton_max_iterations = int(newton_max_iterations)
+        # An optimizer's trial point that is a good step converges from its predictor in a
+        # few quadratic Newton iterations; near collapse Newton wanders for its whole cap
+        # instead. A trial solve whose residual has not halved over this many iterations
+        # is a step too long: it is rejected at once, and LM takes a shorter one.
+        self.trial_stall_window = int(trial_stall_window)
+        self.length_scale = float(length_scale)
+        self.residual_scale = 1.0 / (self.length_scale * np.sqrt(observation.num_vertices))
+        if force_scale is None:
+            # The force that moves a node of a typical tet by length_scale: E * h * length.
+            edges = model.points[model.tets[:, 1]] - model.points[model.tets[:, 0]]
+            h = float(np.mean(np.linalg.norm(edges, axis=1)))
+            mu, lam = float(np.mean(model.material.mu)), float(np.mean(model.material.lam))
+            E = mu * (3.0 * lam + 2.0 * mu) / (lam + mu)
+            force_scale = E * h * self.length_scale
+        self.force_scale = float(force_scale)
+        self.optimized_tets = np.flatnonzero(np.asarray(optimized_tets, dtype=bool)) \
+            if np.asarray(optimized_tets).dtype == bool else np.asarray(optimized_tets, dtype=np.int64)
+        self.initial_material = model.material
+        self.rest_obs = observation(np.zeros(model.num_dofs))
+        self.targets = {
+            name: TargetState(name, np.asarray(pos, float), observation.of_positions(np.asarray(pos, float)),
+                              np.zeros(model.num_dofs))
+            for name, pos in targets.items()}
+        self.newton_iterations = 0
+        self.forward_solves = 0
+        self._held_solvers: dict[bytes, QuasiStaticSolver] = {}
+        self._last_evaluation: dict = {}
+        # the formulation (fenics_face.optimize.optimizer.configure sets it from the settings): the
+        # paper's point forces and free log mu, log lambda, no barrier
+        self.loads = ControlLoads(model, solver.constrained_dofs, 0.0)
+        self.materials = MaterialParameters(self.initial_material, self.optimized_tets)
+        self.barrier: TetBarrier | None = None
+
+    def accept_last_evaluation(self, target: TargetState | None = None) -> None:
+        """Make the last point a map evaluated the targets' current state: for ``target``
+        its forces and equilibrium (force map), or with None every target's equilibrium
+        (material map; the model already holds that point's material). The optimizer calls
+        it when LM accepts a point, so the state is the equilibrium LM judged, never a
+        re-solve that might land on another branch of the nonlinear problem."""
+        if target is not None:
+            result, forces = self._last_evaluation[target.name]
+            target.u, target.result, target.forces = result.u, result, forces
+            return
+        results, forces = self._last_evaluation[MATERIALS]
+        for i, (t, result) in enumerate(zip(self.targets.values(), results)):
+            self._adopt(t, result)
+            if forces is not None:
+                t.forces = forces[i]
+
+    def _adopt(self, target: TargetState, result: NewtonResult) -> None:
+        """``result`` becomes the target's state at unchanged forces (or, held, unchanged
+        control displacements: then the forces are the new reactions)."""
+        target.u, target.result = result.u, result
+        if target.held:
+            target.forces = self.reaction_forces(result.u, self.control_dofs(target.control_nodes))
+
+    # ------------------------------------------------------------------ basics
+    def solve_target(self, target: TargetState, forces: np.ndarray | None,
+                     predictor: np.ndarray | None = None, *, robust: bool = False,
+                     held: np.ndarray | None = None) -> NewtonResult:
+        """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
+
+        ``held``: a dof array (m) of the displacements at which the target's control nodes
+        are held (displacement control; ``forces`` is then None).
+
+        ``predictor``: a first-order guess of the change from the last u (the tangent's
+        response to the change of forces or materials, from the kept factorization); Newton
+        then starts at u + predictor, and from u alone if that start fails.
+
+        From a warm start a failed Newton solve raises (an optimizer's trial point far from
+        the last one: the optimizer rejects it and takes a shorter step), unless
+        ``robust``; such a trial solve gives up as soon as it stalls (``trial_stall_window``).
+        From rest (no last u), or with ``robust``, where large point forces or a
+        changed material can take Newton out of its basin, the load is applied in
+        increments from rest instead (adaptive: an increment that fails is halved, down
+        to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
+        equilibrium): an equilibrium reached along a load path. Near collapse the problem
+        can have several, and the load path may find another than a warm start would;
+        that is why the optimizer keeps the states LM accepted instead of re-solving them.
+        """
+        self.forward_solves += 1
+        solver = self.solver if held is None else self.held_solver(target.control_nodes)
+        result = None
+        stall = None if robust or target.u is None else self.trial_stall_window
+        if predictor is not None and target.u is not None:
+            try:
+                result = solver.solve(forces, u0=target.u + predictor, prescribed=held,
+                                      rtol=self.newton_rtol, max_iterations=self.newton_max_iterations,
+                                      stall_window=stall)
+            except (SolverError, InputError):   # InputError: a non-finite predictor
+                result = None
+        if result is None:
+            try:
+                result = solver.solve(forces, u0=target.u, prescribed=held, rtol=self.newton_rtol,
+                                      max_iterations=self.newton_max_iterations, stall_window=stall)
+            except SolverError:
+                if target.u is not None and not robust:
+                    raise
+                result = self._solve_by_load_steps(solver, forces, held)
+        self.newton_iterations += result.iterations
+        return result
+
+    MAX_LOAD_HALVINGS = 6
+
+    def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
+                             held: np.ndarray | None) -> NewtonResult:
+        """The load (forces and held displacements together) in increments from rest."""
+        done, step, u = 0.0, 0.5, None
+        iterations = 0
+        while True:
+            trial = min(1.0, done + step)
+            try:
+                result = solver.solve(None if forces is None else trial * forces, u0=u,
+                                      prescribed=None if held is None else trial * held,
+                                      rtol=self.newton_rtol, max_iterations=self.newton_max_iterations)
+            except SolverError:
+                step *= 0.5
+                if step < 0.5 ** self.MAX_LOAD_HALVINGS:
+                    raise
+                continue
+            iterations += result.iterations
+            done, u = trial, result.u
+            if done >= 1.0:
+                result.iterations = iterations
+                return result
+            step = min(2.0 * step, 1.0 - done)
+
+    def smallest_volume_ratio(self, u: np.ndarray) -> float:
+        """The smallest tet volume ratio J = det F in state u (dof array, m)."""
+        return float(volume_ratios(self.model.points, self.model.tets, self.model.to_nodal(u)).min())
+
+    def rejects(self, target: TargetState, u: np.ndarray) -> bool:
+        """True when the trial state u is not admissible: a tet at the tet barrier's floor
+        (crushed) or limit (torn), or (``min_volume_ratio``) a smallest J below that floor and below
+        the target's accepted state's (a state already below it may improve, never worsen)."""
+        if self.barrier is not None and not self.barrier.admissible(u):
+            return True
+        if self.min_volume_ratio is None or target.u is None:
+            return False
+        j_trial = self.smallest_volume_ratio(u)
+        if j_trial >= self.min_volume_ratio:
+            return False
+        return j_trial < self.smallest_volume_ratio(target.u)
+
+    def node_lengths(self, nodes: np.ndarray) -> np.ndarray:
+        """(k,) m: the shortest rest edge of the tets around each of ``nodes``."""
+        if self._geometry is None:
+            self._geometry = shortest_edges(self.model.points, self.model.tets)
+        return self._geometry[np.asarray(nodes, dtype=np.int64)]
+
+    def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
+        """[residual_scale (obs(u) - y) ; tet barrier rows]: half its squared norm is the
+        fit term of E_f and E_m."""
+        r = self.residual_scale * (self.obs(u) - target.y)
+        if self.barrier is None:
+            return r
+        return np.concatenate([r, self.barrier.residual(u)])
+
+    @property
+    def residual_size(self) -> int:
+        return self.obs.size + (0 if self.barrier is None else self.barrier.size)
+
+    def residual_jacobian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
+        """d scaled_residual / du at u (sparse, residual_size x dofs)."""
+        D = self.residual_scale * self.obs.jacobian(u)
+        if self.barrier is None:
+            return scipy.sparse.csr_matrix(D)
+        return scipy.sparse.vstack([D, self.barrier.jacobian(u)]).tocsr()
+
+    def watch_barrier(self, states) -> None:
+        """Fix the tet barrier's rows for the next least-squares run (TetBarrier.select)."""
+        if self.barrier is not None:
+            self.barrier.select(states)
+
+    def skin_positions(self, u: np.ndarray) -> np.ndarray:
+        return self.obs.sampler.positions(u)
+
+    def control_dofs(self, nodes: np.ndarray) -> np.ndarray:
+        return self.model.node_dofs(nodes)
+
+    def held_solver(self, nodes: np.ndarray) -> QuasiStaticSolver:
+        """The solver with ``nodes`` held (prescribed) besides the fixed ones (cached)."""
+        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        key = nodes.tobytes()
+        if key not in self._held_solvers:
+            if np.any(~self.solver.free_mask[self.control_dofs(nodes)]):
+                raise InputError("control nodes", "a control node is also fixed")
+            # (P2: the edge nodes next to held control nodes stay free, as in playback)
+            self._held_solvers[key] = QuasiStaticSolver(
+                self.model, np.concatenate([self.solver.constrained_nodes, nodes]),
+                clamped_nodes=self.solver.constrained_nodes)
+        return self._held_solvers[key]
+
+    def held_displacements(self, target: TargetState) -> np.ndarray:
+        """Dof array (m): the target's current u on its control nodes, zero elsewhere."""
+        dofs = self.control_dofs(target.control_nodes)
+        d = np.zeros(self.model.num_dofs)
+        d[dofs] = target.u[dofs]
+        return d
+
+    def reaction_forces(self, u: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+        """Dof array (N): the internal forces at ``dofs`` in state u, zero elsewhere: the
+        forces that hold nodes there (at an equilibrium of the other nodes)."""
+        self.model.set_displacement(u)
+        r = self.model.assemble_residual().getArray()
+        f = np.zeros(self.model.num_dofs)
+        f[dofs] = r[dofs]
+        return f
+
+    # ------------------------------------------------------------------ materials
+    def material_parameters(self) -> np.ndarray:
+        """The material unknowns p of the current material (``self.materials``)."""
+        return self.materials.of_material(self.model.material)
+
+    def material_from_parameters(self, p: np.ndarray) -> Material:
+        return self.materials.material(p)
+
+    # ------------------------------------------------------------------ force map
+    def force_map(self, target: TargetState, nodes: np.ndarray):
+        """(residual, jacobian, forces_of) of z = a / force_scale, the forces (N) of the
+        control sites ``nodes`` (point forces or kernel loads: ``self.loads``), for LM
+        (dense J). forces_of(z) is the load dof array (N)."""
+        dofs = self.control_dofs(nodes)
+        if np.any(~self.solver.free_mask[dofs]):
+            raise InputError("control nodes", "a control node is also fixed; forces there would do nothing")
+        P = self.loads.operator(nodes)
+        state = {}
+
+        def forces_of(z):
+            return P @ (self.force_scale * np.asarray(z, dtype=float))
+
+        def residual(z):
+            # first-order predictor from the last Jacobian: du = K^-1 P (z - z_accepted) F0
+            predictor = state["X"] @ (z - state["z"]) if "X" in state else None
+            try:
+                result = self.solve_target(target, forces_of(z), predictor, robust="result" not in state)
+            except SolverError:
+                if "result" not in state:     # the start point itself: nothing to fall back on
+                    raise
+                return np.full(self.residual_size, np.nan)   # LM rejects the step
+            if "result" in state and self.rejects(target, result.u):
+                return np.full(self.residual_size, np.nan)
+            state["result"] = result
+            self._last_evaluation[target.name] = (result, forces_of(z))
+            return self.scaled_residual(target, result.u)
+
+        def jacobian(z):
+            result = state["result"]
+            target.u, target.result, target.forces = result.u, result, forces_of(z)
+            X = result.factorization().solve_many(self.force_scale * P.toarray())
+            state["X"], state["z"] = X, np.array(z, dtype=float)
+            return np.asarray(self.residual_jacobian(result.u) @ X)
+
+        return residual, jacobian, forces_of
+
+    # ------------------------------------------------------------------ displacement map
+    def displacement_map(self, target: TargetState, nodes: np.ndarray, gamma_f: float):
+        """(residual, jacobian) of z = d / length_scale, the held displacements of ``nodes``,
+        for LM (dense J). The residual is [scaled residual; sqrt(gamma_f) f(z) /
+        force_scale] with f the reactions, so that half its squared norm is the paper's E_f."""
+        dofs = self.control_dofs(nodes)
+        solver = self.held_solver(nodes)
+        weight = float(np.sqrt(gamma_f))
+        state = {}
+
+        def held_of(z):
+            d = np.zeros(self.model.num_dofs)
+            d[dofs] = self.length_scale * np.asarray(z, dtype=float)
+            return d
+
+        def residual(z):
+            predictor = state["X"] @ (z - state["z"]) if "X" in state else None
+            try:
+                result = self.solve_target(target, None, predictor, robust="result" not in state,
+                                           held=held_of(z))
+            except SolverError:
+                if "result" not in state:     # the start point itself: nothing to fall back on
+                    raise
+                return np.full(self.residual_size + len(dofs), np.nan)   # LM rejects the step
+            if "result" in state and self.rejects(target, result.u):
+                return np.full(self.residual_size + len(dofs), np.nan)
+            f = self.reaction_forces(result.u, dofs)
+            state["result"] = result
+            self._last_evaluation[target.name] = (result, f)
+            return np.concatenate([self.scaled_residual(target, result.u), weight * f[dofs] / self.force_scale])
+
+        def jacobian(z):
+            result = state["result"]
+            target.u, target.result, target.forces = result.u, result, self._last_evaluation[target.name][1]
+            self.model.set_displacement(result.u)
+            K = self.model.tangent_scipy()
+            K_c = K[dofs].toarray()                     # rows of the held dofs = columns (K symmetric)
+            rhs = -K_c.T
+            rhs[solver.constrained_dofs] = 0.0
+            X = result.factorization().solve_many(rhs)  # du/dd: -K_ff^-1 K_fc on the free dofs
+            X[dofs, np.arange(len(dofs))] = 1.0
+            X *= self.length_scale
+            state["X"], state["z"] = X, np.array(z, dtype=float)
+            return np.vstack([np.asarray(self.residual_jacobian(result.u) @ X),
+                              (weight / self.force_scale) * (K_c @ X)])
+
+        return residual, jacobian, held_of
+
+    # ------------------------------------------------------------------ material map
+    def material_map(self, gamma_f: float = 0.0, *, with_forces: bool = False):
+        """(residual, jacobian) callables of p (all targets stacked) for LM (operator J).
+
+        Per target the residual is its scaled residual, followed for a held target by
+        sqrt(gamma_f) f(p) / force_scale: its reactions change with the material, and they
+        are part of E_f, so the material step must see them (a free target's forces are
+        fixed here).
+
+        ``with_forces``: the unknowns are x = [z of each target (its sites' forces / force_scale,
+        in target order); p], forces and materials in one least-squares problem (force
+        control only): dx/dz_t = D K^-1 P_t force_scale joins the same products, at no extra
+        solve."""
+        targets = list(self.targets.values())
+        weight = float(np.sqrt(gamma_f))
+        state = {}
+        loads, offset = [], 0          # per target: (first index in x, count, force_scale * P)
+        if with_forces:
+            if any(t.held for t in targets):
+                raise InputError("optimization settings", "forces and materials are fitted together only "
+                                                          "with control_mode = \"force\"")
+            for t in targets:
+                P = self.force_scale * self.loads.operator(t.control_nodes)
+                loads.append((offset, P.shape[1], P.tocsr()))
+                offset += P.shape[1]
+        num_forces = offset
+
+        def part(t, u):
+            r = self.scaled_residual(t, u)
+            if not t.held:
+                return r
+            dofs = self.control_dofs(t.control_nodes)
+            return np.concatenate([r, (weight / self.force_scale) * self.reaction_forces(u, dofs)[dofs]])
+
+        sizes = [self.residual_size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
+
+        def forces_at(i, x):
+            if not with_forces:
+                return targets[i].forces
+            first, count, P = loads[i]
+            return P @ x[first:first + count]
+
+        def residual(x):
+            self.model.set_material(self.material_from_parameters(x[num_forces:]))
+            parts, results, forces = [], [], []
+            blocks = state.get("blocks")
+            for i, t in enumerate(targets):
+                # first-order predictor from the last Jacobian: du = K^-1 (P dz - dR/dp dp)
+                predictor = None if blocks is None else blocks[i].response(x - state["x"])
+                f = forces_at(i, x)
+                try:
+                    if t.held:
+                        result = self.solve_target(t, None, predictor, robust="results" not in state,
+                                                   held=self.held_displacements(t))
+                    else:
+                        result = self.solve_target(t, f, predictor, robust="results" not in state)
+                except SolverError:
+                    if "results" not in state:     # the start point itself: nothing to fall back on
+                        raise
+                    return np.full(sum(sizes), np.nan)   # LM rejects the step
+                if "results" in state and self.rejects(t, result.u):
+                    return np.full(sum(sizes), np.nan)
+                results.append(result)
+                forces.append(f)
+                parts.append(part(t, result.u))
+            state["results"] = results
+            self._last_evaluation[MATERIALS] = (results, forces if with_forces else None)
+            return np.concatenate(parts)
+
+        def jacobian(x):
+            ot = self.optimized_tets
+            dmu_da, dlam_da, dmu_db, dlam_db = self.materials.derivatives(x[num_forces:])
+            blocks = []
+            for i, (t, result) in enumerate(zip(targets, state["results"])):
+                self._adopt(t, result)
+                if with_forces:
+                    t.forces = forces_at(i, x)
+                solver = self.held_solver(t.control_nodes) if t.held else self.solver
+                self.model.set_displacement(result.u)
+                dmu, dlam = (m[:, ot] for m in self.model.material_sensitivities())
+                G = scipy.sparse.hstack([dmu @ scipy.sparse.diags(dmu_da) + dlam @ scipy.sparse.diags(dlam_da),
+                                         dmu @ scipy.sparse.diags(dmu_db) + dlam @ scipy.sparse.diags(dlam_db)]
+                                        ).tocsr()
+                D = self.residual_jacobian(result.u)
+                held = None
+                if t.held:
+                    dofs = self.control_dofs(t.control_nodes)
+                    held = (self.model.tangent_scipy()[dofs].tocsr(), G[dofs], weight / self.force_scale)
+                blocks.append(_MaterialLinearization(result.factorization(), _zero_rows(G, solver.constrained_dofs),
+                                                     D, solver.constrained_dofs, held,
+                                                     loads[i] if with_forces else None, num_forces))
+            state["blocks"], state["x"] = blocks, np.array(x, dtype=float)
+            offsets = np.concatenate([[0], np.cumsum(sizes)])
+
+            def matvec(v):
+                return np.concatenate([b.matvec(v) for b in blocks])
+
+            def rmatvec(w):
+                return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
+
+            return JacobianOperator((int(offsets[-1]), len(x)), matvec, rmatvec)
+
+        return residual, jacobian
+
+
+class _MaterialLinearization:
+    """One target's d(residual)/dx at an equilibrium, as products, x = [forces z; p].
+
+    du/dp = -K^-1 G (G = dR/dp with the constrained rows zeroed, K the kept factorization),
+    du/dz = K^-1 P (P: force_scale times the target's load columns, when its forces are
+    unknowns too); the skin part is D du; a held target adds its reactions' derivative
+    df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs)."""
+
+    def __init__(self, fact, G, D, constrained, held, load=None, num_forces=0):
+        self.fact, self.G, self.D, self.constrained, self.held = fact, G, D, constrained, held
+        self.load, self.num_forces = load, num_forces       # (first, count, P) of this target's z
+
+    def _rhs(self, v: np.ndarray) -> np.ndarray:
+        """P v_z - G v_p: the load change that moves the equilibrium by K^-1 of it."""
+        rhs = -(self.G @ v[self.num_forces:])
+        if self.load is not None:
+            first, count, P = self.load
+            rhs = rhs + P @ v[first:first + count]
+        return rhs
+
+    def response(self, v: np.ndarray) -> np.ndarray:
+        return self.fact.solve(self._rhs(v))
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        du = self.response(v)
+        skin = self.D @ du
+        if self.held is None:
+            return skin
+        K_c, G_c, w = self.held
+        return np.concatenate([skin, w * (G_c @ v[self.num_forces:] + K_c @ du)])
+
+    def rmatvec(self, w: np.ndarray) -> np.ndarray:
+        m = self.D.shape[0]
+        rhs = self.D.T @ w[:m]
+        out = np.zeros(self.num_forces + self.G.shape[1])
+        if self.held is not None:
+            K_c, G_c, weight = self.held
+            a = weight * w[m:]
+            out[self.num_forces:] += G_c.T @ a
+            back = K_c.T @ a
+            back[self.constrained] = 0.0
+            rhs = rhs + back
+        adjoint = self.fact.solve(rhs)
+        out[self.num_forces:] -= self.G.T @ adjoint
+        if self.load is not None:
+            first, count, P = self.load
+            out[first:first + count] += P.T @ adjoint
+        return out
+
+
+def _zero_rows(A: scipy.sparse.csr_matrix, rows: np.ndarray) -> scipy.sparse.csr_matrix:
+    keep = np.ones(A.shape[0])
+    keep[rows] = 0.0
+    return (scipy.sparse.diags(keep) @ A).tocsr()

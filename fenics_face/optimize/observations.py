@@ -1,0 +1,71 @@
+"""What the optimizer compares with the sculpt: the paper's stacked vector y.
+
+    obs(u) = [ skin positions (3 n_vertices, m) ;
+               w_n * skin face normals (3 n_triangles) ;
+               w_L * L skin positions (3 n_interior, m) ]
+
+with w_n = ``normal_weight_m`` (m per unit of normal change: a normal error of 0.1 rad
+weighs as much as a position error of 0.1 w_n) and w_L = ``laplacian_weight``
+(dimensionless) on the skin's uniform graph Laplacian (``surface_laplacian``): it asks the
+simulated skin to bend where the sculpt bends, and nowhere else. A block with weight 0 is
+neither stored nor computed (a scene that does not ask for it pays nothing for it).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+
+from .normals import face_normals, normals_jacobian
+from ..fem.skin_sampling import SamplingOperator
+from .surface_laplacian import uniform_laplacian
+
+
+class SkinObservation:
+    """Observation operator of the embedded skin, with its exact Jacobian in u."""
+
+    def __init__(self, sampler: SamplingOperator, triangles: np.ndarray, normal_weight_m: float,
+                 laplacian_weight: float = 0.0):
+        if not (normal_weight_m >= 0.0):
+            raise ValueError(f"normal_weight_m must be >= 0, got {normal_weight_m}")
+        if not (laplacian_weight >= 0.0):
+            raise ValueError(f"laplacian_weight must be >= 0, got {laplacian_weight}")
+        self.sampler = sampler
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.normal_weight = float(normal_weight_m)
+        self.laplacian_weight = float(laplacian_weight)
+        self.uses_normals = self.normal_weight > 0.0
+        self.num_vertices = len(sampler.rest_positions)
+        self._laplacian = None
+        if self.laplacian_weight > 0.0:
+            L = uniform_laplacian(self.triangles, self.num_vertices)
+            self._laplacian = self.laplacian_weight * scipy.sparse.kron(L, scipy.sparse.identity(3), format="csr")
+        self.size = (3 * self.num_vertices + (3 * len(self.triangles) if self.uses_normals else 0)
+                     + (0 if self._laplacian is None else self._laplacian.shape[0]))
+
+    def of_positions(self, positions: np.ndarray) -> np.ndarray:
+        """The stacked vector for given skin positions (n, 3), m: a target's y, for instance."""
+        parts = [positions.reshape(-1)]
+        if self.uses_normals:
+            parts.append(self.normal_weight * face_normals(positions, self.triangles).reshape(-1))
+        if self._laplacian is not None:
+            parts.append(self._laplacian @ positions.reshape(-1))
+        return np.concatenate(parts)
+
+    def __call__(self, u_dofs: np.ndarray) -> np.ndarray:
+        return self.of_positions(self.sampler.positions(u_dofs))
+
+    def jacobian(self, u_dofs: np.ndarray) -> scipy.sparse.csr_matrix:
+        """d obs / d u: sparse (size, n_dofs) = [B ; w_n dN/dx B ; w_L L B]."""
+        B = self.sampler.matrix
+        blocks = [B]
+        if self.uses_normals:
+            x = self.sampler.positions(u_dofs)
+            blocks.append(self.normal_weight * (normals_jacobian(x, self.triangles) @ B))
+        if self._laplacian is not None:
+            blocks.append(self._laplacian @ B)
+        return B if len(blocks) == 1 else scipy.sparse.vstack(blocks).tocsr()
+
+
+def vertex_errors_cm(positions: np.ndarray, target_positions: np.ndarray) -> np.ndarray:
+    """Distance (cm) between simulated and target skin vertices."""
+    return 100.0 * np.linalg.norm(positions - target_positions, axis=1)

@@ -1,0 +1,707 @@
+"""The paper's optimization: sparse control nodes, then alternating force / material LM.
+
+1. Control nodes (per target), on the model linearized at rest (the paper's force
+   Jacobian "assuming we start from a rest pose"), J0 = D0 K0^-1 E over all candidates:
+   - ``control_search = "greedy"`` (default): group orthogonal matching pursuit. Each
+     round adds the ``search_batch`` candidates whose force alone would lower the
+     ridge-regularized linear fit the most (|J0_j^T r|^2 / (sigma_j^2 + ridge), sigma_j
+     the size of node j's response, so deep nodes with broad, smooth responses compete
+     with nodes right under the skin), then refits all chosen forces; up to the target's
+     control-node budget;
+   - ``"group_lasso"``: iteratively reweighted least squares for
+       1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j||      (z_j: the force on node j).
+   The control nodes are then the paper's rule: those whose force magnitude exceeds
+   ``force_threshold_n`` (at most the budget, the strongest kept).
+2. Alternation, per outer iteration k with gamma_f,k = gamma_f * decay^k and likewise
+   gamma_m,k:
+     - force LM for each target:    E_f = 1/2 ||y - x(f)||^2 + 1/2 gamma_f ||f||^2;
+       with ``control_mode = "displacement"`` the unknowns are the control nodes'
+       displacements d instead and f = f(d) their reactions (the same E_f; see
+       fenics_face.optimize.forward_maps): the control nodes are held while the materials change,
+       as playback holds them;
+     - material LM, all targets:    E_m = 1/2 ||y - x(p)||^2 + 1/2 gamma_m ||L p||^2,
+       p = log of (mu, lambda) relative to the start, E = 60 kPa, nu = 0.4, on the
+       optimized tets.
+   x(.) is the full nonlinear equilibrium (not one step); the state kept is always the
+   equilibrium LM accepted. Stops after ``outer_iterations`` or when an outer iteration
+   improves the total cost by less than ``min_relative_progress`` (an iteration that made
+   it worse is undone). An equilibrium solve that fails beyond recovery stops the run
+   with the previous iteration's state and a ``solver_failed`` status.
+
+LM trial points (settings, all off by default): ``control_step_limit`` scales a held-
+displacement step so that no control node moves by more than that fraction of the
+shortest rest edge of its tets; ``material_step_limit`` caps the change of any log mu or
+log lambda per step; ``min_volume_ratio`` rejects a trial equilibrium whose smallest tet
+volume ratio J falls below it (and below the accepted state's). A rejected trial counts
+as a failed evaluation, and LM retries with a shorter step.
+
+Every accepted LM iterate appends a row to the progress log (wall time, stage, target,
+max/mean vertex error in cm, objective), which is the error-against-run-time record.
+With a checkpoint file, the state is saved after the search and after each outer
+iteration, and ``resume`` continues from it (fenics_face.optimize.checkpoint).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+
+from . import checkpoint as checkpoint_io
+from ..errors import InputError, SolverError
+from .forward_maps import FaceProblem, TargetState
+from .control_loads import ControlLoads
+from ..solvers.levenberg_marquardt import JacobianOperator, levenberg_marquardt
+from .material_parameters import KINDS as MATERIAL_KINDS, MaterialParameters
+from ..fem.model import Material
+from .observations import vertex_errors_cm
+from .tet_laplacian import material_smoothness
+from .tet_barrier import TetBarrier
+
+
+@dataclass
+class OptimizationSettings:
+    """Knobs of the optimization; the scene's [optimization] table maps onto these."""
+
+    force_threshold_n: float = 0.02        # N: the paper's control-node threshold
+    max_control_nodes: int | None = None   # cap on control nodes per target
+    max_control_nodes_by_target: dict = field(default_factory=dict)  # per-target caps (override)
+    control_search: str = "greedy"         # "greedy" (group OMP) or "group_lasso" (IRLS)
+    control_mode: str = "force"            # "force" (the paper's unknowns) or "displacement" (held control nodes)
+    control_load: str = "point"            # force mode: "point" (the paper's nodal forces) or "kernel" (body force
+                                           # over a Wendland kernel of radius control_radius_m; fenics_face.optimize.control_loads)
+    control_radius_m: float = 0.01         # m: the kernel radius (control_load = "kernel")
+    search_batch: int = 10                 # candidates added per greedy round
+    search_normalized: bool = True         # greedy score relative to each node's response norm
+    search_ridge: float = 1e-4             # ridge of the search's linear fits (scaled units, like gamma_f)
+    sparsity: float = 0.02                 # gamma_s as a fraction of its zero-solution bound
+    sparsity_rounds: int = 6
+    gamma_f: float = 1e-4                  # force regularization (scaled units)
+    gamma_m: float = 1e-2                  # material smoothness (scaled units)
+    gamma_decay: float = 0.3               # gammas are multiplied by this each outer iteration
+    outer_iterations: int = 3
+    force_iterations: int = 8              # LM iterations per force subproblem
+    material_iterations: int = 6           # LM iterations per material subproblem
+    optimize_materials: bool = True
+    joint_fit: bool = False                # True: forces and materials in one LM per outer iteration (force
+                                           # mode); False: the paper's alternation of E_f and E_m
+    min_relative_progress: float = 1e-3
+    material_bound: float = 50.0           # mu (and for lame_log lambda) stay within [1/b, b] x initial
+    material_parameterization: str = "lame_log"   # "lame_log" (free log mu, log lambda) or "soft_tissue"
+                                                  # (mu within material_bound, nu in [poisson_min, poisson_max])
+    poisson_min: float = 0.3
+    poisson_max: float = 0.49
+    # The tet barriers (fenics_face.optimize.tet_barrier): 0 = off; else the weight of two residuals per
+    # tet, one growing as its volume ratio J falls from barrier_j_active to barrier_j_floor
+    # (crushed), one as its isochoric stretch grows from that of a volume-keeping stretch
+    # barrier_stretch_active to barrier_stretch_limit (torn); states beyond are rejected
+    barrier_weight: float = 0.0
+    barrier_j_active: float = 0.5
+    barrier_j_floor: float = 0.3
+    barrier_stretch_active: float = 2.0
+    barrier_stretch_limit: float = 3.0
+    # Safeguards of the LM trial points (None: off); see Optimizer.fit_forces / fit_materials.
+    control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
+    material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
+    min_volume_ratio: float | None = None     # trial equilibria whose smallest tet J falls below this are rejected
+
+    def validate(self, source: str = "optimization settings:") -> None:
+        checks = [
+            ("force_threshold_n", self.force_threshold_n > 0, "must be > 0 N (a zero threshold keeps every candidate)"),
+            ("sparsity", 0 <= self.sparsity < 1, "must lie in [0, 1)"),
+            ("gamma_f", self.gamma_f >= 0, "must be >= 0"),
+            ("search_ridge", self.search_ridge >= 0, "must be >= 0"),
+            ("gamma_m", self.gamma_m >= 0, "must be >= 0"),
+            ("gamma_decay", 0 < self.gamma_decay <= 1, "must lie in (0, 1]"),
+            ("outer_iterations", self.outer_iterations >= 0, "must be >= 0"),
+            ("force_iterations", self.force_iterations >= 1, "must be >= 1"),
+            ("material_iterations", self.material_iterations >= 1, "must be >= 1"),
+            ("sparsity_rounds", self.sparsity_rounds >= 1, "must be >= 1"),
+            ("material_bound", self.material_bound > 1, "must be > 1"),
+            ("control_radius_m", self.control_radius_m > 0,
+             "must be a positive length in m (the kernel radius; control_load = \"point\" for point forces)"),
+            ("poisson_min", -1 < self.poisson_min < self.poisson_max, "must lie in (-1, poisson_max)"),
+            ("poisson_max", self.poisson_min < self.poisson_max < 0.5, "must lie in (poisson_min, 0.5)"),
+            ("barrier_weight", self.barrier_weight >= 0, "must be >= 0 (0: no tet barriers)"),
+            ("barrier_j_floor", 0 <= self.barrier_j_floor < self.barrier_j_active,
+             "must lie in [0, barrier_j_active) (a tet volume ratio J)"),
+            ("barrier_j_active", self.barrier_j_floor < self.barrier_j_active < 1,
+             "must lie in (barrier_j_floor, 1) (a tet volume ratio J)"),
+            ("barrier_stretch_active", 1 < self.barrier_stretch_active < self.barrier_stretch_limit,
+             "must lie in (1, barrier_stretch_limit) (a stretch)"),
+            ("barrier_stretch_limit", self.barrier_stretch_active < self.barrier_stretch_limit,
+             "must be above barrier_stretch_active (a stretch)"),
+        ]
+        optional = [
+            ("control_step_limit", lambda v: v > 0, "must be > 0 (a fraction of the shortest tet edge) or None"),
+            ("material_step_limit", lambda v: v > 0, "must be > 0 (in log mu, log lambda) or None"),
+            ("min_volume_ratio", lambda v: v < 1, "must be < 1 (a tet volume ratio J) or None"),
+        ]
+        for name, ok, why in optional:
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                          and math.isfinite(value) and ok(value)):
+                raise InputError(f"{source} {name}", f"{value!r} {why}")
+        for name, ok, why in checks:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+                raise InputError(f"{source} {name}", f"{value!r} {why}")
+        if self.max_control_nodes is not None and not self.max_control_nodes >= 1:
+            raise InputError(f"{source} max_control_nodes", f"{self.max_control_nodes!r} must be >= 1")
+        for name, cap in self.max_control_nodes_by_target.items():
+            if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
+                raise InputError(f"{source} max_control_nodes_by_target {name}", f"{cap!r} must be an integer >= 1")
+        if self.control_search not in ("greedy", "group_lasso"):
+            raise InputError(f"{source} control_search",
+                             f"{self.control_search!r} is not a known search (known: 'greedy', 'group_lasso')")
+        if self.control_mode not in ("force", "displacement"):
+            raise InputError(f"{source} control_mode",
+                             f"{self.control_mode!r} is not a known mode (known: 'force', 'displacement')")
+        if self.control_load not in ("point", "kernel"):
+            raise InputError(f"{source} control_load",
+                             f"{self.control_load!r} is not a known load (known: 'point', 'kernel')")
+        if self.control_load == "kernel" and self.control_mode != "force":
+            raise InputError(f"{source} control_load",
+                             "kernel loads are forces: they need control_mode = \"force\"")
+        if self.joint_fit and self.control_mode != "force":
+            raise InputError(f"{source} joint_fit", "fits forces and materials together: needs control_mode = \"force\"")
+        if self.material_parameterization not in MATERIAL_KINDS:
+            raise InputError(f"{source} material_parameterization",
+                             f"{self.material_parameterization!r} is not known (known: {', '.join(MATERIAL_KINDS)})")
+        if isinstance(self.search_batch, bool) or not isinstance(self.search_batch, int) or self.search_batch < 1:
+            raise InputError(f"{source} search_batch", f"{self.search_batch!r} must be an integer >= 1")
+
+
+@dataclass
+class TargetOutcome:
+    name: str
+    control_nodes: np.ndarray        # input node ids
+    forces: np.ndarray               # (k, 3) N at the control sites (point forces, kernel totals or reactions)
+    control_displacements: np.ndarray  # (k, 3) m: what playback prescribes at weight 1
+    u: np.ndarray                    # dof array, m
+    skin_positions: np.ndarray       # (n, 3) m
+    errors_cm: np.ndarray            # (n,) per-vertex distance to the target, cm
+
+    @property
+    def max_error_cm(self) -> float:
+        return float(self.errors_cm.max())
+
+    @property
+    def mean_error_cm(self) -> float:
+        return float(self.errors_cm.mean())
+
+
+@dataclass
+class OptimizationResult:
+    targets: dict[str, TargetOutcome]
+    material: Material
+    progress: list[dict] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    status: str = ""
+    control: dict = field(default_factory=dict)   # how the sites act: control_mode, control_load, control_radius_m
+
+
+def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
+    """Give ``problem`` the formulation the settings ask for: its control loads, material
+    parameterization, tet barriers and trial-state floor."""
+    radius = settings.control_radius_m if settings.control_load == "kernel" else 0.0
+    problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, radius)
+    problem.materials = MaterialParameters(problem.initial_material, problem.optimized_tets,
+                                           kind=settings.material_parameterization, bound=settings.material_bound,
+                                           nu_range=(settings.poisson_min, settings.poisson_max))
+    problem.barrier = None
+    if settings.barrier_weight > 0:
+        problem.barrier = TetBarrier(problem.model, weight=settings.barrier_weight,
+                                     j_active=settings.barrier_j_active, j_floor=settings.barrier_j_floor,
+                                     stretch_active=settings.barrier_stretch_active,
+                                     stretch_limit=settings.barrier_stretch_limit)
+    problem.min_volume_ratio = settings.min_volume_ratio
+
+
+class Optimizer:
+    """Runs the pipeline on a FaceProblem. ``log`` receives one line of text per event."""
+
+    def __init__(self, problem: FaceProblem, settings: OptimizationSettings,
+                 control_candidates: np.ndarray, log=print, checkpoint: Path | str | None = None,
+                 resume: bool = False):
+        """``checkpoint``: a file written after the control search and each outer
+        iteration; with ``resume`` the run continues from it when it exists."""
+        settings.validate()
+        self.p = problem
+        self.s = settings
+        configure(problem, settings)
+        self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
+            else np.asarray(control_candidates, dtype=np.int64)
+        if len(self.candidates) == 0:
+            raise InputError("node classes", "there are no control candidates (every node is fixed)")
+        self.log = log
+        self.progress: list[dict] = []
+        self._t0 = time.perf_counter()
+        self._norms = None
+        self._loads = None   # the candidates' load operator (_candidate_loads)
+        # the damping the last material LM ended with: the next one starts there (the
+        # free estimate of a first damping is far too small for this operator: its first
+        # steps of norm ~100 in log mu, log lambda all fail)
+        self._material_damping: float | None = None
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self.resume = bool(resume)
+        if self.resume and self.checkpoint is None:
+            raise InputError("resume", "needs a checkpoint file to resume from")
+        self._key = checkpoint_io.fingerprint(problem.model, {n: t.positions for n, t in problem.targets.items()},
+                                              settings)
+
+    # ----------------------------------------------------------------- progress
+    def _record(self, stage: str, target: TargetState, u: np.ndarray, objective: float) -> dict:
+        err = vertex_errors_cm(self.p.skin_positions(u), target.positions)
+        row = {"wall_seconds": time.perf_counter() - self._t0, "stage": stage, "target": target.name,
+               "max_error_cm": float(err.max()), "mean_error_cm": float(err.mean()),
+               "objective": float(objective)}
+        self.progress.append(row)
+        return row
+
+    # ----------------------------------------------------------------- step 1
+    def control_budget(self, name: str) -> int | None:
+        """The most control nodes target ``name`` may have (None: no cap)."""
+        return self.s.max_control_nodes_by_target.get(name, self.s.max_control_nodes)
+
+    def _rest_linearization(self, target: TargetState, rest_factorization):
+        """(D0, b, adjoint): the Jacobian of the skin positions (the sampling operator B, scaled),
+        the scaled offset of the target's positions from rest, and w -> F0 P^T K0^-1 D0^T w
+        over the candidates' load columns. The search fits positions only: which sites
+        can move the skin where the sculpt goes (normals and Laplacian rows would triple
+        its cost and change little in that choice)."""
+        p = self.p
+        sampler = p.obs.sampler
+        D0 = (p.residual_scale * sampler.matrix).tocsr()
+        b = p.residual_scale * (target.positions - sampler.rest_positions).reshape(-1)
+        F0 = p.force_scale
+        P = self._candidate_loads()
+
+        def adjoint(w):
+            return F0 * (P.T @ rest_factorization.solve(D0.T @ w))
+
+        return D0, b, adjoint
+
+    def _candidate_loads(self):
+        """The load operator of every candidate site (dofs x 3 candidates), made once."""
+        if self._loads is None:
+            self._loads = self.p.loads.operator(self.candidates)
+        return self._loads
+
+    def _load_columns(self, idx: np.ndarray) -> np.ndarray:
+        """F0 times the dense load columns of candidates ``idx``."""
+        cols = (3 * np.asarray(idx)[:, None] + np.arange(3)).reshape(-1)
+        return self.p.force_scale * self._candidate_loads()[:, cols].toarray()
+
+    def find_control_nodes(self, target: TargetState, rest_factorization) -> tuple[np.ndarray, np.ndarray]:
+        """Sparse linear force fit at rest; returns (control nodes, their scaled forces z)."""
+        if self.s.control_search == "greedy":
+            idx, z = self._greedy_search(target, rest_factorization)
+        else:
+            idx, z = self._group_lasso_search(target, rest_factorization)
+        # the paper's rule: a control node is a candidate whose force exceeds the threshold
+        force_norms = self.p.force_scale * np.linalg.norm(z.reshape(-1, 3), axis=1)
+        keep = np.flatnonzero(force_norms > self.s.force_threshold_n)
+        budget = self.control_budget(target.name)
+        if budget is not None and len(keep) > budget:
+            keep = keep[np.argsort(-force_norms[keep])[:budget]]
+        if len(keep) == 0:
+            raise InputError("optimization settings",
+                             f"no candidate force exceeds force_threshold_n = {self.s.force_threshold_n:g} N "
+                             f"for target {target.name} (largest {force_norms.max():.3g} N); lower the threshold")
+        keep = np.sort(keep)
+        return self.candidates[idx[keep]], z.reshape(-1, 3)[keep].reshape(-1)
+
+    def _greedy_search(self, target: TargetState, rest_factorization):
+        """Group orthogonal matching pursuit on the rest linearization.
+
+        Each round adds the ``search_batch`` candidates whose nodal force alone would lower
+        the ridge-regularized linear fit the most, then refits the forces on all chosen
+        nodes by ridge least squares (``search_ridge``). It stops at the control-node
+        budget or when a round lowers the fit cost by less than ``min_relative_progress``.
+        """
+        p, s = self.p, self.s
+        D0, b, adjoint = self._rest_linearization(target, rest_factorization)
+        budget = self.control_budget(target.name) or len(self.candidates)
+        budget = min(budget, len(self.candidates))
+        chosen = np.zeros(0, dtype=np.int64)     # indices into self.candidates
+        A = np.zeros((len(b), 0))                # J0 restricted to the chosen nodes' dofs
+        gram = np.zeros((0, 0))                  # A^T A, grown block by block
+        z = np.zeros(0)
+        r = -b
+        cost = 0.5 * float(b @ b)
+        # score: the decrease of the ridge-regularized fit from adding node j alone,
+        # |g_j|^2 / (sigma_j^2 + gamma) with g_j = J0_j^T r and sigma_j^2 the mean squared
+        # column norm of J0_j; without normalization, |g_j|^2.
+        ridge = s.search_ridge
+        if s.search_normalized:
+            denominator = self._response_norms(D0, rest_factorization) ** 2 / 3.0 + ridge
+        else:
+            denominator = 1.0
+        while len(chosen) < budget:
+            score = np.sum(adjoint(r).reshape(-1, 3) ** 2, axis=1) / denominator
+            score[chosen] = -1.0
+            new = np.argsort(-score)[: min(s.search_batch, budget - len(chosen))]
+            A_new = D0 @ rest_factorization.solve_many(self._load_columns(new))
+            cross = A.T @ A_new
+            gram = np.block([[gram, cross], [cross.T, A_new.T @ A_new]])
+            A = np.hstack([A, A_new])
+            chosen = np.concatenate([chosen, new])
+            # ridge refit: (A^T A + search_ridge I) z = A^T b; the ridge
+            # bounds the condition number, so the normal equations are safe here
+            z = scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram + max(ridge, 1e-12) * np.eye(len(gram))),
+                                       A.T @ b)
+            r = A @ z - b
+            new_cost = 0.5 * float(r @ r) + 0.5 * ridge * float(z @ z)
+            self.log(f"  control search {target.name}: {len(chosen)} nodes, linear fit cost {new_cost:.4g}")
+            if cost - new_cost < s.min_relative_progress * cost:
+                break
+            cost = new_cost
+        order = np.argsort(chosen)
+        return chosen[order], z.reshape(-1, 3)[order].reshape(-1)
+
+    #: probes of the randomized estimate of the candidates' response norms (_response_norms)
+    NORM_PROBES = 192
+
+    def _response_norms(self, D0, rest_factorization) -> np.ndarray:
+        """Per candidate, the Frobenius norm of its 3 columns of J0 = D0 K0^-1 P F0: how much
+        a unit force there moves the skin. Dividing the greedy score by it ranks nodes by
+        how well their response pattern matches the residual, not by how strong it is (so
+        deep nodes with broad, smooth responses compete with nodes right under the skin).
+
+        Estimated, not computed column by column (3 solves per candidate): with Y = K0^-1
+        D0^T W for NORM_PROBES Gaussian columns W, ||J0_j||_F^2 = E ||F0 P_j^T Y||^2 /
+        NORM_PROBES (Hutchinson), to about sqrt(2 / (3 NORM_PROBES)) ~ 6 % relative, from a
+        fixed seed: the same on every run."""
+        if self._norms is None:
+            rng = np.random.default_rng(20261216)
+            W = rng.standard_normal((D0.shape[0], self.NORM_PROBES))
+            Y = rest_factorization.solve_many(np.asarray(D0.T @ W))
+            R = self.p.force_scale * (self._candidate_loads().T @ Y)        # (3 candidates, probes)
+            out = np.sqrt(np.sum(R.reshape(-1, 3, self.NORM_PROBES) ** 2, axis=(1, 2)) / self.NORM_PROBES)
+            self._norms = np.maximum(out, 1e-300)
+        return self._norms
+
+    def _group_lasso_search(self, target: TargetState, rest_factorization):
+        """Iteratively reweighted least squares for
+        1/2 ||J0 z - b||^2 + gamma_s sum_j ||z_j|| over every candidate."""
+        p = self.p
+        D0, b, adjoint = self._rest_linearization(target, rest_factorization)
+        F0 = p.force_scale
+        P = self._candidate_loads()
+
+        def matvec(z):
+            return D0 @ rest_factorization.solve(P @ (F0 * z))
+
+        op = JacobianOperator((len(b), P.shape[1]), matvec, adjoint)
+        g = adjoint(b).reshape(-1, 3)
+        gamma_s = self.s.sparsity * float(np.linalg.norm(g, axis=1).max())
+        z = np.zeros(P.shape[1])
+        weights = np.full(len(self.candidates), max(gamma_s, 1e-12))  # first round: ridge
+        for round_ in range(self.s.sparsity_rounds):
+            gamma_diag = np.sqrt(np.repeat(weights, 3))
+            res = levenberg_marquardt(lambda x: op.matvec(x) - b, lambda x: op, z, rtol=1e-6, atol=0.0,
+                                      regularization=scipy.sparse.diags(gamma_diag), max_iterations=4,
+                                      initial_damping=1e-9, inner_rtol=1e-3, max_inner_iterations=150)
+            z = res.x
+            norms = np.linalg.norm(z.reshape(-1, 3), axis=1)
+            eps = 1e-3 * max(float(norms.max()), 1e-30)
+            weights = gamma_s / (norms + eps)
+            self.log(f"  control search {target.name}: round {round_ + 1}/{self.s.sparsity_rounds}, "
+                     f"{int(np.sum(F0 * norms > self.s.force_threshold_n))} nodes above "
+                     f"{self.s.force_threshold_n:g} N, fit cost {res.cost:.4g}")
+        return np.arange(len(self.candidates)), z
+
+    # ----------------------------------------------------------------- step 2
+    def fit_forces(self, target: TargetState, z0: np.ndarray, gamma_f: float, outer: int) -> np.ndarray:
+        """E_f for one target: LM over its scaled forces, or held displacements (the
+        regularization then sits in the residual, since f(d) is not linear)."""
+        step_filter = None
+        self.p.watch_barrier([target.u])
+        if target.held:
+            residual, jacobian, _ = self.p.displacement_map(target, target.control_nodes, gamma_f)
+            regularization = None
+            if self.s.control_step_limit is not None:
+                step_filter = self._control_step_filter(target)
+        else:
+            residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
+            regularization = math.sqrt(gamma_f) if gamma_f > 0 else None
+        stage = f"forces[{outer}]"
+
+        def callback(h):      # LM accepted the point it evaluated last
+            self.p.accept_last_evaluation(target)
+            self._record(stage, target, target.u, h["cost"])
+
+        res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0, regularization=regularization,
+                                  max_iterations=self.s.force_iterations, callback=callback,
+                                  step_filter=step_filter)
+        self.log(f"  forces {target.name} (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status})")
+        return res.x
+
+    def _control_step_filter(self, target: TargetState):
+        """A trust region for held displacements z = d / length_scale: the step is scaled
+        down so that no control node moves by more than ``control_step_limit`` times the
+        shortest rest edge of its tets (a longer move can invert the tets next to it, where
+        the trial solve stalls)."""
+        limit = self.s.control_step_limit * self.p.node_lengths(target.control_nodes) / self.p.length_scale
+
+        def step_filter(x, step):
+            ratio = float(np.max(np.linalg.norm(step.reshape(-1, 3), axis=1) / limit))
+            return step if ratio <= 1.0 else step / ratio
+
+        return step_filter
+
+    def fit_materials(self, gamma_m: float, outer: int, gamma_f: float = 0.0) -> float:
+        """E_m, all targets together (held targets add their gamma_f reaction term)."""
+        p = self.p
+        ot_tets = p.model.tets[p.optimized_tets]
+        L = material_smoothness(ot_tets)
+        targets = list(p.targets.values())
+        p.watch_barrier([t.u for t in targets])
+        residual, jacobian = p.material_map(gamma_f)
+        p_init = p.material_parameters()
+        stage = f"materials[{outer}]"
+        step_filter = p.materials.step_filter(self.s.material_step_limit)
+
+        def callback(h):      # LM accepted the point it evaluated last
+            p.accept_last_evaluation()
+            for t in targets:
+                self._record(stage, t, t.u, h["cost"])
+
+        res = levenberg_marquardt(residual, jacobian, p_init, rtol=1e-4, atol=0.0,
+                                  regularization=math.sqrt(gamma_m) * L if gamma_m > 0 else None,
+                                  max_iterations=self.s.material_iterations, callback=callback,
+                                  step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60,
+                                  initial_damping=self._material_damping)
+        if res.accepted:
+            self._material_damping = float(res.history[-1]["damping"])
+        p.model.set_material(p.material_from_parameters(res.x))   # the targets hold its equilibria
+        self.log(f"  materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status}), "
+                 f"{res.inner_iterations} CGLS iterations")
+        return res.cost
+
+    def fit_jointly(self, z_of: dict, gamma_f: float, gamma_m: float, outer: int) -> dict:
+        """E_f + E_m over every target's forces and the materials in one LM (operator J):
+        1/2 ||y - x(z, p)||^2 + 1/2 gamma_f ||z||^2 + 1/2 gamma_m ||L p||^2."""
+        p = self.p
+        targets = list(p.targets.values())
+        p.watch_barrier([t.u for t in targets])
+        residual, jacobian = p.material_map(with_forces=True)
+        sizes = [len(z_of[t.name]) for t in targets]
+        num_forces = int(sum(sizes))
+        x0 = np.concatenate([z_of[t.name] for t in targets] + [p.material_parameters()])
+        L = material_smoothness(p.model.tets[p.optimized_tets])
+        regularization = scipy.sparse.block_diag(
+            [math.sqrt(gamma_f) * scipy.sparse.identity(num_forces), math.sqrt(gamma_m) * L], format="csr")
+        material_filter = p.materials.step_filter(self.s.material_step_limit)
+
+        def step_filter(x, step):
+            out = step.copy()
+            out[num_forces:] = material_filter(x[num_forces:], step[num_forces:])
+            return out
+
+        stage = f"joint[{outer}]"
+
+        def callback(h):      # LM accepted the point it evaluated last
+            p.accept_last_evaluation()
+            for t in targets:
+                self._record(stage, t, t.u, h["cost"])
+
+        res = levenberg_marquardt(residual, jacobian, x0, rtol=1e-4, atol=0.0, regularization=regularization,
+                                  max_iterations=self.s.material_iterations, callback=callback,
+                                  step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60,
+                                  initial_damping=self._material_damping)
+        if res.accepted:
+            self._material_damping = float(res.history[-1]["damping"])
+        p.model.set_material(p.material_from_parameters(res.x[num_forces:]))
+        self.log(f"  forces and materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} "
+                 f"({res.status}), {res.inner_iterations} CGLS iterations")
+        bounds = np.cumsum([0] + sizes)
+        return {t.name: res.x[bounds[i]:bounds[i + 1]].copy() for i, t in enumerate(targets)}
+
+    def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The control sites' forces / force_scale: the unknowns z (force mode) or the held
+        nodes' reactions (displacement mode), which gamma_f ||f||^2 penalizes."""
+        if target.held:
+            return forces[self.p.control_dofs(target.control_nodes)] / self.p.force_scale
+        return np.asarray(z, dtype=float)
+
+    def total_cost_of(self, kept: tuple, gamma_f: float) -> float:
+        """total_cost of a snapshot's state (its material must be the model's for u to be
+        an equilibrium; only the residuals and forces are used here)."""
+        total = 0.0
+        _, ts, z_of = kept
+        for t in self.p.targets.values():
+            forces, u, _ = ts[t.name]
+            if u is None:
+                return math.inf
+            r = self.p.scaled_residual(t, u)
+            z = self._scaled_site_forces(t, forces, z_of[t.name])
+            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
+        return total
+
+    def total_cost(self, gamma_f: float, z_of: dict) -> float:
+        """Sum over the targets of E_f at the current state (the barrier rows included)."""
+        total = 0.0
+        for t in self.p.targets.values():
+            r = self.p.scaled_residual(t, t.u)
+            z = self._scaled_site_forces(t, t.forces, z_of[t.name])
+            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
+        return total
+
+    # ----------------------------------------------------------------- driver
+    def _save(self, outer_done: int, z_of: dict, previous: float, status: str = "", finished: bool = False):
+        if self.checkpoint is None:
+            return
+        m = self.p.model.material
+        targets = {t.name: {"control_nodes": t.control_nodes, "z": z_of[t.name], "forces": t.forces,
+                        "u": np.zeros(0) if t.u is None else t.u}
+                   for t in self.p.targets.values()}
+        checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
+            outer_done, finished, status, previous, time.perf_counter() - self._t0, m.mu, m.lam, targets,
+            self.progress, math.nan if self._material_damping is None else self._material_damping),
+            self.p.model.points, self.p.model.tets)
+
+    def _restore(self, cp: "checkpoint_io.Checkpoint") -> dict:
+        p = self.p
+        if set(cp.targets) != set(p.targets):
+            raise InputError(self.checkpoint, f"holds targets {sorted(cp.targets)}, the scene {sorted(p.targets)}")
+        p.model.set_material(Material(cp.mu.copy(), cp.lam.copy()))
+        z_of = {}
+        for t in p.targets.values():
+            saved = cp.targets[t.name]
+            t.control_nodes = saved["control_nodes"].astype(np.int64)
+            t.forces, z_of[t.name] = saved["forces"].copy(), saved["z"].copy()
+            t.u = saved["u"].copy() if saved["u"].size else None
+            t.held = self.s.control_mode == "displacement"
+        self.progress = list(cp.progress)
+        self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
+        self._t0 = time.perf_counter() - cp.elapsed_seconds
+        self.log(f"resuming from {self.checkpoint}: {cp.outer_done} outer iteration(s) done"
+                 + (f", run had finished ({cp.status})" if cp.finished else ""))
+        return z_of
+
+    def _snapshot(self, z_of: dict) -> tuple:
+        ts = {t.name: (t.forces.copy(), None if t.u is None else t.u.copy(), t.result)
+              for t in self.p.targets.values()}
+        return self.p.model.material, ts, {k: v.copy() for k, v in z_of.items()}
+
+    def _restore_snapshot(self, kept: tuple) -> dict:
+        material, ts, z_of = kept
+        self.p.model.set_material(material)
+        for t in self.p.targets.values():
+            t.forces, t.u, t.result = ts[t.name]
+        return z_of
+
+    def _control_search(self) -> dict:
+        p = self.p
+        rest = p.solver.solve(None)
+        rest_fact = rest.factorization()
+        z_of = {}
+        for t in p.targets.values():
+            self._record("initial", t, rest.u, 0.5 * float(np.sum(p.scaled_residual(t, rest.u) ** 2)))
+            t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
+            # the linear fit, restricted to the control nodes, starts the nonlinear one
+            t.forces = np.zeros(p.model.num_dofs)
+            t.u = None
+            t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
+            u_linear = rest_fact.solve(t.forces)
+            # the nonlinear equilibrium of the linear fit starts the fit; where it would
+            # crush or tear a tet past the tet barrier, the forces are scaled down until not
+            result = p.solve_target(t, t.forces, robust=True)
+            scaled = 0
+            while p.rejects(t, result.u):
+                scaled += 1
+                if scaled > 20:
+                    raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear "
+                                                              f"fit's forces crush or tear a tet past the tet barrier")
+                z_of[t.name] = 0.7 * z_of[t.name]
+                t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
+                result = p.solve_target(t, t.forces, robust=True)
+            if scaled:
+                self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to keep every tet above the barrier")
+            t.u, t.result = result.u, result
+            if self.s.control_mode == "displacement":
+                # hold the control nodes where the fitted forces put them
+                t.held = True
+                z_of[t.name] = t.u[p.control_dofs(t.control_nodes)] / p.length_scale
+            self._record("control_search", t, u_linear, float("nan"))
+            self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
+        return z_of
+
+    def run(self) -> OptimizationResult:
+        p, s = self.p, self.s
+        self._t0 = time.perf_counter()
+        m = p.model
+        cp = checkpoint_io.load(self.checkpoint, self._key, m.points, m.tets) if self.resume else None
+        if cp is None:
+            z_of = self._control_search()
+            first, previous, status, finished = 0, math.inf, "max_outer_iterations", False
+            self._save(0, z_of, previous)
+        else:
+            z_of = self._restore(cp)
+            first, previous, status, finished = cp.outer_done, cp.previous_cost, cp.status, cp.finished
+            status = status or "max_outer_iterations"
+        if not finished:
+            for k in range(first, s.outer_iterations):
+                gamma_f = s.gamma_f * s.gamma_decay**k
+                gamma_m = s.gamma_m * s.gamma_decay**k
+                kept = self._snapshot(z_of)
+                try:
+                    if s.joint_fit and s.optimize_materials and len(p.optimized_tets):
+                        z_of = self.fit_jointly(z_of, gamma_f, gamma_m, k)
+                    else:
+                        for t in p.targets.values():
+                            z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
+                        if s.optimize_materials and len(p.optimized_tets):
+                            self.fit_materials(gamma_m, k, gamma_f)
+                except SolverError as exc:
+                    # keep the best state so far (the one this iteration started from)
+                    z_of = self._restore_snapshot(kept)
+                    status = f"solver_failed: {exc}"
+                    self.log(f"outer iteration {k + 1}: an equilibrium solve failed ({exc}); "
+                             f"stopping with the result of the previous iteration")
+                    break
+                cost = self.total_cost(gamma_f, z_of)
+                self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
+                stop = previous - cost < s.min_relative_progress * previous
+                if stop:
+                    status = "no_progress"
+                    if cost > self.total_cost_of(kept, gamma_f):
+                        # each LM only lowers its own cost, but a smaller gamma_f can make the
+                        # sum larger: keep the better state
+                        z_of = self._restore_snapshot(kept)
+                        self.log(f"  outer iteration {k + 1} did not lower the cost; keeping the previous state")
+                else:
+                    previous = cost
+                self._save(k + 1, z_of, previous, status if stop else "", finished=stop)
+                if stop:
+                    break
+            if s.outer_iterations == 0:
+                for t in p.targets.values():
+                    z_of[t.name] = self.fit_forces(t, z_of[t.name], s.gamma_f, 0)
+            self._save(max(s.outer_iterations, first), z_of, previous, status, finished=True)
+        outcomes = {}
+        for t in p.targets.values():
+            if t.u is None:    # resumed after the search only: no equilibrium yet
+                if t.held:
+                    held = np.zeros(p.model.num_dofs)
+                    held[p.control_dofs(t.control_nodes)] = p.length_scale * z_of[t.name]
+                    t.u = p.solve_target(t, None, robust=True, held=held).u
+                    t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))
+                else:
+                    t.u = p.solve_target(t, t.forces, robust=True).u
+            dofs = p.control_dofs(t.control_nodes)
+            pos = p.skin_positions(t.u)
+            site_forces = p.force_scale * self._scaled_site_forces(t, t.forces, z_of[t.name])
+            outcomes[t.name] = TargetOutcome(
+                t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
+                t.u[dofs].reshape(-1, 3).copy(), t.u.copy(), pos, vertex_errors_cm(pos, t.positions))
+        control = {"control_mode": s.control_mode, "control_load": s.control_load,
+                   "control_radius_m": float(p.loads.radius)}
+        return OptimizationResult(outcomes, p.model.material, self.progress,
+                                  time.perf_counter() - self._t0, status, control)

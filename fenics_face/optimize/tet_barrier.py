@@ -1,0 +1,119 @@
+"""The optimizer's tet barriers: residuals that grow as a tet is crushed or torn.
+
+Per tet two residuals (``forms.control``): crush, of the volume ratio J below j_active,
+unbounded at j_floor; tear, of the isochoric stretch I1_bar = tr(F^T F) / J^(2/3) above the
+value of a volume-keeping stretch ``stretch_active``, unbounded at that of ``stretch_limit``
+(``tet_geometry.stretch_invariant``). Each is ``weight`` times the mean of its UFL density
+over the tet: the form int r q dx (q a DG0 test function) divided by the tet volume, and
+its ``ufl.derivative`` in u, so any displacement degree is exact. A state in which some tet
+reaches the floor or the limit at its corner-based measures (``tet_geometry``, exact for
+P1) is not admissible: ``admissible`` says so, and the forward maps reject such trial
+points.
+
+The rows a least-squares run sees are fixed for that run (``select``): the tets whose J is
+below ``watch_j``, or whose stretch is above ``watch_stretch``, in one of the given
+states; the others are zero there and stay so for steps short enough not to cross from
+the watch values to the active ones.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse
+import ufl
+
+from ..fem import compat
+from ..errors import InputError
+from ..fem.form_compiler import compile_form
+from ..fem.tet_geometry import isochoric_stretch, stretch_invariant, volume_ratios
+from fenics_face.forms.control import crush_barrier, tear_barrier
+
+#: tets with J below this (or a stretch above WATCH_STRETCH) in a run's start states get rows
+WATCH_J = 0.8
+WATCH_STRETCH = 1.6
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+class TetBarrier:
+    """Per-tet crush and tear residuals on ``model`` (module docstring)."""
+
+    def __init__(self, model, *, weight: float, j_active: float, j_floor: float,
+                 stretch_active: float, stretch_limit: float, watch_j: float = WATCH_J,
+                 watch_stretch: float = WATCH_STRETCH):
+        if not (_number(j_floor) and _number(j_active) and 0.0 <= j_floor < j_active < 1.0):
+            raise InputError("tet barrier", f"need 0 <= j_floor < j_active < 1, got j_floor = {j_floor!r}, "
+                                            f"j_active = {j_active!r}")
+        if not (_number(stretch_active) and _number(stretch_limit) and 1.0 < stretch_active < stretch_limit):
+            raise InputError("tet barrier", f"need 1 < stretch_active < stretch_limit, got {stretch_active!r}, "
+                                            f"{stretch_limit!r}")
+        if not (_number(weight) and weight > 0.0):
+            raise InputError("tet barrier", f"weight must be a positive number, got {weight!r}")
+        self.model = model
+        self.weight = float(weight)
+        self.j_active, self.j_floor = float(j_active), float(j_floor)
+        self.i_active, self.i_limit = stretch_invariant(stretch_active), stretch_invariant(stretch_limit)
+        self.watch_j = max(float(watch_j), self.j_active)
+        self.watch_i = min(stretch_invariant(watch_stretch), self.i_active)
+        q, du = ufl.TestFunction(model.W), ufl.TrialFunction(model.V)
+        dx = ufl.dx(domain=model.mesh, metadata={"quadrature_degree": 2 * (model.degree - 1)})
+        densities = (crush_barrier(model.u, self.j_active, self.j_floor) * q * dx,
+                     tear_barrier(model.u, self.i_active, self.i_limit) * q * dx)
+        self._residual_forms = tuple(compile_form(d) for d in densities)
+        self._jacobian_forms = tuple(compile_form(ufl.derivative(d, model.u, du)) for d in densities)
+        volumes = compat.assemble_vector_array(compile_form(q * ufl.dx(domain=model.mesh)))
+        self._scale = self.weight / volumes[model.dg0_of_tet]      # per input tet
+        self.rows = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))   # crush, tear: input tets
+
+    def measures(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J, I1_bar) per tet (corner-based) in state u (dof array, m)."""
+        m = self.model
+        nodal = m.to_nodal(u)
+        return volume_ratios(m.points, m.tets, nodal), isochoric_stretch(m.points, m.tets, nodal)
+
+    def admissible(self, u: np.ndarray) -> bool:
+        """True when every tet keeps J above the floor and its stretch below the limit."""
+        J, stretch = self.measures(u)
+        return bool(J.min() > self.j_floor and stretch.max() < self.i_limit)
+
+    def select(self, states) -> None:
+        """Give rows to the tets near either barrier in one of ``states`` (dof arrays)."""
+        crushed = np.zeros(self.model.num_tets, dtype=bool)
+        torn = np.zeros(self.model.num_tets, dtype=bool)
+        for u in states:
+            if u is not None:
+                J, stretch = self.measures(u)
+                crushed |= J < self.watch_j
+                torn |= stretch > self.watch_i
+        self.rows = (np.flatnonzero(crushed), np.flatnonzero(torn))
+
+    @property
+    def size(self) -> int:
+        return len(self.rows[0]) + len(self.rows[1])
+
+    def residual(self, u: np.ndarray) -> np.ndarray:
+        """(size,) the rows' residuals at u, crush rows first (the caller checks ``admissible``)."""
+        if not self.size:
+            return np.zeros(0)
+        self.model.set_displacement(u)
+        parts = []
+        for form, rows in zip(self._residual_forms, self.rows):
+            if len(rows):
+                r = compat.assemble_vector_array(form)[self.model.dg0_of_tet[rows]]
+                parts.append(self._scale[rows] * r)
+        return np.concatenate(parts)
+
+    def jacobian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
+        """(size x dofs) d residual / du at u."""
+        if not self.size:
+            return scipy.sparse.csr_matrix((0, self.model.num_dofs))
+        self.model.set_displacement(u)
+        blocks = []
+        for form, rows in zip(self._jacobian_forms, self.rows):
+            if len(rows):
+                A = compat.assemble_scipy_matrix(form)
+                blocks.append(scipy.sparse.diags(self._scale[rows]) @ A[self.model.dg0_of_tet[rows]])
+        return scipy.sparse.vstack(blocks).tocsr()

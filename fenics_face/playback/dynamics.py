@@ -1,0 +1,526 @@
+r"""Elastodynamics of the flesh: inertia, damping, gravity and sphere contact, implicit in time.
+
+Time integration: both schemes are written as an *incremental potential*, one energy
+minimized per step (``StepPotential``) by the Newton of the quasi-static solver
+(``fenics_face.solvers.newton``: inexact directions, CG preconditioned with the factorization kept
+from earlier in the same step, once a full step has lowered the residual; a shifted
+tangent when a direction is not a descent one; backtracking on the energy, without the
+full-step rules). The step tangent lives in the symmetric block matrix of the constrained
+tangent (``Constraints.tangent_matrix``), the mass, damping and contact terms added to its
+upper triangle. One rank only. With y the step's unknown,
+
+    Phi(y) = Pi(y) + c_M/(2 h^2) |y - y~|_M^2 + c_D/(2 h) |y - u_n|_D^2 - f_g . y + E_c(y; c(t*))
+
+  * ``backward_euler`` (the playback default): y = u_{n+1}, y~ = u_n + h v_n, c_M = c_D = 1,
+    t* = t_{n+1}; v_{n+1} = (u_{n+1} - u_n) / h. A minimizer exists for any h, so it is stable
+    at any step, and the total energy never increases (for a convex Pi); the price is
+    numerical damping: per step the amplitude of a mode of angular frequency w shrinks by
+    1/sqrt(1 + (w h)^2). Measured (tests/test_playback.py, 2 x 2 x 1 cm block released from
+    a ~1 mm shear, 2 ms steps): 31 % of the energy is left after one step, 0.5 % after
+    five; at 24-60 fps (w h >> 1 for flesh modes of ~100 Hz) jiggle is gone within a frame.
+    Chosen as the default because contact with a stiff penalty excites high frequencies
+    that it removes instead of letting them ring.
+  * ``midpoint`` (implicit midpoint, symplectic): y = (u_n + u_{n+1}) / 2, y~ = u_n + h/2 v_n,
+    c_M = 4, c_D = 2, t* = t_n + h/2; u_{n+1} = 2y - u_n, v_{n+1} = 2(u_{n+1} - u_n)/h - v_n.
+    Conserves the energy of a linear system exactly and keeps that of the nonlinear flesh
+    bounded (no drift): use it to see the undamped oscillation (the energy test).
+
+Mass: M from the UFL kinetic energy (``forms.inertia``: 1/2 int rho |v|^2, differentiated
+twice with ``ufl.derivative``; consistent mass, quadrature degree 2 for P1, 4 for a P2
+model, exact either way; everything here takes either model), density 1100 kg/m^3
+by default. Damping: optional Rayleigh D = alpha M + beta K_0 (K_0 the tangent at rest,
+so D stays positive definite). Gravity: a UFL body force rho g (``forms.inertia``); OFF by
+default, because the targets were optimized without gravity and switching it on would
+sag the face away from the sculpted shapes; pass e.g. (0, -9.81, 0) m/s^2 in the scene's
+up-axis convention to enable it.
+
+Contact with a kinematic rigid sphere (only built when the scene has one; nothing is
+compiled or assembled otherwise): the penalty law of ``forms.contact``,
+kappa/2 <r - |x - c|>_+^2 per unit area, is applied on the *embedded skin*, vertex-sampled:
+E_c = sum_s kappa A_s/2 <r - |x_s - c|>_+^2, x_s = X_s + B u, A_s the lumped (1/3 of the
+adjacent triangles) skin area. Reason: the skin vertices are where penetration is measured
+and can sit 1-2 mm off the tet boundary, so a facet form on the tet boundary would let
+them penetrate by that offset; and with vertex quadrature the Hessian is block diagonal per
+skin vertex, so B^T H B only couples nodes of one tet and fits the tangent's sparsity.
+The UFL facet form (``forms.contact.sphere_penalty_energy``) is the same law; this is its
+vertex-quadrature discretization on the skin surface (FFCx 0.5 has no vertex rule, hence
+the NumPy evaluation of the four-line law and its exact derivatives).
+
+Penalty stiffness (automatic): kappa = (lambda + 2 mu)_max / (0.1 * 0.5 mm), i.e. a pressure
+as large as the stiffest P-wave modulus (a strain of order 1, far beyond anything a face
+does) is balanced at 0.05 mm penetration, a tenth of the 0.5 mm bar. A mesh-size rule
+kappa ~ E/h would give penetrations ~ strain * h (mm on face meshes); the mesh size
+enters through the vertex spring kappa A_s, whose ratio to the flesh's nodal stiffness
+(lambda + 2 mu) h is reported (``conditioning_ratio``; ~20 on the slab).
+
+Substeps (``advance``): a frame is split so that neither the prescribed nodes nor the
+sphere move more than ``max_step_displacement_m`` (default 1/4 of the mean tet edge) per
+substep; a substep whose Newton solve fails, or whose free nodes move more than that, is
+rejected and halved; after easy steps the step doubles again (never beyond the frame).
+Units: SI throughout (m, s, kg, N, J).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import ufl
+
+from ..fem import compat
+from ..fem.constraints import Constraints
+from ..errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
+from ..fem.form_compiler import compile_form
+from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
+from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent
+from ..fem.symmetric_matrix import add_upper_triangle
+
+#: The penetration bar (m) the default penalty stiffness is designed for.
+PENETRATION_TOLERANCE_M = 0.5e-3
+#: Number of contact operators built in this process (a test checks none is built without a sphere).
+CONTACT_BUILDS = 0
+
+SCHEMES = ("backward_euler", "midpoint", "static")
+
+
+@dataclass
+class DynamicsSettings:
+    density_kg_m3: float = DENSITY_KG_M3
+    scheme: str = "backward_euler"          # "backward_euler" | "midpoint"
+    rayleigh_alpha_per_s: float = 0.0       # D = alpha M + beta K_0
+    rayleigh_beta_s: float = 0.0
+    gravity_m_s2: tuple | None = None       # None: no gravity (see module docstring)
+    max_step_displacement_m: float | None = None   # None: 1/4 of the mean tet edge
+    newton_rtol: float = 1e-9
+    max_newton_iterations: int = 15
+    max_substeps_per_frame: int = 4096
+
+    def validate(self, source: str = "dynamics settings") -> None:
+        if self.scheme not in ("backward_euler", "midpoint"):
+            raise InputError(source, f"scheme = {self.scheme!r}; use 'backward_euler' or 'midpoint'")
+        for name in ("density_kg_m3",):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(source, f"{name} = {v!r} must be > 0")
+        for name in ("rayleigh_alpha_per_s", "rayleigh_beta_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputError(source, f"{name} = {v!r} must be >= 0")
+        if self.gravity_m_s2 is not None:
+            g = np.asarray(self.gravity_m_s2, dtype=float)
+            if g.shape != (3,) or not np.all(np.isfinite(g)):
+                raise InputError(source, f"gravity_m_s2 = {self.gravity_m_s2!r} must be 3 finite numbers (m/s^2)")
+        if self.max_step_displacement_m is not None and not (self.max_step_displacement_m > 0):
+            raise InputError(source, "max_step_displacement_m must be > 0 m")
+
+
+class Sphere:
+    """A kinematic rigid sphere: radius (m) and centre path.
+
+    ``centre`` is a callable t (s) -> (3,) m, or keyframes [(frame, (x, y, z)), ...] with
+    1-based frame numbers (frame f is at t = (f - 1) / fps), linearly interpolated and
+    held before the first / after the last. ``stiffness_n_m3`` None picks the penalty
+    stiffness automatically (module docstring).
+    """
+
+    def __init__(self, radius_m: float, centre, stiffness_n_m3: float | None = None, source: str = "sphere"):
+        if not (isinstance(radius_m, (int, float)) and math.isfinite(radius_m) and radius_m > 0):
+            raise InputError(source, f"radius {radius_m!r} m must be > 0 and finite")
+        self.radius_m = float(radius_m)
+        self.stiffness_n_m3 = stiffness_n_m3
+        if stiffness_n_m3 is not None and not (math.isfinite(stiffness_n_m3) and stiffness_n_m3 > 0):
+            raise InputError(source, f"stiffness {stiffness_n_m3!r} N/m^3 must be > 0")
+        if callable(centre):
+            self._fn, self._keys = centre, None
+        else:
+            try:
+                frames = np.array([float(f) for f, _ in centre])
+                xyz = np.array([np.asarray(c, dtype=float) for _, c in centre])
+            except (TypeError, ValueError):
+                raise InputError(source, "centre must be a function of time or [(frame, (x, y, z)), ...]") from None
+            if len(frames) == 0 or xyz.shape != (len(frames), 3) or not np.all(np.isfinite(xyz)) \
+                    or not np.all(np.isfinite(frames)):
+                raise InputError(source, "centre keyframes need finite frame numbers and (x, y, z) in m")
+            if np.any(np.diff(frames) <= 0):
+                raise InputError(source, "centre keyframe frames must increase strictly")
+            self._fn, self._keys = None, (frames, xyz)
+
+    def centre_at(self, t: float, fps: float) -> np.ndarray:
+        if self._fn is not None:
+            c = np.asarray(self._fn(float(t)), dtype=float)
+            if c.shape != (3,) or not np.all(np.isfinite(c)):
+                raise InputError("sphere", f"centre function returned {c!r} at t = {t} s; need 3 finite numbers (m)")
+            return c
+        frames, xyz = self._keys
+        f = 1.0 + t * fps
+        return np.array([np.interp(f, frames, xyz[:, k]) for k in range(3)])
+
+
+def lumped_vertex_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """1/3 of the area of the triangles around each vertex (m^2); isolated vertices get the mean."""
+    v = np.asarray(vertices, float)
+    t = np.asarray(triangles, np.int64).reshape(-1, 3)
+    area = 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
+    out = np.zeros(len(v))
+    for k in range(3):
+        np.add.at(out, t[:, k], area / 3.0)
+    if np.any(out <= 0):
+        out[out <= 0] = out[out > 0].mean() if np.any(out > 0) else 1e-6
+    return out
+
+
+def automatic_penalty_stiffness(model) -> float:
+    """kappa (N/m^3) = (lambda + 2 mu)_max / (0.1 * PENETRATION_TOLERANCE_M)."""
+    p_wave = float(np.max(model.material.lam + 2.0 * model.material.mu))
+    return p_wave / (0.1 * PENETRATION_TOLERANCE_M)
+
+
+class SkinSphereContact:
+    """The sphere penalty on the embedded skin vertices (vertex-sampled forms.contact law)."""
+
+    def __init__(self, model, sampler, triangles, sphere: Sphere):
+        global CONTACT_BUILDS
+        CONTACT_BUILDS += 1
+        self.B = sampler.matrix.tocsr()
+        self.BT = self.B.T.tocsr()
+        self.X = sampler.rest_positions
+        self.radius = sphere.radius_m
+        self.stiffness = sphere.stiffness_n_m3 or automatic_penalty_stiffness(model)
+        self.area = lumped_vertex_areas(self.X, triangles)
+        self.spring = self.stiffness * self.area          # N/m per vertex
+        edges = model.points[model.tets[:, [1, 2, 3, 2, 3, 3]]] - model.points[model.tets[:, [0, 0, 0, 1, 1, 2]]]
+        h = float(np.mean(np.linalg.norm(edges, axis=-1)))
+        p_wave = float(np.max(model.material.lam + 2.0 * model.material.mu))
+        self.conditioning_ratio = float(np.mean(self.spring)) / (p_wave * h)
+        self.centre = np.zeros(3)
+
+    def _gaps(self, u):
+        x = self.X + (self.B @ u).reshape(-1, 3)
+        d = x - self.centre
+        dist = np.linalg.norm(d, axis=1)
+        return d, dist, np.maximum(self.radius - dist, 0.0)
+
+    def max_penetration(self, u) -> float:
+        return float(self._gaps(u)[2].max(initial=0.0))
+
+    def energy(self, u) -> float:
+        _, _, pen = self._gaps(u)
+        return float(0.5 * np.sum(self.spring * pen**2))
+
+    def gradient(self, u) -> np.ndarray:
+        d, dist, pen = self._gaps(u)
+        act = pen > 0
+        if not np.any(act):
+            return np.zeros(self.B.shape[1])
+        g = np.zeros_like(d)
+        n = d[act] / np.maximum(dist[act], 1e-300)[:, None]
+        g[act] = -(self.spring[act] * pen[act])[:, None] * n
+        return self.BT @ g.reshape(-1)
+
+    def hessian(self, u):
+        """B^T H B (scipy CSR) or None when no vertex is in contact."""
+        d, dist, pen = self._gaps(u)
+        act = np.flatnonzero(pen > 0)
+        if len(act) == 0:
+            return None
+        r = np.maximum(dist[act], 1e-300)
+        n = d[act] / r[:, None]
+        k = self.spring[act]
+        nn = n[:, :, None] * n[:, None, :]
+        blocks = k[:, None, None] * (nn - (pen[act] / r)[:, None, None] * (np.eye(3) - nn))
+        rows = (3 * act[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
+        cols = (3 * act[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
+        m = self.B.shape[0]
+        H = scipy.sparse.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(m, m))
+        return (self.BT @ H @ self.B).tocsr()
+
+
+@dataclass
+class AdvanceInfo:
+    substeps: int
+    rejected: int
+    newton_iterations: int
+    max_penetration_m: float     # largest over the substeps
+    last_step_s: float
+
+
+class FleshDynamics:
+    """State (u, v, t) of the flesh and its implicit time steps (module docstring)."""
+
+    def __init__(self, model, settings: DynamicsSettings | None = None, *, sampler=None,
+                 skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0,
+                 clamped_nodes: np.ndarray | None = None):
+        """``model``: a FleshModel on one rank. ``clamped_nodes`` (P2): the constrained nodes
+        between which edge nodes are held too (playback: the skull layer); None holds the
+        edges between any constrained nodes (fenics_face.fem.constraints)."""
+        if model.comm.size > 1:
+            raise InputError("mpi", f"the dynamics run on one rank; the model's communicator has "
+                                    f"{model.comm.size} (docs/mpi.md)")
+        self.model = model
+        self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
+        self.s = settings or DynamicsSettings()
+        self.s.validate()
+        self.fps = float(fps)
+        V, mesh = model.V, model.mesh
+        dxm = mass_measure(mesh, 2 * model.degree)       # exact: rho v.w is of degree 2p
+        self.rho = compat.constant(mesh, self.s.density_kg_m3)
+        velocity = compat.function(V, "velocity")
+        test, trial = ufl.TestFunction(V), ufl.TrialFunction(V)
+        self.M = compat.assemble_scipy_matrix(compile_form(mass_form(velocity, self.rho, dxm, test, trial)))
+        n = model.num_dofs
+        self.gravity_force = np.zeros(n)
+        if self.s.gravity_m_s2 is not None and np.any(np.asarray(self.s.gravity_m_s2) != 0):
+            g = compat.constant(mesh, np.asarray(self.s.gravity_m_s2, dtype=float))
+            self.gravity_force = compat.assemble_vector_array(
+                compile_form(gravity_load(model.u, self.rho, g, dxm, test)))
+        self.D = None
+        if self.s.rayleigh_alpha_per_s > 0 or self.s.rayleigh_beta_s > 0:
+            u_keep = model.displacement()
+            model.set_displacement(np.zeros(n))
+            K0 = compat.petsc_to_scipy(model.assemble_tangent())
+            model.set_displacement(u_keep)
+            self.D = (self.s.rayleigh_alpha_per_s * self.M + self.s.rayleigh_beta_s * K0).tocsr()
+        self.contact = None
+        self.sampler = sampler
+        if sphere is not None:
+            if sampler is None or skin_triangles is None:
+                raise InputError("sphere", "contact needs the skin (sampling operator and triangles)")
+            self.contact = SkinSphereContact(model, sampler, skin_triangles, sphere)
+            self.contact.centre = sphere.centre_at(0.0, self.fps)
+        self.sphere = sphere
+        edges = model.points[model.tets[:, 1:]] - model.points[model.tets[:, :1]]
+        self.mean_edge_m = float(np.mean(np.linalg.norm(edges, axis=-1)))
+        self.max_step_m = self.s.max_step_displacement_m or 0.25 * self.mean_edge_m
+        self.u = np.zeros(n)
+        self.v = np.zeros(n)
+        self.t = 0.0
+        #: an extra external nodal load (dof array, N) on the free nodes, or None; playback
+        #: holds released control nodes with it (fenics_face.playback.player)
+        self.external_force: np.ndarray | None = None
+        # The constraints of each constraint set met so far, and the step tangent's matrix
+        # for the current one (made when the set changes).
+        self._constraints: dict[bytes, Constraints] = {}
+        self._T = None
+        self._T_key = None
+        #: Newton for the step potential: inexact directions, backtracking on the energy
+        self.newton = Newton(TangentDescent(), EnergySearch(full_step_rules=False))
+        #: counts over this object's life: MUMPS factorizations, preconditioned CG products
+        self.factorizations = 0
+        self.cg_iterations = 0
+
+    @property
+    def inexact_directions(self) -> bool:
+        """True (the default): inexact Newton directions; False: every direction exact."""
+        return self.newton.descent.inexact
+
+    @inexact_directions.setter
+    def inexact_directions(self, value: bool) -> None:
+        self.newton.descent.inexact = bool(value)
+
+    # ------------------------------------------------------------------ energies
+    def kinetic_energy(self, v=None) -> float:
+        v = self.v if v is None else v
+        return 0.5 * float(v @ (self.M @ v))
+
+    def total_energy(self, t=None) -> float:
+        """Kinetic + elastic + gravity (+ contact at the sphere's position at t) energy (J)."""
+        self.model.set_displacement(self.u)
+        e = self.kinetic_energy() + self.model.energy() - float(self.gravity_force @ self.u)
+        if self.contact is not None:
+            self.contact.centre = self.sphere.centre_at(self.t if t is None else t, self.fps)
+            e += self.contact.energy(self.u)
+        return e
+
+    def skin_penetration(self, u=None, t=None) -> float:
+        if self.contact is None:
+            return 0.0
+        self.contact.centre = self.sphere.centre_at(self.t if t is None else t, self.fps)
+        return self.contact.max_penetration(self.u if u is None else u)
+
+    # ------------------------------------------------------------------ the step potential
+    def constraints(self, constrained_nodes: np.ndarray) -> Constraints:
+        """The Constraints of this set of constrained nodes (kept per set)."""
+        nodes = np.unique(np.asarray(constrained_nodes, dtype=np.int64))
+        key = nodes.tobytes()
+        if key not in self._constraints:
+            self._constraints[key] = Constraints(self.model, nodes, self.clamped_nodes)
+        return self._constraints[key]
+
+    def step_tangent_matrix(self, constraints: Constraints):
+        """The symmetric block matrix of the step tangent for this constraint set."""
+        key = constraints.nodes.tobytes()
+        if key != self._T_key:
+            if self._T is not None:
+                self._T.destroy()
+            self._T, self._T_key = constraints.tangent_matrix(), key
+        return self._T
+
+    # ------------------------------------------------------------------ one step
+    def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
+             scheme: str | None = None, max_iterations: int | None = None) -> NewtonResult:
+        """Advance (u, v, t) by h (s); returns the Newton result of the step's minimization.
+        ``prescribed``: dof array of u at t + h on the constrained nodes (other entries
+        ignored). ``scheme`` defaults to the settings'; "static" solves equilibrium at t + h
+        (no inertia)."""
+        scheme = scheme or self.s.scheme
+        constraints = self.constraints(constrained_nodes)
+        cdofs = constraints.vertex_dofs
+        u, v = self.u, self.v
+        quads = []
+        lin = -self.gravity_force if self.external_force is None else -(self.gravity_force + self.external_force)
+        target = np.zeros_like(u)
+        if scheme == "backward_euler":
+            tstar = self.t + h
+            y0 = u + h * v
+            quads.append((self.M / h**2, y0.copy()))
+            if self.D is not None:
+                quads.append((self.D / h, u))
+            target[cdofs] = prescribed[cdofs]
+        elif scheme == "midpoint":
+            tstar = self.t + 0.5 * h
+            y0 = u + 0.5 * h * v
+            quads.append((4.0 * self.M / h**2, y0.copy()))
+            if self.D is not None:
+                quads.append((2.0 * self.D / h, u))
+            target[cdofs] = 0.5 * (u[cdofs] + prescribed[cdofs])
+        elif scheme == "static":
+            tstar = self.t + h
+            y0 = u.copy()
+            target[cdofs] = prescribed[cdofs]
+        else:
+            raise InputError("dynamics", f"unknown scheme {scheme!r}; use one of {SCHEMES}")
+        if self.contact is not None:
+            self.contact.centre = self.sphere.centre_at(tstar, self.fps)
+        problem = StepPotential(self, constraints, quads, lin)
+        result = self.newton.run(problem, constraints.start(y0, target), rtol=self.s.newton_rtol, atol=1e-14,
+                                 max_iterations=max_iterations or self.s.max_newton_iterations)
+        self.factorizations += result.factorizations
+        self.cg_iterations += result.cg_iterations
+        result.raise_on_failure()
+        y = result.u
+        if scheme == "midpoint":
+            u_new = 2.0 * y - u
+            v_new = 2.0 * (u_new - u) / h - v
+        else:
+            u_new = y
+            v_new = (u_new - u) / h if scheme == "backward_euler" else np.zeros_like(u)
+        u_new[cdofs] = prescribed[cdofs]
+        if scheme != "static":
+            v_new[cdofs] = (prescribed[cdofs] - u[cdofs]) / h   # the prescribed (secant) velocity
+        if not (np.all(np.isfinite(u_new)) and np.all(np.isfinite(v_new))):
+            raise NewtonDiverged("the step produced non-finite displacements")
+        self.u, self.v, self.t = u_new, v_new, self.t + h
+        return result
+
+    def max_increment(self, u_before: np.ndarray, constrained_nodes: np.ndarray) -> float:
+        """The largest nodal displacement change (m) of the free nodes from ``u_before`` to u."""
+        free = self.constraints(constrained_nodes).free.reshape(-1, 3)[:, 0]
+        return float(np.linalg.norm((self.u - u_before).reshape(-1, 3), axis=1)[free].max(initial=0.0))
+
+    # ------------------------------------------------------------------ adaptive substeps
+    def advance(self, t_end: float, prescribed_at, constrained_nodes, *, scheme: str | None = None,
+                h_hint: float | None = None) -> AdvanceInfo:
+        """Advance to t_end (s) with automatically chosen substeps (module docstring).
+
+        ``prescribed_at(t)`` gives the dof array prescribed at time t (the constrained
+        entries matter). Raises a SolverError if the step had to shrink below
+        (t_end - t) / max_substeps_per_frame.
+        """
+        t0 = self.t
+        span = t_end - t0
+        if span <= 0:
+            raise InputError("dynamics", f"t_end = {t_end} s is not after t = {t0} s")
+        cdofs = self.model.node_dofs(np.unique(np.asarray(constrained_nodes, dtype=np.int64)))
+        p0, p1 = prescribed_at(t0), prescribed_at(t_end)
+        move = float(np.max(np.linalg.norm((p1[cdofs] - p0[cdofs]).reshape(-1, 3), axis=1), initial=0.0))
+        if self.contact is not None:
+            move = max(move, float(np.linalg.norm(self.sphere.centre_at(t_end, self.fps)
+                                                  - self.sphere.centre_at(t0, self.fps))))
+        n0 = max(1, math.ceil(move / self.max_step_m))
+        h = span / n0
+        if h_hint is not None:
+            h = min(h, max(h_hint, span / self.s.max_substeps_per_frame))
+        h_min = span / self.s.max_substeps_per_frame
+        substeps = rejected = newton = 0
+        worst_pen = 0.0
+        while self.t < t_end - 1e-12 * span:
+            h = min(h, t_end - self.t)
+            saved = (self.u.copy(), self.v.copy(), self.t)
+            try:
+                info = self.step(h, prescribed_at(self.t + h), constrained_nodes, scheme)
+                increment = self.max_increment(saved[0], constrained_nodes)
+                ok = increment <= self.max_step_m
+                newton += info.iterations
+            except SolverError:
+                ok, info = False, None
+            if not ok:
+                self.u, self.v, self.t = saved
+                rejected += 1
+                h *= 0.5
+                if h < h_min:
+                    raise MaxIterationsReached(
+                        f"time step fell below {h_min:.3g} s between t = {t0:.4f} s and {t_end:.4f} s "
+                        f"(Newton failures or free nodes moving more than {self.max_step_m * 1e3:.2f} mm per step)")
+                continue
+            substeps += 1
+            worst_pen = max(worst_pen, self.skin_penetration())
+            if info.iterations <= 4 and increment < 0.5 * self.max_step_m:
+                h = min(2.0 * h, span)
+        self.t = t_end
+        return AdvanceInfo(substeps, rejected, newton, worst_pen, h)
+
+
+class StepPotential:
+    """The incremental potential Phi(y) of one time step (module docstring) as an energy
+    problem for fenics_face.solvers.newton: ``quads`` are pairs (A, c) of terms 1/2 |y - c|_A^2,
+    ``lin`` a linear term lin . y."""
+
+    def __init__(self, dynamics: FleshDynamics, constraints: Constraints, quads, lin):
+        self.model = dynamics.model
+        self.comm = self.model.comm
+        self.constraints = constraints
+        self.free = constraints.free
+        self.quads, self.lin, self.contact = quads, lin, dynamics.contact
+        self._dynamics = dynamics
+
+    def potential(self, y) -> float:
+        self.model.set_displacement(y)
+        e = self.model.energy() + float(self.lin @ y)
+        for A, c in self.quads:
+            d = y - c
+            e += 0.5 * float(d @ (A @ d))
+        if self.contact is not None:
+            e += self.contact.energy(y)
+        return e
+
+    def gradient(self, y) -> Gradient:
+        """dPhi/dy, zero on the held dofs; scale: the larger of the internal forces' norm
+        and that of the other terms."""
+        self.model.set_displacement(y)
+        f_int = self.model.internal_force()
+        g = f_int + self.lin
+        for A, c in self.quads:
+            g += A @ (y - c)
+        if self.contact is not None:
+            g += self.contact.gradient(y)
+        scale = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(g - f_int)))
+        g[~self.free] = 0.0
+        return Gradient(g, scale)
+
+    def tangent(self, y):
+        """The step tangent at y: the flesh tangent plus the quadratic terms' matrices and
+        the contact Hessian (all coupling only nodes of one tet: inside its pattern)."""
+        self.model.set_displacement(y)
+        T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
+        extra = None
+        for A, _ in self.quads:
+            extra = A if extra is None else extra + A
+        if self.contact is not None:
+            H = self.contact.hessian(y)
+            if H is not None:
+                extra = H if extra is None else extra + H
+        if extra is not None:
+            P = scipy.sparse.diags(self.free.astype(float))
+            add_upper_triangle(T, (P @ extra @ P).tocsr())
+        return T

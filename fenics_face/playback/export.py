@@ -1,0 +1,225 @@
+r"""Writing a playback to disk: XDMF time series, OBJ per frame, USD, a PNG strip, JSON.
+
+All files are written atomically (a reader never sees a half-written file):
+
+  playback.xdmf/.h5      the displacement (m) of the flesh at each frame time (s), ParaView
+  frames/frame_0001.obj  the deformed skin per frame (m), 1-based frame numbers
+  playback.usda          the skin as a UsdGeomMesh with time-sampled points, in CENTIMETRES
+                         (metersPerUnit = 0.01, the USD/DCC convention), timeCodesPerSecond
+                         = framesPerSecond = fps, time code = frame number; a UsdGeomSphere
+                         with time-sampled translate for the collider
+  playback_strip.png     a few frames, skin coloured by displacement magnitude (cm), with the
+                         sphere's outline, and (with a sphere in contact) a row of sections through
+                         the sphere's deepest press showing the dent (matplotlib, Agg)
+  playback.json          {"frames": [...], "max_penetration_mm", "wall_seconds", ...}
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..fem import compat
+from ..io.atomic_files import atomic_directory_files, atomic_path, write_json
+from ..scene.obj_io import write_obj
+from ..fem.xdmf_output import write_xdmf_time_series
+
+
+def write_xdmf(folder: Path, model, result) -> None:
+    u = compat.function(model.V, "displacement_m")
+    times = [r["time_s"] for r in result.frames]
+    with atomic_directory_files(folder) as tmp:
+        write_xdmf_time_series(tmp / "playback.xdmf", model.mesh, u, result.displacements, times)
+
+
+def write_objs(folder: Path, result, triangles) -> None:
+    for k, x in enumerate(result.skin_positions):
+        write_obj(folder / f"frame_{k + 1:04d}.obj", x, triangles)
+
+
+def write_usd(path: Path, result, triangles) -> None:
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    path = Path(path)
+    F = len(result.skin_positions)
+    with atomic_path(path) as tmp:
+        stage = Usd.Stage.CreateNew(str(tmp))
+        UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        stage.SetTimeCodesPerSecond(result.fps)
+        stage.SetFramesPerSecond(result.fps)
+        stage.SetStartTimeCode(1)
+        stage.SetEndTimeCode(F)
+        root = UsdGeom.Xform.Define(stage, "/Face")
+        stage.SetDefaultPrim(root.GetPrim())
+        mesh = UsdGeom.Mesh.Define(stage, "/Face/Skin")
+        tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tri)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(tri.ravel().tolist()))
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        pts = mesh.CreatePointsAttr()
+        for k, x in enumerate(result.skin_positions):
+            pts.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(100.0 * x, dtype=np.float32)), Usd.TimeCode(k + 1))
+        if result.sphere_centres is not None:
+            sph = UsdGeom.Sphere.Define(stage, "/Face/Collider")
+            sph.CreateRadiusAttr(100.0 * result.sphere_radius_m)
+            op = sph.AddTranslateOp()
+            for k, c in enumerate(result.sphere_centres):
+                op.Set(Gf.Vec3d(*(100.0 * c)), Usd.TimeCode(k + 1))
+        stage.GetRootLayer().Save()
+
+
+def deepest_contact_frame(result, triangles=None) -> int | None:
+    """0-based frame where the sphere touches the most skin vertices (within 0.1 mm of its
+    surface); the first such frame on ties; None without a sphere or without contact."""
+    if result.sphere_centres is None:
+        return None
+    r = result.sphere_radius_m
+    counts = [np.count_nonzero(np.linalg.norm(x - c, axis=1) < r + 1e-4)
+              for x, c in zip(result.skin_positions, result.sphere_centres)]
+    k = int(np.argmax(counts))
+    return k if counts[k] > 0 else None
+
+
+def strip_frames(result, num_panels: int) -> np.ndarray:
+    """0-based frames shown in the strip: evenly spread, the nearest one replaced by the
+    deepest press of the sphere (so the dent is always shown)."""
+    F = len(result.skin_positions)
+    picks = np.unique(np.linspace(0, F - 1, min(num_panels, F)).round().astype(int))
+    deep = deepest_contact_frame(result)
+    if deep is not None and deep not in picks:
+        inner = picks[1:-1] if len(picks) > 2 else picks
+        j = int(np.argmin(np.abs(inner - deep)))
+        inner[j] = deep
+        picks = np.unique(picks)
+    return picks
+
+
+def _section(x, tri, origin, e1, e2):
+    """Segments (s, 2, 2) where the plane through ``origin`` spanned by unit e1, e2 cuts the
+    triangulated surface x, in plane coordinates (m)."""
+    m = np.cross(e1, e2)
+    d = (x - origin) @ m
+    dt = d[tri]                                          # (T, 3) signed distances
+    cut = (dt.min(axis=1) < 0) & (dt.max(axis=1) > 0)
+    segs = []
+    for t, dd in zip(tri[cut], dt[cut]):
+        pts = []
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            if (dd[i] < 0) != (dd[j] < 0):
+                a = dd[i] / (dd[i] - dd[j])
+                pts.append(x[t[i]] + a * (x[t[j]] - x[t[i]]))
+        if len(pts) == 2:
+            segs.append(pts)
+    if not segs:
+        return np.zeros((0, 2, 2))
+    q = np.asarray(segs) - origin
+    return np.stack([q @ e1, q @ e2], axis=-1)
+
+
+def _section_plane(result, triangles, k):
+    """(origin, e1, e2): the plane through the sphere centre at frame k containing the skin
+    normal there (e2, towards the sphere) and, as far as possible, the up-axis y (e1): a
+    vertical cut through the dent. The normal is that of the skin before the sphere first
+    touches it (area-weighted over the triangles within a radius of the nearest vertex),
+    so the dent itself does not tilt the cut."""
+    c = result.sphere_centres[k]
+    r = result.sphere_radius_m
+    touch = [np.linalg.norm(x - cc, axis=1).min() < r + 1e-4
+             for x, cc in zip(result.skin_positions, result.sphere_centres)]
+    before = max(0, (touch.index(True) if True in touch else 1) - 1)
+    x = result.skin_positions[before]
+    nearest = x[int(np.argmin(np.linalg.norm(x - c, axis=1)))]
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    m = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])    # 2 x area x normal
+    close = np.linalg.norm(x[tri].mean(axis=1) - nearest, axis=1) < r
+    a = m[close].sum(axis=0) if np.any(close) else c - nearest
+    if a @ (c - nearest) < 0:
+        a = -a
+    a = a / max(np.linalg.norm(a), 1e-300)
+    up = np.array([0.0, 1.0, 0.0])
+    if abs(up @ a) > 0.95:
+        up = np.array([1.0, 0.0, 0.0])
+    e1 = up - (up @ a) * a
+    e1 /= np.linalg.norm(e1)
+    return c, e1, a
+
+
+def write_strip(path: Path, result, triangles, num_panels: int = 6) -> None:
+    """The PNG strip. Top row: a few frames viewed along the skin's thinnest axis, coloured
+    by |displacement| (cm), the sphere's outline dashed. With a sphere in contact, a second
+    row: the vertical section through the sphere at its deepest press (plane fixed for all
+    panels), the skin's profile at that frame (black) over its frame-1 profile (grey) and
+    the sphere (red): the dent."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.tri import Triangulation
+
+    rest = result.rest_skin
+    picks = strip_frames(result, num_panels)
+    deep = deepest_contact_frame(result)
+    extent = np.ptp(rest, axis=0)
+    depth = int(np.argmin(extent))              # view along the thinnest axis of the skin
+    a, b = [i for i in range(3) if i != depth]
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    mags = [100.0 * np.linalg.norm(result.skin_positions[k] - rest, axis=1) for k in picks]
+    vmax = max(float(max(m.max() for m in mags)), 1e-6)
+    rows = 2 if deep is not None else 1
+    fig, axes = plt.subplots(rows, len(picks), figsize=(3.0 * len(picks), 3.3 * rows), squeeze=False)
+    for col, (ax, k, m) in enumerate(zip(axes[0], picks, mags)):
+        x = result.skin_positions[k]
+        tc = ax.tripcolor(Triangulation(100 * x[:, a], 100 * x[:, b], tri), m, shading="gouraud",
+                          vmin=0.0, vmax=vmax, cmap="viridis")
+        if result.sphere_centres is not None:
+            c = 100 * result.sphere_centres[k]
+            ax.add_patch(plt.Circle((c[a], c[b]), 100 * result.sphere_radius_m, fill=False, ls="--", color="r"))
+        ax.set_aspect("equal")
+        ax.set_title(f"frame {k + 1}  ({result.frames[k]['max_penetration_mm']:.3f} mm pen.)", fontsize=8)
+        ax.set_xlabel(f"{'xyz'[a]} (cm)", fontsize=8)
+        if col == 0:
+            ax.set_ylabel(f"{'xyz'[b]} (cm)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.colorbar(tc, ax=list(axes[0]), label="|displacement| (cm)", shrink=0.8)
+    if deep is not None:
+        origin, e1, e2 = _section_plane(result, tri, deep)
+        r_cm = 100 * result.sphere_radius_m
+        reference = 100 * _section(rest, tri, origin, e1, e2)
+        for col, (ax, k) in enumerate(zip(axes[1], picks)):
+            ax.add_collection(LineCollection(reference, colors="0.7", linewidths=1.0))
+            ax.add_collection(LineCollection(100 * _section(result.skin_positions[k], tri, origin, e1, e2),
+                                             colors="k", linewidths=1.4))
+            c = 100 * (result.sphere_centres[k] - origin)
+            ax.add_patch(plt.Circle((c @ e1, c @ e2), r_cm, fill=False, color="r"))
+            ax.set_xlim(-2.2 * r_cm, 2.2 * r_cm)
+            ax.set_ylim(-2.0 * r_cm, 1.6 * r_cm)
+            ax.set_aspect("equal")
+            ax.set_title(f"section, frame {k + 1}", fontsize=8)
+            ax.set_xlabel("along the cut (cm)", fontsize=8)
+            if col == 0:
+                ax.set_ylabel("towards the sphere (cm)", fontsize=8)
+            ax.tick_params(labelsize=7)
+        fig.text(0.5, 0.005, f"bottom: vertical cut through the sphere at its deepest press (frame {deep + 1}); "
+                             "black: skin at the frame, grey: skin at frame 1, red: sphere",
+                 ha="center", fontsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png", bbox_inches="tight", pad_inches=0.15)
+    plt.close(fig)
+
+
+def export_playback(out_dir, model, result, triangles, *, usd: bool = True) -> dict:
+    """Write every export of ``result`` into ``out_dir``; returns the written playback.json dict."""
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_xdmf(out, model, result)
+    write_objs(out / "frames", result, triangles)
+    if usd:
+        write_usd(out / "playback.usda", result, triangles)
+    write_strip(out / "playback_strip.png", result, triangles)
+    summary = result.summary()
+    summary["export_seconds"] = time.perf_counter() - t0
+    write_json(out / "playback.json", summary)
+    return summary

@@ -1,0 +1,166 @@
+"""Play an optimization result of a scene: the one code path of `fenics-face play` and
+``demos/sphere.py --scene ... --result ...``.
+
+Steps: read ``result.npz``; decide the weight tracks, frame count, fps, mode and collider
+(explicit arguments, i.e. command-line options, override the scene's ``[playback]`` and
+``[collider]``; then the defaults); check the tracks (before the slow meshing); rebuild
+the mesh the result was optimized on (``result.npz`` records ``mesh_size_m`` and
+``skin_tolerance_m``), refuse a result made on another mesh or with another displacement
+degree than the scene's ``[flesh] degree`` (checked before meshing); play
+(``fenics_face.playback.player.play``) and export into the output folder.
+
+Precedence of each choice:
+  weights:  ``weights`` (a CSV path or {target: track}) > ``[playback.weights]`` > each
+            target ramping 0 -> 1 -> 0 in turn (half a second each way; ``quick``: 3 frames)
+  frames:   ``frames`` > ``[playback] frames`` > the last keyframe of the weights and of
+            the collider path (whichever is later)
+  fps:      ``fps`` > ``[playback] fps`` > 24;  mode: ``mode`` > ``[playback] mode`` > "dynamic"
+  collider: the scene's ``[collider]`` unless ``use_collider=False``; no collider: no contact
+            operator is built at all.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+#: ``quick`` playback: frames per 0 -> 1 ramp of the default weight tracks (normal: half a second).
+QUICK_RAMP_FRAMES = 3
+DEFAULT_FPS = 24.0
+DEFAULT_MODE = "dynamic"
+
+
+def result_file(path) -> Path:
+    """``DIR`` or ``DIR/result.npz`` -> the result file."""
+    p = Path(path)
+    return p if p.suffix == ".npz" else p / "result.npz"
+
+
+def sphere_from_scene(scene):
+    """The scene's [collider] as a ``dynamics.Sphere`` (None without one)."""
+    from .dynamics import Sphere
+
+    c = scene.collider
+    if c is None:
+        return None
+    return Sphere(c.radius_m, [(f, xyz) for f, xyz in c.path], c.stiffness_n_m3,
+                  source=f"{scene.source}: [collider]")
+
+
+@dataclass
+class ScenePlayback:
+    """A checked plan: what will be played (``describe()``), and ``run()`` to play it."""
+
+    scene: object
+    result_path: Path
+    result: dict
+    tracks: dict
+    source: str
+    num_frames: int
+    fps: float
+    mode: str
+    sphere: object | None
+    mesh_kw: dict = field(default_factory=dict)
+    default_tracks: bool = False
+
+    @property
+    def target_names(self) -> list[str]:
+        return list(self.result["targets"])
+
+    def describe(self) -> str:
+        text = (f"scene {self.scene.name}, result {self.result_path} (targets {', '.join(self.target_names)}): "
+                f"{self.num_frames} frames at {self.fps:g} fps, {self.mode}")
+        if self.default_tracks:
+            text += ", each target 0 -> 1 -> 0 in turn"
+        elif self.source != "weights":
+            text += f", weights from {self.source}"
+        if self.sphere is not None:
+            text += f", sphere of radius {self.sphere.radius_m * 100:g} cm"
+        return text
+
+    def build(self, *, log=print):
+        """Rebuild the mesh the result was optimized on and check that it is (FaceSetup)."""
+        from ..pipeline import setup_face
+        from ..io.result_files import load_result
+
+        setup = setup_face(self.scene, **self.mesh_kw, log=log)
+        try:
+            load_result(self.result_path, setup.model.points, setup.model.tets, degree=setup.model.degree)
+        except InputError as exc:
+            raise InputError(exc.source, f"{exc.problem}; if it was optimized with --quick or --mesh-size-m, "
+                                         f"give play the same option") from None
+        return setup
+
+    def run(self, out_dir=None, *, progress=None, log=print, setup=None):
+        """Play (on ``setup``, else ``build()``) and export into ``out_dir``; the PlaybackResult."""
+        from .dynamics import DynamicsSettings
+        from .player import play
+
+        setup = setup or self.build(log=log)
+        return play(setup.model, setup.observation.sampler, self.scene.skin_triangles, self.result, self.tracks,
+                    fixed_nodes=np.flatnonzero(setup.scene_mesh.node_classes["fixed"]), fps=self.fps,
+                    mode=self.mode, sphere=self.sphere, num_frames=self.num_frames,
+                    settings=DynamicsSettings(density_kg_m3=self.scene.density), out_dir=out_dir,
+                    progress=progress, source=self.source)
+
+
+def prepare_playback(scene, result, *, weights=None, fps: float | None = None, mode: str | None = None,
+                     frames: int | None = None, quick: bool = False, mesh_kw: dict | None = None,
+                     use_collider: bool = True) -> ScenePlayback:
+    """Load the result (a folder or result.npz) and check every choice (module docstring)
+    without meshing; ``mesh_kw``: setup_face overrides (mesh_size, skin_tolerance), filled
+    from result.npz where not given."""
+    from .player import MODES, load_weights_csv, ramps_in_turn, weight_matrix
+    from ..io.result_files import check_result_degree, load_result
+
+    pb = scene.playback
+    result_path = result_file(result)
+    res = load_result(result_path)
+    check_result_degree(result_path, res, scene.degree, f"{scene.source}: [flesh] degree")
+    names = list(res["targets"])
+    fps = float(fps if fps is not None else (pb.fps if pb and pb.fps is not None else DEFAULT_FPS))
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError("fps", f"{fps!r} must be > 0")
+    mode = mode if mode is not None else (pb.mode if pb and pb.mode is not None else DEFAULT_MODE)
+    if mode not in MODES:
+        raise InputError("playback mode", f"{mode!r}; use one of {MODES}")
+    default_tracks = False
+    if weights is not None and not isinstance(weights, dict):
+        source = str(weights)
+        tracks = load_weights_csv(weights)
+    elif weights is not None:
+        source, tracks = "weights", weights
+    elif pb is not None and pb.weights:
+        source, tracks = f"{scene.source}: [playback] weights", dict(pb.weights)
+    else:
+        ramp = QUICK_RAMP_FRAMES if quick else max(1, round(0.5 * fps))
+        source, tracks, default_tracks = "default weights", ramps_in_turn(names, ramp), True
+    sphere = sphere_from_scene(scene) if use_collider else None
+    if frames is None and pb is not None and pb.frames is not None:
+        frames = pb.frames
+    if frames is None:
+        n_weights, _ = weight_matrix(tracks, names, None, source)
+        frames = max(n_weights, scene.collider.last_frame if sphere is not None else 1)
+    num_frames, _ = weight_matrix(tracks, names, int(frames), source)    # every track checked
+    kw = dict(mesh_kw or {})
+    # without options, rebuild the mesh the result was optimized on (result.npz records it)
+    for key in ("mesh_size", "skin_tolerance"):
+        if key not in kw and f"{key}_m" in res:
+            kw[key] = float(res[f"{key}_m"])
+    return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks)
+
+
+def play_scene(scene, result, out_dir=None, *, progress=None, log=print, **options):
+    """``prepare_playback(scene, result, **options).run(out_dir)``; ``scene``: a Scene or a
+    TOML path. Returns the PlaybackResult."""
+    from ..scene.scene_file import load_scene
+
+    if not hasattr(scene, "skin_vertices"):
+        scene = load_scene(scene)
+    plan = prepare_playback(scene, result, **options)
+    log(plan.describe())
+    return plan.run(out_dir, progress=progress, log=log)

@@ -1,0 +1,462 @@
+r"""Playback of an optimization result: weight tracks in, a simulated face animation out.
+
+The paper (section 4): "when a target i is activated with weight w_i in [0, 1], we apply
+the results of the force optimization as displacements of the control nodes scaled by
+w_i". Per frame the control nodes of the *active* targets (w_i > 0 at either end of the
+frame interval) are prescribed at sum_i w_i d_i (a node that is control for several
+targets sums them), the fixed (skull) nodes stay at rest, every other node is free and
+either solves equilibrium (``mode="quasi_static"``: QuasiStaticSolver with the constrained
+set fixed + active control nodes, warm-started from the previous frame) or follows the
+implicit dynamics of ``fenics_face.playback.dynamics`` (``mode="dynamic"``: backward Euler, or
+``"dynamic_midpoint"``), with inertia and an optional colliding sphere.
+
+Kernel control (``control_load = "kernel"`` in the optimization): the sites are body-force
+loads, not nodes, so a target at weight w_i applies w_i times its optimized loads
+(``driving_loads``), held over each frame's substeps; only the skull is prescribed. At
+weight 1 the quasi-static state is the optimized equilibrium, and the sphere pushes on
+free flesh (no control node to release).
+
+Frames are numbered from 1 (as in animation packages): frame f is at t = (f - 1) / fps.
+Weight tracks per target: a per-frame sequence (one weight per frame) or keyframes
+[(frame, weight), ...] interpolated linearly and held outside; ``load_weights_csv``
+reads a CSV with header ``frame,<target1>,<target2>,...`` (its rows are keyframes; listing
+every frame makes it per-frame). Targets of the result without a track stay at 0.
+Units: SI (m, s); penetrations are reported in mm.
+
+Control nodes under the sphere: the control nodes are kinematic (prescribed), so a skin
+vertex in a tet with prescribed nodes cannot yield to the sphere and is pierced (on the
+synthetic slab, pressing 4 mm onto the Smile's control nodes gave 1.3-3.7 mm penetration).
+By default (``release_control_in_contact``) a control node is therefore *released* for the
+frames in which a skin vertex of one of its tets comes within ``CONTACT_RELEASE_MARGIN_M`` of
+the sphere's surface (checked at the start of each frame, against the sphere's path over the
+frame): its displacement constraint is replaced by the force that constraint was exerting
+when it let go (the node's internal-force reaction, held constant), so the node stays where
+it was -- the face keeps its expression -- until the sphere pushes it. When the sphere has
+gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRAMES`` frames
+(its offset from the path decays linearly), so its motion stays continuous. Per frame,
+``released_control_nodes`` counts them. The skull nodes are never released. Without a
+sphere nothing changes.
+
+P2 results play the same way on a degree-2 FleshModel (``[flesh] degree = 2``): the
+control nodes are vertices, and besides them only the edge nodes between skull nodes are
+held (``fixed_nodes`` are the clamped set; fenics_face.fem.constraints); the edge nodes next to
+control nodes are free, as they were in the optimization.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .dynamics import DynamicsSettings, FleshDynamics, Sphere
+from ..errors import InputError
+from ..solvers.quasi_static import QuasiStaticSolver
+
+MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
+#: With a sphere: a control node is released (free) while a skin vertex of one of its tets
+#: comes within this distance (m) of the sphere's surface over the frame (see ``play``).
+CONTACT_RELEASE_MARGIN_M = 2e-3
+#: A released control node is blended back onto its prescribed path over this many frames.
+RELEASE_BLEND_FRAMES = 3
+#: weight_one_gap ramps 0 -> 1 over this many quasi-static frames.
+WEIGHT_ONE_FRAMES = 4
+
+
+# ---------------------------------------------------------------------------- weights
+def load_weights_csv(path) -> dict[str, list[tuple[float, float]]]:
+    """Keyframe tracks {target: [(frame, weight), ...]} from a CSV ``frame,<t1>,<t2>...``."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "weight file not found")
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = [r for r in csv.reader(fh) if r and any(c.strip() for c in r)]
+    if not rows or rows[0][0].strip().lower() != "frame" or len(rows[0]) < 2:
+        raise InputError(path, "the header must be 'frame,<target1>,<target2>,...'")
+    names = [c.strip() for c in rows[0][1:]]
+    if len(set(names)) != len(names) or any(not n for n in names):
+        raise InputError(path, f"target names in the header must be distinct and non-empty: {names}")
+    tracks = {n: [] for n in names}
+    for lineno, row in enumerate(rows[1:], start=2):
+        if len(row) != len(names) + 1:
+            raise InputError(path, f"line {lineno}: expected {len(names) + 1} columns, got {len(row)}")
+        try:
+            frame = float(row[0])
+            values = [float(c) for c in row[1:]]
+        except ValueError:
+            raise InputError(path, f"line {lineno}: not a number in {row}") from None
+        if not (math.isfinite(frame) and frame == int(frame) and frame >= 1):
+            raise InputError(path, f"line {lineno}: frame {row[0]!r} must be an integer >= 1")
+        for n, w in zip(names, values):
+            _check_weight(w, f"{path}: track {n!r}, line {lineno}")
+            tracks[n].append((frame, w))
+    for n in names:
+        _check_track_frames(tracks[n], f"{path}: track {n!r}")
+    return tracks
+
+
+def _check_weight(w, where):
+    if not math.isfinite(w):
+        raise InputError(where, f"weight {w!r} is NaN or infinite")
+    if not 0.0 <= w <= 1.0:
+        raise InputError(where, f"weight {w!r} lies outside [0, 1]")
+
+
+def _check_track_frames(keys, where):
+    frames = [f for f, _ in keys]
+    if not frames:
+        raise InputError(where, "the track is empty")
+    if any(b <= a for a, b in zip(frames, frames[1:])):
+        raise InputError(where, "keyframe frames must increase strictly")
+
+
+def weight_matrix(weights_by_target: dict, target_names, num_frames: int | None = None,
+                  source: str = "weights") -> tuple[int, np.ndarray]:
+    """(num_frames, W) with W[f, i] the weight of target_names[i] at frame f + 1, validated."""
+    names = list(target_names)
+    per_frame, keyed = {}, {}
+    for name, track in weights_by_target.items():
+        where = f"{source}: track {name!r}"
+        if name not in names:
+            raise InputError(where, f"unknown target; the result has {names}")
+        try:
+            a = np.asarray(track, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(where, "a track is a list of weights or of (frame, weight) pairs") from None
+        if a.ndim == 1:
+            if len(a) == 0:
+                raise InputError(where, "the track is empty")
+            for w in a:
+                _check_weight(float(w), where)
+            per_frame[name] = a
+        elif a.ndim == 2 and a.shape[1] == 2:
+            keys = [(float(f), float(w)) for f, w in a]
+            for f, w in keys:
+                if not (math.isfinite(f) and f >= 1):
+                    raise InputError(where, f"keyframe frame {f!r} must be >= 1")
+                _check_weight(w, where)
+            _check_track_frames(keys, where)
+            keyed[name] = np.array(keys)
+        else:
+            raise InputError(where, f"a track is a list of weights or of (frame, weight) pairs, got shape {a.shape}")
+    if num_frames is None:
+        lengths = {len(a) for a in per_frame.values()}
+        if len(lengths) > 1:
+            raise InputError(source, f"per-frame tracks have different lengths {sorted(lengths)}")
+        num_frames = lengths.pop() if lengths else int(max((k[-1, 0] for k in keyed.values()), default=1))
+    if num_frames < 1:
+        raise InputError(source, f"need at least one frame, got {num_frames}")
+    for name, a in per_frame.items():
+        if len(a) != num_frames:
+            raise InputError(f"{source}: track {name!r}", f"has {len(a)} weights for {num_frames} frames (wrong length)")
+    W = np.zeros((num_frames, len(names)))
+    frames = np.arange(1, num_frames + 1, dtype=float)
+    for name, a in per_frame.items():
+        W[:, names.index(name)] = a
+    for name, k in keyed.items():
+        W[:, names.index(name)] = np.interp(frames, k[:, 0], k[:, 1])
+    return num_frames, W
+
+
+def ramps_in_turn(target_names, ramp_frames: int = 12) -> dict[str, list[tuple[float, float]]]:
+    """Default keyframe tracks: the targets one after the other, each ramping 0 -> 1 over
+    ``ramp_frames`` frames and back to 0 over as many (frame 1 is the rest pose); the whole
+    animation has ``1 + 2 * ramp_frames * len(target_names)`` frames."""
+    r = int(ramp_frames)
+    if r < 1:
+        raise InputError("ramp_frames", f"{ramp_frames!r} must be >= 1")
+    tracks = {}
+    for i, name in enumerate(target_names):
+        start = 1 + 2 * r * i
+        tracks[str(name)] = [(float(start), 0.0), (float(start + r), 1.0), (float(start + 2 * r), 0.0)]
+    return tracks
+
+
+# ---------------------------------------------------------------------------- result
+def targets_from_result(result) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{name: (control nodes, (k, 3) control displacements m)} from ``load_result``'s dict
+    or an ``OptimizationResult``."""
+    out = {}
+    targets = result["targets"] if isinstance(result, dict) else result.targets
+    for name, t in targets.items():
+        if isinstance(t, dict):
+            nodes, disp = t["control_nodes"], t["control_displacements_m"]
+        else:
+            nodes, disp = t.control_nodes, t.control_displacements
+        nodes = np.asarray(nodes, dtype=np.int64)
+        disp = np.asarray(disp, dtype=float).reshape(-1, 3)
+        if len(nodes) != len(disp) or not np.all(np.isfinite(disp)):
+            raise InputError(f"result: target {name!r}", "control nodes and displacements do not match or are not finite")
+        out[str(name)] = (nodes, disp)
+    return out
+
+
+def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
+    """For a result whose control sites are kernel loads (``control_load = "kernel"``): per
+    target the load dof array (N) its sites apply at weight 1 (``control_loads``). None for
+    a result whose sites are played as displacements (point forces, held nodes: the paper's
+    playback)."""
+    control = {k: result[k] for k in ("control_load", "control_radius_m") if k in result} \
+        if isinstance(result, dict) else dict(getattr(result, "control", {}))
+    if str(control.get("control_load", "point")) != "kernel":
+        return None
+    from ..optimize.control_loads import ControlLoads
+
+    loads = ControlLoads(model, model.node_dofs(np.asarray(fixed_nodes, dtype=np.int64)),
+                         float(control["control_radius_m"]))
+    targets = result["targets"] if isinstance(result, dict) else result.targets
+    out = {}
+    for name, t in targets.items():
+        nodes, forces = (t["control_nodes"], t["forces_n"]) if isinstance(t, dict) else (t.control_nodes, t.forces)
+        forces = np.asarray(forces, dtype=float).reshape(-1, 3)
+        if len(forces) != len(nodes) or not np.all(np.isfinite(forces)):
+            raise InputError(f"result: target {name!r}", "control sites and forces do not match or are not finite")
+        out[str(name)] = loads.loads(np.asarray(nodes, dtype=np.int64), forces)
+    return out
+
+
+def weight_one_gap(model, sampler, result, fixed_nodes, name: str) -> float:
+    """Largest distance (m) between the skin of target ``name`` at weight 1 (every other
+    target at 0), solved quasi-statically as playback drives it, and the skin the optimizer
+    reported for it (``target<i>_skin_m`` of result.npz): how exactly playback reproduces the fit.
+    The weight ramps over WEIGHT_ONE_FRAMES quasi-static frames, each warm-started from the last."""
+    data = result["targets"][name] if isinstance(result, dict) else result.targets[name]
+    fitted = data["skin_m"] if isinstance(data, dict) else data.skin_positions
+    names = list(result["targets"] if isinstance(result, dict) else result.targets)
+    ramp = {n: [(1, 1.0 / WEIGHT_ONE_FRAMES * (n == name)), (WEIGHT_ONE_FRAMES, float(n == name))] for n in names}
+    played = play(model, sampler, None, result, ramp, fixed_nodes=fixed_nodes, mode="quasi_static",
+                  num_frames=WEIGHT_ONE_FRAMES)
+    return float(np.linalg.norm(played.skin_positions[-1] - np.asarray(fitted), axis=1).max())
+
+
+@dataclass
+class PlaybackResult:
+    frames: list[dict]                 # per frame: frame, time_s, weights, max_penetration_mm, ...
+    displacements: np.ndarray          # (F, dofs) m
+    skin_positions: np.ndarray         # (F, n, 3) m
+    sphere_centres: np.ndarray | None  # (F, 3) m
+    sphere_radius_m: float | None
+    max_penetration_mm: float          # over the frames (the bar: < 0.5 mm)
+    max_substep_penetration_mm: float  # over every substep
+    wall_seconds: float
+    mode: str
+    fps: float
+    contact_built: bool
+    penalty_stiffness_n_m3: float | None
+    target_names: list[str] = field(default_factory=list)
+    rest_skin: np.ndarray | None = None   # (n, 3) m
+
+    def summary(self) -> dict:
+        return {"frames": self.frames, "max_penetration_mm": self.max_penetration_mm,
+                "max_substep_penetration_mm": self.max_substep_penetration_mm,
+                "wall_seconds": self.wall_seconds, "mode": self.mode, "fps": self.fps,
+                "contact": self.contact_built, "penalty_stiffness_n_m3": self.penalty_stiffness_n_m3,
+                "sphere_radius_m": self.sphere_radius_m, "targets": self.target_names,
+                "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
+
+
+def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
+         mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
+         settings: DynamicsSettings | None = None, out_dir=None, progress=None,
+         source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
+    """Play weight tracks through the optimized face; optionally export to ``out_dir``.
+
+    model: a FleshModel of either degree (its material is set from ``result`` when that holds
+    mu/lam; a result that records another displacement degree is refused);
+    sampler: skin SamplingOperator; result: ``load_result`` dict or OptimizationResult;
+    weights_by_target: {target: per-frame list | [(frame, w), ...]}, or a CSV path;
+    fixed_nodes: skull nodes (input ids); mode: "quasi_static" | "dynamic" | "dynamic_midpoint";
+    progress(frame, num_frames, row) is called after each frame;
+    release_control_in_contact: free the control nodes under the sphere (module docstring).
+    """
+    t_start = time.perf_counter()
+    if mode not in MODES:
+        raise InputError("playback mode", f"{mode!r}; use one of {MODES}")
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise InputError("fps", f"{fps!r} must be > 0")
+    if isinstance(result, dict) and "degree" in result and int(result["degree"]) != model.degree:
+        raise InputError("result", f"was optimized with P{int(result['degree'])} displacement, the model is "
+                                   f"P{model.degree}: set [flesh] degree = {int(result['degree'])} in the scene")
+    if isinstance(result, dict) and "mu" in result:
+        from ..fem.model import Material
+        model.set_material(Material(np.asarray(result["mu"], float), np.asarray(result["lam"], float)))
+    elif hasattr(result, "material"):
+        model.set_material(result.material)
+    targets = targets_from_result(result)
+    names = list(targets)
+    if isinstance(weights_by_target, (str, Path)):
+        source = str(weights_by_target)
+        weights_by_target = load_weights_csv(weights_by_target)
+    F, W = weight_matrix(weights_by_target, names, num_frames, source)
+    fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
+    n = model.num_dofs
+    # kernel sites drive the face by their loads (the sphere then pushes free flesh);
+    # otherwise the control nodes are held at w_i times their displacements
+    loads = driving_loads(model, result, fixed)
+    disp_dofs = []
+    for name in names:
+        nodes, d = targets[name]
+        if loads is not None:
+            nodes, d = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        dofs = model.node_dofs(nodes)
+        disp_dofs.append((nodes, dofs, d.reshape(-1)))
+
+    def prescribed(w):
+        p = np.zeros(n)
+        for wi, (_, dofs, d) in zip(w, disp_dofs):
+            if wi != 0.0:
+                np.add.at(p, dofs, wi * d)
+        return p
+
+    def driving(w):
+        """The control loads (N) at weights w (None when the sites are displacements)."""
+        if loads is None:
+            return None
+        return sum(wi * loads[name] for wi, name in zip(w, names))
+
+    def constrained(active):
+        parts = [fixed] + [disp_dofs[i][0] for i in np.flatnonzero(active)]
+        return np.unique(np.concatenate(parts))
+
+    def weights_at(t):
+        x = t * fps  # 0-based fractional frame
+        k = min(int(math.floor(x)), F - 1)
+        if k >= F - 1:
+            return W[F - 1]
+        a = x - k
+        return (1 - a) * W[k] + a * W[k + 1]
+
+    # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
+    release = sphere is not None and release_control_in_contact and sampler is not None and loads is None
+    if release:
+        Bx = sampler.matrix.tocsr()[0::3]                    # x rows: one per skin vertex
+        vertex_nodes = model.block_to_node[Bx.indices // 3]
+        vertex_ptr = Bx.indptr
+        control_all = np.unique(np.concatenate([nodes for nodes, _, _ in disp_dofs] + [np.zeros(0, np.int64)]))
+        control_all = np.setdiff1d(control_all, fixed)
+
+    def near_sphere(u_now, t0, t1):
+        """Control nodes of the tets whose skin vertices come within the margin of the
+        sphere's surface while its centre moves from c(t0) to c(t1)."""
+        x = sampler.positions(u_now)
+        c0, c1 = sphere.centre_at(t0, fps), sphere.centre_at(t1, fps)
+        seg = c1 - c0
+        a = np.clip(((x - c0) @ seg) / max(float(seg @ seg), 1e-300), 0.0, 1.0) if seg.any() else np.zeros(len(x))
+        dist = np.linalg.norm(x - (c0 + a[:, None] * seg), axis=1)
+        near = np.flatnonzero(dist < sphere.radius_m + CONTACT_RELEASE_MARGIN_M)
+        if len(near) == 0:
+            return np.zeros(0, dtype=np.int64)
+        nodes = np.concatenate([vertex_nodes[vertex_ptr[i]:vertex_ptr[i + 1]] for i in near])
+        return np.intersect1d(nodes, control_all)
+
+    blend = {}          # re-engaging node -> (offset (3,) m from its path, time s the blend began)
+    blend_time = RELEASE_BLEND_FRAMES / fps
+
+    def blend_offsets(tt):
+        p = np.zeros(n)
+        for node, (off, tb) in blend.items():
+            p[model.node_dofs([node])] = off * max(0.0, 1.0 - (tt - tb) / blend_time)
+        return p
+
+    s = settings or DynamicsSettings()
+    if mode == "dynamic_midpoint":
+        s = DynamicsSettings(**{**s.__dict__, "scheme": "midpoint"})
+    elif mode == "dynamic":
+        s = DynamicsSettings(**{**s.__dict__, "scheme": "backward_euler"}) if s.scheme != "backward_euler" else s
+    use_dynamics = mode != "quasi_static" or sphere is not None
+    dyn = FleshDynamics(model, s, sampler=sampler, skin_triangles=skin_triangles, sphere=sphere, fps=fps,
+                        clamped_nodes=fixed) if use_dynamics else None
+    solvers = {}
+    frames, U = [], np.zeros((F, n))
+    centres = np.zeros((F, 3)) if sphere is not None else None
+    u = np.zeros(n)
+    h_hint = None
+    worst_sub = 0.0
+    released = np.zeros(0, dtype=np.int64)
+    hold = np.zeros(n)          # the held reaction forces of the released control nodes (N)
+    for k in range(F):
+        t = k / fps
+        w_now = W[k]
+        w_prev = W[k - 1] if k else W[k]
+        active = (w_now > 0) | (w_prev > 0)
+        cn = constrained(active)
+        t0 = time.perf_counter()
+        row = {"frame": k + 1, "time_s": t, "weights": {nm: float(x) for nm, x in zip(names, w_now)}}
+        if release:
+            t_prev = (k - 1) / fps if k else t
+            now = np.intersect1d(near_sphere(u, t_prev, t), cn)
+            p_prev = prescribed(weights_at(t_prev)) + blend_offsets(t_prev)
+            for node in np.setdiff1d(released, now):           # the sphere has gone: blend back
+                dofs = model.node_dofs([node])
+                blend[int(node)] = ((u - p_prev)[dofs], t_prev)
+                hold[dofs] = 0.0
+            new_release = np.setdiff1d(now, released)
+            if len(new_release):                               # hold them with their reaction force
+                model.set_displacement(u)
+                f_int = model.internal_force()
+                dofs = model.node_dofs(new_release)
+                hold[dofs] = f_int[dofs]
+            for node in now:
+                blend.pop(int(node), None)
+            for node in [nd for nd, (_, tb) in blend.items() if t_prev - tb >= blend_time]:
+                del blend[node]
+            released = now
+            cn = np.setdiff1d(cn, released)
+            dyn.external_force = hold if len(released) else None
+            row["released_control_nodes"] = int(len(released))
+        if loads is not None and dyn is not None:
+            dyn.external_force = driving(w_now)     # held over the frame's substeps
+        if mode == "quasi_static" and sphere is None:
+            key = tuple(np.flatnonzero(active))
+            if key not in solvers:
+                solvers[key] = QuasiStaticSolver(model, cn, clamped_nodes=fixed)
+            res = solvers[key].solve(driving(w_now), u0=u, prescribed=prescribed(w_now))
+            u = res.u
+            row.update(substeps=1, newton_iterations=res.iterations)
+        elif k == 0:
+            dyn.t = -1.0 / fps          # the static step ends at t = 0 (sphere at frame 1)
+            # the first frame is an equilibrium (possibly with the sphere already
+            # pressing in): a static solve with a generous Newton cap
+            info = dyn.step(1.0 / fps, prescribed(w_now), cn, scheme="static", max_iterations=200)
+            dyn.t, dyn.v = 0.0, np.zeros(n)
+            u = dyn.u
+            row.update(substeps=1, newton_iterations=info.iterations)
+        else:
+            scheme = "static" if mode == "quasi_static" else None
+            adv = dyn.advance(t, lambda tt: prescribed(weights_at(tt)) + (blend_offsets(tt) if blend else 0.0),
+                              cn, scheme=scheme, h_hint=h_hint)
+            if scheme == "static":
+                dyn.v[:] = 0.0
+            h_hint = adv.last_step_s
+            u = dyn.u
+            worst_sub = max(worst_sub, adv.max_penetration_m)
+            row.update(substeps=adv.substeps, rejected_substeps=adv.rejected, newton_iterations=adv.newton_iterations)
+        U[k] = u
+        pen = 0.0
+        if sphere is not None:
+            centres[k] = sphere.centre_at(t, fps)
+            pen = dyn.skin_penetration(u, t)
+            row["sphere_centre_m"] = centres[k].tolist()
+        worst_sub = max(worst_sub, pen)
+        row["max_penetration_mm"] = 1e3 * pen
+        if dyn is not None and mode != "quasi_static":
+            row["energy_j"] = dyn.total_energy(t)
+        row["wall_seconds"] = time.perf_counter() - t0
+        frames.append(row)
+        if progress is not None:
+            progress(k + 1, F, row)
+    skin = np.stack([sampler.positions(x) for x in U]) if sampler is not None else np.zeros((F, 0, 3))
+    result_obj = PlaybackResult(
+        frames, U, skin, centres, sphere.radius_m if sphere else None,
+        max((r["max_penetration_mm"] for r in frames), default=0.0), 1e3 * worst_sub,
+        time.perf_counter() - t_start, mode, float(fps), bool(dyn is not None and dyn.contact is not None),
+        dyn.contact.stiffness if dyn is not None and dyn.contact is not None else None, names,
+        sampler.rest_positions if sampler is not None else None)
+    if out_dir is not None:
+        from .export import export_playback
+        export_playback(out_dir, model, result_obj, skin_triangles)
+        result_obj.wall_seconds = time.perf_counter() - t_start
+    return result_obj

@@ -1,0 +1,114 @@
+"""The flesh as a region of space, sampled on a grid: between the skin and the skull.
+
+A grid point x belongs to the flesh when
+
+* it lies *behind* the skin (the pseudo-normal side of its closest skin point, see
+  ``fenics_face.scene.surface_distance``: this follows overhangs such as the nose base, the
+  alae and the lips, where a per-vertex normal offset folds), and
+* its closest skin point is not on the skin's rim (a boundary edge or vertex): the
+  points that see the rim first lie beyond the patch's side walls, the ruled surfaces
+  swept by the rim's normals. Every boundary loop (the outer rim, an open mouth, the
+  eyes) is such a wall, so holes in the skin go through the flesh; and
+* either (no skull surface) its distance to the skin is at most ``thickness``: the skull
+  is the iso-surface at ``thickness`` of the skin's distance, an offset that cannot fold
+  (it has creases where offsets from two sides meet, e.g. under the nose), or (a skull
+  surface is given) it lies in front of the skull (the outward side of the skull's
+  pseudo-normal) and its closest skull point is not on the skull's rim.
+
+The region is then *closed* at half the mesh size (a morphological closing with exact
+Euclidean distance transforms): gaps and cavities narrower than one tet, such as the
+slit between touching lips or a nostril, are filled with flesh, since tets of that size
+cannot follow them (the skin vertices there are embedded in the filled flesh). Only the
+largest connected piece is kept. ``flesh_field`` returns a smoothed signed distance to
+the region's boundary on the grid, negative inside, whose zero level set is the flesh
+boundary handed to the tetrahedralizer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .surface_distance import SurfaceDistance
+
+__all__ = ["FleshField", "flesh_field", "grid_for"]
+
+
+@dataclass
+class FleshField:
+    """A signed distance (m, negative inside) to the flesh boundary on a regular grid."""
+
+    phi: np.ndarray            # (nx, ny, nz)
+    origin: np.ndarray         # (3,) m, grid point (0, 0, 0)
+    spacing: float             # m
+    touches_border: bool       # the region reaches the grid's border (unbounded behind the skin)
+    volume_m3: float           # of the closed region
+
+
+def grid_for(lo, hi, spacing, pad):
+    """(origin, shape) of a grid of ``spacing`` covering [lo - pad, hi + pad]."""
+    lo = np.asarray(lo, dtype=np.float64) - pad
+    hi = np.asarray(hi, dtype=np.float64) + pad
+    shape = np.maximum(np.ceil((hi - lo) / spacing).astype(np.int64) + 1, 2)
+    return lo, tuple(int(s) for s in shape)
+
+
+def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: float, spacing: float,
+                skull: SurfaceDistance | None = None, depth: float | None = None,
+                rim_margin: float | None = None, skin_margin: float | None = None) -> FleshField:
+    """The flesh region (module docstring) on a grid of ``spacing`` (m), closed at mesh_size / 2.
+
+    ``depth`` (m): how far behind the skin the grid reaches (default: thickness); with a
+    skull surface it must cover the largest skin-to-skull distance. The region reaches
+    ``rim_margin`` (default mesh_size / 2) beyond the rim walls and ``skin_margin``
+    (default half a grid spacing) in front of the skin, so that the tets, whose faces
+    cut the corners and curves of the region, still hold the skin's rim and ridges.
+    """
+    rim_margin = 0.5 * mesh_size if rim_margin is None else float(rim_margin)
+    skin_margin = 0.5 * spacing if skin_margin is None else float(skin_margin)
+    reach = float(depth if depth is not None else thickness)
+    close_r = 0.5 * mesh_size
+    # the grid covers the skin's box widened by the depth, the closing radius and a border
+    pad = reach + max(close_r, rim_margin) + 3 * spacing
+    origin, shape = grid_for(skin.v.min(axis=0), skin.v.max(axis=0), spacing, pad)
+    idx = np.indices(shape).reshape(3, -1).T
+    x = origin + spacing * idx
+    d, q, side, rim, nrm = skin.query(x, upper_bound=reach + rim_margin + 2 * spacing)
+    ok = np.isfinite(d)
+    rel = x - q
+    along = np.einsum("ij,ij->i", np.where(ok[:, None], rel, 0.0), np.where(ok[:, None], nrm, 0.0))
+    along /= np.maximum(np.linalg.norm(np.where(ok[:, None], nrm, 1.0), axis=1), 1e-300)
+    lateral = np.sqrt(np.maximum(np.where(ok, d, 0.0) ** 2 - along ** 2, 0.0))
+    # behind the skin (or just in front of it) and not beyond the rim walls (but for the margin)
+    inside = ok & ((side < 0) | (d <= skin_margin)) & (~rim | (lateral <= rim_margin))
+    if skull is None:
+        inside &= d <= thickness
+    else:
+        cand = np.flatnonzero(inside)
+        _, _, side_k, rim_k, _ = skull.query(x[cand], upper_bound=np.inf)
+        inside[cand] = (side_k > 0) & ~rim_k
+    mask = inside.reshape(shape)
+    # closing at half the mesh size: dilate, then erode, with exact distances (in m)
+    r_vox = close_r / spacing
+    grown = ndimage.distance_transform_edt(~mask) <= r_vox
+    mask = ndimage.distance_transform_edt(grown) > r_vox
+    lab, n = ndimage.label(mask)
+    if n > 1:
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        mask = lab == int(np.argmax(sizes))
+    border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
+                  or mask[:, :, 0].any() or mask[:, :, -1].any())
+    phi = (ndimage.distance_transform_edt(~mask) - ndimage.distance_transform_edt(mask))
+    phi = np.where(mask, phi + 0.5, phi - 0.5) * spacing
+    phi = ndimage.gaussian_filter(phi, sigma=1.0, mode="nearest")
+    # the grid's outermost layer is outside, so the level set is closed
+    for axis in range(3):
+        sl = [slice(None)] * 3
+        sl[axis] = 0
+        phi[tuple(sl)] = np.maximum(phi[tuple(sl)], spacing)
+        sl[axis] = -1
+        phi[tuple(sl)] = np.maximum(phi[tuple(sl)], spacing)
+    return FleshField(phi=phi, origin=origin, spacing=float(spacing), touches_border=border,
+                      volume_m3=float(np.count_nonzero(mask)) * spacing ** 3)

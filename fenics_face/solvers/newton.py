@@ -1,0 +1,372 @@
+"""Newton's method on an energy, as a descent (the direction) composed with a search (the
+step), with one result type. The quasi-static solve (``fenics_face.solvers.quasi_static``) and the
+dynamics step (``fenics_face.playback.dynamics``) are problems it solves, on one rank or many.
+
+A problem (``EnergyProblem``) is an energy Phi(u) of a dof array u, its gradient g (zero
+on the held dofs) and its tangent K (held rows and columns identity). Newton stops when
+||g|| <= rtol * scale + atol, scale the size of the terms g balances (its ``Gradient``).
+
+The descent (``TangentDescent``) solves K du = -g:
+
+* exactly: factor K (MUMPS LDL^T, ``linear_solver.Factorization``), the first direction of
+  every solve and whenever Newton is out of its stride (below);
+* inexactly (``inexact=True``), while Newton is in its stride (the last step was a full
+  one and lowered the residual): conjugate gradients on the current K, preconditioned by
+  the factorization kept from an earlier iterate of the same solve, to the relative linear
+  tolerance eta_k of Eisenstat and Walker's choice 2 (``forcing_term``), never tighter than
+  half the convergence tolerance: loose far from the solution, where an exact direction is
+  wasted, and tight near it, so convergence stays quadratic. Each CG iteration costs one
+  back-substitution and one product with K, a small fraction of a refactorization. When CG
+  gives up (K or the kept factorization is not positive definite, or more than
+  ``max_cg_iterations`` products would be needed) K is factored: that direction is exact
+  and the new factorization preconditions the ones after it. The kept factorization lives
+  for one solve only, so a solve's result depends on its inputs alone.
+
+A direction that is not a descent one (K is indefinite far from rest) is replaced by one
+from a tangent shifted towards positive definiteness.
+
+The search (``EnergySearch``) backtracks (Armijo) on Phi, or, once the change of Phi is
+lost in round-off near the solution, on ||g||. With ``full_step_rules`` (the companion of
+inexact directions): in stride, a full step that halves the residual is taken without the
+energy test (its gradient is the next iteration's, so it costs nothing), and a full step
+that overshoots the minimum of Phi along its direction is pulled back to the cubic
+interpolant's minimizer.
+
+``Newton(descent, search).run(...)`` never returns NaN and never raises for a hard case: its
+``NewtonResult`` has a ``status`` ("converged", or why it stopped) and the solve's
+statistics; ``raise_on_failure()`` turns a failed status into its named SolverError.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+from mpi4py import MPI
+
+from ..errors import LineSearchFailed, MaxIterationsReached, NewtonDiverged, NewtonStalled
+from .linear_solver import Factorization, preconditioned_cg
+
+#: The status of a NewtonResult and the SolverError each failed one raises.
+FAILURES = {"diverged": NewtonDiverged, "line_search_failed": LineSearchFailed,
+            "max_iterations": MaxIterationsReached, "stalled": NewtonStalled}
+
+
+@dataclass
+class Gradient:
+    """The gradient g of a problem's energy at a point (zero on the held dofs) and the
+    scale (N) of the terms it balances, for the relative convergence test."""
+
+    g: np.ndarray
+    scale: float
+
+
+class EnergyProblem(Protocol):
+    """What Newton minimizes: an energy of a dof array (this rank's owned dofs)."""
+
+    comm: MPI.Comm
+    free: np.ndarray            # bool per dof: the dofs Newton moves (the others are held)
+
+    def potential(self, u: np.ndarray) -> float: ...
+
+    def gradient(self, u: np.ndarray) -> Gradient: ...
+
+    def tangent(self, u: np.ndarray):
+        """The tangent at u (held rows and columns identity), assembled into the
+        problem's PETSc matrix (the same one each call)."""
+
+
+def dot(comm, a: np.ndarray, b: np.ndarray) -> float:
+    """a . b over the owned dofs of all ranks."""
+    local = float(a @ b)
+    return local if comm.size == 1 else comm.allreduce(local, op=MPI.SUM)
+
+
+def norm(comm, a: np.ndarray) -> float:
+    return math.sqrt(dot(comm, a, a))
+
+
+def _all(comm, flag: bool) -> bool:
+    return bool(flag) if comm.size == 1 else comm.allreduce(bool(flag), op=MPI.LAND)
+
+
+def forcing_term(r_norm: float, r_previous: float, eta_max: float) -> float:
+    """Relative linear tolerance of the next inexact Newton direction: Eisenstat and
+    Walker's choice 2 with gamma = 1, alpha = 2, eta = (|R_k| / |R_k-1|)^2, at most eta_max
+    (S. C. Eisenstat, H. F. Walker, SIAM J. Sci. Comput. 17 (1996) 16-32). Their safeguard
+    (eta_k >= eta_k-1^2 while that exceeds 0.1) is left out: CG runs only while Newton is
+    in its stride, where the safeguard only tightens directions that were good enough."""
+    if r_previous <= 0.0:
+        return eta_max
+    return min(eta_max, (r_norm / r_previous) ** 2)
+
+
+@dataclass
+class NewtonResult:
+    """One Newton solve: the last iterate ``u`` (dof array, m), how it ended (``status``:
+    "converged" or a key of FAILURES, with ``message``) and its statistics."""
+
+    u: np.ndarray
+    status: str
+    message: str
+    iterations: int
+    residual_history: list[float]
+    wall_seconds: float
+    factorizations: int = 0      # MUMPS factorizations (directions solved exactly, shifts included)
+    cg_iterations: int = 0       # preconditioned CG products, over the other directions
+    _problem: EnergyProblem | None = field(default=None, repr=False)
+    _factorization: Factorization | None = field(default=None, repr=False)
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+    def raise_on_failure(self) -> "NewtonResult":
+        """This result if it converged, else its SolverError (with the residual history)."""
+        if not self.converged:
+            raise FAILURES[self.status](self.message, self.residual_history)
+        return self
+
+    def factorization(self) -> Factorization:
+        """MUMPS factorization of the tangent at ``u`` (made on first use, then kept).
+
+        Its rows and columns at the held dofs are identity, so K^-1 b with b zero on the
+        held dofs gives a response that is zero there as well."""
+        if self._factorization is None:
+            self._factorization = Factorization(self._problem.tangent(self.u), copy=True)
+        return self._factorization
+
+
+class TangentDescent:
+    """Newton directions K du = -g, exact or (``inexact``) by CG preconditioned with the
+    factorization kept from earlier in the solve (module docstring). The factorization
+    object is kept across solves (MUMPS then redoes only the numerical phase for a tangent
+    of the same pattern); what it factored is not."""
+
+    def __init__(self, inexact: bool = True, max_cg_iterations: int = 12, eta_max: float = 0.5):
+        self.inexact = inexact
+        #: Most preconditioned CG products one direction may take before the tangent is
+        #: refactored instead (a refactorization costs about as much as a dozen of them
+        #: on the forward benchmark, and a fresh one also speeds up the directions after it).
+        self.max_cg_iterations = max_cg_iterations
+        #: Loosest relative linear tolerance of a CG direction (the forcing term's cap).
+        self.eta_max = eta_max
+        self._fact = None
+        self._kept = False       # _fact holds a factorization made in this solve, of an unshifted tangent
+        self._work = None        # PETSc vectors for products with the tangent
+        self.factorizations = self.cg_iterations = 0
+
+    def start(self) -> None:
+        """Forget what an earlier solve factored and reset the counts."""
+        self._kept = False
+        self.factorizations = self.cg_iterations = 0
+
+    def __call__(self, problem: EnergyProblem, u: np.ndarray, g: np.ndarray, r_norm: float,
+                 r_previous: float | None, target: float, in_stride: bool) -> np.ndarray:
+        comm = problem.comm
+        K = problem.tangent(u)
+        if self._fact is not None and self._fact.A is not K:    # a new matrix: a new factorization
+            self._fact.destroy()
+            self._fact, self._kept, self._work = None, False, None
+        if self.inexact and in_stride and self._kept:
+            eta = self.eta_max if r_previous is None else forcing_term(r_norm, r_previous, self.eta_max)
+            tol = max(eta * r_norm, 0.5 * target)
+            out = preconditioned_cg(lambda v: self._product(K, v, problem.free), -g, self._fact, tol,
+                                    self.max_cg_iterations, lambda a, b: dot(comm, a, b))
+            self.cg_iterations += out.iterations
+            if out.x is not None and _all(comm, np.all(np.isfinite(out.x))) and dot(comm, g, out.x) < 0.0:
+                out.x[~problem.free] = 0.0
+                return out.x
+        if self._fact is None:
+            self._fact = Factorization(K, copy=False)
+        else:
+            self._fact.refactor()
+        self._kept = True
+        self.factorizations += 1
+        du = -self._fact.solve(g)
+        if not (_all(comm, np.all(np.isfinite(du))) and dot(comm, g, du) < 0.0):
+            du = self._shifted(problem, K, g)
+        du[~problem.free] = 0.0
+        return du
+
+    def _shifted(self, problem, K, g) -> np.ndarray:
+        """A descent direction from K + s I, s raised tenfold from 1e-3 of the mean |diagonal|
+        until it is one (or -g / max |diagonal| if none is)."""
+        comm = problem.comm
+        diag = np.abs(K.getDiagonal().getArray())
+        total = float(diag.sum()) if comm.size == 1 else comm.allreduce(float(diag.sum()), op=MPI.SUM)
+        count = len(diag) if comm.size == 1 else comm.allreduce(len(diag), op=MPI.SUM)
+        shift = 1e-3 * total / max(count, 1)
+        self._kept = False      # a shifted tangent's factorization preconditions nothing
+        for _ in range(12):
+            K.shift(shift)
+            self._fact.refactor()
+            self.factorizations += 1
+            du = -self._fact.solve(g)
+            if _all(comm, np.all(np.isfinite(du))) and dot(comm, g, du) < 0.0:
+                return du
+            shift *= 10.0
+        largest = float(diag.max(initial=0.0))
+        largest = largest if comm.size == 1 else comm.allreduce(largest, op=MPI.MAX)
+        return -g / largest
+
+    def _product(self, K, v: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """K v for the tangent last assembled (v zero on the held dofs), zero on the held dofs."""
+        if self._work is None:
+            self._work = K.createVecs()
+        x, y = self._work
+        x.getArray()[:] = v
+        K.mult(x, y)
+        out = y.getArray().copy()
+        out[~free] = 0.0
+        return out
+
+
+@dataclass
+class Step:
+    """An accepted point, with its potential and gradient when the search computed them."""
+
+    u: np.ndarray
+    potential: float | None
+    gradient: Gradient | None
+    full: bool                   # a full Newton step (or its overshoot refinement)
+
+
+class EnergySearch:
+    """Backtracking on the energy along a descent direction (module docstring)."""
+
+    #: Armijo's sufficient-decrease constant.
+    ARMIJO = 1e-4
+    #: Step halvings tried before the search gives up.
+    MAX_HALVINGS = 30
+    #: A full step whose energy slope at its end is above this fraction of the (absolute)
+    #: slope at its start has overshot the energy minimum along the direction.
+    OVERSHOOT_SLOPE = 0.1
+
+    def __init__(self, full_step_rules: bool = True):
+        self.full_step_rules = full_step_rules
+
+    def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
+                 in_stride: bool) -> Step | None:
+        """The accepted point along du from u (g the gradient, r_norm its norm, phi the
+        potential at u if known), or None if no step lowered the energy."""
+        comm = problem.comm
+        if self.full_step_rules and in_stride:
+            trial = u + du
+            grad = problem.gradient(trial)
+            if norm(comm, grad.g) <= 0.5 * r_norm:
+                return Step(trial, None, grad, True)
+        if phi is None:
+            phi = problem.potential(u)
+        slope = dot(comm, g, du)
+        found = self.backtrack(problem, u, du, slope, r_norm, phi)
+        if found is None:
+            return None
+        trial, phi_trial, alpha = found
+        if alpha == 1.0 and self.full_step_rules:
+            return self.refine_overshoot(problem, u, du, slope, phi, trial, phi_trial)
+        return Step(trial, phi_trial, None, alpha == 1.0)
+
+    def backtrack(self, problem: EnergyProblem, u, du, slope: float, r_norm: float, phi0: float):
+        """(point, potential, step length) of the first of the steps 1, 1/2, 1/4, ... that
+        passes Armijo's test, or, when the change of the potential is lost in round-off,
+        lowers the residual norm; None if none of MAX_HALVINGS does."""
+        alpha = 1.0
+        for _ in range(self.MAX_HALVINGS):
+            trial = u + alpha * du
+            phi = problem.potential(trial)
+            if math.isfinite(phi):
+                if phi <= phi0 + self.ARMIJO * alpha * slope:
+                    return trial, phi, alpha
+                if abs(phi - phi0) <= 1e-11 * max(abs(phi0), 1e-300) + 1e-14:
+                    if norm(problem.comm, problem.gradient(trial).g) < r_norm:
+                        return trial, phi, alpha
+            alpha *= 0.5
+        return None
+
+    def refine_overshoot(self, problem: EnergyProblem, u, du, slope0: float, phi0: float, trial,
+                         phi1: float) -> Step:
+        """After a full step u -> trial = u + du that passed the Armijo test: if the energy
+        is rising again at its end (slope phi'(1) = g(trial).du > OVERSHOOT_SLOPE |phi'(0)|),
+        the minimum along du lies well inside the step, as after the first step of a point
+        load from rest; the cubic through phi(0), phi'(0), phi(1), phi'(1) estimates it
+        (Nocedal and Wright, Numerical Optimization, eq. 3.59), and that point is taken if
+        its energy is lower still. The gradient at ``trial`` is needed for phi'(1) and is
+        the next iteration's when ``trial`` is kept, so the test costs nothing unless it
+        refines."""
+        grad = problem.gradient(trial)
+        slope1 = dot(problem.comm, grad.g, du)
+        kept = Step(trial, phi1, grad, True)
+        if not (math.isfinite(slope1) and slope1 > self.OVERSHOOT_SLOPE * abs(slope0)):
+            return kept
+        d1 = slope0 + slope1 + 3.0 * (phi0 - phi1)
+        d2 = math.sqrt(max(d1 * d1 - slope0 * slope1, 0.0))
+        a = 1.0 - (slope1 + d2 - d1) / (slope1 - slope0 + 2.0 * d2)
+        if not (math.isfinite(a) and a <= 0.9):
+            return kept
+        inner = u + max(a, 0.1) * du
+        phi_inner = problem.potential(inner)
+        if math.isfinite(phi_inner) and phi_inner < phi1:
+            return Step(inner, phi_inner, None, True)
+        return kept
+
+
+class Newton:
+    """Newton's method: a descent composed with a search (module docstring)."""
+
+    def __init__(self, descent: TangentDescent, search: EnergySearch):
+        self.descent = descent
+        self.search = search
+
+    def run(self, problem: EnergyProblem, u: np.ndarray, *, rtol: float = 1e-10, atol: float = 0.0,
+            max_iterations: int = 50, stall_window: int | None = None) -> NewtonResult:
+        """Minimize the problem's energy from u (held dofs already at their values).
+
+        Converged when ||g|| <= rtol * scale + atol (or g = 0). ``stall_window``: give up
+        (status "stalled") when the residual has not halved over that many iterations.
+        Converging Newton halves it every iteration or two; near a limit point or through
+        collapsing tets it wanders instead, and an optimizer's trial point is better
+        rejected at once than after the whole cap."""
+        with np.errstate(over="ignore", invalid="ignore"):    # overflow: inf, then a failed status
+            return self._run(problem, u, rtol, atol, max_iterations, stall_window)
+
+    def _run(self, problem, u, rtol, atol, max_iterations, stall_window) -> NewtonResult:
+        t0 = time.perf_counter()
+        comm = problem.comm
+        self.descent.start()
+        history: list[float] = []
+        phi, grad, full_step = None, None, False
+        status, message = "max_iterations", ""
+        for it in range(max_iterations + 1):
+            if grad is None:
+                grad = problem.gradient(u)
+            r_norm = norm(comm, grad.g)
+            history.append(r_norm)
+            if not math.isfinite(r_norm):
+                status, message = "diverged", f"residual became non-finite at Newton iteration {it}"
+                break
+            target = rtol * grad.scale + atol
+            if r_norm <= target or r_norm == 0.0:
+                status = "converged"
+                break
+            if it == max_iterations:
+                message = (f"Newton reached its cap of {max_iterations} iterations with residual "
+                           f"{r_norm:.3e} N (tolerance {rtol:.1e} relative)")
+                break
+            if stall_window is not None and it >= stall_window and r_norm > 0.5 * history[-1 - stall_window]:
+                status = "stalled"
+                message = (f"Newton stalled: the residual {r_norm:.3e} N did not halve over {stall_window} "
+                           f"iterations")
+                break
+            in_stride = full_step and r_norm < history[-2]
+            du = self.descent(problem, u, grad.g, r_norm, history[-2] if it else None, target, in_stride)
+            step = self.search(problem, u, du, grad.g, r_norm, phi, in_stride)
+            if step is None:
+                status = "line_search_failed"
+                message = f"no step along the Newton direction lowered the energy (residual {r_norm:.3e} N)"
+                break
+            u, phi, grad, full_step = step.u, step.potential, step.gradient, step.full
+        return NewtonResult(u, status, message, len(history) - 1, history, time.perf_counter() - t0,
+                            self.descent.factorizations, self.descent.cg_iterations, problem)

@@ -1,0 +1,125 @@
+"""Quasi-static equilibrium of the flesh, on one rank or many.
+
+Solves  R(u) = dPi/du(u) - f = 0  on the free dofs, with displacement prescribed on the
+constrained nodes (the skull layer, and for displacement control and playback the driven
+control nodes; ``fenics_face.fem.constraints``) and point forces f (N) on chosen nodes, by
+Newton's method on the total potential Pi(u) - f.u (``fenics_face.solvers.newton``): inexact
+directions (CG preconditioned by the factorization kept from earlier in the solve) with
+the full-step rules, or, with ``inexact_directions = False``, plain Newton (every direction
+exact, the plain backtracking). It converges or raises one of the SolverError subclasses,
+each saying why; it never returns NaN.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..fem.constraints import Constraints
+from ..errors import InputError
+from .newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
+
+
+class Equilibrium:
+    """The energy problem of one solve: Pi(u) - f.u over the free dofs (newton.EnergyProblem)."""
+
+    def __init__(self, solver: "QuasiStaticSolver", forces: np.ndarray):
+        self.model = solver.model
+        self.comm = solver.model.comm
+        self.constraints = solver.constraints
+        self.free = solver.constraints.free
+        self.forces = forces
+        self.force_norm = norm(self.comm, forces)
+        self._solver = solver
+
+    def potential(self, u: np.ndarray) -> float:
+        self.model.set_displacement(u)
+        return self.model.energy() - dot(self.comm, self.forces, u)
+
+    def gradient(self, u: np.ndarray) -> Gradient:
+        """R(u) - f, zero on the held dofs; its scale is the larger of ||f|| and the norm of
+        the internal forces (reactions included): both scale with the load, so tiny loads
+        are solved as accurately as large ones."""
+        self.model.set_displacement(u)
+        internal = self.model.internal_force()
+        g = internal - self.forces
+        g[self.constraints.dofs] = 0.0
+        return Gradient(g, max(self.force_norm, norm(self.comm, internal)))
+
+    def tangent(self, u: np.ndarray):
+        self.model.set_displacement(u)
+        return self._solver.assemble_tangent()
+
+
+class QuasiStaticSolver:
+    """Newton solver for one FleshModel with a fixed set of constrained nodes.
+
+    ``constrained_nodes`` (input node ids) have prescribed displacement (zero unless given
+    per solve); for P2 the edge nodes between two ``clamped_nodes`` (default: all the
+    constrained ones) are held too (fenics_face.fem.constraints).
+    """
+
+    def __init__(self, model, constrained_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None):
+        self.model = model
+        self.constraints = Constraints(model, constrained_nodes, clamped_nodes)
+        self.constrained_nodes = self.constraints.nodes
+        self.constrained_dofs = self.constraints.dofs
+        self.free_mask = self.constraints.free
+        self.bcs = self.constraints.bcs
+        # One tangent matrix and one factorization object (in the descent) for all
+        # solves: the tangent keeps its pattern, so MUMPS redoes only the numerical phase.
+        self._K = None
+        self.newton = Newton(TangentDescent(), EnergySearch())
+
+    @property
+    def inexact_directions(self) -> bool:
+        """True (the default): inexact Newton with the full-step rules; False: plain Newton."""
+        return self.newton.descent.inexact
+
+    @inexact_directions.setter
+    def inexact_directions(self, value: bool) -> None:
+        self.newton.descent.inexact = self.newton.search.full_step_rules = bool(value)
+
+    def assemble_tangent(self):
+        """The tangent at the model's current displacement with the constrained rows and
+        columns set to identity, in the solver's matrix (made on first use)."""
+        if self._K is None:
+            self._K = self.constraints.tangent_matrix()
+        return self.constraints.assemble_tangent(self._K)
+
+    def solve(self, forces: np.ndarray | None = None, *, u0: np.ndarray | None = None,
+              prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 0.0,
+              max_iterations: int = 50, stall_window: int | None = None) -> NewtonResult:
+        """Equilibrium for dof-array forces (N) and the displacements (m) of the constrained
+        nodes, read from the dof array ``prescribed`` (default zero; its other entries are
+        not used: P2 edge nodes held between clamped nodes follow their ends).
+
+        ``u0`` warm-starts Newton (the jump to the prescribed values is spread around the
+        constrained nodes: Constraints.start). Converged when ||R_free|| <= rtol *
+        scale + atol (N) (Equilibrium.gradient). With no load at all the rest state is
+        returned at once. ``stall_window``: give up (NewtonStalled) when the residual has
+        not halved over that many iterations (Newton.run).
+        """
+        n, comm = self.model.num_dofs, self.model.comm
+        f = np.zeros(n) if forces is None else dof_array(comm, forces, n, "forces").copy()
+        f[self.constrained_dofs] = 0.0
+        u = np.zeros(n) if u0 is None else dof_array(comm, u0, n, "initial displacement u0")
+        p = np.zeros(n) if prescribed is None else dof_array(comm, prescribed, n, "prescribed displacement")
+        u = self.constraints.start(u, p)
+        result = self.newton.run(Equilibrium(self, f), u, rtol=rtol, atol=atol, max_iterations=max_iterations,
+                                 stall_window=stall_window)
+        return result.raise_on_failure()
+
+
+def dof_array(comm, values, n: int, what: str) -> np.ndarray:
+    """A finite float dof array of length n, or an InputError naming ``what`` (on every
+    rank when one rank's part is wrong)."""
+    a = np.asarray(values, dtype=np.float64)
+    problem = None
+    if a.shape != (n,):
+        problem = f"expected a dof array of length {n}, got shape {a.shape}"
+    elif not np.all(np.isfinite(a)):
+        problem = "contains NaN or infinite values"
+    if comm.size > 1:
+        problem = next((p for p in comm.allgather(problem) if p is not None), None)
+    if problem is not None:
+        raise InputError(what, problem)
+    return a

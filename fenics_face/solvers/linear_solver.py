@@ -54,11 +54,6 @@ class Factorization:
         self.ksp.setUp()
         pc.setReusePreconditioner(True)
 
-    def inertia_negative(self) -> int:
-        """Number of negative pivots (0 for a positive definite matrix), over all ranks."""
-        F = self.ksp.getPC().getFactorMatrix()
-        return int(F.getMumpsInfog(12))
-
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """x = A^-1 rhs for a NumPy vector of this rank's rows (or the columns of a 2-D array)."""
         rhs = np.asarray(rhs, dtype=np.float64)

@@ -49,6 +49,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SolverError
+from ..fem.compat import box_tet_mesh
+from ..fem.tet_geometry import volume_ratios
+from ..scene.tet_quality import tet_measures
 
 #: Newton's relative residual tolerance used throughout (the solver's default).
 RTOL = 1e-10
@@ -80,56 +83,6 @@ class Row:
 
 
 # ----------------------------------------------------------------------------- meshes
-def box_mesh(extent, cells) -> tuple[np.ndarray, np.ndarray]:
-    """(points, tets) of an axis-aligned box, 6 tets per hexahedron (DOLFINx create_box)."""
-    from mpi4py import MPI
-
-    import dolfinx.mesh
-
-    mesh = dolfinx.mesh.create_box(MPI.COMM_SELF, [list(extent[0]), list(extent[1])], list(cells),
-                                   dolfinx.mesh.CellType.tetrahedron)
-    points = np.array(mesh.geometry.x[:, :3], dtype=np.float64)
-    tets = np.array(mesh.geometry.dofmap.array.reshape(-1, 4), dtype=np.int64)
-    return points, tets
-
-
-def tet_jacobians(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
-    """J = det F per tet for the P1 displacement u (N, 3): deformed over rest signed volume."""
-    X = points[tets]
-    x = X + u_nodal[tets]
-    rest = np.linalg.det(X[:, 1:] - X[:, :1])
-    return np.linalg.det(x[:, 1:] - x[:, :1]) / rest
-
-
-def tet_quality(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(radius ratio 3 r_in / R_circ, 1 for a regular tet; smallest dihedral angle, degrees)."""
-    X = points[tets]
-    a = X[:, 1:] - X[:, :1]                               # (T, 3, 3) edge vectors from node 0
-    vol = np.abs(np.linalg.det(a)) / 6.0
-    faces = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))  # face i is opposite node i
-    normals = []
-    area = np.zeros(len(tets))
-    for i, (p, q, r) in enumerate(faces):
-        n = np.cross(X[:, q] - X[:, p], X[:, r] - X[:, p])
-        # orient outward: away from the opposite node i
-        side = np.einsum("ij,ij->i", n, X[:, i] - X[:, p])
-        n = np.where(side[:, None] > 0, -n, n)
-        nn = np.linalg.norm(n, axis=1)
-        area += 0.5 * nn
-        normals.append(n / np.maximum(nn, 1e-300)[:, None])
-    r_in = 3.0 * vol / area
-    # circumcentre c - X0 solves 2 a c = |a|^2 row-wise
-    rhs = 0.5 * np.sum(a * a, axis=2)
-    c = np.linalg.solve(a, rhs[..., None])[..., 0]
-    R = np.linalg.norm(c, axis=1)
-    dihedral = np.full(len(tets), np.pi)
-    for i in range(4):
-        for j in range(i + 1, 4):
-            cos = np.clip(np.einsum("ij,ij->i", normals[i], normals[j]), -1.0, 1.0)
-            dihedral = np.minimum(dihedral, np.pi - np.arccos(cos))
-    return 3.0 * r_in / R, np.degrees(dihedral)
-
-
 def face_triangles(points: np.ndarray, tets: np.ndarray, on_face: np.ndarray) -> np.ndarray:
     """Boundary triangles (k, 3) whose three nodes all satisfy the node mask ``on_face``."""
     tris = []
@@ -212,7 +165,7 @@ def _solve_row(name: str, model, fixed: np.ndarray, forces_nodal=None, *, prescr
         return row, None
     row.outcome = "converged"
     row.max_disp_m = float(np.linalg.norm(u, axis=1).max())
-    J = tet_jacobians(model.points, model.tets, u)
+    J = volume_ratios(model.points, model.tets, u)
     row.min_J = float(J.min())
     row.extra["potential_J"] = model.energy() - float((forces_nodal if forces_nodal is not None
                                                         else np.zeros_like(u)).ravel() @ u.ravel())
@@ -238,7 +191,7 @@ FLESH_E = 6.0e4
 
 
 def _cantilever(n: int):
-    points, tets = box_mesh(CANTILEVER, (4 * n, n, n))
+    points, tets = box_tet_mesh(CANTILEVER, (4 * n, n, n))
     L = CANTILEVER[1][0]
     tip = face_triangles(points, tets, np.abs(points[:, 0] - L) < 1e-9)
     fixed = np.flatnonzero(points[:, 0] < 1e-9)
@@ -297,7 +250,7 @@ def _p2_cantilever_row(name: str, n: int, nu: float) -> Row:
         return row
     row.outcome = "converged"
     row.max_disp_m = float(np.linalg.norm(res.u.reshape(-1, 3), axis=1).max())
-    row.min_J = float(tet_jacobians(points, tets, model.to_nodal(res.u)).min())
+    row.min_J = float(volume_ratios(points, tets, model.to_nodal(res.u)).min())
     row.extra["tip_m"] = _tip_mean(model, points, tip, res.u)
     row.extra["residual_history"] = list(res.residual_history)
     return row
@@ -388,7 +341,7 @@ SCALED_STRAIN = 0.02
 
 
 def _block(cells):
-    points, tets = box_mesh(BLOCK, cells)
+    points, tets = box_tet_mesh(BLOCK, cells)
     lz = BLOCK[1][2]
     top = face_triangles(points, tets, np.abs(points[:, 2] - lz) < 1e-12)
     fixed = np.flatnonzero(points[:, 2] < 1e-12)
@@ -490,7 +443,7 @@ def inversion_cases(cells=(6, 6, 3), crush_fractions=(0.5, 0.9), corner_forces_n
         p = np.zeros((len(points), 3))
         p[corner] = -frac * hi[2] * np.array([1.0, 1.0, 1.0])
         model = _model(points, tets, FLESH_E, BLOCK_NU)
-        J0 = tet_jacobians(points, tets, p).min()
+        J0 = volume_ratios(points, tets, p).min()
         row, u = _solve_row(f"invert corner crush {frac:g}*thickness (prescribed)", model,
                             np.append(fixed, corner), prescribed_nodal=p)
         _add_note(row, f"start min J {J0:.3g}; J_MIN {J_MIN}")
@@ -564,7 +517,7 @@ def sliver_cases(cells=(6, 6, 3), count: int = 6, strains=(0.01, 0.1)) -> list[R
     fixed_mask = np.zeros(len(points), dtype=bool)
     fixed_mask[fixed] = True
     pts, moved = make_slivers(points, tets, fixed_mask, count)
-    rr, dih = tet_quality(pts, tets)
+    _, dih, _, rr = tet_measures(pts, tets)
     rows = []
     for strain in strains:
         f = traction_forces(points, top, strain * FLESH_E * _top_area() * LOAD_DIRECTION)
@@ -626,7 +579,7 @@ def lm_force_case(E: float, cells=(8, 8, 2), skin_n: int = 12, iterations: int =
     from ..fem.skin_sampling import build_sampling_operator
 
     t0 = time.perf_counter()
-    points, tets = box_mesh(SLAB, cells)
+    points, tets = box_tet_mesh(SLAB, cells)
     (x0, y0, _), (x1, y1, z1) = SLAB
     fixed = np.flatnonzero(points[:, 2] < 1e-12)
     g = np.linspace(x0 + 1e-3, x1 - 1e-3, skin_n)

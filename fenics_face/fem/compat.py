@@ -40,6 +40,17 @@ def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.
     return dolfinx.mesh.create_mesh(comm, cells, x, domain)
 
 
+def box_tet_mesh(extent, cells) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3) m, tets (T, 4)) of the axis-aligned box ``extent`` = (lower corner,
+    upper corner) split into ``cells`` = (nx, ny, nz) hexahedra of 6 tets each (DOLFINx's
+    ``create_box`` on this rank alone), as FleshModel takes them."""
+    mesh = dolfinx.mesh.create_box(MPI.COMM_SELF, [list(extent[0]), list(extent[1])], list(cells),
+                                   dolfinx.mesh.CellType.tetrahedron)
+    points = np.array(mesh.geometry.x[:, :3], dtype=np.float64)
+    tets = np.array(mesh.geometry.dofmap.array.reshape(-1, 4), dtype=np.int64)
+    return points, tets
+
+
 @contextlib.contextmanager
 def _quiet_jit():
     """FFCx drives the C compiler through setuptools, which logs each step at INFO level

@@ -49,7 +49,7 @@ fi
 
 # The model and solver tests, written for any number of ranks (DOLFINx's CI runs its tests
 # the same way).
-MPI_TESTS="tests/test_flesh_model.py tests/test_distributed.py tests/test_newton_stall.py"
+MPI_TESTS="tests/fem tests/solvers"
 
 mpi_tests() {
   local mpirun opts

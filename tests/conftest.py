@@ -1,44 +1,15 @@
-"""Shared fixtures for the fenics-face tests: small tetrahedral meshes as plain NumPy arrays.
+"""Fixtures shared by the fenics-face tests: the default box mesh and model, flesh material.
 
-Meshes are returned as ``(points, tets)``: points (N, 3) float64 in metres, tets (T, 4)
-int64 node indices, the same input format ``fenics_face.fem.model.FleshModel`` takes. They are
-built with DOLFINx's ``create_box`` (serial), so they need no gmsh and no files.
+Helper functions live in modules beside this file (``box_meshes``, ``box_face_problem``,
+``slab_scene``, ``taylor``, ``shell_scenes``, ``demo_scripts``), importable by name because
+pyproject.toml puts tests/ on pytest's ``pythonpath``; nothing imports this file.
 """
 from __future__ import annotations
-
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-
-#: Extent (m) and cell counts of the default box: a 2 cm x 2 cm x 1 cm slab of "flesh".
-BOX_EXTENT = ((0.0, 0.0, 0.0), (0.02, 0.02, 0.01))
-BOX_CELLS = (4, 4, 2)
-
-
-def make_box_mesh(extent=BOX_EXTENT, cells=BOX_CELLS) -> tuple[np.ndarray, np.ndarray]:
-    """(points, tets) of a box split into 6 tets per hexahedron (every node used)."""
-    from mpi4py import MPI
-
-    import dolfinx.mesh
-
-    mesh = dolfinx.mesh.create_box(
-        MPI.COMM_SELF, [list(extent[0]), list(extent[1])], list(cells),
-        dolfinx.mesh.CellType.tetrahedron)
-    points = np.array(mesh.geometry.x[:, :3], dtype=np.float64)
-    tets = np.array(mesh.geometry.dofmap.array.reshape(-1, 4), dtype=np.int64)
-    return points, tets
-
-
-def box_boundary_nodes(points: np.ndarray, extent=BOX_EXTENT) -> np.ndarray:
-    """Indices of the nodes on the surface of an axis-aligned box mesh."""
-    lo, hi = np.asarray(extent[0]), np.asarray(extent[1])
-    tol = 1e-9 * float(np.max(hi - lo))
-    on = np.any((np.abs(points - lo) < tol) | (np.abs(points - hi) < tol), axis=1)
-    return np.flatnonzero(on)
+from box_meshes import box_boundary_nodes, make_box_mesh
 
 
 @pytest.fixture(scope="session")
@@ -64,9 +35,12 @@ def flesh_lame() -> tuple[float, float]:
     return lame_from_youngs(6.0e4, 0.4)
 
 
-def load_demo(name: str):
-    """demos/<name>.py imported as a module (the demos are scripts, not package modules)."""
-    spec = importlib.util.spec_from_file_location(f"{name}_demo", REPO / "demos" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+@pytest.fixture(scope="module")
+def box_model(box_mesh):
+    """A P1 flesh model of ``box_mesh`` on this rank alone (E = 60 kPa, nu = 0.4)."""
+    from mpi4py import MPI
+
+    from fenics_face.fem.model import FleshModel, Material
+
+    points, tets = box_mesh
+    return FleshModel(np.array(points), np.array(tets), Material.uniform(len(tets), 6.0e4, 0.4), comm=MPI.COMM_SELF)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from conftest import make_box_mesh
+from box_meshes import make_box_mesh
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.optimize.observations import SkinObservation

@@ -15,7 +15,7 @@ upper triangle. One rank only. With y the step's unknown,
     t* = t_{n+1}; v_{n+1} = (u_{n+1} - u_n) / h. A minimizer exists for any h, so it is stable
     at any step, and the total energy never increases (for a convex Pi); the price is
     numerical damping: per step the amplitude of a mode of angular frequency w shrinks by
-    1/sqrt(1 + (w h)^2). Measured (tests/test_playback.py, 2 x 2 x 1 cm block released from
+    1/sqrt(1 + (w h)^2). Measured (tests/playback/test_player.py, 2 x 2 x 1 cm block released from
     a ~1 mm shear, 2 ms steps): 31 % of the energy is left after one step, 0.5 % after
     five; at 24-60 fps (w h >> 1 for flesh modes of ~100 Hz) jiggle is gone within a frame.
     Chosen as the default because contact with a stiff penalty excites high frequencies

@@ -15,13 +15,15 @@ What is checked, and against what:
 
 Mesh: a 4 x 4 x 2 cm slab of 8 x 8 x 4 hexes (6 tets each), bottom clamped, E = 60 kPa,
 nu = 0.4, a 0.4 N point load at the top centre: strains of tens of percent under the load.
+The model is on one rank (COMM_SELF; the symmetric block matrix is serial): under mpirun
+every rank checks its own copy.
 """
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.sparse.linalg
-from petsc4py import PETSc
+from mpi4py import MPI
 
 from fenics_face.fem import compat
 from fenics_face.solvers.linear_solver import Factorization, preconditioned_cg
@@ -30,7 +32,7 @@ from fenics_face.solvers.newton import forcing_term
 from fenics_face.solvers.quasi_static import Equilibrium, QuasiStaticSolver
 from fenics_face.fem.symmetric_matrix import add_upper_triangle
 
-from conftest import make_box_mesh
+from box_meshes import make_box_mesh
 
 EXTENT = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.02))
 EPS = np.finfo(np.float64).eps
@@ -39,7 +41,7 @@ EPS = np.finfo(np.float64).eps
 @pytest.fixture(scope="module")
 def slab():
     points, tets = make_box_mesh(EXTENT, (8, 8, 4))
-    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4), comm=MPI.COMM_SELF)
     bottom = np.flatnonzero(points[:, 2] < 1e-9)
     top = np.flatnonzero(points[:, 2] > 0.02 - 1e-9)
     centre = top[np.argmin(np.linalg.norm(points[top, :2] - 0.02, axis=1))]

@@ -25,7 +25,7 @@ from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
 
-from conftest import make_box_mesh
+from box_meshes import make_box_mesh
 
 COMM = MPI.COMM_WORLD
 TOLERANCE = 1e-10

@@ -13,8 +13,8 @@ import pytest
 from fenics_face.errors import InputError
 from fenics_face.optimize.material_parameters import MaterialParameters
 from fenics_face.fem.model import Material
-from test_forward_maps import (TAYLOR_EPS, assert_adjoint, assert_taylor_order_two,  # noqa: F401
-                               load_targets, loaded_scene, scene, smooth_log_material)
+from box_face_problem import smooth_log_material
+from taylor import TAYLOR_EPS, assert_adjoint, assert_taylor_order_two
 
 MU0, LAM0 = 60e3 / 2.8, 60e3 * 0.4 / (1.4 * 0.2)        # E = 60 kPa, nu = 0.4
 OT = np.arange(0, 40, 2)

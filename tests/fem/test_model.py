@@ -17,7 +17,7 @@ from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.newton import dot, norm
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
-from conftest import BOX_EXTENT, box_boundary_nodes, make_box_mesh
+from box_meshes import BOX_EXTENT, box_boundary_nodes, make_box_mesh
 
 DEGREES = (1, 2)
 COMM = MPI.COMM_WORLD

@@ -7,8 +7,8 @@ import io
 import json
 
 from fenics_face.cli import main as cli_main
-from conftest import load_demo
-from test_cli import collider_sections, make_scene
+from demo_scripts import load_demo
+from shell_scenes import collider_sections, make_scene
 
 
 def test_synthetic_cheek_quick(tmp_path, capsys):

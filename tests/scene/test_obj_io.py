@@ -1,6 +1,5 @@
 """OBJ reading/writing: formats, index rules, and a clear InputError for each bad input."""
 import gzip
-import os
 
 import numpy as np
 import pytest

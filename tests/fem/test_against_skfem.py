@@ -13,12 +13,15 @@ columns) are in input order in both.
 ``test_comparisons_can_fail`` checks that each tolerance is tight enough to see a small
 error (a 1e-9 relative change of the state, a 1e-6 change of one tet's modulus, or a
 wrong numbering), so none of the agreement tests passes vacuously.
+
+The model is on one rank (COMM_SELF): under mpirun every rank compares its own copy.
 """
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.sparse
+from mpi4py import MPI
 
 from fenics_face.bench.skfem_reference import NeoHookeanReference, gmsh_box_mesh, lame_from_young_poisson
 
@@ -72,7 +75,7 @@ def problem():
     points, tets = gmsh_box_mesh(LX, LY, LZ, H_MESH)
     E = youngs_field(points[tets].mean(axis=1))
     mu, lam = lame_from_young_poisson(E, NU)
-    model = FleshModel(points, tets, Material(mu, lam))
+    model = FleshModel(points, tets, Material(mu, lam), comm=MPI.COMM_SELF)
     ref = NeoHookeanReference(points, tets, mu, lam)
     N = len(points)
     perm = model.node_dofs(np.arange(N))

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import REPO, load_demo
+from demo_scripts import REPO, load_demo
 
 
 @pytest.fixture(scope="module")

@@ -20,106 +20,12 @@ import numpy as np
 import pytest
 
 import fenics_face.solvers.linear_solver as linear_solver
-from conftest import BOX_EXTENT
+from box_face_problem import held_floor, max_strain, pushed_start, smooth_log_material, solver_floor
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.solvers.levenberg_marquardt import JacobianOperator
-from fenics_face.fem.model import FleshModel, Material
-from fenics_face.optimize.observations import SkinObservation
-from fenics_face.solvers.quasi_static import QuasiStaticSolver
-from fenics_face.fem.skin_sampling import build_sampling_operator
-
-TOP_Z = BOX_EXTENT[1][2]
-NORMAL_WEIGHT_M = 0.002
-#: eps values of the Taylor tests (see the module docstring for the lower end)
-TAYLOR_EPS = 0.1 * 2.0 ** -np.arange(8)          # 1e-1 ... 7.8e-4
+from taylor import assert_adjoint, assert_taylor_order_two
 
 
-def skin_grid(n=5, z=TOP_Z - 1e-4):
-    xs = np.linspace(0.003, 0.017, n)
-    X, Y = np.meshgrid(xs, xs, indexing="ij")
-    pts = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z)])
-    idx = np.arange(n * n).reshape(n, n)
-    tris = []
-    for i in range(n - 1):
-        for j in range(n - 1):
-            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]
-            tris += [(a, b, c), (a, c, d)]
-    return pts, np.array(tris, dtype=np.int64)
-
-
-@pytest.fixture(params=[TOP_Z - 1e-4, 2e-3], ids=["skin_below_top", "skin_near_clamp"])
-def scene(box_mesh, request):
-    """A fresh model / solver / problem per test (the maps change the model's material).
-
-    Two skin heights: just below the top face, and 2 mm above the clamped bottom, where the
-    skin is sampled in tets that touch constrained nodes (so B has columns at constrained
-    dofs, and the material map's zeroing of dR/dp at those rows matters).
-    """
-    points, tets = (np.array(a) for a in box_mesh)
-    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
-    bottom = np.flatnonzero(points[:, 2] < 1e-9)
-    solver = QuasiStaticSolver(model, bottom)
-    skin, tris = skin_grid(z=request.param)
-    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
-    bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
-    targets = {
-        "raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),
-        "shear": skin + np.array([5e-4, -2e-4, -3e-4]),
-    }
-    centroids = points[tets].mean(axis=1)
-    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003)
-    top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
-    top = top[np.lexsort(points[top, :2].T)]
-    return problem, top
-
-
-def max_strain(model, u):
-    """Largest |grad u| entry over the tets (P1: constant per tet)."""
-    X = model.points[model.tets]
-    U = model.to_nodal(u)[model.tets]
-    G = np.linalg.solve(X[:, 1:] - X[:, :1], U[:, 1:] - U[:, :1])
-    return float(np.abs(G).max())
-
-
-def solver_floor(problem, result, forces):
-    """||residual_scale * D K^-1 R_final||: the observation error Newton's tolerance leaves."""
-    model = problem.model
-    model.set_displacement(result.u)
-    r = model.internal_force() - forces
-    r[problem.solver.constrained_dofs] = 0.0
-    du = result.factorization().solve(r)
-    return float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(result.u) @ du)))
-
-
-def orders_of(rem):
-    return np.log(rem[:-1] / rem[1:]) / np.log(TAYLOR_EPS[:-1] / TAYLOR_EPS[1:])
-
-
-def assert_taylor_order_two(residual, x0, r0, v, Jv, floor):
-    """|r(x0 + eps v) - r0 - eps J v| falls as eps^2 over TAYLOR_EPS, stays above the
-    Newton floor, and a 1 % wrong J v shows a first-order remainder (the check can fail)."""
-    rem, rem_wrong = [], []
-    for eps in TAYLOR_EPS:
-        d = residual(x0 + eps * v) - r0
-        rem.append(np.linalg.norm(d - eps * Jv))
-        rem_wrong.append(np.linalg.norm(d - 1.01 * eps * Jv))
-    rem, orders = np.array(rem), orders_of(np.array(rem))
-    assert rem[-1] > 30 * floor, (rem, floor)        # eps range above the Newton floor
-    assert orders.min() >= 1.9, (rem, orders)
-    assert orders_of(np.array(rem_wrong))[-1] < 1.2
-
-
-def assert_adjoint(J, seed):
-    """w.(J q) = (J^T w).q for random q, w (the same symmetric LDL^T factors serve both:
-    round-off times cond(K), far inside 1e-10 relative); returns (q, J q)."""
-    rng = np.random.default_rng(seed)
-    q = 0.5 * rng.standard_normal(J.shape[1])
-    w = rng.standard_normal(J.shape[0])
-    Jq, Jtw = J.matvec(q), J.rmatvec(w)
-    lhs, rhs = w @ Jq, Jtw @ q
-    assert abs(lhs - rhs) <= 1e-10 * abs(lhs), (lhs, rhs)
-    assert abs(lhs) > 1e-3 * np.linalg.norm(w) * np.linalg.norm(Jq)   # not small by cancellation
-    return q, Jq
 
 
 class CountFactorizations:
@@ -203,35 +109,6 @@ def test_force_map_residual_definition(scene):
 
 
 # =============================================================================== material map
-
-
-def smooth_log_material(problem):
-    """p0: smooth, O(0.2) perturbations of log mu and log lambda on the optimized tets."""
-    model = problem.model
-    c = model.points[model.tets[problem.optimized_tets]].mean(axis=1)
-    k = 2 * np.pi / 0.02
-    log_mu = 0.25 * np.sin(k * c[:, 0]) * np.cos(k * c[:, 1]) + 0.1 * c[:, 2] / 0.01
-    log_lam = -0.2 * np.cos(k * c[:, 0] + 0.5) + 0.15 * np.sin(k * c[:, 1])
-    return np.concatenate([log_mu, log_lam])
-
-
-def load_targets(problem, top):
-    """Forces of a few % strain on 7 top nodes, one direction per target (N)."""
-    rng = np.random.default_rng(20)
-    for target, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
-        nodes = top[[2, 6, 8, 12, 16, 18, 22]]
-        f = np.zeros(problem.model.num_dofs)
-        f[problem.control_dofs(nodes)] = 0.035 * (np.tile(direction, len(nodes))
-                                                  + 0.3 * rng.standard_normal(3 * len(nodes)))
-        target.forces = f
-
-
-@pytest.fixture
-def loaded_scene(scene):
-    """Targets with the forces (a few % strain) that the material map holds fixed."""
-    problem, top = scene
-    load_targets(problem, top)
-    return problem, top
 
 
 def test_material_map_taylor_order_two_and_adjoint(loaded_scene, monkeypatch):
@@ -331,27 +208,6 @@ def test_optimized_tets_mask_or_indices_and_untouched_tets(scene):
 
 
 # =============================================================================== displacement control
-
-
-def held_floor(problem, nodes, result):
-    """The observation error Newton's tolerance leaves in a held solve (as solver_floor)."""
-    model = problem.model
-    model.set_displacement(result.u)
-    r = model.internal_force()
-    r[problem.held_solver(nodes).constrained_dofs] = 0.0
-    du = result.factorization().solve(r)
-    return float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(result.u) @ du)))
-
-
-def pushed_start(problem, nodes, rng):
-    """(forces f, their equilibrium, its control displacements z0 in length scales): the
-    control nodes pushed by forces of about 0.12 force scales (a few % strain), mostly up."""
-    dofs = problem.control_dofs(nodes)
-    f = np.zeros(problem.model.num_dofs)
-    f[dofs] = problem.force_scale * 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes))
-                                            + 0.3 * rng.standard_normal(3 * len(nodes)))
-    pushed = problem.solver.solve(f, rtol=1e-12)
-    return f, pushed, pushed.u[dofs] / problem.length_scale
 
 
 def test_displacement_map_taylor_order_two_and_reactions(scene):

@@ -3,7 +3,7 @@ Taylor tests of the P2 force and material maps, a small P2 optimization through 
 path with its result and playback, the degree check of results, and the locking that P2
 removes at nu = 0.49 on the scene path.
 
-The Taylor tests mirror tests/test_forward_maps.py (same box, skin grid, forces, eps range
+The Taylor tests mirror tests/optimize/test_forward_maps.py (same box, skin grid, forces, eps range
 and margins) with a degree-2 FleshModel; see that module's docstring for why the eps range and
 the solver floor are what they are.
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import make_box_mesh
+from box_meshes import grid_surface, make_box_mesh
 from fenics_face.fem import compat
 from fenics_face.optimize.checkpoint import fingerprint
 from fenics_face.errors import InputError
@@ -22,9 +22,10 @@ from fenics_face.optimize.observations import SkinObservation
 from fenics_face.optimize.optimizer import OptimizationSettings
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
-from test_cli import make_scene, user_error
-from test_forward_maps import (NORMAL_WEIGHT_M, TOP_Z, assert_adjoint, assert_taylor_order_two, held_floor,
-                               load_targets, pushed_start, skin_grid, smooth_log_material, solver_floor)
+from box_face_problem import (NORMAL_WEIGHT_M, TOP_Z, held_floor, load_targets, pushed_start, smooth_log_material,
+                              solver_floor)
+from shell_scenes import make_scene, user_error
+from taylor import assert_adjoint, assert_taylor_order_two
 
 
 def _degree_edit(degree: int, poisson: float | None = None):
@@ -68,12 +69,12 @@ def test_p2_sampling_is_exact_for_quadratic_fields():
 
 @pytest.fixture
 def p2_problem(box_mesh):
-    """The box of tests/test_forward_maps.py with a P2 model; skin 0.1 mm below the top."""
+    """The box of tests/optimize/test_forward_maps.py with a P2 model; skin 0.1 mm below the top."""
     points, tets = (np.array(a) for a in box_mesh)
     model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4), degree=2)
     bottom = np.flatnonzero(points[:, 2] < 1e-9)
     solver = QuasiStaticSolver(model, bottom)
-    skin, tris = skin_grid(z=TOP_Z - 1e-4)
+    skin, tris = grid_surface(5, 5, TOP_Z - 1e-4)
     obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
     bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
     targets = {"raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),

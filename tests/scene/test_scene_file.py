@@ -12,7 +12,7 @@ from fenics_face.io.mesh_report import format_counts_table, main_mesh, write_mes
 from fenics_face.scene.obj_io import write_obj
 from fenics_face.scene.scene_file import build_scene_mesh, load_scene, scene_from_arrays
 
-MESHES = Path(__file__).resolve().parent.parent / "meshes"
+MESHES = Path(__file__).resolve().parents[2] / "meshes"
 ICT_TOML = MESHES / "ict_mouth.toml"
 TABLE1 = {"surface_vertices": 3288, "nodes": 3591, "tets": 12762, "optimized_tets": 6455, "size_cm": 13.0}
 

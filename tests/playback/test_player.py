@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import fenics_face.playback.dynamics as dynamics
-from conftest import box_boundary_nodes, make_box_mesh
+from box_meshes import make_box_mesh
 from fenics_face.playback.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
 from fenics_face.errors import InputError
 from fenics_face.fem.model import FleshModel, Material

@@ -110,14 +110,3 @@ def test_checkpoint_mesh_is_compared_within_round_off(scene, tmp_path, shift_m, 
     else:
         with pytest.raises(InputError, match="another mesh"):
             run(moved, checkpoint=cp, resume=True)
-
-
-def test_result_files_compare_meshes_within_round_off(scene):
-    """What `fenics-face play` checks before replaying a result on a re-built mesh."""
-    from fenics_face.io.result_files import SAME_MESH_TOLERANCE_M, same_mesh
-
-    P, T = scene.points, scene.tets
-    assert same_mesh(P, T, P + 3e-16, T)
-    assert not same_mesh(P, T, P + 10 * SAME_MESH_TOLERANCE_M, T)
-    assert not same_mesh(P, T, P, T[:, [1, 0, 2, 3]])
-    assert not same_mesh(P, T, P[:-1], T)

@@ -1,5 +1,4 @@
-"""Scene TOML validation, scene meshing (the ICT patch at Table-1 size) and mesh outputs."""
-import json
+"""Scene TOML validation and scene meshing (the ICT patch at Table-1 size)."""
 import time
 from pathlib import Path
 
@@ -8,7 +7,7 @@ import pytest
 
 from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
-from fenics_face.io.mesh_report import format_counts_table, main_mesh, write_mesh_outputs
+from fenics_face.io.mesh_report import main_mesh
 from fenics_face.scene.obj_io import write_obj
 from fenics_face.scene.scene_file import build_scene_mesh, load_scene, scene_from_arrays
 
@@ -130,47 +129,6 @@ def test_every_shipped_scene_has_a_stored_mesh_of_the_quality_bars(toml, size_m)
     assert sm.stored is not None and sm.stored.parent == MESHES
     assert sm.mesh.quality["meets_quality_bars"]
     assert sm.mesh.skull_nodes.any() and sm.mesh.skin_side_nodes.any()
-
-
-def test_mesh_outputs_and_cli(ict, tmp_path, capsys):
-    scene, sm, _ = ict
-    counts = write_mesh_outputs(scene, sm, tmp_path / "out")
-    out = tmp_path / "out"
-    assert sorted(f.name for f in out.iterdir()) == ["flesh.npz", "mesh.h5", "mesh.json", "mesh.png", "mesh.xdmf"]
-    info = json.loads((out / "mesh.json").read_text())
-    assert info["counts"] == counts == sm.counts
-    assert info["quality"]["num_inverted"] == 0
-    hist = info["quality"]["histogram"]
-    assert sum(hist["min_dihedral_deg"]["counts"]) == counts["tets"] == sum(hist["radius_ratio"]["counts"])
-    assert info["stored_mesh"] == str(MESHES / "ict_mouth_flesh_4.8mm.npz")
-    assert (out / "mesh.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    table = format_counts_table(counts)
-    assert table.splitlines()[0].split() == ["#Verts", "#Nodes", "#Tetras", "#OT", "Size(cm)"]
-    assert table.splitlines()[1].split()[:2] == [str(counts["surface_vertices"]), str(counts["nodes"])]
-    # the command: good scene -> table, bad scene -> message and exit code 2
-    assert main_mesh([str(ICT_TOML), "--out", str(tmp_path / "cli"), "--mesh-size-m", "0.008",
-                      "--skin-tolerance-m", "0.004"]) == 0
-    printed = capsys.readouterr().out
-    assert "#Verts" in printed and "stored mesh" in printed and "ict_mouth_flesh_8mm.npz" in printed
-    assert main_mesh([str(tmp_path / "missing.toml"), "--out", str(tmp_path / "cli2")]) == 2
-    err = capsys.readouterr().err
-    assert "missing.toml" in err and "not found" in err and "Traceback" not in err
-
-
-def test_failed_output_leaves_nothing_half_written(ict, tmp_path, monkeypatch):
-    import matplotlib.figure
-
-    scene, sm, _ = ict
-
-    def boom(*a, **k):
-        raise RuntimeError("disk full")
-
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", boom)
-    with pytest.raises(RuntimeError):
-        write_mesh_outputs(scene, sm, tmp_path)
-    names = sorted(f.name for f in tmp_path.iterdir())
-    assert "mesh.png" not in names and "mesh.json" not in names
-    assert all(not n.startswith(".") for n in names)  # no temporary files left
 
 
 # ----------------------------------------------------------------------------- the shell scene

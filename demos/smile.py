@@ -1,86 +1,216 @@
-"""Smile and Frown on a real face: the paper's optimization, end to end.
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
 
-This demo reproduces Table 1 of "Example-based Data Optimization for Facial Simulation"
-on the ICT FaceKit mouth patch shipped in ``meshes/`` (2,553 skin vertices in a 13 cm
-box; the paper's has 3,288), with two sculpted targets, Smile and Frown. Run it with
+# %% [markdown]
+# # Smile and Frown on a real face: the paper's optimization, end to end
+#
+# This demo illustrates how to:
+#
+# - read a scene: a sculpted skin patch, its target shapes and the flesh settings,
+# - build the flesh under the skin as tetrahedra, the Neo-Hookean model on them and the
+#   embedded skin,
+# - solve one quasi-static equilibrium,
+# - find sparse control nodes and fit their loads and the per-tet materials so that the
+#   simulated skin matches each sculpt (the alternation of the paper),
+# - write the report (Table 1, error maps, error against time, the result playback reads)
+#   and check that the fitted flesh is healthy.
+#
+# It reproduces Table 1 of "Example-based Data Optimization for Facial Simulation"
+# (Schwartzman & Romeo) on the ICT FaceKit mouth patch shipped in `meshes/`, with two
+# sculpted targets, Smile and Frown. Run it with
+#
+# ```
+# python demos/smile.py            # the full run (several minutes on 2 cores)
+# python demos/smile.py --quick    # a coarse, short version (about 20 s)
+# python demos/smile.py --resume   # continue an interrupted run from its checkpoint
+# python demos/smile.py --scene S  # another scene file (default meshes/ict_mouth.toml)
+# ```
+#
+# Every step below is a function; `main` at the end runs them in order.
 
-    python demos/smile.py            # the full run (about 4 minutes on 2 cores)
-    python demos/smile.py --quick    # a coarse, short version (about 20 s)
-    python demos/smile.py --resume   # continue an interrupted run from its checkpoint
-
-The steps:
-
-1. Read the scene (``meshes/ict_mouth.toml``): the neutral skin patch, the sculpted
-   targets, the tissue thickness, the node rules and the initial material (E = 60 kPa,
-   nu = 0.4).
-2. Build the flesh: gmsh tetrahedralizes the layer between the skin and an inward offset
-   (the skull), coarser than the skin. The skin is *embedded*: each skin vertex is
-   located in a tet and follows it by its barycentric weights. Nodes on the skull side
-   are fixed; every other node is a control candidate.
-3. Find the control nodes: on the model linearized at rest, a greedy search adds, a few
-   at a time, the nodes whose force would lower the fit the most (up to the scene's
-   budget: 130 for Smile, 53 for Frown, the paper's counts); of those, the control
-   nodes are the ones whose force exceeds a threshold (the paper's rule).
-4. Alternate Levenberg–Marquardt over the forces (per target, E_f) and over the per-tet
-   materials (both targets together, E_m, with the paper's tet-neighbour Laplacian),
-   relaxing the regularization each outer iteration. Each evaluation is a full
-   nonlinear quasi-static equilibrium; Jacobians reuse the factorized tangent. The
-   scene asks for displacement control: E_f is minimized over where the control nodes
-   are held, their forces being the reactions there (the same E_f, but every
-   equilibrium stays stable, and playback holds exactly these displacements).
-5. Report: the Table 1 row, error maps (cm), error against run time, and a result
-   folder (``--out``, default ``results/``) that playback (``demos/sphere.py --result``,
-   ``fenics-face play``) and ParaView read.
-"""
+# %%
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from fenics_face import (FaceProblem, FaceSetup, FleshModel, Material, Optimizer, QuasiStaticSolver,
+                         SkinObservation, build_sampling_operator, build_scene_mesh, load_scene,
+                         settings_from_scene, write_outputs)
+from fenics_face.errors import FenicsFaceError
+from fenics_face.io import health
+from fenics_face.io.report import table1
+from fenics_face.presets import QUICK_SETTINGS, quick_mesh
+
 REPO = Path(__file__).resolve().parents[1]
 
+# %% [markdown]
+# ## The scene
+#
+# A scene file (TOML) names the neutral skin and its sculpted targets, the tissue
+# thickness (the skull is the skin's inward offset by it), the mesh size, which nodes are
+# fixed (the skull layer) and which may carry control loads, and the initial material
+# (E = 60 kPa, nu = 0.4: the paper's flesh). `--quick` coarsens the mesh to 8 mm tets, which
+# follow the curved skin less closely: skin vertices may then lie up to 4 mm outside the
+# tets (their weights are extrapolated).
 
+
+# %%
+def read_scene(path, quick: bool):
+    scene = load_scene(path)
+    print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
+    if quick:
+        scene = dataclasses.replace(scene, **quick_mesh(scene))
+    return scene
+
+
+# %% [markdown]
+# ## The flesh mesh, the model and the embedded skin
+#
+# The flesh is the layer between the skin and the skull, tetrahedralized coarser than the
+# skin (the shipped scene uses a stored mesh, the same on every machine). Its nodes come
+# classified: the skull-side nodes are fixed, every other node is a control candidate, and
+# the tets near moving skin are the ones whose material is optimized.
+#
+# `FleshModel` is the finite-element model: a P1 (or, with `[flesh] degree = 2`, P2)
+# displacement on the tets and per-tet Lamé fields, with every form derived from the one
+# Neo-Hookean energy in `fenics_face.forms`. `QuasiStaticSolver` holds the fixed nodes and
+# solves the equilibrium by Newton's method. The skin is *embedded*: each skin vertex is
+# located in a tet and follows it through the sampling operator B (x = X + B u), and
+# `SkinObservation` stacks what the fit compares with the sculpt (positions and, with
+# `normal_weight_m`, face normals). `FaceProblem` puts them together with the targets.
+
+
+# %%
+def build_face(scene, log) -> FaceSetup:
+    t0 = time.perf_counter()
+    scene_mesh = build_scene_mesh(scene)
+    mesh = scene_mesh.mesh
+    log(f"flesh mesh: {len(mesh.points)} nodes, {len(mesh.tets)} tets ({scene_mesh.counts['optimized_tets']} "
+        f"optimized), {time.perf_counter() - t0:.1f} s")
+    material = Material.uniform(len(mesh.tets), scene.youngs_modulus, scene.poisson_ratio)
+    model = FleshModel(mesh.points, mesh.tets, material, degree=scene.degree)
+    solver = QuasiStaticSolver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
+    sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
+                                      source=scene.where("nodes", "skin_tolerance_m"))
+    observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
+    problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized)
+    log(f"model: P{model.degree}, {model.num_dofs} dofs, skin sampled at {observation.num_vertices} vertices")
+    return FaceSetup(scene, scene_mesh, model, solver, observation, problem)
+
+
+# %% [markdown]
+# ## One quasi-static solve
+#
+# Before optimizing, one equilibrium: a 0.1 N point force on the free node nearest the skin
+# vertex that the first target moves most, along that move. Forces are *dof arrays*
+# (`model.to_dofs` turns (N, 3) nodal vectors into one); Newton converges to a relative
+# residual of 1e-10. A separate solver is used so that the optimization below starts as
+# it would without this step.
+
+
+# %%
+def solve_once(setup: FaceSetup, log) -> None:
+    scene, model = setup.scene, setup.model
+    fixed = setup.scene_mesh.node_classes["fixed"]
+    move = next(iter(scene.targets.values())) - scene.skin_vertices
+    k = int(np.argmax(np.linalg.norm(move, axis=1)))
+    free = np.flatnonzero(~fixed)
+    node = free[np.argmin(np.linalg.norm(model.points[free] - scene.skin_vertices[k], axis=1))]
+    forces = np.zeros((model.num_nodes, 3))
+    forces[node] = 0.1 * move[k] / np.linalg.norm(move[k])
+    result = QuasiStaticSolver(model, np.flatnonzero(fixed)).solve(model.to_dofs(forces))
+    skin = setup.observation.sampler.positions(result.u)
+    log(f"one solve: 0.1 N on node {node}, {result.iterations} Newton iterations, skin moved up to "
+        f"{1e3 * np.linalg.norm(skin - scene.skin_vertices, axis=1).max():.2f} mm")
+
+
+# %% [markdown]
+# ## The control search and the alternation
+#
+# `Optimizer.run` does the paper's two stages:
+#
+# 1. **Control nodes.** On the model linearized at rest, a greedy search adds, one round at
+#    a time, the candidate whose nodal force would lower the (ridge-regularized) linear fit
+#    the most, up to the scene's budget (130 for Smile, 53 for Frown, the paper's counts);
+#    the control nodes are those whose force exceeds a threshold (the paper's rule).
+# 2. **Alternation.** Per outer iteration, Levenberg–Marquardt over each target's control
+#    loads (E_f), then over the per-tet materials of both targets together (E_m, with the
+#    paper's tet-neighbour Laplacian), relaxing both regularizations each time. Every
+#    evaluation is a full nonlinear equilibrium; the Jacobians reuse the factorized
+#    tangent. The shipped scene asks for displacement control: E_f is minimized over where
+#    the control nodes are held, their forces being the reactions there (the same E_f, every
+#    equilibrium stable, and playback holds exactly these displacements).
+#
+# The settings come from the scene's `[optimization]` table (`--quick`: one short outer
+# iteration). A checkpoint is written after the search and after each outer iteration;
+# `--resume` continues from it.
+
+
+# %%
+def optimize(setup: FaceSetup, quick: bool, out: Path, resume: bool, log):
+    settings = settings_from_scene(setup.scene, **(QUICK_SETTINGS if quick else {}))
+    optimizer = Optimizer(setup.problem, settings, setup.control_candidates, log=log,
+                          checkpoint=out / "checkpoint.npz", resume=resume)
+    return optimizer.run()
+
+
+# %% [markdown]
+# ## The report and the health check
+#
+# `write_outputs` writes `summary.json` (the Table 1 row and the health report),
+# `error_vs_time.csv/.png`, an error map per target (target, simulated, error in cm, as the
+# paper's Figure 1), `result.npz` (what playback needs: `demos/sphere.py --result`,
+# `fenics-face play`) and `result.xdmf` for ParaView. The health report says whether the
+# fitted state is a plausible piece of flesh: the smallest tet volume ratio, inverted and
+# crushed tets, the largest stretch and control force, the materials.
+
+
+# %%
+def report(setup: FaceSetup, result, out: Path) -> None:
+    summary = write_outputs(out, setup, result)
+    print()
+    print(table1(summary))
+    print(health.format_health(health.from_summary(summary)))    # min J, crushed tets, forces, materials
+    print("paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")
+    print(f"results written to {out.resolve()}")
+
+
+# %% [markdown]
+# ## Running the steps
+
+# %%
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description="Smile and Frown on a real face: the paper's optimization, "
+                                                 "end to end.")
     parser.add_argument("--scene", default=str(REPO / "meshes" / "ict_mouth.toml"), help="scene TOML")
     parser.add_argument("--out", default="results", help="output folder (default: results/)")
     parser.add_argument("--quick", action="store_true", help="coarse mesh, few iterations (< 1 min)")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run from OUT/checkpoint.npz")
     args = parser.parse_args(argv)
-
-    from fenics_face.errors import FenicsFaceError
-    from fenics_face.io.health import format_health, from_summary
-    from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
-    from fenics_face.presets import QUICK_SETTINGS, quick_mesh
-    from fenics_face.io.report import table1
-    from fenics_face.scene.scene_file import load_scene
-
     t0 = time.perf_counter()
 
     def log(line: str) -> None:        # progress lines, stamped with the elapsed wall time
         print(f"[{time.perf_counter() - t0:6.1f} s] {line}", flush=True)
 
+    out = Path(args.out)
     try:
-        # 1. the scene: skin, targets, flesh and material settings
-        scene = load_scene(args.scene)
-        print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
-
-        # 2. flesh mesh, FE model and embedded skin. Quick mode uses 8 mm tets, which
-        #    follow the curved skin less closely: skin vertices may then lie up to 4 mm
-        #    outside the tets (their barycentric weights are extrapolated).
-        setup = setup_face(scene, **(quick_mesh(scene) if args.quick else {}), log=log)
-
-        # 3 + 4. control nodes, then alternating force / material optimization
-        #    (a checkpoint after each outer iteration: --resume continues an interrupted run)
-        settings = settings_from_scene(scene, **(QUICK_SETTINGS if args.quick else {}))
-        out = Path(args.out)
-        result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume, log=log)
-
-        # 5. reports
-        summary = write_outputs(out, setup, result)
+        scene = read_scene(args.scene, args.quick)
+        setup = build_face(scene, log)
+        solve_once(setup, log)
+        result = optimize(setup, args.quick, out, args.resume, log)
+        report(setup, result, out)
     except FenicsFaceError as exc:
         print(f"smile.py: error: {exc}", file=sys.stderr)
         return 2
@@ -88,11 +218,6 @@ def main(argv=None) -> int:
         print(f"\nsmile.py: interrupted; run again with --resume to continue from {args.out}/checkpoint.npz",
               file=sys.stderr)
         return 130
-    print()
-    print(table1(summary))
-    print(format_health(from_summary(summary)))    # min J, crushed tets, forces, materials: is it flesh?
-    print("paper (Table 1): Smile 130 CN 0.34/0.06 cm, Frown 53 CN 0.26/0.03 cm, about 1.5 h")
-    print(f"results written to {Path(args.out).resolve()}")
     return 0
 
 

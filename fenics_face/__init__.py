@@ -27,17 +27,18 @@ The paper's pipeline on a scene (``demos/smile.py`` walks through its steps)::
     write_outputs("results", setup, result)
 """
 from .errors import FenicsFaceError, InputError, SolverError
+from .fem.compat import box_tet_mesh
 from .fem.model import FleshModel, Material
 from .fem.skin_sampling import build_sampling_operator
 from .optimize.forward_maps import FaceProblem
 from .optimize.observations import SkinObservation
 from .optimize.optimizer import OptimizationSettings, Optimizer
-from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
+from .pipeline import FaceSetup, optimize_face, settings_from_scene, setup_face, write_outputs
 from .playback.play_scene import play_scene
 from .scene.scene_file import build_scene_mesh, load_scene
 from .solvers.quasi_static import QuasiStaticSolver
 
-__all__ = ["FenicsFaceError", "InputError", "SolverError", "FleshModel", "Material", "build_sampling_operator",
-           "FaceProblem", "SkinObservation", "OptimizationSettings", "Optimizer", "optimize_face",
-           "settings_from_scene", "setup_face", "write_outputs", "play_scene", "build_scene_mesh", "load_scene",
-           "QuasiStaticSolver"]
+__all__ = ["FenicsFaceError", "InputError", "SolverError", "box_tet_mesh", "FleshModel", "Material",
+           "build_sampling_operator", "FaceProblem", "SkinObservation", "OptimizationSettings", "Optimizer",
+           "FaceSetup", "optimize_face", "settings_from_scene", "setup_face", "write_outputs", "play_scene",
+           "build_scene_mesh", "load_scene", "QuasiStaticSolver"]

@@ -220,7 +220,7 @@ def _tip_mean(model, points, tip, u_dofs) -> float:
     X = points[tip]
     midpoints = 0.5 * (X + np.roll(X, -1, axis=1))                        # (T, 3 edges, 3)
     sampler = build_sampling_operator(model, midpoints.reshape(-1, 3))
-    sampled = sampler.gather(sampler.positions(u_dofs))
+    sampled = sampler.positions(u_dofs)
     uz = (sampled - midpoints.reshape(-1, 3))[:, 2].reshape(-1, 3).mean(axis=1)
     areas = 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)
     return float((areas * uz).sum() / areas.sum())

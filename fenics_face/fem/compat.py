@@ -164,6 +164,11 @@ def owned_range(V) -> tuple[int, int]:
     return int(im.local_range[0]), int(im.size_local)
 
 
+def local_to_global_blocks(V, blocks: np.ndarray) -> np.ndarray:
+    """The global indices of local (owned or ghost) blocks of V."""
+    return np.asarray(V.dofmap.index_map.local_to_global(np.asarray(blocks, dtype=np.int32)), dtype=np.int64)
+
+
 def block_coordinates(V) -> np.ndarray:
     """(num_local_blocks, 3) coordinates of the interpolation point of each block of V."""
     return np.asarray(V.tabulate_dof_coordinates(), dtype=np.float64)[:, :3]

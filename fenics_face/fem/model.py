@@ -244,6 +244,19 @@ class FleshModel:
             self.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
         return out
 
+    def sum_over_ranks(self, partial):
+        """The sum of every rank's ``partial`` (an array or a number), the same to the last bit
+        on every rank (collective; one rank: ``partial`` itself). A product of a matrix with
+        this rank's dof columns and a dof array is this rank's part of the whole product."""
+        if self.comm.size == 1:
+            return partial
+        if np.ndim(partial) == 0:
+            return self.comm.bcast(self.comm.reduce(partial, op=MPI.SUM, root=0), root=0)
+        out = np.ascontiguousarray(partial, dtype=np.float64).copy()
+        self.comm.Reduce(MPI.IN_PLACE if self.comm.rank == 0 else out, out, op=MPI.SUM, root=0)
+        self.comm.Bcast(out, root=0)
+        return out
+
     def with_ghosts(self, dofs: np.ndarray) -> np.ndarray:
         """A dof array extended by this rank's ghost values (owned, then ghost entries: the
         layout of ``u.x.array``; collective); on one rank, ``dofs`` itself."""

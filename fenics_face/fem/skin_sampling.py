@@ -13,10 +13,13 @@ just outside the (coarser) tet mesh uses its nearest tet with extrapolated refer
 coordinates; the largest such distance is reported, and beyond ``tolerance`` the build
 fails with an InputError.
 
-Distributed, each rank samples the skin vertices in the cells it owns (a vertex on a rank
-interface goes to the lowest rank, one outside the mesh to the rank with the nearest cell):
-its B has the rows of those vertices and columns over its local dofs (owned, then ghost),
-and ``gather`` puts per-vertex values of all ranks together in input order.
+Distributed, each skin vertex is located by the rank that owns a cell containing it (a
+vertex on a rank interface by the lowest rank, one outside the mesh by the rank with the
+nearest cell), and its weights go to the ranks that own the dofs they weigh: every rank's
+B has a row for every skin vertex and a column for each of its owned dofs (one rank: the
+whole B). So skin arrays are whole and the same on every rank, as the caller's arrays are:
+``positions`` sums the ranks' parts B u, and B^T w of a skin vector w is this rank's part
+of a dof array with no communication (the Jacobian products of fenics_face.optimize).
 """
 from __future__ import annotations
 
@@ -32,33 +35,18 @@ from ..errors import InputError
 
 @dataclass
 class SamplingOperator:
-    """B and how each skin vertex this rank samples was located (one rank: all of them)."""
+    """B of the skin vertices (module docstring) and what locating them found."""
 
-    matrix: scipy.sparse.csr_matrix  # B, (3 n x local dofs); one rank: (3 n_skin x num_dofs)
-    rest_positions: np.ndarray      # (n, 3) skin vertices X_s, m
-    cells: np.ndarray               # (n,) local DOLFINx cell holding (or nearest to) each vertex
-    weights: np.ndarray             # (n, 4) barycentric coordinates in that cell (extrapolated outside)
-    outside_distance: np.ndarray    # (n,) m, 0 for vertices inside the mesh
-    indices: np.ndarray             # (n,) index of each vertex in the skin array given to the build
-    num_points: int                 # skin vertices over all ranks
-    max_outside_distance: float     # m, over all ranks
+    matrix: scipy.sparse.csr_matrix  # B, (3 n_skin x num_dofs): this rank's dof columns (one rank: all)
+    rest_positions: np.ndarray      # (n_skin, 3) skin vertices X_s, m
+    weights: np.ndarray             # (n_skin, 4) barycentric coordinates in the tet holding (or nearest to) each vertex
+    outside_distance: np.ndarray    # (n_skin,) m, 0 for vertices inside the tets
+    max_outside_distance: float     # m, the largest of them
     model: object
 
     def positions(self, u_dofs: np.ndarray) -> np.ndarray:
-        """Deformed positions (n, 3), m, of this rank's skin vertices."""
-        return self.rest_positions + (self.matrix @ self.model.with_ghosts(u_dofs)).reshape(-1, 3)
-
-    def gather(self, values: np.ndarray) -> np.ndarray:
-        """Per-vertex values (n, ...) of every rank -> (num_points, ...) in input order, on
-        every rank (collective)."""
-        values = np.asarray(values)
-        comm = self.model.comm
-        if comm.size == 1:
-            return values
-        out = np.zeros((self.num_points,) + values.shape[1:], dtype=values.dtype)
-        for index, part in comm.allgather((self.indices, values)):
-            out[index] = part
-        return out
+        """Deformed positions (n_skin, 3), m, on every rank (collective)."""
+        return self.rest_positions + self.model.sum_over_ranks(self.matrix @ u_dofs).reshape(-1, 3)
 
 
 def _barycentric(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -169,13 +157,23 @@ def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: floa
         # the reference coordinates of a point in an affine tet are its barycentric
         # coordinates of vertices 1..3 (DOLFINx maps reference vertex i to geometry node i)
         basis = compat.basis_values(model.V, bary[:, 1:])
-    rows = (3 * np.arange(m)[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
+    rows = (3 * mine[:, None, None] + np.arange(3)[None, None, :]).repeat(k, axis=1)
     cols = 3 * blocks[:, :, None] + np.arange(3)[None, None, :]
     vals = np.broadcast_to(basis[:, :, None], (m, k, 3))
-    B = scipy.sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())),
-                                shape=(3 * m, 3 * compat.num_local_blocks(model.V)))
-    return SamplingOperator(B, pts[mine].copy(), cells, bary, distance[mine], mine, n,
-                            float(distance.max(initial=0.0)), model)
+    rows, cols, vals = rows.ravel(), cols.ravel(), vals.ravel()
+    if comm.size > 1:
+        # each weight to the rank that owns its dof, as a column of that rank's owned dofs
+        first, owned = compat.owned_range(model.V)
+        cols = 3 * compat.local_to_global_blocks(model.V, cols // 3) + cols % 3
+        parts = comm.allgather((rows, cols, vals))
+        rows, cols, vals = (np.concatenate(a) for a in zip(*parts))
+        here = (cols >= 3 * first) & (cols < 3 * (first + owned))
+        rows, cols, vals = rows[here], cols[here] - 3 * first, vals[here]
+        whole = np.zeros((n, 4))
+        whole[mine] = bary
+        bary = model.sum_over_ranks(whole)
+    B = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n, model.num_dofs))
+    return SamplingOperator(B, pts.copy(), bary, distance, float(distance.max(initial=0.0)), model)
 
 
 def _lowest_rank(comm, found: np.ndarray) -> np.ndarray:

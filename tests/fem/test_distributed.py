@@ -96,9 +96,11 @@ def _rel(a, b) -> float:
 
 def test_the_mesh_is_split_when_run_on_several_ranks(pair):
     _, (model, _, _, sampler), _ = pair
-    counts = COMM.allgather((model.num_owned_blocks, compat.num_owned_cells(model.mesh), len(sampler.indices)))
+    counts = COMM.allgather((model.num_owned_blocks, compat.num_owned_cells(model.mesh), sampler.matrix.nnz))
     assert all(n > 0 and c > 0 and s > 0 for n, c, s in counts), counts
-    assert sum(s for _, _, s in counts) == sampler.num_points
+    # each skin vertex's weights, spread over the ranks' dof columns, sum to one
+    sums = model.sum_over_ranks(np.asarray(sampler.matrix[0::3].sum(axis=1)).ravel())
+    np.testing.assert_allclose(sums, 1.0, rtol=0, atol=1e-12)
 
 
 def test_forward_solve_agrees(pair):
@@ -119,9 +121,12 @@ def test_skin_sampling_agrees(pair):
     X = prob["skin"]
     assert s_d.max_outside_distance == pytest.approx(s_s.max_outside_distance, rel=1e-12)
     assert s_s.max_outside_distance > 1e-4                          # some points extrapolated
-    positions = s_d.gather(s_d.positions(res_d.u))
+    positions = s_d.positions(res_d.u)
     assert _rel(positions - X, s_s.positions(res_s.u) - X) <= TOLERANCE
-    np.testing.assert_array_equal(s_d.gather(s_d.rest_positions), X)
+    np.testing.assert_array_equal(s_d.rest_positions, X)
+    # B^T of a skin vector: this rank's part of the dof array, without communication
+    w = np.sin(100.0 * np.arange(3 * len(X)))
+    assert _rel(s_d.matrix.T @ w, _serial_dofs(s_d.model, s_s.model, s_s.matrix.T @ w)) <= TOLERANCE
 
 
 @pytest.mark.parametrize("which", [0, 1], ids=["mu", "lambda"])

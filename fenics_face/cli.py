@@ -161,28 +161,37 @@ def cmd_mesh(args) -> int:
 
 
 def cmd_optimize(args) -> int:
-    """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports."""
+    """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports;
+    under mpirun on the model distributed over the ranks (rank 0 prints and writes)."""
     from .io.health import format_health, from_summary
     from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
     from .io.report import table1
     from .scene.scene_file import load_scene
 
+    say = _rank_zero_print()
     out = Path(args.out)
     _check_out_dir(out)
     scene = load_scene(args.scene)
-    print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
+    say(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
     overrides = dict(presets.QUICK_SETTINGS) if args.quick else {}
     if args.outer_iterations is not None:
         overrides["outer_iterations"] = args.outer_iterations
     settings = settings_from_scene(scene, **overrides)     # checked before the (slow) meshing
-    setup = setup_face(scene, **_mesh_overrides(args, scene))
-    result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume)
+    setup = setup_face(scene, **_mesh_overrides(args, scene), log=say)
+    result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume, log=say)
     summary = write_outputs(out, setup, result)
-    print()
-    print(table1(summary))
-    print(format_health(from_summary(summary)))
-    print(f"results written to {out}")
+    say()
+    say(table1(summary))
+    say(format_health(from_summary(summary)))
+    say(f"results written to {out}")
     return 0
+
+
+def _rank_zero_print():
+    """``print`` on rank 0, nothing on the other ranks of mpirun."""
+    from mpi4py import MPI
+
+    return print if MPI.COMM_WORLD.rank == 0 else (lambda *args, **kwargs: None)
 
 
 def cmd_check(args) -> int:
@@ -346,7 +355,7 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except (FenicsFaceError, ValueError) as exc:  # ValueError: settings a constructor rejects
         message = " ".join(str(exc).split())      # one line, whatever the message holds
-        print(f"fenics-face: error: {message}", file=sys.stderr)
+        _rank_zero_print()(f"fenics-face: error: {message}", file=sys.stderr)   # every rank raises it
         return 2
     except KeyboardInterrupt:
         hint = " (`fenics-face optimize ... --resume` continues from the last checkpoint)" \

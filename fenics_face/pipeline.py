@@ -1,7 +1,8 @@
 """The steps from a scene file to optimized, reported results, as small functions.
 
-``demos/smile.py`` calls them one by one (as a tutorial) and ``fenics-face optimize`` calls
-them in the same order, so both run the same code.
+``fenics-face optimize`` calls them in order; ``demos/smile.py`` spells out setup_face's
+pieces (as a tutorial) and calls the rest, so both run the same code. On one process or
+under mpirun (the model distributed, docs/mpi.md).
 """
 from __future__ import annotations
 
@@ -47,36 +48,54 @@ def settings_from_scene(scene: Scene, **overrides) -> OptimizationSettings:
 
 
 def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: float | None = None,
-               log=print) -> FaceSetup:
+               log=print, comm=None) -> FaceSetup:
     """Mesh the flesh, build the FE model at the initial material, locate the skin.
 
     ``mesh_size`` (m) and ``skin_tolerance`` (m) override the scene's: a coarser mesh
-    follows the curved skin less closely, so it needs a larger tolerance.
+    follows the curved skin less closely, so it needs a larger tolerance. ``comm`` (default
+    COMM_WORLD): the ranks of the model (collective): rank 0 meshes, the mesh goes to every
+    rank, and the model is distributed over them (docs/mpi.md).
     """
-    if MPI.COMM_WORLD.size > 1:
-        raise InputError("mpi", f"the optimizer and playback run on one process, not under mpirun "
-                                f"({MPI.COMM_WORLD.size} ranks); docs/mpi.md")
+    comm = MPI.COMM_WORLD if comm is None else comm
     if mesh_size is not None:
         scene = dataclasses.replace(scene, mesh_size=mesh_size)
     if skin_tolerance is not None:
         scene = dataclasses.replace(scene, skin_tolerance=skin_tolerance)
     t0 = time.perf_counter()
-    scene_mesh = build_scene_mesh(scene)
+    scene_mesh = _on_rank_zero(comm, lambda: build_scene_mesh(scene))
     mesh = scene_mesh.mesh
     origin = f"stored {scene_mesh.stored.name}" if scene_mesh.stored is not None else "meshed now"
     log(f"flesh mesh ({origin}): {len(mesh.points)} nodes, {len(mesh.tets)} tets "
         f"({scene_mesh.counts['optimized_tets']} optimized), {time.perf_counter() - t0:.1f} s")
     material = Material.uniform(len(mesh.tets), scene.youngs_modulus, scene.poisson_ratio)
-    model = FleshModel(mesh.points, mesh.tets, material, degree=scene.degree)
+    model = FleshModel(mesh.points, mesh.tets, material, degree=scene.degree, comm=comm)
     solver = QuasiStaticSolver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
     problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized)
-    log(f"model ready: P{model.degree}, {model.num_dofs} dofs, skin sampled at {observation.num_vertices} vertices "
-        f"(largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
+    ranks = f" on {model.comm.size} ranks" if model.comm.size > 1 else ""
+    log(f"model ready: P{model.degree}, {model.num_dofs} dofs{ranks}, skin sampled at {observation.num_vertices} "
+        f"vertices (largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
         f"{time.perf_counter() - t0:.1f} s")
     return FaceSetup(scene, scene_mesh, model, solver, observation, problem)
+
+
+def _on_rank_zero(comm, make):
+    """``make()`` on rank 0 and its result on every rank of ``comm``; an InputError it
+    raises is raised on every rank (one rank: ``make()``)."""
+    if comm.size == 1:
+        return make()
+    result = error = None
+    if comm.rank == 0:
+        try:
+            result = make()
+        except InputError as exc:
+            error = (exc.source, exc.problem)
+    result, error = comm.bcast((result, error), root=0)
+    if error is not None:
+        raise InputError(*error)
+    return result
 
 
 def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print,
@@ -92,25 +111,29 @@ def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print
 
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
     """summary.json (Table 1 row and health report), error_vs_time.csv/png, error maps,
-    result.npz and result.xdmf under ``out``."""
+    result.npz and result.xdmf under ``out`` (collective: rank 0 writes all but the XDMF
+    files, which the ranks write together)."""
     from .io import health, report, result_files
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     scene, model = setup.scene, setup.model
+    first = model.comm.rank == 0
     mu_start = setup.problem.initial_material.mu
-    state = {name: (np.asarray(o.u).reshape(-1, 3)[model.node_to_block], o.forces, scene.targets[name],
-                    o.skin_positions) for name, o in result.targets.items()}
+    state = {name: (model.to_nodal(o.u), o.forces, scene.targets[name], o.skin_positions)
+             for name, o in result.targets.items()}
     checked = health.health_report(model.points, model.tets, scene.skin_vertices, scene.skin_triangles, state,
                                    result.material.mu, result.material.lam, mu_start)
-    report.write_progress(out, result.progress)
-    for name, o in result.targets.items():
-        report.write_error_map(out / f"error_map_{name}.png", name, scene.skin_vertices, scene.skin_triangles,
-                               scene.targets[name], o.skin_positions, o.errors_cm)
+    if first:
+        out.mkdir(parents=True, exist_ok=True)
+        report.write_progress(out, result.progress)
+        for name, o in result.targets.items():
+            report.write_error_map(out / f"error_map_{name}.png", name, scene.skin_vertices, scene.skin_triangles,
+                                   scene.targets[name], o.skin_positions, o.errors_cm)
     result_files.save_result(out / "result.npz", model, result, scene.name,
-                          mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance,
-                          skin=(scene.skin_vertices, scene.skin_triangles, scene.targets), mu_start=mu_start)
+                             mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance,
+                             skin=(scene.skin_vertices, scene.skin_triangles, scene.targets), mu_start=mu_start)
     result_files.write_result_xdmf(out, model, result)
     summary = report.summary_dict(setup.scene_mesh.counts, result, checked)
-    report.write_summary(out, summary)   # last: its presence means the folder is complete
+    if first:
+        report.write_summary(out, summary)   # last: its presence means the folder is complete
     return summary

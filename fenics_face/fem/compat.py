@@ -142,6 +142,14 @@ def entity_dofs(V, dim: int) -> list:
     return [list(d) for d in V.element.basix_element.entity_dofs[dim]]
 
 
+def reference_entity_vertices(V, dim: int) -> list:
+    """For each entity of dimension ``dim`` of V's reference cell, its vertices (basix's
+    topology: the order of each cell's geometry nodes)."""
+    import basix
+
+    return [list(e) for e in basix.topology(V.element.basix_element.cell_type)[dim]]
+
+
 def num_entity_dofs(V, dim: int) -> int:
     """Block dofs of V per entity of dimension ``dim``."""
     return int(V.dofmap.dof_layout.num_entity_dofs(dim))

@@ -257,6 +257,88 @@ class FleshModel:
         self.comm.Bcast(out, root=0)
         return out
 
+    def node_dof_positions(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dofs, positions): the dofs this rank owns of the given input nodes (as
+        ``node_dofs``) and where each sits in the node-major vector of all of them (3 j + c
+        for component c of ``nodes[j]``; one rank: 0, 1, ..., 3 len(nodes) - 1)."""
+        nodes = np.asarray(nodes, dtype=np.int64)
+        blocks = self.node_to_block[nodes]
+        here = np.flatnonzero((blocks >= 0) & (blocks < self.num_owned_blocks))
+        dofs = (3 * blocks[here][:, None] + np.arange(3)).reshape(-1)
+        return dofs, (3 * here[:, None] + np.arange(3)).reshape(-1)
+
+    def node_values(self, dofs: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """The entries of a dof array at the dofs of ``nodes``, node-major (3 len(nodes)), on
+        every rank (collective)."""
+        if self.comm.size == 1:
+            return np.asarray(dofs)[self.node_dofs(nodes)]
+        owned, positions = self.node_dof_positions(nodes)
+        out = np.zeros(3 * len(nodes))
+        out[positions] = np.asarray(dofs)[owned]
+        return self.sum_over_ranks(out)
+
+    def node_rows(self, A, nodes: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The rows at the dofs of ``nodes`` (node-major) of a sparse matrix with this rank's
+        dof rows, e.g. the tangent's (``tangent_scipy``), on every rank (collective)."""
+        dofs, positions = self.node_dof_positions(nodes)
+        rows = A[dofs].tocsr()
+        if self.comm.size == 1:
+            return rows
+        coo = rows.tocoo()
+        parts = self.comm.allgather((positions[coo.row], coo.col, coo.data))
+        r, c, v = (np.concatenate(a) for a in zip(*parts))
+        return scipy.sparse.csr_matrix((v, (r, c)), shape=(3 * len(nodes), A.shape[1]))
+
+    @functools.cached_property
+    def block_keys(self) -> np.ndarray:
+        """A key of each owned block that does not depend on how the mesh is split: n (N + 1)
+        + n for the block of input node n, a (N + 1) + b for the P2 block of the edge between
+        input nodes a < b."""
+        N = self.num_nodes
+        keys = np.full(compat.num_local_blocks(self.V), -1, dtype=np.int64)
+        here = np.flatnonzero(self.node_to_block >= 0)
+        keys[self.node_to_block[here]] = here * (N + 1) + here
+        if compat.num_entity_dofs(self.V, 1):
+            nodes, blocks = compat.cell_input_nodes(self.mesh), compat.cell_dofs(self.V)
+            for (i, j), dofs in zip(compat.reference_entity_vertices(self.V, 1), compat.entity_dofs(self.V, 1)):
+                a, b = np.minimum(nodes[:, i], nodes[:, j]), np.maximum(nodes[:, i], nodes[:, j])
+                keys[blocks[:, dofs[0]]] = a * (N + 1) + b
+        return keys[: self.num_owned_blocks]
+
+    @functools.cached_property
+    def _sorted_block_keys(self) -> np.ndarray:
+        """The block keys of all ranks, sorted (collective on first use)."""
+        if self.comm.size == 1:
+            return np.sort(self.block_keys)
+        return np.sort(np.concatenate(self.comm.allgather(self.block_keys)))
+
+    def gather_dofs(self, dofs: np.ndarray) -> np.ndarray:
+        """The dof arrays of all ranks as one whole field, its blocks in the order of their
+        ``block_keys``: the same array on any number of ranks (collective)."""
+        values = np.asarray(dofs).reshape(-1, 3)
+        keys = self.block_keys
+        if self.comm.size > 1:
+            parts = self.comm.allgather((keys, values))
+            keys, values = (np.concatenate(a) for a in zip(*parts))
+        return values[np.argsort(keys)].reshape(-1)
+
+    def dofs_of(self, gathered: np.ndarray) -> np.ndarray:
+        """This rank's dof array of a ``gather_dofs`` array (made on any number of ranks)."""
+        positions = np.searchsorted(self._sorted_block_keys, self.block_keys)
+        return np.asarray(gathered).reshape(-1, 3)[positions].reshape(-1)
+
+    def own_columns(self, A):
+        """The columns of a matrix with one column per global dof (``node_rows`` of the
+        tangent, say) that belong to this rank's dof array (one rank: A itself)."""
+        return A if self.comm.size == 1 else A[:, self.owned_columns]
+
+    @property
+    def owned_columns(self) -> slice:
+        """The global dof indices of this rank's dof array, a slice (they are contiguous):
+        ``A[:, model.owned_columns]`` of a matrix with a column per global dof."""
+        first, _ = compat.owned_range(self.V)
+        return slice(3 * first, 3 * first + self.num_dofs)
+
     def with_ghosts(self, dofs: np.ndarray) -> np.ndarray:
         """A dof array extended by this rank's ghost values (owned, then ghost entries: the
         layout of ``u.x.array``; collective); on one rank, ``dofs`` itself."""

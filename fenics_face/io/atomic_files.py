@@ -38,22 +38,33 @@ def atomic_path(path: str | Path):
 
 
 @contextlib.contextmanager
-def atomic_directory_files(folder: str | Path):
+def atomic_directory_files(folder: str | Path, comm=None):
     """Yields a temporary folder; on success every file in it is moved into ``folder``.
 
     For file groups that refer to each other by name (XDMF + HDF5): they are written
     with their final names in the temporary folder, then moved, the data files first.
+    ``comm``: the ranks that write the files together (DOLFINx's XDMFFile): they share one
+    temporary folder, and rank 0 makes it and moves the files (collective).
     """
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".partial.", dir=folder))
+    first = comm is None or comm.rank == 0
+    tmp = None
+    if first:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".partial.", dir=folder))
+    if comm is not None and comm.size > 1:
+        tmp = comm.bcast(tmp, root=0)
     try:
         yield tmp
-        files = sorted(tmp.iterdir(), key=lambda p: p.suffix in (".xdmf", ".json"))
-        for f in files:
-            os.replace(f, folder / f.name)
+        if comm is not None and comm.size > 1:
+            comm.Barrier()
+        if first:
+            files = sorted(tmp.iterdir(), key=lambda p: p.suffix in (".xdmf", ".json"))
+            for f in files:
+                os.replace(f, folder / f.name)
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if first:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def write_json(path: str | Path, data) -> None:

@@ -52,7 +52,7 @@ def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float 
     material the fit started from), so that ``fenics-face check`` can judge the result from
     its folder alone. The result's ``control`` (how the
     control sites act: ``control_mode``, ``control_load``, ``control_radius_m``) is kept too,
-    so that playback drives them the same way."""
+    so that playback drives them the same way. Collective: rank 0 writes the file."""
     arrays = {
         "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
         "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
@@ -72,10 +72,12 @@ def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float 
         arrays[f"target{i}_control_nodes"] = o.control_nodes
         arrays[f"target{i}_forces_n"] = o.forces
         arrays[f"target{i}_control_displacements_m"] = o.control_displacements
-        arrays[f"target{i}_vertex_displacements_m"] = np.asarray(o.u).reshape(-1, 3)[model.node_to_block]
+        arrays[f"target{i}_vertex_displacements_m"] = model.to_nodal(o.u)
         arrays[f"target{i}_skin_m"] = o.skin_positions
         if skin is not None:
             arrays[f"target{i}_sculpt_m"] = np.asarray(skin[2][o.name])
+    if model.comm.rank != 0:
+        return
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
@@ -129,21 +131,24 @@ def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray |
 
 
 def write_result_xdmf(folder: Path, model, result) -> None:
-    """result.xdmf/.h5: u per target (m), mu and lambda (Pa), control nodes (0/1 per target)."""
+    """result.xdmf/.h5: u per target (m), mu and lambda (Pa), control nodes (0/1 per target)
+    (collective)."""
     functions = []
     W1 = compat.scalar_p1_space(model.mesh)
     scalar_dof_of_node = compat.original_node_to_block(model.mesh, W1, model.num_nodes)
     for name, o in result.targets.items():
         u = compat.function(model.V, f"displacement_{name}_m" if model.degree == 1
                             else f"displacement_P{model.degree}_{name}_m")
-        compat.function_array(u)[:] = o.u
+        compat.function_array(u)[: model.num_dofs] = o.u
+        compat.scatter_forward(u)
         functions.append(u)
         c = compat.function(W1, f"control_nodes_{name}")
         flags = np.zeros(model.num_nodes)
         flags[o.control_nodes] = 1.0
-        compat.function_array(c)[scalar_dof_of_node] = flags
+        here = scalar_dof_of_node >= 0                  # the nodes of this rank's cells
+        compat.function_array(c)[scalar_dof_of_node[here]] = flags[here]
         functions.append(c)
     model.set_material(result.material)
     functions += [model.mu, model.lam]
-    with atomic_directory_files(folder) as tmp:
+    with atomic_directory_files(folder, model.comm) as tmp:
         write_xdmf_functions(tmp / "result.xdmf", model.mesh, functions)

@@ -2,9 +2,11 @@
 
 The optimizer writes one checkpoint after the control-node search and one after each
 outer iteration: everything the next outer iteration starts from (per target the control
-nodes, the scaled forces z, the forces in N and the last equilibrium u in m; the per-tet
-mu and lambda in Pa; the previous total cost, the progress log, the elapsed wall time and
-the material LM's damping, which the next material stage starts from).
+nodes, the scaled forces z, the forces in N and the last equilibrium u in m, as whole
+fields in an order of their own (``FleshModel.gather_dofs``), so that a run may be resumed
+on another number of ranks; the per-tet mu and lambda in Pa; the previous total cost, the
+progress log, the elapsed wall time and the material LM's damping, which the next material
+stage starts from).
 Resuming from it repeats exactly what the uninterrupted run would have done next.
 
 The file is written atomically (``checkpoint.npz``), and carries a fingerprint of the
@@ -25,7 +27,7 @@ from ..io.atomic_files import atomic_path
 from ..errors import InputError
 from ..io.result_files import mesh_fingerprint, same_mesh
 
-FORMAT = 1
+FORMAT = 2   # 2: fields in block-key order (1: DOLFINx's serial numbering)
 
 
 @dataclass

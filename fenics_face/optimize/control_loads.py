@@ -13,7 +13,8 @@ the flesh is P_c a, P_c a (dofs x 3) block of the load operator:
 Kernel loads converge, as the mesh is refined, to the continuum body force sum_k a_k phi_k:
 the fitted equilibrium does too. A point force has no continuum limit in 3-D (its
 displacement is singular at the node), which is why refinement concentrates its strain.
-Rows at constrained dofs are zero (a load there does nothing).
+Rows at constrained dofs are zero (a load there does nothing). On several ranks P has this
+rank's dof rows (point loads only).
 """
 from __future__ import annotations
 
@@ -35,6 +36,9 @@ class ControlLoads:
         radius_m = float(radius_m)
         if not (np.isfinite(radius_m) and radius_m >= 0.0):
             raise InputError("control_radius_m", f"must be a finite length >= 0 m, got {radius_m!r}")
+        if radius_m > 0.0 and model.comm.size > 1:
+            raise InputError("control_radius_m", "kernel control loads run on one process, not under mpirun; "
+                                                 "use point loads (control_load = \"point\")")
         self.model = model
         self.radius = radius_m
         self.free = np.ones(model.num_dofs)
@@ -93,8 +97,8 @@ class ControlLoads:
         sites = np.asarray(sites, dtype=np.int64)
         n, k = self.model.num_dofs, len(sites)
         if self.is_point:
-            dofs = self.model.node_dofs(sites)
-            P = scipy.sparse.csc_matrix((np.ones(3 * k), (dofs, np.arange(3 * k))), shape=(n, 3 * k))
+            dofs, columns = self.model.node_dof_positions(sites)
+            P = scipy.sparse.csc_matrix((np.ones(len(dofs)), (dofs, columns)), shape=(n, 3 * k))
         else:
             phi = scipy.sparse.kron(self.kernel_weights(sites), scipy.sparse.identity(3), format="csr")
             P = (self._kernel_setup() @ phi).tocsc()

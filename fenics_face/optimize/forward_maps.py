@@ -273,7 +273,7 @@ class FaceProblem:
         nodes = np.unique(np.asarray(nodes, dtype=np.int64))
         key = nodes.tobytes()
         if key not in self._held_solvers:
-            if np.any(~self.solver.free_mask[self.control_dofs(nodes)]):
+            if self.model.sum_over_ranks(float(np.any(~self.solver.free_mask[self.control_dofs(nodes)]))) > 0:
                 raise InputError("control nodes", "a control node is also fixed")
             # (P2: the edge nodes next to held control nodes stay free, as in playback)
             self._held_solvers[key] = QuasiStaticSolver(
@@ -311,7 +311,7 @@ class FaceProblem:
         control sites ``nodes`` (point forces or kernel loads: ``self.loads``), for LM
         (dense J). forces_of(z) is the load dof array (N)."""
         dofs = self.control_dofs(nodes)
-        if np.any(~self.solver.free_mask[dofs]):
+        if self.model.sum_over_ranks(float(np.any(~self.solver.free_mask[dofs]))) > 0:
             raise InputError("control nodes", "a control node is also fixed; forces there would do nothing")
         P = self.loads.operator(nodes)
         state = {}
@@ -339,7 +339,7 @@ class FaceProblem:
             target.u, target.result, target.forces = result.u, result, forces_of(z)
             X = result.factorization().solve_many(self.force_scale * P.toarray())
             state["X"], state["z"] = X, np.array(z, dtype=float)
-            return np.asarray(self.residual_jacobian(result.u) @ X)
+            return self.model.sum_over_ranks(np.asarray(self.residual_jacobian(result.u) @ X))
 
         return residual, jacobian, forces_of
 
@@ -348,14 +348,15 @@ class FaceProblem:
         """(residual, jacobian) of z = d / length_scale, the held displacements of ``nodes``,
         for LM (dense J). The residual is [scaled residual; sqrt(gamma_f) f(z) /
         force_scale] with f the reactions, so that half its squared norm is the paper's E_f."""
-        dofs = self.control_dofs(nodes)
+        dofs, positions = self.model.node_dof_positions(nodes)
         solver = self.held_solver(nodes)
         weight = float(np.sqrt(gamma_f))
+        size = self.residual_size + 3 * len(nodes)
         state = {}
 
         def held_of(z):
             d = np.zeros(self.model.num_dofs)
-            d[dofs] = self.length_scale * np.asarray(z, dtype=float)
+            d[dofs] = self.length_scale * np.asarray(z, dtype=float)[positions]
             return d
 
         def residual(z):
@@ -366,28 +367,30 @@ class FaceProblem:
             except SolverError:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
-                return np.full(self.residual_size + len(dofs), np.nan)   # LM rejects the step
+                return np.full(size, np.nan)   # LM rejects the step
             if "result" in state and self.rejects(target, result.u):
-                return np.full(self.residual_size + len(dofs), np.nan)
+                return np.full(size, np.nan)
             f = self.reaction_forces(result.u, dofs)
             state["result"] = result
             self._last_evaluation[target.name] = (result, f)
-            return np.concatenate([self.scaled_residual(target, result.u), weight * f[dofs] / self.force_scale])
+            return np.concatenate([self.scaled_residual(target, result.u),
+                                   weight * self.model.node_values(f, nodes) / self.force_scale])
 
         def jacobian(z):
             result = state["result"]
             target.u, target.result, target.forces = result.u, result, self._last_evaluation[target.name][1]
             self.model.set_displacement(result.u)
-            K = self.model.tangent_scipy()
-            K_c = K[dofs].toarray()                     # rows of the held dofs = columns (K symmetric)
+            # rows of the held dofs = columns (K symmetric), this rank's columns of them
+            K_c = self.model.own_columns(self.model.node_rows(self.model.tangent_scipy(), nodes).toarray())
             rhs = -K_c.T
             rhs[solver.constrained_dofs] = 0.0
             X = result.factorization().solve_many(rhs)  # du/dd: -K_ff^-1 K_fc on the free dofs
-            X[dofs, np.arange(len(dofs))] = 1.0
+            X[dofs, positions] = 1.0
             X *= self.length_scale
             state["X"], state["z"] = X, np.array(z, dtype=float)
-            return np.vstack([np.asarray(self.residual_jacobian(result.u) @ X),
-                              (weight / self.force_scale) * (K_c @ X)])
+            sum_over_ranks = self.model.sum_over_ranks
+            return np.vstack([sum_over_ranks(np.asarray(self.residual_jacobian(result.u) @ X)),
+                              (weight / self.force_scale) * sum_over_ranks(K_c @ X)])
 
         return residual, jacobian, held_of
 
@@ -422,8 +425,8 @@ class FaceProblem:
             r = self.scaled_residual(t, u)
             if not t.held:
                 return r
-            dofs = self.control_dofs(t.control_nodes)
-            return np.concatenate([r, (weight / self.force_scale) * self.reaction_forces(u, dofs)[dofs]])
+            reactions = self.reaction_forces(u, self.control_dofs(t.control_nodes))
+            return np.concatenate([r, (weight / self.force_scale) * self.model.node_values(reactions, t.control_nodes)])
 
         sizes = [self.residual_size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
 
@@ -477,10 +480,12 @@ class FaceProblem:
                 D = self.residual_jacobian(result.u)
                 held = None
                 if t.held:
-                    dofs = self.control_dofs(t.control_nodes)
-                    held = (self.model.tangent_scipy()[dofs].tocsr(), G[dofs], weight / self.force_scale)
-                blocks.append(_MaterialLinearization(result.factorization(), _zero_rows(G, solver.constrained_dofs),
-                                                     D, solver.constrained_dofs, held,
+                    dofs, positions = self.model.node_dof_positions(t.control_nodes)
+                    K_c = self.model.own_columns(self.model.node_rows(self.model.tangent_scipy(), t.control_nodes))
+                    held = (K_c, G[dofs], positions, weight / self.force_scale)
+                blocks.append(_MaterialLinearization(self.model, result.factorization(),
+                                                     _zero_rows(G, solver.constrained_dofs), D,
+                                                     solver.constrained_dofs, held,
                                                      loads[i] if with_forces else None, num_forces))
             state["blocks"], state["x"] = blocks, np.array(x, dtype=float)
             offsets = np.concatenate([[0], np.cumsum(sizes)])
@@ -502,10 +507,14 @@ class _MaterialLinearization:
     du/dp = -K^-1 G (G = dR/dp with the constrained rows zeroed, K the kept factorization),
     du/dz = K^-1 P (P: force_scale times the target's load columns, when its forces are
     unknowns too); the skin part is D du; a held target adds its reactions' derivative
-    df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs)."""
+    df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs).
 
-    def __init__(self, fact, G, D, constrained, held, load=None, num_forces=0):
-        self.fact, self.G, self.D, self.constrained, self.held = fact, G, D, constrained, held
+    On several ranks G, P, du are this rank's dof rows, D, K_c this rank's dof columns of
+    every row, G_c the rows of the control dofs this rank owns (at ``positions`` of the
+    reactions): each product is this rank's part, summed over the ranks."""
+
+    def __init__(self, model, fact, G, D, constrained, held, load=None, num_forces=0):
+        self.model, self.fact, self.G, self.D, self.constrained, self.held = model, fact, G, D, constrained, held
         self.load, self.num_forces = load, num_forces       # (first, count, P) of this target's z
 
     def _rhs(self, v: np.ndarray) -> np.ndarray:
@@ -523,18 +532,20 @@ class _MaterialLinearization:
         du = self.response(v)
         skin = self.D @ du
         if self.held is None:
-            return skin
-        K_c, G_c, w = self.held
-        return np.concatenate([skin, w * (G_c @ v[self.num_forces:] + K_c @ du)])
+            return self.model.sum_over_ranks(skin)
+        K_c, G_c, positions, w = self.held
+        reactions = K_c @ du
+        reactions[positions] += G_c @ v[self.num_forces:]
+        return self.model.sum_over_ranks(np.concatenate([skin, w * reactions]))
 
     def rmatvec(self, w: np.ndarray) -> np.ndarray:
         m = self.D.shape[0]
         rhs = self.D.T @ w[:m]
         out = np.zeros(self.num_forces + self.G.shape[1])
         if self.held is not None:
-            K_c, G_c, weight = self.held
+            K_c, G_c, positions, weight = self.held
             a = weight * w[m:]
-            out[self.num_forces:] += G_c.T @ a
+            out[self.num_forces:] += G_c.T @ a[positions]
             back = K_c.T @ a
             back[self.constrained] = 0.0
             rhs = rhs + back
@@ -543,7 +554,7 @@ class _MaterialLinearization:
         if self.load is not None:
             first, count, P = self.load
             out[first:first + count] += P.T @ adjoint
-        return out
+        return self.model.sum_over_ranks(out)
 
 
 def _zero_rows(A: scipy.sparse.csr_matrix, rows: np.ndarray) -> scipy.sparse.csr_matrix:

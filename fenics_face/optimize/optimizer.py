@@ -282,7 +282,7 @@ class Optimizer:
         P = self._candidate_loads()
 
         def adjoint(w):
-            return F0 * (P.T @ rest_factorization.solve(D0.T @ w))
+            return F0 * p.model.sum_over_ranks(P.T @ rest_factorization.solve(D0.T @ w))
 
         return D0, b, adjoint
 
@@ -346,7 +346,7 @@ class Optimizer:
             score = np.sum(adjoint(r).reshape(-1, 3) ** 2, axis=1) / denominator
             score[chosen] = -1.0
             new = np.argsort(-score)[: min(s.search_batch, budget - len(chosen))]
-            A_new = D0 @ rest_factorization.solve_many(self._load_columns(new))
+            A_new = p.model.sum_over_ranks(D0 @ rest_factorization.solve_many(self._load_columns(new)))
             cross = A.T @ A_new
             gram = np.block([[gram, cross], [cross.T, A_new.T @ A_new]])
             A = np.hstack([A, A_new])
@@ -381,7 +381,7 @@ class Optimizer:
             rng = np.random.default_rng(20261216)
             W = rng.standard_normal((D0.shape[0], self.NORM_PROBES))
             Y = rest_factorization.solve_many(np.asarray(D0.T @ W))
-            R = self.p.force_scale * (self._candidate_loads().T @ Y)        # (3 candidates, probes)
+            R = self.p.force_scale * self.p.model.sum_over_ranks(self._candidate_loads().T @ Y)  # (3 candidates, probes)
             out = np.sqrt(np.sum(R.reshape(-1, 3, self.NORM_PROBES) ** 2, axis=(1, 2)) / self.NORM_PROBES)
             self._norms = np.maximum(out, 1e-300)
         return self._norms
@@ -395,7 +395,7 @@ class Optimizer:
         P = self._candidate_loads()
 
         def matvec(z):
-            return D0 @ rest_factorization.solve(P @ (F0 * z))
+            return p.model.sum_over_ranks(D0 @ rest_factorization.solve(P @ (F0 * z)))
 
         op = JacobianOperator((len(b), P.shape[1]), matvec, adjoint)
         g = adjoint(b).reshape(-1, 3)
@@ -527,7 +527,7 @@ class Optimizer:
         """The control sites' forces / force_scale: the unknowns z (force mode) or the held
         nodes' reactions (displacement mode), which gamma_f ||f||^2 penalizes."""
         if target.held:
-            return forces[self.p.control_dofs(target.control_nodes)] / self.p.force_scale
+            return self.p.model.node_values(forces, target.control_nodes) / self.p.force_scale
         return np.asarray(z, dtype=float)
 
     def total_cost_of(self, kept: tuple, gamma_f: float) -> float:
@@ -557,10 +557,14 @@ class Optimizer:
     def _save(self, outer_done: int, z_of: dict, previous: float, status: str = "", finished: bool = False):
         if self.checkpoint is None:
             return
-        m = self.p.model.material
-        targets = {t.name: {"control_nodes": t.control_nodes, "z": z_of[t.name], "forces": t.forces,
-                        "u": np.zeros(0) if t.u is None else t.u}
+        model = self.p.model
+        m = model.material
+        targets = {t.name: {"control_nodes": t.control_nodes, "z": z_of[t.name],
+                            "forces": model.gather_dofs(t.forces),
+                            "u": np.zeros(0) if t.u is None else model.gather_dofs(t.u)}
                    for t in self.p.targets.values()}
+        if model.comm.rank != 0:      # the arrays are whole on every rank: rank 0 writes them
+            return
         checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
             outer_done, finished, status, previous, time.perf_counter() - self._t0, m.mu, m.lam, targets,
             self.progress, math.nan if self._material_damping is None else self._material_damping),
@@ -575,8 +579,8 @@ class Optimizer:
         for t in p.targets.values():
             saved = cp.targets[t.name]
             t.control_nodes = saved["control_nodes"].astype(np.int64)
-            t.forces, z_of[t.name] = saved["forces"].copy(), saved["z"].copy()
-            t.u = saved["u"].copy() if saved["u"].size else None
+            t.forces, z_of[t.name] = p.model.dofs_of(saved["forces"]), saved["z"].copy()
+            t.u = p.model.dofs_of(saved["u"]) if saved["u"].size else None
             t.held = self.s.control_mode == "displacement"
         self.progress = list(cp.progress)
         self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
@@ -628,7 +632,7 @@ class Optimizer:
             if self.s.control_mode == "displacement":
                 # hold the control nodes where the fitted forces put them
                 t.held = True
-                z_of[t.name] = t.u[p.control_dofs(t.control_nodes)] / p.length_scale
+                z_of[t.name] = p.model.node_values(t.u, t.control_nodes) / p.length_scale
             self._record("control_search", t, u_linear, float("nan"))
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
@@ -690,17 +694,18 @@ class Optimizer:
             if t.u is None:    # resumed after the search only: no equilibrium yet
                 if t.held:
                     held = np.zeros(p.model.num_dofs)
-                    held[p.control_dofs(t.control_nodes)] = p.length_scale * z_of[t.name]
+                    dofs, positions = p.model.node_dof_positions(t.control_nodes)
+                    held[dofs] = p.length_scale * z_of[t.name][positions]
                     t.u = p.solve_target(t, None, robust=True, held=held).u
                     t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))
                 else:
                     t.u = p.solve_target(t, t.forces, robust=True).u
-            dofs = p.control_dofs(t.control_nodes)
             pos = p.skin_positions(t.u)
             site_forces = p.force_scale * self._scaled_site_forces(t, t.forces, z_of[t.name])
             outcomes[t.name] = TargetOutcome(
                 t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
-                t.u[dofs].reshape(-1, 3).copy(), t.u.copy(), pos, vertex_errors_cm(pos, t.positions))
+                p.model.node_values(t.u, t.control_nodes).reshape(-1, 3).copy(), t.u.copy(), pos,
+                vertex_errors_cm(pos, t.positions))
         control = {"control_mode": s.control_mode, "control_load": s.control_load,
                    "control_radius_m": float(p.loads.radius)}
         return OptimizationResult(outcomes, p.model.material, self.progress,

@@ -52,6 +52,9 @@ class TetBarrier:
                                             f"{stretch_limit!r}")
         if not (_number(weight) and weight > 0.0):
             raise InputError("tet barrier", f"weight must be a positive number, got {weight!r}")
+        if model.comm.size > 1:
+            raise InputError("tet barrier", "the tet barriers run on one process, not under mpirun "
+                                            "(barrier_weight = 0 turns them off)")
         self.model = model
         self.weight = float(weight)
         self.j_active, self.j_floor = float(j_active), float(j_floor)

@@ -258,6 +258,13 @@ class PlaybackResult:
                 "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
 
 
+def require_one_process(comm) -> None:
+    """Playback runs on one process: under mpirun an InputError that says so."""
+    if comm.size > 1:
+        raise InputError("mpi", f"playback runs on one process, not under mpirun ({comm.size} ranks); "
+                                f"optimize under mpirun, then play the result on one process (docs/mpi.md)")
+
+
 def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
          mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,
@@ -273,6 +280,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     release_control_in_contact: free the control nodes under the sphere (module docstring).
     """
     t_start = time.perf_counter()
+    require_one_process(model.comm)
     if mode not in MODES:
         raise InputError("playback mode", f"{mode!r}; use one of {MODES}")
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):

@@ -30,7 +30,9 @@ blocked order (3 * block + component), the local part of DOLFINx's PETSc vectors
 values follow from their owners (``set_displacement``, ``with_ghosts``). On one rank owned
 is all, and a dof array holds the whole mesh. Arrays in the caller's numbering -- points,
 tets, per-tet material, (N, 3) nodal vectors, node ids -- are the whole mesh's and the same
-on every rank; the methods that return them (``to_nodal``) are collective.
+on every rank; the methods that return them (``to_nodal``, ``node_values``, ``node_rows``,
+``gather_dofs``) are collective. A product of a matrix with this rank's dof columns and a
+dof array is this rank's part of the whole product: ``sum_over_ranks`` adds the parts.
 """
 from __future__ import annotations
 

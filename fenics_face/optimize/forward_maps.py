@@ -34,6 +34,10 @@ The optimizer works in scaled, dimensionless variables: residuals are divided by
 squared error in units of length_scale^2), forces by ``force_scale`` (N), held
 displacements by ``length_scale`` (m); the material unknowns p are those of
 ``self.materials`` on the optimized tets.
+
+On several ranks (docs/mpi.md) u, forces, P and dR/dp have this rank's dof rows, D this
+rank's dof columns of every row; the residuals, Jacobians and products the optimizer sees
+are whole on every rank (each product summed over the ranks: ``FleshModel.sum_over_ranks``).
 """
 from __future__ import annotations
 

@@ -47,9 +47,9 @@ if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, skfem, 
 fi
 .venv/bin/python -c "import dolfinx; assert dolfinx.__version__.startswith('0.5'), dolfinx.__version__"
 
-# The model and solver tests and the optimizer's distributed maps, written for any number of
-# ranks (DOLFINx's CI runs its tests the same way).
-MPI_TESTS="tests/fem tests/solvers tests/optimize/test_distributed_maps.py"
+# The model and solver tests, the optimizer's distributed maps and the distributed playback,
+# written for any number of ranks (DOLFINx's CI runs its tests the same way).
+MPI_TESTS="tests/fem tests/solvers tests/optimize/test_distributed_maps.py tests/playback/test_distributed_playback.py"
 
 mpi_tests() {
   local mpirun opts

@@ -213,6 +213,7 @@ def cmd_play(args) -> int:
     from .playback.play_scene import prepare_playback
     from .scene.scene_file import load_scene
 
+    say = _rank_zero_print()
     out = Path(args.out)
     _check_out_dir(out)
     scene = load_scene(args.scene)
@@ -220,12 +221,13 @@ def cmd_play(args) -> int:
     plan = prepare_playback(scene, args.result, weights=args.weights, fps=args.fps, mode=args.mode,
                             frames=args.frames, quick=args.quick, mesh_kw=_mesh_overrides(args, scene),
                             use_collider=not args.no_collider)
-    print(plan.describe())
-    setup = plan.build()         # the mesh, checked against the result's, before anything is written
+    say(plan.describe())
+    setup = plan.build(log=say)         # the mesh, checked against the result's, before anything is written
 
     from tqdm import tqdm
 
-    bar = tqdm(total=plan.num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(total=plan.num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True,
+               disable=say is not print)
 
     def progress(k, n, row):
         post = {"substeps": row.get("substeps")}
@@ -235,12 +237,12 @@ def cmd_play(args) -> int:
         bar.update(1)
 
     try:
-        res = plan.run(out, progress=progress, setup=setup)
+        res = plan.run(out, progress=progress, setup=setup, log=say)
     finally:
         bar.close()
-    print(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
+    say(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
           f"playback {res.wall_seconds:.1f} s")
-    print(f"wrote {out}/playback.xdmf (+ .h5), frames/frame_*.obj, playback.usda, playback_strip.png, "
+    say(f"wrote {out}/playback.xdmf (+ .h5), frames/frame_*.obj, playback.usda, playback_strip.png, "
           f"playback.json")
     return 0
 

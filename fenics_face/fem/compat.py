@@ -172,6 +172,11 @@ def owned_range(V) -> tuple[int, int]:
     return int(im.local_range[0]), int(im.size_local)
 
 
+def num_global_blocks(V) -> int:
+    """Blocks of V over all ranks."""
+    return int(V.dofmap.index_map.size_global)
+
+
 def local_to_global_blocks(V, blocks: np.ndarray) -> np.ndarray:
     """The global indices of local (owned or ghost) blocks of V."""
     return np.asarray(V.dofmap.index_map.local_to_global(np.asarray(blocks, dtype=np.int32)), dtype=np.int64)

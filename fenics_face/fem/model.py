@@ -291,6 +291,14 @@ class FleshModel:
         r, c, v = (np.concatenate(a) for a in zip(*parts))
         return scipy.sparse.csr_matrix((v, (r, c)), shape=(3 * len(nodes), A.shape[1]))
 
+    def global_dofs(self, dofs: np.ndarray) -> np.ndarray:
+        """The dof arrays of all ranks one after the other: the whole field in DOLFINx's global
+        numbering, for products with a matrix of this rank's rows and a column per global
+        dof (``tangent_scipy``, the mass matrix; collective; one rank: ``dofs`` itself)."""
+        if self.comm.size == 1:
+            return dofs
+        return np.concatenate(self.comm.allgather(np.asarray(dofs)))
+
     @functools.cached_property
     def block_keys(self) -> np.ndarray:
         """A key of each owned block that does not depend on how the mesh is split: n (N + 1)

@@ -38,7 +38,9 @@ class SamplingOperator:
     """B of the skin vertices (module docstring) and what locating them found."""
 
     matrix: scipy.sparse.csr_matrix  # B, (3 n_skin x num_dofs): this rank's dof columns (one rank: all)
+    global_matrix: scipy.sparse.csr_matrix  # B with a column per global dof (one rank: ``matrix``)
     rest_positions: np.ndarray      # (n_skin, 3) skin vertices X_s, m
+    tets: np.ndarray                # (n_skin,) the input tet holding (or nearest to) each vertex
     weights: np.ndarray             # (n_skin, 4) barycentric coordinates in the tet holding (or nearest to) each vertex
     outside_distance: np.ndarray    # (n_skin,) m, 0 for vertices inside the tets
     max_outside_distance: float     # m, the largest of them
@@ -161,19 +163,23 @@ def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: floa
     cols = 3 * blocks[:, :, None] + np.arange(3)[None, None, :]
     vals = np.broadcast_to(basis[:, :, None], (m, k, 3))
     rows, cols, vals = rows.ravel(), cols.ravel(), vals.ravel()
+    tets = model.cell_tets[cells]
+    B_global = None
     if comm.size > 1:
         # each weight to the rank that owns its dof, as a column of that rank's owned dofs
         first, owned = compat.owned_range(model.V)
         cols = 3 * compat.local_to_global_blocks(model.V, cols // 3) + cols % 3
         parts = comm.allgather((rows, cols, vals))
         rows, cols, vals = (np.concatenate(a) for a in zip(*parts))
+        B_global = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n, 3 * compat.num_global_blocks(model.V)))
         here = (cols >= 3 * first) & (cols < 3 * (first + owned))
         rows, cols, vals = rows[here], cols[here] - 3 * first, vals[here]
-        whole = np.zeros((n, 4))
-        whole[mine] = bary
-        bary = model.sum_over_ranks(whole)
+        whole, located = np.zeros((n, 4)), np.zeros(n)
+        whole[mine], located[mine] = bary, tets
+        bary, tets = model.sum_over_ranks(whole), model.sum_over_ranks(located).astype(np.int64)
     B = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n, model.num_dofs))
-    return SamplingOperator(B, pts.copy(), bary, distance, float(distance.max(initial=0.0)), model)
+    return SamplingOperator(B, B if B_global is None else B_global, pts.copy(), tets, bary, distance,
+                            float(distance.max(initial=0.0)), model)
 
 
 def _lowest_rank(comm, found: np.ndarray) -> np.ndarray:

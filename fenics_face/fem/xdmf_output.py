@@ -17,6 +17,6 @@ def write_xdmf_time_series(path, mesh, function, arrays, times) -> None:
     with compat.xdmf_file(mesh.comm, path) as xdmf:
         xdmf.write_mesh(mesh)
         for values, t in zip(arrays, times):
-            compat.function_array(function)[:] = values
+            compat.function_array(function)[: len(values)] = values     # dof arrays: the owned dofs
             compat.scatter_forward(function)
             xdmf.write_function(function, float(t))

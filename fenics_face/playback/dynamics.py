@@ -7,7 +7,9 @@ from earlier in the same step, once a full step has lowered the residual; a shif
 tangent when a direction is not a descent one; backtracking on the energy, without the
 full-step rules). The step tangent lives in the symmetric block matrix of the constrained
 tangent (``Constraints.tangent_matrix``), the mass, damping and contact terms added to its
-upper triangle. One rank only. With y the step's unknown,
+upper triangle; on several ranks in DOLFINx's distributed matrix, the terms added to this
+rank's rows (their matrices have this rank's dof rows and a column per global dof, and
+multiply the whole field: ``FleshDynamics.apply``). With y the step's unknown,
 
     Phi(y) = Pi(y) + c_M/(2 h^2) |y - y~|_M^2 + c_D/(2 h) |y - u_n|_D^2 - f_g . y + E_c(y; c(t*))
 
@@ -67,13 +69,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
 
 from ..fem import compat
 from ..fem.constraints import Constraints
 from ..errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
 from ..fem.form_compiler import compile_form
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
-from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent
+from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
 from ..fem.symmetric_matrix import add_upper_triangle
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
@@ -182,8 +186,10 @@ class SkinSphereContact:
     def __init__(self, model, sampler, triangles, sphere: Sphere):
         global CONTACT_BUILDS
         CONTACT_BUILDS += 1
+        self.model = model
         self.B = sampler.matrix.tocsr()
         self.BT = self.B.T.tocsr()
+        self.B_global = sampler.global_matrix.tocsr()
         self.X = sampler.rest_positions
         self.radius = sphere.radius_m
         self.stiffness = sphere.stiffness_n_m3 or automatic_penalty_stiffness(model)
@@ -196,7 +202,7 @@ class SkinSphereContact:
         self.centre = np.zeros(3)
 
     def _gaps(self, u):
-        x = self.X + (self.B @ u).reshape(-1, 3)
+        x = self.X + self.model.sum_over_ranks(self.B @ u).reshape(-1, 3)
         d = x - self.centre
         dist = np.linalg.norm(d, axis=1)
         return d, dist, np.maximum(self.radius - dist, 0.0)
@@ -219,7 +225,8 @@ class SkinSphereContact:
         return self.BT @ g.reshape(-1)
 
     def hessian(self, u):
-        """B^T H B (scipy CSR) or None when no vertex is in contact."""
+        """B^T H B (scipy CSR: this rank's dof rows, a column per global dof) or None when no
+        vertex is in contact."""
         d, dist, pen = self._gaps(u)
         act = np.flatnonzero(pen > 0)
         if len(act) == 0:
@@ -233,7 +240,7 @@ class SkinSphereContact:
         cols = (3 * act[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
         m = self.B.shape[0]
         H = scipy.sparse.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(m, m))
-        return (self.BT @ H @ self.B).tocsr()
+        return (self.BT @ H @ self.B_global).tocsr()
 
 
 @dataclass
@@ -251,12 +258,9 @@ class FleshDynamics:
     def __init__(self, model, settings: DynamicsSettings | None = None, *, sampler=None,
                  skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0,
                  clamped_nodes: np.ndarray | None = None):
-        """``model``: a FleshModel on one rank. ``clamped_nodes`` (P2): the constrained nodes
-        between which edge nodes are held too (playback: the skull layer); None holds the
-        edges between any constrained nodes (fenics_face.fem.constraints)."""
-        if model.comm.size > 1:
-            raise InputError("mpi", f"the dynamics run on one rank; the model's communicator has "
-                                    f"{model.comm.size} (docs/mpi.md)")
+        """``model``: a FleshModel on one rank or many. ``clamped_nodes`` (P2): the constrained
+        nodes between which edge nodes are held too (playback: the skull layer); None holds
+        the edges between any constrained nodes (fenics_face.fem.constraints)."""
         self.model = model
         self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
         self.s = settings or DynamicsSettings()
@@ -319,14 +323,19 @@ class FleshDynamics:
         self.newton.descent.inexact = bool(value)
 
     # ------------------------------------------------------------------ energies
+    def apply(self, A, d: np.ndarray) -> np.ndarray:
+        """A d for a matrix of this rank's dof rows and a column per global dof (M, D, the
+        contact Hessian) and a dof array d."""
+        return A @ self.model.global_dofs(d)
+
     def kinetic_energy(self, v=None) -> float:
         v = self.v if v is None else v
-        return 0.5 * float(v @ (self.M @ v))
+        return 0.5 * dot(self.model.comm, v, self.apply(self.M, v))
 
     def total_energy(self, t=None) -> float:
         """Kinetic + elastic + gravity (+ contact at the sphere's position at t) energy (J)."""
         self.model.set_displacement(self.u)
-        e = self.kinetic_energy() + self.model.energy() - float(self.gravity_force @ self.u)
+        e = self.kinetic_energy() + self.model.energy() - dot(self.model.comm, self.gravity_force, self.u)
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(self.t if t is None else t, self.fps)
             e += self.contact.energy(self.u)
@@ -408,7 +417,8 @@ class FleshDynamics:
         u_new[cdofs] = prescribed[cdofs]
         if scheme != "static":
             v_new[cdofs] = (prescribed[cdofs] - u[cdofs]) / h   # the prescribed (secant) velocity
-        if not (np.all(np.isfinite(u_new)) and np.all(np.isfinite(v_new))):
+        finite = bool(np.all(np.isfinite(u_new)) and np.all(np.isfinite(v_new)))
+        if not (finite if self.model.comm.size == 1 else self.model.comm.allreduce(finite, op=MPI.LAND)):
             raise NewtonDiverged("the step produced non-finite displacements")
         self.u, self.v, self.t = u_new, v_new, self.t + h
         return result
@@ -416,7 +426,8 @@ class FleshDynamics:
     def max_increment(self, u_before: np.ndarray, constrained_nodes: np.ndarray) -> float:
         """The largest nodal displacement change (m) of the free nodes from ``u_before`` to u."""
         free = self.constraints(constrained_nodes).free.reshape(-1, 3)[:, 0]
-        return float(np.linalg.norm((self.u - u_before).reshape(-1, 3), axis=1)[free].max(initial=0.0))
+        largest = float(np.linalg.norm((self.u - u_before).reshape(-1, 3), axis=1)[free].max(initial=0.0))
+        return largest if self.model.comm.size == 1 else self.model.comm.allreduce(largest, op=MPI.MAX)
 
     # ------------------------------------------------------------------ adaptive substeps
     def advance(self, t_end: float, prescribed_at, constrained_nodes, *, scheme: str | None = None,
@@ -434,6 +445,8 @@ class FleshDynamics:
         cdofs = self.model.node_dofs(np.unique(np.asarray(constrained_nodes, dtype=np.int64)))
         p0, p1 = prescribed_at(t0), prescribed_at(t_end)
         move = float(np.max(np.linalg.norm((p1[cdofs] - p0[cdofs]).reshape(-1, 3), axis=1), initial=0.0))
+        if self.model.comm.size > 1:
+            move = self.model.comm.allreduce(move, op=MPI.MAX)
         if self.contact is not None:
             move = max(move, float(np.linalg.norm(self.sphere.centre_at(t_end, self.fps)
                                                   - self.sphere.centre_at(t0, self.fps))))
@@ -486,10 +499,10 @@ class StepPotential:
 
     def potential(self, y) -> float:
         self.model.set_displacement(y)
-        e = self.model.energy() + float(self.lin @ y)
+        e = self.model.energy() + dot(self.comm, self.lin, y)
         for A, c in self.quads:
             d = y - c
-            e += 0.5 * float(d @ (A @ d))
+            e += 0.5 * dot(self.comm, d, self._dynamics.apply(A, d))
         if self.contact is not None:
             e += self.contact.energy(y)
         return e
@@ -501,10 +514,10 @@ class StepPotential:
         f_int = self.model.internal_force()
         g = f_int + self.lin
         for A, c in self.quads:
-            g += A @ (y - c)
+            g += self._dynamics.apply(A, y - c)
         if self.contact is not None:
             g += self.contact.gradient(y)
-        scale = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(g - f_int)))
+        scale = max(norm(self.comm, f_int), norm(self.comm, g - f_int))
         g[~self.free] = 0.0
         return Gradient(g, scale)
 
@@ -521,6 +534,13 @@ class StepPotential:
             if H is not None:
                 extra = H if extra is None else extra + H
         if extra is not None:
-            P = scipy.sparse.diags(self.free.astype(float))
-            add_upper_triangle(T, (P @ extra @ P).tocsr())
+            rows = scipy.sparse.diags(self.free.astype(float))
+            columns = scipy.sparse.diags(self.model.global_dofs(self.free.astype(float)))
+            if self.comm.size == 1:
+                add_upper_triangle(T, (rows @ extra @ columns).tocsr())
+            else:        # DOLFINx's matrix: this rank's rows, global columns, inside its pattern
+                add = (rows @ extra @ columns).tocsr()
+                T.setValuesCSR(add.indptr.astype(PETSc.IntType), add.indices.astype(PETSc.IntType), add.data,
+                               addv=PETSc.InsertMode.ADD_VALUES)
+                T.assemble()
         return T

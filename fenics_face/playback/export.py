@@ -29,7 +29,7 @@ from ..fem.xdmf_output import write_xdmf_time_series
 def write_xdmf(folder: Path, model, result) -> None:
     u = compat.function(model.V, "displacement_m")
     times = [r["time_s"] for r in result.frames]
-    with atomic_directory_files(folder) as tmp:
+    with atomic_directory_files(folder, model.comm) as tmp:
         write_xdmf_time_series(tmp / "playback.xdmf", model.mesh, u, result.displacements, times)
 
 
@@ -210,16 +210,18 @@ def write_strip(path: Path, result, triangles, num_panels: int = 6) -> None:
 
 
 def export_playback(out_dir, model, result, triangles, *, usd: bool = True) -> dict:
-    """Write every export of ``result`` into ``out_dir``; returns the written playback.json dict."""
+    """Write every export of ``result`` into ``out_dir``; returns the written playback.json dict
+    (collective: the ranks write the XDMF files together, rank 0 the others)."""
     t0 = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     write_xdmf(out, model, result)
+    summary = result.summary()
+    if model.comm.rank != 0:
+        return summary
     write_objs(out / "frames", result, triangles)
     if usd:
         write_usd(out / "playback.usda", result, triangles)
     write_strip(out / "playback_strip.png", result, triangles)
-    summary = result.summary()
     summary["export_seconds"] = time.perf_counter() - t0
     write_json(out / "playback.json", summary)
     return summary

@@ -114,12 +114,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     """Load the result (a folder or result.npz) and check every choice (module docstring)
     without meshing; ``mesh_kw``: setup_face overrides (mesh_size, skin_tolerance), filled
     from result.npz where not given."""
-    from mpi4py import MPI
-
-    from .player import MODES, load_weights_csv, ramps_in_turn, require_one_process, weight_matrix
+    from .player import MODES, load_weights_csv, ramps_in_turn, weight_matrix
     from ..io.result_files import check_result_degree, load_result
 
-    require_one_process(MPI.COMM_WORLD)
     pb = scene.playback
     result_path = result_file(result)
     res = load_result(result_path)

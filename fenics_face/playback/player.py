@@ -258,13 +258,6 @@ class PlaybackResult:
                 "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
 
 
-def require_one_process(comm) -> None:
-    """Playback runs on one process: under mpirun an InputError that says so."""
-    if comm.size > 1:
-        raise InputError("mpi", f"playback runs on one process, not under mpirun ({comm.size} ranks); "
-                                f"optimize under mpirun, then play the result on one process (docs/mpi.md)")
-
-
 def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
          mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,
@@ -280,7 +273,6 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     release_control_in_contact: free the control nodes under the sphere (module docstring).
     """
     t_start = time.perf_counter()
-    require_one_process(model.comm)
     if mode not in MODES:
         raise InputError("playback mode", f"{mode!r}; use one of {MODES}")
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
@@ -309,8 +301,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         nodes, d = targets[name]
         if loads is not None:
             nodes, d = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-        dofs = model.node_dofs(nodes)
-        disp_dofs.append((nodes, dofs, d.reshape(-1)))
+        dofs, positions = model.node_dof_positions(nodes)
+        disp_dofs.append((nodes, dofs, d.reshape(-1)[positions]))
 
     def prescribed(w):
         p = np.zeros(n)
@@ -340,9 +332,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
     release = sphere is not None and release_control_in_contact and sampler is not None and loads is None
     if release:
-        Bx = sampler.matrix.tocsr()[0::3]                    # x rows: one per skin vertex
-        vertex_nodes = model.block_to_node[Bx.indices // 3]
-        vertex_ptr = Bx.indptr
+        vertex_nodes = model.tets[sampler.tets]               # (n_skin, 4) the nodes of each vertex's tet
         control_all = np.unique(np.concatenate([nodes for nodes, _, _ in disp_dofs] + [np.zeros(0, np.int64)]))
         control_all = np.setdiff1d(control_all, fixed)
 
@@ -357,7 +347,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         near = np.flatnonzero(dist < sphere.radius_m + CONTACT_RELEASE_MARGIN_M)
         if len(near) == 0:
             return np.zeros(0, dtype=np.int64)
-        nodes = np.concatenate([vertex_nodes[vertex_ptr[i]:vertex_ptr[i + 1]] for i in near])
+        nodes = vertex_nodes[near].ravel()
         return np.intersect1d(nodes, control_all)
 
     blend = {}          # re-engaging node -> (offset (3,) m from its path, time s the blend began)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from fenics_face.playback.dynamics import DynamicsSettings, FleshDynamics, Spher
 from fenics_face.errors import InputError
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
-from fenics_face.playback.player import load_weights_csv, play, require_one_process, weight_matrix
+from fenics_face.playback.player import load_weights_csv, play, weight_matrix
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from slab_scene import EXTENT, POISSON, YOUNGS_PA, make_problem, make_slab_scene
@@ -256,10 +255,3 @@ def test_inexact_newton_steps_as_plain_newton_does(setup):
     bound = 2.0 * 2.0 * dyn.s.newton_rtol * scale * h * h / lam_min_M
     assert np.linalg.norm(u_in - u_pl) <= bound
     assert bound < 1e-4 * np.abs(u_pl).max()                # not vacuous: ~0.1 um on ~2 mm
-
-
-def test_playback_refuses_more_than_one_process():
-    """Under mpirun, playback stops at once with a one-line error (it runs on one process)."""
-    require_one_process(SimpleNamespace(size=1))
-    with pytest.raises(InputError, match="one process, not under mpirun"):
-        require_one_process(SimpleNamespace(size=2))

@@ -21,6 +21,16 @@ def make_box_mesh(extent=BOX_EXTENT, cells=BOX_CELLS) -> tuple[np.ndarray, np.nd
     return box_tet_mesh(extent, cells)
 
 
+def shuffled_box_mesh(extent, cells, rng) -> tuple[np.ndarray, np.ndarray]:
+    """``make_box_mesh`` with its nodes and tets in a random order (``rng``), so that the input
+    order differs from DOLFINx's on any number of ranks."""
+    points, tets = make_box_mesh(extent, cells)
+    perm = rng.permutation(len(points))           # new index of old node
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(points))
+    return points[inv], perm[tets][rng.permutation(len(tets))]
+
+
 def box_boundary_nodes(points: np.ndarray, extent=BOX_EXTENT) -> np.ndarray:
     """Indices of the nodes on the surface of an axis-aligned box mesh."""
     lo, hi = np.asarray(extent[0]), np.asarray(extent[1])

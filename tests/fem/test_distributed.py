@@ -25,7 +25,7 @@ from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
 
-from box_meshes import make_box_mesh
+from box_meshes import shuffled_box_mesh
 
 COMM = MPI.COMM_WORLD
 TOLERANCE = 1e-10
@@ -34,12 +34,7 @@ EXTENT = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.02))
 
 def slab_problem(cells=(6, 6, 4), num_skin: int = 150, seed: int = 7) -> dict:
     rng = np.random.default_rng(seed)
-    points, tets = make_box_mesh(EXTENT, cells)
-    perm = rng.permutation(len(points))           # new index of old node
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(len(points))
-    points = points[inv]
-    tets = perm[tets][rng.permutation(len(tets))]
+    points, tets = shuffled_box_mesh(EXTENT, cells, rng)
     E = 6.0e4 * rng.uniform(0.7, 1.3, len(tets))
     mu, lam = (np.array(a) for a in zip(*(lame_from_youngs(e, 0.4) for e in E)))
     z = points[:, 2]

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from box_meshes import grid_surface, make_box_mesh
+from box_meshes import grid_surface, shuffled_box_mesh
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.optimize.forward_maps import FaceProblem
@@ -39,12 +39,7 @@ TOP_Z = EXTENT[1][2]
 
 def slab(seed: int = 11):
     rng = np.random.default_rng(seed)
-    points, tets = make_box_mesh(EXTENT, (6, 6, 4))
-    perm = rng.permutation(len(points))           # new index of old node
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(len(points))
-    points = points[inv]
-    tets = perm[tets][rng.permutation(len(tets))]
+    points, tets = shuffled_box_mesh(EXTENT, (6, 6, 4), rng)
     skin, tris = grid_surface(7, 7, TOP_Z - 1e-4, lo=(0.004, 0.004), hi=(0.036, 0.036))
     bump = 1.5e-3 * np.sin(np.pi * skin[:, 0] / 0.04) * np.sin(np.pi * skin[:, 1] / 0.04)
     targets = {"raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),

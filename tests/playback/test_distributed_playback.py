@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from box_meshes import grid_surface, make_box_mesh
+from box_meshes import grid_surface, shuffled_box_mesh
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.playback.dynamics import Sphere
@@ -33,12 +33,7 @@ TOP_Z = EXTENT[1][2]
 @pytest.fixture(scope="module")
 def scene():
     rng = np.random.default_rng(13)
-    points, tets = make_box_mesh(EXTENT, (6, 6, 4))
-    perm = rng.permutation(len(points))
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(len(points))
-    points = points[inv]
-    tets = perm[tets][rng.permutation(len(tets))]
+    points, tets = shuffled_box_mesh(EXTENT, (6, 6, 4), rng)
     skin, tris = grid_surface(9, 9, TOP_Z - 1e-4, lo=(0.004, 0.004), hi=(0.036, 0.036))
     top = np.flatnonzero((points[:, 2] > TOP_Z - 1e-9) & np.all(np.abs(points[:, :2] - 0.02) < 0.013, axis=1))
     nodes = np.sort(top[:4])

@@ -294,7 +294,8 @@ class FleshModel:
     def global_dofs(self, dofs: np.ndarray) -> np.ndarray:
         """The dof arrays of all ranks one after the other: the whole field in DOLFINx's global
         numbering, for products with a matrix of this rank's rows and a column per global
-        dof (``tangent_scipy``, the mass matrix; collective; one rank: ``dofs`` itself)."""
+        dof (``tangent_scipy``, the mass matrix; likewise per owned block; collective; one
+        rank: ``dofs`` itself)."""
         if self.comm.size == 1:
             return dofs
         return np.concatenate(self.comm.allgather(np.asarray(dofs)))
@@ -336,6 +337,28 @@ class FleshModel:
         """This rank's dof array of a ``gather_dofs`` array (made on any number of ranks)."""
         positions = np.searchsorted(self._sorted_block_keys, self.block_keys)
         return np.asarray(gathered).reshape(-1, 3)[positions].reshape(-1)
+
+    def tet_values(self, owned: np.ndarray) -> np.ndarray:
+        """Per input tet, on every rank, the values of an array over this rank's owned DG0
+        dofs (a DG0 vector assembled, say; collective)."""
+        if self.comm.size == 1:
+            return np.asarray(owned)[self.dg0_of_tet]
+        out = np.zeros(self.num_tets)
+        out[self._tet_of_dg0[: len(owned)]] = owned
+        return self.sum_over_ranks(out)
+
+    def tet_rows(self, A, tets: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The rows at the given input tets of a sparse matrix with this rank's owned DG0 rows
+        (a DG0 x V form assembled) on every rank, a column per global dof (collective)."""
+        tets = np.asarray(tets, dtype=np.int64)
+        if self.comm.size == 1:
+            return A[self.dg0_of_tet[tets]].tocsr()
+        dg0 = self.dg0_of_tet[tets]
+        here = np.flatnonzero((dg0 >= 0) & (dg0 < A.shape[0]))
+        coo = A[dg0[here]].tocoo()
+        parts = self.comm.allgather((here[coo.row], coo.col, coo.data))
+        r, c, v = (np.concatenate(a) for a in zip(*parts))
+        return scipy.sparse.csr_matrix((v, (r, c)), shape=(len(tets), A.shape[1]))
 
     def own_columns(self, A):
         """The columns of a matrix with one column per global dof (``node_rows`` of the

@@ -14,7 +14,7 @@ Kernel loads converge, as the mesh is refined, to the continuum body force sum_k
 the fitted equilibrium does too. A point force has no continuum limit in 3-D (its
 displacement is singular at the node), which is why refinement concentrates its strain.
 Rows at constrained dofs are zero (a load there does nothing). On several ranks P has this
-rank's dof rows (point loads only).
+rank's dof rows.
 """
 from __future__ import annotations
 
@@ -36,9 +36,6 @@ class ControlLoads:
         radius_m = float(radius_m)
         if not (np.isfinite(radius_m) and radius_m >= 0.0):
             raise InputError("control_radius_m", f"must be a finite length >= 0 m, got {radius_m!r}")
-        if radius_m > 0.0 and model.comm.size > 1:
-            raise InputError("control_radius_m", "kernel control loads run on one process, not under mpirun; "
-                                                 "use point loads (control_load = \"point\")")
         self.model = model
         self.radius = radius_m
         self.free = np.ones(model.num_dofs)
@@ -52,19 +49,20 @@ class ControlLoads:
         return self.radius == 0.0
 
     def _kernel_setup(self):
+        """M (this rank's dof rows, a column per global dof), and the lumped masses and
+        coordinates of every block in the global numbering (one rank: all of them)."""
         if self._mass is None:
-            import dolfinx.fem
-
-            V = self.model.V
-            b = dolfinx.fem.Function(V)
+            model, V = self.model, self.model.V
+            b = compat.function(V, "load density")
             v, db = ufl.TestFunction(V), ufl.TrialFunction(V)
-            dx = ufl.dx(domain=self.model.mesh, metadata={"quadrature_degree": 2 * self.model.degree})
-            form = ufl.derivative(load_form(self.model.u, b, dx, v), b, db)
+            dx = ufl.dx(domain=model.mesh, metadata={"quadrature_degree": 2 * model.degree})
+            form = ufl.derivative(load_form(model.u, b, dx, v), b, db)
             self._mass = compat.assemble_scipy_matrix(compile_form(form))
-            ones_x = np.zeros(self.model.num_dofs)
+            ones_x = np.zeros(self._mass.shape[1])
             ones_x[0::3] = 1.0
-            self._lumped = (self._mass @ ones_x)[0::3]
-            self._coordinates = compat.block_coordinates(V)
+            self._lumped = model.global_dofs((self._mass @ ones_x)[0::3])
+            owned = compat.block_coordinates(V)[: model.num_owned_blocks]
+            self._coordinates = model.global_dofs(owned.reshape(-1)).reshape(-1, 3)
             self._tree = cKDTree(self._coordinates)
         return self._mass
 

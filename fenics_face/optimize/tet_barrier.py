@@ -13,7 +13,8 @@ points.
 The rows a least-squares run sees are fixed for that run (``select``): the tets whose J is
 below ``watch_j``, or whose stretch is above ``watch_stretch``, in one of the given
 states; the others are zero there and stay so for steps short enough not to cross from
-the watch values to the active ones.
+the watch values to the active ones. On several ranks the rows are whole on every rank
+and their Jacobian has this rank's dof columns (``FleshModel.tet_rows``).
 """
 from __future__ import annotations
 
@@ -52,9 +53,6 @@ class TetBarrier:
                                             f"{stretch_limit!r}")
         if not (_number(weight) and weight > 0.0):
             raise InputError("tet barrier", f"weight must be a positive number, got {weight!r}")
-        if model.comm.size > 1:
-            raise InputError("tet barrier", "the tet barriers run on one process, not under mpirun "
-                                            "(barrier_weight = 0 turns them off)")
         self.model = model
         self.weight = float(weight)
         self.j_active, self.j_floor = float(j_active), float(j_floor)
@@ -67,8 +65,8 @@ class TetBarrier:
                      tear_barrier(model.u, self.i_active, self.i_limit) * q * dx)
         self._residual_forms = tuple(compile_form(d) for d in densities)
         self._jacobian_forms = tuple(compile_form(ufl.derivative(d, model.u, du)) for d in densities)
-        volumes = compat.assemble_vector_array(compile_form(q * ufl.dx(domain=model.mesh)))
-        self._scale = self.weight / volumes[model.dg0_of_tet]      # per input tet
+        volumes = model.tet_values(compat.assemble_vector_array(compile_form(q * ufl.dx(domain=model.mesh))))
+        self._scale = self.weight / volumes      # per input tet
         self.rows = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))   # crush, tear: input tets
 
     def measures(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +103,7 @@ class TetBarrier:
         parts = []
         for form, rows in zip(self._residual_forms, self.rows):
             if len(rows):
-                r = compat.assemble_vector_array(form)[self.model.dg0_of_tet[rows]]
+                r = self.model.tet_values(compat.assemble_vector_array(form))[rows]
                 parts.append(self._scale[rows] * r)
         return np.concatenate(parts)
 
@@ -117,6 +115,6 @@ class TetBarrier:
         blocks = []
         for form, rows in zip(self._jacobian_forms, self.rows):
             if len(rows):
-                A = compat.assemble_scipy_matrix(form)
-                blocks.append(scipy.sparse.diags(self._scale[rows]) @ A[self.model.dg0_of_tet[rows]])
+                A = self.model.own_columns(self.model.tet_rows(compat.assemble_scipy_matrix(form), rows))
+                blocks.append(scipy.sparse.diags(self._scale[rows]) @ A)
         return scipy.sparse.vstack(blocks).tocsr()

@@ -6,8 +6,8 @@ are the same code on one rank). The problem: a 4 x 4 x 2 cm slab in shuffled nod
 order, clamped bottom, a 7 x 7 skin grid just below the top observed with normals, two
 targets. The maps' residuals and Jacobians live in the spaces of the skin, the control
 sites and the materials, which do not depend on how the mesh is split, so they are
-compared entry by entry: the force map and the displacement map (residual, dense
-Jacobian), the material map with one free and one held target (residual, J v, J^T w), and
+compared entry by entry: the force map (with point loads, and with kernel loads and the
+tet barriers' rows) and the displacement map (residual, dense Jacobian), the material map with one free and one held target (residual, J v, J^T w), and
 the control search (the nodes it picks and their forces); and the whole optimization of
 the command-line tests' shell scene ends with the same control nodes and errors. Both
 sides take the same
@@ -16,6 +16,8 @@ for the conditioning of the tangent without hiding a numbering error (which give
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -23,9 +25,11 @@ from mpi4py import MPI
 from box_meshes import grid_surface, shuffled_box_mesh
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.optimize.control_loads import ControlLoads
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.observations import SkinObservation
 from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.optimize.tet_barrier import TetBarrier
 from fenics_face.pipeline import settings_from_scene, setup_face
 from fenics_face.scene.scene_file import load_scene
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
@@ -98,6 +102,26 @@ def test_force_map_agrees(pair):
     assert _rel(J_d, J_s) <= TOLERANCE
 
 
+def test_force_map_with_kernel_loads_and_tet_barriers_agrees(pair):
+    dist, serial, data = pair
+    nodes = data[-1][[8, 17, 24, 31, 40]]
+    z = 0.3 * (np.tile([0.0, 0.0, 1.0], len(nodes)) + 0.3 * np.random.default_rng(6).standard_normal(3 * len(nodes)))
+    out = []
+    for problem in (dist, serial):
+        problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.008)
+        problem.barrier = TetBarrier(problem.model, weight=0.1, j_active=0.999, j_floor=0.3, stretch_active=1.001,
+                                     stretch_limit=3.0, watch_j=0.9999, watch_stretch=1.0001)
+        target = problem.targets["raise"]
+        residual, jacobian, forces_of = problem.force_map(target, nodes)
+        problem.watch_barrier([problem.solve_target(target, forces_of(z), robust=True).u])
+        out.append((problem.barrier.size, residual(z), jacobian(z)))
+    (size_d, r_d, J_d), (size_s, r_s, J_s) = out
+    assert size_d == size_s > 10
+    assert np.abs(r_s[-size_s:]).max() > 0.0             # the barrier rows are in the residual
+    assert _rel(r_d, r_s) <= TOLERANCE
+    assert _rel(J_d, J_s) <= TOLERANCE
+
+
 def test_displacement_map_agrees(pair):
     dist, serial, data = pair
     nodes = data[-1][[8, 17, 24, 31, 40]]
@@ -156,11 +180,15 @@ def test_control_search_agrees(pair):
     assert _rel(z_d, z_s) <= TOLERANCE
 
 
-def test_optimization_agrees(tmp_path):
+def test_optimization_agrees(tmp_path_factory):
     """The shell scene's whole fit (control search, force and material LM), distributed and on
     one rank: LM takes the same steps, and the fit amplifies the forward maps' round-off
     (1e-15) to far less than 1e-4 of each vertex's error (the command line's bar is 2 %)."""
-    scene = load_scene(make_scene(tmp_path / "scene"))
+    folder = COMM.bcast(str(tmp_path_factory.mktemp("scene")) if COMM.rank == 0 else None)
+    if COMM.rank == 0:
+        make_scene(Path(folder))
+    COMM.Barrier()
+    scene = load_scene(Path(folder) / "scene.toml")
     out = []
     for comm in (COMM, MPI.COMM_SELF):
         setup = setup_face(scene, log=lambda line: None, comm=comm)

@@ -31,14 +31,14 @@ import numpy as np
 
 from . import presets
 from .errors import FenicsFaceError, InputError
-from .play_scene import QUICK_RAMP_FRAMES   # frames per 0 -> 1 ramp of --quick's default tracks
+from .playback.play_scene import QUICK_RAMP_FRAMES   # frames per 0 -> 1 ramp of --quick's default tracks
 
-PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.MODES
+PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.player.MODES
 BENCHMARKS = {
     "forward": "fenics-face against the scikit-fem reference",
     "stability": "stiff and extreme cases (writes DIR/stability.csv)",
-    "lm": "the Levenberg-Marquardt solvers (fenics_face.bench_lm)",
-    "scale": "run time against mesh size (fenics_face.bench_scale)",
+    "lm": "the Levenberg-Marquardt solvers (fenics_face.bench.lm)",
+    "scale": "run time against mesh size (fenics_face.bench.scale)",
 }
 
 
@@ -117,9 +117,9 @@ def cmd_solve(args) -> int:
     ranks (rank 0 prints and writes)."""
     import meshio
 
-    from .atomic_io import atomic_path
-    from .model import FleshModel, Material
-    from .quasi_static import QuasiStaticSolver
+    from .io.atomic_files import atomic_path
+    from .fem.model import FleshModel, Material
+    from .solvers.quasi_static import QuasiStaticSolver
 
     points, tets = _read_tet_mesh(Path(args.mesh))
     axis = "xyz".index(args.fix_below[0])
@@ -154,42 +154,51 @@ def cmd_solve(args) -> int:
 
 
 def cmd_mesh(args) -> int:
-    from .mesh_report import run_mesh
+    from .io.mesh_report import run_mesh
 
     _check_out_dir(Path(args.out))
     return run_mesh(args)
 
 
 def cmd_optimize(args) -> int:
-    """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports."""
-    from .health import format_health, from_summary
+    """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports;
+    under mpirun on the model distributed over the ranks (rank 0 prints and writes)."""
+    from .io.health import format_health, from_summary
     from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
-    from .report import table1
-    from .scene import load_scene
+    from .io.report import table1
+    from .scene.scene_file import load_scene
 
+    say = _rank_zero_print()
     out = Path(args.out)
     _check_out_dir(out)
     scene = load_scene(args.scene)
-    print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
+    say(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
     overrides = dict(presets.QUICK_SETTINGS) if args.quick else {}
     if args.outer_iterations is not None:
         overrides["outer_iterations"] = args.outer_iterations
     settings = settings_from_scene(scene, **overrides)     # checked before the (slow) meshing
-    setup = setup_face(scene, **_mesh_overrides(args, scene))
-    result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume)
+    setup = setup_face(scene, **_mesh_overrides(args, scene), log=say)
+    result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume, log=say)
     summary = write_outputs(out, setup, result)
-    print()
-    print(table1(summary))
-    print(format_health(from_summary(summary)))
-    print(f"results written to {out}")
+    say()
+    say(table1(summary))
+    say(format_health(from_summary(summary)))
+    say(f"results written to {out}")
     return 0
+
+
+def _rank_zero_print():
+    """``print`` on rank 0, nothing on the other ranks of mpirun."""
+    from mpi4py import MPI
+
+    return print if MPI.COMM_WORLD.rank == 0 else (lambda *args, **kwargs: None)
 
 
 def cmd_check(args) -> int:
     """The health report of a result folder; exit status 1 when the state is not plausible flesh."""
-    from .health import format_health, problems, result_file_health
-    from .play_scene import result_file
-    from .result_io import load_result
+    from .io.health import format_health, problems, result_file_health
+    from .playback.play_scene import result_file
+    from .io.result_files import load_result
 
     path = result_file(args.result)
     report = result_file_health(load_result(path), source=path)
@@ -200,10 +209,11 @@ def cmd_check(args) -> int:
 
 def cmd_play(args) -> int:
     """Load scene + result, rebuild the mesh, check it is the result's, play the tracks, export
-    (fenics_face.play_scene, shared with demos/sphere.py)."""
-    from .play_scene import prepare_playback
-    from .scene import load_scene
+    (fenics_face.playback.play_scene, shared with demos/sphere.py)."""
+    from .playback.play_scene import prepare_playback
+    from .scene.scene_file import load_scene
 
+    say = _rank_zero_print()
     out = Path(args.out)
     _check_out_dir(out)
     scene = load_scene(args.scene)
@@ -211,12 +221,13 @@ def cmd_play(args) -> int:
     plan = prepare_playback(scene, args.result, weights=args.weights, fps=args.fps, mode=args.mode,
                             frames=args.frames, quick=args.quick, mesh_kw=_mesh_overrides(args, scene),
                             use_collider=not args.no_collider)
-    print(plan.describe())
-    setup = plan.build()         # the mesh, checked against the result's, before anything is written
+    say(plan.describe())
+    setup = plan.build(log=say)         # the mesh, checked against the result's, before anything is written
 
     from tqdm import tqdm
 
-    bar = tqdm(total=plan.num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(total=plan.num_frames, unit="frame", desc="playback", file=sys.stderr, dynamic_ncols=True,
+               disable=say is not print)
 
     def progress(k, n, row):
         post = {"substeps": row.get("substeps")}
@@ -226,25 +237,18 @@ def cmd_play(args) -> int:
         bar.update(1)
 
     try:
-        res = plan.run(out, progress=progress, setup=setup)
+        res = plan.run(out, progress=progress, setup=setup, log=say)
     finally:
         bar.close()
-    print(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
+    say(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
           f"playback {res.wall_seconds:.1f} s")
-    print(f"wrote {out}/playback.xdmf (+ .h5), frames/frame_*.obj, playback.usda, playback_strip.png, "
+    say(f"wrote {out}/playback.xdmf (+ .h5), frames/frame_*.obj, playback.usda, playback_strip.png, "
           f"playback.json")
     return 0
 
 
 def cmd_bench(args) -> int:
-    name = f"fenics_face.bench_{args.which}"
-    try:
-        module = importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        if exc.name != name:
-            raise
-        raise InputError(f"bench {args.which}", f"not available in this installation (no module {name})") from None
-    return module.main(args.rest)
+    return importlib.import_module(f"fenics_face.bench.{args.which}").main(args.rest)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -270,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the displacement (point data displacement_m) to this mesh file")
     p.set_defaults(func=cmd_solve)
 
-    from .mesh_report import add_mesh_arguments
+    from .io.mesh_report import add_mesh_arguments
 
     p = sub.add_parser("mesh", help="build the flesh mesh of a scene, print its Table 1 counts",
                        description="Tetrahedralize the flesh under a scene's skin anew (gmsh; the stored meshes "
@@ -353,7 +357,7 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except (FenicsFaceError, ValueError) as exc:  # ValueError: settings a constructor rejects
         message = " ".join(str(exc).split())      # one line, whatever the message holds
-        print(f"fenics-face: error: {message}", file=sys.stderr)
+        _rank_zero_print()(f"fenics-face: error: {message}", file=sys.stderr)   # every rank raises it
         return 2
     except KeyboardInterrupt:
         hint = " (`fenics-face optimize ... --resume` continues from the last checkpoint)" \

@@ -5,7 +5,9 @@ number of inverted tets (J <= 0) and of crushed ones (J < CRUSHED_J), the larges
 stretch and the number of torn tets (stretched beyond TORN_STRETCH), the largest control
 force (N), how lumpy the skin is against the sculpt (``surface_laplacian``), and the
 largest flesh displacement against the sculpt's largest skin move (flesh under a skin
-moves less than it, or little more: a node far beyond is flesh the fit has torn loose). For the
+moves less than it, or little more: a node far beyond is flesh the fit has torn loose);
+and, where the caller has the model (``fenics-face optimize``, not ``check``), the number
+of unstable modes of the state with its control sites held (``unstable_modes_sites_held``). For the
 material: the ranges of mu, lambda (Pa) and nu over all tets, and of mu against its
 start. ``problems`` lists, in words, every figure outside soft-tissue plausibility, so
 that a caller can print them loudly; an empty list is a healthy state.
@@ -31,6 +33,7 @@ MU_FACTOR = 10.0
 TARGET_KEYS = ("min_J", "inverted_tets", "tets_below_J_0_3", "max_stretch", "tets_above_stretch_3",
                "largest_control_force_n", "laplacian_error_ratio", "max_flesh_displacement_m",
                "max_sculpt_displacement_m")
+OPTIONAL_TARGET_KEYS = ("unstable_modes_sites_held",)    # where the model was at hand
 MATERIAL_KEYS = ("mu_pa", "lambda_pa", "nu", "mu_over_start")
 
 
@@ -74,6 +77,9 @@ def problems(health: dict) -> list[str]:
         if h["tets_above_stretch_3"]:
             out.append(f"{name}: {h['tets_above_stretch_3']} tets are torn, stretched beyond {TORN_STRETCH:g} x "
                        f"(largest stretch {h['max_stretch']:.2f})")
+        if h.get("unstable_modes_sites_held"):
+            out.append(f"{name}: the state is UNSTABLE with its control sites held ({h['unstable_modes_sites_held']} "
+                       f"negative tangent eigenvalues): playback would snap away from it")
         if h["max_flesh_displacement_m"] > FLESH_OVER_SKIN * h["max_sculpt_displacement_m"]:
             out.append(f"{name}: a flesh node moves {100 * h['max_flesh_displacement_m']:.2f} cm, more than "
                        f"{FLESH_OVER_SKIN:g} x the sculpt's largest skin move "
@@ -96,7 +102,9 @@ def format_health(health: dict) -> str:
                      f"{CRUSHED_J} {h['tets_below_J_0_3']}, largest stretch {h['max_stretch']:.2f}, "
                      f"largest control force {h['largest_control_force_n']:.3g} N, "
                      f"Laplacian error ratio {h['laplacian_error_ratio']:.3f}, largest flesh move "
-                     f"{100 * h['max_flesh_displacement_m']:.2f} cm (sculpt {100 * h['max_sculpt_displacement_m']:.2f} cm)")
+                     f"{100 * h['max_flesh_displacement_m']:.2f} cm (sculpt {100 * h['max_sculpt_displacement_m']:.2f} cm)"
+                     + (f", unstable modes with the sites held {h['unstable_modes_sites_held']}"
+                        if "unstable_modes_sites_held" in h else ""))
     m = health["material"]
     lines.append(f"material: mu {m['mu_pa'][0]:.4g} .. {m['mu_pa'][1]:.4g} Pa ({m['mu_over_start'][0]:.3g} .. "
                  f"{m['mu_over_start'][1]:.3g} x start), lambda {m['lambda_pa'][0]:.4g} .. {m['lambda_pa'][1]:.4g} Pa, "
@@ -134,5 +142,6 @@ def result_file_health(data: dict, source="result") -> dict:
 
 def from_summary(summary: dict) -> dict:
     """The health report held in a summary.json dict (``report.summary_dict``)."""
-    return {"targets": {t["name"]: {k: t[k] for k in TARGET_KEYS} for t in summary["targets"]},
+    return {"targets": {t["name"]: {k: t[k] for k in TARGET_KEYS + OPTIONAL_TARGET_KEYS if k in t}
+                        for t in summary["targets"]},
             "material": {k: summary[k] for k in MATERIAL_KEYS}}

@@ -51,6 +51,7 @@ from ..errors import InputError, SolverError
 from ..solvers.levenberg_marquardt import JacobianOperator
 from .material_parameters import MaterialParameters
 from ..fem.model import FleshModel, Material
+from ..solvers.linear_solver import Factorization
 from ..solvers.newton import NewtonResult
 from .observations import SkinObservation
 from ..solvers.quasi_static import QuasiStaticSolver
@@ -87,6 +88,9 @@ class FaceProblem:
         # A trial equilibrium with a tet whose volume ratio J falls below this (and below
         # the accepted state's smallest J) is rejected like a failed solve: None, no floor.
         self.min_volume_ratio = min_volume_ratio
+        # Trial equilibria by Newton on the residual (any equilibrium next to the predictor),
+        # kept only when stable with their control sites held (rejects); off: the paper's fit.
+        self.stable_only = False
         self._geometry = None
         self.solver = solver
         self.obs = observation
@@ -176,17 +180,22 @@ class FaceProblem:
         solver = self.solver if held is None else self.held_solver(target.control_nodes)
         result = None
         stall = None if robust or target.u is None else self.trial_stall_window
+        # a trial point near an accepted state (stable_only): the equilibrium next to the
+        # predictor, whatever its stability under force control; rejects() then asks it to be
+        # stable with the control sites held, as playback holds them
+        any_equilibrium = self.stable_only and stall is not None
         if predictor is not None and target.u is not None:
             try:
                 result = solver.solve(forces, u0=target.u + predictor, prescribed=held,
                                       rtol=self.newton_rtol, max_iterations=self.newton_max_iterations,
-                                      stall_window=stall)
+                                      stall_window=stall, any_equilibrium=any_equilibrium)
             except (SolverError, InputError):   # InputError: a non-finite predictor
                 result = None
         if result is None:
             try:
                 result = solver.solve(forces, u0=target.u, prescribed=held, rtol=self.newton_rtol,
-                                      max_iterations=self.newton_max_iterations, stall_window=stall)
+                                      max_iterations=self.newton_max_iterations, stall_window=stall,
+                                      any_equilibrium=any_equilibrium)
             except SolverError:
                 if target.u is not None and not robust:
                     raise
@@ -223,11 +232,17 @@ class FaceProblem:
         """The smallest tet volume ratio J = det F in state u (dof array, m)."""
         return float(volume_ratios(self.model.points, self.model.tets, self.model.to_nodal(u)).min())
 
-    def rejects(self, target: TargetState, u: np.ndarray) -> bool:
-        """True when the trial state u is not admissible: a tet at the tet barrier's floor
-        (crushed) or limit (torn), or (``min_volume_ratio``) a smallest J below that floor and below
-        the target's accepted state's (a state already below it may improve, never worsen)."""
+    def rejects(self, target: TargetState, result: NewtonResult) -> bool:
+        """True when the trial equilibrium ``result`` is not admissible: a tet at the tet
+        barrier's floor (crushed) or limit (torn); with ``stable_only``, a saddle (its tangent
+        has a negative eigenvalue: the flesh would snap away from it, and Newton cannot
+        follow it to the trial points around it); or (``min_volume_ratio``) a smallest J
+        below that floor and below the target's accepted state's (a state already below it
+        may improve, never worsen)."""
+        u = result.u
         if self.barrier is not None and not self.barrier.admissible(u):
+            return True
+        if self.stable_only and self.held_negative_pivots(target, result) > 0:
             return True
         if self.min_volume_ratio is None or target.u is None:
             return False
@@ -235,6 +250,21 @@ class FaceProblem:
         if j_trial >= self.min_volume_ratio:
             return False
         return j_trial < self.smallest_volume_ratio(target.u)
+
+    def held_negative_pivots(self, target: TargetState, result: NewtonResult) -> int:
+        """The number of negative eigenvalues of the tangent at ``result.u`` with the
+        target's control nodes held besides the fixed ones: 0 when the state is a stable
+        equilibrium of playback, which holds the sites (under force control alone it may
+        be a saddle, that the held sites keep)."""
+        if target.held:
+            return result.factorization().negative_pivots()
+        solver = self.held_solver(target.control_nodes)
+        self.model.set_displacement(result.u)
+        factorization = Factorization(solver.assemble_tangent())
+        try:
+            return factorization.negative_pivots()
+        finally:
+            factorization.destroy()
 
     def node_lengths(self, nodes: np.ndarray) -> np.ndarray:
         """(k,) m: the shortest rest edge of the tets around each of ``nodes``."""
@@ -332,7 +362,7 @@ class FaceProblem:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
                 return np.full(self.residual_size, np.nan)   # LM rejects the step
-            if "result" in state and self.rejects(target, result.u):
+            if "result" in state and self.rejects(target, result):
                 return np.full(self.residual_size, np.nan)
             state["result"] = result
             self._last_evaluation[target.name] = (result, forces_of(z))
@@ -372,7 +402,7 @@ class FaceProblem:
                 if "result" not in state:     # the start point itself: nothing to fall back on
                     raise
                 return np.full(size, np.nan)   # LM rejects the step
-            if "result" in state and self.rejects(target, result.u):
+            if "result" in state and self.rejects(target, result):
                 return np.full(size, np.nan)
             f = self.reaction_forces(result.u, dofs)
             state["result"] = result
@@ -458,7 +488,7 @@ class FaceProblem:
                     if "results" not in state:     # the start point itself: nothing to fall back on
                         raise
                     return np.full(sum(sizes), np.nan)   # LM rejects the step
-                if "results" in state and self.rejects(t, result.u):
+                if "results" in state and self.rejects(t, result):
                     return np.full(sum(sizes), np.nan)
                 results.append(result)
                 forces.append(f)

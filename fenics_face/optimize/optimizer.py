@@ -108,6 +108,7 @@ class OptimizationSettings:
     control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
     material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
     min_volume_ratio: float | None = None     # trial equilibria whose smallest tet J falls below this are rejected
+    stable_only: bool = False                 # trial equilibria that are saddles (a negative tangent eigenvalue) are rejected
 
     def validate(self, source: str = "optimization settings:") -> None:
         checks = [
@@ -220,6 +221,7 @@ def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
                                      stretch_active=settings.barrier_stretch_active,
                                      stretch_limit=settings.barrier_stretch_limit)
     problem.min_volume_ratio = settings.min_volume_ratio
+    problem.stable_only = bool(settings.stable_only)
 
 
 class Optimizer:
@@ -618,7 +620,7 @@ class Optimizer:
             # crush or tear a tet past the tet barrier, the forces are scaled down until not
             result = p.solve_target(t, t.forces, robust=True)
             scaled = 0
-            while p.rejects(t, result.u):
+            while p.rejects(t, result):
                 scaled += 1
                 if scaled > 20:
                     raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear "

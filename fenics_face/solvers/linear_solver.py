@@ -54,6 +54,12 @@ class Factorization:
         self.ksp.setUp()
         pc.setReusePreconditioner(True)
 
+    def negative_pivots(self) -> int:
+        """The number of negative eigenvalues of A (Sylvester's inertia of its LDL^T
+        factorization, MUMPS INFOG(12); the same on every rank): 0 for a stable equilibrium's
+        tangent, > 0 for a saddle."""
+        return int(self.ksp.getPC().getFactorMatrix().getMumpsInfog(12))
+
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """x = A^-1 rhs for a NumPy vector of this rank's rows (or the columns of a 2-D array)."""
         rhs = np.asarray(rhs, dtype=np.float64)

@@ -145,8 +145,13 @@ class TangentDescent:
     object is kept across solves (MUMPS then redoes only the numerical phase for a tangent
     of the same pattern); what it factored is not."""
 
-    def __init__(self, inexact: bool = True, max_cg_iterations: int = 12, eta_max: float = 0.5):
+    def __init__(self, inexact: bool = True, max_cg_iterations: int = 12, eta_max: float = 0.5,
+                 indefinite: bool = False):
         self.inexact = inexact
+        #: Keep the Newton direction of an indefinite tangent (for ResidualSearch, which
+        #: converges to any equilibrium) instead of shifting the tangent towards a descent
+        #: direction of the energy (for EnergySearch, which converges to minima only).
+        self.indefinite = indefinite
         #: Most preconditioned CG products one direction may take before the tangent is
         #: refactored instead (a refactorization costs about as much as a dozen of them
         #: on the forward benchmark, and a fresh one also speeds up the directions after it).
@@ -186,7 +191,8 @@ class TangentDescent:
         self._kept = True
         self.factorizations += 1
         du = -self._fact.solve(g)
-        if not (_all(comm, np.all(np.isfinite(du))) and dot(comm, g, du) < 0.0):
+        finite = _all(comm, np.all(np.isfinite(du)))
+        if not (finite and (self.indefinite or dot(comm, g, du) < 0.0)):
             du = self._shifted(problem, K, g)
         du[~problem.free] = 0.0
         return du
@@ -236,6 +242,8 @@ class Step:
 
 class EnergySearch:
     """Backtracking on the energy along a descent direction (module docstring)."""
+
+    MERIT = "energy"
 
     #: Armijo's sufficient-decrease constant.
     ARMIJO = 1e-4
@@ -313,6 +321,34 @@ class EnergySearch:
         return kept
 
 
+class ResidualSearch:
+    """Backtracking on the residual norm ||g|| along the Newton direction: converges to the
+    equilibrium next to the start whether it is an energy minimum or a saddle (an
+    equilibrium that is stable only with more nodes held, as an optimizer's trial point
+    whose control sites playback holds). With an exact direction, ||g(u + a du)|| =
+    (1 - a) ||g|| + O(a^2), so a short enough step always passes."""
+
+    MERIT = "residual norm"
+    #: Sufficient decrease of ||g||, relative to the step length.
+    DECREASE = 1e-4
+    MAX_HALVINGS = 30
+
+    def __init__(self):
+        self.full_step_rules = False      # (QuasiStaticSolver.inexact_directions sets it on every search)
+
+    def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
+                 in_stride: bool) -> Step | None:
+        alpha = 1.0
+        for _ in range(self.MAX_HALVINGS):
+            trial = u + alpha * du
+            grad = problem.gradient(trial)
+            r_trial = norm(problem.comm, grad.g)
+            if math.isfinite(r_trial) and r_trial <= (1.0 - self.DECREASE * alpha) * r_norm:
+                return Step(trial, None, grad, alpha == 1.0)
+            alpha *= 0.5
+        return None
+
+
 class Newton:
     """Newton's method: a descent composed with a search (module docstring)."""
 
@@ -365,7 +401,7 @@ class Newton:
             step = self.search(problem, u, du, grad.g, r_norm, phi, in_stride)
             if step is None:
                 status = "line_search_failed"
-                message = f"no step along the Newton direction lowered the energy (residual {r_norm:.3e} N)"
+                message = f"no step along the Newton direction lowered the {self.search.MERIT} (residual {r_norm:.3e} N)"
                 break
             u, phi, grad, full_step = step.u, step.potential, step.gradient, step.full
         return NewtonResult(u, status, message, len(history) - 1, history, time.perf_counter() - t0,

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..fem.constraints import Constraints
 from ..errors import InputError
-from .newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
+from .newton import EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
 
 
 class Equilibrium:
@@ -68,6 +68,7 @@ class QuasiStaticSolver:
         # solves: the tangent keeps its pattern, so MUMPS redoes only the numerical phase.
         self._K = None
         self.newton = Newton(TangentDescent(), EnergySearch())
+        self._any_newton = None     # Newton on the residual norm (solve(..., any_equilibrium=True))
 
     @property
     def inexact_directions(self) -> bool:
@@ -77,6 +78,16 @@ class QuasiStaticSolver:
     @inexact_directions.setter
     def inexact_directions(self, value: bool) -> None:
         self.newton.descent.inexact = self.newton.search.full_step_rules = bool(value)
+        if self._any_newton is not None:
+            self._any_newton.descent.inexact = bool(value)
+
+    def _newton_for(self, any_equilibrium: bool) -> Newton:
+        if not any_equilibrium:
+            return self.newton
+        if self._any_newton is None:
+            self._any_newton = Newton(TangentDescent(inexact=self.newton.descent.inexact, indefinite=True),
+                                      ResidualSearch())
+        return self._any_newton
 
     def assemble_tangent(self):
         """The tangent at the model's current displacement with the constrained rows and
@@ -87,7 +98,8 @@ class QuasiStaticSolver:
 
     def solve(self, forces: np.ndarray | None = None, *, u0: np.ndarray | None = None,
               prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 0.0,
-              max_iterations: int = 50, stall_window: int | None = None) -> NewtonResult:
+              max_iterations: int = 50, stall_window: int | None = None,
+              any_equilibrium: bool = False) -> NewtonResult:
         """Equilibrium for dof-array forces (N) and the displacements (m) of the constrained
         nodes, read from the dof array ``prescribed`` (default zero; its other entries are
         not used: P2 edge nodes held between clamped nodes follow their ends).
@@ -96,7 +108,9 @@ class QuasiStaticSolver:
         constrained nodes: Constraints.start). Converged when ||R_free|| <= rtol *
         scale + atol (N) (Equilibrium.gradient). With no load at all the rest state is
         returned at once. ``stall_window``: give up (NewtonStalled) when the residual has
-        not halved over that many iterations (Newton.run).
+        not halved over that many iterations (Newton.run). ``any_equilibrium``: Newton on the
+        residual norm (newton.ResidualSearch), which also converges to an equilibrium that
+        is a saddle of the energy, instead of on the energy, which finds minima only.
         """
         n, comm = self.model.num_dofs, self.model.comm
         f = np.zeros(n) if forces is None else dof_array(comm, forces, n, "forces").copy()
@@ -104,8 +118,8 @@ class QuasiStaticSolver:
         u = np.zeros(n) if u0 is None else dof_array(comm, u0, n, "initial displacement u0")
         p = np.zeros(n) if prescribed is None else dof_array(comm, prescribed, n, "prescribed displacement")
         u = self.constraints.start(u, p)
-        result = self.newton.run(Equilibrium(self, f), u, rtol=rtol, atol=atol, max_iterations=max_iterations,
-                                 stall_window=stall_window)
+        result = self._newton_for(any_equilibrium).run(Equilibrium(self, f), u, rtol=rtol, atol=atol,
+                                                       max_iterations=max_iterations, stall_window=stall_window)
         return result.raise_on_failure()
 
 

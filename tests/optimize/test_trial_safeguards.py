@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fenics_face.errors import InputError
+from fenics_face.errors import InputError, SolverError
 from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
 from fenics_face.fem.tet_geometry import shortest_edges, volume_ratios
+from fenics_face.solvers.newton import NewtonResult
 from slab_scene import make_problem, make_slab_scene
 
 # two tets sharing the face (1, 2, 3); node 4 is farther out, so its edges are longer
@@ -78,6 +79,11 @@ def test_material_step_keeps_its_direction_and_the_bound(slab):
                                np.clip(step, -np.log(2.0), np.log(2.0)), rtol=1e-15)
 
 
+def _trial(u):
+    """A trial equilibrium as the optimizer's maps hand it to FaceProblem.rejects."""
+    return NewtonResult(u=u, status="converged", message="", iterations=0, residual_history=[], wall_seconds=0.0)
+
+
 def test_collapse_floor_rejects_only_a_worse_collapse(slab):
     scene, problem, _ = slab
     target = problem.targets["T"]
@@ -89,16 +95,88 @@ def test_collapse_floor_rejects_only_a_worse_collapse(slab):
     crush[t0[0]] = scene.points[t0[1:]].mean(axis=0) - scene.points[t0[0]]
     u_crushed = problem.model.to_dofs(crush)
     problem.min_volume_ratio = None
-    assert not problem.rejects(target, u_crushed)
+    assert not problem.rejects(target, _trial(u_crushed))
     problem.min_volume_ratio = 0.1
-    assert problem.rejects(target, u_crushed)
-    assert not problem.rejects(target, 0.5 * u_crushed)       # J ~ 0.5 stays above the floor
+    assert problem.rejects(target, _trial(u_crushed))
+    assert not problem.rejects(target, _trial(0.5 * u_crushed))       # J ~ 0.5 stays above the floor
     # a state already below the floor may be kept or improved, not worsened
     target.u = u_crushed.copy()
-    assert not problem.rejects(target, 0.9 * u_crushed)
-    assert problem.rejects(target, 1.1 * u_crushed)
+    assert not problem.rejects(target, _trial(0.9 * u_crushed))
+    assert problem.rejects(target, _trial(1.1 * u_crushed))
     target.u = None
     problem.min_volume_ratio = None
+
+
+def _squeezed_equilibrium(slab, squeeze):
+    """A state u squeezed to (1 - squeeze) of the slab's height and sheared, the equilibrium
+    of the dead loads f = R_int(u): a saddle of the energy (it would buckle) at 0.4, a
+    minimum at 0.05."""
+    scene, problem, _ = slab
+    model = problem.model
+    nodal = np.zeros_like(scene.points)
+    nodal[:, 2] = -squeeze * scene.points[:, 2]
+    nodal[:, 0] = 0.3 * squeeze * scene.points[:, 2]
+    u = model.to_dofs(nodal)
+    model.set_displacement(u)
+    forces = model.internal_force()
+    result = problem.solver.solve(forces, u0=u)
+    assert result.iterations == 0          # u is that load's equilibrium already
+    return result, forces
+
+
+def test_stable_only_rejects_a_state_unstable_with_its_sites_held(slab):
+    scene, problem, _ = slab
+    target = problem.targets["T"]
+    target.control_nodes = scene.true_nodes
+    saddle, _ = _squeezed_equilibrium(slab, 0.4)
+    stable, _ = _squeezed_equilibrium(slab, 0.05)
+    assert saddle.factorization().negative_pivots() > 0
+    assert stable.factorization().negative_pivots() == 0
+    assert problem.held_negative_pivots(target, saddle) > 0       # holding 5 top nodes does not keep it
+    problem.stable_only = True
+    try:
+        assert problem.rejects(target, saddle)
+        assert not problem.rejects(target, stable)
+    finally:
+        problem.stable_only = False
+    assert not problem.rejects(target, saddle)
+    target.control_nodes = None
+    problem.model.set_displacement(np.zeros(problem.model.num_dofs))
+
+
+def test_residual_newton_returns_to_a_saddle_that_energy_newton_leaves(slab):
+    """Started off the saddle equilibrium along its unstable mode, Newton on the residual
+    norm converges back to it (to the solve tolerance), with inexact and with plain
+    directions; plain Newton on the energy, whose every step must lower the energy, ends
+    elsewhere or fails."""
+    _, problem, _ = slab
+    saddle, forces = _squeezed_equilibrium(slab, 0.4)
+    model = problem.model
+    model.set_displacement(saddle.u)
+    free = np.flatnonzero(problem.solver.free_mask)
+    K = model.tangent_scipy()[free][:, free].toarray()
+    values, vectors = np.linalg.eigh(K)
+    assert values[0] < 0.0
+    mode = np.zeros(model.num_dofs)
+    mode[free] = vectors[:, 0] / np.abs(vectors[:, 0]).max()
+    # away from the saddle along its most unstable mode, by 1 % of the largest displacement
+    start = saddle.u + 1e-2 * np.abs(saddle.u).max() * mode
+    scale = np.abs(saddle.u).max()
+    solver = problem.solver
+    try:
+        for inexact in (True, False):
+            solver.inexact_directions = inexact
+            back = solver.solve(forces, u0=start, any_equilibrium=True)
+            # the solve's tolerance (1e-10 of the force scale) bounds the distance to the saddle
+            assert np.abs(back.u - saddle.u).max() < 1e-6 * scale
+        try:
+            away = solver.solve(forces, u0=start, max_iterations=50)
+            assert np.abs(away.u - saddle.u).max() > 1e-3 * scale
+        except SolverError:
+            pass
+    finally:
+        solver.inexact_directions = True
+        problem.model.set_displacement(np.zeros(problem.model.num_dofs))
 
 
 @pytest.mark.parametrize("name, bad", [("control_step_limit", 0.0), ("control_step_limit", float("nan")),

@@ -109,20 +109,6 @@ def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print
                      checkpoint=checkpoint, resume=resume).run()
 
 
-def _unstable_modes(setup: FaceSetup, outcome) -> int:
-    """The number of negative eigenvalues of the tangent at a target's fitted state with its
-    control sites held, as playback holds them: 0 for a state playback can stay at."""
-    from .solvers.linear_solver import Factorization
-
-    solver = setup.problem.held_solver(outcome.control_nodes)
-    setup.model.set_displacement(outcome.u)
-    factorization = Factorization(solver.assemble_tangent())
-    try:
-        return factorization.negative_pivots()
-    finally:
-        factorization.destroy()
-
-
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
     """summary.json (Table 1 row and health report), error_vs_time.csv/png, error maps,
     result.npz and result.xdmf under ``out`` (collective: rank 0 writes all but the XDMF
@@ -138,7 +124,8 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
     checked = health.health_report(model.points, model.tets, scene.skin_vertices, scene.skin_triangles, state,
                                    result.material.mu, result.material.lam, mu_start)
     for name, o in result.targets.items():
-        checked["targets"][name]["unstable_modes_sites_held"] = _unstable_modes(setup, o)
+        # 0: a state playback, which holds the sites, can stay at
+        checked["targets"][name]["unstable_modes_sites_held"] = setup.problem.held_negative_pivots(o.control_nodes, o.u)
     if first:
         out.mkdir(parents=True, exist_ok=True)
         report.write_progress(out, result.progress)

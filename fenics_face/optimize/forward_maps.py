@@ -242,8 +242,11 @@ class FaceProblem:
         u = result.u
         if self.barrier is not None and not self.barrier.admissible(u):
             return True
-        if self.stable_only and self.held_negative_pivots(target, result) > 0:
-            return True
+        if self.stable_only:
+            unstable = result.factorization().negative_pivots() if target.held else \
+                self.held_negative_pivots(target.control_nodes, u)
+            if unstable > 0:
+                return True
         if self.min_volume_ratio is None or target.u is None:
             return False
         j_trial = self.smallest_volume_ratio(u)
@@ -251,15 +254,13 @@ class FaceProblem:
             return False
         return j_trial < self.smallest_volume_ratio(target.u)
 
-    def held_negative_pivots(self, target: TargetState, result: NewtonResult) -> int:
-        """The number of negative eigenvalues of the tangent at ``result.u`` with the
-        target's control nodes held besides the fixed ones: 0 when the state is a stable
-        equilibrium of playback, which holds the sites (under force control alone it may
-        be a saddle, that the held sites keep)."""
-        if target.held:
-            return result.factorization().negative_pivots()
-        solver = self.held_solver(target.control_nodes)
-        self.model.set_displacement(result.u)
+    def held_negative_pivots(self, nodes: np.ndarray, u: np.ndarray) -> int:
+        """The number of negative eigenvalues of the tangent at u (dof array, m) with
+        ``nodes`` held besides the fixed ones: 0 when u is a stable equilibrium of playback,
+        which holds the control sites (under their loads alone it may be a saddle, that the
+        held sites keep)."""
+        solver = self.held_solver(nodes)
+        self.model.set_displacement(u)
         factorization = Factorization(solver.assemble_tangent())
         try:
             return factorization.negative_pivots()

@@ -132,7 +132,7 @@ def test_stable_only_rejects_a_state_unstable_with_its_sites_held(slab):
     stable, _ = _squeezed_equilibrium(slab, 0.05)
     assert saddle.factorization().negative_pivots() > 0
     assert stable.factorization().negative_pivots() == 0
-    assert problem.held_negative_pivots(target, saddle) > 0       # holding 5 top nodes does not keep it
+    assert problem.held_negative_pivots(target.control_nodes, saddle.u) > 0       # holding 5 top nodes does not keep it
     problem.stable_only = True
     try:
         assert problem.rejects(target, saddle)

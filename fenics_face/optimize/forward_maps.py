@@ -234,9 +234,10 @@ class FaceProblem:
 
     def rejects(self, target: TargetState, result: NewtonResult) -> bool:
         """True when the trial equilibrium ``result`` is not admissible: a tet at the tet
-        barrier's floor (crushed) or limit (torn); with ``stable_only``, a saddle (its tangent
-        has a negative eigenvalue: the flesh would snap away from it, and Newton cannot
-        follow it to the trial points around it); or (``min_volume_ratio``) a smallest J
+        barrier's floor (crushed) or limit (torn); with ``stable_only``, a state that is not
+        stable with its control sites held, as playback holds them (held_negative_pivots:
+        under the loads alone it may be a saddle, which the trial solves then reach by
+        Newton on the residual); or (``min_volume_ratio``) a smallest J
         below that floor and below the target's accepted state's (a state already below it
         may improve, never worsen)."""
         u = result.u

@@ -108,7 +108,7 @@ class OptimizationSettings:
     control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
     material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
     min_volume_ratio: float | None = None     # trial equilibria whose smallest tet J falls below this are rejected
-    stable_only: bool = False                 # trial equilibria that are saddles (a negative tangent eigenvalue) are rejected
+    stable_only: bool = False                 # trial equilibria (any, by Newton on the residual) kept only when stable with the sites held
 
     def validate(self, source: str = "optimization settings:") -> None:
         checks = [

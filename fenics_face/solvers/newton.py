@@ -23,14 +23,17 @@ The descent (``TangentDescent``) solves K du = -g:
   for one solve only, so a solve's result depends on its inputs alone.
 
 A direction that is not a descent one (K is indefinite far from rest) is replaced by one
-from a tangent shifted towards positive definiteness.
+from a tangent shifted towards positive definiteness, unless the descent is ``indefinite``
+(for ResidualSearch).
 
 The search (``EnergySearch``) backtracks (Armijo) on Phi, or, once the change of Phi is
 lost in round-off near the solution, on ||g||. With ``full_step_rules`` (the companion of
 inexact directions): in stride, a full step that halves the residual is taken without the
 energy test (its gradient is the next iteration's, so it costs nothing), and a full step
 that overshoots the minimum of Phi along its direction is pulled back to the cubic
-interpolant's minimizer.
+interpolant's minimizer. ``ResidualSearch`` backtracks on ||g|| instead: composed with an
+``indefinite`` descent it converges to the equilibrium next to the start, a minimum of Phi
+or a saddle (an optimizer's trial state, stable only with its control sites held).
 
 ``Newton(descent, search).run(...)`` never returns NaN and never raises for a hard case: its
 ``NewtonResult`` has a ``status`` ("converged", or why it stopped) and the solve's
@@ -333,11 +336,10 @@ class ResidualSearch:
     DECREASE = 1e-4
     MAX_HALVINGS = 30
 
-    def __init__(self):
-        self.full_step_rules = False      # (QuasiStaticSolver.inexact_directions sets it on every search)
-
     def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
                  in_stride: bool) -> Step | None:
+        """The first of the points u + du, u + du/2, ... whose residual norm is below
+        (1 - DECREASE a) r_norm, or None."""
         alpha = 1.0
         for _ in range(self.MAX_HALVINGS):
             trial = u + alpha * du

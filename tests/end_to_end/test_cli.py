@@ -307,6 +307,8 @@ def test_optimize_reports_the_health_of_its_states(optimized_kernel, capsys):
             "laplacian_error_ratio"} <= set(t)
     assert t["inverted_tets"] == 0 and t["tets_below_J_0_3"] == 0 and t["min_J"] > 0.3
     assert 0.0 < t["laplacian_error_ratio"] < 1.0 and t["largest_control_force_n"] > 0.0
+    assert t["unstable_modes_sites_held"] == 0          # a state playback, holding the sites, stays at
+    assert "unstable modes with the sites held 0" in stdout
     assert summary["health_problems"] == []
     assert 0.3 <= summary["nu"][0] <= summary["nu"][1] <= 0.49
     assert 0.1 <= summary["mu_over_start"][0] <= summary["mu_over_start"][1] <= 10.0
@@ -335,6 +337,18 @@ def test_check_says_loudly_that_a_state_is_inverted(optimized_kernel, tmp_path, 
     assert main(["check", str(bad)]) == 1
     printed = capsys.readouterr().out
     assert "WARNING" in printed and "INVERTED" in printed
+
+
+def test_an_unstable_state_is_a_health_problem(optimized_kernel):
+    from fenics_face.io.health import from_summary, problems
+
+    _, out, _ = optimized_kernel
+    report = from_summary(json.loads((out / "summary.json").read_text()))
+    assert problems(report) == []
+    name = next(iter(report["targets"]))
+    report["targets"][name]["unstable_modes_sites_held"] = 2
+    found = problems(report)
+    assert len(found) == 1 and "UNSTABLE" in found[0] and "2 negative tangent eigenvalues" in found[0]
 
 
 def test_check_refuses_a_folder_without_a_result(tmp_path, capsys):

@@ -244,8 +244,12 @@ class FaceProblem:
         if self.barrier is not None and not self.barrier.admissible(u):
             return True
         if self.stable_only:
-            unstable = result.factorization().negative_pivots() if target.held else \
-                self.held_negative_pivots(target.control_nodes, u)
+            # the trial's own tangent (factored once; the Jacobian reuses it when the trial is
+            # accepted); when it has no negative eigenvalue neither has the held one (a
+            # restriction of it to fewer dofs), so the held tangent is factored only for a saddle
+            unstable = result.factorization().negative_pivots()
+            if unstable and not target.held:
+                unstable = self.held_negative_pivots(target.control_nodes, u)
             if unstable > 0:
                 return True
         if self.min_volume_ratio is None or target.u is None:

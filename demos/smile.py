@@ -144,13 +144,14 @@ def solve_once(setup: FaceSetup, log) -> None:
 #    a time, the candidate whose nodal force would lower the (ridge-regularized) linear fit
 #    the most, up to the scene's budget (130 for Smile, 53 for Frown, the paper's counts);
 #    the control nodes are those whose force exceeds a threshold (the paper's rule).
-# 2. **Alternation.** Per outer iteration, Levenberg–Marquardt over each target's control
-#    loads (E_f), then over the per-tet materials of both targets together (E_m, with the
-#    paper's tet-neighbour Laplacian), relaxing both regularizations each time. Every
-#    evaluation is a full nonlinear equilibrium; the Jacobians reuse the factorized
-#    tangent. The shipped scene asks for displacement control: E_f is minimized over where
-#    the control nodes are held, their forces being the reactions there (the same E_f, every
-#    equilibrium stable, and playback holds exactly these displacements).
+# 2. **The fit.** Per outer iteration, Levenberg–Marquardt over the control sites and the
+#    per-tet materials of both targets together (the paper's E_f and E_m, with its
+#    tet-neighbour Laplacian), relaxing both regularizations each time. The shipped scene
+#    holds each site at a displacement and loads the flesh around it with a kernel force,
+#    both unknowns; the force the hold needs beyond that load is penalized, so the fit ends
+#    at a kernel-load equilibrium that is stable with the sites held, exactly what playback
+#    drives. Every evaluation is a full nonlinear equilibrium; the Jacobians reuse the
+#    factorized tangent.
 #
 # The settings come from the scene's `[optimization]` table (`--quick`: one short outer
 # iteration). A checkpoint is written after the search and after each outer iteration;

@@ -339,3 +339,18 @@ def xdmf_file(comm, path):
     import dolfinx.io
 
     return dolfinx.io.XDMFFile(comm, str(path), "w")
+
+
+
+def free_petsc_garbage(petsc_object) -> None:
+    """Destroy the PETSc objects that Python no longer references, on the communicator of
+    ``petsc_object``. petsc4py 3.18 and later (Debian 12 has 3.18) do not destroy an object
+    when its last Python reference goes: they queue it (destroying a parallel object is
+    collective, and Python's garbage collection is not), and free the queue only here,
+    collectively. Without this every dropped MUMPS factorization stays in memory (~19 MB
+    each on the shipped scene). The queue is per PETSc communicator: pass an object made on
+    the one the matrices use (FleshModel.free_petsc_garbage), and on PETSc's COMM_SELF."""
+    cleanup = getattr(PETSc, "garbage_cleanup", None)
+    if cleanup is not None:
+        cleanup(petsc_object.getComm())
+        cleanup(PETSc.COMM_SELF)      # (the sequential parts, e.g. of MUMPS on one rank)

@@ -421,6 +421,13 @@ class FleshModel:
             self._K = compat.create_petsc_matrix(self.tangent_form)
         return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
 
+    def free_petsc_garbage(self) -> None:
+        """Free the PETSc objects (factorizations, matrices) no longer referenced from Python
+        (compat.free_petsc_garbage); collective: every rank calls it at the same point."""
+        if self._K is None:
+            self._K = compat.create_petsc_matrix(self.tangent_form)
+        compat.free_petsc_garbage(self._K)
+
     def tangent_scipy(self) -> scipy.sparse.csr_matrix:
         """The full tangent (no boundary conditions) at the current displacement, as CSR:
         this rank's rows (one rank: the whole matrix)."""

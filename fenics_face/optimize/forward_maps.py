@@ -29,10 +29,20 @@ from the same kept factorization. It reaches the same equilibria as point-force 
 for force control (a small change of f, a large change of u: Newton fails, LM stalls) and
 not for displacement control; and playback drives exactly these displacements.
 
+Held kernel sites (``control_mode = "displacement"`` with kernel loads; the joint map,
+``material_map(with_forces=True)``): each site is held at a displacement d and carries a
+kernel load a, both unknowns; its reaction beyond its own load rows, r = R_c(u) - (P a)_c
+(``site_reactions``), joins the residual weighted by sqrt(reaction_weight), and
+
+    du = K_h^-1 (P_f da - dR/dp dp - K_:c dd) + E dd,    dr = K_c du + dR_c/dp dp - P_c da,
+
+with K_h the held tangent (kept factorization), P_f the load with the held rows zeroed and
+E the identity on the sites. The state is playback's: the sites held, the loads around them.
+
 The optimizer works in scaled, dimensionless variables: residuals are divided by
 ``length_scale * sqrt(n_skin_vertices)`` (so half the squared norm is half the mean
-squared error in units of length_scale^2), forces by ``force_scale`` (N), held
-displacements by ``length_scale`` (m); the material unknowns p are those of
+squared error in units of length_scale^2), forces and reactions by ``force_scale`` (N),
+held displacements by ``length_scale`` (m); the material unknowns p are those of
 ``self.materials`` on the optimized tets.
 
 On several ranks (docs/mpi.md) u, forces, P and dR/dp have this rank's dof rows, D this
@@ -128,6 +138,21 @@ class FaceProblem:
         self.loads = ControlLoads(model, solver.constrained_dofs, 0.0)
         self.materials = MaterialParameters(self.initial_material, self.optimized_tets)
         self.barrier: TetBarrier | None = None
+        # held kernel sites (control_mode = "displacement" with kernel loads): the weight of
+        # their reactions, the point forces that hold the sites beyond their kernel loads
+        self.reaction_weight = 1.0
+
+    def holds_kernel_sites(self, target: TargetState) -> bool:
+        """True for a target whose sites are held and also carry kernel loads (module docstring)."""
+        return target.held and not self.loads.is_point
+
+    def site_reactions(self, target: TargetState, u: np.ndarray, forces: np.ndarray) -> np.ndarray:
+        """(3k,) N, node-major: the point forces at the target's held sites beyond the loads
+        ``forces`` (dof array, N) there, R_c(u) - forces_c (collective)."""
+        dofs = self.control_dofs(target.control_nodes)
+        r = self.reaction_forces(u, dofs)
+        r[dofs] -= np.asarray(forces)[dofs]
+        return self.model.node_values(r, target.control_nodes)
 
     def accept_last_evaluation(self, target: TargetState | None = None) -> None:
         """Make the last point a map evaluated the targets' current state: for ``target``
@@ -149,7 +174,7 @@ class FaceProblem:
         """``result`` becomes the target's state at unchanged forces (or, held, unchanged
         control displacements: then the forces are the new reactions)."""
         target.u, target.result = result.u, result
-        if target.held:
+        if target.held and not self.holds_kernel_sites(target):
             target.forces = self.reaction_forces(result.u, self.control_dofs(target.control_nodes))
 
     # ------------------------------------------------------------------ basics
@@ -177,6 +202,7 @@ class FaceProblem:
         that is why the optimizer keeps the states LM accepted instead of re-solving them.
         """
         self.forward_solves += 1
+        self.model.free_petsc_garbage()     # the factorizations of earlier trials
         solver = self.solver if held is None else self.held_solver(target.control_nodes)
         result = None
         stall = None if robust or target.u is None else self.trial_stall_window
@@ -443,38 +469,61 @@ class FaceProblem:
         are part of E_f, so the material step must see them (a free target's forces are
         fixed here).
 
-        ``with_forces``: the unknowns are x = [z of each target (its sites' forces / force_scale,
-        in target order); p], forces and materials in one least-squares problem (force
-        control only): dx/dz_t = D K^-1 P_t force_scale joins the same products, at no extra
-        solve."""
+        ``with_forces``: the unknowns are x = [z of each target (in target order); p], z the
+        target's sites' forces / force_scale, and for a target with held kernel sites also
+        their displacements / length_scale, z = [forces; displacements]: forces,
+        displacements and materials in one least-squares problem. dx/dz_t = D K^-1 P_t
+        force_scale (and the held columns) join the same products, at no extra solve. A
+        held kernel target's reactions (site_reactions) are then weighted by
+        sqrt(reaction_weight)."""
         targets = list(self.targets.values())
         weight = float(np.sqrt(gamma_f))
         state = {}
-        loads, offset = [], 0          # per target: (first index in x, count, force_scale * P)
+        loads, offset = [], 0          # per target: {"a": (first, count, P), "d": (first, count)} of x
         if with_forces:
-            if any(t.held for t in targets):
+            if any(t.held and not self.holds_kernel_sites(t) for t in targets):
                 raise InputError("optimization settings", "forces and materials are fitted together only "
-                                                          "with control_mode = \"force\"")
+                                                          "with kernel loads (control_load = \"kernel\") "
+                                                          "or with control_mode = \"force\"")
+            weight = float(np.sqrt(self.reaction_weight))
             for t in targets:
-                P = self.force_scale * self.loads.operator(t.control_nodes)
-                loads.append((offset, P.shape[1], P.tocsr()))
+                P = (self.force_scale * self.loads.operator(t.control_nodes)).tocsr()
+                entry = {"a": (offset, P.shape[1], P)}
                 offset += P.shape[1]
+                if t.held:
+                    entry["d"] = (offset, P.shape[1])
+                    offset += P.shape[1]
+                loads.append(entry)
         num_forces = offset
 
-        def part(t, u):
+        def part(t, u, f):
             r = self.scaled_residual(t, u)
             if not t.held:
                 return r
-            reactions = self.reaction_forces(u, self.control_dofs(t.control_nodes))
-            return np.concatenate([r, (weight / self.force_scale) * self.model.node_values(reactions, t.control_nodes)])
+            if self.holds_kernel_sites(t):
+                reactions = self.site_reactions(t, u, f)
+            else:
+                reactions = self.model.node_values(self.reaction_forces(u, self.control_dofs(t.control_nodes)),
+                                                   t.control_nodes)
+            return np.concatenate([r, (weight / self.force_scale) * reactions])
 
         sizes = [self.residual_size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
 
         def forces_at(i, x):
             if not with_forces:
                 return targets[i].forces
-            first, count, P = loads[i]
+            first, count, P = loads[i]["a"]
             return P @ x[first:first + count]
+
+        def held_at(i, x):
+            t = targets[i]
+            if not with_forces or not t.held:
+                return self.held_displacements(t)
+            first, count = loads[i]["d"]
+            dofs, positions = self.model.node_dof_positions(t.control_nodes)
+            d = np.zeros(self.model.num_dofs)
+            d[dofs] = self.length_scale * x[first:first + count][positions]
+            return d
 
         def residual(x):
             self.model.set_material(self.material_from_parameters(x[num_forces:]))
@@ -486,8 +535,8 @@ class FaceProblem:
                 f = forces_at(i, x)
                 try:
                     if t.held:
-                        result = self.solve_target(t, None, predictor, robust="results" not in state,
-                                                   held=self.held_displacements(t))
+                        result = self.solve_target(t, f if self.holds_kernel_sites(t) else None, predictor,
+                                                   robust="results" not in state, held=held_at(i, x))
                     else:
                         result = self.solve_target(t, f, predictor, robust="results" not in state)
                 except SolverError:
@@ -498,7 +547,7 @@ class FaceProblem:
                     return np.full(sum(sizes), np.nan)
                 results.append(result)
                 forces.append(f)
-                parts.append(part(t, result.u))
+                parts.append(part(t, result.u, f))
             state["results"] = results
             self._last_evaluation[MATERIALS] = (results, forces if with_forces else None)
             return np.concatenate(parts)
@@ -518,15 +567,22 @@ class FaceProblem:
                                          dmu @ scipy.sparse.diags(dmu_db) + dlam @ scipy.sparse.diags(dlam_db)]
                                         ).tocsr()
                 D = self.residual_jacobian(result.u)
-                held = None
+                held = load = columns = None
                 if t.held:
                     dofs, positions = self.model.node_dof_positions(t.control_nodes)
                     K_c = self.model.own_columns(self.model.node_rows(self.model.tangent_scipy(), t.control_nodes))
                     held = (K_c, G[dofs], positions, weight / self.force_scale)
+                if with_forces:
+                    first, count, P = loads[i]["a"]
+                    load = (first, count, _zero_rows(P, solver.constrained_dofs))
+                    if t.held:     # the sites' own load rows enter their reactions, and their columns
+                        held = held + (P[dofs],)
+                        first_d, count_d = loads[i]["d"]
+                        columns = (first_d, count_d, _zero_rows(K_c.T.tocsr(), solver.constrained_dofs),
+                                   dofs, positions, self.length_scale)
                 blocks.append(_MaterialLinearization(self.model, result.factorization(),
                                                      _zero_rows(G, solver.constrained_dofs), D,
-                                                     solver.constrained_dofs, held,
-                                                     loads[i] if with_forces else None, num_forces))
+                                                     solver.constrained_dofs, held, load, num_forces, columns))
             state["blocks"], state["x"] = blocks, np.array(x, dtype=float)
             offsets = np.concatenate([[0], np.cumsum(sizes)])
 
@@ -548,34 +604,48 @@ class _MaterialLinearization:
     du/dz = K^-1 P (P: force_scale times the target's load columns, when its forces are
     unknowns too); the skin part is D du; a held target adds its reactions' derivative
     df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs).
+    Held kernel sites (``columns``): their displacements d (length_scale z_d) are unknowns
+    too, du/dd = -K^-1 K_:c on the free dofs and the identity on the sites, and the
+    reactions lose the sites' own load rows, df_c/dz = K_c du/dz - P_c.
 
     On several ranks G, P, du are this rank's dof rows, D, K_c this rank's dof columns of
     every row, G_c the rows of the control dofs this rank owns (at ``positions`` of the
     reactions): each product is this rank's part, summed over the ranks."""
 
-    def __init__(self, model, fact, G, D, constrained, held, load=None, num_forces=0):
+    def __init__(self, model, fact, G, D, constrained, held, load=None, num_forces=0, columns=None):
         self.model, self.fact, self.G, self.D, self.constrained, self.held = model, fact, G, D, constrained, held
         self.load, self.num_forces = load, num_forces       # (first, count, P) of this target's z
+        self.columns = columns     # (first, count, K_hc, dofs, positions, length) of held site displacements
 
     def _rhs(self, v: np.ndarray) -> np.ndarray:
-        """P v_z - G v_p: the load change that moves the equilibrium by K^-1 of it."""
+        """P v_z - G v_p - K_hc v_d: the load change that moves the equilibrium by K^-1 of it."""
         rhs = -(self.G @ v[self.num_forces:])
         if self.load is not None:
             first, count, P = self.load
             rhs = rhs + P @ v[first:first + count]
+        if self.columns is not None:
+            first, count, K_hc, _, _, length = self.columns
+            rhs = rhs - K_hc @ (length * v[first:first + count])
         return rhs
 
     def response(self, v: np.ndarray) -> np.ndarray:
-        return self.fact.solve(self._rhs(v))
+        du = self.fact.solve(self._rhs(v))
+        if self.columns is not None:
+            first, count, _, dofs, positions, length = self.columns
+            du[dofs] += length * v[first:first + count][positions]
+        return du
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         du = self.response(v)
         skin = self.D @ du
         if self.held is None:
             return self.model.sum_over_ranks(skin)
-        K_c, G_c, positions, w = self.held
+        K_c, G_c, positions, w = self.held[:4]
         reactions = K_c @ du
         reactions[positions] += G_c @ v[self.num_forces:]
+        if len(self.held) > 4:
+            first, count, _ = self.load
+            reactions[positions] -= self.held[4] @ v[first:first + count]
         return self.model.sum_over_ranks(np.concatenate([skin, w * reactions]))
 
     def rmatvec(self, w: np.ndarray) -> np.ndarray:
@@ -583,17 +653,26 @@ class _MaterialLinearization:
         rhs = self.D.T @ w[:m]
         out = np.zeros(self.num_forces + self.G.shape[1])
         if self.held is not None:
-            K_c, G_c, positions, weight = self.held
+            K_c, G_c, positions, weight = self.held[:4]
             a = weight * w[m:]
             out[self.num_forces:] += G_c.T @ a[positions]
-            back = K_c.T @ a
-            back[self.constrained] = 0.0
-            rhs = rhs + back
+            if len(self.held) > 4:
+                first, count, _ = self.load
+                out[first:first + count] -= self.held[4].T @ a[positions]
+            rhs = rhs + K_c.T @ a
+        if self.columns is not None:
+            first, count, K_hc, dofs, positions, length = self.columns
+            out[first:first + count][positions] += length * rhs[dofs]
+        rhs = np.asarray(rhs).copy()
+        rhs[self.constrained] = 0.0
         adjoint = self.fact.solve(rhs)
         out[self.num_forces:] -= self.G.T @ adjoint
         if self.load is not None:
             first, count, P = self.load
             out[first:first + count] += P.T @ adjoint
+        if self.columns is not None:
+            first, count, K_hc, dofs, positions, length = self.columns
+            out[first:first + count] -= length * (K_hc.T @ adjoint)
         return self.model.sum_over_ranks(out)
 
 

@@ -18,7 +18,10 @@
        with ``control_mode = "displacement"`` the unknowns are the control nodes'
        displacements d instead and f = f(d) their reactions (the same E_f; see
        fenics_face.optimize.forward_maps): the control nodes are held while the materials change,
-       as playback holds them;
+       as playback holds them; with kernel loads (``control_load = "kernel"``) a site has both,
+       a held displacement and a kernel force, fitted with the materials in one LM
+       (``joint_fit``), and its reaction beyond the kernel load is penalized
+       (``reaction_weight``);
      - material LM, all targets:    E_m = 1/2 ||y - x(p)||^2 + 1/2 gamma_m ||L p||^2,
        p = log of (mu, lambda) relative to the start, E = 60 kPa, nu = 0.4, on the
        optimized tets.
@@ -75,6 +78,8 @@ class OptimizationSettings:
     control_load: str = "point"            # force mode: "point" (the paper's nodal forces) or "kernel" (body force
                                            # over a Wendland kernel of radius control_radius_m; fenics_face.optimize.control_loads)
     control_radius_m: float = 0.01         # m: the kernel radius (control_load = "kernel")
+    reaction_weight: float = 1.0           # displacement mode with kernel loads: weight of the held sites'
+                                           # reactions (scaled units, like gamma_f; not decayed)
     search_batch: int = 10                 # candidates added per greedy round
     search_normalized: bool = True         # greedy score relative to each node's response norm
     search_ridge: float = 1e-4             # ridge of the search's linear fits (scaled units, like gamma_f)
@@ -128,6 +133,7 @@ class OptimizationSettings:
             ("poisson_min", -1 < self.poisson_min < self.poisson_max, "must lie in (-1, poisson_max)"),
             ("poisson_max", self.poisson_min < self.poisson_max < 0.5, "must lie in (poisson_min, 0.5)"),
             ("barrier_weight", self.barrier_weight >= 0, "must be >= 0 (0: no tet barriers)"),
+            ("reaction_weight", self.reaction_weight > 0, "must be > 0 (the weight of the held sites' reactions)"),
             ("barrier_j_floor", 0 <= self.barrier_j_floor < self.barrier_j_active,
              "must lie in [0, barrier_j_active) (a tet volume ratio J)"),
             ("barrier_j_active", self.barrier_j_floor < self.barrier_j_active < 1,
@@ -165,11 +171,14 @@ class OptimizationSettings:
         if self.control_load not in ("point", "kernel"):
             raise InputError(f"{source} control_load",
                              f"{self.control_load!r} is not a known load (known: 'point', 'kernel')")
-        if self.control_load == "kernel" and self.control_mode != "force":
-            raise InputError(f"{source} control_load",
-                             "kernel loads are forces: they need control_mode = \"force\"")
-        if self.joint_fit and self.control_mode != "force":
-            raise InputError(f"{source} joint_fit", "fits forces and materials together: needs control_mode = \"force\"")
+        held_kernel = self.control_mode == "displacement" and self.control_load == "kernel"
+        if held_kernel and not (self.joint_fit and self.optimize_materials):
+            raise InputError(f"{source} joint_fit", "held sites with kernel loads (control_mode = \"displacement\", "
+                                                    "control_load = \"kernel\") are fitted with the materials: "
+                                                    "needs joint_fit = true")
+        if self.joint_fit and self.control_mode != "force" and not held_kernel:
+            raise InputError(f"{source} joint_fit", "fits forces and materials together: needs control_mode = "
+                                                    "\"force\" or kernel loads")
         if self.material_parameterization not in MATERIAL_KINDS:
             raise InputError(f"{source} material_parameterization",
                              f"{self.material_parameterization!r} is not known (known: {', '.join(MATERIAL_KINDS)})")
@@ -221,6 +230,7 @@ def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
                                      stretch_active=settings.barrier_stretch_active,
                                      stretch_limit=settings.barrier_stretch_limit)
     problem.min_volume_ratio = settings.min_volume_ratio
+    problem.reaction_weight = float(settings.reaction_weight)
     problem.stable_only = bool(settings.stable_only)
 
 
@@ -497,8 +507,12 @@ class Optimizer:
         num_forces = int(sum(sizes))
         x0 = np.concatenate([z_of[t.name] for t in targets] + [p.material_parameters()])
         L = material_smoothness(p.model.tets[p.optimized_tets])
+        # gamma_f on the forces; a held kernel target's displacements (the second half of its z)
+        # are not regularized
+        force_rows = np.concatenate([np.ones(n) if not t.held else np.repeat([1.0, 0.0], n // 2)
+                                     for t, n in zip(targets, sizes)])
         regularization = scipy.sparse.block_diag(
-            [math.sqrt(gamma_f) * scipy.sparse.identity(num_forces), math.sqrt(gamma_m) * L], format="csr")
+            [scipy.sparse.diags(math.sqrt(gamma_f) * force_rows), math.sqrt(gamma_m) * L], format="csr")
         material_filter = p.materials.step_filter(self.s.material_step_limit)
 
         def step_filter(x, step):
@@ -528,22 +542,36 @@ class Optimizer:
     def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The control sites' forces / force_scale: the unknowns z (force mode) or the held
         nodes' reactions (displacement mode), which gamma_f ||f||^2 penalizes."""
+        if self.p.holds_kernel_sites(target):
+            return np.asarray(z, dtype=float)[: len(z) // 2]
         if target.held:
             return self.p.model.node_values(forces, target.control_nodes) / self.p.force_scale
         return np.asarray(z, dtype=float)
+
+    def _reaction_cost(self, target: TargetState, u: np.ndarray, forces: np.ndarray) -> float:
+        """1/2 reaction_weight ||reactions / force_scale||^2 of held kernel sites (else 0)."""
+        if not self.p.holds_kernel_sites(target):
+            return 0.0
+        r = self.p.site_reactions(target, u, forces) / self.p.force_scale
+        return 0.5 * self.s.reaction_weight * float(r @ r)
 
     def total_cost_of(self, kept: tuple, gamma_f: float) -> float:
         """total_cost of a snapshot's state (its material must be the model's for u to be
         an equilibrium; only the residuals and forces are used here)."""
         total = 0.0
-        _, ts, z_of = kept
-        for t in self.p.targets.values():
-            forces, u, _ = ts[t.name]
-            if u is None:
-                return math.inf
-            r = self.p.scaled_residual(t, u)
-            z = self._scaled_site_forces(t, forces, z_of[t.name])
-            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
+        material, ts, z_of = kept
+        current = self.p.model.material
+        self.p.model.set_material(material)      # (the reactions of held kernel sites depend on it)
+        try:
+            for t in self.p.targets.values():
+                forces, u, _ = ts[t.name]
+                if u is None:
+                    return math.inf
+                r = self.p.scaled_residual(t, u)
+                z = self._scaled_site_forces(t, forces, z_of[t.name])
+                total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, u, forces)
+        finally:
+            self.p.model.set_material(current)
         return total
 
     def total_cost(self, gamma_f: float, z_of: dict) -> float:
@@ -552,7 +580,7 @@ class Optimizer:
         for t in self.p.targets.values():
             r = self.p.scaled_residual(t, t.u)
             z = self._scaled_site_forces(t, t.forces, z_of[t.name])
-            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z)
+            total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, t.u, t.forces)
         return total
 
     # ----------------------------------------------------------------- driver
@@ -632,9 +660,11 @@ class Optimizer:
                 self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to keep every tet above the barrier")
             t.u, t.result = result.u, result
             if self.s.control_mode == "displacement":
-                # hold the control nodes where the fitted forces put them
+                # hold the control nodes where the fitted forces put them (kernel loads: and
+                # keep those forces, z = [forces; displacements])
                 t.held = True
-                z_of[t.name] = p.model.node_values(t.u, t.control_nodes) / p.length_scale
+                d = p.model.node_values(t.u, t.control_nodes) / p.length_scale
+                z_of[t.name] = np.concatenate([z_of[t.name], d]) if not p.loads.is_point else d
             self._record("control_search", t, u_linear, float("nan"))
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
@@ -687,7 +717,9 @@ class Optimizer:
                 self._save(k + 1, z_of, previous, status if stop else "", finished=stop)
                 if stop:
                     break
-            if s.outer_iterations == 0:
+            if s.outer_iterations == 0 and not p.loads.is_point and s.control_mode == "displacement":
+                pass      # held kernel sites: the search's equilibrium is the result
+            elif s.outer_iterations == 0:
                 for t in p.targets.values():
                     z_of[t.name] = self.fit_forces(t, z_of[t.name], s.gamma_f, 0)
             self._save(max(s.outer_iterations, first), z_of, previous, status, finished=True)
@@ -697,9 +729,11 @@ class Optimizer:
                 if t.held:
                     held = np.zeros(p.model.num_dofs)
                     dofs, positions = p.model.node_dof_positions(t.control_nodes)
-                    held[dofs] = p.length_scale * z_of[t.name][positions]
-                    t.u = p.solve_target(t, None, robust=True, held=held).u
-                    t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))
+                    kernel = p.holds_kernel_sites(t)
+                    held[dofs] = p.length_scale * z_of[t.name][len(z_of[t.name]) // 2 if kernel else 0:][positions]
+                    t.u = p.solve_target(t, t.forces if kernel else None, robust=True, held=held).u
+                    if not kernel:
+                        t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))
                 else:
                     t.u = p.solve_target(t, t.forces, robust=True).u
             pos = p.skin_positions(t.u)

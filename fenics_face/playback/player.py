@@ -380,6 +380,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     released = np.zeros(0, dtype=np.int64)
     hold = np.zeros(n)          # the held reaction forces of the released control nodes (N)
     for k in range(F):
+        model.free_petsc_garbage()     # the last frame's solvers' factorizations
         t = k / fps
         w_now = W[k]
         w_prev = W[k - 1] if k else W[k]

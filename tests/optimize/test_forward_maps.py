@@ -308,3 +308,54 @@ def test_joint_map_taylor_order_two_and_adjoint(loaded_scene):
                         0.2 * rng.standard_normal(len(x0) - sum(len(z) for z in zs))])
     floor = max(solver_floor(problem, t.result, t.forces) for t in problem.targets.values())
     assert_taylor_order_two(residual, x0, r0, v, J.matvec(v), floor)
+
+
+def test_joint_map_with_held_kernel_sites_taylor_order_two_and_adjoint(loaded_scene):
+    """Held kernel sites: one target's sites are held at displacements d and carry kernel
+    loads a, x = [a, d (that target); a (the other); p]; the held sites' reactions beyond
+    their own load rows join the residual, weighted by sqrt(reaction_weight)."""
+    from fenics_face.optimize.control_loads import ControlLoads
+
+    problem, top = loaded_scene
+    problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.006)
+    problem.reaction_weight = 0.7
+    nodes = top[[6, 12, 18]]
+    dofs = problem.control_dofs(nodes)
+    rng = np.random.default_rng(43)
+    zs = []
+    for t, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
+        t.control_nodes = nodes
+        zs.append(0.3 * (np.tile(direction, len(nodes)) + 0.3 * rng.standard_normal(3 * len(nodes))))
+    held = problem.targets["raise"]
+    forces = problem.loads.loads(nodes, problem.force_scale * zs[0].reshape(-1, 3))
+    pushed = problem.solver.solve(forces, rtol=1e-12)
+    held.held, held.u = True, pushed.u
+    # the held displacements: the pushed state's, moved a little (non-zero reactions at x0)
+    d0 = pushed.u[dofs] / problem.length_scale + 0.05 * rng.standard_normal(len(dofs))
+    zs[0] = np.concatenate([zs[0], d0])
+    residual, jacobian = problem.material_map(with_forces=True)
+    x0 = np.concatenate(zs + [smooth_log_material(problem)])
+    r0 = residual(x0)
+    J = jacobian(x0)
+    m_obs = problem.obs.size
+    assert J.shape == (2 * m_obs + len(dofs), len(x0))
+    # the held sites sit at d0, and the reaction rows are their forces beyond the kernel loads
+    np.testing.assert_allclose(held.u[dofs], problem.length_scale * d0, rtol=0, atol=1e-15)
+    reactions = problem.site_reactions(held, held.u, held.forces)
+    assert np.abs(reactions).max() > 1e-3 * problem.force_scale
+    np.testing.assert_allclose(r0[m_obs:m_obs + len(dofs)], np.sqrt(0.7) * reactions / problem.force_scale,
+                               rtol=0, atol=1e-12)
+    q, Jq = assert_adjoint(J, 44)
+    n_z = sum(len(z) for z in zs)
+    v = np.concatenate([0.1 * rng.standard_normal(n_z), 0.2 * rng.standard_normal(len(x0) - n_z)])
+    Jv = J.matvec(v)
+    assert np.abs(Jv[m_obs:m_obs + len(dofs)]).max() > 0
+    # the held target's Newton floor: its residual beyond the loads, on the free dofs
+    model = problem.model
+    model.set_displacement(held.u)
+    left = model.internal_force() - held.forces
+    left[problem.held_solver(nodes).constrained_dofs] = 0.0
+    du = held.result.factorization().solve(left)
+    floor = max(float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(held.u) @ du))),
+                solver_floor(problem, problem.targets["shear"].result, problem.targets["shear"].forces))
+    assert_taylor_order_two(residual, x0, r0, v, Jv, floor)

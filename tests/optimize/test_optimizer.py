@@ -155,3 +155,36 @@ def test_response_norm_estimate_is_within_its_statistical_error(scene, load):
     rel = np.abs(estimate / exact - 1.0)
     sigma = np.sqrt(2.0 / (3 * Optimizer.NORM_PROBES))
     assert rel.mean() < 2 * sigma and rel.max() < 5 * sigma, (rel.mean(), rel.max(), sigma)
+
+
+def test_held_kernel_sites_fit_and_hold_playbacks_equilibrium(scene):
+    """Held kernel sites (control_mode = "displacement", control_load = "kernel"): the fit
+    lowers the error like the force fit; its state is the equilibrium playback drives
+    (sites held at their displacements, the kernel loads on the other nodes); the sites'
+    reactions (the point forces beyond the kernel loads) are small against those loads."""
+    problem, candidates = make_problem(scene)
+    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4, control_mode="displacement",
+                                    control_load="kernel", control_radius_m=0.006, joint_fit=True,
+                                    reaction_weight=0.1)
+    result = Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    out = result.targets["T"]
+    initial = next(r for r in result.progress if r["stage"] == "initial")
+    assert out.mean_error_cm < 0.1 * initial["mean_error_cm"]
+    target = problem.targets["T"]
+    assert target.held and problem.holds_kernel_sites(target)
+    dofs = problem.control_dofs(out.control_nodes)
+    np.testing.assert_array_equal(out.control_displacements, out.u[dofs].reshape(-1, 3))
+    # playback's drive: the sites held, their kernel loads (out.forces, N) on the other nodes
+    loads = problem.loads.loads(out.control_nodes, out.forces)
+    held = np.zeros(problem.model.num_dofs)
+    held[dofs] = out.u[dofs]
+    u = problem.held_solver(out.control_nodes).solve(loads, u0=out.u, prescribed=held, rtol=1e-12).u
+    np.testing.assert_allclose(u, out.u, rtol=0, atol=1e-8 * np.abs(out.u).max())
+    reactions = np.linalg.norm(problem.site_reactions(target, out.u, loads).reshape(-1, 3), axis=1)
+    assert reactions.sum() < 0.1 * np.linalg.norm(out.forces, axis=1).sum(), (reactions.sum(), out.forces)
+
+
+def test_held_kernel_sites_need_the_joint_fit():
+    settings = OptimizationSettings(control_mode="displacement", control_load="kernel", joint_fit=False)
+    with pytest.raises(InputError, match="joint_fit"):
+        settings.validate()

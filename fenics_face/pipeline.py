@@ -126,6 +126,12 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
     for name, o in result.targets.items():
         # 0: a state playback, which holds the sites, can stay at
         checked["targets"][name]["unstable_modes_sites_held"] = setup.problem.held_negative_pivots(o.control_nodes, o.u)
+        t = setup.problem.targets[name]
+        if setup.problem.holds_kernel_sites(t):
+            # the force the held sites need beyond their kernel loads (small: a kernel-load equilibrium)
+            reactions = setup.problem.site_reactions(t, o.u, setup.problem.loads.loads(o.control_nodes, o.forces))
+            checked["targets"][name]["largest_site_reaction_n"] = float(np.linalg.norm(reactions.reshape(-1, 3),
+                                                                                       axis=1).max())
     if first:
         out.mkdir(parents=True, exist_ok=True)
         report.write_progress(out, result.progress)

@@ -33,7 +33,8 @@ MU_FACTOR = 10.0
 TARGET_KEYS = ("min_J", "inverted_tets", "tets_below_J_0_3", "max_stretch", "tets_above_stretch_3",
                "largest_control_force_n", "laplacian_error_ratio", "max_flesh_displacement_m",
                "max_sculpt_displacement_m")
-OPTIONAL_TARGET_KEYS = ("unstable_modes_sites_held",)    # where the model was at hand
+OPTIONAL_TARGET_KEYS = ("unstable_modes_sites_held",      # where the model was at hand
+                        "largest_site_reaction_n")        # held kernel sites: the hold beyond the kernel load
 MATERIAL_KEYS = ("mu_pa", "lambda_pa", "nu", "mu_over_start")
 
 
@@ -104,7 +105,9 @@ def format_health(health: dict) -> str:
                      f"Laplacian error ratio {h['laplacian_error_ratio']:.3f}, largest flesh move "
                      f"{100 * h['max_flesh_displacement_m']:.2f} cm (sculpt {100 * h['max_sculpt_displacement_m']:.2f} cm)"
                      + (f", unstable modes with the sites held {h['unstable_modes_sites_held']}"
-                        if "unstable_modes_sites_held" in h else ""))
+                        if "unstable_modes_sites_held" in h else "")
+                     + (f", largest site reaction {h['largest_site_reaction_n']:.3g} N"
+                        if "largest_site_reaction_n" in h else ""))
     m = health["material"]
     lines.append(f"material: mu {m['mu_pa'][0]:.4g} .. {m['mu_pa'][1]:.4g} Pa ({m['mu_over_start'][0]:.3g} .. "
                  f"{m['mu_over_start'][1]:.3g} x start), lambda {m['lambda_pa'][0]:.4g} .. {m['lambda_pa'][1]:.4g} Pa, "

@@ -280,13 +280,15 @@ def test_cli_solve_degree_2(tmp_path, capsys):
 # ----------------------------------------------------------------------------- the sound formulation
 
 SOUND = ('outer_iterations = 1\ncontrol_load = "kernel"\ncontrol_radius_m = 0.015\n'
+         'control_mode = "displacement"\njoint_fit = true\nreaction_weight = 0.1\n'
          'material_parameterization = "soft_tissue"\nmaterial_bound = 10.0\nbarrier_weight = 1.0')
 
 
 @pytest.fixture(scope="module")
 def optimized_kernel(tmp_path_factory):
-    """(scene.toml, result folder, stdout) of `fenics-face optimize` with kernel loads, the
-    soft-tissue material map, the tet barriers and the Laplacian term."""
+    """(scene.toml, result folder, stdout) of `fenics-face optimize` with held kernel sites
+    (the shipped formulation), the soft-tissue material map, the tet barriers and the
+    Laplacian term."""
     base = tmp_path_factory.mktemp("kernel")
     scene = make_scene(base / "scene", edits=[("outer_iterations = 1", SOUND),
                                                ("normal_weight_m = 0.002", "normal_weight_m = 0.002\n"
@@ -309,6 +311,9 @@ def test_optimize_reports_the_health_of_its_states(optimized_kernel, capsys):
     assert 0.0 < t["laplacian_error_ratio"] < 1.0 and t["largest_control_force_n"] > 0.0
     assert t["unstable_modes_sites_held"] == 0          # a state playback, holding the sites, stays at
     assert "unstable modes with the sites held 0" in stdout
+    # held kernel sites: the hold needs little force beyond the kernel loads
+    assert 0.0 < t["largest_site_reaction_n"] < 0.1 * t["largest_control_force_n"]
+    assert "largest site reaction" in stdout
     assert summary["health_problems"] == []
     assert 0.3 <= summary["nu"][0] <= summary["nu"][1] <= 0.49
     assert 0.1 <= summary["mu_over_start"][0] <= summary["mu_over_start"][1] <= 10.0

@@ -199,3 +199,35 @@ def test_optimization_agrees(tmp_path_factory):
     np.testing.assert_array_equal(dist.control_nodes, serial.control_nodes)
     assert serial.mean_error_cm > 0.0
     assert _rel(dist.errors_cm, serial.errors_cm) <= 1e-4
+
+
+def test_joint_map_with_held_kernel_sites_agrees(pair):
+    """Forces, held kernel sites and materials in one map (the shipped formulation): one
+    target free with kernel loads, one held at its sites with kernel loads around them."""
+    dist, serial, data = pair
+    nodes = data[-1][[8, 17, 24, 31, 40]]
+    rng = np.random.default_rng(12)
+    z_free = 0.1 * rng.standard_normal(3 * len(nodes))
+    z_held = 0.1 * rng.standard_normal(3 * len(nodes))
+    out = []
+    for problem in (dist, serial):
+        problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.012)
+        problem.reaction_weight = 0.3
+        free, held = problem.targets["raise"], problem.targets["shear"]
+        free.control_nodes, held.control_nodes = nodes, nodes
+        pushed = problem.solver.solve(problem.loads.loads(nodes, problem.force_scale * z_held), rtol=1e-12)
+        held.u, held.held = pushed.u, True
+        d = problem.model.node_values(pushed.u, nodes) / problem.length_scale + 0.02
+        residual, jacobian = problem.material_map(with_forces=True)
+        p = 0.2 * np.random.default_rng(4).standard_normal(problem.materials.size)
+        x = np.concatenate([z_free, z_held, d, p])
+        r = residual(x)
+        J = jacobian(x)
+        v = rng.standard_normal(J.shape[1]) if not out else out[0][3]
+        w = rng.standard_normal(J.shape[0]) if not out else out[0][4]
+        out.append((r, J.matvec(v), J.rmatvec(w), v, w))
+    (r_d, Jv_d, Jtw_d, _, _), (r_s, Jv_s, Jtw_s, _, _) = out
+    assert np.abs(r_s[-3 * len(nodes):]).max() > 0         # the reactions are part of it
+    assert _rel(r_d, r_s) <= TOLERANCE
+    assert _rel(Jv_d, Jv_s) <= TOLERANCE
+    assert _rel(Jtw_d, Jtw_s) <= TOLERANCE

@@ -139,6 +139,19 @@ def test_displacement_map_agrees(pair):
     assert _rel(J_d, J_s) <= TOLERANCE
 
 
+def _products(residual, jacobian, x, rng, first):
+    """r(x), J v and J^T w, with v and w drawn here or (``first``) those of the first run."""
+    r, J = residual(x), jacobian(x)
+    v = rng.standard_normal(J.shape[1]) if first is None else first[3]
+    w = rng.standard_normal(J.shape[0]) if first is None else first[4]
+    return r, J.matvec(v), J.rmatvec(w), v, w
+
+
+def _assert_products_agree(distributed, serial):
+    for a, b in zip(distributed[:3], serial[:3]):
+        assert _rel(a, b) <= TOLERANCE
+
+
 def test_material_map_agrees(pair):
     """One target pushed by forces (free), one held at its control nodes' displacements."""
     dist, serial, data = pair
@@ -153,15 +166,8 @@ def test_material_map_agrees(pair):
         held.u, held.control_nodes, held.held = _pushed(problem, nodes).u, nodes, True
         residual, jacobian = problem.material_map(gamma_f=1e-3)
         x = 0.2 * np.random.default_rng(4).standard_normal(problem.materials.size)
-        r = residual(x)
-        J = jacobian(x)
-        v = rng.standard_normal(J.shape[1]) if not out else out[0][3]
-        w = rng.standard_normal(J.shape[0]) if not out else out[0][4]
-        out.append((r, J.matvec(v), J.rmatvec(w), v, w))
-    (r_d, Jv_d, Jtw_d, _, _), (r_s, Jv_s, Jtw_s, _, _) = out
-    assert _rel(r_d, r_s) <= TOLERANCE
-    assert _rel(Jv_d, Jv_s) <= TOLERANCE
-    assert _rel(Jtw_d, Jtw_s) <= TOLERANCE
+        out.append(_products(residual, jacobian, x, rng, out[0] if out else None))
+    _assert_products_agree(*out)
 
 
 def test_control_search_agrees(pair):
@@ -221,13 +227,6 @@ def test_joint_map_with_held_kernel_sites_agrees(pair):
         residual, jacobian = problem.material_map(with_forces=True)
         p = 0.2 * np.random.default_rng(4).standard_normal(problem.materials.size)
         x = np.concatenate([z_free, z_held, d, p])
-        r = residual(x)
-        J = jacobian(x)
-        v = rng.standard_normal(J.shape[1]) if not out else out[0][3]
-        w = rng.standard_normal(J.shape[0]) if not out else out[0][4]
-        out.append((r, J.matvec(v), J.rmatvec(w), v, w))
-    (r_d, Jv_d, Jtw_d, _, _), (r_s, Jv_s, Jtw_s, _, _) = out
-    assert np.abs(r_s[-3 * len(nodes):]).max() > 0         # the reactions are part of it
-    assert _rel(r_d, r_s) <= TOLERANCE
-    assert _rel(Jv_d, Jv_s) <= TOLERANCE
-    assert _rel(Jtw_d, Jtw_s) <= TOLERANCE
+        out.append(_products(residual, jacobian, x, rng, out[0] if out else None))
+    assert np.abs(out[1][0][-3 * len(nodes):]).max() > 0         # the reactions are part of it
+    _assert_products_agree(*out)

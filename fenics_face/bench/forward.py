@@ -9,11 +9,11 @@ clamped at z = 0, uniform E = 60 kPa, nu = 0.4, with a point load of (0.3, 0.2, 
 the node nearest the centre of the top face, both implementations solve the same
 Neo-Hookean equilibrium from rest to the same relative residual tolerance (1e-10):
 
-* fenics-face: ``QuasiStaticSolver.solve`` (DOLFINx assembly, MUMPS LDL^T; inexact
+* fenics-face: ``QuasiStaticSolver.solve`` (DOLFINx assembly, CHOLMOD LL^T on one rank, MUMPS LDL^T on several; inexact
   Newton: CG preconditioned by the factorization kept from an earlier iterate, see
   fenics_face/solvers/quasi_static.py). The model is built once (its forms are JIT-compiled
   then) and one untimed warm-up solve is made; each timed run then builds a fresh solver
-  (so MUMPS' symbolic analysis and the first factorization are included) and solves from
+  (so the symbolic analysis and the first factorization are included) and solves from
   zero displacement. The same solver with every direction exact (plain Newton, one
   factorization per iteration) is timed too, for comparison.
 * reference: ``fenics_face/bench/skfem_reference.py``, ``NeoHookeanReference.solve`` (NumPy
@@ -236,7 +236,7 @@ def main(argv=None, prog: str | None = None) -> int:
     B = rng.standard_normal((model.num_dofs, args.columns)) * free[:, None]
     many_s, X = best_of(R, lambda: fact.solve_many(B))
     x_check = fact.solve(B[:, 0])
-    print(f"factorization at the solution (tangent assembly + MUMPS LDL^T): {fact_s * 1e3:.1f} ms")
+    print(f"factorization at the solution (tangent assembly + factorization): {fact_s * 1e3:.1f} ms")
     print(f"one back-substitution (Factorization.solve): {one_s / per_run * 1e3:.3f} ms "
           f"(mean of {per_run} per run)")
     print(f"batched solve (solve_many, {args.columns} columns): {many_s * 1e3:.1f} ms total, "

@@ -10,7 +10,7 @@ Differentiating the equilibrium,
 with K the tangent at the converged u, D = d obs/du (sampling operator B and, when used,
 the normals' and the Laplacian's Jacobians) and dR/dp from the UFL material derivative
 chained with the material parameterization (``material_parameters``). Both reuse the
-MUMPS factorization of K kept from the converged solve: no refactorization per product.
+factorization of K kept from the converged solve: no refactorization per product.
 
 The residual the optimizer sees is the scaled observation error followed, when the
 formulation asks for it, by the tet barrier's rows (``tet_barrier``: crushed and torn
@@ -64,6 +64,7 @@ from ..fem.model import FleshModel, Material
 from ..solvers.linear_solver import Factorization
 from ..solvers.newton import NewtonResult
 from .observations import SkinObservation
+from .stacked_rows import StackedRows
 from ..solvers.quasi_static import QuasiStaticSolver
 from ..fem.tet_geometry import shortest_edges, volume_ratios
 from .tet_barrier import TetBarrier
@@ -316,12 +317,12 @@ class FaceProblem:
     def residual_size(self) -> int:
         return self.obs.size + (0 if self.barrier is None else self.barrier.size)
 
-    def residual_jacobian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
-        """d scaled_residual / du at u (sparse, residual_size x dofs)."""
-        D = self.residual_scale * self.obs.jacobian(u)
+    def residual_jacobian(self, u: np.ndarray) -> StackedRows:
+        """d scaled_residual / du at u (residual_size x dofs), kept as sparse factors."""
+        D = self.obs.jacobian_rows(u, self.residual_scale)
         if self.barrier is None:
-            return scipy.sparse.csr_matrix(D)
-        return scipy.sparse.vstack([D, self.barrier.jacobian(u)]).tocsr()
+            return D
+        return D.with_rows(self.barrier.jacobian(u))
 
     def watch_barrier(self, states) -> None:
         """Fix the tet barrier's rows for the next least-squares run (TetBarrier.select)."""
@@ -616,6 +617,12 @@ class _MaterialLinearization:
         self.model, self.fact, self.G, self.D, self.constrained, self.held = model, fact, G, D, constrained, held
         self.load, self.num_forces = load, num_forces       # (first, count, P) of this target's z
         self.columns = columns     # (first, count, K_hc, dofs, positions, length) of held site displacements
+        # the transposes as row-ordered matrices of their own (CGLS applies each hundreds of
+        # times; a product with a transposed CSR view runs at less than half the speed)
+        self.D_t, self.G_t = _rows_of_transpose(D), _rows_of_transpose(G)
+        self.K_c_t = _rows_of_transpose(held[0]) if held is not None else None
+        self.P_t = _rows_of_transpose(load[2]) if load is not None else None
+        self.K_hc_t = _rows_of_transpose(columns[2]) if columns is not None else None
 
     def _rhs(self, v: np.ndarray) -> np.ndarray:
         """P v_z - G v_p - K_hc v_d: the load change that moves the equilibrium by K^-1 of it."""
@@ -650,30 +657,35 @@ class _MaterialLinearization:
 
     def rmatvec(self, w: np.ndarray) -> np.ndarray:
         m = self.D.shape[0]
-        rhs = self.D.T @ w[:m]
+        rhs = self.D_t @ w[:m]
         out = np.zeros(self.num_forces + self.G.shape[1])
         if self.held is not None:
-            K_c, G_c, positions, weight = self.held[:4]
+            _, G_c, positions, weight = self.held[:4]
             a = weight * w[m:]
             out[self.num_forces:] += G_c.T @ a[positions]
             if len(self.held) > 4:
                 first, count, _ = self.load
                 out[first:first + count] -= self.held[4].T @ a[positions]
-            rhs = rhs + K_c.T @ a
+            rhs = rhs + self.K_c_t @ a
         if self.columns is not None:
-            first, count, K_hc, dofs, positions, length = self.columns
+            first, count, _, dofs, positions, length = self.columns
             out[first:first + count][positions] += length * rhs[dofs]
         rhs = np.asarray(rhs).copy()
         rhs[self.constrained] = 0.0
         adjoint = self.fact.solve(rhs)
-        out[self.num_forces:] -= self.G.T @ adjoint
+        out[self.num_forces:] -= self.G_t @ adjoint
         if self.load is not None:
-            first, count, P = self.load
-            out[first:first + count] += P.T @ adjoint
+            first, count, _ = self.load
+            out[first:first + count] += self.P_t @ adjoint
         if self.columns is not None:
-            first, count, K_hc, dofs, positions, length = self.columns
-            out[first:first + count] -= length * (K_hc.T @ adjoint)
+            first, count, _, dofs, positions, length = self.columns
+            out[first:first + count] -= length * (self.K_hc_t @ adjoint)
         return self.model.sum_over_ranks(out)
+
+
+def _rows_of_transpose(A):
+    """A.T in CSR (row) order for a SciPy sparse A; A.T for anything else."""
+    return A.T.tocsr() if scipy.sparse.issparse(A) else A.T
 
 
 def _zero_rows(A: scipy.sparse.csr_matrix, rows: np.ndarray) -> scipy.sparse.csr_matrix:

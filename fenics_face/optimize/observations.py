@@ -16,6 +16,7 @@ import numpy as np
 import scipy.sparse
 
 from .normals import face_normals, normals_jacobian
+from .stacked_rows import StackedRows
 from ..fem.skin_sampling import SamplingOperator
 from .surface_laplacian import uniform_laplacian
 
@@ -64,6 +65,16 @@ class SkinObservation:
         if self._laplacian is not None:
             blocks.append(self._laplacian @ B)
         return B if len(blocks) == 1 else scipy.sparse.vstack(blocks).tocsr()
+
+    def jacobian_rows(self, u_dofs: np.ndarray, scale: float = 1.0) -> StackedRows:
+        """``scale * jacobian(u_dofs)`` kept as its factors [I; w_n dN/dx; w_L L] and B,
+        for repeated products."""
+        left = [None]
+        if self.uses_normals:
+            left.append(self.normal_weight * normals_jacobian(self.sampler.positions(u_dofs), self.triangles))
+        if self._laplacian is not None:
+            left.append(self._laplacian)
+        return StackedRows(self.sampler.matrix, left, scale)
 
 
 def vertex_errors_cm(positions: np.ndarray, target_positions: np.ndarray) -> np.ndarray:

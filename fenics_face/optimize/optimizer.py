@@ -58,6 +58,7 @@ from . import checkpoint as checkpoint_io
 from ..errors import InputError, SolverError
 from .forward_maps import FaceProblem, TargetState
 from .control_loads import ControlLoads
+from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import JacobianOperator, levenberg_marquardt
 from .material_parameters import KINDS as MATERIAL_KINDS, MaterialParameters
 from ..fem.model import Material
@@ -669,6 +670,7 @@ class Optimizer:
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
 
+    @single_threaded_blas()       # one BLAS thread, unless the environment sets them
     def run(self) -> OptimizationResult:
         p, s = self.p, self.s
         self._t0 = time.perf_counter()

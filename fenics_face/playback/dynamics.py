@@ -309,7 +309,7 @@ class FleshDynamics:
         self._T_key = None
         #: Newton for the step potential: inexact directions, backtracking on the energy
         self.newton = Newton(TangentDescent(), EnergySearch(full_step_rules=False))
-        #: counts over this object's life: MUMPS factorizations, preconditioned CG products
+        #: counts over this object's life: factorizations, preconditioned CG products
         self.factorizations = 0
         self.cg_iterations = 0
 

@@ -57,6 +57,7 @@ import numpy as np
 
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from ..errors import InputError
+from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.quasi_static import QuasiStaticSolver
 
 MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
@@ -264,6 +265,7 @@ class PlaybackResult:
                 "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
 
 
+@single_threaded_blas()           # one BLAS thread, unless the environment sets them
 def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
          mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,

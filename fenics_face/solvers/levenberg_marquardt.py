@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+import scipy.sparse
 
 __all__ = ["JacobianOperator", "LMResult", "levenberg_marquardt"]
 
@@ -145,6 +146,9 @@ class _Regularization:
         if len(shape) != 2 or shape[1] != n:
             raise ValueError(f"regularization must have shape (p, {n}), got {shape}")
         self.matrix = gamma
+        # Γ.T as a matrix of its own: a product with a transposed CSR view runs column by
+        # column, at less than half the speed of a row-ordered product
+        self.matrix_t = gamma.T.tocsr() if scipy.sparse.issparse(gamma) else gamma.T
 
     def apply(self, v: np.ndarray) -> np.ndarray:
         """Γ @ v (an empty vector when there is no Γ)."""
@@ -157,7 +161,7 @@ class _Regularization:
     def rapply(self, w: np.ndarray) -> np.ndarray:
         """Γ.T @ w (zeros when there is no Γ)."""
         if self.matrix is not None:
-            return np.asarray(self.matrix.T @ w, dtype=float).reshape(-1)
+            return np.asarray(self.matrix_t @ w, dtype=float).reshape(-1)
         if self.scale is not None:
             return self.scale * w
         return np.zeros(self.n)

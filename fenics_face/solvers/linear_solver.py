@@ -1,15 +1,24 @@
-"""A kept sparse factorization (MUMPS through PETSc) to apply K^-1 to many right-hand sides,
-and conjugate gradients preconditioned by one.
+"""A kept sparse factorization (CHOLMOD or MUMPS through PETSc) to apply K^-1 to many
+right-hand sides, and conjugate gradients preconditioned by one.
 
 The optimizer differentiates the equilibrium through K(u*)^-1 many times per iteration;
 a `Factorization` factors once and then costs one forward/back substitution per product.
-MUMPS' symmetric factorization (LDL^T, PETSc "cholesky") is used: the tangent is
-symmetric, and it need not be positive definite away from the rest state.
+The tangent is symmetric, and it need not be positive definite away from the rest state.
+Two symmetric factorizations are used, chosen per factorization (``solver="auto"``):
 
-A factorization changes only when ``refactor()`` is called: changing the matrix's values
-in place does not refactor it behind the caller's back (PETSc would, on the next solve).
-So the factorization of an earlier tangent can precondition conjugate gradients on the
-current one (``preconditioned_cg``), which the Newton solver uses between refactorizations.
+* on one rank, CHOLMOD's supernodal Cholesky LL^T (SuiteSparse, in Debian's PETSc): it
+  applies to positive definite matrices only, which every stable equilibrium's tangent is,
+  and its back-substitution of one right-hand side runs at matrix-vector speed, where
+  MUMPS solves it with matrix-matrix kernels;
+* MUMPS' LDL^T (PETSc "cholesky" with MUMPS), for a matrix CHOLMOD finds not positive
+  definite (it then counts the negative eigenvalues, its inertia), and on several ranks.
+
+``solver="mumps"`` or ``"cholmod"`` forces one (CHOLMOD on a matrix that is not positive
+definite is then an error). A factorization changes only when ``refactor()`` is called:
+changing the matrix's values in place does not refactor it behind the caller's back
+(PETSc would, on the next solve). So the factorization of an earlier tangent can
+precondition conjugate gradients on the current one (``preconditioned_cg``), which the
+Newton solver uses between refactorizations.
 """
 from __future__ import annotations
 
@@ -20,44 +29,109 @@ from typing import Callable
 import numpy as np
 from petsc4py import PETSc
 
+SOLVERS = ("auto", "cholmod", "mumps")
+
+
+def cholmod_available() -> bool:
+    """Whether this PETSc has CHOLMOD (it is built with SuiteSparse)."""
+    return bool(PETSc.Sys.hasExternalPackage("suitesparse"))
+
 
 class Factorization:
-    """Owns (a copy of, with ``copy``) a symmetric PETSc matrix and its MUMPS LDL^T
-    factorization; on one rank or distributed. The KSP has the options prefix
-    ``fenics_face_``, so PETSc options such as ``-fenics_face_mat_mumps_icntl_14 80`` (in
-    PETSC_OPTIONS) reach MUMPS."""
+    """Owns (a copy of, with ``copy``) a symmetric PETSc matrix and its symmetric
+    factorization (``solver``: see the module docstring); on one rank or distributed. The
+    KSP has the options prefix ``fenics_face_``, so PETSc options such as
+    ``-fenics_face_mat_mumps_icntl_14 80`` (in PETSC_OPTIONS) reach MUMPS. ``method`` is
+    the factorization in use, "cholmod" or "mumps"."""
 
     OPTIONS_PREFIX = "fenics_face_"
 
-    def __init__(self, A: PETSc.Mat, *, copy: bool = True):
+    def __init__(self, A: PETSc.Mat, *, copy: bool = True, solver: str = "auto"):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         self._owns_matrix = copy
         self.A = A.duplicate(copy=True) if copy else A
         self.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-        self.ksp = PETSc.KSP().create(self.A.getComm())
-        self.ksp.setOperators(self.A)
-        self.ksp.setType("preonly")
-        pc = self.ksp.getPC()
-        pc.setType("cholesky")
-        pc.setFactorSolverType("mumps")
-        self.ksp.setOptionsPrefix(self.OPTIONS_PREFIX)
-        self.ksp.setFromOptions()
-        self.ksp.setUp()
-        pc.setReusePreconditioner(True)   # frozen until refactor()
+        serial = self.A.getComm().getSize() == 1
+        self._fallback = solver == "auto"      # CHOLMOD, else MUMPS
+        if solver == "auto":
+            solver = "cholmod" if serial and cholmod_available() else "mumps"
+        if solver == "cholmod" and not serial:
+            raise ValueError("CHOLMOD factors on one rank only; use solver='mumps' on several")
+        self._preferred = solver
+        self._aij: PETSc.Mat | None = None     # CHOLMOD's copy of a block-symmetric (SBAIJ) A
+        self.ksp: PETSc.KSP | None = None
+        self.method = ""
+        self._factor(self._preferred)
         self._x, self._b = self.A.createVecs()
         self.solves = 0
 
+    def _operator(self, method: str) -> PETSc.Mat:
+        """The matrix the factorization reads: CHOLMOD takes AIJ (not block SBAIJ) input."""
+        if method != "cholmod" or self.A.getType() not in ("seqsbaij", "mpisbaij"):
+            return self.A
+        if self._aij is not None:     # (a conversion into an existing matrix kept its old
+            self._aij.destroy()       # values with PETSc 3.18)
+        self._aij = self.A.convert("aij", PETSc.Mat())
+        return self._aij
+
+    def _factor(self, method: str) -> None:
+        """Factor with ``method``; a CHOLMOD factorization that fails (not positive
+        definite) is replaced by MUMPS' LDL^T when the solver is "auto"."""
+        if self.ksp is not None:
+            self.ksp.destroy()
+        ksp = PETSc.KSP().create(self.A.getComm())
+        ksp.setOperators(self._operator(method))
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        pc.setType("cholesky")
+        pc.setFactorSolverType(method)
+        ksp.setOptionsPrefix(self.OPTIONS_PREFIX)
+        if method == "cholmod":
+            options = PETSc.Options(self.OPTIONS_PREFIX)
+            # supernodal always: its LL^T stops at a matrix that is not positive definite,
+            # where the simplicial LDL^T CHOLMOD picks for small matrices would not
+            options["mat_cholmod_factor"] = "SUPERNODAL"
+            if not options.hasName("mat_cholmod_print"):
+                options["mat_cholmod_print"] = 0    # "not positive definite" is an answer here
+        ksp.setFromOptions()
+        try:
+            ksp.setUp()
+        except PETSc.Error:
+            ksp.destroy()
+            if method == "cholmod" and self._fallback:
+                self.ksp = None
+                self._factor("mumps")
+                return
+            raise
+        pc.setReusePreconditioner(True)   # frozen until refactor()
+        self.ksp, self.method = ksp, pc.getFactorSolverType()
+
     def refactor(self) -> None:
         """Refactor after the matrix values changed in place (same sparsity pattern)."""
+        if self.method != self._preferred or self._aij is not None:
+            # a new KSP: after a fallback the new values may suit the preferred factorization
+            # again, and CHOLMOD's AIJ copy of a block matrix is made anew
+            self._factor(self._preferred)
+            return
         pc = self.ksp.getPC()
         pc.setReusePreconditioner(False)
         self.ksp.setOperators(self.A)
-        self.ksp.setUp()
+        try:
+            self.ksp.setUp()
+        except PETSc.Error:
+            if not (self.method == "cholmod" and self._fallback):
+                raise
+            self._factor("mumps")
+            return
         pc.setReusePreconditioner(True)
 
     def negative_pivots(self) -> int:
-        """The number of negative eigenvalues of A (Sylvester's inertia of its LDL^T
-        factorization, MUMPS INFOG(12); the same on every rank): 0 for a stable equilibrium's
-        tangent, > 0 for a saddle."""
+        """The number of negative eigenvalues of A: 0 when CHOLMOD factored it (it is
+        positive definite), else Sylvester's inertia of MUMPS' LDL^T (INFOG(12); the same on
+        every rank). 0 for a stable equilibrium's tangent, > 0 for a saddle."""
+        if self.method == "cholmod":
+            return 0
         return int(self.ksp.getPC().getFactorMatrix().getMumpsInfog(12))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -69,13 +143,13 @@ class Factorization:
         self.ksp.solve(self._b, self._x)
         reason = self.ksp.getConvergedReason()
         if reason < 0:
-            raise RuntimeError(f"MUMPS solve failed (PETSc reason {reason})")
+            raise RuntimeError(f"{self.method} solve failed (PETSc reason {reason})")
         self.solves += 1
         return self._x.getArray().copy()
 
     def solve_many(self, rhs: np.ndarray) -> np.ndarray:
         """X = A^-1 R for a dense (n, k) NumPy array of this rank's rows, all columns in one
-        MUMPS call."""
+        call of the factorization."""
         rhs = np.asarray(rhs, dtype=np.float64)
         n, k = rhs.shape
         if k == 0:
@@ -99,6 +173,8 @@ class Factorization:
     def destroy(self) -> None:
         """Free the factorization (and the matrix, if it is this object's copy)."""
         self.ksp.destroy()
+        if self._aij is not None:
+            self._aij.destroy()
         if self._owns_matrix:
             self.A.destroy()
 

@@ -8,8 +8,9 @@ on the held dofs) and its tangent K (held rows and columns identity). Newton sto
 
 The descent (``TangentDescent``) solves K du = -g:
 
-* exactly: factor K (MUMPS LDL^T, ``linear_solver.Factorization``), the first direction of
-  every solve and whenever Newton is out of its stride (below);
+* exactly: factor K (``linear_solver.Factorization``: CHOLMOD's LL^T, or MUMPS' LDL^T
+  where K is not positive definite or on several ranks), the first direction of every
+  solve and whenever Newton is out of its stride (below);
 * inexactly (``inexact=True``), while Newton is in its stride (the last step was a full
   one and lowered the residual): conjugate gradients on the current K, preconditioned by
   the factorization kept from an earlier iterate of the same solve, to the relative linear
@@ -117,7 +118,7 @@ class NewtonResult:
     iterations: int
     residual_history: list[float]
     wall_seconds: float
-    factorizations: int = 0      # MUMPS factorizations (directions solved exactly, shifts included)
+    factorizations: int = 0      # factorizations (directions solved exactly, shifts included)
     cg_iterations: int = 0       # preconditioned CG products, over the other directions
     _problem: EnergyProblem | None = field(default=None, repr=False)
     _factorization: Factorization | None = field(default=None, repr=False)
@@ -133,7 +134,7 @@ class NewtonResult:
         return self
 
     def factorization(self) -> Factorization:
-        """MUMPS factorization of the tangent at ``u`` (made on first use, then kept).
+        """The factorization of the tangent at ``u`` (made on first use, then kept).
 
         Its rows and columns at the held dofs are identity, so K^-1 b with b zero on the
         held dofs gives a response that is zero there as well."""
@@ -145,8 +146,7 @@ class NewtonResult:
 class TangentDescent:
     """Newton directions K du = -g, exact or (``inexact``) by CG preconditioned with the
     factorization kept from earlier in the solve (module docstring). The factorization
-    object is kept across solves (MUMPS then redoes only the numerical phase for a tangent
-    of the same pattern); what it factored is not."""
+    object is kept across solves (for a tangent of the same pattern); what it factored is not."""
 
     def __init__(self, inexact: bool = True, max_cg_iterations: int = 12, eta_max: float = 0.5,
                  indefinite: bool = False):

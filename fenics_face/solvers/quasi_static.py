@@ -65,7 +65,7 @@ class QuasiStaticSolver:
         self.free_mask = self.constraints.free
         self.bcs = self.constraints.bcs
         # One tangent matrix and one factorization object (in the descent) for all
-        # solves: the tangent keeps its pattern, so MUMPS redoes only the numerical phase.
+        # solves: the tangent keeps its pattern, so the factorization keeps its ordering.
         self._K = None
         self.newton = Newton(TangentDescent(), EnergySearch())
         self._any_newton = None     # Newton on the residual norm (solve(..., any_equilibrium=True))

@@ -6,9 +6,13 @@ the flesh is P_c a, P_c a (dofs x 3) block of the load operator:
 * ``radius_m = 0``: the paper's point force, on the site's own dofs (P_c = unit columns);
 * ``radius_m = r > 0``: a body-force density spread over the Wendland C^2 kernel of radius
   r around c (``fenics_face.forms.control``), normalized so that it integrates to a. The
-  density is interpolated into the displacement space (its nodal values phi_i at the
-  dof coordinates) and loaded by the UFL form int b . v dx, i.e. P_c = M (phi / m.phi) x I3
-  with M the consistent mass matrix of that form (assembled once) and m its row sums.
+  density is interpolated into the P1 space on the tets (its values phi_j at the mesh
+  vertices) and loaded by the UFL form int b . v dx against the displacement's test
+  functions v, i.e. P_c = M (phi / m.phi) x I3 with M the mass matrix of that form
+  (displacement dofs x P1 dofs, assembled once) and m_j = int N_j dx. P1, whatever the
+  displacement degree: P1's m_j are positive, so a kernel's integral m.phi is too, where
+  the vertex functions of P2 integrate to -V/20 and a kernel interpolated in P2 on tets
+  not much smaller than its radius may integrate to nothing.
 
 Kernel loads converge, as the mesh is refined, to the continuum body force sum_k a_k phi_k:
 the fitted equilibrium does too. A point force has no continuum limit in 3-D (its
@@ -49,25 +53,31 @@ class ControlLoads:
         return self.radius == 0.0
 
     def _kernel_setup(self):
-        """M (this rank's dof rows, a column per global dof), and the lumped masses and
-        coordinates of every block in the global numbering (one rank: all of them)."""
+        """M (this rank's displacement dof rows, a column per global P1 dof), and the masses
+        m_j and coordinates of every P1 block in the global numbering (one rank: all)."""
         if self._mass is None:
             model, V = self.model, self.model.V
-            b = compat.function(V, "load density")
-            v, db = ufl.TestFunction(V), ufl.TrialFunction(V)
-            dx = ufl.dx(domain=model.mesh, metadata={"quadrature_degree": 2 * model.degree})
+            Q = V if model.degree == 1 else compat.vector_lagrange_space(model.mesh, 1)
+            b = compat.function(Q, "load density")
+            v, db = ufl.TestFunction(V), ufl.TrialFunction(Q)
+            dx = ufl.dx(domain=model.mesh, metadata={"quadrature_degree": 1 + model.degree})
             form = ufl.derivative(load_form(model.u, b, dx, v), b, db)
             self._mass = compat.assemble_scipy_matrix(compile_form(form))
-            ones_x = np.zeros(self._mass.shape[1])
-            ones_x[0::3] = 1.0
-            self._lumped = model.global_dofs((self._mass @ ones_x)[0::3])
-            owned = compat.block_coordinates(V)[: model.num_owned_blocks]
+            if Q is V:        # M is symmetric: m_j its row sums
+                ones_x = np.zeros(self._mass.shape[1])
+                ones_x[0::3] = 1.0
+                self._lumped = model.global_dofs((self._mass @ ones_x)[0::3])
+            else:             # m_j = int N_j = sum_i M_ij (the test functions sum to 1)
+                ones_x = np.zeros(self._mass.shape[0])
+                ones_x[0::3] = 1.0
+                self._lumped = model.sum_over_ranks(self._mass.T @ ones_x)[0::3]
+            owned = compat.block_coordinates(Q)[: compat.num_owned_blocks(Q)]
             self._coordinates = model.global_dofs(owned.reshape(-1)).reshape(-1, 3)
             self._tree = cKDTree(self._coordinates)
         return self._mass
 
     def kernel_weights(self, sites: np.ndarray) -> scipy.sparse.csr_matrix:
-        """(blocks x k): the kernel's nodal values phi_i / (m . phi) per site (1/m^3), so that
+        """(P1 blocks x k): the kernel's vertex values phi_j / (m . phi) per site (1/m^3), so that
         the interpolated density of a unit force integrates to 1 N."""
         self._kernel_setup()
         centres = self.model.points[np.asarray(sites, dtype=np.int64)]

@@ -23,9 +23,9 @@ from taylor import assert_taylor_order_two
 EXTENT = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.015))     # m: a slab of flesh, clamped at z = 0
 
 
-def slab(cells):
+def slab(cells, degree=1):
     points, tets = make_box_mesh(EXTENT, cells)
-    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4), degree=degree)
     clamped = np.flatnonzero(points[:, 2] < 1e-9)
     return model, QuasiStaticSolver(model, clamped)
 
@@ -36,8 +36,9 @@ def centre_top(model):
     return int(np.argmin(np.linalg.norm(model.points - target, axis=1)))
 
 
-def test_a_kernel_load_integrates_to_its_force_and_stays_in_its_radius():
-    model, solver = slab((8, 8, 3))
+@pytest.mark.parametrize("degree", [1, 2])
+def test_a_kernel_load_integrates_to_its_force_and_stays_in_its_radius(degree):
+    model, solver = slab((8, 8, 3), degree)
     site = centre_top(model)
     loads = ControlLoads(model, solver.constrained_dofs, 0.008)
     P = loads.operator([site]).toarray()
@@ -51,6 +52,17 @@ def test_a_kernel_load_integrates_to_its_force_and_stays_in_its_radius():
     point = ControlLoads(model, solver.constrained_dofs, 0.0).operator([site]).toarray()
     np.testing.assert_array_equal(point[model.node_dofs([site])], np.eye(3))
     assert np.count_nonzero(point) == 3
+
+
+@pytest.mark.parametrize("degree", [1, 2])
+def test_a_kernel_as_wide_as_the_tets_still_integrates_to_its_force(degree):
+    """On tets larger than the radius (P2's vertex functions integrate to -V/20: a
+    kernel interpolated in P2 there could integrate to nothing), 1 N is still 1 N."""
+    model, _ = slab((2, 2, 1), degree)       # 2 cm tets, a 1 cm kernel
+    site = centre_top(model)
+    nothing_held = np.zeros(0, dtype=np.int64)   # (the clamp would take the share of its rows)
+    P = ControlLoads(model, nothing_held, 0.01).operator([site]).toarray()
+    np.testing.assert_allclose(P.reshape(-1, 3, 3).sum(axis=0), np.eye(3), rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("radius", [-1e-3, float("nan"), float("inf")])

@@ -230,3 +230,25 @@ def test_joint_map_with_held_kernel_sites_agrees(pair):
         out.append(_products(residual, jacobian, x, rng, out[0] if out else None))
     assert np.abs(out[1][0][-3 * len(nodes):]).max() > 0         # the reactions are part of it
     _assert_products_agree(*out)
+
+
+def test_p2_kernel_loads_agree():
+    """Kernel loads on a P2 model (their density interpolated in P1): the equilibrium they
+    drive, seen on the skin, is the same distributed as on one rank."""
+    points, tets, skin, _, _, top = slab()
+    sites = top[[8, 17, 24, 31, 40]]
+    forces = 0.05 * (np.tile([0.0, 0.0, 1.0], (len(sites), 1))
+                     + 0.3 * np.random.default_rng(8).standard_normal((len(sites), 3)))
+    out = []
+    for comm in (COMM, MPI.COMM_SELF):
+        model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4), degree=2, comm=comm)
+        solver = QuasiStaticSolver(model, np.flatnonzero(points[:, 2] < 1e-9))
+        f = ControlLoads(model, solver.constrained_dofs, 0.008).loads(sites, forces)
+        total = model.sum_over_ranks(f.reshape(-1, 3).sum(axis=0))
+        u = solver.solve(f, rtol=1e-12).u
+        out.append((total, build_sampling_operator(model, skin).positions(u) - skin))
+    (total_d, moved_d), (total_s, moved_s) = out
+    np.testing.assert_allclose(total_s, forces.sum(axis=0), rtol=1e-12)   # no site reaches the clamp
+    assert _rel(total_d, total_s) <= TOLERANCE
+    assert np.abs(moved_s).max() > 1e-4
+    assert _rel(moved_d, moved_s) <= TOLERANCE

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import portable_math
+
 
 def deformation_gradients(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
     """(T, 3, 3) F per tet for corner displacements u_nodal (N, 3) m."""
@@ -40,7 +42,7 @@ def isochoric_stretch(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray)
     F = deformation_gradients(points, tets, u_nodal)
     J = np.linalg.det(F)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.einsum("kij,kij->k", F, F) / np.cbrt(J) ** 2
+        out = np.einsum("kij,kij->k", F, F) / portable_math.cbrt(J) ** 2
     return np.where(J > 0, out, np.inf)
 
 

@@ -27,7 +27,7 @@ import scipy.sparse
 import ufl
 from scipy.spatial import cKDTree
 
-from ..fem import compat
+from ..fem import compat, portable_math
 from ..fem.form_compiler import compile_form
 from ..errors import InputError
 from fenics_face.forms.control import load_form, wendland_c2
@@ -85,7 +85,7 @@ class ControlLoads:
         for k, (c, near) in enumerate(zip(centres, self._tree.query_ball_point(centres, self.radius))):
             near = np.asarray(near, dtype=np.int64)
             s = np.linalg.norm(self._coordinates[near] - c, axis=1) / self.radius
-            w = wendland_c2(np.minimum(s, 1.0))
+            w = portable_math.elementwise(wendland_c2, np.minimum(s, 1.0))
             total = float(self._lumped[near] @ w)
             if not total > 0.0:
                 raise InputError("control_radius_m", f"the kernel of radius {self.radius * 1e3:.2f} mm around "

@@ -23,13 +23,14 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from ..fem import portable_math as pm
 from ..fem.model import Material
 
 KINDS = ("lame_log", "soft_tissue")
 
 
 def _sigmoid(s):
-    return 0.5 * (1.0 + np.tanh(0.5 * s))
+    return 0.5 * (1.0 + pm.tanh(0.5 * s))
 
 
 class MaterialParameters:
@@ -66,10 +67,10 @@ class MaterialParameters:
         ot, m0 = self.optimized, self.initial
         mu, lam = material.mu[ot], material.lam[ot]
         if self.kind == "lame_log":
-            return np.concatenate([np.log(mu / m0.mu[ot]), np.log(lam / m0.lam[ot])])
-        t = np.clip(np.log(mu / m0.mu[ot]) / self.log_bound, -1.0 + 1e-12, 1.0 - 1e-12)
+            return np.concatenate([pm.log(mu / m0.mu[ot]), pm.log(lam / m0.lam[ot])])
+        t = np.clip(pm.log(mu / m0.mu[ot]) / self.log_bound, -1.0 + 1e-12, 1.0 - 1e-12)
         f = np.clip((self._poisson(mu, lam) - self.nu_min) / (self.nu_max - self.nu_min), 1e-12, 1.0 - 1e-12)
-        return np.concatenate([np.arctanh(t), np.log(f / (1.0 - f))])
+        return np.concatenate([pm.arctanh(t), pm.log(f / (1.0 - f))])
 
     def split(self, p):
         k = len(self.optimized)
@@ -81,10 +82,10 @@ class MaterialParameters:
         a, b = self.split(p)
         mu, lam = m0.mu.copy(), m0.lam.copy()
         if self.kind == "lame_log":
-            mu[ot] *= np.exp(a)
-            lam[ot] *= np.exp(b)
+            mu[ot] *= pm.exp(a)
+            lam[ot] *= pm.exp(b)
         else:
-            mu[ot] *= np.exp(self.log_bound * np.tanh(a))
+            mu[ot] *= pm.exp(self.log_bound * pm.tanh(a))
             nu = self.nu_min + (self.nu_max - self.nu_min) * _sigmoid(b)
             lam[ot] = 2.0 * mu[ot] * nu / (1.0 - 2.0 * nu)
         return Material(mu, lam)
@@ -96,7 +97,7 @@ class MaterialParameters:
         mu, lam = m.mu[self.optimized], m.lam[self.optimized]
         if self.kind == "lame_log":
             return mu, np.zeros_like(mu), np.zeros_like(mu), lam
-        dlog = self.log_bound / np.cosh(a) ** 2           # d log mu / da
+        dlog = self.log_bound / pm.cosh(a) ** 2           # d log mu / da
         sig = _sigmoid(b)
         nu = self.nu_min + (self.nu_max - self.nu_min) * sig
         dnu = (self.nu_max - self.nu_min) * sig * (1.0 - sig)

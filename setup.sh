@@ -67,6 +67,13 @@ mpi_tests() {
     timeout 900 "$mpirun" $opts .venv/bin/python -m pytest -q -p no:cacheprovider --color=no $MPI_TESTS
 }
 
+# The same figures on every x86-64 CPU with AVX2: OpenBLAS picks its kernels by the CPU
+# (Haswell ones on AMD Zen 1-5 and Intel Haswell-Comet Lake, AVX-512 ones on Intel Skylake-X
+# and later), and they round differently; pin the Haswell ones unless the user chose.
+if [ -z "${OPENBLAS_CORETYPE:-}" ] && grep -qw avx2 /proc/cpuinfo 2>/dev/null && grep -qw fma /proc/cpuinfo; then
+  export OPENBLAS_CORETYPE=Haswell
+fi
+
 case "${1:-}" in
   demo) shift; exec .venv/bin/python demos/smile.py "$@" ;;
   test) shift

@@ -1,4 +1,4 @@
-"""How many threads OpenBLAS may use while fenics-face fits or plays a face.
+"""How many threads OpenBLAS and OpenMP may use while fenics-face fits or plays a face.
 
 The fit's linear algebra is sparse factorizations and their back-substitutions, whose
 dense blocks are small: a second BLAS thread costs more in synchronization than it gains
@@ -8,6 +8,14 @@ a number (``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` in the environment), w
 kept. The count is set through OpenBLAS's own ``openblas_set_num_threads`` in the process's
 one OpenBLAS (numpy's, PETSc's and the solvers' BLAS, as Debian links them); with another
 BLAS nothing is changed.
+
+CHOLMOD's supernodal factorization asks OpenMP for a team of 4 threads in its assembly
+loops (a constant of its build), whatever the cores or ``OMP_NUM_THREADS`` say. On 2 cores
+those threads mostly wait for each other: a refactorization of the forward benchmark's
+tangent took 128 ms so, 41 ms with OpenMP's dynamic adjustment, which gives a team no more
+threads than there are idle cores (``openmp_dynamic_teams``, set when a CHOLMOD
+factorization is made, unless ``OMP_DYNAMIC`` or ``OMP_THREAD_LIMIT`` is set). Those loops
+write disjoint entries, so the factor does not depend on the team's size.
 """
 from __future__ import annotations
 
@@ -60,3 +68,38 @@ def single_threaded_blas():
         yield
     finally:
         lib.openblas_set_num_threads(before)
+
+
+_OPENMP_ENVIRONMENT = ("OMP_DYNAMIC", "OMP_THREAD_LIMIT")
+_openmp = _UNSET
+
+
+def openmp():
+    """The process's GNU OpenMP runtime (ctypes; loaded with CHOLMOD), or None."""
+    global _openmp
+    if _openmp is _UNSET:
+        _openmp = None
+        for name in ("libgomp.so.1", ctypes.util.find_library("gomp")):
+            if not name:
+                continue
+            try:
+                lib = ctypes.CDLL(name, mode=ctypes.RTLD_GLOBAL)
+                lib.omp_get_dynamic.restype = ctypes.c_int
+                lib.omp_set_dynamic.argtypes = [ctypes.c_int]
+            except (OSError, AttributeError):
+                continue
+            _openmp = lib
+            break
+    return _openmp
+
+
+def openmp_dynamic_teams() -> bool:
+    """OpenMP's dynamic adjustment of team sizes on (``omp_set_dynamic(1)``, for the
+    calling thread, as OpenMP keeps it), unless the environment sets ``OMP_DYNAMIC`` or
+    ``OMP_THREAD_LIMIT`` (module docstring). True when it is on."""
+    lib = openmp()
+    if lib is None:
+        return False
+    if not any(os.environ.get(name, "").strip() for name in _OPENMP_ENVIRONMENT):
+        lib.omp_set_dynamic(1)
+    return bool(lib.omp_get_dynamic())

@@ -29,6 +29,8 @@ from typing import Callable
 import numpy as np
 from petsc4py import PETSc
 
+from .blas_threads import openmp_dynamic_teams
+
 SOLVERS = ("auto", "cholmod", "mumps")
 
 
@@ -67,12 +69,17 @@ class Factorization:
         self.solves = 0
 
     def _operator(self, method: str) -> PETSc.Mat:
-        """The matrix the factorization reads: CHOLMOD takes AIJ (not block SBAIJ) input."""
+        """The matrix the factorization reads: CHOLMOD takes AIJ (not block SBAIJ) input, a
+        copy of A kept with A's current values (and its pattern, so that a refactorization
+        reuses CHOLMOD's symbolic analysis)."""
         if method != "cholmod" or self.A.getType() not in ("seqsbaij", "mpisbaij"):
             return self.A
-        if self._aij is not None:     # (a conversion into an existing matrix kept its old
-            self._aij.destroy()       # values with PETSc 3.18)
-        self._aij = self.A.convert("aij", PETSc.Mat())
+        fresh = self.A.convert("aij", PETSc.Mat())
+        if self._aij is None:
+            self._aij = fresh
+        else:     # (a conversion into the existing matrix kept its old values, PETSc 3.18)
+            fresh.copy(self._aij, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            fresh.destroy()
         return self._aij
 
     def _factor(self, method: str) -> None:
@@ -88,6 +95,7 @@ class Factorization:
         pc.setFactorSolverType(method)
         ksp.setOptionsPrefix(self.OPTIONS_PREFIX)
         if method == "cholmod":
+            openmp_dynamic_teams()     # its fixed OpenMP teams, on few cores (blas_threads)
             options = PETSc.Options(self.OPTIONS_PREFIX)
             # supernodal always: its LL^T stops at a matrix that is not positive definite,
             # where the simplicial LDL^T CHOLMOD picks for small matrices would not
@@ -109,14 +117,13 @@ class Factorization:
 
     def refactor(self) -> None:
         """Refactor after the matrix values changed in place (same sparsity pattern)."""
-        if self.method != self._preferred or self._aij is not None:
-            # a new KSP: after a fallback the new values may suit the preferred factorization
-            # again, and CHOLMOD's AIJ copy of a block matrix is made anew
+        if self.method != self._preferred:
+            # a new KSP: after a fallback the new values may suit the preferred factorization again
             self._factor(self._preferred)
             return
         pc = self.ksp.getPC()
         pc.setReusePreconditioner(False)
-        self.ksp.setOperators(self.A)
+        self.ksp.setOperators(self._operator(self.method))   # the same pattern: numeric only
         try:
             self.ksp.setUp()
         except PETSc.Error:

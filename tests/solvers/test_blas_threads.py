@@ -42,3 +42,20 @@ def test_a_count_set_in_the_environment_is_kept(lib, monkeypatch):
             assert lib.openblas_get_num_threads() == 2
     finally:
         lib.openblas_set_num_threads(before)
+
+
+def test_openmp_teams_adjust_to_idle_cores_unless_the_environment_says(monkeypatch):
+    lib = blas_threads.openmp()
+    if lib is None:
+        pytest.fail("no GNU OpenMP runtime: Debian's CHOLMOD (libcholmod3) links libgomp")
+    before = lib.omp_get_dynamic()
+    try:
+        monkeypatch.delenv("OMP_DYNAMIC", raising=False)
+        monkeypatch.delenv("OMP_THREAD_LIMIT", raising=False)
+        lib.omp_set_dynamic(0)
+        assert blas_threads.openmp_dynamic_teams() and lib.omp_get_dynamic() == 1
+        lib.omp_set_dynamic(0)
+        monkeypatch.setenv("OMP_DYNAMIC", "false")
+        assert not blas_threads.openmp_dynamic_teams() and lib.omp_get_dynamic() == 0
+    finally:
+        lib.omp_set_dynamic(before)

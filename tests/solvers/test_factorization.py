@@ -128,3 +128,24 @@ def test_small_sparse_indefinite_matrix_is_not_taken_for_positive_definite():
     fact = Factorization(A)
     assert fact.method == "mumps"
     assert fact.negative_pivots() == int(np.sum(np.linalg.eigvalsh(M.toarray()) < 0.0)) > 0
+
+
+def test_refactorization_follows_new_values(tangent):
+    """A refactorization after the values changed in place solves the new matrix (not the
+    old one: CHOLMOD's AIJ copy of the block matrix is updated, its analysis kept), and a
+    preferred Cholesky whose matrix turned indefinite hands over to LDL^T."""
+    K, dense = tangent
+    A = K.duplicate(copy=True)
+    fact = Factorization(A, copy=False)
+    assert fact.method == SERIAL_CHOICE
+    b = np.random.default_rng(2).standard_normal(len(dense))
+    for scale, shift in ((2.0, 0.0), (0.5, 0.25 * np.linalg.eigvalsh(dense)[0])):
+        A.scale(scale)
+        A.shift(shift)
+        dense = scale * dense + shift * np.eye(len(dense))
+        fact.refactor()
+        assert fact.method == SERIAL_CHOICE
+        _assert_backward_stable(dense, fact.solve(b), b)
+    A.shift(-2.0 * np.linalg.eigvalsh(dense)[-1])       # negative definite: not for Cholesky
+    fact.refactor()
+    assert fact.method == "mumps" and fact.negative_pivots() == len(dense)

@@ -25,28 +25,39 @@ import os
 from contextlib import contextmanager
 
 _ENVIRONMENT = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
-_UNSET = object()
-_library = _UNSET
+_OPENMP_ENVIRONMENT = ("OMP_DYNAMIC", "OMP_THREAD_LIMIT")
+_libraries: dict = {}
 
 
-def openblas():
-    """The loaded OpenBLAS (ctypes), or None when this process has none."""
-    global _library
-    if _library is _UNSET:
-        _library = None
-        import numpy  # noqa: F401  (loads the BLAS numpy and PETSc share)
-        for name in ("libopenblas.so.0", ctypes.util.find_library("openblas")):
+def _shared_library(soname: str, short: str, getter: str, setter: str):
+    """The loaded shared library ``soname`` (or what find_library(``short``) names) through
+    ctypes, with ``getter`` returning an int and ``setter`` taking one; None when this
+    process cannot load one that has both. Looked up once."""
+    if short not in _libraries:
+        _libraries[short] = None
+        for name in (soname, ctypes.util.find_library(short)):
             if not name:
                 continue
             try:
                 lib = ctypes.CDLL(name, mode=ctypes.RTLD_GLOBAL)
-                lib.openblas_get_num_threads.restype = ctypes.c_int
-                lib.openblas_set_num_threads.argtypes = [ctypes.c_int]
+                getattr(lib, getter).restype = ctypes.c_int
+                getattr(lib, setter).argtypes = [ctypes.c_int]
             except (OSError, AttributeError):
                 continue
-            _library = lib
+            _libraries[short] = lib
             break
-    return _library
+    return _libraries[short]
+
+
+def openblas():
+    """The loaded OpenBLAS (ctypes), or None when this process has none."""
+    import numpy  # noqa: F401  (loads the BLAS numpy and PETSc share)
+    return _shared_library("libopenblas.so.0", "openblas", "openblas_get_num_threads", "openblas_set_num_threads")
+
+
+def openmp():
+    """The process's GNU OpenMP runtime (ctypes; loaded with CHOLMOD), or None."""
+    return _shared_library("libgomp.so.1", "gomp", "omp_get_dynamic", "omp_set_dynamic")
 
 
 def chosen_by_user() -> bool:
@@ -68,29 +79,6 @@ def single_threaded_blas():
         yield
     finally:
         lib.openblas_set_num_threads(before)
-
-
-_OPENMP_ENVIRONMENT = ("OMP_DYNAMIC", "OMP_THREAD_LIMIT")
-_openmp = _UNSET
-
-
-def openmp():
-    """The process's GNU OpenMP runtime (ctypes; loaded with CHOLMOD), or None."""
-    global _openmp
-    if _openmp is _UNSET:
-        _openmp = None
-        for name in ("libgomp.so.1", ctypes.util.find_library("gomp")):
-            if not name:
-                continue
-            try:
-                lib = ctypes.CDLL(name, mode=ctypes.RTLD_GLOBAL)
-                lib.omp_get_dynamic.restype = ctypes.c_int
-                lib.omp_set_dynamic.argtypes = [ctypes.c_int]
-            except (OSError, AttributeError):
-                continue
-            _openmp = lib
-            break
-    return _openmp
 
 
 def openmp_dynamic_teams() -> bool:

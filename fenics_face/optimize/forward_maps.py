@@ -85,6 +85,7 @@ class TargetState:
     u: np.ndarray | None = None           # last equilibrium (dof array, m)
     result: NewtonResult | None = None     # solve at the current parameters
     held: bool = False                    # control nodes held at u (displacement control), forces their reactions
+    weight: float = 1.0                   # of its fit rows in E_f and E_m (FaceProblem.balance_targets)
 
 
 class FaceProblem:
@@ -308,18 +309,30 @@ class FaceProblem:
     def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
         """[residual_scale (obs(u) - y) ; tet barrier rows]: half its squared norm is the
         fit term of E_f and E_m."""
-        r = self.residual_scale * (self.obs(u) - target.y)
+        r = (target.weight * self.residual_scale) * (self.obs(u) - target.y)
         if self.barrier is None:
             return r
         return np.concatenate([r, self.barrier.residual(u)])
+
+    def balance_targets(self, balanced: bool = True) -> None:
+        """Weigh each target's fit rows so that every target's rest fit cost
+        ||residual_scale (obs(0) - y)||^2 is the largest of theirs: a subtle expression counts
+        as much as a broad one in the fit of the materials they share; the broadest target
+        (and a lone one) keeps weight 1, so the regularizations keep their scale. The tet
+        barrier and site reaction rows are not weighted. ``balanced=False``: every weight 1
+        (the paper's plain sum)."""
+        targets = list(self.targets.values())
+        costs = np.array([float(np.sum((self.residual_scale * (self.rest_obs - t.y)) ** 2)) for t in targets])
+        for t, c in zip(targets, costs):
+            t.weight = float(np.sqrt(costs.max() / c)) if balanced and c > 0 else 1.0
 
     @property
     def residual_size(self) -> int:
         return self.obs.size + (0 if self.barrier is None else self.barrier.size)
 
-    def residual_jacobian(self, u: np.ndarray) -> StackedRows:
+    def residual_jacobian(self, target: TargetState, u: np.ndarray) -> StackedRows:
         """d scaled_residual / du at u (residual_size x dofs), kept as sparse factors."""
-        D = self.obs.jacobian_rows(u, self.residual_scale)
+        D = self.obs.jacobian_rows(u, target.weight * self.residual_scale)
         if self.barrier is None:
             return D
         return D.with_rows(self.barrier.jacobian(u))
@@ -406,7 +419,7 @@ class FaceProblem:
             target.u, target.result, target.forces = result.u, result, forces_of(z)
             X = result.factorization().solve_many(self.force_scale * P.toarray())
             state["X"], state["z"] = X, np.array(z, dtype=float)
-            return self.model.sum_over_ranks(np.asarray(self.residual_jacobian(result.u) @ X))
+            return self.model.sum_over_ranks(np.asarray(self.residual_jacobian(target, result.u) @ X))
 
         return residual, jacobian, forces_of
 
@@ -456,7 +469,7 @@ class FaceProblem:
             X *= self.length_scale
             state["X"], state["z"] = X, np.array(z, dtype=float)
             sum_over_ranks = self.model.sum_over_ranks
-            return np.vstack([sum_over_ranks(np.asarray(self.residual_jacobian(result.u) @ X)),
+            return np.vstack([sum_over_ranks(np.asarray(self.residual_jacobian(target, result.u) @ X)),
                               (weight / self.force_scale) * sum_over_ranks(K_c @ X)])
 
         return residual, jacobian, held_of
@@ -567,7 +580,7 @@ class FaceProblem:
                 G = scipy.sparse.hstack([dmu @ scipy.sparse.diags(dmu_da) + dlam @ scipy.sparse.diags(dlam_da),
                                          dmu @ scipy.sparse.diags(dmu_db) + dlam @ scipy.sparse.diags(dlam_db)]
                                         ).tocsr()
-                D = self.residual_jacobian(result.u)
+                D = self.residual_jacobian(t, result.u)
                 held = load = columns = None
                 if t.held:
                     dofs, positions = self.model.node_dof_positions(t.control_nodes)

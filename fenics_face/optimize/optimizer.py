@@ -93,6 +93,8 @@ class OptimizationSettings:
     force_iterations: int = 8              # LM iterations per force subproblem
     material_iterations: int = 6           # LM iterations per material subproblem
     optimize_materials: bool = True
+    balance_targets: bool = False          # True: each target's fit rows weighted so all targets start at the same
+                                           # fit cost (FaceProblem.balance_targets); False: the paper's plain sum
     joint_fit: bool = False                # True: forces and materials in one LM per outer iteration (force
                                            # mode); False: the paper's alternation of E_f and E_m
     min_relative_progress: float = 1e-3
@@ -233,6 +235,7 @@ def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
     problem.min_volume_ratio = settings.min_volume_ratio
     problem.reaction_weight = float(settings.reaction_weight)
     problem.stable_only = bool(settings.stable_only)
+    problem.balance_targets(settings.balance_targets)
 
 
 class Optimizer:
@@ -252,6 +255,9 @@ class Optimizer:
         if len(self.candidates) == 0:
             raise InputError("node classes", "there are no control candidates (every node is fixed)")
         self.log = log
+        if settings.balance_targets and len(problem.targets) > 1:
+            log("targets balanced (weights of their fit rows): "
+                + ", ".join(f"{t.name} {t.weight:.3g}" for t in problem.targets.values()))
         self.progress: list[dict] = []
         self._t0 = time.perf_counter()
         self._norms = None

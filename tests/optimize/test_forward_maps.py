@@ -282,11 +282,44 @@ def test_material_map_with_a_held_target_taylor_and_adjoint(loaded_scene):
 # =============================================================================== joint map
 
 
-def test_joint_map_taylor_order_two_and_adjoint(loaded_scene):
-    """Forces (kernel loads) and materials as one unknown vector x = [z per target; p]."""
+def subtler_raise(problem, factor=0.2):
+    """The "raise" target with its skin displacement scaled by ``factor``."""
+    t = problem.targets["raise"]
+    rest = problem.obs.sampler.rest_positions
+    t.positions = rest + factor * (t.positions - rest)
+    t.y = problem.obs.of_positions(t.positions)
+
+
+def test_balanced_targets_start_at_the_same_fit_cost(scene):
+    """balance_targets: the broadest target keeps weight 1, every other target's rest fit cost
+    is raised to its; the residual rows carry the weight; unbalanced, every weight is 1."""
+    problem, _ = scene
+    subtler_raise(problem)
+    zero = np.zeros(problem.model.num_dofs)
+    plain = {n: problem.scaled_residual(t, zero) for n, t in problem.targets.items()}
+    costs = {n: float(r @ r) for n, r in plain.items()}
+    assert max(costs.values()) > 10 * min(costs.values())     # the "raise" bump is the subtler target
+    problem.balance_targets()
+    broadest = max(costs, key=costs.get)
+    assert problem.targets[broadest].weight == 1.0
+    for n, t in problem.targets.items():
+        r = problem.scaled_residual(t, zero)
+        np.testing.assert_allclose(float(r @ r), costs[broadest], rtol=1e-12)
+        np.testing.assert_allclose(r, t.weight * plain[n], rtol=1e-13, atol=0)
+    problem.balance_targets(False)
+    assert all(t.weight == 1.0 for t in problem.targets.values())
+
+
+@pytest.mark.parametrize("balanced", [False, True], ids=["plain_sum", "balanced_targets"])
+def test_joint_map_taylor_order_two_and_adjoint(loaded_scene, balanced):
+    """Forces (kernel loads) and materials as one unknown vector x = [z per target; p];
+    with balanced targets (weights != 1) the Jacobian must carry each target's weight."""
     from fenics_face.optimize.control_loads import ControlLoads
 
     problem, top = loaded_scene
+    subtler_raise(problem)
+    problem.balance_targets(balanced)
+    assert balanced == (problem.targets["raise"].weight > 2.0)
     problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.006)
     nodes = top[[6, 12, 18]]
     rng = np.random.default_rng(41)

@@ -307,8 +307,8 @@ class FaceProblem:
         return self._geometry[np.asarray(nodes, dtype=np.int64)]
 
     def scaled_residual(self, target: TargetState, u: np.ndarray) -> np.ndarray:
-        """[residual_scale (obs(u) - y) ; tet barrier rows]: half its squared norm is the
-        fit term of E_f and E_m."""
+        """[weight residual_scale (obs(u) - y) ; tet barrier rows] (the target's weight, 1
+        unless balance_targets): half its squared norm is the fit term of E_f and E_m."""
         r = (target.weight * self.residual_scale) * (self.obs(u) - target.y)
         if self.barrier is None:
             return r

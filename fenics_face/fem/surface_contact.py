@@ -1,0 +1,297 @@
+"""Contact of an embedded skin surface with itself and with rigid obstacles (IPC barrier).
+
+The skin is a triangle surface that is not part of the tet mesh: its vertex positions are
+
+    x(u) = X + B u          (m; B the sampling operator, fenics_face.fem.skin_sampling)
+
+with u the model's displacement dof array and B (3 n_skin x n_dofs) sparse, vertex-major
+(rows 3 i .. 3 i + 2 are skin vertex i's x, y, z). Obstacles (the teeth) are triangle
+surfaces whose vertices do not depend on u; each has a rigid pose (rotation R, translation
+t: positions R Y + t of its rest vertices Y) set by the caller between solves.
+
+The contact energy is the IPC Toolkit's barrier potential (``ipctk``) over one collision
+mesh made of the skin and the obstacles' vertices (skin first), with obstacle-obstacle
+pairs filtered out:
+
+    E_c(u) = kappa * sum_k w_k * dhat * b(d_k / dhat),   b(s) = -(s^2 - 1)^2 ln(s^2)
+
+over the primitive pairs k (vertex-face, edge-edge and their degenerate cases) closer than
+dhat, with d_k their distance (m), w_k their area weight (m^2, barycentric areas of the rest
+collision mesh) and b the clamped log barrier of squared distances, normalised to be
+dimensionless (ipctk's "physical barrier"). So kappa is a pressure (Pa): the contact
+pressure at gap d is kappa |b'(d / dhat)|, 0.84 kappa at d = 0.8 dhat and 4.3 kappa at
+d = dhat / 2, and it grows without bound as d -> 0, so surfaces never touch.
+
+Choice of kappa and dhat. ``barrier_stiffness`` takes kappa = scale * E with E the flesh's
+Young's modulus (Pa) and scale 1 by default: a contact pressure of 0.1 E to 0.3 E (10-30 %
+compression) then holds the surfaces 0.9-0.95 dhat apart, and the barrier's stiffness per
+area, kappa |b''| / dhat, stays within a small factor of the flesh's E / h for dhat a
+fraction of the tet size h, so Newton's tangent stays well conditioned. dhat (m) is the
+visible gap of surfaces in contact; it must be smaller than the distance between any two
+non-adjacent skin primitives at rest (else the rest state carries contact forces: see
+``rest_collisions``). DEFAULT_DHAT_M (0.2 mm) is below the ICT lip mesh's edge lengths and the
+issue's 0.1 mm penetration bar's scale.
+
+Derivatives. With g = dE_c/dx and H = d^2E_c/dx^2 on the skin's vertex coordinates,
+
+    dE_c/du = B^T g,   d^2E_c/du^2 = B^T H B
+
+(B does not depend on u). The obstacles are fixed within a solve: their gradient and Hessian
+blocks are dropped (``vertex_hessian`` returns the whole H for a pose derivative). The
+barrier is C^2 in the positions (b, b', b'' vanish at d = dhat), so pairs entering or
+leaving the active set keep the energy twice differentiable.
+
+One MPI rank: B has a column per dof (skin_sampling.SamplingOperator.global_matrix on one
+rank). The module does no communication.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import ipctk
+import numpy as np
+import scipy.sparse
+
+from ..errors import InputError
+
+__all__ = ["Obstacle", "SurfaceContact", "barrier_stiffness", "DEFAULT_DHAT_M", "DEFAULT_KAPPA_SCALE"]
+
+#: Default barrier activation distance (m): the gap held between surfaces in contact.
+DEFAULT_DHAT_M = 2e-4
+#: Default kappa / E (module docstring: why).
+DEFAULT_KAPPA_SCALE = 1.0
+#: Hessian projections: none, or each pair's local Hessian made PSD by clamping or by taking
+#: the absolute value of its negative eigenvalues (ipctk.PSDProjectionMethod).
+PROJECTIONS = {"none": ipctk.PSDProjectionMethod.NONE, "clamp": ipctk.PSDProjectionMethod.CLAMP,
+               "abs": ipctk.PSDProjectionMethod.ABS}
+
+
+def barrier_stiffness(youngs_modulus_pa: float, scale: float = DEFAULT_KAPPA_SCALE) -> float:
+    """The barrier stiffness kappa (Pa) for flesh of Young's modulus E: ``scale * E``.
+
+    Parameters
+    ----------
+    youngs_modulus_pa : float
+        Young's modulus of the flesh (Pa), e.g. the mean over the tets.
+    scale : float
+        kappa / E (module docstring: the contact pressure it gives at which gap).
+
+    Returns
+    -------
+    float
+        kappa (Pa).
+
+    Raises
+    ------
+    InputError
+        When E or the scale is not a positive finite number.
+    """
+    for name, value in (("youngs_modulus_pa", youngs_modulus_pa), ("scale", scale)):
+        if not (np.isfinite(value) and value > 0):
+            raise InputError(f"barrier_stiffness {name}", f"must be a positive number, got {value!r}")
+    return float(scale * youngs_modulus_pa)
+
+
+@dataclass
+class Obstacle:
+    """A rigid triangle surface (teeth): rest vertices (m), triangles, and its current pose.
+
+    ``rotation`` (3, 3) and ``translation`` (3,) m place it at ``vertices @ rotation.T +
+    translation``; the identity pose by default.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    name: str = "obstacle"
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def positions(self) -> np.ndarray:
+        """Vertex positions (n, 3), m, at the current pose."""
+        return np.asarray(self.vertices) @ np.asarray(self.rotation).T + np.asarray(self.translation)
+
+
+def _checked_surface(vertices, triangles, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3) float64, triangles (m, 3) int32), or InputError naming ``source``."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(triangles)
+    if V.ndim != 2 or V.shape[1] != 3 or not np.all(np.isfinite(V)):
+        raise InputError(source, f"vertices must be a finite (n, 3) array, got shape {V.shape}")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0 or not np.issubdtype(F.dtype, np.integer):
+        raise InputError(source, f"triangles must be a non-empty (m, 3) integer array, got shape {F.shape}")
+    if F.min() < 0 or F.max() >= len(V):
+        raise InputError(source, f"triangles index vertices outside 0..{len(V) - 1}")
+    return V, F.astype(np.int32)
+
+
+class SurfaceContact:
+    """Barrier contact of an embedded skin (self-contact) and rigid obstacles.
+
+    Parameters
+    ----------
+    skin_rest : (n_skin, 3) array
+        Skin vertices at rest X (m).
+    skin_triangles : (m, 3) int array
+        Skin triangles (indices into ``skin_rest``).
+    embedding : scipy.sparse matrix (3 n_skin, n_dofs)
+        B: skin displacements B u (vertex-major) from the dof array u.
+    dhat_m : float
+        Barrier activation distance (m).
+    kappa_pa : float
+        Barrier stiffness (Pa; ``barrier_stiffness``).
+    obstacles : sequence of Obstacle
+        Rigid surfaces the skin must stay out of; they never collide with each other.
+
+    Raises
+    ------
+    InputError
+        When a surface, the embedding's shape, dhat or kappa cannot be used.
+    """
+
+    def __init__(self, skin_rest, skin_triangles, embedding, *, dhat_m: float = DEFAULT_DHAT_M,
+                 kappa_pa: float, obstacles=()):
+        X, F = _checked_surface(skin_rest, skin_triangles, "contact skin")
+        B = scipy.sparse.csr_matrix(embedding, dtype=np.float64)
+        if B.shape[0] != 3 * len(X):
+            raise InputError("contact embedding", f"has {B.shape[0]} rows, the skin needs 3 x {len(X)}")
+        for name, value in (("dhat_m", dhat_m), ("kappa_pa", kappa_pa)):
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"contact {name}", f"must be a positive number, got {value!r}")
+        self.skin_rest, self.skin_triangles, self.embedding = X, F, B
+        self.num_skin, self.num_dofs = len(X), B.shape[1]
+        self.dhat_m, self.kappa_pa = float(dhat_m), float(kappa_pa)
+        self.obstacles = list(obstacles)
+        self.mesh = self._collision_mesh()
+        self.potential = ipctk.BarrierPotential(self.dhat_m, self.kappa_pa, use_physical_barrier=True)
+        self._cache = (None, None)          # (collision-mesh vertices, their NormalCollisions)
+
+    def _collision_mesh(self) -> ipctk.CollisionMesh:
+        """The skin and the obstacles as one ipctk mesh (skin vertices first), with
+        obstacle-obstacle pairs filtered out."""
+        parts, faces, offset = [self.skin_rest], [self.skin_triangles], self.num_skin
+        for i, ob in enumerate(self.obstacles):
+            V, T = _checked_surface(ob.vertices, ob.triangles, f"contact obstacle {ob.name!r}")
+            parts.append(V @ np.asarray(ob.rotation).T + ob.translation)
+            faces.append(T + offset)
+            offset += len(V)
+        rest = np.asfortranarray(np.vstack(parts))
+        F = np.asfortranarray(np.vstack(faces).astype(np.int32))
+        mesh = ipctk.CollisionMesh(rest, ipctk.edges(F), F)
+        if self.obstacles:
+            mesh.can_collide = ipctk.make_static_obstacle_filter(self.num_skin)
+        return mesh
+
+    # ----- positions -----
+    def skin_positions(self, u: np.ndarray) -> np.ndarray:
+        """Skin vertex positions X + B u (n_skin, 3), m."""
+        return self.skin_rest + (self.embedding @ np.asarray(u, dtype=np.float64)).reshape(-1, 3)
+
+    def set_obstacle_pose(self, index: int, rotation: np.ndarray, translation: np.ndarray) -> None:
+        """Place obstacle ``index`` at ``rotation`` (3, 3), ``translation`` (3,) m."""
+        R, t = np.asarray(rotation, dtype=np.float64), np.asarray(translation, dtype=np.float64)
+        if R.shape != (3, 3) or t.shape != (3,) or not np.allclose(R.T @ R, np.eye(3), atol=1e-9):
+            raise InputError(f"contact obstacle {self.obstacles[index].name!r}",
+                             "pose must be a rotation matrix (3, 3) and a translation (3,)")
+        self.obstacles[index].rotation, self.obstacles[index].translation = R, t
+        self._cache = (None, None)
+
+    def vertices(self, u: np.ndarray) -> np.ndarray:
+        """All collision-mesh vertices (skin at u, then the obstacles at their poses), m."""
+        parts = [self.skin_positions(u)] + [ob.positions() for ob in self.obstacles]
+        return np.asfortranarray(np.vstack(parts))
+
+    def _collisions(self, V: np.ndarray) -> ipctk.NormalCollisions:
+        """The active pairs (closer than dhat) at vertices V; the last set is reused."""
+        cached_V, cached = self._cache
+        if cached_V is not None and np.array_equal(cached_V, V):
+            return cached
+        collisions = ipctk.NormalCollisions()
+        collisions.use_area_weighting = True
+        collisions.build(self.mesh, V, self.dhat_m)
+        self._cache = (V.copy(), collisions)
+        return collisions
+
+    # ----- energy and derivatives -----
+    def energy(self, u: np.ndarray) -> float:
+        """The contact energy E_c(u) (J); inf when a pair is at zero distance or inverted
+        through the other (the caller's line search must keep to the collision-free step)."""
+        V = self.vertices(u)
+        return float(self.potential(self._collisions(V), self.mesh, V))
+
+    def num_active(self, u: np.ndarray) -> int:
+        """The number of primitive pairs closer than dhat at u."""
+        return len(self._collisions(self.vertices(u)))
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        """dE_c/du = B^T g (N), a dof array."""
+        V = self.vertices(u)
+        g = self.potential.gradient(self._collisions(V), self.mesh, V)
+        return self.embedding.T @ g[: 3 * self.num_skin]
+
+    def vertex_hessian(self, u: np.ndarray, projection: str = "none") -> scipy.sparse.csc_matrix:
+        """H = d^2E_c/dx^2 (N/m) on all collision-mesh coordinates (skin first, vertex-major),
+        obstacle blocks included (for derivatives with respect to an obstacle's pose)."""
+        if projection not in PROJECTIONS:
+            raise InputError("contact projection", f"must be one of {sorted(PROJECTIONS)}, got {projection!r}")
+        V = self.vertices(u)
+        return self.potential.hessian(self._collisions(V), self.mesh, V, PROJECTIONS[projection])
+
+    def hessian(self, u: np.ndarray, projection: str = "none") -> scipy.sparse.csr_matrix:
+        """d^2E_c/du^2 = B^T H B (N/m), sparse (n_dofs, n_dofs).
+
+        Parameters
+        ----------
+        u : (n_dofs,) array
+            Displacement dofs (m).
+        projection : {"none", "clamp", "abs"}
+            "none": the exact Hessian (Taylor-exact; what the adjoint needs); "clamp" or
+            "abs": each pair's local Hessian projected to PSD first, so the sum is PSD (a
+            descent direction for Newton far from the solution).
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            The Hessian on the dofs.
+        """
+        n = 3 * self.num_skin
+        H = self.vertex_hessian(u, projection).tocsr()[:n, :n]
+        B = self.embedding
+        return (B.T @ H @ B).tocsr()
+
+    # ----- geometry queries -----
+    def minimum_distance(self, u: np.ndarray) -> float:
+        """The smallest distance (m) of the active pairs at u; inf when none is closer than dhat."""
+        V = self.vertices(u)
+        return float(self._collisions(V).compute_minimum_distance(self.mesh, V))
+
+    def rest_collisions(self) -> int:
+        """The number of pairs closer than dhat at u = 0 (should be 0: module docstring)."""
+        return self.num_active(np.zeros(self.num_dofs))
+
+    def has_intersections(self, u: np.ndarray) -> bool:
+        """True when an edge of the collision mesh crosses a triangle at u (skin through
+        skin, or skin through an obstacle)."""
+        return bool(ipctk.has_intersections(self.mesh, self.vertices(u)))
+
+    def intersecting_pairs(self, u: np.ndarray) -> np.ndarray:
+        """(k, 2) int array of (edge, face) pairs of the collision mesh that cross at u (edges
+        and faces as in ``self.mesh``); empty when there is no intersection."""
+        V = self.vertices(u)
+        broad = ipctk.HashGrid()
+        broad.can_vertices_collide = self.mesh.can_collide
+        broad.build(V, self.mesh.edges, self.mesh.faces, 1e-6 * float(np.ptp(V, axis=0).max()))
+        E, F, pairs = self.mesh.edges, self.mesh.faces, []
+        for cand in broad.detect_edge_face_candidates():
+            e, f = E[cand.edge_id], F[cand.face_id]
+            if len(set(e) & set(f)):
+                continue                     # sharing a vertex is adjacency, not intersection
+            if ipctk.is_edge_intersecting_triangle(V[e[0]], V[e[1]], V[f[0]], V[f[1]], V[f[2]]):
+                pairs.append((cand.edge_id, cand.face_id))
+        return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+    def collision_free_step(self, u: np.ndarray, du: np.ndarray) -> float:
+        """The largest alpha in [0, 1] such that the straight path from x(u) to x(u + alpha
+        du) crosses no surface (ipctk's CCD, with its conservative rescaling: the returned
+        alpha stops short of the time of impact). x(u) must be intersection-free."""
+        V0, V1 = self.vertices(u), self.vertices(np.asarray(u) + np.asarray(du))
+        return float(ipctk.compute_collision_free_stepsize(self.mesh, V0, V1))

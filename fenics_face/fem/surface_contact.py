@@ -262,7 +262,8 @@ class SurfaceContact:
     def minimum_distance(self, u: np.ndarray) -> float:
         """The smallest distance (m) of the active pairs at u; inf when none is closer than dhat."""
         V = self.vertices(u)
-        return float(self._collisions(V).compute_minimum_distance(self.mesh, V))
+        # ipctk returns the squared distance
+        return float(np.sqrt(self._collisions(V).compute_minimum_distance(self.mesh, V)))
 
     def rest_collisions(self) -> int:
         """The number of pairs closer than dhat at u = 0 (should be 0: module docstring)."""
@@ -290,8 +291,15 @@ class SurfaceContact:
         return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
     def collision_free_step(self, u: np.ndarray, du: np.ndarray) -> float:
-        """The largest alpha in [0, 1] such that the straight path from x(u) to x(u + alpha
-        du) crosses no surface (ipctk's CCD, with its conservative rescaling: the returned
-        alpha stops short of the time of impact). x(u) must be intersection-free."""
+        """A step alpha in [0, 1] such that the straight path from x(u) to x(u + alpha du)
+        crosses no surface; 1 when the whole step is free. x(u) must be intersection-free.
+
+        The narrow phase is ipctk's additive CCD (Li et al. 2021), conservative by
+        construction: the step stops where a pair has closed to a tenth of its distance at
+        u (it returns 0.9 of the time of impact), so the next iterate keeps a positive gap.
+        Tight-inclusion CCD, ipctk's default, takes seconds on flat sheets pressed face to
+        face (parallel edge-edge pairs), a common case for lips; the additive one does not.
+        """
         V0, V1 = self.vertices(u), self.vertices(np.asarray(u) + np.asarray(du))
-        return float(ipctk.compute_collision_free_stepsize(self.mesh, V0, V1))
+        return float(ipctk.compute_collision_free_stepsize(self.mesh, V0, V1,
+                                                           narrow_phase_ccd=ipctk.AdditiveCCD()))

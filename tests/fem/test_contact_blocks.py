@@ -1,0 +1,109 @@
+"""Two flesh blocks pressed together do not pass through each other (surface_contact with
+the project's FleshModel).
+
+A lower block (1 x 1 x 0.5 cm, bottom fixed) and a smaller upper block (0.6 x 0.6 x 0.5 cm)
+1 mm above it, whose top is pushed down 2 mm in load steps: without contact the upper block
+would simply translate and sink 1 mm into the lower one. Each load step minimises elastic
+plus contact energy by Newton (the exact contact Hessian, the PSD-projected one when that
+gives no descent direction) with the collision-free line search and Armijo backtracking. References used: the end state has no intersection and a
+positive gap below dhat (the barrier is active), the lower block is pressed in, and the
+reaction forces at the two Dirichlet faces balance (the contact forces are equal and
+opposite on the two blocks).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+from mpi4py import MPI
+
+from box_meshes import make_box_mesh
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.fem.surface_contact import DEFAULT_DHAT_M, SurfaceContact, barrier_stiffness
+
+E_PA, NU = 6.0e4, 0.4
+LOWER = ((0.0, 0.0, 0.0), (0.01, 0.01, 0.005))
+UPPER = ((0.002, 0.002, 0.006), (0.008, 0.008, 0.011))
+PUSH_M, STEPS = 2e-3, 8
+
+
+def boundary_triangles(tets: np.ndarray) -> np.ndarray:
+    """The faces of a tet mesh that belong to one tet only."""
+    faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]])
+    _, first, count = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_counts=True)
+    return faces[first[count == 1]]
+
+
+def two_blocks():
+    """(model, contact, lower-bottom nodes, upper-top nodes, upper nodes)."""
+    pa, ta = make_box_mesh(LOWER, (4, 4, 2))
+    pb, tb = make_box_mesh(UPPER, (3, 3, 2))
+    points, tets = np.vstack([pa, pb]), np.vstack([ta, tb + len(pa)])
+    model = FleshModel(points, tets, Material.uniform(len(tets), E_PA, NU), comm=MPI.COMM_SELF)
+    tris = boundary_triangles(tets)
+    nodes = np.unique(tris)
+    renumber = np.full(len(points), -1)
+    renumber[nodes] = np.arange(len(nodes))
+    B = build_sampling_operator(model, points[nodes]).global_matrix
+    contact = SurfaceContact(points[nodes], renumber[tris], B, kappa_pa=barrier_stiffness(E_PA))
+    upper = np.arange(len(pa), len(points))
+    bottom = np.flatnonzero(np.abs(points[:, 2]) < 1e-12)
+    top = upper[np.abs(points[upper, 2] - UPPER[1][2]) < 1e-12]
+    return model, contact, bottom, top, upper
+
+
+def total(model, contact, u):
+    """(energy J, gradient N) of flesh plus contact at u."""
+    model.set_displacement(u)
+    return model.energy() + contact.energy(u), model.internal_force() + contact.gradient(u)
+
+
+def newton(model, contact, u, free, tol_n=1e-9, max_iter=40):
+    """Minimise flesh + contact energy over the ``free`` dofs from an intersection-free u."""
+    for _ in range(max_iter):
+        Pi, r = total(model, contact, u)
+        if np.linalg.norm(r[free]) < tol_n:
+            return u
+        du = np.zeros_like(u)
+        for projection in ("none", "clamp"):      # exact Newton; the PSD one if not a descent
+            K = (model.tangent_scipy() + contact.hessian(u, projection)).tocsc()
+            du[free] = scipy.sparse.linalg.spsolve(K[free][:, free], -r[free])
+            if r @ du < 0:
+                break
+        alpha = min(1.0, contact.collision_free_step(u, du))
+        while total(model, contact, u + alpha * du)[0] > Pi + 1e-4 * alpha * (r @ du) and alpha > 1e-12:
+            alpha *= 0.5
+        u = u + alpha * du
+    raise AssertionError(f"Newton did not converge: |r| = {np.linalg.norm(r[free])}")
+
+
+def test_pressed_blocks_do_not_pass_through():
+    model, contact, bottom, top, upper = two_blocks()
+    pts = model.points
+    fixed = np.concatenate([model.node_dofs(bottom), model.node_dofs(top)])
+    free = np.setdiff1d(np.arange(model.num_dofs), fixed)
+    top_z, upper_dofs = model.node_dofs(top)[2::3], model.node_dofs(upper)[2::3]
+    ramp = (pts[upper, 2] - UPPER[0][2]) / (UPPER[1][2] - UPPER[0][2])   # 0 at the upper block's bottom
+    u = np.zeros(model.num_dofs)
+    assert contact.rest_collisions() == 0
+    for _ in range(STEPS):
+        u[upper_dofs] -= PUSH_M / STEPS * ramp      # top moved, the bottom face not: no crossing
+        assert not contact.has_intersections(u)
+        u = newton(model, contact, u, free)
+    assert np.isclose(u[top_z], -PUSH_M).all()
+    assert not contact.has_intersections(u)
+    gap = contact.minimum_distance(u)
+    assert 0 < gap < DEFAULT_DHAT_M, gap
+    x = pts + model.to_nodal(u)
+    lower_top = np.flatnonzero(np.abs(pts[:, 2] - LOWER[1][2]) < 1e-12)
+    under = lower_top[np.all((pts[lower_top, :2] > 0.002) & (pts[lower_top, :2] < 0.008), axis=1)]
+    upper_bottom = upper[np.abs(pts[upper, 2] - UPPER[0][2]) < 1e-12]
+    assert x[upper_bottom, 2].min() > x[under, 2].max()               # still above: no passing through
+    assert x[lower_top, 2].min() < LOWER[1][2] - 2e-4                 # the lower block was pressed in
+    # reactions balance: what pushes the top down is what the fixed bottom holds up
+    model.set_displacement(u)
+    f = model.internal_force() + contact.gradient(u)
+    # (dPi/du at the top is negative: the blocks push the top back up)
+    push, hold = -f[model.node_dofs(top)[2::3]].sum(), f[model.node_dofs(bottom)[2::3]].sum()
+    assert push > 0.05 and abs(push - hold) < 1e-6 * push, (push, hold)

@@ -60,15 +60,15 @@ def winding_numbers(points: np.ndarray, vertices: np.ndarray, triangles: np.ndar
         w: 1 (or -1 for inward-facing triangles) inside a closed surface, 0 outside.
     """
     P, V, T = _checked(points, vertices, triangles)
-    A, B, C = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    corners = [V[T[:, j]].T[:, None, :] for j in range(3)]          # 3 x (3, 1, m)
     out = np.empty(len(P))
     for start in range(0, len(P), _BLOCK):
-        p = P[start:start + _BLOCK, None, :]
-        a, b, c = A[None] - p, B[None] - p, C[None] - p           # (k, m, 3)
-        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-        det = np.einsum("kmi,kmi->km", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("kmi,kmi->km", a, b) * lc
-               + np.einsum("kmi,kmi->km", b, c) * la + np.einsum("kmi,kmi->km", c, a) * lb)
+        p = P[start:start + _BLOCK].T[:, :, None]                    # (3, k, 1)
+        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = (c - p for c in corners)   # each (k, m)
+        la, lb, lc = (np.sqrt(x * x + y * y + z * z) for x, y, z in ((ax, ay, az), (bx, by, bz), (cx, cy, cz)))
+        det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+        den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc
+               + (bx * cx + by * cy + bz * cz) * la + (cx * ax + cy * ay + cz * az) * lb)
         out[start:start + _BLOCK] = np.arctan2(det, den).sum(axis=1) / (2.0 * np.pi)
     return out
 

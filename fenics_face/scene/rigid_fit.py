@@ -34,8 +34,9 @@ class RigidFit:
     @property
     def angle_deg(self) -> float:
         """The rotation's angle about its axis (degrees, 0..180)."""
-        cos = 0.5 * (np.trace(self.rotation) - 1.0)
-        return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        R = self.rotation
+        sin = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        return float(np.degrees(np.arctan2(sin, 0.5 * (np.trace(R) - 1.0))))   # accurate near 0 and 180
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """R X + t for points X (n, 3), m."""

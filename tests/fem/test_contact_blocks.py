@@ -2,8 +2,10 @@
 the project's FleshModel).
 
 A lower block (1 x 1 x 0.5 cm, bottom fixed) and a smaller upper block (0.6 x 0.6 x 0.5 cm)
-1 mm above it, whose top is pushed down 2 mm in load steps: without contact the upper block
-would simply translate and sink 1 mm into the lower one. Each load step minimises elastic
+1 mm above it, whose top is pushed down 2 mm in one load step: without contact the upper
+block would simply translate and sink 1 mm into the lower one, and the first Newton step
+does carry it there (with the collision-free step replaced by 1 this test fails on the
+intersection check). Each load step minimises elastic
 plus contact energy by Newton (the exact contact Hessian, the PSD-projected one when that
 gives no descent direction) with the collision-free line search and Armijo backtracking. References used: the end state has no intersection and a
 positive gap below dhat (the barrier is active), the lower block is pressed in, and the
@@ -25,7 +27,7 @@ from fenics_face.fem.surface_contact import DEFAULT_DHAT_M, SurfaceContact, barr
 E_PA, NU = 6.0e4, 0.4
 LOWER = ((0.0, 0.0, 0.0), (0.01, 0.01, 0.005))
 UPPER = ((0.002, 0.002, 0.006), (0.008, 0.008, 0.011))
-PUSH_M, STEPS = 2e-3, 8
+PUSH_M, STEPS = 2e-3, 1          # one load step: the collision-free step is what stops the pass
 
 
 def boundary_triangles(tets: np.ndarray) -> np.ndarray:

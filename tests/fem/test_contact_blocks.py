@@ -15,6 +15,7 @@ opposite on the two blocks).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import scipy.sparse
 import scipy.sparse.linalg
 from mpi4py import MPI
@@ -23,6 +24,7 @@ from box_meshes import make_box_mesh
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.fem.surface_contact import DEFAULT_DHAT_M, SurfaceContact, barrier_stiffness
+from taylor import assert_taylor_order_two
 
 E_PA, NU = 6.0e4, 0.4
 LOWER = ((0.0, 0.0, 0.0), (0.01, 0.01, 0.005))
@@ -80,12 +82,14 @@ def newton(model, contact, u, free, tol_n=1e-9, max_iter=40):
     raise AssertionError(f"Newton did not converge: |r| = {np.linalg.norm(r[free])}")
 
 
-def test_pressed_blocks_do_not_pass_through():
+@pytest.fixture(scope="module")
+def pressed():
+    """(model, contact, u, bottom, top, upper, free): the blocks after the load step."""
     model, contact, bottom, top, upper = two_blocks()
     pts = model.points
     fixed = np.concatenate([model.node_dofs(bottom), model.node_dofs(top)])
     free = np.setdiff1d(np.arange(model.num_dofs), fixed)
-    top_z, upper_dofs = model.node_dofs(top)[2::3], model.node_dofs(upper)[2::3]
+    upper_dofs = model.node_dofs(upper)[2::3]
     ramp = (pts[upper, 2] - UPPER[0][2]) / (UPPER[1][2] - UPPER[0][2])   # 0 at the upper block's bottom
     u = np.zeros(model.num_dofs)
     assert contact.rest_collisions() == 0
@@ -93,7 +97,13 @@ def test_pressed_blocks_do_not_pass_through():
         u[upper_dofs] -= PUSH_M / STEPS * ramp      # top moved, the bottom face not: no crossing
         assert not contact.has_intersections(u)
         u = newton(model, contact, u, free)
-    assert np.isclose(u[top_z], -PUSH_M).all()
+    return model, contact, u, bottom, top, upper, free
+
+
+def test_pressed_blocks_do_not_pass_through(pressed):
+    model, contact, u, bottom, top, upper, free = pressed
+    pts = model.points
+    assert np.isclose(u[model.node_dofs(top)[2::3]], -PUSH_M).all()
     assert not contact.has_intersections(u)
     gap = contact.minimum_distance(u)
     assert 0 < gap < DEFAULT_DHAT_M, gap
@@ -109,3 +119,19 @@ def test_pressed_blocks_do_not_pass_through():
     # (dPi/du at the top is negative: the blocks push the top back up)
     push, hold = -f[model.node_dofs(top)[2::3]].sum(), f[model.node_dofs(bottom)[2::3]].sum()
     assert push > 0.05 and abs(push - hold) < 1e-6 * push, (push, hold)
+
+
+def test_taylor_flesh_plus_contact(pressed):
+    """The contact energy inside the flesh energy, at the pressed state (active pairs): the
+    gradient and the tangent K + B^T H B pass the order-2 Taylor test."""
+    model, contact, u, *_ = pressed
+    assert contact.num_active(u) > 10
+    # every dof (at equilibrium r vanishes on the free ones; the reactions make r . v non-zero)
+    v = 2e-6 * np.random.default_rng(5).standard_normal(model.num_dofs)
+    Pi, r = total(model, contact, u)
+    model.set_displacement(u)
+    K = model.tangent_scipy() + contact.hessian(u)
+    assert_taylor_order_two(lambda w: np.array([total(model, contact, w)[0]]), u, np.array([Pi]), v,
+                            np.array([r @ v]), floor=1e-13 * abs(Pi))
+    assert_taylor_order_two(lambda w: total(model, contact, w)[1], u, r, v, K @ v,
+                            floor=1e-13 * np.linalg.norm(r))

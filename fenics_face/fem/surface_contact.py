@@ -213,8 +213,10 @@ class SurfaceContact:
 
     # ----- energy and derivatives -----
     def energy(self, u: np.ndarray) -> float:
-        """The contact energy E_c(u) (J); inf when a pair is at zero distance or inverted
-        through the other (the caller's line search must keep to the collision-free step)."""
+        """The contact energy E_c(u) (J). It grows without bound as a pair closes, but a
+        state past a crossing (a surface through another) can have any value: the energy
+        does not see it, so iterates must keep to ``collision_free_step`` from an
+        intersection-free start."""
         V = self.vertices(u)
         return float(self.potential(self._collisions(V), self.mesh, V))
 

@@ -24,13 +24,15 @@ d = dhat / 2, and it grows without bound as d -> 0, so surfaces never touch.
 
 Choice of kappa and dhat. ``barrier_stiffness`` takes kappa = scale * E with E the flesh's
 Young's modulus (Pa) and scale 1 by default: a contact pressure of 0.1 E to 0.3 E (10-30 %
-compression) then holds the surfaces 0.9-0.95 dhat apart, and the barrier's stiffness per
-area, kappa |b''| / dhat, stays within a small factor of the flesh's E / h for dhat a
-fraction of the tet size h, so Newton's tangent stays well conditioned. dhat (m) is the
-visible gap of surfaces in contact; it must be smaller than the distance between any two
+compression) then holds the surfaces 0.88-0.92 dhat apart. There the barrier's stiffness
+per area, kappa b'' / dhat with b'' = 3.5-5 (at s = 0.92-0.88), is (h / dhat) b'' times the
+flesh's E / h for tets of size h: stiffer than the flesh (about 50 times for dhat = h / 10)
+but not by orders of magnitude, which a larger scale would give. dhat (m) is the visible
+gap of surfaces in contact; it must be smaller than the distance between any two
 non-adjacent skin primitives at rest (else the rest state carries contact forces: see
-``rest_collisions``). DEFAULT_DHAT_M (0.2 mm) is below the ICT lip mesh's edge lengths and the
-issue's 0.1 mm penetration bar's scale.
+``rest_collisions``). DEFAULT_DHAT_M (0.2 mm) is a tenth of the ICT mouth patch's median
+edge length (2.2 mm); that patch's rest skin still has pairs closer than it, where the lips
+touch and overlap and at the mouth corners, so it has to be opened first.
 
 Derivatives. With g = dE_c/dx and H = d^2E_c/dx^2 on the skin's vertex coordinates,
 
@@ -46,6 +48,7 @@ rank). The module does no communication.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import ipctk
@@ -111,7 +114,7 @@ class Obstacle:
         return np.asarray(self.vertices) @ np.asarray(self.rotation).T + np.asarray(self.translation)
 
 
-def _checked_surface(vertices, triangles, source: str) -> tuple[np.ndarray, np.ndarray]:
+def _checked_surface(vertices: np.ndarray, triangles: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (n, 3) float64, triangles (m, 3) int32), or InputError naming ``source``."""
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(triangles)
@@ -148,8 +151,8 @@ class SurfaceContact:
         When a surface, the embedding's shape, dhat or kappa cannot be used.
     """
 
-    def __init__(self, skin_rest, skin_triangles, embedding, *, dhat_m: float = DEFAULT_DHAT_M,
-                 kappa_pa: float, obstacles=()):
+    def __init__(self, skin_rest: np.ndarray, skin_triangles: np.ndarray, embedding: scipy.sparse.spmatrix,
+                 *, dhat_m: float = DEFAULT_DHAT_M, kappa_pa: float, obstacles: Sequence[Obstacle] = ()):
         X, F = _checked_surface(skin_rest, skin_triangles, "contact skin")
         B = scipy.sparse.csr_matrix(embedding, dtype=np.float64)
         if B.shape[0] != 3 * len(X):

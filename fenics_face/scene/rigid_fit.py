@@ -43,7 +43,7 @@ class RigidFit:
         return np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
 
 
-def _checked_pair(rest, moved, source: str) -> tuple[np.ndarray, np.ndarray]:
+def _checked_pair(rest: np.ndarray, moved: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
     """The two point sets as (n, 3) float64, or InputError naming ``source``."""
     X = np.asarray(rest, dtype=np.float64)
     x = np.asarray(moved, dtype=np.float64)

@@ -5,12 +5,14 @@ A lower block (1 x 1 x 0.5 cm, bottom fixed) and a smaller upper block (0.6 x 0.
 1 mm above it, whose top is pushed down 2 mm in one load step: without contact the upper
 block would simply translate and sink 1 mm into the lower one, and the first Newton step
 does carry it there (with the collision-free step replaced by 1 this test fails on the
-intersection check). Each load step minimises elastic
-plus contact energy by Newton (the exact contact Hessian, the PSD-projected one when that
-gives no descent direction) with the collision-free line search and Armijo backtracking. References used: the end state has no intersection and a
-positive gap below dhat (the barrier is active), the lower block is pressed in, and the
-reaction forces at the two Dirichlet faces balance (the contact forces are equal and
-opposite on the two blocks).
+intersection check). The load step minimises elastic plus contact energy by Newton (the
+exact contact Hessian, the PSD-projected one when that gives no descent direction) with
+the collision-free line search and Armijo backtracking.
+
+References used: the end state has no intersection and a positive gap below dhat (the
+barrier is active), the lower block is pressed in, and the reaction forces at the two
+Dirichlet faces balance (the contact forces are equal and opposite on the two blocks);
+at that state the flesh-plus-contact gradient and tangent pass the Taylor test.
 """
 from __future__ import annotations
 

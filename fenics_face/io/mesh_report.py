@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic_files import atomic_path
+from ..atomic_files import atomic_path
 from ..errors import InputError
 from ..scene.flesh_mesh import write_xdmf
 from ..scene.shipped_mesh import save_flesh_mesh

@@ -10,37 +10,15 @@ displacement's name.
 """
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 
-from ..fem import compat
-from .atomic_files import atomic_directory_files, atomic_path
+from ..atomic_files import atomic_directory_files, atomic_path
 from ..errors import InputError
+from ..fem import compat
 from ..fem.xdmf_output import write_xdmf_functions
-
-
-#: node coordinates of the same mesh built twice may differ in the last bits (the skull
-#: offset's floating-point sums are not bit-reproducible run to run: seen, 2.8e-16 m on
-#: 570 of 1,820 nodes); two meshes are the same when their tets are and their nodes agree
-#: to this (m)
-SAME_MESH_TOLERANCE_M = 1e-9
-
-
-def mesh_fingerprint(points: np.ndarray, tets: np.ndarray) -> str:
-    """Hash of the connectivity and the node count (the coordinates: same_mesh)."""
-    h = hashlib.sha256()
-    h.update(np.array(np.shape(points), dtype=np.int64).tobytes())
-    h.update(np.ascontiguousarray(tets, dtype=np.int64).tobytes())
-    return h.hexdigest()[:16]
-
-
-def same_mesh(points_a, tets_a, points_b, tets_b) -> bool:
-    """The same tets on nodes that agree to SAME_MESH_TOLERANCE_M."""
-    points_a, points_b = np.asarray(points_a), np.asarray(points_b)
-    return (points_a.shape == points_b.shape and np.array_equal(tets_a, tets_b)
-            and bool(np.all(np.abs(points_a - points_b) <= SAME_MESH_TOLERANCE_M)))
+from ..mesh_identity import SAME_MESH_TOLERANCE_M, mesh_fingerprint, same_mesh  # noqa: F401 (re-exported)
 
 
 def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic_files import atomic_path
+from ..atomic_files import atomic_path
 from ..errors import InputError
-from ..io.result_files import mesh_fingerprint, same_mesh
+from ..mesh_identity import mesh_fingerprint, same_mesh
 
 FORMAT = 2   # 2: fields in block-key order (1: DOLFINx's serial numbering)
 

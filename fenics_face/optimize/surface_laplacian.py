@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse
 
-from ..scene.flesh_mesh import surface_edges
+from ..fem.mesh_topology import surface_edges
 
 
 def interior_vertices(triangles: np.ndarray, num_vertices: int) -> np.ndarray:

@@ -45,6 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..fem.mesh_topology import surface_edges
 from .flesh_region import flesh_field
 from .isosurface import zero_level_surface
 from .surface_distance import SurfaceDistance, closest_point_on_triangles
@@ -93,14 +94,6 @@ class FleshMesh:
 
 
 # ----------------------------------------------------------------------------- surface utilities
-
-
-def surface_edges(triangles: np.ndarray):
-    """Unique undirected edges (E, 2) and, per edge, how many triangles use it."""
-    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    uniq, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return uniq, cnt, e, inv.ravel()
 
 
 def _check_patch(v: np.ndarray, t: np.ndarray, source: str, what: str = "skin") -> None:

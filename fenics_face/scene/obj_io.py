@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic_files import atomic_path
+from ..atomic_files import atomic_path
 from ..errors import InputError
 
 __all__ = ["read_obj", "triangulate", "write_obj"]

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic_files import atomic_path
+from ..atomic_files import atomic_path
 from ..errors import InputError
 from .flesh_mesh import FleshMesh
 from .tet_quality import tet_volumes

@@ -265,22 +265,8 @@ class PlaybackResult:
                 "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
 
 
-@single_threaded_blas()           # one BLAS thread, unless the environment sets them
-def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
-         mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
-         settings: DynamicsSettings | None = None, out_dir=None, progress=None,
-         source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
-    """Play weight tracks through the optimized face; optionally export to ``out_dir``.
-
-    model: a FleshModel of either degree (its material is set from ``result`` when that holds
-    mu/lam; a result that records another displacement degree is refused);
-    sampler: skin SamplingOperator; result: ``load_result`` dict or OptimizationResult;
-    weights_by_target: {target: per-frame list | [(frame, w), ...]}, or a CSV path;
-    fixed_nodes: skull nodes (input ids); mode: "quasi_static" | "dynamic" | "dynamic_midpoint";
-    progress(frame, num_frames, row) is called after each frame;
-    release_control_in_contact: free the control nodes under the sphere (module docstring).
-    """
-    t_start = time.perf_counter()
+def _check_playback(model, result, mode: str, fps: float) -> None:
+    """Refuse a mode, an fps or a result degree that playback cannot use (InputError)."""
     if mode not in MODES:
         raise InputError("playback mode", f"{mode!r}; use one of {MODES}")
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
@@ -288,64 +274,142 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     if isinstance(result, dict) and "degree" in result and int(result["degree"]) != model.degree:
         raise InputError("result", f"was optimized with P{int(result['degree'])} displacement, the model is "
                                    f"P{model.degree}: set [flesh] degree = {int(result['degree'])} in the scene")
+
+
+def _set_result_material(model, result) -> None:
+    """The model's material from the result's mu/lam (a result without them leaves it)."""
     if isinstance(result, dict) and "mu" in result:
         from ..fem.model import Material
         model.set_material(Material(np.asarray(result["mu"], float), np.asarray(result["lam"], float)))
     elif hasattr(result, "material"):
         model.set_material(result.material)
-    targets = targets_from_result(result)
-    names = list(targets)
-    if isinstance(weights_by_target, (str, Path)):
-        source = str(weights_by_target)
-        weights_by_target = load_weights_csv(weights_by_target)
-    F, W = weight_matrix(weights_by_target, names, num_frames, source)
-    fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
-    n = model.num_dofs
-    # the control nodes are held at w_i times their displacements; kernel sites add their
-    # loads on the flesh around them (module docstring)
-    loads = driving_loads(model, result, fixed)
-    disp_dofs = []
-    for name in names:
-        nodes, d = targets[name]
-        dofs, positions = model.node_dof_positions(nodes)
-        disp_dofs.append((nodes, dofs, d.reshape(-1)[positions]))
 
-    def prescribed(w):
-        p = np.zeros(n)
-        for wi, (_, dofs, d) in zip(w, disp_dofs):
+
+def _scheme_settings(settings: DynamicsSettings | None, mode: str) -> DynamicsSettings:
+    """The dynamics settings with the time scheme ``mode`` asks for."""
+    s = settings or DynamicsSettings()
+    if mode == "dynamic_midpoint":
+        s = DynamicsSettings(**{**s.__dict__, "scheme": "midpoint"})
+    elif mode == "dynamic":
+        s = DynamicsSettings(**{**s.__dict__, "scheme": "backward_euler"}) if s.scheme != "backward_euler" else s
+    return s
+
+
+class Player:
+    """The playback of a result's weight tracks, frame by frame (the arguments of ``play``).
+
+    Construction checks the inputs, sets the model's material from the result and builds
+    the dynamics (none for quasi-static playback without a sphere). ``run`` plays every
+    frame: ``frame(k)`` holds the active control nodes at their weighted displacements
+    (``prescribed``), releases those under the sphere (``release_near_sphere``, module
+    docstring) and solves the frame (one quasi-static solve, the static first frame, or
+    ``FleshDynamics.advance`` over its substeps). ``outcome`` gathers the PlaybackResult.
+
+    Parameters
+    ----------
+    model, sampler, skin_triangles, result, weights_by_target, fixed_nodes, fps, mode, sphere,
+    num_frames, settings, source, release_control_in_contact
+        As for ``play``.
+
+    Raises
+    ------
+    InputError
+        A mode, fps, weight track or result that cannot be played.
+    """
+
+    def __init__(self, model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes,
+                 fps: float = 24.0, mode: str = "dynamic", sphere: Sphere | None = None,
+                 num_frames: int | None = None, settings: DynamicsSettings | None = None,
+                 source: str = "weights", release_control_in_contact: bool = True):
+        _check_playback(model, result, mode, fps)
+        _set_result_material(model, result)
+        self.model, self.sampler, self.skin_triangles = model, sampler, skin_triangles
+        self.fps, self.mode, self.sphere = fps, mode, sphere
+        targets = targets_from_result(result)
+        self.names = list(targets)
+        if isinstance(weights_by_target, (str, Path)):
+            source = str(weights_by_target)
+            weights_by_target = load_weights_csv(weights_by_target)
+        self.num_frames, self.W = weight_matrix(weights_by_target, self.names, num_frames, source)
+        self.fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
+        self.n = model.num_dofs
+        # the control nodes are held at w_i times their displacements; kernel sites add their
+        # loads on the flesh around them (module docstring)
+        self.loads = driving_loads(model, result, self.fixed)
+        self.disp_dofs = []
+        for name in self.names:
+            nodes, d = targets[name]
+            dofs, positions = model.node_dof_positions(nodes)
+            self.disp_dofs.append((nodes, dofs, d.reshape(-1)[positions]))
+        # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
+        self.release = sphere is not None and release_control_in_contact and sampler is not None
+        if self.release:
+            self.vertex_nodes = model.tets[sampler.tets]       # (n_skin, 4) the nodes of each vertex's tet
+            control_all = np.unique(np.concatenate([nodes for nodes, _, _ in self.disp_dofs]
+                                                   + [np.zeros(0, np.int64)]))
+            self.control_all = np.setdiff1d(control_all, self.fixed)
+        self.blend = {}     # re-engaging node -> (offset (3,) m from its path, time s the blend began)
+        self.blend_time = RELEASE_BLEND_FRAMES / fps
+        s = _scheme_settings(settings, mode)
+        use_dynamics = mode != "quasi_static" or sphere is not None
+        self.dyn = FleshDynamics(model, s, sampler=sampler, skin_triangles=skin_triangles, sphere=sphere, fps=fps,
+                                 clamped_nodes=self.fixed) if use_dynamics else None
+        self.solvers = {}                       # quasi-static solvers by the set of active targets
+        self.frames, self.U = [], np.zeros((self.num_frames, self.n))
+        self.centres = np.zeros((self.num_frames, 3)) if sphere is not None else None
+        self.u = np.zeros(self.n)               # the displacement of the last frame played (m)
+        self.h_hint = None                      # the last substep length (s), where the next frame starts
+        self.worst_sub = 0.0                    # the deepest penetration (m) over every substep
+        self.released = np.zeros(0, dtype=np.int64)
+        self.hold = np.zeros(self.n)            # the held reaction forces of the released control nodes (N)
+
+    # ------------------------------------------------------------------ what the weights ask for
+    def prescribed(self, w: np.ndarray) -> np.ndarray:
+        """The dof displacements (m) of the control nodes at target weights ``w``."""
+        p = np.zeros(self.n)
+        for wi, (_, dofs, d) in zip(w, self.disp_dofs):
             if wi != 0.0:
                 np.add.at(p, dofs, wi * d)
         return p
 
-    def driving(w):
-        """The control loads (N) at weights w (None when the sites are displacements)."""
-        if loads is None:
+    def driving(self, w: np.ndarray) -> np.ndarray | None:
+        """The control loads (N) at weights ``w`` (None when the sites are displacements)."""
+        if self.loads is None:
             return None
-        return sum(wi * loads[name] for wi, name in zip(w, names))
+        return sum(wi * self.loads[name] for wi, name in zip(w, self.names))
 
-    def constrained(active):
-        parts = [fixed] + [disp_dofs[i][0] for i in np.flatnonzero(active)]
+    def constrained(self, active: np.ndarray) -> np.ndarray:
+        """The held nodes: the fixed ones and the control nodes of the ``active`` targets."""
+        parts = [self.fixed] + [self.disp_dofs[i][0] for i in np.flatnonzero(active)]
         return np.unique(np.concatenate(parts))
 
-    def weights_at(t):
-        x = t * fps  # 0-based fractional frame
+    def weights_at(self, t: float) -> np.ndarray:
+        """The target weights at time ``t`` (s), linear between frames, held after the last."""
+        F, W = self.num_frames, self.W
+        x = t * self.fps  # 0-based fractional frame
         k = min(int(math.floor(x)), F - 1)
         if k >= F - 1:
             return W[F - 1]
         a = x - k
         return (1 - a) * W[k] + a * W[k + 1]
 
-    # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
-    release = sphere is not None and release_control_in_contact and sampler is not None
-    if release:
-        vertex_nodes = model.tets[sampler.tets]               # (n_skin, 4) the nodes of each vertex's tet
-        control_all = np.unique(np.concatenate([nodes for nodes, _, _ in disp_dofs] + [np.zeros(0, np.int64)]))
-        control_all = np.setdiff1d(control_all, fixed)
+    def blend_offsets(self, tt: float) -> np.ndarray:
+        """The re-engaging nodes' offsets (m) from their paths at time ``tt`` (s), decaying to 0."""
+        p = np.zeros(self.n)
+        for node, (off, tb) in self.blend.items():
+            p[self.model.node_dofs([node])] = off * max(0.0, 1.0 - (tt - tb) / self.blend_time)
+        return p
 
-    def near_sphere(u_now, t0, t1):
+    def path(self, tt: float) -> np.ndarray:
+        """Where the held nodes are at time ``tt`` (s) within a frame: weights and blends."""
+        return self.prescribed(self.weights_at(tt)) + (self.blend_offsets(tt) if self.blend else 0.0)
+
+    # ------------------------------------------------------------------ the sphere
+    def near_sphere(self, u_now: np.ndarray, t0: float, t1: float) -> np.ndarray:
         """Control nodes of the tets whose skin vertices come within the margin of the
         sphere's surface while its centre moves from c(t0) to c(t1)."""
-        x = sampler.positions(u_now)
+        sphere, fps = self.sphere, self.fps
+        x = self.sampler.positions(u_now)
         c0, c1 = sphere.centre_at(t0, fps), sphere.centre_at(t1, fps)
         seg = c1 - c0
         a = np.clip(((x - c0) @ seg) / max(float(seg @ seg), 1e-300), 0.0, 1.0) if seg.any() else np.zeros(len(x))
@@ -353,114 +417,184 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         near = np.flatnonzero(dist < sphere.radius_m + CONTACT_RELEASE_MARGIN_M)
         if len(near) == 0:
             return np.zeros(0, dtype=np.int64)
-        nodes = vertex_nodes[near].ravel()
-        return np.intersect1d(nodes, control_all)
+        nodes = self.vertex_nodes[near].ravel()
+        return np.intersect1d(nodes, self.control_all)
 
-    blend = {}          # re-engaging node -> (offset (3,) m from its path, time s the blend began)
-    blend_time = RELEASE_BLEND_FRAMES / fps
+    def release_near_sphere(self, k: int, t: float, cn: np.ndarray, row: dict) -> np.ndarray:
+        """Frame ``k`` at ``t`` (s): release the control nodes near the sphere (held by their
+        reaction force), blend back those it has left; the held nodes ``cn`` without them."""
+        model = self.model
+        t_prev = (k - 1) / self.fps if k else t
+        now = np.intersect1d(self.near_sphere(self.u, t_prev, t), cn)
+        p_prev = self.prescribed(self.weights_at(t_prev)) + self.blend_offsets(t_prev)
+        for node in np.setdiff1d(self.released, now):          # the sphere has gone: blend back
+            dofs = model.node_dofs([node])
+            self.blend[int(node)] = ((self.u - p_prev)[dofs], t_prev)
+            self.hold[dofs] = 0.0
+        new_release = np.setdiff1d(now, self.released)
+        if len(new_release):                                   # hold them with their reaction force
+            model.set_displacement(self.u)
+            f_int = model.internal_force()
+            dofs = model.node_dofs(new_release)
+            self.hold[dofs] = f_int[dofs]
+        for node in now:
+            self.blend.pop(int(node), None)
+        for node in [nd for nd, (_, tb) in self.blend.items() if t_prev - tb >= self.blend_time]:
+            del self.blend[node]
+        self.released = now
+        self.dyn.external_force = self.hold if len(self.released) else None
+        row["released_control_nodes"] = int(len(self.released))
+        return np.setdiff1d(cn, self.released)
 
-    def blend_offsets(tt):
-        p = np.zeros(n)
-        for node, (off, tb) in blend.items():
-            p[model.node_dofs([node])] = off * max(0.0, 1.0 - (tt - tb) / blend_time)
-        return p
-
-    s = settings or DynamicsSettings()
-    if mode == "dynamic_midpoint":
-        s = DynamicsSettings(**{**s.__dict__, "scheme": "midpoint"})
-    elif mode == "dynamic":
-        s = DynamicsSettings(**{**s.__dict__, "scheme": "backward_euler"}) if s.scheme != "backward_euler" else s
-    use_dynamics = mode != "quasi_static" or sphere is not None
-    dyn = FleshDynamics(model, s, sampler=sampler, skin_triangles=skin_triangles, sphere=sphere, fps=fps,
-                        clamped_nodes=fixed) if use_dynamics else None
-    solvers = {}
-    frames, U = [], np.zeros((F, n))
-    centres = np.zeros((F, 3)) if sphere is not None else None
-    u = np.zeros(n)
-    h_hint = None
-    worst_sub = 0.0
-    released = np.zeros(0, dtype=np.int64)
-    hold = np.zeros(n)          # the held reaction forces of the released control nodes (N)
-    for k in range(F):
-        model.free_petsc_garbage()     # the last frame's solvers' factorizations
-        t = k / fps
-        w_now = W[k]
-        w_prev = W[k - 1] if k else W[k]
+    # ------------------------------------------------------------------ one frame
+    def frame(self, k: int) -> dict:
+        """Play frame ``k`` (0-based); the frame's row of PlaybackResult.frames."""
+        self.model.free_petsc_garbage()     # the last frame's solvers' factorizations
+        t = k / self.fps
+        w_now = self.W[k]
+        w_prev = self.W[k - 1] if k else self.W[k]
         active = (w_now > 0) | (w_prev > 0)
-        cn = constrained(active)
+        cn = self.constrained(active)
         t0 = time.perf_counter()
-        row = {"frame": k + 1, "time_s": t, "weights": {nm: float(x) for nm, x in zip(names, w_now)}}
-        if release:
-            t_prev = (k - 1) / fps if k else t
-            now = np.intersect1d(near_sphere(u, t_prev, t), cn)
-            p_prev = prescribed(weights_at(t_prev)) + blend_offsets(t_prev)
-            for node in np.setdiff1d(released, now):           # the sphere has gone: blend back
-                dofs = model.node_dofs([node])
-                blend[int(node)] = ((u - p_prev)[dofs], t_prev)
-                hold[dofs] = 0.0
-            new_release = np.setdiff1d(now, released)
-            if len(new_release):                               # hold them with their reaction force
-                model.set_displacement(u)
-                f_int = model.internal_force()
-                dofs = model.node_dofs(new_release)
-                hold[dofs] = f_int[dofs]
-            for node in now:
-                blend.pop(int(node), None)
-            for node in [nd for nd, (_, tb) in blend.items() if t_prev - tb >= blend_time]:
-                del blend[node]
-            released = now
-            cn = np.setdiff1d(cn, released)
-            dyn.external_force = hold if len(released) else None
-            row["released_control_nodes"] = int(len(released))
-        if loads is not None and dyn is not None:
+        row = {"frame": k + 1, "time_s": t, "weights": {nm: float(x) for nm, x in zip(self.names, w_now)}}
+        if self.release:
+            cn = self.release_near_sphere(k, t, cn, row)
+        if self.loads is not None and self.dyn is not None:
             # the kernel loads, held over the frame's substeps, with the released nodes' reactions
-            dyn.external_force = driving(w_now) + (hold if release and len(released) else 0.0)
-        if mode == "quasi_static" and sphere is None:
-            key = tuple(np.flatnonzero(active))
-            if key not in solvers:
-                solvers[key] = QuasiStaticSolver(model, cn, clamped_nodes=fixed)
-            res = solvers[key].solve(driving(w_now), u0=u, prescribed=prescribed(w_now))
-            u = res.u
-            row.update(substeps=1, newton_iterations=res.iterations)
+            self.dyn.external_force = self.driving(w_now) + (self.hold if self.release and len(self.released)
+                                                             else 0.0)
+        if self.mode == "quasi_static" and self.sphere is None:
+            self._solve_quasi_static(active, cn, w_now, row)
         elif k == 0:
-            dyn.t = -1.0 / fps          # the static step ends at t = 0 (sphere at frame 1)
-            # the first frame is an equilibrium (possibly with the sphere already
-            # pressing in): a static solve with a generous Newton cap
-            info = dyn.step(1.0 / fps, prescribed(w_now), cn, scheme="static", max_iterations=200)
-            dyn.t, dyn.v = 0.0, np.zeros(n)
-            u = dyn.u
-            row.update(substeps=1, newton_iterations=info.iterations)
+            self._settle_first_frame(cn, w_now, row)
         else:
-            scheme = "static" if mode == "quasi_static" else None
-            adv = dyn.advance(t, lambda tt: prescribed(weights_at(tt)) + (blend_offsets(tt) if blend else 0.0),
-                              cn, scheme=scheme, h_hint=h_hint)
-            if scheme == "static":
-                dyn.v[:] = 0.0
-            h_hint = adv.last_step_s
-            u = dyn.u
-            worst_sub = max(worst_sub, adv.max_penetration_m)
-            row.update(substeps=adv.substeps, rejected_substeps=adv.rejected, newton_iterations=adv.newton_iterations)
-        U[k] = u
-        pen = 0.0
-        if sphere is not None:
-            centres[k] = sphere.centre_at(t, fps)
-            pen = dyn.skin_penetration(u, t)
-            row["sphere_centre_m"] = centres[k].tolist()
-        worst_sub = max(worst_sub, pen)
-        row["max_penetration_mm"] = 1e3 * pen
-        if dyn is not None and mode != "quasi_static":
-            row["energy_j"] = dyn.total_energy(t)
+            self._advance(t, cn, row)
+        self._record(k, t, row)
         row["wall_seconds"] = time.perf_counter() - t0
-        frames.append(row)
-        if progress is not None:
-            progress(k + 1, F, row)
-    skin = np.stack([sampler.positions(x) for x in U]) if sampler is not None else np.zeros((F, 0, 3))
-    result_obj = PlaybackResult(
-        frames, U, skin, centres, sphere.radius_m if sphere else None,
-        max((r["max_penetration_mm"] for r in frames), default=0.0), 1e3 * worst_sub,
-        time.perf_counter() - t_start, mode, float(fps), bool(dyn is not None and dyn.contact is not None),
-        dyn.contact.stiffness if dyn is not None and dyn.contact is not None else None, names,
-        sampler.rest_positions if sampler is not None else None)
+        return row
+
+    def _solve_quasi_static(self, active, cn, w_now, row) -> None:
+        """Equilibrium at the frame's weights, warm-started from the last frame."""
+        key = tuple(np.flatnonzero(active))
+        if key not in self.solvers:
+            self.solvers[key] = QuasiStaticSolver(self.model, cn, clamped_nodes=self.fixed)
+        res = self.solvers[key].solve(self.driving(w_now), u0=self.u, prescribed=self.prescribed(w_now))
+        self.u = res.u
+        row.update(substeps=1, newton_iterations=res.iterations)
+
+    def _settle_first_frame(self, cn, w_now, row) -> None:
+        """The first frame is an equilibrium (possibly with the sphere already pressing in):
+        a static solve with a generous Newton cap, ending at t = 0 (the sphere at frame 1)."""
+        dyn = self.dyn
+        dyn.t = -1.0 / self.fps
+        info = dyn.step(1.0 / self.fps, self.prescribed(w_now), cn, scheme="static", max_iterations=200)
+        dyn.t, dyn.v = 0.0, np.zeros(self.n)
+        self.u = dyn.u
+        row.update(substeps=1, newton_iterations=info.iterations)
+
+    def _advance(self, t, cn, row) -> None:
+        """The dynamics (or static substeps, for quasi-static with a sphere) up to ``t`` (s)."""
+        dyn = self.dyn
+        scheme = "static" if self.mode == "quasi_static" else None
+        adv = dyn.advance(t, self.path, cn, scheme=scheme, h_hint=self.h_hint)
+        if scheme == "static":
+            dyn.v[:] = 0.0
+        self.h_hint = adv.last_step_s
+        self.u = dyn.u
+        self.worst_sub = max(self.worst_sub, adv.max_penetration_m)
+        row.update(substeps=adv.substeps, rejected_substeps=adv.rejected, newton_iterations=adv.newton_iterations)
+
+    def _record(self, k, t, row) -> None:
+        """Keep frame ``k``'s displacement; its penetration (mm), sphere centre and energy in ``row``."""
+        self.U[k] = self.u
+        pen = 0.0
+        if self.sphere is not None:
+            self.centres[k] = self.sphere.centre_at(t, self.fps)
+            pen = self.dyn.skin_penetration(self.u, t)
+            row["sphere_centre_m"] = self.centres[k].tolist()
+        self.worst_sub = max(self.worst_sub, pen)
+        row["max_penetration_mm"] = 1e3 * pen
+        if self.dyn is not None and self.mode != "quasi_static":
+            row["energy_j"] = self.dyn.total_energy(t)
+
+    # ------------------------------------------------------------------ all frames
+    def run(self, progress=None) -> None:
+        """Play every frame; ``progress(frame, num_frames, row)`` after each."""
+        for k in range(self.num_frames):
+            row = self.frame(k)
+            self.frames.append(row)
+            if progress is not None:
+                progress(k + 1, self.num_frames, row)
+
+    def outcome(self, t_start: float) -> PlaybackResult:
+        """The frames played, as a PlaybackResult (wall time from ``t_start``, perf_counter s)."""
+        F, sampler, dyn, sphere = self.num_frames, self.sampler, self.dyn, self.sphere
+        skin = np.stack([sampler.positions(x) for x in self.U]) if sampler is not None else np.zeros((F, 0, 3))
+        contact = dyn is not None and dyn.contact is not None
+        return PlaybackResult(
+            self.frames, self.U, skin, self.centres, sphere.radius_m if sphere else None,
+            max((r["max_penetration_mm"] for r in self.frames), default=0.0), 1e3 * self.worst_sub,
+            time.perf_counter() - t_start, self.mode, float(self.fps), bool(contact),
+            dyn.contact.stiffness if contact else None, self.names,
+            sampler.rest_positions if sampler is not None else None)
+
+
+@single_threaded_blas()           # one BLAS thread, unless the environment sets them
+def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
+         mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
+         settings: DynamicsSettings | None = None, out_dir=None, progress=None,
+         source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
+    """Play weight tracks through the optimized face; optionally export to ``out_dir``.
+
+    Parameters
+    ----------
+    model : FleshModel
+        Of either degree; its material is set from ``result`` when that holds mu/lam (a
+        result that records another displacement degree is refused).
+    sampler : SamplingOperator or None
+        The skin's sampling operator.
+    skin_triangles : (m, 3) int array or None
+        The skin triangles (contact and export).
+    result : dict or OptimizationResult
+        ``load_result``'s dict or the optimizer's result.
+    weights_by_target : dict or path
+        {target: per-frame list | [(frame, w), ...]}, or a CSV path (``load_weights_csv``).
+    fixed_nodes : int array
+        The skull nodes (input ids).
+    fps : float
+        Frames per second.
+    mode : str
+        "quasi_static", "dynamic" or "dynamic_midpoint".
+    sphere : Sphere, optional
+        A rigid sphere pressing on the skin.
+    num_frames : int, optional
+        The frame count (default: from the tracks).
+    settings : DynamicsSettings, optional
+        Density, damping, substep control (the scheme follows ``mode``).
+    out_dir : path, optional
+        Export the animation there (``fenics_face.playback.export``).
+    progress : callable, optional
+        ``progress(frame, num_frames, row)`` after each frame.
+    source : str
+        Where the tracks came from, for the messages.
+    release_control_in_contact : bool
+        Free the control nodes under the sphere (module docstring).
+
+    Returns
+    -------
+    PlaybackResult
+
+    Raises
+    ------
+    InputError
+        A mode, fps, weight track or result that cannot be played.
+    """
+    t_start = time.perf_counter()
+    player = Player(model, sampler, skin_triangles, result, weights_by_target, fixed_nodes=fixed_nodes, fps=fps,
+                    mode=mode, sphere=sphere, num_frames=num_frames, settings=settings, source=source,
+                    release_control_in_contact=release_control_in_contact)
+    player.run(progress)
+    result_obj = player.outcome(t_start)
     if out_dir is not None:
         from .export import export_playback
         export_playback(out_dir, model, result_obj, skin_triangles)

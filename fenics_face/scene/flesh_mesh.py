@@ -381,20 +381,32 @@ def _skull_surface(skull, source):
     return kv, kt
 
 
-def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_size=0.005, skull=None,
-                     source="skin", skull_source=None, max_tets=DEFAULT_MAX_TETS) -> FleshMesh:
-    """Tetrahedralize the flesh under a skin patch at ``mesh_size`` (m): down to ``thickness`` (m)
-    behind the skin, or down to ``skull`` = (vertices, triangles) in m (outward normals, towards
-    the skin) when given. See the module docstring for the steps and checks."""
-    t0 = time.perf_counter()
+@dataclass
+class _Layer:
+    """The checked flesh layer (step 1): the skin's used vertices and triangles, its distance
+    field, and either the thickness (m) or the skull's distance field; ``depth`` (m) is the
+    thickness or the skull's largest distance behind the skin."""
+
+    vs: np.ndarray
+    ts: np.ndarray
+    skin: SurfaceDistance
+    thickness: float | None
+    skull_sd: SurfaceDistance | None
+    depth: float
+    contacts: tuple          # (contact pairs, their largest depth m) where the skin touches itself
+
+
+def _skin_arrays(skin_vertices, skin_triangles, source):
+    """The skin as (float64 vertices, int64 triangles); triangles must be integers."""
     v = np.asarray(skin_vertices, dtype=np.float64)
     t = np.asarray(skin_triangles)
     if t.size and not np.issubdtype(t.dtype, np.integer):
         raise InputError(source, f"skin triangles must be integer indices, got {t.dtype}")
-    t = t.astype(np.int64)
-    mesh_size = _check_size("mesh_size", mesh_size, source)
-    if skull is None:
-        thickness = _check_size("thickness", thickness, source)
+    return v, t.astype(np.int64)
+
+
+def _checked_skin(v, t, mesh_size, source):
+    """Step 1, the skin: (used vertices, triangles reindexed to them, patch size m, contacts)."""
     _check_patch(v, t, source)
     used = np.unique(t)  # only the vertices used by triangles take part in the surface
     remap = np.full(len(v), -1, dtype=np.int64)
@@ -406,8 +418,45 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
                                  f"({size * 1000:.1f} mm across): it would give no usable tetrahedra")
     contacts = _check_no_crossing(vs, ts, source, "skin", CONTACT_DEPTH * mesh_size)
     _check_holes(vs, ts, mesh_size, source)
+    return vs, ts, size, contacts
+
+
+def _checked_skull(vs, ts, skin, skull, mesh_size, ksrc):
+    """Step 1, an explicit skull: (its distance field, the layer's depth m), checked to lie
+    behind the skin, not crossing or touching it."""
+    kv, kt = _skull_surface(skull, ksrc)
+    cross = crossing_triangles(vs, ts, kv, kt)
+    if len(cross):
+        c = vs[ts[cross[:, 0]]].mean(axis=(0, 1)) * 100.0
+        raise InputError(ksrc, (f"the skull crosses the skin ({len(cross)} crossing triangle pairs, near "
+                                f"({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) cm): it must lie behind the skin"))
+    skull_sd = SurfaceDistance(kv, kt)
+    dk, _, side_k, rim_k, _ = skull_sd.query(vs)
+    wrong = (side_k < 0) & ~rim_k
+    if np.count_nonzero(wrong) or np.count_nonzero(rim_k) == len(vs):
+        raise InputError(ksrc, (
+            f"the skull lies outside the skin: {np.count_nonzero(wrong)} of {len(vs)} skin vertices are on "
+            f"its inner side (the skull must lie behind the skin, with its normals pointing towards it)"))
+    ds, _, side_s, rim_s, _ = skin.query(kv)
+    front = (side_s > 0) & ~rim_s & (ds > 1e-9)
+    if np.count_nonzero(front):
+        raise InputError(ksrc, (
+            f"the skull lies outside the skin: {np.count_nonzero(front)} of {len(kv)} skull vertices lie in "
+            f"front of the skin (the skull must lie behind it)"))
+    covered = ~rim_k
+    if dk[covered].min() < 0.1 * mesh_size:
+        i = int(np.flatnonzero(covered)[np.argmin(dk[covered])])
+        c = vs[i] * 100.0
+        raise InputError(ksrc, (
+            f"the skull touches the skin ({dk[i] * 1000:.2f} mm from it at ({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) "
+            f"cm; at least a tenth of the mesh size, {0.1 * mesh_size * 1000:.2f} mm, is needed)"))
+    return skull_sd, float(np.max(dk[covered]))
+
+
+def _checked_layer(v, t, thickness, mesh_size, skull, source, ksrc, max_tets):
+    """Step 1: the skin, the thickness or skull, and the tet count the mesh size asks for."""
+    vs, ts, size, contacts = _checked_skin(v, t, mesh_size, source)
     skin = SurfaceDistance(vs, ts)
-    ksrc = skull_source or source
     if skull is None:
         if thickness > 0.5 * size:
             raise InputError(source, (
@@ -416,44 +465,31 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
         depth = thickness
         skull_sd = None
     else:
-        kv, kt = _skull_surface(skull, ksrc)
-        cross = crossing_triangles(vs, ts, kv, kt)
-        if len(cross):
-            c = vs[ts[cross[:, 0]]].mean(axis=(0, 1)) * 100.0
-            raise InputError(ksrc, (f"the skull crosses the skin ({len(cross)} crossing triangle pairs, near "
-                                    f"({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) cm): it must lie behind the skin"))
-        skull_sd = SurfaceDistance(kv, kt)
-        dk, _, side_k, rim_k, _ = skull_sd.query(vs)
-        wrong = (side_k < 0) & ~rim_k
-        if np.count_nonzero(wrong) or np.count_nonzero(rim_k) == len(vs):
-            raise InputError(ksrc, (
-                f"the skull lies outside the skin: {np.count_nonzero(wrong)} of {len(vs)} skin vertices are on "
-                f"its inner side (the skull must lie behind the skin, with its normals pointing towards it)"))
-        ds, _, side_s, rim_s, _ = skin.query(kv)
-        front = (side_s > 0) & ~rim_s & (ds > 1e-9)
-        if np.count_nonzero(front):
-            raise InputError(ksrc, (
-                f"the skull lies outside the skin: {np.count_nonzero(front)} of {len(kv)} skull vertices lie in "
-                f"front of the skin (the skull must lie behind it)"))
-        covered = ~rim_k
-        if dk[covered].min() < 0.1 * mesh_size:
-            i = int(np.flatnonzero(covered)[np.argmin(dk[covered])])
-            c = vs[i] * 100.0
-            raise InputError(ksrc, (
-                f"the skull touches the skin ({dk[i] * 1000:.2f} mm from it at ({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) "
-                f"cm; at least a tenth of the mesh size, {0.1 * mesh_size * 1000:.2f} mm, is needed)"))
-        depth = float(np.max(dk[covered]))
+        skull_sd, depth = _checked_skull(vs, ts, skin, skull, mesh_size, ksrc)
         thickness = None
     est = TETS_PER_CUBE * _area(vs, ts) * depth / mesh_size ** 3
     if est > max_tets:
         raise InputError(source, (f"mesh size {mesh_size * 1000:.2f} mm would give about {est:,.0f} tets, more "
                                   f"than the limit of {max_tets:,} ([flesh] max_tets): use a larger mesh size"))
-    spacing = min(mesh_size / 3.0, depth / 5.0)   # the layer at least five grid cells thick
-    field_ = flesh_field(skin, thickness=thickness, mesh_size=mesh_size, spacing=spacing, skull=skull_sd,
-                         depth=depth)
+    return _Layer(vs, ts, skin, thickness, skull_sd, depth, contacts)
+
+
+def _flesh_region(layer: _Layer, mesh_size, ksrc):
+    """Step 2: the flesh region sampled on a grid (``flesh_region.flesh_field``) and the
+    grid spacing asked for (m)."""
+    spacing = min(mesh_size / 3.0, layer.depth / 5.0)   # the layer at least five grid cells thick
+    field_ = flesh_field(layer.skin, thickness=layer.thickness, mesh_size=mesh_size, spacing=spacing,
+                         skull=layer.skull_sd, depth=layer.depth)
     if field_.touches_border:
         raise InputError(ksrc, "the skull does not close the flesh: behind part of the skin no skull surface "
                                "is found (the skull must cover the whole patch)")
+    return field_, spacing
+
+
+def _tetrahedralize(field_, mesh_size, source):
+    """Steps 2-3: the region's boundary surface, remeshed and filled by gmsh (GMSH_ATTEMPTS in
+    turn until one succeeds), and the flat boundary tets peeled off. Returns (points, tets,
+    peeled, failed attempts' messages, the surface stride and feature angle that worked)."""
     points = tets = None
     errors = []
     for stride, angle in GMSH_ATTEMPTS:
@@ -471,7 +507,14 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
         raise InputError(source, f"gmsh failed to mesh the flesh at mesh size {mesh_size * 1000:.2f} mm: "
                                  + "; ".join(errors))
     points, tets, peeled = _peel_boundary_slivers(points, tets)
-    # boundary labels: skull side (put exactly on the skull) and skin side
+    return points, tets, peeled, errors, stride, angle
+
+
+def _label_boundary(points, tets, layer: _Layer, spacing):
+    """Step 4: the skull-side boundary nodes (put exactly on the skull: ``points`` is changed)
+    and the skin-side ones. Returns (on_skull, skin_side, project) with ``project(ids, xyz)``
+    the skull nodes' projection onto the skull."""
+    skin, thickness, skull_sd = layer.skin, layer.thickness, layer.skull_sd
     bnd = _boundary_nodes(tets, len(points))
     delta = 1.0 * spacing
     ds, qs, side, rim, _ = skin.query(points)
@@ -495,7 +538,13 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
     skin_side = bnd & ~on_skull & (ds <= delta)
     sk = np.flatnonzero(on_skull)
     points[sk] = project(sk, points[sk])
+    return on_skull, skin_side, project
 
+
+def _repair_shapes(points, tets, on_skull, skin_side, project):
+    """Step 5: move the corners of the tets below the quality bars (skull nodes along the
+    skull), peel the flat boundary tets; as a last resort release the skull nodes of the
+    slivers left. Returns (points, tets, on_skull, skin_side, peeled, moved, released)."""
     def project_some(ids, xyz):
         out = np.array(xyz)
         m = on_skull[ids]
@@ -504,23 +553,66 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
         return out
 
     points, moved = improve_quality(points, tets, np.ones(len(points), dtype=bool), project=project_some)
-    points, tets, on_skull, skin_side, peeled2 = _peel_boundary_slivers(points, tets, on_skull, skin_side)
-    peeled += peeled2
+    points, tets, on_skull, skin_side, peeled = _peel_boundary_slivers(points, tets, on_skull, skin_side)
     bad = tet_score(points, tets) < 1.0
-    if bad.any():
-        # last resort: a sliver pressed flat onto the skull by its four skull nodes cannot be mended
-        # along the skull; its skull nodes leave the skull (they become flesh nodes next to it)
-        released = np.zeros(len(points), dtype=bool)
-        released[np.unique(tets[bad])] = True
-        released &= on_skull
-        on_skull = on_skull & ~released
-        points, moved2 = improve_quality(points, tets, np.ones(len(points), dtype=bool), project=project_some)
-        moved += moved2
-        points, tets, on_skull, skin_side, peeled2 = _peel_boundary_slivers(points, tets, on_skull, skin_side)
-        peeled += peeled2
-        released_n = int(np.count_nonzero(released))
-    else:
-        released_n = 0
+    if not bad.any():
+        return points, tets, on_skull, skin_side, peeled, moved, 0
+    # last resort: a sliver pressed flat onto the skull by its four skull nodes cannot be mended
+    # along the skull; its skull nodes leave the skull (they become flesh nodes next to it)
+    released = np.zeros(len(points), dtype=bool)
+    released[np.unique(tets[bad])] = True
+    released &= on_skull
+    on_skull = on_skull & ~released
+    points, moved2 = improve_quality(points, tets, np.ones(len(points), dtype=bool), project=project_some)
+    moved += moved2
+    points, tets, on_skull, skin_side, peeled2 = _peel_boundary_slivers(points, tets, on_skull, skin_side)
+    return points, tets, on_skull, skin_side, peeled + peeled2, moved, int(np.count_nonzero(released))
+
+
+def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_size=0.005, skull=None,
+                     source="skin", skull_source=None, max_tets=DEFAULT_MAX_TETS) -> FleshMesh:
+    """Tetrahedralize the flesh under a skin patch (the steps of the module docstring).
+
+    Parameters
+    ----------
+    skin_vertices : (n, 3) array
+        The skin (m), outward normals (away from the skull).
+    skin_triangles : (m, 3) int array
+        Its triangles.
+    thickness : float
+        The flesh's depth behind the skin (m) when no skull is given.
+    mesh_size : float
+        The tet size (m).
+    skull : (vertices, triangles), optional
+        An explicit skull surface (m, normals towards the skin); the flesh reaches down to it.
+    source, skull_source : str
+        Where the skin and the skull came from, for the messages.
+    max_tets : int
+        The largest tet count the mesh size may ask for.
+
+    Returns
+    -------
+    FleshMesh
+
+    Raises
+    ------
+    InputError
+        A skin or skull the flesh cannot be meshed under (module docstring, step 1), or a
+        mesh gmsh cannot make.
+    """
+    t0 = time.perf_counter()
+    v, t = _skin_arrays(skin_vertices, skin_triangles, source)
+    mesh_size = _check_size("mesh_size", mesh_size, source)
+    if skull is None:
+        thickness = _check_size("thickness", thickness, source)
+    ksrc = skull_source or source
+    layer = _checked_layer(v, t, thickness, mesh_size, skull, source, ksrc, max_tets)
+    field_, spacing = _flesh_region(layer, mesh_size, ksrc)
+    points, tets, peeled, errors, stride, angle = _tetrahedralize(field_, mesh_size, source)
+    on_skull, skin_side, project = _label_boundary(points, tets, layer, spacing)
+    points, tets, on_skull, skin_side, peeled2, moved, released_n = _repair_shapes(
+        points, tets, on_skull, skin_side, project)
+    peeled += peeled2
     vol = tet_volumes(points, tets)
     scale = mesh_size ** 3
     if np.any(vol <= 1e-9 * scale):
@@ -532,8 +624,8 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
     q["nodes_moved_for_quality"] = int(moved)
     q["skull_nodes_released_for_quality"] = released_n
     settings = {"mesher": MESHER_VERSION, "mesh_size_m": mesh_size,
-                "thickness_m": thickness, "grid_spacing_m": spacing, "skull": skull is not None,
-                "skin_contact_pairs": contacts[0], "skin_contact_depth_m": contacts[1],
+                "thickness_m": layer.thickness, "grid_spacing_m": spacing, "skull": skull is not None,
+                "skin_contact_pairs": layer.contacts[0], "skin_contact_depth_m": layer.contacts[1],
                 "gmsh_attempts_failed": len(errors), "gmsh_surface_stride": stride, "gmsh_feature_angle_deg": angle}
     return FleshMesh(points=points, tets=tets, skull_nodes=on_skull, quality=q, skin_side_nodes=skin_side,
                      mesh_time_s=time.perf_counter() - t0, settings=settings)

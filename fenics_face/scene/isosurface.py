@@ -21,34 +21,23 @@ _CORNERS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8
 _KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]])
 
 
-def zero_level_surface(phi, origin, spacing, snap=0.1):
-    """Triangles of {phi = 0} for ``phi`` (nx, ny, nz) on the grid origin + spacing * (i, j, k).
-
-    Returns (vertices (p, 3), triangles (m, 3) int64), normals towards phi > 0. ``phi``
-    should be a distance (in the units of ``spacing``); values closer to zero than
-    ``snap * spacing`` are pushed out to it (zeros to the positive side), which moves the
-    surface by at most that much and keeps every vertex away from the grid nodes, so no
-    triangle degenerates where the surface passes near a node.
-    """
-    phi = np.array(phi, dtype=np.float64)
-    small = np.abs(phi) < snap * spacing
-    phi[small] = np.where(phi[small] < 0, -snap * spacing, snap * spacing)
-    nx, ny, nz = phi.shape
-    neg = phi < 0
-    # cubes with corners of both signs
+def _cut_cubes(neg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indices (i, j, k) of the grid cubes whose corners are of both signs."""
+    nx, ny, nz = neg.shape
     anyneg = np.zeros((nx - 1, ny - 1, nz - 1), dtype=bool)
     allneg = np.ones((nx - 1, ny - 1, nz - 1), dtype=bool)
     for dx, dy, dz in _CORNERS:
         s = neg[dx:nx - 1 + dx, dy:ny - 1 + dy, dz:nz - 1 + dz]
         anyneg |= s
         allneg &= s
-    ci, cj, ck = np.nonzero(anyneg & ~allneg)
-    strides = np.array([ny * nz, nz, 1])
-    base = ci * strides[0] + cj * strides[1] + ck * strides[2]
-    corner_off = _CORNERS @ strides                              # (8,)
-    flat = phi.ravel()
+    return np.nonzero(anyneg & ~allneg)
+
+
+def _triangle_edges(flat: np.ndarray, base: np.ndarray, corner_off: np.ndarray) -> list[np.ndarray]:
+    """Per Kuhn tet of the cubes at grid node ids ``base`` and per sign pattern: the grid edges
+    (m, 3, 2) the corners of its triangles lie on (one triangle for a lone corner, two for
+    two and two)."""
     tris_all = []
-    edges_all = []
     for tet in _KUHN:
         ids = base[:, None] + corner_off[tet][None, :]           # (m, 4) grid node ids
         val = flat[ids]
@@ -75,6 +64,41 @@ def zero_level_surface(phi, origin, spacing, snap=0.1):
                 e10 = np.stack([a1, b0], 1)
                 tris_all.append(np.stack([e00, e01, e11], axis=1))
                 tris_all.append(np.stack([e00, e11, e10], axis=1))
+    return tris_all
+
+
+def zero_level_surface(phi, origin, spacing, snap=0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of {phi = 0} for ``phi`` on the grid origin + spacing * (i, j, k).
+
+    Parameters
+    ----------
+    phi : (nx, ny, nz) array
+        The field, best a distance (in the units of ``spacing``), negative inside.
+    origin : (3,) array
+        The position of grid node (0, 0, 0).
+    spacing : float
+        The grid spacing.
+    snap : float
+        Values closer to zero than ``snap * spacing`` are pushed out to it (zeros to the
+        positive side): the surface moves by at most that much, every vertex stays away from
+        the grid nodes, and no triangle degenerates where the surface passes near a node.
+
+    Returns
+    -------
+    vertices : (p, 3) array
+    triangles : (m, 3) int64 array
+        Wound with their normals towards phi > 0.
+    """
+    phi = np.array(phi, dtype=np.float64)
+    small = np.abs(phi) < snap * spacing
+    phi[small] = np.where(phi[small] < 0, -snap * spacing, snap * spacing)
+    nx, ny, nz = phi.shape
+    ci, cj, ck = _cut_cubes(phi < 0)
+    strides = np.array([ny * nz, nz, 1])
+    base = ci * strides[0] + cj * strides[1] + ck * strides[2]
+    corner_off = _CORNERS @ strides                              # (8,)
+    flat = phi.ravel()
+    tris_all = _triangle_edges(flat, base, corner_off)
     if not tris_all:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     E = np.concatenate(tris_all)                                  # (m, 3, 2) grid-edge per triangle corner

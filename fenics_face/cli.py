@@ -15,9 +15,11 @@
     fenics-face bench forward|stability|lm|scale ...     benchmarks that print their figures
 
 ``--help`` on each subcommand lists its options. Errors a user can cause (bad files, bad
-settings, a result from another scene, a solve that cannot converge) print one line naming
-the file (or setting) and the problem and exit with status 2; no traceback. Such errors are
-found before anything is written, so the output folder is left as it was.
+settings, a result from another scene, a solve that cannot converge: ``FenicsFaceError``,
+and bad options) print one line naming the file (or setting) and the problem and exit with
+status 2; no traceback. Such errors are found before anything is written, so the output
+folder is left as it was. Any other exception is a bug, not bad input: its traceback is
+printed and the exit status is 1.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ import argparse
 import importlib
 import math
 import sys
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +72,30 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _poisson_ratio(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not -1.0 < value < 0.5:
+        raise argparse.ArgumentTypeError(f"{text!r} must lie in (-1, 0.5)")
+    return value
+
+
+def _fix_below(values) -> tuple[int, float]:
+    """--fix-below AXIS VALUE_M as (axis index, level m), or an InputError."""
+    axis, level = values
+    if axis not in ("x", "y", "z"):
+        raise InputError("--fix-below", f"the axis must be x, y or z, got {axis!r}")
+    try:
+        value = float(level)
+    except ValueError:
+        raise InputError("--fix-below", f"the level {level!r} is not a number (m)") from None
+    if not math.isfinite(value):
+        raise InputError("--fix-below", f"the level {level!r} must be finite")
+    return "xyz".index(axis), value
+
+
 def _check_out_dir(out: Path) -> None:
     """Refuse an --out that cannot be a folder, before any work is done (nothing is created)."""
     if out.exists() and not out.is_dir():
@@ -77,12 +104,8 @@ def _check_out_dir(out: Path) -> None:
 
 def _mesh_overrides(args, scene) -> dict:
     """setup_face's mesh_size / skin_tolerance from --quick, --mesh-size-m, --skin-tolerance-m."""
-    kw = presets.quick_mesh(scene) if getattr(args, "quick", False) else {}
-    if args.mesh_size_m is not None:
-        kw["mesh_size"] = args.mesh_size_m
-    if args.skin_tolerance_m is not None:
-        kw["skin_tolerance"] = args.skin_tolerance_m
-    return kw
+    return presets.mesh_overrides(scene, quick=getattr(args, "quick", False), mesh_size_m=args.mesh_size_m,
+                                  skin_tolerance_m=args.skin_tolerance_m)
 
 
 def _add_mesh_size_options(p) -> None:
@@ -117,13 +140,15 @@ def cmd_solve(args) -> int:
     ranks (rank 0 prints and writes)."""
     import meshio
 
-    from .io.atomic_files import atomic_path
+    from .atomic_files import atomic_path
     from .fem.model import FleshModel, Material
     from .solvers.quasi_static import QuasiStaticSolver
 
+    axis, level = _fix_below(args.fix_below)
+    if args.out and Path(args.out).suffix not in meshio.extension_to_filetypes:
+        raise InputError(args.out, f"meshio cannot write a {Path(args.out).suffix or 'suffix-less'} file "
+                                   f"(use .vtu, .xdmf, .msh, ...)")
     points, tets = _read_tet_mesh(Path(args.mesh))
-    axis = "xyz".index(args.fix_below[0])
-    level = float(args.fix_below[1])
     fixed = np.flatnonzero(points[:, axis] <= level)
     if len(fixed) == 0:
         raise InputError("--fix-below", f"no node has {args.fix_below[0]} <= {level} m; nothing is fixed")
@@ -154,10 +179,11 @@ def cmd_solve(args) -> int:
 
 
 def cmd_mesh(args) -> int:
+    """The flesh mesh of a scene made anew, its outputs and Table 1 counts (io.mesh_report)."""
     from .io.mesh_report import run_mesh
 
     _check_out_dir(Path(args.out))
-    return run_mesh(args)
+    return run_mesh(args.scene, args.out, mesh_size_m=args.mesh_size_m, skin_tolerance_m=args.skin_tolerance_m)
 
 
 def cmd_optimize(args) -> int:
@@ -219,8 +245,8 @@ def cmd_play(args) -> int:
     scene = load_scene(args.scene)
     # everything is checked before the (slow) meshing
     plan = prepare_playback(scene, args.result, weights=args.weights, fps=args.fps, mode=args.mode,
-                            frames=args.frames, quick=args.quick, mesh_kw=_mesh_overrides(args, scene),
-                            use_collider=not args.no_collider)
+                            frames=args.frames, quick=args.quick, mesh_size_m=args.mesh_size_m,
+                            skin_tolerance_m=args.skin_tolerance_m, use_collider=not args.no_collider)
     say(plan.describe())
     setup = plan.build(log=say)         # the mesh, checked against the result's, before anything is written
 
@@ -251,10 +277,7 @@ def cmd_bench(args) -> int:
     return importlib.import_module(f"fenics_face.bench.{args.which}").main(args.rest)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fenics-face", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_solve(sub) -> None:
     p = sub.add_parser("solve", help="one quasi-static Neo-Hookean solve on a tet mesh",
                        description="Quasi-static equilibrium of a tet mesh (any format meshio reads, "
                                    "coordinates in m) with nodes below a plane fixed and point forces.")
@@ -263,9 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fix nodes whose AXIS coordinate is <= VALUE_M (default: z 0.0)")
     p.add_argument("--force", nargs=6, type=float, action="append", metavar=("X", "Y", "Z", "FX", "FY", "FZ"),
                    help="point force (N) on the node nearest to (X, Y, Z) m; repeatable")
-    p.add_argument("--youngs-modulus-pa", type=float, default=60e3, help="Young's modulus, Pa (default 60000)")
-    p.add_argument("--poisson-ratio", type=float, default=0.4, help="Poisson's ratio (default 0.4)")
-    p.add_argument("--rtol", type=float, default=1e-10, help="relative residual tolerance (default 1e-10)")
+    p.add_argument("--youngs-modulus-pa", type=_positive_float, default=60e3,
+                   help="Young's modulus, Pa (default 60000)")
+    p.add_argument("--poisson-ratio", type=_poisson_ratio, default=0.4, help="Poisson's ratio (default 0.4)")
+    p.add_argument("--rtol", type=_positive_float, default=1e-10, help="relative residual tolerance (default 1e-10)")
     p.add_argument("--max-iterations", type=int, default=50, help="Newton iteration cap (default 50)")
     p.add_argument("--degree", type=int, choices=(1, 2), default=1,
                    help="polynomial degree of the displacement: 1 (P1, default) or 2 (P2 on the same tets, "
@@ -274,17 +298,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the displacement (point data displacement_m) to this mesh file")
     p.set_defaults(func=cmd_solve)
 
-    from .io.mesh_report import add_mesh_arguments
 
+def _add_mesh(sub) -> None:
     p = sub.add_parser("mesh", help="build the flesh mesh of a scene, print its Table 1 counts",
                        description="Tetrahedralize the flesh under a scene's skin anew (gmsh; the stored meshes "
                                    "of [flesh] meshes are not used, but compared with), classify the nodes, "
                                    "write DIR/mesh.json (counts, quality and its histogram), mesh.xdmf/.h5, "
                                    "mesh.png and flesh.npz (the mesh in the stored format), and print the "
                                    "Table 1 counts.")
-    add_mesh_arguments(p)
+    p.add_argument("scene", help="scene TOML file")
+    p.add_argument("--out", required=True, help="output folder (mesh.json, mesh.xdmf/.h5, mesh.png, flesh.npz)")
+    _add_mesh_size_options(p)
     p.set_defaults(func=cmd_mesh)
 
+
+def _add_optimize(sub) -> None:
     p = sub.add_parser("optimize", help="the paper's optimization of a scene, with its reports",
                        description="Mesh the flesh, find the control nodes, alternate force / material "
                                    "Levenberg-Marquardt (the steps of demos/smile.py) and write DIR/summary.json, "
@@ -305,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "search and after each outer iteration); same scene and options required")
     p.set_defaults(func=cmd_optimize)
 
+
+def _add_play(sub) -> None:
     p = sub.add_parser("play", help="play weight tracks through an optimized face and export the animation",
                        description="Rebuild the scene's mesh, check that the result was made on it, play the "
                                    "weight tracks (control nodes prescribed at sum_i w_i d_i; with the "
@@ -334,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mesh_size_options(p)
     p.set_defaults(func=cmd_play)
 
+
+def _add_check_and_bench(sub) -> None:
     p = sub.add_parser("check", help="the health report of an optimization result",
                        description="Is the result a plausible piece of flesh? Prints per target the smallest "
                                    "tet volume ratio J, the inverted (J <= 0) and crushed (J < 0.3) tets, the "
@@ -347,15 +379,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("which", choices=list(BENCHMARKS), help="which benchmark")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark (see its --help)")
     p.set_defaults(func=cmd_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The one parser of ``fenics-face`` and its subcommands.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        Each subcommand sets ``func``, the ``cmd_*`` function that runs it.
+    """
+    parser = argparse.ArgumentParser(prog="fenics-face", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_solve, _add_mesh, _add_optimize, _add_play, _add_check_and_bench):
+        add(sub)
     return parser
 
 
 def main(argv=None) -> int:
+    """Run the ``fenics-face`` command line.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status: 0 done; 1 ``check`` found a problem, or a bug (traceback printed);
+        2 bad input (one line on stderr, nothing written); 130 interrupted. Bad options
+        exit through argparse (status 2, one line after the usage).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (FenicsFaceError, ValueError) as exc:  # ValueError: settings a constructor rejects
+    except FenicsFaceError as exc:                # bad input, or a solve that cannot converge
         message = " ".join(str(exc).split())      # one line, whatever the message holds
         _rank_zero_print()(f"fenics-face: error: {message}", file=sys.stderr)   # every rank raises it
         return 2
@@ -364,6 +424,11 @@ def main(argv=None) -> int:
             if args.command == "optimize" else ""
         print(f"\nfenics-face: interrupted{hint}", file=sys.stderr)
         return 130
+    except Exception as exc:                      # a bug, not bad input: show where it happened
+        traceback.print_exc(file=sys.stderr)
+        print(f"fenics-face: internal error ({type(exc).__name__}); this is a bug, not bad input",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

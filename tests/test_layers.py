@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "fenics_face"
+ROOT = Path(__file__).resolve().parents[1]
+#: package -> its folder (pyproject.toml maps fenics_face.forms to forms/)
+FOLDERS = {"fenics_face": ROOT / "fenics_face", "fenics_face.forms": ROOT / "forms"}
 
 #: lowest first; a module may import from its own layer and the layers before it
 LAYERS = (
@@ -50,8 +52,8 @@ def layer_of(module: str) -> int:
     return best
 
 
-def module_name(path: Path, root: Path = PACKAGE) -> str:
-    parts = list(path.relative_to(root.parent).with_suffix("").parts)
+def module_name(path: Path, package: str, folder: Path) -> str:
+    parts = package.split(".") + list(path.relative_to(folder).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
@@ -88,24 +90,31 @@ def upward_imports(source: str, module: str, is_package: bool = False) -> list[s
     return out
 
 
-def _modules():
-    return sorted(PACKAGE.rglob("*.py"))
+def _modules() -> list[tuple[Path, str]]:
+    """(file, module name) of every module of the package."""
+    found = []
+    for package, folder in FOLDERS.items():
+        for path in sorted(folder.rglob("*.py")):
+            found.append((path, module_name(path, package, folder)))
+    return found
 
 
 def test_every_module_has_a_layer():
+    modules = _modules()
+    assert len(modules) > 60 and any(name.startswith("fenics_face.forms.") for _, name in modules)
     missing = []
-    for path in _modules():
+    for _, name in modules:
         try:
-            layer_of(module_name(path))
+            layer_of(name)
         except KeyError:
-            missing.append(module_name(path))
+            missing.append(name)
     assert not missing, f"modules in no layer of LAYERS: {missing}"
 
 
 def test_no_import_runs_up_the_layers():
     problems = []
-    for path in _modules():
-        problems += upward_imports(path.read_text(encoding="utf-8"), module_name(path), path.name == "__init__.py")
+    for path, name in _modules():
+        problems += upward_imports(path.read_text(encoding="utf-8"), name, path.name == "__init__.py")
     assert not problems, "imports from a higher layer:\n" + "\n".join(problems)
 
 

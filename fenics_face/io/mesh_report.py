@@ -3,24 +3,24 @@ flesh.npz (the mesh in the stored format a scene's [flesh] meshes lists); Table-
 
 All files are written atomically (temporary name in the same folder, then
 ``os.replace``), so a failure never leaves a half-written output behind.
-``run_mesh(args)`` is the ``fenics-face mesh SCENE.toml --out DIR`` command (registered in
-``fenics_face.cli``); ``main_mesh(argv)`` runs it on its own.
+``run_mesh(scene, out_dir, ...)`` is what ``fenics-face mesh SCENE.toml --out DIR`` runs
+(its options are parsed in ``fenics_face.cli``).
 """
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from ..atomic_files import atomic_path
 from ..errors import InputError
+from ..presets import mesh_overrides
 from ..scene.flesh_mesh import write_xdmf
 from ..scene.shipped_mesh import save_flesh_mesh
 
-__all__ = ["write_mesh_outputs", "format_counts_table", "add_mesh_arguments", "run_mesh", "main_mesh"]
+__all__ = ["write_mesh_outputs", "format_counts_table", "run_mesh"]
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -127,17 +127,6 @@ def format_counts_table(counts: dict) -> str:
     return head + "\n" + row
 
 
-def add_mesh_arguments(ap: argparse.ArgumentParser) -> None:
-    """The options of ``fenics-face mesh`` (shared by ``main_mesh`` and ``fenics_face.cli``)."""
-    ap.add_argument("scene", help="scene TOML file")
-    ap.add_argument("--out", required=True, help="output folder (mesh.json, mesh.xdmf/.h5, mesh.png)")
-    ap.add_argument("--mesh-size-m", type=float, default=None, metavar="X",
-                    help="tet size (m) instead of the scene's [flesh] mesh_size_m")
-    ap.add_argument("--skin-tolerance-m", type=float, default=None, metavar="X",
-                    help="largest distance (m) a skin vertex may lie outside the tets, instead of the "
-                         "scene's [nodes] skin_tolerance_m (a coarser mesh needs a larger one)")
-
-
 def _compare_with_stored(scene, sm) -> str | None:
     """A line saying how the new mesh compares with the stored one for the same settings, if any."""
     from ..scene.scene_file import flesh_mesh_of
@@ -158,47 +147,47 @@ def _compare_with_stored(scene, sm) -> str | None:
                f"machine; the scene uses the stored one)"))
 
 
-def run_mesh(args) -> int:
-    """Build the scene mesh of ``args`` (from ``add_mesh_arguments``) anew, write the outputs, print
-    the table. Raises ``InputError`` for bad input (the callers print it)."""
-    import dataclasses
+def run_mesh(scene, out_dir, *, mesh_size_m: float | None = None, skin_tolerance_m: float | None = None,
+             log=print) -> int:
+    """Build the flesh mesh of a scene anew, write its outputs into ``out_dir``, log the table.
 
+    Parameters
+    ----------
+    scene : path
+        The scene TOML file.
+    out_dir : path
+        The output folder (mesh.json, mesh.xdmf/.h5, mesh.png, flesh.npz).
+    mesh_size_m, skin_tolerance_m : float, optional
+        Instead of the scene's [flesh] mesh_size_m and [nodes] skin_tolerance_m (m).
+    log : callable
+        Where the lines go.
+
+    Returns
+    -------
+    int
+        0.
+
+    Raises
+    ------
+    InputError
+        A scene that cannot be read or meshed (the command line prints it).
+    """
     from ..scene.scene_file import build_scene_mesh, load_scene
 
-    scene = load_scene(args.scene)
-    overrides = {}
-    if getattr(args, "mesh_size_m", None) is not None:
-        overrides["mesh_size"] = args.mesh_size_m
-    if getattr(args, "skin_tolerance_m", None) is not None:
-        overrides["skin_tolerance"] = args.skin_tolerance_m
+    scene = load_scene(scene)
+    overrides = mesh_overrides(scene, mesh_size_m=mesh_size_m, skin_tolerance_m=skin_tolerance_m)
     if overrides:
         scene = dataclasses.replace(scene, **overrides)
     sm = build_scene_mesh(scene, remesh=True)
-    counts = write_mesh_outputs(scene, sm, args.out)
-    print(format_counts_table(counts))
+    counts = write_mesh_outputs(scene, sm, out_dir)
+    log(format_counts_table(counts))
     q = sm.mesh.quality
-    print(f"min dihedral {q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f} "
-          f"({'meets' if q.get('meets_quality_bars') else 'BELOW'} the bars 5 deg / 0.1), "
-          f"skin vertices at most {np.max(sm.skin_outside_m) * 1000:.2f} mm outside the tets, "
-          f"meshed in {sm.mesh_time_s:.1f} s")
+    log(f"min dihedral {q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f} "
+        f"({'meets' if q.get('meets_quality_bars') else 'BELOW'} the bars 5 deg / 0.1), "
+        f"skin vertices at most {np.max(sm.skin_outside_m) * 1000:.2f} mm outside the tets, "
+        f"meshed in {sm.mesh_time_s:.1f} s")
     line = _compare_with_stored(scene, sm)
     if line:
-        print(line)
-    print(f"wrote {Path(args.out) / 'mesh.json'}, mesh.xdmf (+ mesh.h5), mesh.png, flesh.npz")
+        log(line)
+    log(f"wrote {Path(out_dir) / 'mesh.json'}, mesh.xdmf (+ mesh.h5), mesh.png, flesh.npz")
     return 0
-
-
-def main_mesh(argv=None) -> int:
-    """``fenics-face mesh SCENE.toml --out DIR``: build the scene mesh, write the outputs, print the table."""
-    ap = argparse.ArgumentParser(prog="fenics-face mesh", description="Build the flesh mesh of a scene.")
-    add_mesh_arguments(ap)
-    args = ap.parse_args(argv)
-    try:
-        return run_mesh(args)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main_mesh())

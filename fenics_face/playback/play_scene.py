@@ -15,6 +15,8 @@ Precedence of each choice:
   frames:   ``frames`` > ``[playback] frames`` > the last keyframe of the weights and of
             the collider path (whichever is later)
   fps:      ``fps`` > ``[playback] fps`` > 24;  mode: ``mode`` > ``[playback] mode`` > "dynamic"
+  mesh:     ``mesh_size_m`` / ``skin_tolerance_m`` > ``quick``'s > result.npz's > the scene's
+            (``fenics_face.presets.mesh_overrides``)
   collider: the scene's ``[collider]`` unless ``use_collider=False``; no collider: no contact
             operator is built at all.
 """
@@ -109,13 +111,39 @@ class ScenePlayback:
 
 
 def prepare_playback(scene, result, *, weights=None, fps: float | None = None, mode: str | None = None,
-                     frames: int | None = None, quick: bool = False, mesh_kw: dict | None = None,
-                     use_collider: bool = True) -> ScenePlayback:
-    """Load the result (a folder or result.npz) and check every choice (module docstring)
-    without meshing; ``mesh_kw``: setup_face overrides (mesh_size, skin_tolerance), filled
-    from result.npz where not given."""
+                     frames: int | None = None, quick: bool = False, mesh_size_m: float | None = None,
+                     skin_tolerance_m: float | None = None, use_collider: bool = True) -> ScenePlayback:
+    """Load the result and check every choice (module docstring) without meshing.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene the result was optimized on.
+    result : path
+        A result folder or its result.npz.
+    weights : dict or path, optional
+        {target: track} or a weight CSV (default: the scene's [playback.weights], else ramps).
+    fps, mode, frames : optional
+        Instead of the scene's [playback] (then the defaults).
+    quick : bool
+        The coarse mesh of ``optimize --quick`` and QUICK_RAMP_FRAMES-frame default ramps.
+    mesh_size_m, skin_tolerance_m : float, optional
+        The mesh (m) instead of the one result.npz records (``presets.mesh_overrides``).
+    use_collider : bool
+        Play the scene's [collider] sphere, if any.
+
+    Returns
+    -------
+    ScenePlayback
+
+    Raises
+    ------
+    InputError
+        A result, track, mode or fps that cannot be played on this scene.
+    """
     from .player import MODES, load_weights_csv, ramps_in_turn, weight_matrix
     from ..io.result_files import check_result_degree, load_result
+    from ..presets import mesh_overrides
 
     pb = scene.playback
     result_path = result_file(result)
@@ -146,11 +174,10 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
         n_weights, _ = weight_matrix(tracks, names, None, source)
         frames = max(n_weights, scene.collider.last_frame if sphere is not None else 1)
     num_frames, _ = weight_matrix(tracks, names, int(frames), source)    # every track checked
-    kw = dict(mesh_kw or {})
     # without options, rebuild the mesh the result was optimized on (result.npz records it)
-    for key in ("mesh_size", "skin_tolerance"):
-        if key not in kw and f"{key}_m" in res:
-            kw[key] = float(res[f"{key}_m"])
+    recorded = {key: float(res[f"{key}_m"]) for key in ("mesh_size", "skin_tolerance") if f"{key}_m" in res}
+    kw = mesh_overrides(scene, quick=quick, mesh_size_m=mesh_size_m, skin_tolerance_m=skin_tolerance_m,
+                        recorded=recorded)
     return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks)
 
 

@@ -254,6 +254,57 @@ def test_missing_result(tmp_path, capsys):
                tmp_path / "nothing" / "result.npz", "no optimization result")
 
 
+# ----------------------------------------------------------------------------- a bug is not bad input
+
+
+def _break(monkeypatch, target, error):
+    """Make the function ``target`` ("module.name"), which a command calls, raise ``error``."""
+    import importlib
+
+    module, _, name = target.rpartition(".")
+
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(importlib.import_module(module), name, broken)
+
+
+#: per command: its arguments and a function it calls (looked up when the command runs)
+BREAKABLE = {
+    "check": (lambda scene, out: ["check", out], "fenics_face.io.result_files.load_result"),
+    "mesh": (lambda scene, out: ["mesh", scene, "--out", out], "fenics_face.io.mesh_report.run_mesh"),
+    "optimize": (lambda scene, out: ["optimize", scene, "--out", out], "fenics_face.pipeline.setup_face"),
+    "play": (lambda scene, out: ["play", scene, "--result", out.parent / "result", "--out", out],
+             "fenics_face.playback.play_scene.prepare_playback"),
+}
+
+
+@pytest.mark.parametrize("error", [ValueError("the damped step is non-finite; check the Jacobian"),
+                                   RuntimeError("an internal assumption failed")], ids=["ValueError", "RuntimeError"])
+@pytest.mark.parametrize("command", sorted(BREAKABLE))
+def test_a_programming_error_shows_its_traceback(tmp_path, capsys, monkeypatch, command, error):
+    """Exit status 1 and the traceback, not the one-line bad-input report (status 2)."""
+    scene = make_scene(tmp_path / "scene")
+    argv, target = BREAKABLE[command]
+    _break(monkeypatch, target, error)
+    capsys.readouterr()
+    assert main([str(a) for a in argv(scene, tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and f"{type(error).__name__}: {error}" in err, err
+    assert "fenics-face: error:" not in err
+
+
+@pytest.mark.parametrize("command", sorted(BREAKABLE))
+def test_an_input_error_from_deep_inside_stays_one_line(tmp_path, capsys, monkeypatch, command):
+    from fenics_face.errors import InputError
+
+    scene = make_scene(tmp_path / "scene")
+    argv, target = BREAKABLE[command]
+    _break(monkeypatch, target, InputError("some.toml: [flesh] key", "is wrong"))
+    out = tmp_path / "out"
+    user_error(capsys, argv(scene, out), out, "some.toml: [flesh] key: is wrong")
+
+
 def test_cli_solve_degree_2(tmp_path, capsys):
     """`fenics-face solve MESH --degree 2` runs the P2 model and writes vertex displacements
     that are much larger than P1's at nu = 0.49 (less locking)."""

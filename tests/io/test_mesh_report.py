@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from fenics_face.io.mesh_report import format_counts_table, main_mesh, write_mesh_outputs
+from fenics_face.cli import main
+from fenics_face.io.mesh_report import format_counts_table, write_mesh_outputs
 from fenics_face.scene.scene_file import build_scene_mesh, load_scene
 
 MESHES = Path(__file__).resolve().parents[2] / "meshes"
@@ -34,11 +35,11 @@ def test_mesh_outputs_and_cli(ict, tmp_path, capsys):
     assert table.splitlines()[0].split() == ["#Verts", "#Nodes", "#Tetras", "#OT", "Size(cm)"]
     assert table.splitlines()[1].split()[:2] == [str(counts["surface_vertices"]), str(counts["nodes"])]
     # the command: good scene -> table, bad scene -> message and exit code 2
-    assert main_mesh([str(ICT_TOML), "--out", str(tmp_path / "cli"), "--mesh-size-m", "0.008",
-                      "--skin-tolerance-m", "0.004"]) == 0
+    assert main(["mesh", str(ICT_TOML), "--out", str(tmp_path / "cli"), "--mesh-size-m", "0.008",
+                 "--skin-tolerance-m", "0.004"]) == 0
     printed = capsys.readouterr().out
     assert "#Verts" in printed and "stored mesh" in printed and "ict_mouth_flesh_8mm.npz" in printed
-    assert main_mesh([str(tmp_path / "missing.toml"), "--out", str(tmp_path / "cli2")]) == 2
+    assert main(["mesh", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "cli2")]) == 2
     err = capsys.readouterr().err
     assert "missing.toml" in err and "not found" in err and "Traceback" not in err
 

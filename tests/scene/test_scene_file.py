@@ -7,7 +7,7 @@ import pytest
 
 from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
-from fenics_face.io.mesh_report import main_mesh
+from fenics_face.cli import main as cli_main
 from fenics_face.scene.obj_io import write_obj
 from fenics_face.scene.scene_file import build_scene_mesh, load_scene, scene_from_arrays
 
@@ -195,7 +195,7 @@ def _stored(shell_dir, tmp_path):
     """The shell scene meshed by `fenics-face mesh`; its flesh.npz copied next to the scene and listed."""
     import shutil
 
-    assert main_mesh([str(shell_dir / "scene.toml"), "--out", str(tmp_path / "m")]) == 0
+    assert cli_main(["mesh", str(shell_dir / "scene.toml"), "--out", str(tmp_path / "m")]) == 0
     shutil.copy(tmp_path / "m" / "flesh.npz", shell_dir / "flesh.npz")
     return edit(shell_dir, "mesh_size_m = 0.01", 'mesh_size_m = 0.01\nmeshes = ["flesh.npz"]')
 

@@ -63,6 +63,24 @@ def test_play_modes_match_playback():
 # ----------------------------------------------------------------------------- the commands
 
 
+def test_mesh_options_precedence():
+    """--mesh-size-m / --skin-tolerance-m > --quick > the result's recorded mesh > the scene's."""
+    from types import SimpleNamespace
+
+    from fenics_face.presets import QUICK_MESH, mesh_overrides
+
+    scene = SimpleNamespace(mesh_size=0.005, skin_tolerance=0.002)
+    recorded = {"mesh_size": 0.006, "skin_tolerance": 0.003}
+    assert mesh_overrides(scene) == {}
+    assert mesh_overrides(scene, recorded=recorded) == recorded
+    assert mesh_overrides(scene, quick=True, recorded=recorded) == QUICK_MESH
+    assert mesh_overrides(scene, quick=True, mesh_size_m=0.01) == {**QUICK_MESH, "mesh_size": 0.01}
+    assert mesh_overrides(scene, skin_tolerance_m=0.005, recorded=recorded) == {"mesh_size": 0.006,
+                                                                                 "skin_tolerance": 0.005}
+    coarse = SimpleNamespace(mesh_size=0.012, skin_tolerance=0.006)      # --quick never refines
+    assert mesh_overrides(coarse, quick=True) == {"mesh_size": 0.012, "skin_tolerance": 0.006}
+
+
 def test_mesh_writes_json_and_png(tmp_path, capsys):
     scene = make_scene(tmp_path / "scene")
     assert main(["mesh", str(scene), "--out", str(tmp_path / "mesh"), "--mesh-size-m", "0.014"]) == 0

@@ -2,7 +2,7 @@
 # fenics-face set-up, then run the demo or the tests.
 #
 #   bash setup.sh demo   # set up, then: python demos/smile.py
-#   bash setup.sh test   # set up, then: pytest (a worker per core), and the model and solver
+#   bash setup.sh test   # set up, then: ruff check, pytest (a worker per core), and the model and solver
 #                        # tests again under mpirun -n 2 (MPI_TESTS below; skipped without mpirun)
 #   bash setup.sh test ARGS   # set up, then: pytest ARGS (serial only)
 #   bash setup.sh        # set up only
@@ -15,7 +15,7 @@
 #  2. A virtual environment .venv made from /usr/bin/python3 with --system-site-packages
 #     (Debian's dolfinx lives in /usr/lib/python3/dist-packages).
 #  3. fenics-face installed editable into .venv with its test extras (pytest, pytest-xdist,
-#     scikit-fem) from PyPI.
+#     scikit-fem, ruff) from PyPI.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 
@@ -41,7 +41,7 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv from /usr/bin/python3 (with system site packages)"
   /usr/bin/python3 -m venv --system-site-packages .venv
 fi
-if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, xdist, skfem, pxr" 2>/dev/null; then
+if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, xdist, skfem, pxr, ruff" 2>/dev/null; then
   echo "setup: installing fenics-face (editable) with test extras into .venv"
   .venv/bin/python -m pip install -q -e '.[test]'
 fi
@@ -78,6 +78,9 @@ case "${1:-}" in
   demo) shift; exec .venv/bin/python demos/smile.py "$@" ;;
   test) shift
     if [ $# -gt 0 ]; then exec .venv/bin/python -m pytest -q "$@"; fi
+    # the lint first (ruff, configured in pyproject.toml): a violation fails the run
+    echo "setup: ruff check ."
+    .venv/bin/python -m ruff check .
     # one worker per core (pytest-xdist), a test file's tests on one worker (they share
     # module fixtures), one BLAS thread per worker
     OPENBLAS_NUM_THREADS=1 .venv/bin/python -m pytest -q -n auto --dist loadfile

@@ -9,8 +9,8 @@ from .neo_hookean import (  # noqa: F401
     J_MIN,
     SERIES_RADIUS,
     energy_density,
-    log_jacobian,
     internal_energy,
     lame_from_youngs,
+    log_jacobian,
     volume_change,
 )

@@ -35,8 +35,19 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from skfem import (Basis, ElementTetP1, ElementTetP2, ElementVector, FacetBasis, Functional, LinearForm, MeshTet,
-                   asm, condense, solve)
+from skfem import (
+    Basis,
+    ElementTetP1,
+    ElementTetP2,
+    ElementVector,
+    FacetBasis,
+    Functional,
+    LinearForm,
+    MeshTet,
+    asm,
+    condense,
+    solve,
+)
 from skfem.models.elasticity import lame_parameters, linear_elasticity
 
 __all__ = [

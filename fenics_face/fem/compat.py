@@ -12,17 +12,17 @@ from __future__ import annotations
 import contextlib
 import logging
 
+import dolfinx
+import dolfinx.fem
+import dolfinx.fem.petsc
+import dolfinx.geometry
+import dolfinx.mesh
 import numpy as np
 import scipy.sparse
 import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-import dolfinx
-import dolfinx.fem
-import dolfinx.fem.petsc
-import dolfinx.geometry
-import dolfinx.mesh
 
 def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.mesh.Mesh:
     """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4).

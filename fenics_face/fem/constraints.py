@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import compat
 from ..errors import InputError
+from . import compat
 
 
 class Constraints:

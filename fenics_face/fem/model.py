@@ -44,10 +44,10 @@ import scipy.sparse
 import ufl
 from mpi4py import MPI
 
-from . import compat
 from ..errors import InputError
+from ..forms import internal_energy, lame_from_youngs
+from . import compat
 from .form_compiler import compile_form
-from fenics_face.forms import internal_energy
 
 #: Displacement degrees a model can have.
 DEGREES = (1, 2)
@@ -64,8 +64,6 @@ class Material:
 
     @classmethod
     def uniform(cls, num_tets: int, youngs_modulus: float, poisson_ratio: float) -> "Material":
-        from fenics_face.forms import lame_from_youngs
-
         mu, lam = lame_from_youngs(youngs_modulus, poisson_ratio)
         return cls(np.full(num_tets, mu), np.full(num_tets, lam))
 

@@ -29,8 +29,8 @@ import numpy as np
 import scipy.sparse
 from mpi4py import MPI
 
-from . import compat
 from ..errors import InputError
+from . import compat
 
 
 @dataclass

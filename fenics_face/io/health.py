@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..optimize.surface_laplacian import laplacian_error_ratio
 from ..fem.tet_geometry import largest_stretches, volume_ratios
+from ..optimize.surface_laplacian import laplacian_error_ratio
 
 #: a tet whose volume ratio falls below this is crushed (70 % of its volume gone)
 CRUSHED_J = 0.3
@@ -103,7 +103,8 @@ def format_health(health: dict) -> str:
                      f"{CRUSHED_J} {h['tets_below_J_0_3']}, largest stretch {h['max_stretch']:.2f}, "
                      f"largest control force {h['largest_control_force_n']:.3g} N, "
                      f"Laplacian error ratio {h['laplacian_error_ratio']:.3f}, largest flesh move "
-                     f"{100 * h['max_flesh_displacement_m']:.2f} cm (sculpt {100 * h['max_sculpt_displacement_m']:.2f} cm)"
+                     f"{100 * h['max_flesh_displacement_m']:.2f} cm "
+                     f"(sculpt {100 * h['max_sculpt_displacement_m']:.2f} cm)"
                      + (f", unstable modes with the sites held {h['unstable_modes_sites_held']}"
                         if "unstable_modes_sites_held" in h else "")
                      + (f", largest site reaction {h['largest_site_reaction_n']:.3g} N"

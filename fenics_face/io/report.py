@@ -51,7 +51,8 @@ def summary_dict(counts: dict, result, health: dict | None = None) -> dict:
 def table1(summary: dict) -> str:
     """The paper's Table 1 layout: one line per target."""
     m = summary["mesh"]
-    head = f"{'#Verts':>7} {'#Nodes':>7} {'#Tetras':>8} {'#OT':>6} {'Size(cm)':>9}  {'Target':<8} {'#CN':>5}  Error max/mean (cm)"
+    head = (f"{'#Verts':>7} {'#Nodes':>7} {'#Tetras':>8} {'#OT':>6} {'Size(cm)':>9}  {'Target':<8} {'#CN':>5}  "
+            "Error max/mean (cm)")
     lines = [head]
     for i, t in enumerate(summary["targets"]):
         left = (f"{m['surface_vertices']:>7} {m['nodes']:>7} {m['tets']:>8} {m['optimized_tets']:>6} "

@@ -27,10 +27,10 @@ import scipy.sparse
 import ufl
 from scipy.spatial import cKDTree
 
+from ..errors import InputError
 from ..fem import compat, portable_math
 from ..fem.form_compiler import compile_form
-from ..errors import InputError
-from fenics_face.forms.control import load_form, wendland_c2
+from ..forms.control import load_form, wendland_c2
 
 
 class ControlLoads:

@@ -15,9 +15,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse
 
+from ..fem.skin_sampling import SamplingOperator
 from .normals import face_normals, normals_jacobian
 from .stacked_rows import StackedRows
-from ..fem.skin_sampling import SamplingOperator
 from .surface_laplacian import uniform_laplacian
 
 

@@ -24,11 +24,11 @@ import numpy as np
 import scipy.sparse
 import ufl
 
-from ..fem import compat
 from ..errors import InputError
+from ..fem import compat
 from ..fem.form_compiler import compile_form
 from ..fem.tet_geometry import isochoric_stretch, stretch_invariant, volume_ratios
-from fenics_face.forms.control import crush_barrier, tear_barrier
+from ..forms.control import crush_barrier, tear_barrier
 
 #: tets with J below this (or a stretch above WATCH_STRETCH) in a run's start states get rows
 WATCH_J = 0.8

@@ -72,13 +72,13 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ..errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
 from ..fem import compat
 from ..fem.constraints import Constraints
-from ..errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
 from ..fem.form_compiler import compile_form
+from ..fem.symmetric_matrix import add_upper_triangle
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
 from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
-from ..fem.symmetric_matrix import add_upper_triangle
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
 PENETRATION_TOLERANCE_M = 0.5e-3

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..fem import compat
+from ..fem.xdmf_output import write_xdmf_time_series
 from ..io.atomic_files import atomic_directory_files, atomic_path, write_json
 from ..scene.obj_io import write_obj
-from ..fem.xdmf_output import write_xdmf_time_series
 
 
 def write_xdmf(folder: Path, model, result) -> None:

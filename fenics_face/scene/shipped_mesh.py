@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic_files import atomic_path
 from ..errors import InputError
+from ..io.atomic_files import atomic_path
 from .flesh_mesh import FleshMesh
 from .tet_quality import tet_volumes
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from fenics_face.bench import scale as bench_scale
-from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.scene.scene_file import scene_from_arrays
 
 

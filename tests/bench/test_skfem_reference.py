@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 from skfem import Basis, BilinearForm, ElementTetP1, ElementVector, asm
-from skfem.helpers import ddot, sym_grad, trace, eye
+from skfem.helpers import ddot, eye, sym_grad, trace
 from skfem.models.elasticity import linear_elasticity
 
 from fenics_face.bench.skfem_reference import (
@@ -180,7 +180,8 @@ def test_tet_orientation_and_node_numbering_invariance(coarse_mesh):
     other = NeoHookeanReference(points, flipped, mu, lam)
     # same element quantities up to summation-order round-off
     assert other.energy(u) == pytest.approx(base.energy(u), rel=1e-13)
-    assert np.allclose(other.internal_force(u), base.internal_force(u), rtol=0, atol=1e-12 * np.abs(base.internal_force(u)).max())
+    force = base.internal_force(u)
+    assert np.allclose(other.internal_force(u), force, rtol=0, atol=1e-12 * np.abs(force).max())
     assert abs(other.tangent(u) - base.tangent(u)).max() <= 1e-12 * abs(base.tangent(u)).max()
 
     # renumber nodes: node i of the original is node perm_inv[i] of the permuted mesh

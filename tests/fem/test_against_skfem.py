@@ -24,7 +24,6 @@ import scipy.sparse
 from mpi4py import MPI
 
 from fenics_face.bench.skfem_reference import NeoHookeanReference, gmsh_box_mesh, lame_from_young_poisson
-
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 

@@ -18,14 +18,13 @@ import pytest
 from mpi4py import MPI
 from scipy.spatial import cKDTree
 
-from fenics_face.fem import compat
-from fenics_face.errors import InputError
-from fenics_face.forms import lame_from_youngs
-from fenics_face.fem.model import FleshModel, Material
-from fenics_face.solvers.quasi_static import QuasiStaticSolver
-from fenics_face.fem.skin_sampling import build_sampling_operator
-
 from box_meshes import shuffled_box_mesh
+from fenics_face.errors import InputError
+from fenics_face.fem import compat
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.forms import lame_from_youngs
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
 COMM = MPI.COMM_WORLD
 TOLERANCE = 1e-10

@@ -11,13 +11,12 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from box_meshes import BOX_EXTENT, box_boundary_nodes, make_box_mesh
 from fenics_face.bench import stability as bs
 from fenics_face.fem import compat
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.newton import dot, norm
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
-
-from box_meshes import BOX_EXTENT, box_boundary_nodes, make_box_mesh
 
 DEGREES = (1, 2)
 COMM = MPI.COMM_WORLD
@@ -79,7 +78,8 @@ def test_constraints_hold_the_clamped_vertices_and_the_entities_between_them(box
     on_plane = np.flatnonzero(np.abs(xb[:, 2]) < 1e-12)
     np.testing.assert_array_equal(solver.constraints.blocks, on_plane)
     owned = on_plane[on_plane < m.num_owned_blocks]
-    np.testing.assert_array_equal(np.sort(solver.constrained_dofs), np.sort((3 * owned[:, None] + np.arange(3)).ravel()))
+    owned_dofs = (3 * owned[:, None] + np.arange(3)).ravel()
+    np.testing.assert_array_equal(np.sort(solver.constrained_dofs), np.sort(owned_dofs))
     assert np.count_nonzero(~solver.free_mask) == len(solver.constrained_dofs)
     # hold the bottom and one top vertex, clamp the bottom only: the top vertex holds no edge
     top = int(np.flatnonzero(points[:, 2] > BOX_EXTENT[1][2] - 1e-9)[0])

@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import math
 
+import dolfinx.fem
+import dolfinx.fem.petsc
+import dolfinx.mesh
 import numpy as np
 import pytest
 import scipy.sparse
@@ -26,12 +29,9 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-import dolfinx.fem
-import dolfinx.fem.petsc
-import dolfinx.mesh
-
-from fenics_face.fem import compat
 from fenics_face.errors import InputError, SolverError
+from fenics_face.fem import compat
+from fenics_face.fem.model import FleshModel, Material
 from fenics_face.forms import (
     J_MIN,
     SERIES_RADIUS,
@@ -40,7 +40,6 @@ from fenics_face.forms import (
     log_jacobian,
     volume_change,
 )
-from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
 EPS = np.finfo(np.float64).eps

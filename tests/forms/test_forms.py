@@ -29,7 +29,7 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from fenics_face.errors import InputError, SolverError
+from fenics_face.errors import InputError, MaxIterationsReached, SolverError
 from fenics_face.fem import compat
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.forms import (
@@ -787,26 +787,25 @@ def test_inversion_barrier_pushes_back(point):
 # ========================================================= 9. Newton on inverted starts
 
 
-def _check_solution_or_solver_error(solver, m, **kwargs):
-    """Run solve(): it must converge to a finite, verified equilibrium or raise a SolverError."""
-    try:
-        res = solver.solve(**kwargs)
-    except SolverError as err:  # an allowed outcome, but it must say why and keep its history
-        assert str(err) and len(err.history) >= 1
-        return None
+def _assert_equilibrium(solver, m, res, forces=None, rtol=1e-10):
+    """Check a converged solve independently: finite, and the residual at ``res.u`` is below ``rtol``."""
     assert np.all(np.isfinite(res.u))
     assert all(math.isfinite(h) for h in res.residual_history)
-    # Independent check of the convergence claim.
     m.set_displacement(res.u)
     r_int = m.internal_force()
-    f = kwargs.get("forces")
-    f = np.zeros(m.num_dofs) if f is None else f.copy()
+    f = np.zeros(m.num_dofs) if forces is None else forces.copy()
     f[solver.constrained_dofs] = 0.0
     r = r_int - f
     r[solver.constrained_dofs] = 0.0
     scale = max(np.linalg.norm(f), np.linalg.norm(r_int))
-    assert np.linalg.norm(r) <= kwargs.get("rtol", 1e-10) * scale + 1e-14
-    return res
+    assert np.linalg.norm(r) <= rtol * scale + 1e-14
+
+
+def _assert_iteration_cap(raised, cap):
+    """A MaxIterationsReached that names its cap and kept the residual of every iteration."""
+    err = raised.value
+    assert f"cap of {cap} iterations" in str(err)
+    assert len(err.history) == cap + 1 and all(math.isfinite(h) for h in err.history)
 
 
 def _bottom_top(points):
@@ -814,12 +813,8 @@ def _bottom_top(points):
     return np.flatnonzero(z < 1e-9), np.flatnonzero(z > z.max() - 1e-9)
 
 
-# Fraction of the thickness the top is pushed down: 0.6 converges (18 iterations, J >= 0.38);
-# 1.2 pushes the top through the bottom (the solver hits its iteration cap).
-@pytest.mark.parametrize("push", [0.6, 1.2])
-def test_newton_from_inverted_start(uniform_model, mesh_arrays, push):
-    m = uniform_model
-    points, tets = mesh_arrays
+def _pushed_solve(m, points, tets, push):
+    """Bottom held, top pushed down by ``push`` thicknesses from an inverted start."""
     bottom, top = _bottom_top(points)
     solver = QuasiStaticSolver(m, np.concatenate([bottom, top]))
     presc = np.zeros_like(points)
@@ -829,21 +824,52 @@ def test_newton_from_inverted_start(uniform_model, mesh_arrays, push):
     start = np.zeros(m.num_dofs)
     start[solver.constrained_dofs] = prescribed[solver.constrained_dofs]
     assert np.min(np.linalg.det(tet_deformation_gradients(points, tets, m.to_nodal(start)))) < 0
-    _check_solution_or_solver_error(solver, m, prescribed=prescribed)
+    return solver, prescribed
 
 
-# 50 N on one node of a 2 cm block of 60 kPa flesh is crushing (it converges to a state with
-# an inverted tet); 200 N is beyond what Newton reaches (iteration cap).
-@pytest.mark.parametrize("newtons", [50.0, 200.0])
-def test_newton_large_point_force(uniform_model, mesh_arrays, newtons):
-    m = uniform_model
-    points, _ = mesh_arrays
+def test_newton_from_inverted_start_recovers(uniform_model, mesh_arrays):
+    """The top pushed down 0.6 of the thickness: Newton converges and un-inverts every tet (J >= 0.38)."""
+    points, tets = mesh_arrays
+    solver, prescribed = _pushed_solve(uniform_model, points, tets, 0.6)
+    res = solver.solve(prescribed=prescribed)
+    _assert_equilibrium(solver, uniform_model, res)
+    assert np.min(np.linalg.det(tet_deformation_gradients(points, tets, uniform_model.to_nodal(res.u)))) >= 0.38
+
+
+def test_newton_from_inverted_start_through_the_bottom(uniform_model, mesh_arrays):
+    """The top pushed 1.2 thicknesses, through the held bottom: no equilibrium, the iteration cap (50)."""
+    points, tets = mesh_arrays
+    solver, prescribed = _pushed_solve(uniform_model, points, tets, 1.2)
+    with pytest.raises(MaxIterationsReached) as raised:
+        solver.solve(prescribed=prescribed)
+    _assert_iteration_cap(raised, 50)
+
+
+def _point_force(m, points, newtons):
+    """Bottom held, ``newtons`` N down on the top node nearest the centre of the 2 cm block."""
     bottom, top = _bottom_top(points)
-    solver = QuasiStaticSolver(m, bottom)
     centre = top[np.argmin(np.linalg.norm(points[top, :2] - 0.01, axis=1))]
     f = np.zeros_like(points)
     f[centre, 2] = -newtons
-    _check_solution_or_solver_error(solver, m, forces=m.to_dofs(f), max_iterations=40)
+    return QuasiStaticSolver(m, bottom), m.to_dofs(f)
+
+
+def test_newton_crushing_point_force(uniform_model, mesh_arrays):
+    """50 N on one node of 60 kPa flesh is crushing: Newton converges to a state with inverted tets."""
+    points, tets = mesh_arrays
+    solver, forces = _point_force(uniform_model, points, 50.0)
+    res = solver.solve(forces=forces, max_iterations=40)
+    _assert_equilibrium(solver, uniform_model, res, forces=forces)
+    assert np.min(np.linalg.det(tet_deformation_gradients(points, tets, uniform_model.to_nodal(res.u)))) < 0
+
+
+def test_newton_point_force_beyond_reach(uniform_model, mesh_arrays):
+    """200 N on one node is beyond what Newton reaches: the iteration cap (40)."""
+    points, _ = mesh_arrays
+    solver, forces = _point_force(uniform_model, points, 200.0)
+    with pytest.raises(MaxIterationsReached) as raised:
+        solver.solve(forces=forces, max_iterations=40)
+    _assert_iteration_cap(raised, 40)
 
 
 def test_newton_overflowing_prescription_raises_solver_error(uniform_model, mesh_arrays):
@@ -868,8 +894,9 @@ def test_newton_converges_quadratically(uniform_model, mesh_arrays):
     solver = QuasiStaticSolver(m, bottom)
     f = np.zeros_like(points)
     f[top] = np.array([0.4, 0.0, -0.4]) / len(top)  # 0.4 N each way on 4 cm^2: strains ~8 %
-    res = _check_solution_or_solver_error(solver, m, forces=m.to_dofs(f))
-    assert res is not None, "a moderate load must converge"
+    forces = m.to_dofs(f)
+    res = solver.solve(forces=forces)
+    _assert_equilibrium(solver, m, res, forces=forces)
     h = np.asarray(res.residual_history)
     assert res.iterations <= 8
     # Quadratic convergence: r_{k+1} <= C r_k^2 / r_0 with C = O(1) once r_k << r_0. The

@@ -1,8 +1,8 @@
 """Numerical-stability cases of the forward solver and the force LM (fenics_face.bench.stability).
 
-Each case must end either converged (no NaN) or with a specific SolverError; never a raw
-exception, never NaN. The meshes are the benchmark's, made coarser so the file runs in
-well under a minute.
+Each case ends converged (no NaN) or with a specific SolverError, never a raw exception or
+NaN, and each test pins which of the two every one of its cases reaches. The meshes are the
+benchmark's, made coarser so the file runs in well under a minute.
 """
 from __future__ import annotations
 
@@ -14,6 +14,11 @@ from fenics_face.forms import J_MIN
 
 SOLVER_ERRORS = {"NewtonDiverged", "LineSearchFailed", "MaxIterationsReached"}
 SMALL_BLOCK = (4, 4, 2)
+
+
+def outcomes(rows) -> dict:
+    """Case name -> outcome ("converged" or the SolverError's class name)."""
+    return {r.case: r.outcome for r in rows}
 
 
 def assert_clean(rows):
@@ -54,6 +59,11 @@ def test_youngs_modulus_extremes():
             # Newton's rtol 1e-10 bounds the difference (measured ~1e-15)
             assert r.error_vs_reference < 1e-9, r.case
     fixed = {r.case: r for r in rows if "load=0.1N" in r.case}
+    # 0.1 N on 4 cm^2 of 100 Pa is a nominal strain of 2.5: beyond the default 50 iterations,
+    # reached with more (the benchmark retries with 400 and says so in the note)
+    soft = fixed["youngs E=1e+02Pa load=0.1N"]
+    assert soft.outcome == "MaxIterationsReached" and "converged after" in soft.note, (soft.outcome, soft.note)
+    assert fixed["youngs E=1e+05Pa load=0.1N"].converged
     stiff = fixed["youngs E=1e+09Pa load=0.1N"]
     assert stiff.converged
     # 0.1 N on 4 cm^2 of a 1 GPa block: strain 2.5e-7, displacement ~ strain * thickness
@@ -76,10 +86,23 @@ def test_inverting_loads_are_carried_or_refused_never_nan():
     rows = bs.inversion_cases(cells=SMALL_BLOCK, crush_fractions=(0.5, 0.9), corner_forces_n=(2.0, 10.0))
     rows += bs.point_force_cases(cells=SMALL_BLOCK, forces_n=(100.0,))
     assert_clean(rows)
+    # 10 N on a corner (F / (E h^2) = 6.7) needs more than the default 50 iterations (the
+    # benchmark's retry with 400 converges); every other case reaches its equilibrium
+    assert outcomes(rows) == {
+        "invert corner crush 0.5*thickness (prescribed)": "converged",
+        "invert corner crush 0.9*thickness (prescribed)": "converged",
+        "invert corner force 2N": "converged",
+        "invert corner force 10N": "MaxIterationsReached",
+        "point force 100N top centre": "converged",
+    }
+    by = {r.case: r for r in rows}
+    assert "converged after" in by["invert corner force 10N"].note
     # the deepest prescribed crush starts from inverted tets (J < 0) ...
     assert [r.extra["start_min_J"] < 0 for r in rows if "crush" in r.case] == [False, True]
-    # ... and the invertible model carries at least one case to an equilibrium with J < J_MIN
-    assert any(r.converged and r.min_J < J_MIN for r in rows), [(r.case, r.outcome, r.min_J) for r in rows]
+    # ... and the invertible model carries it, and the 100 N point force, to an equilibrium
+    # with inverted tets (J < 0 < J_MIN), where the extended energy is still defined
+    for case in ("invert corner crush 0.9*thickness (prescribed)", "point force 100N top centre"):
+        assert by[case].min_J < 0.0 < J_MIN, (case, by[case].min_J)
 
 
 def test_sliver_tets_converge_close_to_the_unperturbed_mesh():
@@ -111,12 +134,10 @@ def test_near_zero_loads_match_linear_elasticity():
 def test_large_force_at_a_single_node():
     rows = bs.point_force_cases(cells=SMALL_BLOCK, forces_n=(1.0, 10.0, 100.0))
     assert_clean(rows)
-    ok = {r.case: r for r in rows}
-    # up to 15 E h^2 the equilibrium is reached within the default 50 iterations
-    assert ok["point force 1N top centre"].converged and ok["point force 10N top centre"].converged
-    for r in rows:
-        if r.converged:
-            assert r.max_disp_m > 0.0
+    # the equilibrium is reached within the default 50 iterations up to 67 E h^2 (100 N)
+    assert all(r.converged for r in rows), outcomes(rows)
+    disp = [r.max_disp_m for r in rows]
+    assert 0.0 < disp[0] < disp[1] < disp[2], disp   # a larger force moves the node further
 
 
 @pytest.mark.parametrize("youngs_pa", [1e7, 1e3])

@@ -179,7 +179,7 @@ def test_p2_removes_most_of_the_locking_at_nu_049():
     P2 solution on the coarse mesh is 4.5 % off (P2 still converges in h), and against a
     P2 linear solution on the same mesh it differs only by the geometric nonlinearity
     (measured 1.6e-4)."""
-    pytest.importorskip("skfem")
+    import skfem  # noqa: F401  (a test extra: without the reference the test fails, it does not skip)
     nu = 0.49
     points, tets, fixed, tip = bs._cantilever(2)
     f = bs.traction_forces(points, tip, bs.CANTILEVER_LOAD_N)

@@ -21,6 +21,7 @@ import math
 import dolfinx.fem
 import dolfinx.fem.petsc
 import dolfinx.mesh
+import mpmath  # the 50-digit references (Debian's python3-mpmath, installed by setup.sh)
 import numpy as np
 import pytest
 import scipy.sparse
@@ -74,7 +75,6 @@ def psi_extended_numpy(F, mu, lam):
 
 def psi_mpmath(H, mu, lam, dps=50):
     """Eq. 2 at F = I + H in 50-digit arithmetic: the exact reference at tiny strains."""
-    mpmath = pytest.importorskip("mpmath")
     with mpmath.workdps(dps):
         F = mpmath.eye(3) + mpmath.matrix(np.asarray(H, dtype=np.float64).tolist())
         J = mpmath.det(F)
@@ -701,7 +701,6 @@ def test_series_switch_is_seamless(point, direction):
 
 def _exact_first_piola(H, mu, lam, dps=50):
     """P = mu (F - F^-T) + lam log J F^-T at F = I + H, in 50-digit arithmetic."""
-    mpmath = pytest.importorskip("mpmath")
     with mpmath.workdps(dps):
         F = mpmath.eye(3) + mpmath.matrix(np.asarray(H, dtype=np.float64).tolist())
         FinvT = (F**-1).T

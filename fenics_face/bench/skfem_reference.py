@@ -414,20 +414,8 @@ class NeoHookeanReference:
         value = float(np.dot(self.vol, 0.5 * self.mu * A + 0.5 * self.lam * B)) - float(np.dot(forces, u))
         return value if np.isfinite(value) else np.inf
 
-    def solve(self, fixed_dofs: np.ndarray, fixed_values: np.ndarray, forces: np.ndarray, *,
-              rtol: float = 1e-10, max_iterations: int = 50, u0: np.ndarray | None = None,
-              ) -> tuple[np.ndarray, int, list[float]]:
-        """Newton's method with backtracking line search on Pi(u) - f.u.
-
-        Dirichlet dofs are eliminated. The Dirichlet increment (g - u_c) is
-        applied inside the Newton step (linearized lifting, K_fc du_c moved to
-        the right-hand side) so non-zero prescribed values do not have to be
-        imposed abruptly. Converged when the Dirichlet values are attained and
-        ||R_free|| <= rtol * max(||R_free(u0)||, ||f||, ||K_fc (g - u0_c)||).
-
-        Returns (u, iterations, residual_history) where residual_history[k] is
-        ||R_free|| after k Newton steps. Raises RuntimeError on failure.
-        """
+    def _solve_inputs(self, fixed_dofs, fixed_values, forces, u0):
+        """The solve's arrays checked: (forces, fixed dofs, their values, free dofs, start u)."""
         n = self.n_dofs
         forces = np.asarray(forces, dtype=np.float64)
         if forces.shape != (n,):
@@ -443,6 +431,105 @@ class NeoHookeanReference:
         u = np.zeros(n) if u0 is None else np.array(u0, dtype=np.float64, copy=True)
         if u.shape != (n,) or not np.all(np.isfinite(u)):
             raise ValueError("u0 must be a finite vector of length 3N")
+        return forces, fixed_dofs, fixed_values, free, u
+
+    def _newton_step(self, u, R, free, fixed_dofs, du_c, dirichlet_pending, iteration, ref):
+        """The Newton direction (free part solved, fixed part the Dirichlet increment) and
+        the updated reference norm (the first lifting counts in it)."""
+        K = self.tangent(u)
+        rhs = -R[free]
+        if dirichlet_pending:
+            lift = K[free][:, fixed_dofs] @ du_c
+            if iteration == 1:
+                ref = max(ref, float(np.linalg.norm(lift)))
+            rhs = rhs - lift
+        K_ff = K[free][:, free].tocsc()
+        try:
+            # K is symmetric: SuperLU in symmetric mode with a minimum-degree
+            # ordering of K + K^T (pivoting still allowed for indefinite K).
+            lu = spla.splu(K_ff, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
+                           options=dict(SymmetricMode=True))
+            du_f = lu.solve(rhs)
+        except RuntimeError as exc:  # exactly singular factor
+            raise RuntimeError(f"Newton iteration {iteration}: linear solve failed ({exc})") from exc
+        if not np.all(np.isfinite(du_f)):
+            raise RuntimeError(f"Newton iteration {iteration}: linear solve returned non-finite values "
+                               "(singular tangent; is the body sufficiently constrained?)")
+        du = np.zeros(self.n_dofs)
+        du[free] = du_f
+        if dirichlet_pending:
+            du[fixed_dofs] = du_c
+        return du, du_f, ref
+
+    def _line_search(self, u, du, du_f, R, forces, free, last_residual, ref, dirichlet_pending, iteration):
+        """Backtracking on the energy Pi(u) - f.u along ``du``: the accepted trial state."""
+        e0 = self._energy_or_inf(u, forces)
+        slope = float(np.dot(R[free], du_f))  # directional derivative (free part)
+        scale = abs(e0) + abs(float(np.dot(forces, u))) + abs(slope)
+        alpha = 1.0
+        while True:
+            u_trial = u + alpha * du
+            e1 = self._energy_or_inf(u_trial, forces)
+            if np.isfinite(e1):
+                if dirichlet_pending or slope >= 0.0:
+                    # boundary motion / non-descent direction: only require admissibility
+                    # plus no blow-up of the residual
+                    R_trial = self.internal_force(u_trial) - forces
+                    if np.linalg.norm(R_trial[free]) <= max(10.0 * last_residual, ref) or alpha < 1e-3:
+                        return u_trial
+                elif e1 <= e0 + 1e-4 * alpha * slope + 1e-12 * scale:
+                    # Armijo (with round-off slack: near convergence the energy
+                    # decrease falls below double-precision resolution of Pi)
+                    return u_trial
+            alpha *= 0.5
+            if alpha < 1e-10:
+                raise RuntimeError(f"Newton iteration {iteration}: line search failed "
+                                   f"(||R_free|| = {last_residual:.3e})")
+
+    def solve(self, fixed_dofs: np.ndarray, fixed_values: np.ndarray, forces: np.ndarray, *,
+              rtol: float = 1e-10, max_iterations: int = 50, u0: np.ndarray | None = None,
+              ) -> tuple[np.ndarray, int, list[float]]:
+        """Newton's method with backtracking line search on Pi(u) - f.u.
+
+        Dirichlet dofs are eliminated. The Dirichlet increment (g - u_c) is applied inside
+        the Newton step (linearized lifting, K_fc du_c moved to the right-hand side) so
+        non-zero prescribed values do not have to be imposed abruptly. Converged when the
+        Dirichlet values are attained and
+        ||R_free|| <= rtol * max(||R_free(u0)||, ||f||, ||K_fc (g - u0_c)||).
+
+        Parameters
+        ----------
+        fixed_dofs : np.ndarray
+            Dof indices (``3 * node + component``) held at ``fixed_values``; no duplicates.
+        fixed_values : np.ndarray
+            Their prescribed displacements (m), broadcast to ``fixed_dofs``' shape.
+        forces : np.ndarray
+            External nodal forces (N), shape (3N,).
+        rtol : float
+            Relative tolerance on the free residual norm.
+        max_iterations : int
+            Newton iteration cap.
+        u0 : np.ndarray, optional
+            Start displacement (m), shape (3N,); zero when omitted.
+
+        Returns
+        -------
+        u : np.ndarray
+            The equilibrium displacement (m), shape (3N,).
+        iterations : int
+            Newton steps taken.
+        residual_history : list of float
+            ``residual_history[k]`` is ||R_free|| (N) after k Newton steps.
+
+        Raises
+        ------
+        ValueError
+            Badly shaped or non-finite input, or duplicate fixed dofs.
+        RuntimeError
+            The start inverts an element, a linear solve or the line search fails, the
+            residual is non-finite, or the iteration cap is reached.
+        """
+        forces, fixed_dofs, fixed_values, free, u = self._solve_inputs(fixed_dofs, fixed_values, forces, u0)
         try:
             R = self.internal_force(u) - forces
         except ValueError as exc:
@@ -458,55 +545,8 @@ class NeoHookeanReference:
             if not dirichlet_pending and history[-1] <= rtol * (ref if ref > 0.0 else 1.0):
                 # (ref == 0: unloaded homogeneous problem, absolute tolerance rtol)
                 return u, iteration - 1, history
-
-            K = self.tangent(u)
-            rhs = -R[free]
-            if dirichlet_pending:
-                lift = K[free][:, fixed_dofs] @ du_c
-                if iteration == 1:
-                    ref = max(ref, float(np.linalg.norm(lift)))
-                rhs = rhs - lift
-            K_ff = K[free][:, free].tocsc()
-            try:
-                # K is symmetric: SuperLU in symmetric mode with a minimum-degree
-                # ordering of K + K^T (pivoting still allowed for indefinite K).
-                lu = spla.splu(K_ff, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1,
-                               options=dict(SymmetricMode=True))
-                du_f = lu.solve(rhs)
-            except RuntimeError as exc:  # exactly singular factor
-                raise RuntimeError(f"Newton iteration {iteration}: linear solve failed ({exc})") from exc
-            if not np.all(np.isfinite(du_f)):
-                raise RuntimeError(f"Newton iteration {iteration}: linear solve returned non-finite values "
-                                   "(singular tangent; is the body sufficiently constrained?)")
-            du = np.zeros(n)
-            du[free] = du_f
-            if dirichlet_pending:
-                du[fixed_dofs] = du_c
-
-            # backtracking line search on the energy Pi(u) - f.u
-            e0 = self._energy_or_inf(u, forces)
-            slope = float(np.dot(R[free], du_f))  # directional derivative (free part)
-            scale = abs(e0) + abs(float(np.dot(forces, u))) + abs(slope)
-            alpha = 1.0
-            while True:
-                u_trial = u + alpha * du
-                e1 = self._energy_or_inf(u_trial, forces)
-                if np.isfinite(e1):
-                    if dirichlet_pending or slope >= 0.0:
-                        # boundary motion / non-descent direction: only require admissibility
-                        # plus no blow-up of the residual
-                        R_trial = self.internal_force(u_trial) - forces
-                        if np.linalg.norm(R_trial[free]) <= max(10.0 * history[-1], ref) or alpha < 1e-3:
-                            break
-                    elif e1 <= e0 + 1e-4 * alpha * slope + 1e-12 * scale:
-                        # Armijo (with round-off slack: near convergence the energy
-                        # decrease falls below double-precision resolution of Pi)
-                        break
-                alpha *= 0.5
-                if alpha < 1e-10:
-                    raise RuntimeError(f"Newton iteration {iteration}: line search failed "
-                                       f"(||R_free|| = {history[-1]:.3e})")
-            u = u_trial
+            du, du_f, ref = self._newton_step(u, R, free, fixed_dofs, du_c, dirichlet_pending, iteration, ref)
+            u = self._line_search(u, du, du_f, R, forces, free, history[-1], ref, dirichlet_pending, iteration)
             R = self.internal_force(u) - forces
             rnorm = float(np.linalg.norm(R[free]))
             if not np.isfinite(rnorm):

@@ -4,7 +4,8 @@ NumPy chooses its kernels for exp, log, tanh, cosh, arctanh, cbrt and power when
 imported, by what the CPU offers: vectorized AVX-512 ones where the CPU has AVX-512, the
 C library's functions elsewhere. The two round differently in the last bit (a quarter to
 a third of random arguments), and a fit takes thousands of steps through such values, so
-that bit grew into a 0.2 % difference in the fitted errors between two x86-64 machines.
+that bit grew into a 0.2 % difference in the fitted errors between two x86-64 CPUs
+(docs/results.md).
 These functions call the C library's function (through Python's ``math``) on each element
 instead, as NumPy does on a CPU without AVX-512: the same values on every machine with the
 same C library, at about 60 ns per element.

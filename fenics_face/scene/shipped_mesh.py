@@ -1,7 +1,7 @@
 """Flesh meshes stored in files: the same mesh on every machine for a shipped scene.
 
-gmsh's result depends on the machine (the same scene gave 3,559 nodes on one and 3,610
-on another), so a scene can list stored meshes (``[flesh] meshes = ["a.npz", ...]``) and
+gmsh's result depends on the machine (the same scene gave node counts 1.4 % apart on two;
+docs/results.md), so a scene can list stored meshes (``[flesh] meshes = ["a.npz", ...]``) and
 uses the one made with its settings instead of meshing. A stored mesh is an ``.npz``:
 
 * ``points`` (N, 3) float64, metres; ``tets`` (T, 4) int32, positively oriented;

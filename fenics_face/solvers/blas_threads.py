@@ -2,20 +2,21 @@
 
 The fit's linear algebra is sparse factorizations and their back-substitutions, whose
 dense blocks are small: a second BLAS thread costs more in synchronization than it gains
-(the shipped demo ran 1.4x longer with two threads than with one; docs/results.md,
-2026-12-19). So the optimizer and playback run with one BLAS thread, unless the user chose
-a number (``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` in the environment), which is
+(the shipped demo runs longer with two threads than with one; the timings are in
+docs/results.md). So the optimizer and playback run with one BLAS thread, unless the user
+chose a number (``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` in the environment), which is
 kept. The count is set through OpenBLAS's own ``openblas_set_num_threads`` in the process's
 one OpenBLAS (numpy's, PETSc's and the solvers' BLAS, as Debian links them); with another
 BLAS nothing is changed.
 
 CHOLMOD's supernodal factorization asks OpenMP for a team of 4 threads in its assembly
 loops (a constant of its build), whatever the cores or ``OMP_NUM_THREADS`` say. On 2 cores
-those threads mostly wait for each other: a refactorization of the forward benchmark's
-tangent took 128 ms so, 41 ms with OpenMP's dynamic adjustment, which gives a team no more
-threads than there are idle cores (``openmp_dynamic_teams``, set when a CHOLMOD
-factorization is made, unless ``OMP_DYNAMIC`` or ``OMP_THREAD_LIMIT`` is set). Those loops
-write disjoint entries, so the factor does not depend on the team's size.
+those threads mostly wait for each other (a refactorization of the forward benchmark's
+tangent takes about three times as long as it does with fewer threads; the timings are in
+docs/results.md). OpenMP's dynamic adjustment gives a team no more threads than there are
+idle cores; ``openmp_dynamic_teams`` turns it on when a CHOLMOD factorization is made,
+unless ``OMP_DYNAMIC`` or ``OMP_THREAD_LIMIT`` is set. Those loops write disjoint entries,
+so the factor does not depend on the team's size.
 """
 from __future__ import annotations
 

@@ -41,14 +41,17 @@ def solve_mesh():
     return gmsh_box_mesh(LX, LY, LZ, 0.008)
 
 
+def random_lame(num_tets: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tet (mu, lam) in Pa, each between half and twice MU / LAM (seeded)."""
+    rng = np.random.default_rng(seed)
+    return MU * rng.uniform(0.5, 2.0, num_tets), LAM * rng.uniform(0.5, 2.0, num_tets)
+
+
 @pytest.fixture(scope="module")
 def hetero_model(coarse_mesh):
     """Model with heterogeneous per-tet Lamé parameters (seeded)."""
     points, tets = coarse_mesh
-    rng = np.random.default_rng(1234)
-    mu = MU * rng.uniform(0.5, 2.0, len(tets))
-    lam = LAM * rng.uniform(0.5, 2.0, len(tets))
-    return NeoHookeanReference(points, tets, mu, lam)
+    return NeoHookeanReference(points, tets, *random_lame(len(tets), 1234))
 
 
 def deformed_state(points: np.ndarray, amplitude: float = 1.0) -> np.ndarray:
@@ -168,9 +171,8 @@ def test_homogeneous_deformation_closed_form(solve_mesh, F):
 
 def test_tet_orientation_and_node_numbering_invariance(coarse_mesh):
     points, tets = coarse_mesh
-    rng = np.random.default_rng(7)
-    mu = MU * rng.uniform(0.5, 2, len(tets))
-    lam = LAM * rng.uniform(0.5, 2, len(tets))
+    mu, lam = random_lame(len(tets), 7)
+    rng = np.random.default_rng(8)
     u = deformed_state(points)
     base = NeoHookeanReference(points, tets, mu, lam)
 

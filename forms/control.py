@@ -28,33 +28,108 @@ before evaluating r).
 from __future__ import annotations
 
 import ufl
+from ufl.core.expr import Expr
 
 
 def wendland_c2(s):
-    """w(s) = (1 - s)^4 (4 s + 1) on [0, 1), 0 beyond (s >= 0). Works on floats, NumPy arrays
-    and UFL expressions alike for s in [0, 1); callers clamp s (``numpy.minimum(s, 1)``,
-    ``ufl.min_value``) so that w(1) = 0 covers everything beyond."""
+    """The Wendland C^2 kernel w(s) = (1 - s)^4 (4 s + 1) on [0, 1).
+
+    Works on floats, NumPy arrays and UFL expressions alike for s in [0, 1); callers clamp s
+    (``numpy.minimum(s, 1)``, ``ufl.min_value``) so that w(1) = 0 covers everything beyond.
+
+    Parameters
+    ----------
+    s : float, numpy.ndarray or ufl.core.expr.Expr
+        The distance to the site's centre over the kernel radius, s >= 0.
+
+    Returns
+    -------
+    float, numpy.ndarray or ufl.core.expr.Expr
+        w(s), of the type of ``s``; w(0) = 1.
+    """
     return (1.0 - s) ** 4 * (4.0 * s + 1.0)
 
 
-def load_potential(u, b, dx):
-    """V_b = - int b . u dx (J): the potential of a body-force density b (N/m^3)."""
+def load_potential(u: Expr, b: Expr, dx: ufl.Measure) -> ufl.Form:
+    """V_b = - int b . u dx (J): the potential of a body-force density b.
+
+    Parameters
+    ----------
+    u : ufl.core.expr.Expr
+        The displacement (m).
+    b : ufl.core.expr.Expr
+        The body-force density (N/m^3).
+    dx : ufl.Measure
+        The cell measure.
+
+    Returns
+    -------
+    ufl.Form
+        V_b.
+    """
     return -ufl.inner(b, u) * dx
 
 
-def load_form(u, b, dx, test):
-    """The nodal load of b: - dV_b/du[test] = int b . test dx (N)."""
+def load_form(u: ufl.Coefficient, b: Expr, dx: ufl.Measure, test: ufl.Argument) -> ufl.Form:
+    """The nodal load of b: - dV_b/du[test] = int b . test dx (N).
+
+    Parameters
+    ----------
+    u : ufl.Coefficient
+        The displacement (m) that V_b is differentiated in.
+    b : ufl.core.expr.Expr
+        The body-force density (N/m^3).
+    dx : ufl.Measure
+        The cell measure.
+    test : ufl.Argument
+        The test function.
+
+    Returns
+    -------
+    ufl.Form
+        The linear form of the load.
+    """
     return -ufl.derivative(load_potential(u, b, dx), u, test)
 
 
-def crush_barrier(u, j_active: float, j_floor: float):
-    """r(J) of the module docstring (dimensionless), J = det(I + grad u)."""
+def crush_barrier(u: Expr, j_active: float, j_floor: float) -> Expr:
+    """The crush residual r(J) of the module docstring (dimensionless), J = det(I + grad u).
+
+    Parameters
+    ----------
+    u : ufl.core.expr.Expr
+        The displacement (m).
+    j_active : float
+        J_a: r is 0 for J >= J_a.
+    j_floor : float
+        J_f < J_a: r grows without bound as J falls to it.
+
+    Returns
+    -------
+    ufl.core.expr.Expr
+        r(J).
+    """
     J = ufl.det(ufl.Identity(len(u)) + ufl.grad(u))
     return ufl.conditional(ufl.lt(J, j_active), (j_active - J) ** 2 / ((j_active - j_floor) * (J - j_floor)), 0.0)
 
 
-def tear_barrier(u, i_active: float, i_limit: float):
-    """r(I1_bar) of the module docstring (dimensionless), for states with J > 0."""
+def tear_barrier(u: Expr, i_active: float, i_limit: float) -> Expr:
+    """The tear residual r(I1_bar) of the module docstring (dimensionless), for states with J > 0.
+
+    Parameters
+    ----------
+    u : ufl.core.expr.Expr
+        The displacement (m).
+    i_active : float
+        I_a: r is 0 for I1_bar <= I_a.
+    i_limit : float
+        I_l > I_a: r grows without bound as I1_bar rises to it.
+
+    Returns
+    -------
+    ufl.core.expr.Expr
+        r(I1_bar).
+    """
     F = ufl.Identity(len(u)) + ufl.grad(u)
     stretch = ufl.inner(F, F) * ufl.det(F) ** (-2.0 / 3.0)
     return ufl.conditional(ufl.gt(stretch, i_active),

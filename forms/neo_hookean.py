@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 
 import ufl
+from ufl.core.expr import Expr
 
 #: Below this volume ratio J = det F the log terms use their quadratic extension.
 J_MIN = 0.2
@@ -45,7 +46,25 @@ _SERIES_TERMS = 6
 
 
 def lame_from_youngs(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
-    """Lamé parameters (mu, lambda) in Pa from Young's modulus (Pa) and Poisson's ratio."""
+    """Lamé parameters from Young's modulus and Poisson's ratio.
+
+    Parameters
+    ----------
+    youngs_modulus : float
+        Young's modulus E (Pa), positive and finite.
+    poisson_ratio : float
+        Poisson's ratio nu, in (-1, 0.5).
+
+    Returns
+    -------
+    mu, lam : float
+        The shear modulus mu = E / (2 (1 + nu)) and lambda = E nu / ((1 + nu)(1 - 2 nu)) (Pa).
+
+    Raises
+    ------
+    ValueError
+        E not positive and finite, or nu outside (-1, 0.5).
+    """
     E, nu = float(youngs_modulus), float(poisson_ratio)
     if not (E > 0.0) or not math.isfinite(E):
         raise ValueError(f"Young's modulus must be positive and finite, got {E} Pa")
@@ -61,8 +80,19 @@ def _second_invariant(H):
     return 0.5 * (ufl.tr(H) ** 2 - ufl.tr(H * H))
 
 
-def volume_change(H):
-    """d = det(I + H) - 1, computed from the invariants of H (no cancellation)."""
+def volume_change(H: Expr) -> Expr:
+    """d = det(I + H) - 1, computed from the invariants of H (no cancellation).
+
+    Parameters
+    ----------
+    H : ufl.core.expr.Expr
+        The displacement gradient grad u (3 x 3).
+
+    Returns
+    -------
+    ufl.core.expr.Expr
+        tr H + i2(H) + det H.
+    """
     return ufl.tr(H) + _second_invariant(H) + ufl.det(H)
 
 
@@ -92,8 +122,19 @@ def _g(d):
     return ufl.conditional(ufl.lt(abs(d), SERIES_RADIUS), series, d - log_j)
 
 
-def log_jacobian(H):
-    """log J with J = det(I + H): series near J = 1, quadratic extension below J_MIN."""
+def log_jacobian(H: Expr) -> Expr:
+    """log J with J = det(I + H): a series near J = 1, the quadratic extension below J_MIN.
+
+    Parameters
+    ----------
+    H : ufl.core.expr.Expr
+        The displacement gradient grad u (3 x 3).
+
+    Returns
+    -------
+    ufl.core.expr.Expr
+        l(J) of the module docstring, d - g(d) with d = J - 1.
+    """
     d = volume_change(H)
     return d - _g(d)
 
@@ -103,18 +144,30 @@ def _log_jacobian_direct(J):
     return ufl.conditional(ufl.lt(J, J_MIN), _log_extension(J), ufl.ln(ufl.max_value(J, J_MIN)))
 
 
-def energy_density(u, mu, lam, *, small_strain_guard: bool = True):
-    """Neo-Hookean strain-energy density Psi (J/m^3) of displacement u, Lamé fields mu, lam (Pa).
+def energy_density(u: Expr, mu: Expr | float, lam: Expr | float, *, small_strain_guard: bool = True) -> Expr:
+    """Neo-Hookean strain-energy density Psi (J/m^3).
 
     Equal to mu/2 (I1 - 3) - mu log J + lam/2 (log J)^2 wherever J >= J_MIN, with the
     inversion extension below.
 
-    ``small_strain_guard=True`` (the default) evaluates it in the cancellation-free form of
-    the module docstring: use it for the energy and the residual, whose values are
-    O(strain^2) and O(strain) sums of O(1) terms in the direct form. ``False`` gives the
-    same function written directly; its second derivative (the tangent) is O(1) at rest
-    and has no such cancellation, and it compiles to a kernel about 3x cheaper, so the
-    tangent is derived from it (see ``fenics_face.fem.model``).
+    Parameters
+    ----------
+    u : ufl.core.expr.Expr
+        The displacement (m), a vector field.
+    mu, lam : ufl.core.expr.Expr or float
+        The Lamé fields (Pa), e.g. per-tet DG0 functions.
+    small_strain_guard : bool
+        True (the default) evaluates Psi in the cancellation-free form of the module
+        docstring: use it for the energy and the residual, whose values are O(strain^2) and
+        O(strain) sums of O(1) terms in the direct form. False gives the same function
+        written directly; its second derivative (the tangent) is O(1) at rest and has no such
+        cancellation, and it compiles to a kernel about 3x cheaper, so the tangent is derived
+        from it (see ``fenics_face.fem.model``).
+
+    Returns
+    -------
+    ufl.core.expr.Expr
+        Psi (J/m^3).
     """
     H = ufl.grad(u)
     if not small_strain_guard:
@@ -128,8 +181,26 @@ def energy_density(u, mu, lam, *, small_strain_guard: bool = True):
     return 0.5 * mu * deviatoric + 0.5 * lam * log_j**2
 
 
-def internal_energy(u, mu, lam, dx=None, *, small_strain_guard: bool = True):
-    """Total elastic energy (J): the integral of energy_density over the flesh volume."""
+def internal_energy(u: Expr, mu: Expr | float, lam: Expr | float, dx: ufl.Measure | None = None, *,
+                    small_strain_guard: bool = True) -> ufl.Form:
+    """Total elastic energy (J): the integral of ``energy_density`` over the flesh volume.
+
+    Parameters
+    ----------
+    u : ufl.core.expr.Expr
+        The displacement (m).
+    mu, lam : ufl.core.expr.Expr or float
+        The Lamé fields (Pa).
+    dx : ufl.Measure, optional
+        The cell measure; ``ufl.dx`` when omitted.
+    small_strain_guard : bool
+        As in ``energy_density``.
+
+    Returns
+    -------
+    ufl.Form
+        The energy functional.
+    """
     if dx is None:
         dx = ufl.dx
     return energy_density(u, mu, lam, small_strain_guard=small_strain_guard) * dx

@@ -6,6 +6,7 @@ message and exits non-zero; it never shows a traceback for these.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 
@@ -16,8 +17,15 @@ class FenicsFaceError(Exception):
 class InputError(FenicsFaceError):
     """Bad input: a file, a setting or an array that cannot be used.
 
-    ``source`` names where the input came from (a path, or a setting such as
-    ``scene.toml: [flesh] thickness_m``); ``problem`` says what is wrong with it.
+    The message is one line, ``"{source}: {problem}"``.
+
+    Parameters
+    ----------
+    source : str or pathlib.Path
+        Where the input came from: a path, or a setting such as
+        ``scene.toml: [flesh] thickness_m``.
+    problem : str
+        What is wrong with it.
     """
 
     def __init__(self, source: str | Path, problem: str):
@@ -27,9 +35,17 @@ class InputError(FenicsFaceError):
 
 
 class SolverError(FenicsFaceError):
-    """A solve did not reach its tolerance. ``history`` holds the residual norms seen."""
+    """A solve did not reach its tolerance.
 
-    def __init__(self, message: str, history=None):
+    Parameters
+    ----------
+    message : str
+        What happened, for the user (the iteration, the residual reached, the tolerance).
+    history : sequence of float, optional
+        The residual norms seen (N), first to last; kept as the list ``history``.
+    """
+
+    def __init__(self, message: str, history: Iterable[float] | None = None):
         self.history = list(history or [])
         super().__init__(message)
 

@@ -37,12 +37,17 @@ dof array is this rank's part of the whole product: ``sum_over_ranks`` adds the 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import dolfinx.fem
+import dolfinx.mesh
 import numpy as np
 import scipy.sparse
 import ufl
 from mpi4py import MPI
+from numpy.typing import ArrayLike
+from petsc4py import PETSc
 
 from ..errors import InputError
 from ..forms import internal_energy, lame_from_youngs
@@ -57,26 +62,91 @@ QUADRATURE_DEGREE = {1: 1, 2: 4}
 
 @dataclass(frozen=True)
 class Material:
-    """Per-tet Lamé parameters (Pa), in input tet order."""
+    """Per-tet Lamé parameters, in input tet order.
+
+    Parameters
+    ----------
+    mu : numpy.ndarray
+        The shear modulus per tet (Pa), shape (T,).
+    lam : numpy.ndarray
+        Lamé's lambda per tet (Pa), shape (T,).
+    """
 
     mu: np.ndarray
     lam: np.ndarray
 
     @classmethod
     def uniform(cls, num_tets: int, youngs_modulus: float, poisson_ratio: float) -> "Material":
+        """The same material in every tet.
+
+        Parameters
+        ----------
+        num_tets : int
+            The number of tets T.
+        youngs_modulus : float
+            Young's modulus (Pa).
+        poisson_ratio : float
+            Poisson's ratio, in (-1, 0.5).
+
+        Returns
+        -------
+        Material
+            mu and lambda (Pa) repeated T times.
+
+        Raises
+        ------
+        ValueError
+            The modulus or the ratio is out of range (``fenics_face.forms.lame_from_youngs``).
+        """
         mu, lam = lame_from_youngs(youngs_modulus, poisson_ratio)
         return cls(np.full(num_tets, mu), np.full(num_tets, lam))
 
 
-def check_degree(degree, source: str = "degree") -> int:
-    """``degree`` as an int, or an InputError naming ``source``."""
+def check_degree(degree: int, source: str = "degree") -> int:
+    """A displacement degree, checked.
+
+    Parameters
+    ----------
+    degree : int
+        1 (P1) or 2 (P2).
+    source : str
+        What the error names (a scene key, say).
+
+    Returns
+    -------
+    int
+        ``degree`` as an int.
+
+    Raises
+    ------
+    InputError
+        ``degree`` is not 1 or 2 (a bool is not a degree).
+    """
     if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or int(degree) not in DEGREES:
         raise InputError(source, f"must be 1 (P1, linear displacement) or 2 (P2, quadratic), got {degree!r}")
     return int(degree)
 
 
-def check_material(mu, lam, num_tets: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-tet Lamé arrays as float64, or an InputError saying what is wrong with them."""
+def check_material(mu: ArrayLike, lam: ArrayLike, num_tets: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tet Lamé arrays, checked.
+
+    Parameters
+    ----------
+    mu, lam : array_like
+        The Lamé parameters per tet (Pa).
+    num_tets : int
+        The number of tets they must have.
+
+    Returns
+    -------
+    mu, lam : numpy.ndarray
+        The arrays as float64.
+
+    Raises
+    ------
+    InputError
+        Wrong length, non-finite values, mu <= 0 or a non-positive bulk modulus (lambda <= -2/3 mu).
+    """
     mu = np.asarray(mu, dtype=np.float64)
     lam = np.asarray(lam, dtype=np.float64)
     if mu.shape != (num_tets,) or lam.shape != (num_tets,):
@@ -106,7 +176,19 @@ def _checked_mesh(points, tets) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class FleshForms:
-    """The UFL forms of the flesh, all derived from the one energy (module docstring)."""
+    """The UFL forms of the flesh, all derived from the one energy (module docstring).
+
+    Parameters
+    ----------
+    energy : ufl.Form
+        Pi(u; mu, lam) (J).
+    residual : ufl.Form
+        dPi/du[v] (N).
+    tangent : ufl.Form
+        d^2 Pi/du^2[v, du] (N/m), from the unguarded energy.
+    dR_dmu, dR_dlam : ufl.Form
+        dR/dmu[v, dm] and dR/dlam[v, dm], dm a DG0 trial function.
+    """
 
     energy: object      # Pi(u; mu, lam)
     residual: object    # dPi/du[v]
@@ -115,9 +197,31 @@ class FleshForms:
     dR_dlam: object     # dR/dlam[v, dm]
 
 
-def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshForms:
-    """The forms of FleshModel for displacement u in V and Lamé fields mu, lam in the DG0
-    space W, integrated with the given quadrature degree (QUADRATURE_DEGREE)."""
+def flesh_forms(mesh: dolfinx.mesh.Mesh, V: dolfinx.fem.FunctionSpace, W: dolfinx.fem.FunctionSpace,
+                u: dolfinx.fem.Function, mu: dolfinx.fem.Function, lam: dolfinx.fem.Function, *,
+                quadrature_degree: int = 1) -> FleshForms:
+    """The forms of FleshModel.
+
+    Parameters
+    ----------
+    mesh : dolfinx.mesh.Mesh
+        The flesh mesh.
+    V : dolfinx.fem.FunctionSpace
+        The displacement space.
+    W : dolfinx.fem.FunctionSpace
+        The DG0 space of the Lamé fields.
+    u : dolfinx.fem.Function
+        The displacement (m), in V.
+    mu, lam : dolfinx.fem.Function
+        The Lamé fields (Pa), in W.
+    quadrature_degree : int
+        The quadrature degree of every form (QUADRATURE_DEGREE).
+
+    Returns
+    -------
+    FleshForms
+        Energy, residual, tangent and material sensitivities.
+    """
     dx = ufl.dx(domain=mesh, metadata={"quadrature_degree": int(quadrature_degree)})
     v = ufl.TestFunction(V)
     du = ufl.TrialFunction(V)
@@ -131,18 +235,35 @@ def flesh_forms(mesh, V, W, u, mu, lam, *, quadrature_degree: int = 1) -> FleshF
 
 
 class FleshModel:
-    """Neo-Hookean tetrahedral flesh: a degree-``degree`` Lagrange displacement ``u`` in V,
-    per-tet mu, lambda in the DG0 space W, on a mesh distributed over ``comm``.
+    """Neo-Hookean tetrahedral flesh on a mesh distributed over ``comm``.
 
-    ``points`` (N, 3) m and ``tets`` (T, 4), the same on every rank; ``material`` per
-    input tet (Pa); ``comm`` None means COMM_WORLD. Numbering (module docstring): dof
-    arrays are this rank's owned dofs, ``num_dofs`` long; ``node_to_block`` is the local
-    block (owned or ghost) of each input node, -1 where the node is not on this rank;
-    ``block_to_node`` the input node of each local block, -1 for the edge blocks of P2.
+    A degree-``degree`` Lagrange displacement ``u`` in V and per-tet mu, lambda in the DG0
+    space W. Numbering (module docstring): dof arrays are this rank's owned dofs,
+    ``num_dofs`` long; ``node_to_block`` is the local block (owned or ghost) of each input
+    node, -1 where the node is not on this rank; ``block_to_node`` the input node of each
+    local block, -1 for the edge blocks of P2.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3), the same on every rank.
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4), every node used.
+    material : Material
+        Lamé parameters per input tet (Pa).
+    degree : int
+        1 (P1, the default) or 2 (P2).
+    comm : mpi4py.MPI.Comm, optional
+        The communicator; COMM_WORLD when omitted.
+
+    Raises
+    ------
+    InputError
+        A bad mesh, degree or material.
     """
 
     def __init__(self, points: np.ndarray, tets: np.ndarray, material: Material, *, degree: int = 1,
-                 comm=None):
+                 comm: MPI.Comm | None = None):
         self.degree = check_degree(degree)
         self.points, self.tets = _checked_mesh(points, tets)
         self.num_nodes, self.num_tets = len(self.points), len(self.tets)
@@ -193,29 +314,51 @@ class FleshModel:
 
     @functools.cached_property
     def dg0_of_tet(self) -> np.ndarray:
-        """The local DG0 dof of each input tet (-1 for a tet whose cell is not on this rank)."""
+        """The local DG0 dof of each input tet, shape (T,); -1 for a tet whose cell is not on this rank."""
         out = np.full(self.num_tets, -1, dtype=np.int64)
         out[self.cell_tets] = self._cell_dg0
         return out
 
     @functools.cached_property
     def block_graph(self) -> scipy.sparse.csr_matrix:
-        """The block coupling pattern of V (symmetric_matrix.block_coupling_graph)."""
+        """The block coupling pattern of V (``symmetric_matrix.block_coupling_graph``), CSR."""
         from .symmetric_matrix import block_coupling_graph
 
         return block_coupling_graph(self.V)
 
     def node_dofs(self, nodes: np.ndarray) -> np.ndarray:
-        """The dofs (3 each, node-major) of those of the given input nodes this rank owns
-        (on one rank: of all of them)."""
+        """The dofs of the given input nodes that this rank owns.
+
+        Parameters
+        ----------
+        nodes : numpy.ndarray
+            Input node indices.
+
+        Returns
+        -------
+        numpy.ndarray
+            Their dofs, 3 each, node-major (on one rank: of all of them).
+        """
         blocks = self.node_to_block[np.asarray(nodes, dtype=np.int64)]
         blocks = blocks[(blocks >= 0) & (blocks < self.num_owned_blocks)]
         return (3 * blocks[:, None] + np.arange(3)).reshape(-1)
 
     def to_dofs(self, nodal: np.ndarray, *, interpolate: bool = False) -> np.ndarray:
-        """(N, 3) vertex vectors in input node order -> dof array. The other nodes of a P2
-        field (the edges) get zero (forces act on vertices only) or, with ``interpolate``,
-        the P1 interpolant of the vertex values (the mean of the edge's ends)."""
+        """Vertex vectors in input node order as a dof array.
+
+        Parameters
+        ----------
+        nodal : numpy.ndarray
+            Shape (N, 3): a force (N) or a displacement (m) per vertex.
+        interpolate : bool
+            For P2: False gives the edge nodes zero (forces act on vertices only), True the P1
+            interpolant of the vertex values (the mean of the edge's ends).
+
+        Returns
+        -------
+        numpy.ndarray
+            This rank's dof array, ``num_dofs`` long.
+        """
         nodal = np.asarray(nodal, dtype=np.float64).reshape(self.num_nodes, 3)
         if interpolate and self.degree > 1:
             vertex, nodes, blocks, field = self._p1_interpolation
@@ -237,17 +380,40 @@ class FleshModel:
         return vertex, nodes, blocks[nodes], compat.function(self.V, "interpolant")
 
     def to_nodal(self, dofs: np.ndarray) -> np.ndarray:
-        """dof array -> (N, 3) vertex values in input node order, on every rank (collective)."""
+        """A dof array as (N, 3) vertex values in input node order, on every rank (collective).
+
+        Parameters
+        ----------
+        dofs : numpy.ndarray
+            This rank's dof array.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (N, 3).
+        """
         out = np.zeros((self.num_nodes, 3))
         out[self._owned_nodes] = np.asarray(dofs).reshape(-1, 3)[self._owned_node_blocks]
         if self.comm.size > 1:
             self.comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
         return out
 
-    def sum_over_ranks(self, partial):
-        """The sum of every rank's ``partial`` (an array or a number), the same to the last bit
-        on every rank (collective; one rank: ``partial`` itself). A product of a matrix with
-        this rank's dof columns and a dof array is this rank's part of the whole product."""
+    def sum_over_ranks(self, partial: float | np.ndarray) -> float | np.ndarray:
+        """The sum of every rank's ``partial``, the same to the last bit on every rank (collective).
+
+        A product of a matrix with this rank's dof columns and a dof array is this rank's part of
+        the whole product.
+
+        Parameters
+        ----------
+        partial : float or numpy.ndarray
+            This rank's part.
+
+        Returns
+        -------
+        float or numpy.ndarray
+            The sum (one rank: ``partial`` itself).
+        """
         if self.comm.size == 1:
             return partial
         if np.ndim(partial) == 0:
@@ -258,9 +424,21 @@ class FleshModel:
         return out
 
     def node_dof_positions(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(dofs, positions): the dofs this rank owns of the given input nodes (as
-        ``node_dofs``) and where each sits in the node-major vector of all of them (3 j + c
-        for component c of ``nodes[j]``; one rank: 0, 1, ..., 3 len(nodes) - 1)."""
+        """The dofs this rank owns of the given input nodes, and where each sits among all of theirs.
+
+        Parameters
+        ----------
+        nodes : numpy.ndarray
+            Input node indices.
+
+        Returns
+        -------
+        dofs : numpy.ndarray
+            As ``node_dofs``.
+        positions : numpy.ndarray
+            The index of each in the node-major vector of all of them: 3 j + c for component c
+            of ``nodes[j]`` (one rank: 0, 1, ..., 3 len(nodes) - 1).
+        """
         nodes = np.asarray(nodes, dtype=np.int64)
         blocks = self.node_to_block[nodes]
         here = np.flatnonzero((blocks >= 0) & (blocks < self.num_owned_blocks))
@@ -268,8 +446,20 @@ class FleshModel:
         return dofs, (3 * here[:, None] + np.arange(3)).reshape(-1)
 
     def node_values(self, dofs: np.ndarray, nodes: np.ndarray) -> np.ndarray:
-        """The entries of a dof array at the dofs of ``nodes``, node-major (3 len(nodes)), on
-        every rank (collective)."""
+        """The entries of a dof array at the dofs of ``nodes``, on every rank (collective).
+
+        Parameters
+        ----------
+        dofs : numpy.ndarray
+            This rank's dof array.
+        nodes : numpy.ndarray
+            Input node indices.
+
+        Returns
+        -------
+        numpy.ndarray
+            Node-major values, 3 len(nodes).
+        """
         if self.comm.size == 1:
             return np.asarray(dofs)[self.node_dofs(nodes)]
         owned, positions = self.node_dof_positions(nodes)
@@ -277,9 +467,21 @@ class FleshModel:
         out[positions] = np.asarray(dofs)[owned]
         return self.sum_over_ranks(out)
 
-    def node_rows(self, A, nodes: np.ndarray) -> scipy.sparse.csr_matrix:
-        """The rows at the dofs of ``nodes`` (node-major) of a sparse matrix with this rank's
-        dof rows, e.g. the tangent's (``tangent_scipy``), on every rank (collective)."""
+    def node_rows(self, A: scipy.sparse.spmatrix, nodes: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The rows at the dofs of ``nodes`` of a sparse matrix with this rank's dof rows, on every rank (collective).
+
+        Parameters
+        ----------
+        A : scipy.sparse.spmatrix
+            This rank's dof rows, e.g. the tangent's (``tangent_scipy``).
+        nodes : numpy.ndarray
+            Input node indices.
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            Shape (3 len(nodes), A.shape[1]), node-major rows.
+        """
         dofs, positions = self.node_dof_positions(nodes)
         rows = A[dofs].tocsr()
         if self.comm.size == 1:
@@ -290,19 +492,32 @@ class FleshModel:
         return scipy.sparse.csr_matrix((v, (r, c)), shape=(3 * len(nodes), A.shape[1]))
 
     def global_dofs(self, dofs: np.ndarray) -> np.ndarray:
-        """The dof arrays of all ranks one after the other: the whole field in DOLFINx's global
-        numbering, for products with a matrix of this rank's rows and a column per global
-        dof (``tangent_scipy``, the mass matrix; likewise per owned block; collective; one
-        rank: ``dofs`` itself)."""
+        """The dof arrays of all ranks one after the other (collective).
+
+        The whole field in DOLFINx's global numbering, for products with a matrix of this rank's
+        rows and a column per global dof (``tangent_scipy``, the mass matrix).
+
+        Parameters
+        ----------
+        dofs : numpy.ndarray
+            This rank's dof array (or a per-owned-block array).
+
+        Returns
+        -------
+        numpy.ndarray
+            The concatenation over the ranks (one rank: ``dofs`` itself).
+        """
         if self.comm.size == 1:
             return dofs
         return np.concatenate(self.comm.allgather(np.asarray(dofs)))
 
     @functools.cached_property
     def block_keys(self) -> np.ndarray:
-        """A key of each owned block that does not depend on how the mesh is split: n (N + 1)
-        + n for the block of input node n, a (N + 1) + b for the P2 block of the edge between
-        input nodes a < b."""
+        """A key of each owned block that does not depend on how the mesh is split.
+
+        n (N + 1) + n for the block of input node n; a (N + 1) + b for the P2 block of the edge
+        between input nodes a < b.
+        """
         N = self.num_nodes
         keys = np.full(compat.num_local_blocks(self.V), -1, dtype=np.int64)
         here = np.flatnonzero(self.node_to_block >= 0)
@@ -322,8 +537,18 @@ class FleshModel:
         return np.sort(np.concatenate(self.comm.allgather(self.block_keys)))
 
     def gather_dofs(self, dofs: np.ndarray) -> np.ndarray:
-        """The dof arrays of all ranks as one whole field, its blocks in the order of their
-        ``block_keys``: the same array on any number of ranks (collective)."""
+        """The dof arrays of all ranks as one whole field, the same on any number of ranks (collective).
+
+        Parameters
+        ----------
+        dofs : numpy.ndarray
+            This rank's dof array.
+
+        Returns
+        -------
+        numpy.ndarray
+            The whole field, its blocks in the order of their ``block_keys``.
+        """
         values = np.asarray(dofs).reshape(-1, 3)
         keys = self.block_keys
         if self.comm.size > 1:
@@ -332,22 +557,55 @@ class FleshModel:
         return values[np.argsort(keys)].reshape(-1)
 
     def dofs_of(self, gathered: np.ndarray) -> np.ndarray:
-        """This rank's dof array of a ``gather_dofs`` array (made on any number of ranks)."""
+        """This rank's dof array of a ``gather_dofs`` array (made on any number of ranks).
+
+        Parameters
+        ----------
+        gathered : numpy.ndarray
+            A whole field in ``block_keys`` order.
+
+        Returns
+        -------
+        numpy.ndarray
+            This rank's dof array.
+        """
         positions = np.searchsorted(self._sorted_block_keys, self.block_keys)
         return np.asarray(gathered).reshape(-1, 3)[positions].reshape(-1)
 
     def tet_values(self, owned: np.ndarray) -> np.ndarray:
-        """Per input tet, on every rank, the values of an array over this rank's owned DG0
-        dofs (a DG0 vector assembled, say; collective)."""
+        """Per input tet, on every rank, the values of an array over this rank's owned DG0 dofs (collective).
+
+        Parameters
+        ----------
+        owned : numpy.ndarray
+            Values on this rank's owned DG0 dofs (a DG0 vector assembled, say).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (T,), in input tet order.
+        """
         if self.comm.size == 1:
             return np.asarray(owned)[self.dg0_of_tet]
         out = np.zeros(self.num_tets)
         out[self._tet_of_dg0[: len(owned)]] = owned
         return self.sum_over_ranks(out)
 
-    def tet_rows(self, A, tets: np.ndarray) -> scipy.sparse.csr_matrix:
-        """The rows at the given input tets of a sparse matrix with this rank's owned DG0 rows
-        (a DG0 x V form assembled) on every rank, a column per global dof (collective)."""
+    def tet_rows(self, A: scipy.sparse.spmatrix, tets: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The rows at the given input tets of a matrix with this rank's owned DG0 rows, on every rank (collective).
+
+        Parameters
+        ----------
+        A : scipy.sparse.spmatrix
+            A DG0 x V form assembled: this rank's owned DG0 rows, a column per global dof.
+        tets : numpy.ndarray
+            Input tet indices.
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            Shape (len(tets), A.shape[1]).
+        """
         tets = np.asarray(tets, dtype=np.int64)
         if self.comm.size == 1:
             return A[self.dg0_of_tet[tets]].tocsr()
@@ -358,21 +616,40 @@ class FleshModel:
         r, c, v = (np.concatenate(a) for a in zip(*parts))
         return scipy.sparse.csr_matrix((v, (r, c)), shape=(len(tets), A.shape[1]))
 
-    def own_columns(self, A):
-        """The columns of a matrix with one column per global dof (``node_rows`` of the
-        tangent, say) that belong to this rank's dof array (one rank: A itself)."""
+    def own_columns(self, A: scipy.sparse.spmatrix) -> scipy.sparse.spmatrix:
+        """The columns of a matrix with one column per global dof that belong to this rank's dof array.
+
+        Parameters
+        ----------
+        A : scipy.sparse.spmatrix
+            E.g. ``node_rows`` of the tangent.
+
+        Returns
+        -------
+        scipy.sparse.spmatrix
+            ``A[:, owned_columns]`` (one rank: A itself).
+        """
         return A if self.comm.size == 1 else A[:, self.owned_columns]
 
     @property
     def owned_columns(self) -> slice:
-        """The global dof indices of this rank's dof array, a slice (they are contiguous):
-        ``A[:, model.owned_columns]`` of a matrix with a column per global dof."""
+        """The global dof indices of this rank's dof array, a slice (they are contiguous)."""
         first, _ = compat.owned_range(self.V)
         return slice(3 * first, 3 * first + self.num_dofs)
 
     def with_ghosts(self, dofs: np.ndarray) -> np.ndarray:
-        """A dof array extended by this rank's ghost values (owned, then ghost entries: the
-        layout of ``u.x.array``; collective); on one rank, ``dofs`` itself."""
+        """A dof array extended by this rank's ghost values (collective).
+
+        Parameters
+        ----------
+        dofs : numpy.ndarray
+            This rank's dof array.
+
+        Returns
+        -------
+        numpy.ndarray
+            Owned, then ghost entries: the layout of ``u.x.array`` (one rank: ``dofs`` itself).
+        """
         if self.comm.size == 1:
             return dofs
         values = compat.function_array(self._ghosted)
@@ -387,54 +664,91 @@ class FleshModel:
 
     # ----- state -----
     def set_material(self, material: Material) -> None:
+        """Set the Lamé fields.
+
+        Parameters
+        ----------
+        material : Material
+            Per input tet (Pa); kept as ``material`` (a copy).
+
+        Raises
+        ------
+        InputError
+            The material fails ``check_material``.
+        """
         mu, lam = check_material(material.mu, material.lam, self.num_tets)
         compat.function_array(self.mu)[self._cell_dg0] = mu[self.cell_tets]
         compat.function_array(self.lam)[self._cell_dg0] = lam[self.cell_tets]
         self.material = Material(mu.copy(), lam.copy())
 
     def set_displacement(self, u_dofs: np.ndarray) -> None:
-        """The displacement (dof array, m); the ghosts follow from their owners."""
+        """Set the displacement; the ghosts follow from their owners.
+
+        Parameters
+        ----------
+        u_dofs : numpy.ndarray
+            This rank's dof array (m).
+        """
         compat.function_array(self.u)[: self.num_dofs] = u_dofs
         compat.scatter_forward(self.u)
 
     def displacement(self) -> np.ndarray:
+        """The current displacement (m): a copy of this rank's dof array."""
         return compat.function_array(self.u)[: self.num_dofs].copy()
 
     # ----- evaluations at the current displacement -----
     def energy(self) -> float:
-        """Internal elastic energy (J) at the current displacement (collective)."""
+        """The internal elastic energy (J) at the current displacement (collective)."""
         return float(compat.assemble_scalar(self.energy_form))
 
-    def assemble_residual(self):
-        """PETSc vector of internal nodal forces dPi/du (N) at the current displacement."""
+    def assemble_residual(self) -> PETSc.Vec:
+        """The internal nodal forces dPi/du (N) at the current displacement, as the model's PETSc vector."""
         return compat.assemble_petsc_vector(self._b, self.residual_form)
 
     def internal_force(self) -> np.ndarray:
-        """The internal nodal forces dPi/du (N) as a dof array."""
+        """The internal nodal forces dPi/du (N) at the current displacement, as a dof array (a copy)."""
         return self.assemble_residual().getArray().copy()
 
-    def assemble_tangent(self, bcs=()):
-        """PETSc tangent matrix (N/m) at the current displacement (bc rows/cols -> identity)."""
+    def assemble_tangent(self, bcs: Sequence = ()) -> PETSc.Mat:
+        """The tangent matrix (N/m) at the current displacement.
+
+        Parameters
+        ----------
+        bcs : sequence of dolfinx.fem.DirichletBCMetaClass
+            Their rows and columns become those of the identity.
+
+        Returns
+        -------
+        petsc4py.PETSc.Mat
+            The model's tangent matrix, assembled in place.
+        """
         if self._K is None:
             self._K = compat.create_petsc_matrix(self.tangent_form)
         return compat.assemble_petsc_matrix(self._K, self.tangent_form, bcs)
 
     def free_petsc_garbage(self) -> None:
-        """Free the PETSc objects (factorizations, matrices) no longer referenced from Python
-        (compat.free_petsc_garbage); collective: every rank calls it at the same point."""
+        """Free the PETSc objects (factorizations, matrices) no longer referenced from Python.
+
+        Collective (``compat.free_petsc_garbage``): every rank calls it at the same point.
+        """
         if self._K is None:
             self._K = compat.create_petsc_matrix(self.tangent_form)
         compat.free_petsc_garbage(self._K)
 
     def tangent_scipy(self) -> scipy.sparse.csr_matrix:
-        """The full tangent (no boundary conditions) at the current displacement, as CSR:
-        this rank's rows (one rank: the whole matrix)."""
+        """The full tangent (no boundary conditions, N/m) at the current displacement as CSR: this rank's rows."""
         return compat.petsc_to_scipy(self.assemble_tangent())
 
     def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:
-        """(dR/dmu, dR/dlam) at the current displacement: sparse (dofs x tets), this rank's
-        dofs, all tets in input order (a product with a per-tet vector is this rank's
-        part of dR/dp . d; the transpose products of the ranks add up)."""
+        """dR/dmu and dR/dlam at the current displacement.
+
+        Returns
+        -------
+        dR_dmu, dR_dlam : scipy.sparse.csr_matrix
+            Shape (num_dofs, T) (N/Pa): this rank's dofs, all tets in input order. A product with
+            a per-tet vector is this rank's part of dR/dp . d; the transpose products of the ranks
+            add up.
+        """
         if self._sensitivity is None:
             forms = tuple(compile_form(e) for e in self._sensitivity_exprs)
             self._sensitivity = tuple((f, compat.create_petsc_matrix(f)) for f in forms)

@@ -16,22 +16,42 @@ is then reproduced exactly.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+from petsc4py import PETSc
 
 from ..errors import InputError
 from . import compat
 
+if TYPE_CHECKING:
+    from .model import FleshModel
+
 
 class Constraints:
-    """Held displacements on ``nodes`` (input node ids) of a FleshModel (module docstring).
+    """Held displacements on some nodes of a FleshModel (module docstring).
 
-    ``blocks``: the held local blocks (owned and ghost); ``dofs``: the held dofs of this
-    rank's dof arrays, ``vertex_dofs`` those of the held nodes themselves (the others are
-    the entities between clamped nodes); ``free``: bool per dof, False where held;
-    ``bcs``: the DOLFINx DirichletBCs (value zero) the tangent is assembled with.
+    Attributes: ``blocks``, the held local blocks (owned and ghost); ``dofs``, the held dofs
+    of this rank's dof arrays, ``vertex_dofs`` those of the held nodes themselves (the others
+    are the entities between clamped nodes); ``free``, bool per dof, False where held;
+    ``bcs``, the DOLFINx DirichletBCs (value zero) the tangent is assembled with.
+
+    Parameters
+    ----------
+    model : FleshModel
+        The model.
+    nodes : numpy.ndarray
+        Input node ids held.
+    clamped_nodes : numpy.ndarray, optional
+        Those of ``nodes`` whose P2 edges between them are held too; all of them when omitted.
+
+    Raises
+    ------
+    InputError
+        A node id outside the mesh.
     """
 
-    def __init__(self, model, nodes: np.ndarray, clamped_nodes: np.ndarray | None = None):
+    def __init__(self, model: FleshModel, nodes: np.ndarray, clamped_nodes: np.ndarray | None = None):
         self.model = model
         nodes = np.unique(np.asarray(nodes, dtype=np.int64).reshape(-1))
         if len(nodes) and (nodes[0] < 0 or nodes[-1] >= model.num_nodes):
@@ -56,27 +76,59 @@ class Constraints:
         self.free[self.dofs] = False
         self.bcs = [compat.dirichlet_bc_blocks(self.blocks, compat.function(V, "zero"))]
 
-    def tangent_matrix(self):
-        """A new PETSc matrix for the tangent under these constraints: on one rank a
-        symmetric block matrix without the held blocks' couplings (symmetric_matrix: it
-        assembles and factors about twice as fast), on several DOLFINx's own matrix."""
+    def tangent_matrix(self) -> PETSc.Mat:
+        """A new PETSc matrix for the tangent under these constraints.
+
+        On one rank a symmetric block matrix without the held blocks' couplings
+        (``symmetric_matrix``: it assembles and factors about twice as fast), on several
+        DOLFINx's own matrix.
+
+        Returns
+        -------
+        petsc4py.PETSc.Mat
+            Empty, with the tangent's pattern.
+        """
         if self.model.comm.size == 1:
             from .symmetric_matrix import constrained_symmetric_matrix
 
             return constrained_symmetric_matrix(self.model.block_graph, 3, self.blocks)
         return compat.create_petsc_matrix(self.model.tangent_form)
 
-    def assemble_tangent(self, A):
-        """The model's tangent (N/m) at its current displacement into A (tangent_matrix),
-        held rows and columns identity."""
+    def assemble_tangent(self, A: PETSc.Mat) -> PETSc.Mat:
+        """The model's tangent (N/m) at its current displacement, held rows and columns identity.
+
+        Parameters
+        ----------
+        A : petsc4py.PETSc.Mat
+            A matrix from ``tangent_matrix``, assembled in place.
+
+        Returns
+        -------
+        petsc4py.PETSc.Mat
+            ``A``.
+        """
         return compat.assemble_petsc_matrix(A, self.model.tangent_form, self.bcs)
 
     def start(self, u: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """The start of a solve from ``u`` (dof array) with the held nodes at their values
-        in ``target`` (its other entries are not used): the jump at the held nodes is
-        spread by its P1 interpolant, which moves the other held dofs (P2: the edge nodes
-        between clamped nodes) and the free dofs around the held nodes (a P2 vertex moved
-        alone, its edge nodes left behind, would distort its tets far more than with P1)."""
+        """The start of a solve from ``u`` with the held nodes at their values in ``target``.
+
+        The jump at the held nodes is spread by its P1 interpolant, which moves the other held
+        dofs (P2: the edge nodes between clamped nodes) and the free dofs around the held nodes
+        (a P2 vertex moved alone, its edge nodes left behind, would distort its tets far more
+        than with P1).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            The current displacement, a dof array (m).
+        target : numpy.ndarray
+            A dof array whose entries at the held nodes are their values (m); the others are not used.
+
+        Returns
+        -------
+        numpy.ndarray
+            The start displacement, a new dof array (m).
+        """
         model = self.model
         u = np.array(u, dtype=np.float64)
         if model.degree > 1:          # for P1 the interpolant changes the held nodes alone

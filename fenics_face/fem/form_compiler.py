@@ -1,6 +1,9 @@
 """How fenics-face compiles its forms: DOLFINx's JIT with the flags below added."""
 from __future__ import annotations
 
+import dolfinx.fem
+import ufl
+
 from . import compat
 
 #: Added to DOLFINx's C flags for the form kernels. FFCx writes a derivative such as that
@@ -11,6 +14,17 @@ from . import compat
 KERNEL_EXTRA_CFLAGS = ("-fno-math-errno",)
 
 
-def compile_form(expr):
-    """A UFL form JIT-compiled (cached by FFCx in ~/.cache/fenics) with KERNEL_EXTRA_CFLAGS."""
+def compile_form(expr: ufl.Form) -> dolfinx.fem.FormMetaClass:
+    """A UFL form JIT-compiled with KERNEL_EXTRA_CFLAGS (cached by FFCx in ~/.cache/fenics).
+
+    Parameters
+    ----------
+    expr : ufl.Form
+        The form.
+
+    Returns
+    -------
+    dolfinx.fem.FormMetaClass
+        The compiled form.
+    """
     return compat.compile_form(expr, KERNEL_EXTRA_CFLAGS)

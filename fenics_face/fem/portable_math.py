@@ -13,13 +13,27 @@ same C library, at about 60 ns per element.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
-def elementwise(fn, x) -> np.ndarray:
-    """``fn`` (a function of one Python float) applied to each element of ``x``: a float64
-    array of the shape of ``x``."""
+def elementwise(fn: Callable[[float], float], x: ArrayLike) -> np.ndarray:
+    """``fn`` applied to each element of ``x``.
+
+    Parameters
+    ----------
+    fn : callable
+        A function of one Python float returning a float.
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     x = np.asarray(x, dtype=np.float64)
     return np.fromiter(map(fn, x.ravel().tolist()), dtype=np.float64, count=x.size).reshape(x.shape)
 
@@ -49,31 +63,97 @@ _EXP = _overflow_to_inf(math.exp)
 _COSH = _overflow_to_inf(math.cosh)
 
 
-def exp(x) -> np.ndarray:
-    """e**x per element (inf on overflow, as numpy.exp)."""
+def exp(x: ArrayLike) -> np.ndarray:
+    """e**x per element (inf on overflow, as numpy.exp).
+
+    Parameters
+    ----------
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     return elementwise(_EXP, x)
 
 
-def log(x) -> np.ndarray:
-    """The natural logarithm per element (-inf at 0, nan below, as numpy.log)."""
+def log(x: ArrayLike) -> np.ndarray:
+    """The natural logarithm per element (-inf at 0, nan below, as numpy.log).
+
+    Parameters
+    ----------
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     return elementwise(_log_of, x)
 
 
-def tanh(x) -> np.ndarray:
-    """tanh per element."""
+def tanh(x: ArrayLike) -> np.ndarray:
+    """tanh per element.
+
+    Parameters
+    ----------
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     return elementwise(math.tanh, x)
 
 
-def cosh(x) -> np.ndarray:
-    """cosh per element (inf on overflow, as numpy.cosh)."""
+def cosh(x: ArrayLike) -> np.ndarray:
+    """cosh per element (inf on overflow, as numpy.cosh).
+
+    Parameters
+    ----------
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     return elementwise(_COSH, x)
 
 
-def arctanh(x) -> np.ndarray:
-    """artanh per element (+-inf at +-1, nan beyond, as numpy.arctanh)."""
+def arctanh(x: ArrayLike) -> np.ndarray:
+    """artanh per element (+-inf at +-1, nan beyond, as numpy.arctanh).
+
+    Parameters
+    ----------
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     return elementwise(_atanh_of, x)
 
 
-def cbrt(x) -> np.ndarray:
-    """The real cube root per element."""
+def cbrt(x: ArrayLike) -> np.ndarray:
+    """The real cube root per element.
+
+    Parameters
+    ----------
+    x : array_like
+        The arguments.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, of the shape of ``x``.
+    """
     return elementwise(math.cbrt, x)

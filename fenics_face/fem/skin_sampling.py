@@ -24,6 +24,7 @@ of a dof array with no communication (the Jacobian products of fenics_face.optim
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse
@@ -32,10 +33,33 @@ from mpi4py import MPI
 from ..errors import InputError
 from . import compat
 
+if TYPE_CHECKING:
+    from .model import FleshModel
+
 
 @dataclass
 class SamplingOperator:
-    """B of the skin vertices (module docstring) and what locating them found."""
+    """B of the skin vertices (module docstring) and what locating them found.
+
+    Parameters
+    ----------
+    matrix : scipy.sparse.csr_matrix
+        B, (3 n_skin x num_dofs): this rank's dof columns (one rank: all).
+    global_matrix : scipy.sparse.csr_matrix
+        B with a column per global dof (one rank: ``matrix``).
+    rest_positions : numpy.ndarray
+        The skin vertices X_s (m), shape (n_skin, 3).
+    tets : numpy.ndarray
+        The input tet holding (or nearest to) each vertex, shape (n_skin,).
+    weights : numpy.ndarray
+        Barycentric coordinates in that tet, shape (n_skin, 4).
+    outside_distance : numpy.ndarray
+        How far each vertex lies outside the tets (m), 0 inside, shape (n_skin,).
+    max_outside_distance : float
+        The largest of them (m).
+    model : FleshModel
+        The model B samples.
+    """
 
     matrix: scipy.sparse.csr_matrix  # B, (3 n_skin x num_dofs): this rank's dof columns (one rank: all)
     global_matrix: scipy.sparse.csr_matrix  # B with a column per global dof (one rank: ``matrix``)
@@ -44,10 +68,21 @@ class SamplingOperator:
     weights: np.ndarray             # (n_skin, 4) barycentric coordinates in the tet holding (or nearest to) each vertex
     outside_distance: np.ndarray    # (n_skin,) m, 0 for vertices inside the tets
     max_outside_distance: float     # m, the largest of them
-    model: object
+    model: FleshModel
 
     def positions(self, u_dofs: np.ndarray) -> np.ndarray:
-        """Deformed positions (n_skin, 3), m, on every rank (collective)."""
+        """The deformed skin positions, on every rank (collective).
+
+        Parameters
+        ----------
+        u_dofs : numpy.ndarray
+            This rank's displacement dof array (m).
+
+        Returns
+        -------
+        numpy.ndarray
+            X_s + B u (m), shape (n_skin, 3).
+        """
         return self.rest_positions + self.model.sum_over_ranks(self.matrix @ u_dofs).reshape(-1, 3)
 
 
@@ -103,13 +138,30 @@ def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> float:
     return float(np.linalg.norm(p - (a + ab * v + ac * w)))
 
 
-def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,
+def build_sampling_operator(model: FleshModel, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,
                             source: str = "skin") -> SamplingOperator:
-    """Locate skin vertices (n, 3), m (the same on every rank) in the model's tet mesh and
-    build B (collective).
+    """Locate skin vertices in the model's tet mesh and build B (collective).
 
-    Raises InputError (naming ``source``) if a vertex lies more than ``tolerance`` (m)
-    outside the tet mesh.
+    Parameters
+    ----------
+    model : FleshModel
+        The flesh model.
+    skin_vertices : numpy.ndarray
+        The skin vertices (m), shape (n, 3), the same on every rank.
+    tolerance : float
+        How far (m) a vertex may lie outside the tet mesh; it is then sampled in the nearest tet.
+    source : str
+        What an error names.
+
+    Returns
+    -------
+    SamplingOperator
+        B and the location of every vertex.
+
+    Raises
+    ------
+    InputError
+        Bad vertex arrays, or a vertex more than ``tolerance`` outside the tet mesh.
     """
     pts = np.ascontiguousarray(skin_vertices, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:

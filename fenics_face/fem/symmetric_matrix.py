@@ -8,6 +8,7 @@ DOLFINx's full AIJ matrix. One rank only (the pattern is built from the local do
 """
 from __future__ import annotations
 
+import dolfinx.fem
 import numpy as np
 import scipy.sparse
 from petsc4py import PETSc
@@ -15,9 +16,19 @@ from petsc4py import PETSc
 from . import compat
 
 
-def block_coupling_graph(V) -> scipy.sparse.csr_matrix:
-    """(num_blocks x num_blocks) CSR pattern (sorted, values 1) of the block (node) dofs of
-    V that share a cell: the block sparsity of any bilinear form on V x V."""
+def block_coupling_graph(V: dolfinx.fem.FunctionSpace) -> scipy.sparse.csr_matrix:
+    """The block sparsity of any bilinear form on V x V.
+
+    Parameters
+    ----------
+    V : dolfinx.fem.FunctionSpace
+        A blocked (vector) space.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        (num_blocks x num_blocks) pattern, sorted, values 1: the blocks that share a cell.
+    """
     cells = compat.cell_dofs(V)
     n = compat.num_local_blocks(V)
     per_cell = cells.shape[1]
@@ -32,11 +43,26 @@ def block_coupling_graph(V) -> scipy.sparse.csr_matrix:
 
 def constrained_symmetric_matrix(graph: scipy.sparse.csr_matrix, block_size: int,
                                  constrained_blocks: np.ndarray) -> PETSc.Mat:
-    """A serial SBAIJ matrix for a symmetric bilinear form with the pattern ``graph``
-    (block_coupling_graph) assembled with Dirichlet conditions on ``constrained_blocks``:
-    the couplings of a constrained block to any other block are left out. The matrix
-    ignores insertions outside its pattern and below the diagonal, so the ordinary
-    DOLFINx assembly (blocked insertion) fills it (compat.assemble_petsc_matrix)."""
+    """A serial SBAIJ matrix for a symmetric form assembled with Dirichlet conditions on some blocks.
+
+    The couplings of a constrained block to any other block are left out. The matrix ignores
+    insertions outside its pattern and below the diagonal, so the ordinary DOLFINx assembly
+    (blocked insertion) fills it (``compat.assemble_petsc_matrix``).
+
+    Parameters
+    ----------
+    graph : scipy.sparse.csr_matrix
+        The block pattern (``block_coupling_graph``).
+    block_size : int
+        Dofs per block.
+    constrained_blocks : numpy.ndarray
+        The blocks with Dirichlet conditions.
+
+    Returns
+    -------
+    petsc4py.PETSc.Mat
+        The empty, assembled SBAIJ matrix.
+    """
     n = graph.shape[0]
     bs = int(block_size)
     constrained = np.zeros(n, dtype=bool)
@@ -57,12 +83,24 @@ def constrained_symmetric_matrix(graph: scipy.sparse.csr_matrix, block_size: int
     return A
 
 
-def add_upper_triangle(Y, X: scipy.sparse.csr_matrix) -> None:
-    """Y += X for a symmetric SciPy matrix X and a symmetric block matrix Y (from
-    constrained_symmetric_matrix), whose pattern must hold X's upper triangle (ValueError
-    otherwise). Insertion is by rows of the upper triangle (MatSetValuesCSR). (MatAXPY of
-    an AIJ X into an SBAIJ Y, or a MatConvert of Y before the insertion, gave wrong sums
-    with PETSc 3.18.)"""
+def add_upper_triangle(Y: PETSc.Mat, X: scipy.sparse.csr_matrix) -> None:
+    """Y += X for a symmetric SciPy matrix X and a symmetric block matrix Y.
+
+    Insertion is by rows of the upper triangle (MatSetValuesCSR). (MatAXPY of an AIJ X into
+    an SBAIJ Y, or a MatConvert of Y before the insertion, gave wrong sums with PETSc 3.18.)
+
+    Parameters
+    ----------
+    Y : petsc4py.PETSc.Mat
+        From ``constrained_symmetric_matrix``; its pattern must hold X's upper triangle.
+    X : scipy.sparse.csr_matrix
+        Symmetric, of Y's shape.
+
+    Raises
+    ------
+    ValueError
+        X has entries outside the pattern of Y.
+    """
     U = scipy.sparse.triu(X, format="csr")
     U.eliminate_zeros()
     U.sort_indices()

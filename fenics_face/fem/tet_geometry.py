@@ -16,7 +16,22 @@ from . import portable_math
 
 
 def deformation_gradients(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) F per tet for corner displacements u_nodal (N, 3) m."""
+    """The deformation gradient F per tet (P1: constant on a tet).
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Rest node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+    u_nodal : numpy.ndarray
+        Corner displacements (m), shape (N, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T, 3, 3).
+    """
     X = points[tets]
     x = X + u_nodal[tets]
     rest = np.transpose(X[:, 1:] - X[:, :1], (0, 2, 1))          # columns: rest edges
@@ -25,7 +40,22 @@ def deformation_gradients(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndar
 
 
 def volume_ratios(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
-    """J per tet for corner displacements u_nodal (N, 3) m: deformed / rest signed volume."""
+    """The volume ratio J = det F per tet: deformed over rest signed volume.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Rest node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+    u_nodal : numpy.ndarray
+        Corner displacements (m), shape (N, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T,); negative for an inverted tet.
+    """
     X = points[tets]
     x = X + u_nodal[tets]
     rest = np.linalg.det(X[:, 1:] - X[:, :1])
@@ -33,12 +63,38 @@ def volume_ratios(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> 
 
 
 def stretch_invariant(stretch: float) -> float:
-    """I1_bar of a volume-keeping uniaxial stretch lambda: lambda^2 + 2 / lambda."""
+    """I1_bar of a volume-keeping uniaxial stretch lambda: lambda^2 + 2 / lambda.
+
+    Parameters
+    ----------
+    stretch : float
+        lambda > 0.
+
+    Returns
+    -------
+    float
+        I1_bar (3 at lambda = 1).
+    """
     return float(stretch) ** 2 + 2.0 / float(stretch)
 
 
 def isochoric_stretch(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
-    """I1_bar = tr(F^T F) / J^(2/3) per tet (inf where J <= 0)."""
+    """I1_bar = tr(F^T F) / J^(2/3) per tet.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Rest node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+    u_nodal : numpy.ndarray
+        Corner displacements (m), shape (N, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T,); inf where J <= 0.
+    """
     F = deformation_gradients(points, tets, u_nodal)
     J = np.linalg.det(F)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -47,13 +103,40 @@ def isochoric_stretch(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray)
 
 
 def largest_stretches(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray) -> np.ndarray:
-    """The largest principal stretch (largest singular value of F) per tet."""
+    """The largest principal stretch (largest singular value of F) per tet.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Rest node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+    u_nodal : numpy.ndarray
+        Corner displacements (m), shape (N, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T,).
+    """
     return np.linalg.svd(deformation_gradients(points, tets, u_nodal), compute_uv=False)[:, 0]
 
 
 def shortest_edges(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(N,) m: for each node the shortest rest edge of the tets that contain it
-    (inf for a node in no tet)."""
+    """For each node the shortest rest edge of the tets that contain it.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (N,), m; inf for a node in no tet.
+    """
     corners = points[tets]
     pairs = [(i, j) for i in range(4) for j in range(i)]
     lengths = np.stack([np.linalg.norm(corners[:, i] - corners[:, j], axis=1) for i, j in pairs], axis=1)

@@ -2,7 +2,8 @@
 
 Newer DOLFINx renamed much of this API (``functionspace``, ``bb_tree``, ``Function.x``
 layout, ``create_matrix`` signatures...). The rest of fenics-face reaches DOLFINx only
-through these helpers, so a port to a newer DOLFINx touches this file alone.
+through these helpers, so a port to a newer DOLFINx touches this file alone. Each helper
+is a thin wrapper: its summary line and type hints say what it takes and gives.
 
 Local numbering (DOLFINx 0.5.2): on each rank, "local" entities are the owned ones first,
 then the ghosts; cells, vertices, geometry nodes and dofs each have their own index map.
@@ -11,6 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+from collections.abc import Sequence
+from pathlib import Path
 
 import dolfinx
 import dolfinx.fem
@@ -24,7 +27,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 
-def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.mesh.Mesh:
+def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm: MPI.Comm | None = None) -> dolfinx.mesh.Mesh:
     """A DOLFINx P1 tetrahedral mesh from node coordinates (N, 3) in metres and tets (T, 4).
 
     ``comm`` defaults to COMM_WORLD; only rank 0's arrays are used, and DOLFINx partitions
@@ -40,7 +43,7 @@ def create_tet_mesh(points: np.ndarray, tets: np.ndarray, comm=None) -> dolfinx.
     return dolfinx.mesh.create_mesh(comm, cells, x, domain)
 
 
-def box_tet_mesh(extent, cells) -> tuple[np.ndarray, np.ndarray]:
+def box_tet_mesh(extent: Sequence[Sequence[float]], cells: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     """(points (N, 3) m, tets (T, 4)) of the axis-aligned box ``extent`` = (lower corner,
     upper corner) split into ``cells`` = (nx, ny, nz) hexahedra of 6 tets each (DOLFINx's
     ``create_box`` on this rank alone), as FleshModel takes them."""
@@ -62,65 +65,68 @@ def _quiet_jit():
         logging.disable(logging.NOTSET)
 
 
-def vector_lagrange_space(mesh, degree: int):
+def vector_lagrange_space(mesh: dolfinx.mesh.Mesh, degree: int) -> dolfinx.fem.FunctionSpace:
+    """The vector Lagrange space of the given degree (3 components) on ``mesh``."""
     with _quiet_jit():
         return dolfinx.fem.VectorFunctionSpace(mesh, ("Lagrange", int(degree)))
 
 
-def scalar_p1_space(mesh):
+def scalar_p1_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
+    """The scalar P1 space on ``mesh``."""
     with _quiet_jit():
         return dolfinx.fem.FunctionSpace(mesh, ("Lagrange", 1))
 
 
-def dg0_space(mesh):
+def dg0_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
+    """The scalar DG0 space (one value per cell) on ``mesh``."""
     with _quiet_jit():
         return dolfinx.fem.FunctionSpace(mesh, ("DG", 0))
 
 
 # ----------------------------------------------------------------------------- numbering
 
-def num_local_entities(mesh, dim: int) -> int:
+def num_local_entities(mesh: dolfinx.mesh.Mesh, dim: int) -> int:
     """Owned + ghost entities of dimension ``dim`` on this rank (created on first use)."""
     mesh.topology.create_entities(dim)
     im = mesh.topology.index_map(dim)
     return int(im.size_local + im.num_ghosts)
 
 
-def num_local_cells(mesh) -> int:
+def num_local_cells(mesh: dolfinx.mesh.Mesh) -> int:
     """Owned + ghost cells on this rank."""
     return num_local_entities(mesh, mesh.topology.dim)
 
 
-def num_owned_cells(mesh) -> int:
+def num_owned_cells(mesh: dolfinx.mesh.Mesh) -> int:
     return int(mesh.topology.index_map(mesh.topology.dim).size_local)
 
 
-def cell_input_nodes(mesh) -> np.ndarray:
+def cell_input_nodes(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     """(num_local_cells, 4): the input node index (row of the points given to
     create_tet_mesh) of each local cell's geometry nodes, in the cell's vertex order."""
     geom = mesh.geometry.dofmap.array.reshape(-1, 4)[: num_local_cells(mesh)]
     return np.asarray(mesh.geometry.input_global_indices, dtype=np.int64)[geom]
 
 
-def cell_vertices(mesh) -> np.ndarray:
+def cell_vertices(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     """(num_local_cells, 4) local topology vertices of each local cell (the order of its
     geometry nodes, for the P1 coordinate map)."""
     return np.asarray(mesh.topology.connectivity(mesh.topology.dim, 0).array, dtype=np.int64).reshape(-1, 4)
 
 
-def entity_vertices(mesh, dim: int) -> np.ndarray:
+def entity_vertices(mesh: dolfinx.mesh.Mesh, dim: int) -> np.ndarray:
     """(num_local_entities, dim + 1) local vertices of each local entity of dimension
     ``dim`` (the entities are created on first use)."""
     mesh.topology.create_connectivity(dim, 0)
     return np.asarray(mesh.topology.connectivity(dim, 0).array, dtype=np.int64).reshape(-1, dim + 1)
 
 
-def original_cell_index(mesh) -> np.ndarray:
+def original_cell_index(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     """For each local cell (owned, then ghost), its row in the input tets array."""
     return np.asarray(mesh.topology.original_cell_index, dtype=np.int64)[: num_local_cells(mesh)]
 
 
-def original_node_to_block(mesh, V, num_nodes: int) -> np.ndarray:
+def original_node_to_block(mesh: dolfinx.mesh.Mesh, V: dolfinx.fem.FunctionSpace, num_nodes: int) -> np.ndarray:
     """For each of the ``num_nodes`` input nodes, the block (node) dof of the P1 space V,
     or -1 for a node that no local cell uses (P1 dofs and geometry nodes sit on the same
     vertices in the same local order)."""
@@ -130,19 +136,19 @@ def original_node_to_block(mesh, V, num_nodes: int) -> np.ndarray:
     return out
 
 
-def cell_dofs(V) -> np.ndarray:
+def cell_dofs(V: dolfinx.fem.FunctionSpace) -> np.ndarray:
     """(num_local_cells, dofs per cell) block dofs of each local cell of V."""
     per_cell = V.dofmap.dof_layout.num_dofs
     return np.asarray(V.dofmap.list.array, dtype=np.int64).reshape(-1, per_cell)[: num_local_cells(V.mesh)]
 
 
-def entity_dofs(V, dim: int) -> list:
+def entity_dofs(V: dolfinx.fem.FunctionSpace, dim: int) -> list[list[int]]:
     """For each entity of dimension ``dim`` of the reference cell, the local (cell) block
     dofs of V that belong to it (basix's layout of V's element)."""
     return [list(d) for d in V.element.basix_element.entity_dofs[dim]]
 
 
-def reference_entity_vertices(V, dim: int) -> list:
+def reference_entity_vertices(V: dolfinx.fem.FunctionSpace, dim: int) -> list:
     """For each entity of dimension ``dim`` of V's reference cell, its vertices (basix's
     topology: the order of each cell's geometry nodes)."""
     import basix
@@ -150,44 +156,44 @@ def reference_entity_vertices(V, dim: int) -> list:
     return [list(e) for e in basix.topology(V.element.basix_element.cell_type)[dim]]
 
 
-def num_entity_dofs(V, dim: int) -> int:
+def num_entity_dofs(V: dolfinx.fem.FunctionSpace, dim: int) -> int:
     """Block dofs of V per entity of dimension ``dim``."""
     return int(V.dofmap.dof_layout.num_entity_dofs(dim))
 
 
-def num_owned_blocks(V) -> int:
+def num_owned_blocks(V: dolfinx.fem.FunctionSpace) -> int:
     """Blocks (nodes of 3 dofs) of V this rank owns; they come first locally."""
     return int(V.dofmap.index_map.size_local)
 
 
-def num_local_blocks(V) -> int:
+def num_local_blocks(V: dolfinx.fem.FunctionSpace) -> int:
     """Owned + ghost blocks of V on this rank."""
     im = V.dofmap.index_map
     return int(im.size_local + im.num_ghosts)
 
 
-def owned_range(V) -> tuple[int, int]:
+def owned_range(V: dolfinx.fem.FunctionSpace) -> tuple[int, int]:
     """(global index of this rank's first owned block of V, number of owned blocks)."""
     im = V.dofmap.index_map
     return int(im.local_range[0]), int(im.size_local)
 
 
-def num_global_blocks(V) -> int:
+def num_global_blocks(V: dolfinx.fem.FunctionSpace) -> int:
     """Blocks of V over all ranks."""
     return int(V.dofmap.index_map.size_global)
 
 
-def local_to_global_blocks(V, blocks: np.ndarray) -> np.ndarray:
+def local_to_global_blocks(V: dolfinx.fem.FunctionSpace, blocks: np.ndarray) -> np.ndarray:
     """The global indices of local (owned or ghost) blocks of V."""
     return np.asarray(V.dofmap.index_map.local_to_global(np.asarray(blocks, dtype=np.int32)), dtype=np.int64)
 
 
-def block_coordinates(V) -> np.ndarray:
+def block_coordinates(V: dolfinx.fem.FunctionSpace) -> np.ndarray:
     """(num_local_blocks, 3) coordinates of the interpolation point of each block of V."""
     return np.asarray(V.tabulate_dof_coordinates(), dtype=np.float64)[:, :3]
 
 
-def locate_blocks(V, dim: int, entities: np.ndarray) -> np.ndarray:
+def locate_blocks(V: dolfinx.fem.FunctionSpace, dim: int, entities: np.ndarray) -> np.ndarray:
     """The local block dofs of V on the closure of the given local entities of dimension
     ``dim`` (sorted, unique)."""
     return np.asarray(dolfinx.fem.locate_dofs_topological(V, dim, np.asarray(entities, dtype=np.int32)),
@@ -196,7 +202,8 @@ def locate_blocks(V, dim: int, entities: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- functions
 
-def function(space, name: str = "f") -> dolfinx.fem.Function:
+def function(space: dolfinx.fem.FunctionSpace, name: str = "f") -> dolfinx.fem.Function:
+    """A zero Function of ``space`` called ``name`` (the name XDMF files show)."""
     f = dolfinx.fem.Function(space)
     f.name = name
     return f
@@ -217,7 +224,7 @@ def interpolate(target: dolfinx.fem.Function, source: dolfinx.fem.Function) -> N
     target.interpolate(source)
 
 
-def basis_values(V, reference_points: np.ndarray) -> np.ndarray:
+def basis_values(V: dolfinx.fem.FunctionSpace, reference_points: np.ndarray) -> np.ndarray:
     """(n, dofs per cell) values of V's scalar basis at points (n, 3) of the reference
     tetrahedron (basix tabulation), in the local dof order of V's cells."""
     element = V.element
@@ -226,12 +233,12 @@ def basis_values(V, reference_points: np.ndarray) -> np.ndarray:
     return element.basix_element.tabulate(0, np.asarray(reference_points, dtype=np.float64))[0, :, :, 0]
 
 
-def constant(mesh, value):
+def constant(mesh: dolfinx.mesh.Mesh, value: float | Sequence[float]) -> dolfinx.fem.Constant:
     """A dolfinx Constant (scalar or vector) on ``mesh``, updatable through ``.value``."""
     return dolfinx.fem.Constant(mesh, np.asarray(value, dtype=PETSc.ScalarType))
 
 
-def compile_form(expr, extra_cflags=()):
+def compile_form(expr: ufl.Form, extra_cflags: Sequence[str] = ()) -> dolfinx.fem.FormMetaClass:
     """JIT-compile a UFL form (cached by FFCx in ~/.cache/fenics), quietly, with DOLFINx's
     C flags (its defaults or the user's JIT configuration) plus ``extra_cflags``."""
     import dolfinx.jit
@@ -244,20 +251,23 @@ def compile_form(expr, extra_cflags=()):
 
 # ----------------------------------------------------------------------------- assembly
 
-def assemble_scalar(form) -> float:
+def assemble_scalar(form: dolfinx.fem.FormMetaClass) -> float:
     """A functional summed over the ranks of its mesh."""
     return form.mesh.comm.allreduce(dolfinx.fem.assemble_scalar(form), op=MPI.SUM)
 
 
-def create_petsc_matrix(form):
+def create_petsc_matrix(form: dolfinx.fem.FormMetaClass) -> PETSc.Mat:
+    """An empty PETSc matrix with the pattern of the bilinear ``form``."""
     return dolfinx.fem.petsc.create_matrix(form)
 
 
-def create_petsc_vector(form):
+def create_petsc_vector(form: dolfinx.fem.FormMetaClass) -> PETSc.Vec:
+    """A PETSc vector (with ghosts) for the linear ``form``."""
     return dolfinx.fem.petsc.create_vector(form)
 
 
-def assemble_petsc_matrix(A, form, bcs=(), diagonal: float = 1.0):
+def assemble_petsc_matrix(A: PETSc.Mat, form: dolfinx.fem.FormMetaClass, bcs: Sequence = (),
+                          diagonal: float = 1.0) -> PETSc.Mat:
     """Assemble into A (zeroed first), with bc rows and columns set to ``diagonal`` times
     the identity, and finalize it."""
     A.zeroEntries()
@@ -266,7 +276,7 @@ def assemble_petsc_matrix(A, form, bcs=(), diagonal: float = 1.0):
     return A
 
 
-def assemble_petsc_vector(b, form):
+def assemble_petsc_vector(b: PETSc.Vec, form: dolfinx.fem.FormMetaClass) -> PETSc.Vec:
     """Assemble into b (zeroed first) and add the ghost contributions to their owners."""
     with b.localForm() as loc:
         loc.set(0.0)
@@ -275,7 +285,7 @@ def assemble_petsc_vector(b, form):
     return b
 
 
-def assemble_vector_array(form) -> np.ndarray:
+def assemble_vector_array(form: dolfinx.fem.FormMetaClass) -> np.ndarray:
     """A linear form assembled into a NumPy array of the owned dofs."""
     vec = assemble_petsc_vector(create_petsc_vector(form), form)
     out = vec.getArray().copy()
@@ -283,7 +293,7 @@ def assemble_vector_array(form) -> np.ndarray:
     return out
 
 
-def assemble_scipy_matrix(form) -> scipy.sparse.csr_matrix:
+def assemble_scipy_matrix(form: dolfinx.fem.FormMetaClass) -> scipy.sparse.csr_matrix:
     """A bilinear form assembled (no boundary conditions) as a SciPy CSR matrix (one rank)."""
     A = dolfinx.fem.petsc.assemble_matrix(form)
     A.assemble()
@@ -292,12 +302,12 @@ def assemble_scipy_matrix(form) -> scipy.sparse.csr_matrix:
     return out
 
 
-def dirichlet_bc_blocks(blocks: np.ndarray, values: dolfinx.fem.Function):
+def dirichlet_bc_blocks(blocks: np.ndarray, values: dolfinx.fem.Function) -> dolfinx.fem.DirichletBCMetaClass:
     """A DirichletBC fixing all components of the given local block dofs of values' space."""
     return dolfinx.fem.dirichletbc(values, np.asarray(blocks, dtype=np.int32))
 
 
-def petsc_to_scipy(A) -> scipy.sparse.csr_matrix:
+def petsc_to_scipy(A: PETSc.Mat) -> scipy.sparse.csr_matrix:
     """This rank's rows of a PETSc AIJ matrix as a SciPy CSR matrix (a copy), with global
     column indices; on one rank, the whole matrix."""
     indptr, indices, data = A.getValuesCSR()
@@ -307,33 +317,34 @@ def petsc_to_scipy(A) -> scipy.sparse.csr_matrix:
 
 # ----------------------------------------------------------------------------- geometry
 
-def owned_cell_tree(mesh):
+def owned_cell_tree(mesh: dolfinx.mesh.Mesh) -> dolfinx.geometry.BoundingBoxTree:
     """Bounding-box tree of the cells this rank owns (ghost cells left out, so that a
     point is found only by the ranks that own a cell containing it)."""
     n = num_owned_cells(mesh)
     return dolfinx.geometry.BoundingBoxTree(mesh, mesh.topology.dim, entities=np.arange(n, dtype=np.int32))
 
 
-def cells_containing(mesh, tree, points: np.ndarray):
+def cells_containing(mesh: dolfinx.mesh.Mesh, tree: dolfinx.geometry.BoundingBoxTree,
+                     points: np.ndarray) -> dolfinx.cpp.graph.AdjacencyList_int32:
     """For each point, the cells of ``tree`` whose closure contains it (an adjacency list)."""
     candidates = dolfinx.geometry.compute_collisions(tree, points)
     return dolfinx.geometry.compute_colliding_cells(mesh, candidates, points)
 
 
-def closest_cells(mesh, tree, points: np.ndarray) -> np.ndarray:
+def closest_cells(mesh: dolfinx.mesh.Mesh, tree: dolfinx.geometry.BoundingBoxTree, points: np.ndarray) -> np.ndarray:
     """For each point, the nearest owned cell."""
     midpoint_tree = dolfinx.geometry.create_midpoint_tree(
         mesh, mesh.topology.dim, np.arange(num_owned_cells(mesh), dtype=np.int32))
     return np.asarray(dolfinx.geometry.compute_closest_entity(tree, midpoint_tree, mesh, points), dtype=np.int64)
 
 
-def cell_vertex_coordinates(mesh) -> np.ndarray:
+def cell_vertex_coordinates(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     """(num_local_cells, 4, 3) coordinates of each local cell's geometry nodes."""
     geom = mesh.geometry.dofmap.array.reshape(-1, 4)[: num_local_cells(mesh)]
     return mesh.geometry.x[geom]
 
 
-def xdmf_file(comm, path):
+def xdmf_file(comm: MPI.Comm, path: str | Path) -> dolfinx.io.XDMFFile:
     """An XDMF (+ .h5) file open for writing, a context manager with ``write_mesh(mesh)``
     and ``write_function(f, t)``."""
     import dolfinx.io
@@ -341,8 +352,7 @@ def xdmf_file(comm, path):
     return dolfinx.io.XDMFFile(comm, str(path), "w")
 
 
-
-def free_petsc_garbage(petsc_object) -> None:
+def free_petsc_garbage(petsc_object: PETSc.Object) -> None:
     """Destroy the PETSc objects that Python no longer references, on the communicator of
     ``petsc_object``. petsc4py 3.18 and later (Debian 12 has 3.18) do not destroy an object
     when its last Python reference goes: they queue it (destroying a parallel object is

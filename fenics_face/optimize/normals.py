@@ -22,8 +22,23 @@ def _cross_matrix(a: np.ndarray) -> np.ndarray:
 
 
 def degenerate_triangles(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Indices of the triangles whose normal is undefined: zero area against the triangle's
-    own edges (sin of its angle at vertex 0 below 1e-12), or a zero-length edge."""
+    """The triangles whose normal is undefined.
+
+    Zero area against the triangle's own edges (sin of its angle at vertex 0 below 1e-12),
+    or a zero-length edge.
+
+    Parameters
+    ----------
+    positions : numpy.ndarray
+        Vertex positions (m), shape (V, 3).
+    triangles : numpy.ndarray
+        Vertex indices per triangle, shape (T, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Their indices.
+    """
     x = np.asarray(positions, dtype=np.float64)[np.asarray(triangles, dtype=np.int64)]
     norm = np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
     edges = np.linalg.norm(x[:, 1] - x[:, 0], axis=1) * np.linalg.norm(x[:, 2] - x[:, 0], axis=1)
@@ -31,7 +46,27 @@ def degenerate_triangles(positions: np.ndarray, triangles: np.ndarray) -> np.nda
 
 
 def face_normals(positions: np.ndarray, triangles: np.ndarray, *, source: str = "skin") -> np.ndarray:
-    """Unit normals (T, 3) of the triangles. Degenerate triangles raise InputError."""
+    """Unit normals of the triangles (right-handed in the vertex order).
+
+    Parameters
+    ----------
+    positions : numpy.ndarray
+        Vertex positions (m), shape (V, 3).
+    triangles : numpy.ndarray
+        Vertex indices per triangle, shape (T, 3).
+    source : str
+        What an error names.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T, 3).
+
+    Raises
+    ------
+    InputError
+        Degenerate triangles (``degenerate_triangles``).
+    """
     x = positions[triangles]
     m = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
     norm = np.linalg.norm(m, axis=1)
@@ -43,7 +78,27 @@ def face_normals(positions: np.ndarray, triangles: np.ndarray, *, source: str = 
 
 
 def normals_jacobian(positions: np.ndarray, triangles: np.ndarray, *, source: str = "skin") -> scipy.sparse.csr_matrix:
-    """d(face normals)/d(vertex positions): sparse (3 T, 3 V)."""
+    """The derivative of the face normals in the vertex positions.
+
+    Parameters
+    ----------
+    positions : numpy.ndarray
+        Vertex positions (m), shape (V, 3).
+    triangles : numpy.ndarray
+        Vertex indices per triangle, shape (T, 3).
+    source : str
+        What an error names.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        Shape (3 T, 3 V), 1/m.
+
+    Raises
+    ------
+    InputError
+        Degenerate triangles.
+    """
     x = positions[triangles]
     e1, e2 = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
     m = np.cross(e1, e2)

@@ -22,7 +22,28 @@ from .surface_laplacian import uniform_laplacian
 
 
 class SkinObservation:
-    """Observation operator of the embedded skin, with its exact Jacobian in u."""
+    """Observation operator of the embedded skin, with its exact Jacobian in u.
+
+    The observation stacks the skin positions, their face normals times ``normal_weight_m``
+    (when it is positive) and their uniform Laplacian times ``laplacian_weight`` (when it is
+    positive); ``size`` is its length.
+
+    Parameters
+    ----------
+    sampler : SamplingOperator
+        B of the skin vertices.
+    triangles : numpy.ndarray
+        The skin's triangles, shape (T, 3).
+    normal_weight_m : float
+        The weight of the face normals (m), >= 0.
+    laplacian_weight : float
+        The weight of the positions' Laplacian, >= 0.
+
+    Raises
+    ------
+    ValueError
+        A negative weight.
+    """
 
     def __init__(self, sampler: SamplingOperator, triangles: np.ndarray, normal_weight_m: float,
                  laplacian_weight: float = 0.0):
@@ -44,7 +65,18 @@ class SkinObservation:
                      + (0 if self._laplacian is None else self._laplacian.shape[0]))
 
     def of_positions(self, positions: np.ndarray) -> np.ndarray:
-        """The stacked vector for given skin positions (n, 3), m: a target's y, for instance."""
+        """The stacked observation of given skin positions (a target's y, for instance).
+
+        Parameters
+        ----------
+        positions : numpy.ndarray
+            Skin vertex positions (m), shape (n, 3).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (size,).
+        """
         parts = [positions.reshape(-1)]
         if self.uses_normals:
             parts.append(self.normal_weight * face_normals(positions, self.triangles).reshape(-1))
@@ -53,10 +85,33 @@ class SkinObservation:
         return np.concatenate(parts)
 
     def __call__(self, u_dofs: np.ndarray) -> np.ndarray:
+        """The observation of a displacement.
+
+        Parameters
+        ----------
+        u_dofs : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``of_positions(sampler.positions(u_dofs))``.
+        """
         return self.of_positions(self.sampler.positions(u_dofs))
 
     def jacobian(self, u_dofs: np.ndarray) -> scipy.sparse.csr_matrix:
-        """d obs / d u: sparse (size, n_dofs) = [B ; w_n dN/dx B ; w_L L B]."""
+        """d obs / d u = [B ; w_n dN/dx B ; w_L L B].
+
+        Parameters
+        ----------
+        u_dofs : numpy.ndarray
+            The displacement dof array (m) it is taken at.
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            Shape (size, num_dofs).
+        """
         B = self.sampler.matrix
         blocks = [B]
         if self.uses_normals:
@@ -67,8 +122,20 @@ class SkinObservation:
         return B if len(blocks) == 1 else scipy.sparse.vstack(blocks).tocsr()
 
     def jacobian_rows(self, u_dofs: np.ndarray, scale: float = 1.0) -> StackedRows:
-        """``scale * jacobian(u_dofs)`` kept as its factors [I; w_n dN/dx; w_L L] and B,
-        for repeated products."""
+        """``scale * jacobian(u_dofs)`` kept as its factors [I; w_n dN/dx; w_L L] and B, for repeated products.
+
+        Parameters
+        ----------
+        u_dofs : numpy.ndarray
+            The displacement dof array (m) it is taken at.
+        scale : float
+            A factor on every row.
+
+        Returns
+        -------
+        StackedRows
+            The factored rows.
+        """
         left = [None]
         if self.uses_normals:
             left.append(self.normal_weight * normals_jacobian(self.sampler.positions(u_dofs), self.triangles))
@@ -78,5 +145,16 @@ class SkinObservation:
 
 
 def vertex_errors_cm(positions: np.ndarray, target_positions: np.ndarray) -> np.ndarray:
-    """Distance (cm) between simulated and target skin vertices."""
+    """Distance (cm) between simulated and target skin vertices.
+
+    Parameters
+    ----------
+    positions, target_positions : numpy.ndarray
+        Vertex positions (m), shape (n, 3) each.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (n,), cm.
+    """
     return 100.0 * np.linalg.norm(positions - target_positions, axis=1)

@@ -13,7 +13,18 @@ import scipy.sparse
 
 
 def vertex_neighbour_laplacian(tets: np.ndarray) -> scipy.sparse.csr_matrix:
-    """L (T x T) for the tets given (indices of tets refer to rows of ``tets``)."""
+    """The graph Laplacian L of tets that share a node.
+
+    Parameters
+    ----------
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4); the rows of L are the rows of ``tets``.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        Shape (T, T): each tet's number of neighbours on the diagonal, -1 per neighbour.
+    """
     tets = np.asarray(tets, dtype=np.int64)
     T = len(tets)
     num_nodes = int(tets.max()) + 1 if T else 0
@@ -28,6 +39,17 @@ def vertex_neighbour_laplacian(tets: np.ndarray) -> scipy.sparse.csr_matrix:
 
 
 def material_smoothness(tets: np.ndarray) -> scipy.sparse.csr_matrix:
-    """blockdiag(L, L) for parameters stacked as [mu-part; lambda-part]."""
+    """blockdiag(L, L) for parameters stacked as [mu-part; lambda-part].
+
+    Parameters
+    ----------
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        Shape (2 T, 2 T).
+    """
     L = vertex_neighbour_laplacian(tets)
     return scipy.sparse.block_diag([L, L], format="csr")

@@ -30,13 +30,29 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..fem import compat, portable_math
 from ..fem.form_compiler import compile_form
+from ..fem.model import FleshModel
 from ..forms.control import load_form, wendland_c2
 
 
 class ControlLoads:
-    """The load operator of control sites on ``model`` (module docstring)."""
+    """The load operator of control sites on a model (module docstring).
 
-    def __init__(self, model, constrained_dofs: np.ndarray, radius_m: float = 0.0):
+    Parameters
+    ----------
+    model : FleshModel
+        The flesh model.
+    constrained_dofs : numpy.ndarray
+        The held dofs: their rows of every load are zero.
+    radius_m : float
+        The kernel radius (m); 0 (the default) puts each site's force on its node.
+
+    Raises
+    ------
+    InputError
+        A negative or non-finite radius.
+    """
+
+    def __init__(self, model: FleshModel, constrained_dofs: np.ndarray, radius_m: float = 0.0):
         radius_m = float(radius_m)
         if not (np.isfinite(radius_m) and radius_m >= 0.0):
             raise InputError("control_radius_m", f"must be a finite length >= 0 m, got {radius_m!r}")
@@ -50,6 +66,7 @@ class ControlLoads:
 
     @property
     def is_point(self) -> bool:
+        """True when every site's force acts on its node alone (radius 0)."""
         return self.radius == 0.0
 
     def _kernel_setup(self):
@@ -77,8 +94,25 @@ class ControlLoads:
         return self._mass
 
     def kernel_weights(self, sites: np.ndarray) -> scipy.sparse.csr_matrix:
-        """(P1 blocks x k): the kernel's vertex values phi_j / (m . phi) per site (1/m^3), so that
-        the interpolated density of a unit force integrates to 1 N."""
+        """The kernel's vertex values phi_j / (m . phi) per site (1/m^3).
+
+        The interpolated density of a unit force integrates to 1 N.
+
+        Parameters
+        ----------
+        sites : numpy.ndarray
+            The input nodes of the k control sites.
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            Shape (P1 blocks, k), every P1 block in the global numbering.
+
+        Raises
+        ------
+        InputError
+            A site's kernel covers no flesh.
+        """
         self._kernel_setup()
         centres = self.model.points[np.asarray(sites, dtype=np.int64)]
         rows, cols, vals = [], [], []
@@ -100,8 +134,18 @@ class ControlLoads:
                                        shape=shape)
 
     def operator(self, sites: np.ndarray) -> scipy.sparse.csc_matrix:
-        """P (dofs x 3k, column 3 j + c: the load of 1 N in direction c at site j), zero rows
-        at constrained dofs."""
+        """The load operator P: column 3 j + c is the load of 1 N in direction c at site j.
+
+        Parameters
+        ----------
+        sites : numpy.ndarray
+            The input nodes of the k control sites.
+
+        Returns
+        -------
+        scipy.sparse.csc_matrix
+            Shape (num_dofs, 3 k), zero rows at the constrained dofs.
+        """
         sites = np.asarray(sites, dtype=np.int64)
         n, k = self.model.num_dofs, len(sites)
         if self.is_point:
@@ -113,5 +157,18 @@ class ControlLoads:
         return (scipy.sparse.diags(self.free) @ P).tocsc()
 
     def loads(self, sites: np.ndarray, forces: np.ndarray) -> np.ndarray:
-        """Dof array (N) of the forces (k, 3) N at ``sites``."""
+        """The load dof array (N) of forces at the sites.
+
+        Parameters
+        ----------
+        sites : numpy.ndarray
+            The input nodes of the k control sites.
+        forces : numpy.ndarray
+            The force per site (N), shape (k, 3).
+
+        Returns
+        -------
+        numpy.ndarray
+            A dof array (N).
+        """
         return self.operator(sites) @ np.asarray(forces, dtype=np.float64).reshape(-1)

@@ -19,6 +19,7 @@ with dR/dmu, dR/dlambda (``forward_maps``). The smoothness term ||L p||^2 acts o
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -34,7 +35,27 @@ def _sigmoid(s):
 
 
 class MaterialParameters:
-    """p <-> per-tet (mu, lambda) on the tets ``optimized`` of an initial material."""
+    """p <-> per-tet (mu, lambda) on the optimized tets of an initial material (module docstring).
+
+    Parameters
+    ----------
+    initial : Material
+        The start material (Pa); tets outside ``optimized`` keep it.
+    optimized : numpy.ndarray
+        The input tets whose material is fitted.
+    kind : str
+        ``"lame_log"`` or ``"soft_tissue"`` (module docstring).
+    bound : float
+        mu stays within this factor (> 1) of its start.
+    nu_range : tuple of float
+        (nu_min, nu_max) for ``"soft_tissue"``, inside (-1, 0.5).
+
+    Raises
+    ------
+    InputError
+        An unknown kind, a bound <= 1, a bad Poisson range, or (soft_tissue) an initial
+        Poisson ratio outside it.
+    """
 
     def __init__(self, initial: Material, optimized: np.ndarray, *, kind: str = "lame_log",
                  bound: float = 50.0, nu_range: tuple[float, float] = (0.3, 0.49)):
@@ -59,11 +80,24 @@ class MaterialParameters:
 
     @property
     def size(self) -> int:
+        """The number of parameters: two per optimized tet."""
         return 2 * len(self.optimized)
 
     def of_material(self, material: Material) -> np.ndarray:
-        """The parameters of a material (inverse map; soft_tissue values at their bounds are
-        pulled inside by 1e-12 relative)."""
+        """The parameters of a material (the inverse map).
+
+        soft_tissue values at their bounds are pulled inside by 1e-12 relative.
+
+        Parameters
+        ----------
+        material : Material
+            Per-tet Lamé parameters (Pa).
+
+        Returns
+        -------
+        numpy.ndarray
+            p, shape (size,).
+        """
         ot, m0 = self.optimized, self.initial
         mu, lam = material.mu[ot], material.lam[ot]
         if self.kind == "lame_log":
@@ -72,12 +106,35 @@ class MaterialParameters:
         f = np.clip((self._poisson(mu, lam) - self.nu_min) / (self.nu_max - self.nu_min), 1e-12, 1.0 - 1e-12)
         return np.concatenate([pm.arctanh(t), pm.log(f / (1.0 - f))])
 
-    def split(self, p):
+    def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The two halves of p.
+
+        Parameters
+        ----------
+        p : numpy.ndarray
+            The parameters, shape (size,): the first half per optimized tet, then the second.
+
+        Returns
+        -------
+        a, b : numpy.ndarray
+            float64, one value per optimized tet each.
+        """
         k = len(self.optimized)
         return np.asarray(p[:k], dtype=np.float64), np.asarray(p[k:], dtype=np.float64)
 
     def material(self, p: np.ndarray) -> Material:
-        """The full per-tet material for parameters p (tets outside ``optimized`` keep theirs)."""
+        """The full per-tet material for parameters p (tets outside ``optimized`` keep theirs).
+
+        Parameters
+        ----------
+        p : numpy.ndarray
+            The parameters, shape (size,): the first half per optimized tet, then the second.
+
+        Returns
+        -------
+        Material
+            Per input tet (Pa).
+        """
         ot, m0 = self.optimized, self.initial
         a, b = self.split(p)
         mu, lam = m0.mu.copy(), m0.lam.copy()
@@ -91,7 +148,18 @@ class MaterialParameters:
         return Material(mu, lam)
 
     def derivatives(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(dmu/da, dlam/da, dmu/db, dlam/db) per optimized tet, p = (a, b) (Pa)."""
+        """The derivatives of mu and lambda in p = (a, b), per optimized tet.
+
+        Parameters
+        ----------
+        p : numpy.ndarray
+            The parameters, shape (size,): the first half per optimized tet, then the second.
+
+        Returns
+        -------
+        dmu_da, dlam_da, dmu_db, dlam_db : numpy.ndarray
+            Pa per unit of the parameter, one value per optimized tet each.
+        """
         a, b = self.split(p)
         m = self.material(p)
         mu, lam = m.mu[self.optimized], m.lam[self.optimized]
@@ -104,9 +172,20 @@ class MaterialParameters:
         # lambda = 2 mu g(nu), g = nu / (1 - 2 nu), g' = 1 / (1 - 2 nu)^2
         return mu * dlog, lam * dlog, np.zeros_like(mu), 2.0 * mu * dnu / (1.0 - 2.0 * nu) ** 2
 
-    def step_filter(self, step_limit: float | None):
-        """The LM step filter: scale a step down to ``step_limit`` (largest entry), and for
-        lame_log clip the point to +-log(bound)."""
+    def step_filter(self, step_limit: float | None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """The LM step filter of these parameters.
+
+        Parameters
+        ----------
+        step_limit : float or None
+            A step whose largest entry exceeds this is scaled down to it; None: no limit.
+
+        Returns
+        -------
+        callable
+            ``step_filter(x, step) -> step``: the limited step; for lame_log it also clips the
+            point x + step to +-log(bound).
+        """
         bound = self.log_bound
 
         def step_filter(x, step):

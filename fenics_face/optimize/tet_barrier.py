@@ -19,6 +19,7 @@ and their Jacobian has this rank's dof columns (``FleshModel.tet_rows``).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
 import scipy.sparse
@@ -27,6 +28,7 @@ import ufl
 from ..errors import InputError
 from ..fem import compat
 from ..fem.form_compiler import compile_form
+from ..fem.model import FleshModel
 from ..fem.tet_geometry import isochoric_stretch, stretch_invariant, volume_ratios
 from ..forms.control import crush_barrier, tear_barrier
 
@@ -40,9 +42,30 @@ def _number(value) -> bool:
 
 
 class TetBarrier:
-    """Per-tet crush and tear residuals on ``model`` (module docstring)."""
+    """Per-tet crush and tear residuals on a model (module docstring).
 
-    def __init__(self, model, *, weight: float, j_active: float, j_floor: float,
+    Parameters
+    ----------
+    model : FleshModel
+        The flesh model.
+    weight : float
+        The factor on every residual, > 0.
+    j_active, j_floor : float
+        The crush residual starts below J = j_active and is unbounded at j_floor
+        (0 <= j_floor < j_active < 1).
+    stretch_active, stretch_limit : float
+        The tear residual starts above the isochoric stretch of a volume-keeping stretch
+        ``stretch_active`` and is unbounded at that of ``stretch_limit`` (1 < active < limit).
+    watch_j, watch_stretch : float
+        ``select`` gives rows to the tets below ``watch_j`` or above ``watch_stretch``.
+
+    Raises
+    ------
+    InputError
+        The thresholds out of order or not numbers, or a weight that is not positive.
+    """
+
+    def __init__(self, model: FleshModel, *, weight: float, j_active: float, j_floor: float,
                  stretch_active: float, stretch_limit: float, watch_j: float = WATCH_J,
                  watch_stretch: float = WATCH_STRETCH):
         if not (_number(j_floor) and _number(j_active) and 0.0 <= j_floor < j_active < 1.0):
@@ -70,18 +93,45 @@ class TetBarrier:
         self.rows = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))   # crush, tear: input tets
 
     def measures(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(J, I1_bar) per tet (corner-based) in state u (dof array, m)."""
+        """J and I1_bar per tet (corner-based).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        J, I1_bar : numpy.ndarray
+            Shape (T,) each.
+        """
         m = self.model
         nodal = m.to_nodal(u)
         return volume_ratios(m.points, m.tets, nodal), isochoric_stretch(m.points, m.tets, nodal)
 
     def admissible(self, u: np.ndarray) -> bool:
-        """True when every tet keeps J above the floor and its stretch below the limit."""
+        """Whether every tet keeps J above the floor and its stretch below the limit.
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        bool
+        """
         J, stretch = self.measures(u)
         return bool(J.min() > self.j_floor and stretch.max() < self.i_limit)
 
-    def select(self, states) -> None:
-        """Give rows to the tets near either barrier in one of ``states`` (dof arrays)."""
+    def select(self, states: Iterable[np.ndarray | None]) -> None:
+        """Give rows to the tets near either barrier in one of the states.
+
+        Parameters
+        ----------
+        states : iterable of numpy.ndarray or None
+            Displacement dof arrays (m); None entries are skipped.
+        """
         crushed = np.zeros(self.model.num_tets, dtype=bool)
         torn = np.zeros(self.model.num_tets, dtype=bool)
         for u in states:
@@ -93,10 +143,22 @@ class TetBarrier:
 
     @property
     def size(self) -> int:
+        """The number of rows: crush rows, then tear rows."""
         return len(self.rows[0]) + len(self.rows[1])
 
     def residual(self, u: np.ndarray) -> np.ndarray:
-        """(size,) the rows' residuals at u, crush rows first (the caller checks ``admissible``)."""
+        """The rows' residuals at u, crush rows first (the caller checks ``admissible``).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (size,), dimensionless.
+        """
         if not self.size:
             return np.zeros(0)
         self.model.set_displacement(u)
@@ -108,7 +170,18 @@ class TetBarrier:
         return np.concatenate(parts)
 
     def jacobian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
-        """(size x dofs) d residual / du at u."""
+        """d residual / du at u.
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            Shape (size, num_dofs): this rank's dof columns.
+        """
         if not self.size:
             return scipy.sparse.csr_matrix((0, self.model.num_dofs))
         self.model.set_displacement(u)

@@ -15,6 +15,7 @@ that a caller can print them loudly; an empty list is a healthy state.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..fem.tet_geometry import largest_stretches, volume_ratios
 from ..optimize.surface_laplacian import laplacian_error_ratio
@@ -42,8 +43,33 @@ def _span(a) -> list[float]:
     return [float(np.min(a)), float(np.max(a))]
 
 
-def target_health(points, tets, u_nodal, forces, rest_skin, target_skin, simulated_skin, skin_triangles) -> dict:
-    """Health figures of one target's state (lengths m, forces N)."""
+def target_health(points: np.ndarray, tets: np.ndarray, u_nodal: np.ndarray, forces: np.ndarray,
+                  rest_skin: np.ndarray, target_skin: np.ndarray, simulated_skin: np.ndarray,
+                  skin_triangles: np.ndarray) -> dict:
+    """Health figures of one target's state.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Rest node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+    u_nodal : numpy.ndarray
+        Vertex displacements (m), shape (N, 3).
+    forces : numpy.ndarray
+        Control forces (N), shape (k, 3).
+    rest_skin, target_skin, simulated_skin : numpy.ndarray
+        Skin vertices at rest, sculpted and simulated (m), shape (n, 3) each.
+    skin_triangles : numpy.ndarray
+        The skin's triangles, shape (t, 3).
+
+    Returns
+    -------
+    dict
+        min_J, inverted_tets, tets_below_J_0_3, max_stretch, tets_above_stretch_3,
+        largest_control_force_n, laplacian_error_ratio, max_flesh_displacement_m,
+        max_sculpt_displacement_m.
+    """
     J = volume_ratios(points, tets, u_nodal)
     stretch = largest_stretches(points, tets, u_nodal)
     f = np.linalg.norm(np.asarray(forces).reshape(-1, 3), axis=1)
@@ -60,14 +86,38 @@ def target_health(points, tets, u_nodal, forces, rest_skin, target_skin, simulat
     }
 
 
-def material_health(mu, lam, mu_start) -> dict:
+def material_health(mu: np.ndarray, lam: np.ndarray, mu_start: np.ndarray) -> dict:
+    """The ranges of a fitted material.
+
+    Parameters
+    ----------
+    mu, lam : numpy.ndarray
+        Per-tet Lamé parameters (Pa).
+    mu_start : numpy.ndarray
+        The start shear modulus per tet (Pa).
+
+    Returns
+    -------
+    dict
+        mu_pa, lambda_pa, nu and mu_over_start, each [min, max].
+    """
     nu = lam / (2.0 * (lam + mu))
     return {"mu_pa": _span(mu), "lambda_pa": _span(lam), "nu": _span(nu), "mu_over_start": _span(mu / mu_start)}
 
 
 def problems(health: dict) -> list[str]:
-    """Every figure of a health report (``{"targets": {name: ...}, "material": ...}``) that is
-    not plausible flesh, one sentence each."""
+    """Every figure of a health report that is not plausible flesh.
+
+    Parameters
+    ----------
+    health : dict
+        ``{"targets": {name: target_health(...)}, "material": material_health(...)}``.
+
+    Returns
+    -------
+    list of str
+        One sentence per implausible figure; empty when healthy.
+    """
     out = []
     for name, h in health["targets"].items():
         if h["inverted_tets"]:
@@ -96,7 +146,17 @@ def problems(health: dict) -> list[str]:
 
 
 def format_health(health: dict) -> str:
-    """The report as lines of text; problems are printed last, in capitals."""
+    """The report as lines of text; problems are printed last, in capitals.
+
+    Parameters
+    ----------
+    health : dict
+        A health report (``health_report``).
+
+    Returns
+    -------
+    str
+    """
     lines = []
     for name, h in health["targets"].items():
         lines.append(f"{name}: min J {h['min_J']:.3f}, inverted tets {h['inverted_tets']}, tets below J = "
@@ -119,16 +179,54 @@ def format_health(health: dict) -> str:
     return "\n".join(lines)
 
 
-def health_report(points, tets, rest_skin, skin_triangles, targets: dict, mu, lam, mu_start) -> dict:
-    """The whole report: ``targets`` maps a name to (vertex displacements (N, 3) m, control
-    forces (k, 3) N, sculpted skin (n, 3) m, simulated skin (n, 3) m)."""
+def health_report(points: np.ndarray, tets: np.ndarray, rest_skin: np.ndarray, skin_triangles: np.ndarray,
+                  targets: dict, mu: ArrayLike, lam: ArrayLike, mu_start: ArrayLike) -> dict:
+    """The whole health report of a fit.
+
+    Parameters
+    ----------
+    points, tets : numpy.ndarray
+        The flesh mesh (m; (N, 3) and (T, 4)).
+    rest_skin : numpy.ndarray
+        The skin at rest (m), shape (n, 3).
+    skin_triangles : numpy.ndarray
+        The skin's triangles.
+    targets : dict
+        Name -> (vertex displacements (N, 3) m, control forces (k, 3) N, sculpted skin
+        (n, 3) m, simulated skin (n, 3) m).
+    mu, lam, mu_start : array_like
+        The fitted Lamé parameters and the start shear modulus per tet (Pa).
+
+    Returns
+    -------
+    dict
+        ``{"targets": {name: target_health(...)}, "material": material_health(...)}``.
+    """
     return {"targets": {name: target_health(points, tets, u, f, rest_skin, sculpt, sim, skin_triangles)
                         for name, (u, f, sculpt, sim) in targets.items()},
             "material": material_health(np.asarray(mu), np.asarray(lam), np.asarray(mu_start))}
 
 
-def result_file_health(data: dict, source="result") -> dict:
-    """The report of a loaded ``result.npz`` (``result_files.load_result``'s dict)."""
+def result_file_health(data: dict, source: str = "result") -> dict:
+    """The health report of a loaded ``result.npz``.
+
+    Parameters
+    ----------
+    data : dict
+        ``result_files.load_result``'s dict.
+    source : str
+        What an error names (the file).
+
+    Returns
+    -------
+    dict
+        As ``health_report``.
+
+    Raises
+    ------
+    InputError
+        The file holds no state to check (written by an older fenics-face).
+    """
     from ..errors import InputError
 
     needed = ["skin_rest_m", "skin_triangles", "mu_start_pa"]
@@ -145,7 +243,18 @@ def result_file_health(data: dict, source="result") -> dict:
 
 
 def from_summary(summary: dict) -> dict:
-    """The health report held in a summary.json dict (``report.summary_dict``)."""
+    """The health report held in a summary.json dict.
+
+    Parameters
+    ----------
+    summary : dict
+        ``report.summary_dict``'s dict (with health figures).
+
+    Returns
+    -------
+    dict
+        As ``health_report``.
+    """
     return {"targets": {t["name"]: {k: t[k] for k in TARGET_KEYS + OPTIONAL_TARGET_KEYS if k in t}
                         for t in summary["targets"]},
             "material": {k: summary[k] for k in MATERIAL_KEYS}}

@@ -8,10 +8,14 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .atomic_files import atomic_path, write_json, write_text
+
+if TYPE_CHECKING:
+    from ..optimize.optimizer import OptimizationResult
 
 PROGRESS_COLUMNS = ("wall_seconds", "stage", "target", "max_error_cm", "mean_error_cm", "objective")
 
@@ -25,11 +29,25 @@ def _pyplot():
     return plt
 
 
-def summary_dict(counts: dict, result, health: dict | None = None) -> dict:
-    """The Table 1 row; with ``health`` (``fenics_face.io.health.health_report``) its figures
-    join each target (min_J, inverted_tets, tets_below_J_0_3, largest_control_force_n,
-    laplacian_error_ratio) and the top level (mu_pa, lambda_pa, nu, mu_over_start as
-    [min, max], and health_problems: the list of implausible figures, empty when healthy)."""
+def summary_dict(counts: dict, result: OptimizationResult, health: dict | None = None) -> dict:
+    """The Table 1 row of a fit, as summary.json holds it.
+
+    Parameters
+    ----------
+    counts : dict
+        surface_vertices, nodes, tets, optimized_tets and size_cm of the mesh.
+    result : OptimizationResult
+        The fit (its targets, wall_seconds and status).
+    health : dict, optional
+        A health report (``fenics_face.io.health.health_report``): its figures join each
+        target (min_J, inverted_tets, tets_below_J_0_3, largest_control_force_n,
+        laplacian_error_ratio, ...) and the top level (mu_pa, lambda_pa, nu, mu_over_start as
+        [min, max], and health_problems: the implausible figures, empty when healthy).
+
+    Returns
+    -------
+    dict
+    """
     summary = {
         "mesh": {k: counts[k] for k in ("surface_vertices", "nodes", "tets", "optimized_tets", "size_cm")},
         "targets": [{"name": o.name, "control_nodes": int(len(o.control_nodes)),
@@ -49,7 +67,17 @@ def summary_dict(counts: dict, result, health: dict | None = None) -> dict:
 
 
 def table1(summary: dict) -> str:
-    """The paper's Table 1 layout: one line per target."""
+    """The paper's Table 1 layout: one line per target, then the wall time.
+
+    Parameters
+    ----------
+    summary : dict
+        ``summary_dict``'s dict.
+
+    Returns
+    -------
+    str
+    """
     m = summary["mesh"]
     head = (f"{'#Verts':>7} {'#Nodes':>7} {'#Tetras':>8} {'#OT':>6} {'Size(cm)':>9}  {'Target':<8} {'#CN':>5}  "
             "Error max/mean (cm)")
@@ -64,7 +92,15 @@ def table1(summary: dict) -> str:
 
 
 def write_progress(out: Path, rows: list[dict]) -> None:
-    """error_vs_time.csv (one row per accepted LM iterate) and error_vs_time.png."""
+    """error_vs_time.csv (one row per accepted LM iterate) and error_vs_time.png.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The output folder.
+    rows : list of dict
+        One per accepted iterate, with the keys PROGRESS_COLUMNS.
+    """
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=PROGRESS_COLUMNS)
     w.writeheader()
@@ -94,8 +130,25 @@ def write_progress(out: Path, rows: list[dict]) -> None:
 
 def write_error_map(path: Path, name: str, rest: np.ndarray, triangles: np.ndarray,
                     target: np.ndarray, simulated: np.ndarray, errors_cm: np.ndarray) -> None:
-    """Figure 1 style: target, simulated (coloured by displacement, cm), error map (cm), and
-    the surface-detail error |L x_sim - L y| (mm; ``surface_laplacian``) on interior vertices."""
+    """Figure 1 style: target, simulated, error map, and surface-detail error, as one PNG.
+
+    The target and the simulated skin are coloured by displacement (cm), the error map in
+    cm, and the surface-detail error |L x_sim - L y| (mm; ``surface_laplacian``) on interior
+    vertices.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The PNG written (atomically).
+    name : str
+        The target's name.
+    rest, target, simulated : numpy.ndarray
+        Skin vertices at rest, sculpted and simulated (m), shape (n, 3) each.
+    triangles : numpy.ndarray
+        The skin's triangles.
+    errors_cm : numpy.ndarray
+        The error per vertex (cm), shape (n,).
+    """
     plt = _pyplot()
     import matplotlib.tri as mtri
 
@@ -130,4 +183,13 @@ def write_error_map(path: Path, name: str, rest: np.ndarray, triangles: np.ndarr
 
 
 def write_summary(out: Path, summary: dict) -> None:
+    """summary.json in ``out`` (written atomically).
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The output folder.
+    summary : dict
+        ``summary_dict``'s dict.
+    """
     write_json(out / "summary.json", summary)

@@ -19,12 +19,33 @@ from ..errors import InputError
 __all__ = ["shell_patch", "analytic_target"]
 
 
-def shell_patch(radius=0.08, half_angle_deg=35.0, n=12):
-    """Skin of a spherical cap: ``(vertices (m, 3) in m, triangles (k, 3) int64)``.
+def shell_patch(radius: float = 0.08, half_angle_deg: float = 35.0, n: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Skin of a spherical cap.
 
-    Vertices lie on ``n`` hexagonal rings (1 + 3 n (n + 1) vertices: n = 12 gives 469)
-    of a triangular lattice in azimuthal-equidistant coordinates about +z, mapped onto
-    the sphere; the triangles are wound so the normals point away from the centre.
+    Vertices lie on ``n`` hexagonal rings (1 + 3 n (n + 1) vertices: n = 12 gives 469) of a
+    triangular lattice in azimuthal-equidistant coordinates about +z, mapped onto the sphere;
+    the triangles are wound so the normals point away from the centre.
+
+    Parameters
+    ----------
+    radius : float
+        The sphere's radius (m).
+    half_angle_deg : float
+        The cap's half angle, in (0, 90) degrees.
+    n : int
+        The number of rings, >= 2.
+
+    Returns
+    -------
+    vertices : numpy.ndarray
+        Shape (m, 3), m.
+    triangles : numpy.ndarray
+        Shape (k, 3), int64.
+
+    Raises
+    ------
+    InputError
+        A radius, angle or ring count out of range.
     """
     if not (radius > 0 and math.isfinite(radius)):
         raise InputError("shell_patch: radius", f"must be a positive length in m, got {radius!r}")
@@ -50,10 +71,29 @@ def shell_patch(radius=0.08, half_angle_deg=35.0, n=12):
     return v, tri
 
 
-def analytic_target(vertices, amplitude=0.003):
-    """Target positions: each vertex moved along its outward normal (from the origin) by
-    ``amplitude * cos^2(pi/2 * alpha / alpha_max)``, alpha its polar angle about +z --
-    a smooth bump, ``amplitude`` (m) at the pole, zero (with zero slope) at the rim.
+def analytic_target(vertices: np.ndarray, amplitude: float = 0.003) -> np.ndarray:
+    """A smooth bump on the cap: the target positions of its vertices.
+
+    Each vertex moves along its outward normal (from the origin) by
+    ``amplitude * cos^2(pi/2 * alpha / alpha_max)``, alpha its polar angle about +z:
+    ``amplitude`` at the pole, zero (with zero slope) at the rim.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        The cap's vertices (m), shape (m, 3).
+    amplitude : float
+        The bump's height at the pole (m).
+
+    Returns
+    -------
+    numpy.ndarray
+        The moved vertices (m), shape (m, 3).
+
+    Raises
+    ------
+    InputError
+        A vertex at the origin.
     """
     v = np.asarray(vertices, dtype=np.float64)
     r = np.linalg.norm(v, axis=1)

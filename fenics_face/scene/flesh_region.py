@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import ndimage
 
 from .surface_distance import SurfaceDistance
@@ -37,7 +38,21 @@ __all__ = ["FleshField", "flesh_field", "grid_for"]
 
 @dataclass
 class FleshField:
-    """A signed distance (m, negative inside) to the flesh boundary on a regular grid."""
+    """A signed distance to the flesh boundary on a regular grid (m, negative inside).
+
+    Parameters
+    ----------
+    phi : numpy.ndarray
+        The distance per grid point (m), shape (nx, ny, nz).
+    origin : numpy.ndarray
+        The position of grid point (0, 0, 0) (m), shape (3,).
+    spacing : float
+        The grid spacing (m).
+    touches_border : bool
+        Whether the region reaches the grid's border (unbounded behind the skin).
+    volume_m3 : float
+        The volume of the closed region (m^3).
+    """
 
     phi: np.ndarray            # (nx, ny, nz)
     origin: np.ndarray         # (3,) m, grid point (0, 0, 0)
@@ -46,8 +61,25 @@ class FleshField:
     volume_m3: float           # of the closed region
 
 
-def grid_for(lo, hi, spacing, pad):
-    """(origin, shape) of a grid of ``spacing`` covering [lo - pad, hi + pad]."""
+def grid_for(lo: ArrayLike, hi: ArrayLike, spacing: float, pad: float) -> tuple[np.ndarray, tuple[int, ...]]:
+    """A grid of ``spacing`` covering the box [lo - pad, hi + pad].
+
+    Parameters
+    ----------
+    lo, hi : array_like
+        The box's corners (m), 3 values each.
+    spacing : float
+        The grid spacing (m).
+    pad : float
+        The margin around the box (m).
+
+    Returns
+    -------
+    origin : numpy.ndarray
+        The position of grid point (0, 0, 0) (m).
+    shape : tuple of int
+        Grid points per axis (at least 2).
+    """
     lo = np.asarray(lo, dtype=np.float64) - pad
     hi = np.asarray(hi, dtype=np.float64) + pad
     shape = np.maximum(np.ceil((hi - lo) / spacing).astype(np.int64) + 1, 2)
@@ -57,13 +89,35 @@ def grid_for(lo, hi, spacing, pad):
 def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: float, spacing: float,
                 skull: SurfaceDistance | None = None, depth: float | None = None,
                 rim_margin: float | None = None, skin_margin: float | None = None) -> FleshField:
-    """The flesh region (module docstring) on a grid of ``spacing`` (m), closed at mesh_size / 2.
+    """The flesh region (module docstring) on a grid, closed at mesh_size / 2.
 
-    ``depth`` (m): how far behind the skin the grid reaches (default: thickness); with a
-    skull surface it must cover the largest skin-to-skull distance. The region reaches
-    ``rim_margin`` (default mesh_size / 2) beyond the rim walls and ``skin_margin``
-    (default half a grid spacing) in front of the skin, so that the tets, whose faces
-    cut the corners and curves of the region, still hold the skin's rim and ridges.
+    The region reaches ``rim_margin`` beyond the rim walls and ``skin_margin`` in front of the
+    skin, so that the tets, whose faces cut the corners and curves of the region, still hold
+    the skin's rim and ridges.
+
+    Parameters
+    ----------
+    skin : SurfaceDistance
+        The skin surface.
+    thickness : float or None
+        The flesh thickness behind the skin (m); None with a skull.
+    mesh_size : float
+        The target tet size (m).
+    spacing : float
+        The grid spacing (m).
+    skull : SurfaceDistance, optional
+        The skull surface the flesh ends at.
+    depth : float, optional
+        How far behind the skin the grid reaches (m); default the thickness. With a skull it
+        must cover the largest skin-to-skull distance.
+    rim_margin : float, optional
+        Default mesh_size / 2 (m).
+    skin_margin : float, optional
+        Default half a grid spacing (m).
+
+    Returns
+    -------
+    FleshField
     """
     rim_margin = 0.5 * mesh_size if rim_margin is None else float(rim_margin)
     skin_margin = 0.5 * spacing if skin_margin is None else float(skin_margin)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -37,16 +38,44 @@ __all__ = ["skin_fingerprint", "save_flesh_mesh", "load_flesh_mesh", "stored_set
 _SIZE_TOL = 1e-9   # m
 
 
-def skin_fingerprint(vertices, triangles) -> str:
-    """sha256 of a triangle surface: vertices (m) as float64, triangles as int64, C order."""
+def skin_fingerprint(vertices: np.ndarray, triangles: np.ndarray) -> str:
+    """sha256 of a triangle surface: vertices (m) as float64, triangles as int64, C order.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        Shape (n, 3), m.
+    triangles : numpy.ndarray
+        Shape (t, 3).
+
+    Returns
+    -------
+    str
+        The hex digest.
+    """
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(triangles, dtype=np.int64).tobytes())
     return h.hexdigest()
 
 
-def save_flesh_mesh(path, mesh: FleshMesh, skin_vertices, skin_triangles, skull=None) -> None:
-    """Write ``mesh`` (made under the skin and the optional skull (vertices, triangles)) to ``path``."""
+def save_flesh_mesh(path: str | Path, mesh: FleshMesh, skin_vertices: np.ndarray, skin_triangles: np.ndarray,
+                    skull: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    """Write a flesh mesh and the fingerprints of the surfaces it was made under (atomically).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The .npz file.
+    mesh : FleshMesh
+        The mesh.
+    skin_vertices : numpy.ndarray
+        The skin's vertices (m), shape (n, 3).
+    skin_triangles : numpy.ndarray
+        Its triangles, shape (t, 3).
+    skull : tuple of numpy.ndarray, optional
+        The skull surface (vertices m, triangles), if the mesh was made under one.
+    """
     path = Path(path)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -81,8 +110,24 @@ def _read(path, keys=None) -> dict:
     return out
 
 
-def stored_settings(path) -> dict:
-    """The ``settings`` a stored mesh was made with (read without its arrays)."""
+def stored_settings(path: str | Path) -> dict:
+    """The ``settings`` a stored mesh was made with (read without its arrays).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The .npz file.
+
+    Returns
+    -------
+    dict
+        Holds at least mesh_size_m.
+
+    Raises
+    ------
+    InputError
+        The file is unreadable, or its settings are not valid JSON or lack the mesh size.
+    """
     z = _read(path, ["settings"])
     try:
         s = json.loads(str(z["settings"]))
@@ -93,8 +138,31 @@ def stored_settings(path) -> dict:
     return s
 
 
-def load_flesh_mesh(path, skin_vertices, skin_triangles, skull=None) -> FleshMesh:
-    """Read and check a stored mesh made under this skin (and skull). Raises ``InputError``."""
+def load_flesh_mesh(path: str | Path, skin_vertices: np.ndarray, skin_triangles: np.ndarray,
+                    skull: tuple[np.ndarray, np.ndarray] | None = None) -> FleshMesh:
+    """Read and check a stored mesh made under this skin (and skull).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The .npz file.
+    skin_vertices : numpy.ndarray
+        The skin's vertices (m), shape (n, 3).
+    skin_triangles : numpy.ndarray
+        Its triangles, shape (t, 3).
+    skull : tuple of numpy.ndarray, optional
+        The skull surface (vertices m, triangles), if the mesh was made under one.
+
+    Returns
+    -------
+    FleshMesh
+
+    Raises
+    ------
+    InputError
+        The file is unreadable, was made under another skin or skull, or fails a check a
+        solver relies on (module docstring).
+    """
     path = Path(path)
     z = _read(path)
     if str(z["skin_sha256"]) != skin_fingerprint(skin_vertices, skin_triangles):
@@ -146,9 +214,33 @@ def load_flesh_mesh(path, skin_vertices, skin_triangles, skull=None) -> FleshMes
                      skin_side_nodes=masks["skin_side_nodes"], mesh_time_s=0.0, settings=settings)
 
 
-def select_stored_mesh(paths, mesh_size, thickness, has_skull, where) -> Path | None:
-    """The stored mesh of ``paths`` made at ``mesh_size`` (m), or None. A file for that size made
-    with another thickness or with(out) a skull is an ``InputError`` at ``where``."""
+def select_stored_mesh(paths: Iterable[str | Path], mesh_size: float, thickness: float, has_skull: bool,
+                       where: str) -> Path | None:
+    """The stored mesh made at the scene's mesh size, if there is one.
+
+    Parameters
+    ----------
+    paths : iterable of str or pathlib.Path
+        The scene's stored meshes.
+    mesh_size : float
+        The scene's mesh size (m).
+    thickness : float
+        The scene's flesh thickness (m), compared when there is no skull.
+    has_skull : bool
+        Whether the scene has a skull surface.
+    where : str
+        What an error names (the scene key).
+
+    Returns
+    -------
+    pathlib.Path or None
+        The file for ``mesh_size``; None when there is none (the scene is meshed).
+
+    Raises
+    ------
+    InputError
+        A file for that size made with another thickness or with(out) a skull.
+    """
     for p in paths:
         s = stored_settings(p)
         if abs(float(s["mesh_size_m"]) - mesh_size) > _SIZE_TOL:

@@ -32,6 +32,7 @@ from mpi4py import MPI
 
 from ..errors import InputError
 from . import compat
+from .tet_geometry import closest_point_on_triangles
 
 if TYPE_CHECKING:
     from .model import FleshModel
@@ -97,45 +98,12 @@ def _distance_to_tets(vertices: np.ndarray, points: np.ndarray, bary: np.ndarray
     """Distance from each point to its tet (0 when inside), by projection onto the faces."""
     dist = np.zeros(len(points))
     outside = np.where(bary.min(axis=1) < -1e-12)[0]
-    faces = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
-    for i in outside:
-        best = np.inf
-        for f in faces:
-            best = min(best, _point_triangle_distance(points[i], vertices[i, list(f)]))
-        dist[i] = best
+    if len(outside):
+        p, v = points[outside], vertices[outside]
+        faces = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
+        dist[outside] = np.min([np.linalg.norm(p - closest_point_on_triangles(p, v[:, i], v[:, j], v[:, k]), axis=1)
+                                for i, j, k in faces], axis=0)
     return dist
-
-
-def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> float:
-    """Euclidean distance from p to the closed triangle tri (3, 3)."""
-    a, b, c = tri
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = ab @ ap, ac @ ap
-    if d1 <= 0 and d2 <= 0:
-        return float(np.linalg.norm(ap))
-    bp = p - b
-    d3, d4 = ab @ bp, ac @ bp
-    if d3 >= 0 and d4 <= d3:
-        return float(np.linalg.norm(bp))
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0 and d1 >= 0 and d3 <= 0:
-        v = d1 / (d1 - d3)
-        return float(np.linalg.norm(p - (a + v * ab)))
-    cp = p - c
-    d5, d6 = ab @ cp, ac @ cp
-    if d6 >= 0 and d5 <= d6:
-        return float(np.linalg.norm(cp))
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0 and d2 >= 0 and d6 <= 0:
-        w = d2 / (d2 - d6)
-        return float(np.linalg.norm(p - (a + w * ac)))
-    va = d3 * d6 - d5 * d4
-    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return float(np.linalg.norm(p - (b + w * (c - b))))
-    denom = 1.0 / (va + vb + vc)
-    v, w = vb * denom, vc * denom
-    return float(np.linalg.norm(p - (a + ab * v + ac * w)))
 
 
 def build_sampling_operator(model: FleshModel, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,

@@ -7,6 +7,8 @@ for a volume-keeping stretch lambda (``stretch_invariant``); ``largest_stretches
 largest principal stretch of each tet.
 ``shortest_edges``: per node, the shortest rest edge of the tets around it, the length a
 held control node may move in one optimizer step before its smallest tet can invert.
+``closest_point_on_triangles``: the closest point of a triangle to a point, many at once
+(the skin sampling's distance outside the tets, the scene's surface distances).
 """
 from __future__ import annotations
 
@@ -144,4 +146,51 @@ def shortest_edges(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     out = np.full(len(points), np.inf)
     for c in range(4):
         np.minimum.at(out, tets[:, c], per_tet)
+    return out
+
+
+def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points on triangles to points, one triangle per point (Ericson's regions, vectorized).
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        The points, shape (k, 3).
+    a, b, c : numpy.ndarray
+        The corners of each point's triangle, shape (k, 3) each.
+
+    Returns
+    -------
+    numpy.ndarray
+        The closest point of each triangle (closed: its edges and corners included), shape (k, 3).
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        out = a + ab * v[:, None] + ac * w[:, None]
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        t_ = d1 / (d1 - d3)
+        out[m] = (a + ab * t_[:, None])[m]
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        t_ = d2 / (d2 - d6)
+        out[m] = (a + ac * t_[:, None])[m]
+        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        t_ = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        out[m] = (b + (c - b) * t_[:, None])[m]
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
     return out

@@ -21,41 +21,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..fem.tet_geometry import closest_point_on_triangles
+
 __all__ = ["SurfaceDistance", "closest_point_on_triangles"]
-
-
-def closest_point_on_triangles(p, a, b, c):
-    """Closest points on triangles (a, b, c) to points p, all (k, 3) (Ericson, vectorized)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = va + vb + vc
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = vb / denom
-        w = vc / denom
-        out = a + ab * v[:, None] + ac * w[:, None]
-        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        t_ = d1 / (d1 - d3)
-        out[m] = (a + ab * t_[:, None])[m]
-        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        t_ = d2 / (d2 - d6)
-        out[m] = (a + ac * t_[:, None])[m]
-        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-        t_ = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        out[m] = (b + (c - b) * t_[:, None])[m]
-    m = (d1 <= 0) & (d2 <= 0)
-    out[m] = a[m]
-    m = (d3 >= 0) & (d4 <= d3)
-    out[m] = b[m]
-    m = (d6 >= 0) & (d5 <= d6)
-    out[m] = c[m]
-    return out
 
 
 def _barycentric(p, a, b, c):

@@ -39,9 +39,21 @@ def _barycentric(p, a, b, c):
 
 
 class SurfaceDistance:
-    """Closest-point queries on a triangle surface (see the module docstring)."""
+    """Closest-point queries on a triangle surface (module docstring).
 
-    def __init__(self, vertices, triangles, sample_spacing=None, k=8):
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        The surface's vertices (m), shape (n, 3).
+    triangles : numpy.ndarray
+        Its triangles, shape (m, 3), consistently oriented.
+    sample_spacing : float, optional
+        The spacing of the surface samples (m); default the median longest triangle edge.
+    k : int
+        The number of nearest samples whose triangles are tested.
+    """
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, sample_spacing: float | None = None, k: int = 8):
         v = np.asarray(vertices, dtype=np.float64)
         t = np.asarray(triangles, dtype=np.int64)
         self.v, self.t, self.k = v, t, int(k)
@@ -93,12 +105,34 @@ class SurfaceDistance:
         self._owner = np.concatenate(owner)
         self._tree = cKDTree(self._samples)
 
-    def query(self, x, upper_bound=np.inf, chunk=100_000):
-        """For points x (p, 3): (distance, closest point, side, on_rim, pseudo-normal).
+    def query(self, x: np.ndarray, upper_bound: float = np.inf, chunk: int = 100_000,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Distance, closest point, side, rim contact and pseudo-normal of many points.
 
-        The pseudo-normal (not of unit length) is that of the closest feature. Points
-        farther than ``upper_bound`` from every sample get distance inf, side +1, on_rim
+        Points farther than ``upper_bound`` from every sample get distance inf, side +1, on_rim
         False and NaN closest points and normals (they are not computed).
+
+        Parameters
+        ----------
+        x : numpy.ndarray
+            The query points (m), shape (p, 3).
+        upper_bound : float
+            How far (m) to look.
+        chunk : int
+            Points per k-d tree query (memory).
+
+        Returns
+        -------
+        distance : numpy.ndarray
+            Shape (p,), m.
+        closest : numpy.ndarray
+            Shape (p, 3), m.
+        side : numpy.ndarray
+            Shape (p,): +1 in front of the outward normals, -1 behind.
+        on_rim : numpy.ndarray
+            bool (p,): the closest point lies on a boundary edge or vertex.
+        normal : numpy.ndarray
+            Shape (p, 3): the closest feature's pseudo-normal (not of unit length).
         """
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         dist = np.full(len(x), np.inf)
@@ -142,9 +176,21 @@ class SurfaceDistance:
             dist[g], close[g], side[g], rim[g], normal[g] = best_d, best_q, sgn, on_rim, nrm
         return dist, close, side, rim, normal
 
-    def closest_exact(self, x):
-        """Exact closest points (p, 3) on the surface to points x (p, 3): every triangle that can be
-        closer than the sampled answer is tested (for the few points put onto a surface)."""
+    def closest_exact(self, x: np.ndarray) -> np.ndarray:
+        """Exact closest points on the surface (for the few points put onto a surface).
+
+        Every triangle that can be closer than the sampled answer is tested.
+
+        Parameters
+        ----------
+        x : numpy.ndarray
+            The points (m), shape (p, 3).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (p, 3), m.
+        """
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         d0, q0, _, _, _ = self.query(x)
         if not hasattr(self, "_ctree"):

@@ -13,6 +13,8 @@ back onto it (``project``) before it is scored. Nodes that must not move are lef
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -28,21 +30,64 @@ RADIUS_RATIO_BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 _FACES = ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1))   # face k opposite corner k, outward for positive tets
 
 
-def tet_volumes(points, tets):
-    p = points[tets]
+def _corner_volumes(p: np.ndarray) -> np.ndarray:
+    """Signed volumes (m^3) of tets given by their corners p (n, 4, 3)."""
     return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
 
 
-def tet_measures(points, tets):
-    """Per tet: (signed volume m^3, min dihedral deg, max dihedral deg, radius ratio)."""
+def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed tet volumes (positive for positively oriented tets).
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T,), m^3.
+    """
+    return _corner_volumes(points[tets])
+
+
+def tet_measures(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The shape measures of each tet.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    volume, min_dihedral, max_dihedral, radius_ratio : numpy.ndarray
+        Per tet: signed volume (m^3), smallest and largest dihedral angle (deg) and
+        3 r_in / r_circ (0 for a tet with volume <= 0).
+    """
     return corner_measures(points[tets])
 
 
-def corner_measures(p):
-    """``tet_measures`` of tets given by their corners p (..., 4, 3)."""
+def corner_measures(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``tet_measures`` of tets given by their corners.
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        Corner coordinates (m), shape (..., 4, 3).
+
+    Returns
+    -------
+    volume, min_dihedral, max_dihedral, radius_ratio : numpy.ndarray
+        Of shape p.shape[:-2] each.
+    """
     shape = p.shape[:-2]
     p = p.reshape(-1, 4, 3)
-    vol = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
+    vol = _corner_volumes(p)
     fn = np.stack([np.cross(p[:, j] - p[:, i], p[:, k] - p[:, i]) for i, j, k in _FACES], axis=1)
     area = 0.5 * np.linalg.norm(fn, axis=2)
     un = fn / np.maximum(np.linalg.norm(fn, axis=2, keepdims=True), 1e-300)
@@ -59,8 +104,22 @@ def corner_measures(p):
             rr.reshape(shape))
 
 
-def quality_histogram(points, tets) -> dict:
-    """Tet counts per bin of the smallest dihedral angle (deg) and of the radius ratio."""
+def quality_histogram(points: np.ndarray, tets: np.ndarray) -> dict:
+    """Tet counts per bin of the smallest dihedral angle (deg) and of the radius ratio.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    dict
+        ``{"min_dihedral_deg": {"bin_edges", "counts"}, "radius_ratio": {...}}``
+        (DIHEDRAL_BINS_DEG, RADIUS_RATIO_BINS).
+    """
     _, dmin, _, rr = tet_measures(points, tets)
     hd, _ = np.histogram(np.clip(dmin, 0, DIHEDRAL_BINS_DEG[-1]), bins=DIHEDRAL_BINS_DEG)
     hr, _ = np.histogram(np.clip(rr, 0, 1), bins=RADIUS_RATIO_BINS)
@@ -68,9 +127,23 @@ def quality_histogram(points, tets) -> dict:
             "radius_ratio": {"bin_edges": list(RADIUS_RATIO_BINS), "counts": [int(c) for c in hr]}}
 
 
-def tet_quality(points, tets) -> dict:
-    """min dihedral angle (deg), min radius ratio (3 r_in / r_circ, 1 = regular), min volume (m^3),
-    the number of tets below each bar and whether the mesh meets both."""
+def tet_quality(points: np.ndarray, tets: np.ndarray) -> dict:
+    """The mesh's quality summary.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    dict
+        min / max dihedral angle (deg), min and mean radius ratio (3 r_in / r_circ, 1 =
+        regular), min volume (m^3), the number of inverted tets and of tets below each bar,
+        and whether the mesh meets both (``meets_quality_bars``).
+    """
     vol, dmin, dmax, rr = tet_measures(points, tets)
     below_d = int(np.count_nonzero(dmin < MIN_DIHEDRAL_DEG))
     below_r = int(np.count_nonzero(rr < MIN_RADIUS_RATIO))
@@ -87,14 +160,37 @@ def tet_quality(points, tets) -> dict:
     }
 
 
-def tet_score(points, tets):
-    """Per tet: min(min dihedral / MIN_DIHEDRAL_DEG, radius ratio / MIN_RADIUS_RATIO); >= 1 meets the bars,
-    <= 0 for a flat or inverted tet."""
+def tet_score(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Per tet: min(min dihedral / MIN_DIHEDRAL_DEG, radius ratio / MIN_RADIUS_RATIO).
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (T,): >= 1 meets the bars; -1 for a flat or inverted tet.
+    """
     return corner_score(points[tets])
 
 
-def corner_score(p):
-    """``tet_score`` of tets given by their corners p (..., 4, 3)."""
+def corner_score(p: np.ndarray) -> np.ndarray:
+    """``tet_score`` of tets given by their corners.
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        Corner coordinates (m), shape (..., 4, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Of shape p.shape[:-2].
+    """
     vol, dmin, _, rr = corner_measures(p)
     s = np.minimum(dmin / MIN_DIHEDRAL_DEG, rr / MIN_RADIUS_RATIO)
     return np.where(vol > 0, s, -1.0)
@@ -106,13 +202,35 @@ def _directions():
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def improve_quality(points, tets, movable, *, project=None, target=1.5, rounds=8, max_move=None):
+def improve_quality(points: np.ndarray, tets: np.ndarray, movable: np.ndarray, *,
+                    project: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None, target: float = 1.5,
+                    rounds: int = 8, max_move: float | None = None) -> tuple[np.ndarray, int]:
     """Move nodes so that the tets around them meet the quality bars (module docstring).
 
-    ``movable``: bool (N,); ``project(ids, xyz) -> xyz`` puts candidate positions of nodes
-    ``ids`` back onto their constraint surface (identity for free nodes); ``target``: the
-    score (``tet_score``) aimed for; ``max_move`` (m, per node, in total): default a third
-    of the node's shortest edge. Returns (new points, number of nodes moved).
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Node coordinates (m), shape (N, 3).
+    tets : numpy.ndarray
+        Node indices per tet, shape (T, 4).
+    movable : numpy.ndarray
+        bool (N,): the nodes that may move.
+    project : callable, optional
+        ``project(ids, xyz) -> xyz`` puts candidate positions of nodes ``ids`` back onto
+        their constraint surface (identity for free nodes); none when omitted.
+    target : float
+        The score (``tet_score``) aimed for.
+    rounds : int
+        At most this many passes over the tets below ``target``.
+    max_move : float, optional
+        How far a node may move in total (m); default a third of its shortest edge.
+
+    Returns
+    -------
+    points : numpy.ndarray
+        The new node coordinates (m), shape (N, 3).
+    moved : int
+        The number of nodes moved.
     """
     pts = np.array(points, dtype=np.float64)
     n = len(pts)

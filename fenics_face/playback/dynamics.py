@@ -64,18 +64,22 @@ Units: SI throughout (m, s, kg, N, J).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 import ufl
 from mpi4py import MPI
+from numpy.typing import ArrayLike
 from petsc4py import PETSc
 
 from ..errors import InputError, MaxIterationsReached, NewtonDiverged, SolverError
 from ..fem import compat
 from ..fem.constraints import Constraints
 from ..fem.form_compiler import compile_form
+from ..fem.model import FleshModel
+from ..fem.skin_sampling import SamplingOperator
 from ..fem.symmetric_matrix import add_upper_triangle
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
 from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
@@ -90,6 +94,27 @@ SCHEMES = ("backward_euler", "midpoint", "static")
 
 @dataclass
 class DynamicsSettings:
+    """How the flesh is stepped in time (module docstring).
+
+    Parameters
+    ----------
+    density_kg_m3 : float
+        The flesh density (kg/m^3), > 0.
+    scheme : str
+        ``"backward_euler"`` or ``"midpoint"``.
+    rayleigh_alpha_per_s, rayleigh_beta_s : float
+        Rayleigh damping D = alpha M + beta K_0 (1/s and s), >= 0.
+    gravity_m_s2 : tuple of float, optional
+        The gravitational acceleration (m/s^2); None: no gravity (module docstring).
+    max_step_displacement_m : float, optional
+        The largest free-node move per substep (m); None: 1/4 of the mean tet edge.
+    newton_rtol : float
+        Newton's relative tolerance per step.
+    max_newton_iterations : int
+        Newton's iteration cap per step.
+    max_substeps_per_frame : int
+        A step shorter than the frame over this is a failure.
+    """
     density_kg_m3: float = DENSITY_KG_M3
     scheme: str = "backward_euler"          # "backward_euler" | "midpoint"
     rayleigh_alpha_per_s: float = 0.0       # D = alpha M + beta K_0
@@ -101,6 +126,18 @@ class DynamicsSettings:
     max_substeps_per_frame: int = 4096
 
     def validate(self, source: str = "dynamics settings") -> None:
+        """Check the settings.
+
+        Parameters
+        ----------
+        source : str
+            What an error names.
+
+        Raises
+        ------
+        InputError
+            An unknown scheme, a density or damping out of range, bad gravity or a step limit <= 0.
+        """
         if self.scheme not in ("backward_euler", "midpoint"):
             raise InputError(source, f"scheme = {self.scheme!r}; use 'backward_euler' or 'midpoint'")
         for name in ("density_kg_m3",):
@@ -120,15 +157,29 @@ class DynamicsSettings:
 
 
 class Sphere:
-    """A kinematic rigid sphere: radius (m) and centre path.
+    """A kinematic rigid sphere: radius and centre path.
 
-    ``centre`` is a callable t (s) -> (3,) m, or keyframes [(frame, (x, y, z)), ...] with
-    1-based frame numbers (frame f is at t = (f - 1) / fps), linearly interpolated and
-    held before the first / after the last. ``stiffness_n_m3`` None picks the penalty
-    stiffness automatically (module docstring).
+    Parameters
+    ----------
+    radius_m : float
+        The radius (m), > 0.
+    centre : callable or sequence
+        A callable t (s) -> (3,) m, or keyframes [(frame, (x, y, z)), ...] with 1-based frame
+        numbers (frame f is at t = (f - 1) / fps), linearly interpolated and held before the
+        first / after the last.
+    stiffness_n_m3 : float, optional
+        The penalty stiffness (N/m^3); None picks it automatically (module docstring).
+    source : str
+        What an error names.
+
+    Raises
+    ------
+    InputError
+        A bad radius, stiffness or centre path.
     """
 
-    def __init__(self, radius_m: float, centre, stiffness_n_m3: float | None = None, source: str = "sphere"):
+    def __init__(self, radius_m: float, centre: Callable[[float], ArrayLike] | Sequence,
+                 stiffness_n_m3: float | None = None, source: str = "sphere"):
         if not (isinstance(radius_m, (int, float)) and math.isfinite(radius_m) and radius_m > 0):
             raise InputError(source, f"radius {radius_m!r} m must be > 0 and finite")
         self.radius_m = float(radius_m)
@@ -151,6 +202,25 @@ class Sphere:
             self._fn, self._keys = None, (frames, xyz)
 
     def centre_at(self, t: float, fps: float) -> np.ndarray:
+        """The centre at time t.
+
+        Parameters
+        ----------
+        t : float
+            Time (s).
+        fps : float
+            Frames per second (keyframes are in frames).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (3,), m.
+
+        Raises
+        ------
+        InputError
+            A centre function that returns anything but 3 finite numbers.
+        """
         if self._fn is not None:
             c = np.asarray(self._fn(float(t)), dtype=float)
             if c.shape != (3,) or not np.all(np.isfinite(c)):
@@ -162,7 +232,20 @@ class Sphere:
 
 
 def lumped_vertex_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """1/3 of the area of the triangles around each vertex (m^2); isolated vertices get the mean."""
+    """1/3 of the area of the triangles around each vertex; isolated vertices get the mean.
+
+    Parameters
+    ----------
+    vertices : numpy.ndarray
+        Shape (n, 3), m.
+    triangles : numpy.ndarray
+        Shape (t, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (n,), m^2.
+    """
     v = np.asarray(vertices, float)
     t = np.asarray(triangles, np.int64).reshape(-1, 3)
     area = 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
@@ -174,16 +257,38 @@ def lumped_vertex_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarr
     return out
 
 
-def automatic_penalty_stiffness(model) -> float:
-    """kappa (N/m^3) = (lambda + 2 mu)_max / (0.1 * PENETRATION_TOLERANCE_M)."""
+def automatic_penalty_stiffness(model: FleshModel) -> float:
+    """kappa (N/m^3) = (lambda + 2 mu)_max / (0.1 * PENETRATION_TOLERANCE_M).
+
+    Parameters
+    ----------
+    model : FleshModel
+        Its material sets the P-wave modulus lambda + 2 mu.
+
+    Returns
+    -------
+    float
+    """
     p_wave = float(np.max(model.material.lam + 2.0 * model.material.mu))
     return p_wave / (0.1 * PENETRATION_TOLERANCE_M)
 
 
 class SkinSphereContact:
-    """The sphere penalty on the embedded skin vertices (vertex-sampled forms.contact law)."""
+    """The sphere penalty on the embedded skin vertices (the vertex-sampled ``forms.contact`` law).
 
-    def __init__(self, model, sampler, triangles, sphere: Sphere):
+    Parameters
+    ----------
+    model : FleshModel
+        The flesh model.
+    sampler : SamplingOperator
+        B of the skin vertices.
+    triangles : numpy.ndarray
+        The skin's triangles (for the vertex areas).
+    sphere : Sphere
+        The sphere; its stiffness, or the automatic one.
+    """
+
+    def __init__(self, model: FleshModel, sampler: SamplingOperator, triangles: np.ndarray, sphere: Sphere):
         global CONTACT_BUILDS
         CONTACT_BUILDS += 1
         self.model = model
@@ -207,14 +312,48 @@ class SkinSphereContact:
         dist = np.linalg.norm(d, axis=1)
         return d, dist, np.maximum(self.radius - dist, 0.0)
 
-    def max_penetration(self, u) -> float:
+    def max_penetration(self, u: np.ndarray) -> float:
+        """The deepest skin vertex inside the sphere (m; 0 when none is).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        float
+        """
         return float(self._gaps(u)[2].max(initial=0.0))
 
-    def energy(self, u) -> float:
+    def energy(self, u: np.ndarray) -> float:
+        """The penalty energy (J).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        float
+        """
         _, _, pen = self._gaps(u)
         return float(0.5 * np.sum(self.spring * pen**2))
 
-    def gradient(self, u) -> np.ndarray:
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        """The penalty energy's gradient (N).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        numpy.ndarray
+            A dof array.
+        """
         d, dist, pen = self._gaps(u)
         act = pen > 0
         if not np.any(act):
@@ -224,9 +363,19 @@ class SkinSphereContact:
         g[act] = -(self.spring[act] * pen[act])[:, None] * n
         return self.BT @ g.reshape(-1)
 
-    def hessian(self, u):
-        """B^T H B (scipy CSR: this rank's dof rows, a column per global dof) or None when no
-        vertex is in contact."""
+    def hessian(self, u: np.ndarray) -> scipy.sparse.csr_matrix | None:
+        """B^T H B, the penalty's Hessian (N/m).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            A displacement dof array (m).
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix or None
+            This rank's dof rows, a column per global dof; None when no vertex is in contact.
+        """
         d, dist, pen = self._gaps(u)
         act = np.flatnonzero(pen > 0)
         if len(act) == 0:
@@ -245,6 +394,21 @@ class SkinSphereContact:
 
 @dataclass
 class AdvanceInfo:
+    """What one ``FleshDynamics.advance`` did.
+
+    Parameters
+    ----------
+    substeps : int
+        Accepted substeps.
+    rejected : int
+        Substeps rejected (and retried at half the length).
+    newton_iterations : int
+        Newton iterations over the accepted substeps.
+    max_penetration_m : float
+        The deepest skin penetration over the substeps (m).
+    last_step_s : float
+        The last substep length (s), the next frame's hint.
+    """
     substeps: int
     rejected: int
     newton_iterations: int
@@ -253,14 +417,36 @@ class AdvanceInfo:
 
 
 class FleshDynamics:
-    """State (u, v, t) of the flesh and its implicit time steps (module docstring)."""
+    """State (u, v, t) of the flesh and its implicit time steps (module docstring).
 
-    def __init__(self, model, settings: DynamicsSettings | None = None, *, sampler=None,
-                 skin_triangles=None, sphere: Sphere | None = None, fps: float = 24.0,
+    Parameters
+    ----------
+    model : FleshModel
+        The flesh model, on one rank or many.
+    settings : DynamicsSettings, optional
+        The defaults when omitted.
+    sampler : SamplingOperator, optional
+        B of the skin vertices (needed for contact).
+    skin_triangles : numpy.ndarray, optional
+        The skin's triangles (needed for contact).
+    sphere : Sphere, optional
+        A sphere the skin collides with.
+    fps : float
+        Frames per second of the sphere's keyframes.
+    clamped_nodes : numpy.ndarray, optional
+        (P2) The constrained nodes between which edge nodes are held too (playback: the skull
+        layer); None holds the edges between any constrained nodes (``fem.constraints``).
+
+    Raises
+    ------
+    InputError
+        Bad settings, or a sphere without the skin.
+    """
+
+    def __init__(self, model: FleshModel, settings: DynamicsSettings | None = None, *,
+                 sampler: SamplingOperator | None = None, skin_triangles: np.ndarray | None = None,
+                 sphere: Sphere | None = None, fps: float = 24.0,
                  clamped_nodes: np.ndarray | None = None):
-        """``model``: a FleshModel on one rank or many. ``clamped_nodes`` (P2): the constrained
-        nodes between which edge nodes are held too (playback: the skull layer); None holds
-        the edges between any constrained nodes (fenics_face.fem.constraints)."""
         self.model = model
         self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
         self.s = settings or DynamicsSettings()
@@ -323,17 +509,50 @@ class FleshDynamics:
         self.newton.descent.inexact = bool(value)
 
     # ------------------------------------------------------------------ energies
-    def apply(self, A, d: np.ndarray) -> np.ndarray:
-        """A d for a matrix of this rank's dof rows and a column per global dof (M, D, the
-        contact Hessian) and a dof array d."""
+    def apply(self, A: scipy.sparse.spmatrix, d: np.ndarray) -> np.ndarray:
+        """A d for a matrix of this rank's dof rows and a column per global dof (M, D, the contact Hessian).
+
+        Parameters
+        ----------
+        A : scipy.sparse.spmatrix
+            The matrix.
+        d : numpy.ndarray
+            A dof array.
+
+        Returns
+        -------
+        numpy.ndarray
+            A dof array.
+        """
         return A @ self.model.global_dofs(d)
 
-    def kinetic_energy(self, v=None) -> float:
+    def kinetic_energy(self, v: np.ndarray | None = None) -> float:
+        """1/2 v . M v (J).
+
+        Parameters
+        ----------
+        v : numpy.ndarray, optional
+            A velocity dof array (m/s); the current one when omitted.
+
+        Returns
+        -------
+        float
+        """
         v = self.v if v is None else v
         return 0.5 * dot(self.model.comm, v, self.apply(self.M, v))
 
-    def total_energy(self, t=None) -> float:
-        """Kinetic + elastic + gravity (+ contact at the sphere's position at t) energy (J)."""
+    def total_energy(self, t: float | None = None) -> float:
+        """Kinetic + elastic + gravity (+ contact at the sphere's position at t) energy (J).
+
+        Parameters
+        ----------
+        t : float, optional
+            The time (s) of the sphere's position; the current time when omitted.
+
+        Returns
+        -------
+        float
+        """
         self.model.set_displacement(self.u)
         e = self.kinetic_energy() + self.model.energy() - dot(self.model.comm, self.gravity_force, self.u)
         if self.contact is not None:
@@ -341,7 +560,20 @@ class FleshDynamics:
             e += self.contact.energy(self.u)
         return e
 
-    def skin_penetration(self, u=None, t=None) -> float:
+    def skin_penetration(self, u: np.ndarray | None = None, t: float | None = None) -> float:
+        """The deepest skin penetration (m) into the sphere at time t (0 without a sphere).
+
+        Parameters
+        ----------
+        u : numpy.ndarray, optional
+            A displacement dof array (m); the current one when omitted.
+        t : float, optional
+            Time (s); the current one when omitted.
+
+        Returns
+        -------
+        float
+        """
         if self.contact is None:
             return 0.0
         self.contact.centre = self.sphere.centre_at(self.t if t is None else t, self.fps)
@@ -349,15 +581,35 @@ class FleshDynamics:
 
     # ------------------------------------------------------------------ the step potential
     def constraints(self, constrained_nodes: np.ndarray) -> Constraints:
-        """The Constraints of this set of constrained nodes (kept per set)."""
+        """The Constraints of this set of constrained nodes (kept per set).
+
+        Parameters
+        ----------
+        constrained_nodes : numpy.ndarray
+            Input node ids.
+
+        Returns
+        -------
+        Constraints
+        """
         nodes = np.unique(np.asarray(constrained_nodes, dtype=np.int64))
         key = nodes.tobytes()
         if key not in self._constraints:
             self._constraints[key] = Constraints(self.model, nodes, self.clamped_nodes)
         return self._constraints[key]
 
-    def step_tangent_matrix(self, constraints: Constraints):
-        """The symmetric block matrix of the step tangent for this constraint set."""
+    def step_tangent_matrix(self, constraints: Constraints) -> PETSc.Mat:
+        """The symmetric block matrix of the step tangent for this constraint set (made when the set changes).
+
+        Parameters
+        ----------
+        constraints : Constraints
+            The constraint set.
+
+        Returns
+        -------
+        petsc4py.PETSc.Mat
+        """
         key = constraints.nodes.tobytes()
         if key != self._T_key:
             if self._T is not None:
@@ -368,10 +620,33 @@ class FleshDynamics:
     # ------------------------------------------------------------------ one step
     def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
              scheme: str | None = None, max_iterations: int | None = None) -> NewtonResult:
-        """Advance (u, v, t) by h (s); returns the Newton result of the step's minimization.
-        ``prescribed``: dof array of u at t + h on the constrained nodes (other entries
-        ignored). ``scheme`` defaults to the settings'; "static" solves equilibrium at t + h
-        (no inertia)."""
+        """Advance (u, v, t) by h.
+
+        Parameters
+        ----------
+        h : float
+            The step (s).
+        prescribed : numpy.ndarray
+            Dof array of u at t + h on the constrained nodes (m; other entries ignored).
+        constrained_nodes : numpy.ndarray
+            Input node ids held.
+        scheme : str, optional
+            The settings' scheme when omitted; ``"static"`` solves equilibrium at t + h (no inertia).
+        max_iterations : int, optional
+            Newton's cap; the settings' when omitted.
+
+        Returns
+        -------
+        NewtonResult
+            The Newton result of the step's minimization.
+
+        Raises
+        ------
+        SolverError
+            Newton failed, or the step produced non-finite values (NewtonDiverged).
+        InputError
+            An unknown scheme.
+        """
         scheme = scheme or self.s.scheme
         constraints = self.constraints(constrained_nodes)
         cdofs = constraints.vertex_dofs
@@ -424,19 +699,53 @@ class FleshDynamics:
         return result
 
     def max_increment(self, u_before: np.ndarray, constrained_nodes: np.ndarray) -> float:
-        """The largest nodal displacement change (m) of the free nodes from ``u_before`` to u."""
+        """The largest nodal displacement change (m) of the free nodes from ``u_before`` to u.
+
+        Parameters
+        ----------
+        u_before : numpy.ndarray
+            A displacement dof array (m).
+        constrained_nodes : numpy.ndarray
+            Input node ids held (left out).
+
+        Returns
+        -------
+        float
+        """
         free = self.constraints(constrained_nodes).free.reshape(-1, 3)[:, 0]
         largest = float(np.linalg.norm((self.u - u_before).reshape(-1, 3), axis=1)[free].max(initial=0.0))
         return largest if self.model.comm.size == 1 else self.model.comm.allreduce(largest, op=MPI.MAX)
 
     # ------------------------------------------------------------------ adaptive substeps
-    def advance(self, t_end: float, prescribed_at, constrained_nodes, *, scheme: str | None = None,
+    def advance(self, t_end: float, prescribed_at: Callable[[float], np.ndarray], constrained_nodes: np.ndarray, *,
+                scheme: str | None = None,
                 h_hint: float | None = None) -> AdvanceInfo:
-        """Advance to t_end (s) with automatically chosen substeps (module docstring).
+        """Advance to t_end with automatically chosen substeps (module docstring).
 
-        ``prescribed_at(t)`` gives the dof array prescribed at time t (the constrained
-        entries matter). Raises a SolverError if the step had to shrink below
-        (t_end - t) / max_substeps_per_frame.
+        Parameters
+        ----------
+        t_end : float
+            The time to reach (s), after the current one.
+        prescribed_at : callable
+            ``prescribed_at(t)`` gives the dof array prescribed at time t (m; the constrained
+            entries matter).
+        constrained_nodes : numpy.ndarray
+            Input node ids held.
+        scheme : str, optional
+            As in ``step``.
+        h_hint : float, optional
+            A first substep (s), e.g. the last frame's ``AdvanceInfo.last_step_s``.
+
+        Returns
+        -------
+        AdvanceInfo
+
+        Raises
+        ------
+        MaxIterationsReached
+            The step had to shrink below (t_end - t) / max_substeps_per_frame.
+        InputError
+            t_end not after the current time.
         """
         t0 = self.t
         span = t_end - t0
@@ -485,11 +794,24 @@ class FleshDynamics:
 
 
 class StepPotential:
-    """The incremental potential Phi(y) of one time step (module docstring) as an energy
-    problem for fenics_face.solvers.newton: ``quads`` are pairs (A, c) of terms 1/2 |y - c|_A^2,
-    ``lin`` a linear term lin . y."""
+    """The incremental potential Phi(y) of one time step (module docstring) as an energy problem.
 
-    def __init__(self, dynamics: FleshDynamics, constraints: Constraints, quads, lin):
+    The problem ``fenics_face.solvers.newton`` minimizes.
+
+    Parameters
+    ----------
+    dynamics : FleshDynamics
+        The model, the contact and the matrix products.
+    constraints : Constraints
+        The held dofs.
+    quads : list of (scipy.sparse.spmatrix, numpy.ndarray)
+        Pairs (A, c) of terms 1/2 |y - c|_A^2.
+    lin : numpy.ndarray
+        A linear term lin . y (N).
+    """
+
+    def __init__(self, dynamics: FleshDynamics, constraints: Constraints,
+                 quads: list[tuple[scipy.sparse.spmatrix, np.ndarray]], lin: np.ndarray):
         self.model = dynamics.model
         self.comm = self.model.comm
         self.constraints = constraints
@@ -497,7 +819,18 @@ class StepPotential:
         self.quads, self.lin, self.contact = quads, lin, dynamics.contact
         self._dynamics = dynamics
 
-    def potential(self, y) -> float:
+    def potential(self, y: np.ndarray) -> float:
+        """Phi(y) (J).
+
+        Parameters
+        ----------
+        y : numpy.ndarray
+            The step's unknown, a displacement dof array (m).
+
+        Returns
+        -------
+        float
+        """
         self.model.set_displacement(y)
         e = self.model.energy() + dot(self.comm, self.lin, y)
         for A, c in self.quads:
@@ -507,9 +840,20 @@ class StepPotential:
             e += self.contact.energy(y)
         return e
 
-    def gradient(self, y) -> Gradient:
-        """dPhi/dy, zero on the held dofs; scale: the larger of the internal forces' norm
-        and that of the other terms."""
+    def gradient(self, y: np.ndarray) -> Gradient:
+        """dPhi/dy, zero on the held dofs.
+
+        Parameters
+        ----------
+        y : numpy.ndarray
+            The step's unknown, a displacement dof array (m).
+
+        Returns
+        -------
+        Gradient
+            The gradient (N) and its scale: the larger of the internal forces' norm and that of
+            the other terms.
+        """
         self.model.set_displacement(y)
         f_int = self.model.internal_force()
         g = f_int + self.lin
@@ -521,9 +865,22 @@ class StepPotential:
         g[~self.free] = 0.0
         return Gradient(g, scale)
 
-    def tangent(self, y):
-        """The step tangent at y: the flesh tangent plus the quadratic terms' matrices and
-        the contact Hessian (all coupling only nodes of one tet: inside its pattern)."""
+    def tangent(self, y: np.ndarray) -> PETSc.Mat:
+        """The step tangent at y.
+
+        The flesh tangent plus the quadratic terms' matrices and the contact Hessian (all
+        coupling only nodes of one tet: inside its pattern).
+
+        Parameters
+        ----------
+        y : numpy.ndarray
+            The step's unknown, a displacement dof array (m).
+
+        Returns
+        -------
+        petsc4py.PETSc.Mat
+            The step tangent matrix, held rows and columns identity (N/m).
+        """
         self.model.set_displacement(y)
         T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
         extra = None

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,20 +26,57 @@ from ..fem.xdmf_output import write_xdmf_time_series
 from ..io.atomic_files import atomic_directory_files, atomic_path, write_json
 from ..scene.obj_io import write_obj
 
+if TYPE_CHECKING:
+    from ..fem.model import FleshModel
+    from .player import PlaybackResult
 
-def write_xdmf(folder: Path, model, result) -> None:
+
+def write_xdmf(folder: Path, model: FleshModel, result: PlaybackResult) -> None:
+    """playback.xdmf (+ .h5) in ``folder``: the displacement at every frame (collective).
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The output folder.
+    model : FleshModel
+        The flesh model played.
+    result : PlaybackResult
+        The played frames.
+    """
     u = compat.function(model.V, "displacement_m")
     times = [r["time_s"] for r in result.frames]
     with atomic_directory_files(folder, model.comm) as tmp:
         write_xdmf_time_series(tmp / "playback.xdmf", model.mesh, u, result.displacements, times)
 
 
-def write_objs(folder: Path, result, triangles) -> None:
+def write_objs(folder: Path, result: PlaybackResult, triangles: np.ndarray) -> None:
+    """One OBJ of the skin per frame, ``frame_0001.obj`` and on, in ``folder``.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The output folder.
+    result : PlaybackResult
+        The played frames.
+    triangles : numpy.ndarray
+        The skin's triangles, shape (t, 3).
+    """
     for k, x in enumerate(result.skin_positions):
         write_obj(folder / f"frame_{k + 1:04d}.obj", x, triangles)
 
 
-def write_usd(path: Path, result, triangles) -> None:
+def write_usd(path: Path, result: PlaybackResult, triangles: np.ndarray) -> None:
+    """A USD stage of the skin's animation (cm, y up), with the sphere when there is one.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The .usda file (written atomically).
+    result : PlaybackResult
+        The played frames.
+    triangles : numpy.ndarray
+        The skin's triangles, shape (t, 3).
+    """
     from pxr import Gf, Usd, UsdGeom, Vt
 
     path = Path(path)
@@ -70,9 +108,21 @@ def write_usd(path: Path, result, triangles) -> None:
         stage.GetRootLayer().Save()
 
 
-def deepest_contact_frame(result, triangles=None) -> int | None:
-    """0-based frame where the sphere touches the most skin vertices (within 0.1 mm of its
-    surface); the first such frame on ties; None without a sphere or without contact."""
+def deepest_contact_frame(result: PlaybackResult, triangles: np.ndarray | None = None) -> int | None:
+    """The frame where the sphere touches the most skin vertices (within 0.1 mm of its surface).
+
+    Parameters
+    ----------
+    result : PlaybackResult
+        The played frames.
+    triangles : numpy.ndarray, optional
+        Not used.
+
+    Returns
+    -------
+    int or None
+        0-based; the first such frame on ties; None without a sphere or without contact.
+    """
     if result.sphere_centres is None:
         return None
     r = result.sphere_radius_m
@@ -82,9 +132,23 @@ def deepest_contact_frame(result, triangles=None) -> int | None:
     return k if counts[k] > 0 else None
 
 
-def strip_frames(result, num_panels: int) -> np.ndarray:
-    """0-based frames shown in the strip: evenly spread, the nearest one replaced by the
-    deepest press of the sphere (so the dent is always shown)."""
+def strip_frames(result: PlaybackResult, num_panels: int) -> np.ndarray:
+    """The frames shown in the strip: evenly spread, the nearest one replaced by the deepest press.
+
+    So the sphere's dent is always shown.
+
+    Parameters
+    ----------
+    result : PlaybackResult
+        The played frames.
+    num_panels : int
+        How many frames at most.
+
+    Returns
+    -------
+    numpy.ndarray
+        0-based frame numbers, increasing.
+    """
     F = len(result.skin_positions)
     picks = np.unique(np.linspace(0, F - 1, min(num_panels, F)).round().astype(int))
     deep = deepest_contact_frame(result)
@@ -146,12 +210,25 @@ def _section_plane(result, triangles, k):
     return c, e1, a
 
 
-def write_strip(path: Path, result, triangles, num_panels: int = 6) -> None:
-    """The PNG strip. Top row: a few frames viewed along the skin's thinnest axis, coloured
-    by |displacement| (cm), the sphere's outline dashed. With a sphere in contact, a second
-    row: the vertical section through the sphere at its deepest press (plane fixed for all
-    panels), the skin's profile at that frame (black) over its frame-1 profile (grey) and
-    the sphere (red): the dent."""
+def write_strip(path: Path, result: PlaybackResult, triangles: np.ndarray, num_panels: int = 6) -> None:
+    """The PNG strip of the playback.
+
+    Top row: a few frames viewed along the skin's thinnest axis, coloured by |displacement|
+    (cm), the sphere's outline dashed. With a sphere in contact, a second row: the vertical
+    section through the sphere at its deepest press (plane fixed for all panels), the skin's
+    profile at that frame (black) over its frame-1 profile (grey) and the sphere (red): the dent.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The PNG (written atomically).
+    result : PlaybackResult
+        The played frames.
+    triangles : numpy.ndarray
+        The skin's triangles, shape (t, 3).
+    num_panels : int
+        Frames in the top row.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -209,9 +286,31 @@ def write_strip(path: Path, result, triangles, num_panels: int = 6) -> None:
     plt.close(fig)
 
 
-def export_playback(out_dir, model, result, triangles, *, usd: bool = True) -> dict:
-    """Write every export of ``result`` into ``out_dir``; returns the written playback.json dict
-    (collective: the ranks write the XDMF files together, rank 0 the others)."""
+def export_playback(out_dir: str | Path, model: FleshModel, result: PlaybackResult, triangles: np.ndarray, *,
+                    usd: bool = True) -> dict:
+    """Write every export of a playback into ``out_dir`` (collective).
+
+    The ranks write the XDMF files together, rank 0 the others (OBJ frames, USD, the strip,
+    playback.json).
+
+    Parameters
+    ----------
+    out_dir : str or pathlib.Path
+        The output folder.
+    model : FleshModel
+        The flesh model played.
+    result : PlaybackResult
+        The played frames.
+    triangles : numpy.ndarray
+        The skin's triangles, shape (t, 3).
+    usd : bool
+        Whether to write playback.usda.
+
+    Returns
+    -------
+    dict
+        The playback.json dict.
+    """
     t0 = time.perf_counter()
     out = Path(out_dir)
     write_xdmf(out, model, result)

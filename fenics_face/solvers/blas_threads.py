@@ -23,6 +23,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from collections.abc import Iterator
 from contextlib import contextmanager
 
 _ENVIRONMENT = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
@@ -50,26 +51,51 @@ def _shared_library(soname: str, short: str, getter: str, setter: str):
     return _libraries[short]
 
 
-def openblas():
-    """The loaded OpenBLAS (ctypes), or None when this process has none."""
+def openblas() -> ctypes.CDLL | None:
+    """The process's OpenBLAS.
+
+    Returns
+    -------
+    ctypes.CDLL or None
+        The loaded library; None when this process has none.
+    """
     import numpy  # noqa: F401  (loads the BLAS numpy and PETSc share)
     return _shared_library("libopenblas.so.0", "openblas", "openblas_get_num_threads", "openblas_set_num_threads")
 
 
-def openmp():
-    """The process's GNU OpenMP runtime (ctypes; loaded with CHOLMOD), or None."""
+def openmp() -> ctypes.CDLL | None:
+    """The process's GNU OpenMP runtime (loaded with CHOLMOD).
+
+    Returns
+    -------
+    ctypes.CDLL or None
+        The loaded library; None when this process has none.
+    """
     return _shared_library("libgomp.so.1", "gomp", "omp_get_dynamic", "omp_set_dynamic")
 
 
 def chosen_by_user() -> bool:
-    """Whether the environment sets the BLAS thread count."""
+    """Whether the environment sets the BLAS thread count.
+
+    Returns
+    -------
+    bool
+        True when ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` is set (and not empty).
+    """
     return any(os.environ.get(name, "").strip() for name in _ENVIRONMENT)
 
 
 @contextmanager
-def single_threaded_blas():
-    """One OpenBLAS thread inside the block (module docstring), restored after it; also a
-    decorator (``@single_threaded_blas()``)."""
+def single_threaded_blas() -> Iterator[None]:
+    """One OpenBLAS thread inside the block (module docstring), restored after it.
+
+    Also a decorator (``@single_threaded_blas()``). Nothing changes when the user chose a
+    thread count or the process has no OpenBLAS.
+
+    Yields
+    ------
+    None
+    """
     lib = None if chosen_by_user() else openblas()
     if lib is None:
         yield
@@ -83,9 +109,16 @@ def single_threaded_blas():
 
 
 def openmp_dynamic_teams() -> bool:
-    """OpenMP's dynamic adjustment of team sizes on (``omp_set_dynamic(1)``, for the
-    calling thread, as OpenMP keeps it), unless the environment sets ``OMP_DYNAMIC`` or
-    ``OMP_THREAD_LIMIT`` (module docstring). True when it is on."""
+    """Turn on OpenMP's dynamic adjustment of team sizes (``omp_set_dynamic(1)``).
+
+    For the calling thread, as OpenMP keeps it; unless the environment sets ``OMP_DYNAMIC``
+    or ``OMP_THREAD_LIMIT`` (module docstring).
+
+    Returns
+    -------
+    bool
+        True when it is on.
+    """
     lib = openmp()
     if lib is None:
         return False

@@ -27,11 +27,16 @@ before evaluating r).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import ufl
 from ufl.core.expr import Expr
 
+if TYPE_CHECKING:
+    import numpy as np
 
-def wendland_c2(s):
+
+def wendland_c2(s: float | np.ndarray | Expr) -> float | np.ndarray | Expr:
     """The Wendland C^2 kernel w(s) = (1 - s)^4 (4 s + 1) on [0, 1).
 
     Works on floats, NumPy arrays and UFL expressions alike for s in [0, 1); callers clamp s

@@ -693,20 +693,44 @@ class FleshModel:
         compat.scatter_forward(self.u)
 
     def displacement(self) -> np.ndarray:
-        """The current displacement (m): a copy of this rank's dof array."""
+        """The current displacement.
+
+        Returns
+        -------
+        numpy.ndarray
+            A copy of this rank's dof array (m).
+        """
         return compat.function_array(self.u)[: self.num_dofs].copy()
 
     # ----- evaluations at the current displacement -----
     def energy(self) -> float:
-        """The internal elastic energy (J) at the current displacement (collective)."""
+        """The internal elastic energy at the current displacement (collective).
+
+        Returns
+        -------
+        float
+            Pi (J), summed over the ranks.
+        """
         return float(compat.assemble_scalar(self.energy_form))
 
     def assemble_residual(self) -> PETSc.Vec:
-        """The internal nodal forces dPi/du (N) at the current displacement, as the model's PETSc vector."""
+        """The internal nodal forces dPi/du at the current displacement.
+
+        Returns
+        -------
+        petsc4py.PETSc.Vec
+            The model's residual vector (N), assembled in place, ghost contributions added to their owners.
+        """
         return compat.assemble_petsc_vector(self._b, self.residual_form)
 
     def internal_force(self) -> np.ndarray:
-        """The internal nodal forces dPi/du (N) at the current displacement, as a dof array (a copy)."""
+        """The internal nodal forces dPi/du at the current displacement.
+
+        Returns
+        -------
+        numpy.ndarray
+            A dof array (N), a copy.
+        """
         return self.assemble_residual().getArray().copy()
 
     def assemble_tangent(self, bcs: Sequence = ()) -> PETSc.Mat:
@@ -736,7 +760,13 @@ class FleshModel:
         compat.free_petsc_garbage(self._K)
 
     def tangent_scipy(self) -> scipy.sparse.csr_matrix:
-        """The full tangent (no boundary conditions, N/m) at the current displacement as CSR: this rank's rows."""
+        """The full tangent (no boundary conditions) at the current displacement.
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+            This rank's dof rows (one rank: the whole matrix), a column per global dof (N/m).
+        """
         return compat.petsc_to_scipy(self.assemble_tangent())
 
     def material_sensitivities(self) -> tuple[scipy.sparse.csr_matrix, scipy.sparse.csr_matrix]:

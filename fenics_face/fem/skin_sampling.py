@@ -138,32 +138,7 @@ def build_sampling_operator(model: FleshModel, skin_vertices: np.ndarray, *, tol
         raise InputError(source, "skin vertices contain NaN or infinite coordinates")
     mesh, comm = model.mesh, model.comm
     n = len(pts)
-    has_cells = compat.num_owned_cells(mesh) > 0
-    cells = np.full(n, -1, dtype=np.int64)
-    if has_cells:
-        tree = compat.owned_cell_tree(mesh)
-        colliding = compat.cells_containing(mesh, tree, pts)
-        for i in range(n):
-            links = colliding.links(i)
-            if len(links):
-                cells[i] = links[0]
-    owner = _lowest_rank(comm, cells >= 0)
-    distance = np.zeros(n)
-    missing = np.flatnonzero(owner == comm.size)
-    if len(missing):
-        # outside the mesh: the nearest owned cell over all ranks, extrapolated weights
-        near = np.full(len(missing), -1, dtype=np.int64)
-        dist = np.full(len(missing), np.inf)
-        if has_cells:
-            near = compat.closest_cells(mesh, tree, pts[missing])
-            coords = compat.cell_vertex_coordinates(mesh)[near]
-            dist = _distance_to_tets(coords, pts[missing], _barycentric(coords, pts[missing]))
-        best = dist.copy()
-        if comm.size > 1:
-            comm.Allreduce(MPI.IN_PLACE, best, op=MPI.MIN)
-        owner[missing] = _lowest_rank(comm, dist == best)
-        cells[missing] = near
-        distance[missing] = best
+    owner, cells, distance = _locate(mesh, comm, pts)
     worst = int(np.argmax(distance))
     if distance[worst] > tolerance:
         raise InputError(source, f"skin vertex {worst} lies {distance[worst] * 1e3:.2f} mm outside the "
@@ -200,6 +175,41 @@ def build_sampling_operator(model: FleshModel, skin_vertices: np.ndarray, *, tol
     B = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n, model.num_dofs))
     return SamplingOperator(B, B if B_global is None else B_global, pts.copy(), tets, bary, distance,
                             float(distance.max(initial=0.0)), model)
+
+
+def _locate(mesh, comm, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each point is sampled (collective): (its owning rank, the local cell it would be
+    sampled in on this rank, its distance (m) outside the tets). A point inside the mesh goes
+    to the lowest rank with a cell holding it; one outside to the lowest rank whose nearest
+    owned cell is nearest."""
+    n = len(pts)
+    has_cells = compat.num_owned_cells(mesh) > 0
+    cells = np.full(n, -1, dtype=np.int64)
+    if has_cells:
+        tree = compat.owned_cell_tree(mesh)
+        colliding = compat.cells_containing(mesh, tree, pts)
+        for i in range(n):
+            links = colliding.links(i)
+            if len(links):
+                cells[i] = links[0]
+    owner = _lowest_rank(comm, cells >= 0)
+    distance = np.zeros(n)
+    missing = np.flatnonzero(owner == comm.size)
+    if len(missing):
+        # outside the mesh: the nearest owned cell over all ranks, extrapolated weights
+        near = np.full(len(missing), -1, dtype=np.int64)
+        dist = np.full(len(missing), np.inf)
+        if has_cells:
+            near = compat.closest_cells(mesh, tree, pts[missing])
+            coords = compat.cell_vertex_coordinates(mesh)[near]
+            dist = _distance_to_tets(coords, pts[missing], _barycentric(coords, pts[missing]))
+        best = dist.copy()
+        if comm.size > 1:
+            comm.Allreduce(MPI.IN_PLACE, best, op=MPI.MIN)
+        owner[missing] = _lowest_rank(comm, dist == best)
+        cells[missing] = near
+        distance[missing] = best
+    return owner, cells, distance
 
 
 def _lowest_rank(comm, found: np.ndarray) -> np.ndarray:

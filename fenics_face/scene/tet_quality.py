@@ -202,6 +202,33 @@ def _directions():
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def _better_position(pts, star, v, start, limit, dirs, project, target):
+    """A position of node ``v`` that raises the worst score of its tets ``star`` (s, 4)
+    below ``target``, within ``limit`` (m) of its ``start``; None when it is at the target
+    already or no candidate does better."""
+    cur = tet_score(pts, star).min()
+    if cur >= target:
+        return None
+    nb = np.unique(star)
+    h = float(np.mean(np.linalg.norm(pts[nb] - pts[v], axis=1)))
+    cands = [pts[nb[nb != v]].mean(axis=0)]
+    for step in (0.03, 0.08, 0.15, 0.25):
+        cands.extend(pts[v] + step * h * dirs)
+    cands = np.asarray(cands)
+    off = cands - start
+    dist = np.linalg.norm(off, axis=1)
+    over = dist > limit
+    cands[over] = start + off[over] * (limit / dist[over])[:, None]
+    if project is not None:
+        cands = project(np.full(len(cands), v), cands)
+    corners = np.broadcast_to(pts[star], (len(cands), len(star), 4, 3)).copy()
+    at = star == v                                       # (s, 4)
+    corners[:, at] = cands[:, None, :]
+    s = corner_score(corners).min(axis=1)
+    k = int(np.argmax(s))
+    return cands[k] if s[k] > cur + 1e-9 else None
+
+
 def improve_quality(points: np.ndarray, tets: np.ndarray, movable: np.ndarray, *,
                     project: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None, target: float = 1.5,
                     rounds: int = 8, max_move: float | None = None) -> tuple[np.ndarray, int]:
@@ -258,29 +285,10 @@ def improve_quality(points: np.ndarray, tets: np.ndarray, movable: np.ndarray, *
             for v in tets[ti]:
                 if not movable[v]:
                     continue
-                star = inc.indices[inc.indptr[v]:inc.indptr[v + 1]]
-                cur = tet_score(pts, tets[star]).min()
-                if cur >= target:
-                    continue
-                nb = np.unique(tets[star])
-                h = float(np.mean(np.linalg.norm(pts[nb] - pts[v], axis=1)))
-                cands = [pts[nb[nb != v]].mean(axis=0)]
-                for step in (0.03, 0.08, 0.15, 0.25):
-                    cands.extend(pts[v] + step * h * dirs)
-                cands = np.asarray(cands)
-                off = cands - start[v]
-                dist = np.linalg.norm(off, axis=1)
-                over = dist > limit[v]
-                cands[over] = start[v] + off[over] * (limit[v] / dist[over])[:, None]
-                if project is not None:
-                    cands = project(np.full(len(cands), v), cands)
-                corners = np.broadcast_to(pts[tets[star]], (len(cands), len(star), 4, 3)).copy()
-                at = tets[star] == v                                       # (s, 4)
-                corners[:, at] = cands[:, None, :]
-                s = corner_score(corners).min(axis=1)
-                k = int(np.argmax(s))
-                if s[k] > cur + 1e-9:
-                    pts[v] = cands[k]
+                star = tets[inc.indices[inc.indptr[v]:inc.indptr[v + 1]]]
+                better = _better_position(pts, star, v, start[v], limit[v], dirs, project, target)
+                if better is not None:
+                    pts[v] = better
                     moved.add(int(v))
                     changed = True
         if not changed:

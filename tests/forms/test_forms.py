@@ -836,12 +836,19 @@ def test_newton_from_inverted_start_recovers(uniform_model, mesh_arrays):
 
 
 def test_newton_from_inverted_start_through_the_bottom(uniform_model, mesh_arrays):
-    """The top pushed 1.2 thicknesses, through the held bottom: no equilibrium, the iteration cap (50)."""
+    """The top pushed 1.2 thicknesses, through the held bottom: the extended energy has an
+    equilibrium there, with the tets between top and bottom turned inside out (J < 0).
+
+    Newton needs 44 iterations with OpenBLAS's Haswell kernels and 52 with its others (the
+    path through inverted states amplifies round-off), so the default cap of 50 would make
+    the outcome depend on the CPU; 200 iterations reach it on both."""
     points, tets = mesh_arrays
     solver, prescribed = _pushed_solve(uniform_model, points, tets, 1.2)
-    with pytest.raises(MaxIterationsReached) as raised:
-        solver.solve(prescribed=prescribed)
-    _assert_iteration_cap(raised, 50)
+    res = solver.solve(prescribed=prescribed, max_iterations=200)
+    _assert_equilibrium(solver, uniform_model, res)
+    assert res.iterations > 30      # far harder than the 0.6 push (18 iterations)
+    J = np.linalg.det(tet_deformation_gradients(points, tets, uniform_model.to_nodal(res.u)))
+    assert J.min() < 0.0 and np.count_nonzero(J < 0.0) > len(J) // 10
 
 
 def _point_force(m, points, newtons):

@@ -24,18 +24,43 @@ of a dof array with no communication (the Jacobian products of fenics_face.optim
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse
 from mpi4py import MPI
 
-from . import compat
 from ..errors import InputError
+from . import compat
+from .tet_geometry import closest_point_on_triangles
+
+if TYPE_CHECKING:
+    from .model import FleshModel
 
 
 @dataclass
 class SamplingOperator:
-    """B of the skin vertices (module docstring) and what locating them found."""
+    """B of the skin vertices (module docstring) and what locating them found.
+
+    Parameters
+    ----------
+    matrix : scipy.sparse.csr_matrix
+        B, (3 n_skin x num_dofs): this rank's dof columns (one rank: all).
+    global_matrix : scipy.sparse.csr_matrix
+        B with a column per global dof (one rank: ``matrix``).
+    rest_positions : numpy.ndarray
+        The skin vertices X_s (m), shape (n_skin, 3).
+    tets : numpy.ndarray
+        The input tet holding (or nearest to) each vertex, shape (n_skin,).
+    weights : numpy.ndarray
+        Barycentric coordinates in that tet, shape (n_skin, 4).
+    outside_distance : numpy.ndarray
+        How far each vertex lies outside the tets (m), 0 inside, shape (n_skin,).
+    max_outside_distance : float
+        The largest of them (m).
+    model : FleshModel
+        The model B samples.
+    """
 
     matrix: scipy.sparse.csr_matrix  # B, (3 n_skin x num_dofs): this rank's dof columns (one rank: all)
     global_matrix: scipy.sparse.csr_matrix  # B with a column per global dof (one rank: ``matrix``)
@@ -44,10 +69,21 @@ class SamplingOperator:
     weights: np.ndarray             # (n_skin, 4) barycentric coordinates in the tet holding (or nearest to) each vertex
     outside_distance: np.ndarray    # (n_skin,) m, 0 for vertices inside the tets
     max_outside_distance: float     # m, the largest of them
-    model: object
+    model: FleshModel
 
     def positions(self, u_dofs: np.ndarray) -> np.ndarray:
-        """Deformed positions (n_skin, 3), m, on every rank (collective)."""
+        """The deformed skin positions, on every rank (collective).
+
+        Parameters
+        ----------
+        u_dofs : numpy.ndarray
+            This rank's displacement dof array (m).
+
+        Returns
+        -------
+        numpy.ndarray
+            X_s + B u (m), shape (n_skin, 3).
+        """
         return self.rest_positions + self.model.sum_over_ranks(self.matrix @ u_dofs).reshape(-1, 3)
 
 
@@ -62,54 +98,38 @@ def _distance_to_tets(vertices: np.ndarray, points: np.ndarray, bary: np.ndarray
     """Distance from each point to its tet (0 when inside), by projection onto the faces."""
     dist = np.zeros(len(points))
     outside = np.where(bary.min(axis=1) < -1e-12)[0]
-    faces = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
-    for i in outside:
-        best = np.inf
-        for f in faces:
-            best = min(best, _point_triangle_distance(points[i], vertices[i, list(f)]))
-        dist[i] = best
+    if len(outside):
+        p, v = points[outside], vertices[outside]
+        faces = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
+        dist[outside] = np.min([np.linalg.norm(p - closest_point_on_triangles(p, v[:, i], v[:, j], v[:, k]), axis=1)
+                                for i, j, k in faces], axis=0)
     return dist
 
 
-def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> float:
-    """Euclidean distance from p to the closed triangle tri (3, 3)."""
-    a, b, c = tri
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = ab @ ap, ac @ ap
-    if d1 <= 0 and d2 <= 0:
-        return float(np.linalg.norm(ap))
-    bp = p - b
-    d3, d4 = ab @ bp, ac @ bp
-    if d3 >= 0 and d4 <= d3:
-        return float(np.linalg.norm(bp))
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0 and d1 >= 0 and d3 <= 0:
-        v = d1 / (d1 - d3)
-        return float(np.linalg.norm(p - (a + v * ab)))
-    cp = p - c
-    d5, d6 = ab @ cp, ac @ cp
-    if d6 >= 0 and d5 <= d6:
-        return float(np.linalg.norm(cp))
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0 and d2 >= 0 and d6 <= 0:
-        w = d2 / (d2 - d6)
-        return float(np.linalg.norm(p - (a + w * ac)))
-    va = d3 * d6 - d5 * d4
-    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return float(np.linalg.norm(p - (b + w * (c - b))))
-    denom = 1.0 / (va + vb + vc)
-    v, w = vb * denom, vc * denom
-    return float(np.linalg.norm(p - (a + ab * v + ac * w)))
-
-
-def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,
+def build_sampling_operator(model: FleshModel, skin_vertices: np.ndarray, *, tolerance: float = 2e-3,
                             source: str = "skin") -> SamplingOperator:
-    """Locate skin vertices (n, 3), m (the same on every rank) in the model's tet mesh and
-    build B (collective).
+    """Locate skin vertices in the model's tet mesh and build B (collective).
 
-    Raises InputError (naming ``source``) if a vertex lies more than ``tolerance`` (m)
-    outside the tet mesh.
+    Parameters
+    ----------
+    model : FleshModel
+        The flesh model.
+    skin_vertices : numpy.ndarray
+        The skin vertices (m), shape (n, 3), the same on every rank.
+    tolerance : float
+        How far (m) a vertex may lie outside the tet mesh; it is then sampled in the nearest tet.
+    source : str
+        What an error names.
+
+    Returns
+    -------
+    SamplingOperator
+        B and the location of every vertex.
+
+    Raises
+    ------
+    InputError
+        Bad vertex arrays, or a vertex more than ``tolerance`` outside the tet mesh.
     """
     pts = np.ascontiguousarray(skin_vertices, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
@@ -118,32 +138,7 @@ def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: floa
         raise InputError(source, "skin vertices contain NaN or infinite coordinates")
     mesh, comm = model.mesh, model.comm
     n = len(pts)
-    has_cells = compat.num_owned_cells(mesh) > 0
-    cells = np.full(n, -1, dtype=np.int64)
-    if has_cells:
-        tree = compat.owned_cell_tree(mesh)
-        colliding = compat.cells_containing(mesh, tree, pts)
-        for i in range(n):
-            links = colliding.links(i)
-            if len(links):
-                cells[i] = links[0]
-    owner = _lowest_rank(comm, cells >= 0)
-    distance = np.zeros(n)
-    missing = np.flatnonzero(owner == comm.size)
-    if len(missing):
-        # outside the mesh: the nearest owned cell over all ranks, extrapolated weights
-        near = np.full(len(missing), -1, dtype=np.int64)
-        dist = np.full(len(missing), np.inf)
-        if has_cells:
-            near = compat.closest_cells(mesh, tree, pts[missing])
-            coords = compat.cell_vertex_coordinates(mesh)[near]
-            dist = _distance_to_tets(coords, pts[missing], _barycentric(coords, pts[missing]))
-        best = dist.copy()
-        if comm.size > 1:
-            comm.Allreduce(MPI.IN_PLACE, best, op=MPI.MIN)
-        owner[missing] = _lowest_rank(comm, dist == best)
-        cells[missing] = near
-        distance[missing] = best
+    owner, cells, distance = _locate(mesh, comm, pts)
     worst = int(np.argmax(distance))
     if distance[worst] > tolerance:
         raise InputError(source, f"skin vertex {worst} lies {distance[worst] * 1e3:.2f} mm outside the "
@@ -180,6 +175,41 @@ def build_sampling_operator(model, skin_vertices: np.ndarray, *, tolerance: floa
     B = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n, model.num_dofs))
     return SamplingOperator(B, B if B_global is None else B_global, pts.copy(), tets, bary, distance,
                             float(distance.max(initial=0.0)), model)
+
+
+def _locate(mesh, comm, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each point is sampled (collective): (its owning rank, the local cell it would be
+    sampled in on this rank, its distance (m) outside the tets). A point inside the mesh goes
+    to the lowest rank with a cell holding it; one outside to the lowest rank whose nearest
+    owned cell is nearest."""
+    n = len(pts)
+    has_cells = compat.num_owned_cells(mesh) > 0
+    cells = np.full(n, -1, dtype=np.int64)
+    if has_cells:
+        tree = compat.owned_cell_tree(mesh)
+        colliding = compat.cells_containing(mesh, tree, pts)
+        for i in range(n):
+            links = colliding.links(i)
+            if len(links):
+                cells[i] = links[0]
+    owner = _lowest_rank(comm, cells >= 0)
+    distance = np.zeros(n)
+    missing = np.flatnonzero(owner == comm.size)
+    if len(missing):
+        # outside the mesh: the nearest owned cell over all ranks, extrapolated weights
+        near = np.full(len(missing), -1, dtype=np.int64)
+        dist = np.full(len(missing), np.inf)
+        if has_cells:
+            near = compat.closest_cells(mesh, tree, pts[missing])
+            coords = compat.cell_vertex_coordinates(mesh)[near]
+            dist = _distance_to_tets(coords, pts[missing], _barycentric(coords, pts[missing]))
+        best = dist.copy()
+        if comm.size > 1:
+            comm.Allreduce(MPI.IN_PLACE, best, op=MPI.MIN)
+        owner[missing] = _lowest_rank(comm, dist == best)
+        cells[missing] = near
+        distance[missing] = best
+    return owner, cells, distance
 
 
 def _lowest_rank(comm, found: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 from skfem import Basis, BilinearForm, ElementTetP1, ElementVector, asm
-from skfem.helpers import ddot, sym_grad, trace, eye
+from skfem.helpers import ddot, eye, sym_grad, trace
 from skfem.models.elasticity import linear_elasticity
 
 from fenics_face.bench.skfem_reference import (
@@ -41,14 +41,17 @@ def solve_mesh():
     return gmsh_box_mesh(LX, LY, LZ, 0.008)
 
 
+def random_lame(num_tets: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tet (mu, lam) in Pa, each between half and twice MU / LAM (seeded)."""
+    rng = np.random.default_rng(seed)
+    return MU * rng.uniform(0.5, 2.0, num_tets), LAM * rng.uniform(0.5, 2.0, num_tets)
+
+
 @pytest.fixture(scope="module")
 def hetero_model(coarse_mesh):
     """Model with heterogeneous per-tet Lamé parameters (seeded)."""
     points, tets = coarse_mesh
-    rng = np.random.default_rng(1234)
-    mu = MU * rng.uniform(0.5, 2.0, len(tets))
-    lam = LAM * rng.uniform(0.5, 2.0, len(tets))
-    return NeoHookeanReference(points, tets, mu, lam)
+    return NeoHookeanReference(points, tets, *random_lame(len(tets), 1234))
 
 
 def deformed_state(points: np.ndarray, amplitude: float = 1.0) -> np.ndarray:
@@ -168,9 +171,8 @@ def test_homogeneous_deformation_closed_form(solve_mesh, F):
 
 def test_tet_orientation_and_node_numbering_invariance(coarse_mesh):
     points, tets = coarse_mesh
-    rng = np.random.default_rng(7)
-    mu = MU * rng.uniform(0.5, 2, len(tets))
-    lam = LAM * rng.uniform(0.5, 2, len(tets))
+    mu, lam = random_lame(len(tets), 7)
+    rng = np.random.default_rng(8)
     u = deformed_state(points)
     base = NeoHookeanReference(points, tets, mu, lam)
 
@@ -180,7 +182,8 @@ def test_tet_orientation_and_node_numbering_invariance(coarse_mesh):
     other = NeoHookeanReference(points, flipped, mu, lam)
     # same element quantities up to summation-order round-off
     assert other.energy(u) == pytest.approx(base.energy(u), rel=1e-13)
-    assert np.allclose(other.internal_force(u), base.internal_force(u), rtol=0, atol=1e-12 * np.abs(base.internal_force(u)).max())
+    force = base.internal_force(u)
+    assert np.allclose(other.internal_force(u), force, rtol=0, atol=1e-12 * np.abs(force).max())
     assert abs(other.tangent(u) - base.tangent(u)).max() <= 1e-12 * abs(base.tangent(u)).max()
 
     # renumber nodes: node i of the original is node perm_inv[i] of the permuted mesh

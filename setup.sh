@@ -41,7 +41,7 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv from /usr/bin/python3 (with system site packages)"
   /usr/bin/python3 -m venv --system-site-packages .venv
 fi
-if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, xdist, skfem, pxr, ruff" 2>/dev/null; then
+if ! .venv/bin/python -c "import fenics_face, fenics_face.forms, pytest, xdist, skfem, pxr, ruff, ipctk, tqdm" 2>/dev/null; then
   echo "setup: installing fenics-face (editable) with test extras into .venv"
   .venv/bin/python -m pip install -q -e '.[test]'
 fi

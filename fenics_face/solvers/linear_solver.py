@@ -39,6 +39,41 @@ def cholmod_available() -> bool:
     return bool(PETSc.Sys.hasExternalPackage("suitesparse"))
 
 
+def configure_cholesky(ksp: PETSc.KSP, method: str, prefix: str) -> None:
+    """Make ``ksp``'s preconditioner the symmetric factorization ``method`` ("cholmod" or
+    "mumps", module docstring), with the options prefix ``prefix``, and read the PETSc
+    options; the KSP type is the caller's (preonly for a direct solve, cg for an inexact one).
+
+    Parameters
+    ----------
+    ksp
+        The KSP to configure (its operators may be set before or after).
+    method
+        The factor package, "cholmod" or "mumps".
+    prefix
+        Its PETSc options prefix (e.g. ``fenics_face_``).
+    """
+    pc = ksp.getPC()
+    pc.setType("cholesky")
+    pc.setFactorSolverType(method)
+    ksp.setOptionsPrefix(prefix)
+    if method == "cholmod":
+        openmp_dynamic_teams()     # its fixed OpenMP teams, on few cores (blas_threads)
+        options = PETSc.Options(prefix)
+        # supernodal always: its LL^T stops at a matrix that is not positive definite,
+        # where the simplicial LDL^T CHOLMOD picks for small matrices would not
+        options["mat_cholmod_factor"] = "SUPERNODAL"
+        if not options.hasName("mat_cholmod_print"):
+            options["mat_cholmod_print"] = 0    # "not positive definite" is an answer here
+    ksp.setFromOptions()
+
+
+def default_method(comm_size: int) -> str:
+    """The factorization ``solver="auto"`` starts with: CHOLMOD on one rank where this PETSc
+    has it, MUMPS otherwise."""
+    return "cholmod" if comm_size == 1 and cholmod_available() else "mumps"
+
+
 class Factorization:
     """Owns (a copy of, with ``copy``) a symmetric PETSc matrix and its symmetric
     factorization (``solver``: see the module docstring); on one rank or distributed. The
@@ -57,7 +92,7 @@ class Factorization:
         serial = self.A.getComm().getSize() == 1
         self._fallback = solver == "auto"      # CHOLMOD, else MUMPS
         if solver == "auto":
-            solver = "cholmod" if serial and cholmod_available() else "mumps"
+            solver = default_method(self.A.getComm().getSize())
         if solver == "cholmod" and not serial:
             raise ValueError("CHOLMOD factors on one rank only; use solver='mumps' on several")
         self._preferred = solver
@@ -91,18 +126,7 @@ class Factorization:
         ksp.setOperators(self._operator(method))
         ksp.setType("preonly")
         pc = ksp.getPC()
-        pc.setType("cholesky")
-        pc.setFactorSolverType(method)
-        ksp.setOptionsPrefix(self.OPTIONS_PREFIX)
-        if method == "cholmod":
-            openmp_dynamic_teams()     # its fixed OpenMP teams, on few cores (blas_threads)
-            options = PETSc.Options(self.OPTIONS_PREFIX)
-            # supernodal always: its LL^T stops at a matrix that is not positive definite,
-            # where the simplicial LDL^T CHOLMOD picks for small matrices would not
-            options["mat_cholmod_factor"] = "SUPERNODAL"
-            if not options.hasName("mat_cholmod_print"):
-                options["mat_cholmod_print"] = 0    # "not positive definite" is an answer here
-        ksp.setFromOptions()
+        configure_cholesky(ksp, method, self.OPTIONS_PREFIX)
         try:
             ksp.setUp()
         except PETSc.Error:

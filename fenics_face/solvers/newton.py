@@ -49,9 +49,10 @@ from typing import Callable, Protocol
 
 import numpy as np
 from mpi4py import MPI
+from petsc4py import PETSc
 
 from ..errors import LineSearchFailed, MaxIterationsReached, NewtonDiverged, NewtonStalled
-from .linear_solver import Factorization, preconditioned_cg
+from .linear_solver import Factorization, configure_cholesky, default_method, preconditioned_cg
 
 #: The status of a NewtonResult and the SolverError each failed one raises.
 FAILURES = {"diverged": NewtonDiverged, "line_search_failed": LineSearchFailed,
@@ -351,12 +352,31 @@ class ResidualSearch:
         return None
 
 
-class Newton:
-    """Newton's method: a descent composed with a search (module docstring)."""
+NONLINEAR = ("hand", "snes")
 
-    def __init__(self, descent: TangentDescent, search: EnergySearch):
+
+class Newton:
+    """Newton's method: a descent composed with a search (module docstring).
+
+    Parameters
+    ----------
+    descent
+        The directions (exact, or inexact by preconditioned CG).
+    search
+        The step along them (on the energy, or on the residual norm).
+    nonlinear
+        "hand" (the default): this module's iteration; "snes": PETSc's SNES newtonls
+        configured to match (``_SnesSolve``): the same problem, convergence test and held
+        dofs, the descent's choices as KSP settings and the search's merit as its line search.
+    """
+
+    def __init__(self, descent: TangentDescent, search: EnergySearch | ResidualSearch,
+                 nonlinear: str = "hand"):
+        if nonlinear not in NONLINEAR:
+            raise ValueError(f"nonlinear must be one of {NONLINEAR}, got {nonlinear!r}")
         self.descent = descent
         self.search = search
+        self.nonlinear = nonlinear
 
     def run(self, problem: EnergyProblem, u: np.ndarray, *, rtol: float = 1e-10, atol: float = 0.0,
             max_iterations: int = 50, stall_window: int | None = None) -> NewtonResult:
@@ -368,6 +388,9 @@ class Newton:
         collapsing tets it wanders instead, and an optimizer's trial point is better
         rejected at once than after the whole cap."""
         with np.errstate(over="ignore", invalid="ignore"):    # overflow: inf, then a failed status
+            if self.nonlinear == "snes":
+                return _SnesSolve(problem, self.descent, self.search.MERIT == "energy").run(
+                    u, rtol, atol, max_iterations, stall_window)
             return self._run(problem, u, rtol, atol, max_iterations, stall_window)
 
     def _run(self, problem, u, rtol, atol, max_iterations, stall_window) -> NewtonResult:
@@ -408,3 +431,153 @@ class Newton:
             u, phi, grad, full_step = step.u, step.potential, step.gradient, step.full
         return NewtonResult(u, status, message, len(history) - 1, history, time.perf_counter() - t0,
                             self.descent.factorizations, self.descent.cg_iterations, problem)
+
+
+class _SnesSolve:
+    """One solve by PETSc's SNES newtonls (``Newton(..., nonlinear="snes")``).
+
+    The problem's gradient is SNES's function and, with an energy merit, its potential the
+    objective of the "bt" line search (backtracking on it; without one, on ||g||^2). The
+    convergence test is Newton.run's (||g|| <= rtol * scale + atol, the stall window, the
+    iteration cap). Directions: exact (KSP preonly, PC cholesky: CHOLMOD on one rank, MUMPS
+    LDL^T on several or where CHOLMOD finds the tangent not positive definite), or with an
+    inexact descent KSP cg on the current tangent K, preconditioned by the factorization of
+    a copy K_old (``setOperators(K, K_old)``) refreshed only when the last CG direction
+    failed or took more than ``max_cg_iterations`` products, or the residual did not fall,
+    to Eisenstat-Walker's choice-2 tolerance (capped at ``eta_max``, floored at half the
+    convergence tolerance). No shift of an indefinite tangent: a direction that is not a
+    descent one ends the solve ("line_search_failed").
+    """
+
+    PREFIX = "fenics_face_snes_"
+
+    def __init__(self, problem: EnergyProblem, descent: TangentDescent, energy_merit: bool):
+        self.problem, self.descent, self.energy_merit = problem, descent, energy_merit
+        self.method = default_method(problem.comm.size)
+        self.history: list[float] = []
+        self.scale = 0.0
+        self.factorizations = self.linear_iterations = 0
+        self.status, self.message = "max_iterations", ""
+
+    def function(self, snes, x, f) -> None:
+        grad = self.problem.gradient(x.getArray(readonly=True).copy())
+        f.getArray()[:] = grad.g
+        self.scale = grad.scale
+
+    def objective(self, snes, x) -> float:
+        phi = self.problem.potential(x.getArray(readonly=True).copy())
+        return phi if math.isfinite(phi) else math.inf
+
+    def jacobian(self, snes, x, J, P) -> None:
+        """Assemble K (= J) at x; refactor (copy K into P) unless the kept factorization of
+        P still serves a CG direction (class docstring)."""
+        self.problem.tangent(x.getArray(readonly=True).copy())
+        ksp = snes.getKSP()
+        h = self.history
+        lagged = (self.descent.inexact and self.factorizations > 0 and ksp.getConvergedReason() > 0
+                  and ksp.getIterationNumber() <= self.descent.max_cg_iterations
+                  and len(h) >= 2 and h[-1] < h[-2])
+        if self.descent.inexact:
+            ksp.setTolerances(atol=0.5 * self.target)
+        if not lagged:
+            self._copy_into_P(J, P)
+            self.factorizations += 1
+
+    def _copy_into_P(self, K, P) -> None:
+        if K.getType() == P.getType():
+            K.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            return
+        fresh = K.convert(P.getType(), PETSc.Mat())   # (converting into P keeps P's old values)
+        fresh.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        fresh.destroy()
+
+    @property
+    def target(self) -> float:
+        return self.rtol * self.scale + self.atol
+
+    def converged(self, snes, it, norms) -> int:
+        """Newton.run's test on ||g|| (SNES's fnorm), with its statuses."""
+        reason = PETSc.SNES.ConvergedReason
+        r_norm = float(norms[2])
+        self.history.append(r_norm)
+        if not math.isfinite(r_norm):
+            self.status, self.message = "diverged", f"residual became non-finite at Newton iteration {it}"
+            return reason.DIVERGED_FNORM_NAN
+        if r_norm <= self.target or r_norm == 0.0:
+            self.status = "converged"
+            return reason.CONVERGED_FNORM_ABS
+        if it >= self.max_iterations:
+            self.message = (f"Newton reached its cap of {self.max_iterations} iterations with residual "
+                            f"{r_norm:.3e} N (tolerance {self.rtol:.1e} relative)")
+            return reason.DIVERGED_MAX_IT
+        w = self.stall_window
+        if w is not None and it >= w and r_norm > 0.5 * self.history[-1 - w]:
+            self.status = "stalled"
+            self.message = f"Newton stalled: the residual {r_norm:.3e} N did not halve over {w} iterations"
+            return reason.DIVERGED_DTOL
+        return reason.ITERATING
+
+    def _snes(self, K: PETSc.Mat, P: PETSc.Mat, f: PETSc.Vec) -> PETSc.SNES:
+        snes = PETSc.SNES().create(self.problem.comm)
+        snes.setOptionsPrefix(self.PREFIX)
+        snes.setType("newtonls")
+        snes.setFunction(self.function, f)
+        snes.setJacobian(self.jacobian, K, P)
+        if self.energy_merit:
+            snes.setObjective(self.objective)
+        snes.setConvergenceTest(self.converged)
+        snes.setTolerances(max_it=self.max_iterations)
+        snes.setMaxKSPFailures(10 ** 6)        # a failed CG direction is still tried, then refactored
+        options = PETSc.Options(self.PREFIX)
+        options["snes_linesearch_type"] = "bt"
+        ksp = snes.getKSP()
+        if self.descent.inexact:
+            ksp.setType("cg")
+            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+            ksp.setTolerances(rtol=self.descent.eta_max, max_it=self.descent.max_cg_iterations)
+            snes.setUseEW(True)
+            snes.setParamsEW(version=2, rtol_0=self.descent.eta_max, rtol_max=self.descent.eta_max,
+                             gamma=1.0, alpha=2.0, threshold=0.999)
+        else:
+            ksp.setType("preonly")
+        configure_cholesky(ksp, self.method, self.PREFIX)
+        snes.setFromOptions()
+        return snes
+
+    def run(self, u: np.ndarray, rtol: float, atol: float, max_iterations: int,
+            stall_window: int | None) -> NewtonResult:
+        """Newton.run by SNES from u (held dofs already at their values)."""
+        t0 = time.perf_counter()
+        self.rtol, self.atol = rtol, atol
+        self.max_iterations, self.stall_window = max_iterations, stall_window
+        K = self.problem.tangent(u)
+        P = K.convert("aij", PETSc.Mat()) if self.method == "cholmod" else K.duplicate(copy=True)
+        x, f = K.createVecs()
+        x.getArray()[:] = u
+        snes = self._snes(K, P, f)
+        try:
+            snes.solve(None, x)
+        except PETSc.Error:
+            if self.method != "cholmod":
+                raise
+            # CHOLMOD: the tangent is not positive definite; MUMPS' LDL^T from where it stopped
+            self.linear_iterations += snes.getLinearSolveIterations()
+            snes.destroy()
+            P.destroy()
+            self.method, P = "mumps", K.duplicate(copy=True)
+            self.history = self.history[:-1]
+            snes = self._snes(K, P, f)
+            snes.solve(None, x)
+        reason = snes.getConvergedReason()
+        if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
+            self.status = "line_search_failed"
+            merit = "energy" if self.energy_merit else "residual norm"
+            self.message = (f"no step along the Newton direction lowered the {merit} "
+                            f"(residual {self.history[-1]:.3e} N)")
+        linear = self.linear_iterations + snes.getLinearSolveIterations()
+        u_out = x.getArray().copy()
+        for obj in (snes, P, x, f):
+            obj.destroy()
+        cg = linear - self.factorizations if self.descent.inexact else 0
+        return NewtonResult(u_out, self.status, self.message, len(self.history) - 1, self.history,
+                            time.perf_counter() - t0, self.factorizations, cg, self.problem)

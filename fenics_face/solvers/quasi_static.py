@@ -11,11 +11,13 @@ each saying why; it never returns NaN.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ..fem.constraints import Constraints
 from ..errors import InputError
-from .newton import EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
+from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
 
 
 class Equilibrium:
@@ -57,8 +59,10 @@ class QuasiStaticSolver:
     constrained ones) are held too (fenics_face.fem.constraints).
     """
 
-    def __init__(self, model, constrained_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None):
+    def __init__(self, model, constrained_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None,
+                 nonlinear: str | None = None):
         self.model = model
+        self.nonlinear = default_nonlinear() if nonlinear is None else nonlinear
         self.constraints = Constraints(model, constrained_nodes, clamped_nodes)
         self.constrained_nodes = self.constraints.nodes
         self.constrained_dofs = self.constraints.dofs
@@ -67,7 +71,7 @@ class QuasiStaticSolver:
         # One tangent matrix and one factorization object (in the descent) for all
         # solves: the tangent keeps its pattern, so the factorization keeps its ordering.
         self._K = None
-        self.newton = Newton(TangentDescent(), EnergySearch())
+        self.newton = Newton(TangentDescent(), EnergySearch(), self.nonlinear)
         self._any_newton = None     # Newton on the residual norm (solve(..., any_equilibrium=True))
 
     @property
@@ -86,7 +90,7 @@ class QuasiStaticSolver:
             return self.newton
         if self._any_newton is None:
             self._any_newton = Newton(TangentDescent(inexact=self.newton.descent.inexact, indefinite=True),
-                                      ResidualSearch())
+                                      ResidualSearch(), self.nonlinear)
         return self._any_newton
 
     def assemble_tangent(self):
@@ -121,6 +125,22 @@ class QuasiStaticSolver:
         result = self._newton_for(any_equilibrium).run(Equilibrium(self, f), u, rtol=rtol, atol=atol,
                                                        max_iterations=max_iterations, stall_window=stall_window)
         return result.raise_on_failure()
+
+
+def default_nonlinear() -> str:
+    """The Newton iteration a QuasiStaticSolver uses when its caller does not choose one:
+    "hand" (newton.Newton's own), or the environment variable FENICS_FACE_NONLINEAR
+    ("hand" or "snes": PETSc's SNES, for measuring one against the other on a whole fit).
+
+    Raises
+    ------
+    InputError
+        If FENICS_FACE_NONLINEAR is set to anything else.
+    """
+    value = os.environ.get("FENICS_FACE_NONLINEAR", "hand")
+    if value not in NONLINEAR:
+        raise InputError("FENICS_FACE_NONLINEAR", f"must be one of {', '.join(NONLINEAR)}, got {value!r}")
+    return value
 
 
 def dof_array(comm, values, n: int, what: str) -> np.ndarray:

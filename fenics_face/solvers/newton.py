@@ -446,10 +446,18 @@ class _SnesSolve:
     failed or took more than ``max_cg_iterations`` products, or the residual did not fall,
     to Eisenstat-Walker's choice-2 tolerance (capped at ``eta_max``, floored at half the
     convergence tolerance). No shift of an indefinite tangent: a direction that is not a
-    descent one ends the solve ("line_search_failed").
+    descent one can end the solve ("line_search_failed").
+
+    The solve runs in legs, each a SNES on the same vectors, matrices and KSP: the energy's
+    change along a Newton step, about ||g||^2 / (2 lambda_min), is lost in the round-off of
+    its assembly once the residual is below ROUND_OFF_RESIDUAL of its scale, where bt on
+    the energy would fail, so a leg on the energy ends there and the next backtracks on
+    ||g||^2 (EnergySearch does the same when it sees the round-off); a leg whose CHOLMOD
+    factorization fails (K not positive definite) is followed by one with MUMPS' LDL^T.
     """
 
     PREFIX = "fenics_face_snes_"
+    ROUND_OFF_RESIDUAL = 1e-6
 
     def __init__(self, problem: EnergyProblem, descent: TangentDescent, energy_merit: bool):
         self.problem, self.descent, self.energy_merit = problem, descent, energy_merit
@@ -458,6 +466,7 @@ class _SnesSolve:
         self.scale = 0.0
         self.factorizations = self.linear_iterations = 0
         self.status, self.message = "max_iterations", ""
+        self.leg_done = False
 
     def function(self, snes, x, f) -> None:
         grad = self.problem.gradient(x.getArray(readonly=True).copy())
@@ -480,69 +489,74 @@ class _SnesSolve:
         if self.descent.inexact:
             ksp.setTolerances(atol=0.5 * self.target)
         if not lagged:
-            self._copy_into_P(J, P)
+            _copy_values(J, P)
             self.factorizations += 1
-
-    def _copy_into_P(self, K, P) -> None:
-        if K.getType() == P.getType():
-            K.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-            return
-        fresh = K.convert(P.getType(), PETSc.Mat())   # (converting into P keeps P's old values)
-        fresh.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
-        fresh.destroy()
 
     @property
     def target(self) -> float:
         return self.rtol * self.scale + self.atol
 
     def converged(self, snes, it, norms) -> int:
-        """Newton.run's test on ||g|| (SNES's fnorm), with its statuses."""
+        """Newton.run's test on ||g|| (SNES's fnorm), with its statuses; ends a leg on the
+        energy where its change is round-off (class docstring)."""
         reason = PETSc.SNES.ConvergedReason
         r_norm = float(norms[2])
         self.history.append(r_norm)
+        n = len(self.history) - 1
         if not math.isfinite(r_norm):
-            self.status, self.message = "diverged", f"residual became non-finite at Newton iteration {it}"
+            self.status, self.message = "diverged", f"residual became non-finite at Newton iteration {n}"
             return reason.DIVERGED_FNORM_NAN
         if r_norm <= self.target or r_norm == 0.0:
             self.status = "converged"
             return reason.CONVERGED_FNORM_ABS
-        if it >= self.max_iterations:
+        if n >= self.max_iterations:
             self.message = (f"Newton reached its cap of {self.max_iterations} iterations with residual "
                             f"{r_norm:.3e} N (tolerance {self.rtol:.1e} relative)")
             return reason.DIVERGED_MAX_IT
         w = self.stall_window
-        if w is not None and it >= w and r_norm > 0.5 * self.history[-1 - w]:
+        if w is not None and n >= w and r_norm > 0.5 * self.history[-1 - w]:
             self.status = "stalled"
             self.message = f"Newton stalled: the residual {r_norm:.3e} N did not halve over {w} iterations"
             return reason.DIVERGED_DTOL
+        if self.energy_merit and r_norm <= self.ROUND_OFF_RESIDUAL * self.scale:
+            self.leg_done = True
+            return reason.CONVERGED_ITS
         return reason.ITERATING
 
-    def _snes(self, K: PETSc.Mat, P: PETSc.Mat, f: PETSc.Vec) -> PETSc.SNES:
+    def _snes(self, K: PETSc.Mat, P: PETSc.Mat, f: PETSc.Vec, ksp: PETSc.KSP | None) -> PETSc.SNES:
+        """A SNES for the next leg (on the energy while ``energy_merit``), on ``ksp`` if given."""
         snes = PETSc.SNES().create(self.problem.comm)
         snes.setOptionsPrefix(self.PREFIX)
         snes.setType("newtonls")
+        if ksp is not None:
+            snes.setKSP(ksp)
         snes.setFunction(self.function, f)
         snes.setJacobian(self.jacobian, K, P)
         if self.energy_merit:
             snes.setObjective(self.objective)
         snes.setConvergenceTest(self.converged)
-        snes.setTolerances(max_it=self.max_iterations)
+        snes.setTolerances(max_it=self.max_iterations, stol=0.0)
         snes.setMaxKSPFailures(10 ** 6)        # a failed CG direction is still tried, then refactored
         options = PETSc.Options(self.PREFIX)
-        options["snes_linesearch_type"] = "bt"
-        ksp = snes.getKSP()
+        if not options.hasName("snes_linesearch_type"):
+            options["snes_linesearch_type"] = "bt"
+        if self.descent.inexact:
+            snes.setUseEW(True)
+            snes.setParamsEW(version=2, rtol_0=self.descent.eta_max, rtol_max=self.descent.eta_max,
+                             gamma=1.0, alpha=2.0, threshold=0.999)
+        if ksp is None:
+            self._configure_ksp(snes.getKSP())
+        snes.setFromOptions()
+        return snes
+
+    def _configure_ksp(self, ksp: PETSc.KSP) -> None:
         if self.descent.inexact:
             ksp.setType("cg")
             ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
             ksp.setTolerances(rtol=self.descent.eta_max, max_it=self.descent.max_cg_iterations)
-            snes.setUseEW(True)
-            snes.setParamsEW(version=2, rtol_0=self.descent.eta_max, rtol_max=self.descent.eta_max,
-                             gamma=1.0, alpha=2.0, threshold=0.999)
         else:
             ksp.setType("preonly")
         configure_cholesky(ksp, self.method, self.PREFIX)
-        snes.setFromOptions()
-        return snes
 
     def run(self, u: np.ndarray, rtol: float, atol: float, max_iterations: int,
             stall_window: int | None) -> NewtonResult:
@@ -554,30 +568,48 @@ class _SnesSolve:
         P = K.convert("aij", PETSc.Mat()) if self.method == "cholmod" else K.duplicate(copy=True)
         x, f = K.createVecs()
         x.getArray()[:] = u
-        snes = self._snes(K, P, f)
-        try:
-            snes.solve(None, x)
-        except PETSc.Error:
-            if self.method != "cholmod":
-                raise
-            # CHOLMOD: the tangent is not positive definite; MUMPS' LDL^T from where it stopped
+        snes, ksp = None, None
+        while True:
+            snes = self._snes(K, P, f, ksp)
+            try:
+                snes.solve(None, x)
+            except PETSc.Error:
+                if self.method != "cholmod":
+                    raise
+                self.method, ksp = "mumps", None        # CHOLMOD: K is not positive definite
+                P.destroy()
+                P = K.duplicate(copy=True)
+            else:
+                if not self.leg_done:
+                    break
+                self.energy_merit, self.leg_done = False, False
+                ksp = snes.getKSP()
             self.linear_iterations += snes.getLinearSolveIterations()
+            self.history.pop()          # the next leg tests its first residual again
             snes.destroy()
-            P.destroy()
-            self.method, P = "mumps", K.duplicate(copy=True)
-            self.history = self.history[:-1]
-            snes = self._snes(K, P, f)
-            snes.solve(None, x)
-        reason = snes.getConvergedReason()
-        if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
+        u_out = x.getArray().copy()
+        self._finish(snes)
+        for obj in (snes, P, x, f):
+            obj.destroy()
+        cg = self.linear_iterations - self.factorizations if self.descent.inexact else 0
+        return NewtonResult(u_out, self.status, self.message, len(self.history) - 1, self.history,
+                            time.perf_counter() - t0, self.factorizations, cg, self.problem)
+
+    def _finish(self, snes: PETSc.SNES) -> None:
+        """The last leg's linear iterations and, for a failed line search, its status."""
+        self.linear_iterations += snes.getLinearSolveIterations()
+        if snes.getConvergedReason() == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
             self.status = "line_search_failed"
             merit = "energy" if self.energy_merit else "residual norm"
             self.message = (f"no step along the Newton direction lowered the {merit} "
                             f"(residual {self.history[-1]:.3e} N)")
-        linear = self.linear_iterations + snes.getLinearSolveIterations()
-        u_out = x.getArray().copy()
-        for obj in (snes, P, x, f):
-            obj.destroy()
-        cg = linear - self.factorizations if self.descent.inexact else 0
-        return NewtonResult(u_out, self.status, self.message, len(self.history) - 1, self.history,
-                            time.perf_counter() - t0, self.factorizations, cg, self.problem)
+
+
+def _copy_values(K: PETSc.Mat, P: PETSc.Mat) -> None:
+    """P's values := K's (the same pattern; P may be AIJ where K is SBAIJ)."""
+    if K.getType() == P.getType():
+        K.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        return
+    fresh = K.convert(P.getType(), PETSc.Mat())   # (converting into P keeps P's old values)
+    fresh.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+    fresh.destroy()

@@ -61,35 +61,66 @@ FAILURES = {"diverged": NewtonDiverged, "line_search_failed": LineSearchFailed,
 
 @dataclass
 class Gradient:
-    """The gradient g of a problem's energy at a point (zero on the held dofs) and the
-    scale (N) of the terms it balances, for the relative convergence test."""
+    """The gradient g of a problem's energy at a point and the size of what it balances.
+
+    Attributes
+    ----------
+    g
+        dPhi/du (N), a dof array, zero on the held dofs.
+    scale
+        The size (N) of the terms g balances, for the relative convergence test.
+    """
 
     g: np.ndarray
     scale: float
 
 
 class EnergyProblem(Protocol):
-    """What Newton minimizes: an energy of a dof array (this rank's owned dofs)."""
+    """What Newton minimizes: an energy of a dof array (this rank's owned dofs, m).
+
+    Attributes
+    ----------
+    comm
+        The communicator the dofs are distributed over (every method is collective).
+    free
+        bool per dof: the dofs Newton moves (the others are held).
+    """
 
     comm: MPI.Comm
-    free: np.ndarray            # bool per dof: the dofs Newton moves (the others are held)
+    free: np.ndarray
 
-    def potential(self, u: np.ndarray) -> float: ...
+    def potential(self, u: np.ndarray) -> float:
+        """The energy Phi(u) (J), NaN or inf where it is not defined (an inverted tet)."""
 
-    def gradient(self, u: np.ndarray) -> Gradient: ...
+    def gradient(self, u: np.ndarray) -> Gradient:
+        """dPhi/du at u (N), zero on the held dofs, with its scale."""
 
-    def tangent(self, u: np.ndarray):
+    def tangent(self, u: np.ndarray) -> PETSc.Mat:
         """The tangent at u (held rows and columns identity), assembled into the
         problem's PETSc matrix (the same one each call)."""
 
 
-def dot(comm, a: np.ndarray, b: np.ndarray) -> float:
-    """a . b over the owned dofs of all ranks."""
+def dot(comm: MPI.Comm, a: np.ndarray, b: np.ndarray) -> float:
+    """a . b over the owned dofs of all ranks.
+
+    Parameters
+    ----------
+    comm
+        The dofs' communicator.
+    a, b
+        This rank's owned entries of the two dof arrays.
+
+    Returns
+    -------
+    float
+        The inner product (the same on every rank).
+    """
     local = float(a @ b)
     return local if comm.size == 1 else comm.allreduce(local, op=MPI.SUM)
 
 
-def norm(comm, a: np.ndarray) -> float:
+def norm(comm: MPI.Comm, a: np.ndarray) -> float:
+    """The Euclidean norm of a dof array over all ranks (``dot(comm, a, a)`` ** 0.5)."""
     return math.sqrt(dot(comm, a, a))
 
 
@@ -102,7 +133,20 @@ def forcing_term(r_norm: float, r_previous: float, eta_max: float) -> float:
     Walker's choice 2 with gamma = 1, alpha = 2, eta = (|R_k| / |R_k-1|)^2, at most eta_max
     (S. C. Eisenstat, H. F. Walker, SIAM J. Sci. Comput. 17 (1996) 16-32). Their safeguard
     (eta_k >= eta_k-1^2 while that exceeds 0.1) is left out: CG runs only while Newton is
-    in its stride, where the safeguard only tightens directions that were good enough."""
+    in its stride, where the safeguard only tightens directions that were good enough.
+
+    Parameters
+    ----------
+    r_norm, r_previous
+        The residual norms (N) at this iterate and the one before.
+    eta_max
+        The cap.
+
+    Returns
+    -------
+    float
+        The relative tolerance eta_k (eta_max when ``r_previous`` is not positive).
+    """
     if r_previous <= 0.0:
         return eta_max
     return min(eta_max, (r_norm / r_previous) ** 2)
@@ -110,8 +154,27 @@ def forcing_term(r_norm: float, r_previous: float, eta_max: float) -> float:
 
 @dataclass
 class NewtonResult:
-    """One Newton solve: the last iterate ``u`` (dof array, m), how it ended (``status``:
-    "converged" or a key of FAILURES, with ``message``) and its statistics."""
+    """One Newton solve: its last iterate, how it ended and its statistics.
+
+    Attributes
+    ----------
+    u
+        The last iterate (dof array, m).
+    status
+        "converged", or a key of FAILURES saying why it stopped.
+    message
+        Why it stopped, for a failed status ("" otherwise).
+    iterations
+        Newton iterations.
+    residual_history
+        ||g|| (N) at every iterate, the start included.
+    wall_seconds
+        The solve's wall time (s).
+    factorizations
+        Factorizations of the tangent (directions solved exactly, shifts included).
+    cg_iterations
+        Preconditioned CG products, over the other directions.
+    """
 
     u: np.ndarray
     status: str
@@ -119,17 +182,25 @@ class NewtonResult:
     iterations: int
     residual_history: list[float]
     wall_seconds: float
-    factorizations: int = 0      # factorizations (directions solved exactly, shifts included)
-    cg_iterations: int = 0       # preconditioned CG products, over the other directions
+    factorizations: int = 0
+    cg_iterations: int = 0
     _problem: EnergyProblem | None = field(default=None, repr=False)
     _factorization: Factorization | None = field(default=None, repr=False)
 
     @property
     def converged(self) -> bool:
+        """Whether the solve met its convergence test."""
         return self.status == "converged"
 
     def raise_on_failure(self) -> "NewtonResult":
-        """This result if it converged, else its SolverError (with the residual history)."""
+        """This result if it converged.
+
+        Raises
+        ------
+        SolverError
+            The subclass FAILURES names for the status, with the message and the residual
+            history.
+        """
         if not self.converged:
             raise FAILURES[self.status](self.message, self.residual_history)
         return self
@@ -147,7 +218,20 @@ class NewtonResult:
 class TangentDescent:
     """Newton directions K du = -g, exact or (``inexact``) by CG preconditioned with the
     factorization kept from earlier in the solve (module docstring). The factorization
-    object is kept across solves (for a tangent of the same pattern); what it factored is not."""
+    object is kept across solves (for a tangent of the same pattern); what it factored is not.
+
+    Parameters
+    ----------
+    inexact
+        CG directions while Newton is in its stride (else every direction exact).
+    max_cg_iterations
+        Most preconditioned CG products of one direction before the tangent is refactored.
+    eta_max
+        Loosest relative linear tolerance of a CG direction.
+    indefinite
+        Keep the Newton direction of an indefinite tangent (for ResidualSearch) instead of
+        shifting the tangent towards a descent direction.
+    """
 
     def __init__(self, inexact: bool = True, max_cg_iterations: int = 12, eta_max: float = 0.5,
                  indefinite: bool = False):
@@ -174,6 +258,24 @@ class TangentDescent:
 
     def __call__(self, problem: EnergyProblem, u: np.ndarray, g: np.ndarray, r_norm: float,
                  r_previous: float | None, target: float, in_stride: bool) -> np.ndarray:
+        """The direction at u.
+
+        Parameters
+        ----------
+        problem, u, g
+            The problem, the iterate (m) and its gradient (N).
+        r_norm, r_previous
+            ||g|| (N) here and at the iterate before (None at the first).
+        target
+            The convergence tolerance on ||g|| (N), which floors CG's tolerance at half of it.
+        in_stride
+            The last step was a full one and lowered the residual (CG may be used).
+
+        Returns
+        -------
+        np.ndarray
+            du (m), zero on the held dofs; a descent direction unless ``indefinite``.
+        """
         comm = problem.comm
         K = problem.tangent(u)
         if self._fact is not None and self._fact.A is not K:    # a new matrix: a new factorization
@@ -262,8 +364,24 @@ class EnergySearch:
 
     def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
                  in_stride: bool) -> Step | None:
-        """The accepted point along du from u (g the gradient, r_norm its norm, phi the
-        potential at u if known), or None if no step lowered the energy."""
+        """The accepted point along du from u.
+
+        Parameters
+        ----------
+        problem, u, du
+            The problem, the iterate (m) and the direction (m).
+        g, r_norm
+            The gradient at u (N) and its norm.
+        phi
+            The potential at u (J) if known, else None.
+        in_stride
+            The last step was a full one and lowered the residual (the full-step rules apply).
+
+        Returns
+        -------
+        Step or None
+            The accepted point, or None if no step lowered the energy.
+        """
         comm = problem.comm
         if self.full_step_rules and in_stride:
             trial = u + du
@@ -340,7 +458,14 @@ class ResidualSearch:
     def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
                  in_stride: bool) -> Step | None:
         """The first of the points u + du, u + du/2, ... whose residual norm is below
-        (1 - DECREASE a) r_norm, or None."""
+        (1 - DECREASE a) r_norm (arguments as EnergySearch's; ``phi`` and ``in_stride`` are
+        not used).
+
+        Returns
+        -------
+        Step or None
+            The accepted point, or None if none of MAX_HALVINGS steps lowered ||g||.
+        """
         alpha = 1.0
         for _ in range(self.MAX_HALVINGS):
             trial = u + alpha * du
@@ -382,11 +507,30 @@ class Newton:
             max_iterations: int = 50, stall_window: int | None = None) -> NewtonResult:
         """Minimize the problem's energy from u (held dofs already at their values).
 
-        Converged when ||g|| <= rtol * scale + atol (or g = 0). ``stall_window``: give up
-        (status "stalled") when the residual has not halved over that many iterations.
-        Converging Newton halves it every iteration or two; near a limit point or through
-        collapsing tets it wanders instead, and an optimizer's trial point is better
-        rejected at once than after the whole cap."""
+        Converged when ||g|| <= rtol * scale + atol (or g = 0). Converging Newton halves the
+        residual every iteration or two; near a limit point or through collapsing tets it
+        wanders instead, and an optimizer's trial point is better rejected at once than
+        after the whole cap (``stall_window``).
+
+        Parameters
+        ----------
+        problem
+            The energy problem.
+        u
+            The start (dof array, m).
+        rtol, atol
+            Relative (to the gradient's scale) and absolute (N) tolerances on ||g||.
+        max_iterations
+            The iteration cap (status "max_iterations").
+        stall_window
+            Give up (status "stalled") when the residual has not halved over that many
+            iterations; None: never.
+
+        Returns
+        -------
+        NewtonResult
+            The solve, converged or not (it never raises for a hard case, never returns NaN).
+        """
         with np.errstate(over="ignore", invalid="ignore"):    # overflow: inf, then a failed status
             if self.nonlinear == "snes":
                 return _SnesSolve(problem, self.descent, self.search.MERIT == "energy").run(
@@ -467,6 +611,7 @@ class _SnesSolve:
         self.factorizations = self.linear_iterations = 0
         self.status, self.message = "max_iterations", ""
         self.leg_done = False
+        self._assembled_at: np.ndarray | None = None
 
     def function(self, snes, x, f) -> None:
         grad = self.problem.gradient(x.getArray(readonly=True).copy())
@@ -480,7 +625,9 @@ class _SnesSolve:
     def jacobian(self, snes, x, J, P) -> None:
         """Assemble K (= J) at x; refactor (copy K into P) unless the kept factorization of
         P still serves a CG direction (class docstring)."""
-        self.problem.tangent(x.getArray(readonly=True).copy())
+        if self._assembled_at is None:
+            self.problem.tangent(x.getArray(readonly=True).copy())
+        self._assembled_at = None           # (run() assembled K at the start)
         ksp = snes.getKSP()
         h = self.history
         lagged = (self.descent.inexact and self.factorizations > 0 and ksp.getConvergedReason() > 0
@@ -565,6 +712,7 @@ class _SnesSolve:
         self.rtol, self.atol = rtol, atol
         self.max_iterations, self.stall_window = max_iterations, stall_window
         K = self.problem.tangent(u)
+        self._assembled_at = u
         P = K.convert("aij", PETSc.Mat()) if self.method == "cholmod" else K.duplicate(copy=True)
         x, f = K.createVecs()
         x.getArray()[:] = u

@@ -6,7 +6,8 @@ control nodes; ``fenics_face.fem.constraints``) and point forces f (N) on chosen
 Newton's method on the total potential Pi(u) - f.u (``fenics_face.solvers.newton``): inexact
 directions (CG preconditioned by the factorization kept from earlier in the solve) with
 the full-step rules, or, with ``inexact_directions = False``, plain Newton (every direction
-exact, the plain backtracking). It converges or raises one of the SolverError subclasses,
+exact, the plain backtracking); with ``nonlinear="snes"`` the same iteration is PETSc's SNES
+(newton._SnesSolve). It converges or raises one of the SolverError subclasses,
 each saying why; it never returns NaN.
 """
 from __future__ import annotations
@@ -54,9 +55,19 @@ class Equilibrium:
 class QuasiStaticSolver:
     """Newton solver for one FleshModel with a fixed set of constrained nodes.
 
-    ``constrained_nodes`` (input node ids) have prescribed displacement (zero unless given
-    per solve); for P2 the edge nodes between two ``clamped_nodes`` (default: all the
-    constrained ones) are held too (fenics_face.fem.constraints).
+    Parameters
+    ----------
+    model
+        The FleshModel.
+    constrained_nodes
+        Input node ids with prescribed displacement (zero unless given per solve).
+    clamped_nodes
+        For P2, the edge nodes between two of these are held too (default: all the
+        constrained ones; fenics_face.fem.constraints).
+    nonlinear
+        The Newton iteration: "hand" (newton.Newton's own, the default) or "snes" (PETSc's
+        SNES newtonls with KSP, configured alike; docs/physics.md, "What stays
+        hand-written", has the comparison); None: ``default_nonlinear()``.
     """
 
     def __init__(self, model, constrained_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None,

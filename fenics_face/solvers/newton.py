@@ -39,6 +39,11 @@ or a saddle (an optimizer's trial state, stable only with its control sites held
 ``Newton(descent, search).run(...)`` never returns NaN and never raises for a hard case: its
 ``NewtonResult`` has a ``status`` ("converged", or why it stopped) and the solve's
 statistics; ``raise_on_failure()`` turns a failed status into its named SolverError.
+
+``Newton(descent, search, nonlinear="snes")`` runs the same solve by PETSc's SNES newtonls
+(``_SnesSolve``: the descent's choices as KSP settings, the search's merit as its "bt" line
+search), kept to measure one against the other: docs/physics.md, "What stays hand-written:
+Newton and CG", has the figures and why this module's iteration is the default.
 """
 from __future__ import annotations
 

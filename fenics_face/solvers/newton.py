@@ -39,19 +39,25 @@ or a saddle (an optimizer's trial state, stable only with its control sites held
 ``Newton(descent, search).run(...)`` never returns NaN and never raises for a hard case: its
 ``NewtonResult`` has a ``status`` ("converged", or why it stopped) and the solve's
 statistics; ``raise_on_failure()`` turns a failed status into its named SolverError.
+
+``Newton(descent, search, nonlinear="snes")`` runs the same solve by PETSc's SNES newtonls
+(``_SnesSolve``: the descent's choices as KSP settings, the search's merit as its "bt" line
+search), kept to measure one against the other: docs/physics.md, "What stays hand-written:
+Newton and CG", has the figures and why this module's iteration is the default.
 """
 from __future__ import annotations
 
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 from mpi4py import MPI
+from petsc4py import PETSc
 
 from ..errors import LineSearchFailed, MaxIterationsReached, NewtonDiverged, NewtonStalled
-from .linear_solver import Factorization, preconditioned_cg
+from .linear_solver import Factorization, configure_cholesky, default_method, preconditioned_cg
 
 #: The status of a NewtonResult and the SolverError each failed one raises.
 FAILURES = {"diverged": NewtonDiverged, "line_search_failed": LineSearchFailed,
@@ -60,35 +66,66 @@ FAILURES = {"diverged": NewtonDiverged, "line_search_failed": LineSearchFailed,
 
 @dataclass
 class Gradient:
-    """The gradient g of a problem's energy at a point (zero on the held dofs) and the
-    scale (N) of the terms it balances, for the relative convergence test."""
+    """The gradient g of a problem's energy at a point and the size of what it balances.
+
+    Attributes
+    ----------
+    g
+        dPhi/du (N), a dof array, zero on the held dofs.
+    scale
+        The size (N) of the terms g balances, for the relative convergence test.
+    """
 
     g: np.ndarray
     scale: float
 
 
 class EnergyProblem(Protocol):
-    """What Newton minimizes: an energy of a dof array (this rank's owned dofs)."""
+    """What Newton minimizes: an energy of a dof array (this rank's owned dofs, m).
+
+    Attributes
+    ----------
+    comm
+        The communicator the dofs are distributed over (every method is collective).
+    free
+        bool per dof: the dofs Newton moves (the others are held).
+    """
 
     comm: MPI.Comm
-    free: np.ndarray            # bool per dof: the dofs Newton moves (the others are held)
+    free: np.ndarray
 
-    def potential(self, u: np.ndarray) -> float: ...
+    def potential(self, u: np.ndarray) -> float:
+        """The energy Phi(u) (J), NaN or inf where it is not defined (an inverted tet)."""
 
-    def gradient(self, u: np.ndarray) -> Gradient: ...
+    def gradient(self, u: np.ndarray) -> Gradient:
+        """dPhi/du at u (N), zero on the held dofs, with its scale."""
 
-    def tangent(self, u: np.ndarray):
+    def tangent(self, u: np.ndarray) -> PETSc.Mat:
         """The tangent at u (held rows and columns identity), assembled into the
         problem's PETSc matrix (the same one each call)."""
 
 
-def dot(comm, a: np.ndarray, b: np.ndarray) -> float:
-    """a . b over the owned dofs of all ranks."""
+def dot(comm: MPI.Comm, a: np.ndarray, b: np.ndarray) -> float:
+    """a . b over the owned dofs of all ranks.
+
+    Parameters
+    ----------
+    comm
+        The dofs' communicator.
+    a, b
+        This rank's owned entries of the two dof arrays.
+
+    Returns
+    -------
+    float
+        The inner product (the same on every rank).
+    """
     local = float(a @ b)
     return local if comm.size == 1 else comm.allreduce(local, op=MPI.SUM)
 
 
-def norm(comm, a: np.ndarray) -> float:
+def norm(comm: MPI.Comm, a: np.ndarray) -> float:
+    """The Euclidean norm of a dof array over all ranks (``dot(comm, a, a)`` ** 0.5)."""
     return math.sqrt(dot(comm, a, a))
 
 
@@ -101,7 +138,20 @@ def forcing_term(r_norm: float, r_previous: float, eta_max: float) -> float:
     Walker's choice 2 with gamma = 1, alpha = 2, eta = (|R_k| / |R_k-1|)^2, at most eta_max
     (S. C. Eisenstat, H. F. Walker, SIAM J. Sci. Comput. 17 (1996) 16-32). Their safeguard
     (eta_k >= eta_k-1^2 while that exceeds 0.1) is left out: CG runs only while Newton is
-    in its stride, where the safeguard only tightens directions that were good enough."""
+    in its stride, where the safeguard only tightens directions that were good enough.
+
+    Parameters
+    ----------
+    r_norm, r_previous
+        The residual norms (N) at this iterate and the one before.
+    eta_max
+        The cap.
+
+    Returns
+    -------
+    float
+        The relative tolerance eta_k (eta_max when ``r_previous`` is not positive).
+    """
     if r_previous <= 0.0:
         return eta_max
     return min(eta_max, (r_norm / r_previous) ** 2)
@@ -109,8 +159,27 @@ def forcing_term(r_norm: float, r_previous: float, eta_max: float) -> float:
 
 @dataclass
 class NewtonResult:
-    """One Newton solve: the last iterate ``u`` (dof array, m), how it ended (``status``:
-    "converged" or a key of FAILURES, with ``message``) and its statistics."""
+    """One Newton solve: its last iterate, how it ended and its statistics.
+
+    Attributes
+    ----------
+    u
+        The last iterate (dof array, m).
+    status
+        "converged", or a key of FAILURES saying why it stopped.
+    message
+        Why it stopped, for a failed status ("" otherwise).
+    iterations
+        Newton iterations.
+    residual_history
+        ||g|| (N) at every iterate, the start included.
+    wall_seconds
+        The solve's wall time (s).
+    factorizations
+        Factorizations of the tangent (directions solved exactly, shifts included).
+    cg_iterations
+        Preconditioned CG products, over the other directions.
+    """
 
     u: np.ndarray
     status: str
@@ -118,17 +187,25 @@ class NewtonResult:
     iterations: int
     residual_history: list[float]
     wall_seconds: float
-    factorizations: int = 0      # factorizations (directions solved exactly, shifts included)
-    cg_iterations: int = 0       # preconditioned CG products, over the other directions
+    factorizations: int = 0
+    cg_iterations: int = 0
     _problem: EnergyProblem | None = field(default=None, repr=False)
     _factorization: Factorization | None = field(default=None, repr=False)
 
     @property
     def converged(self) -> bool:
+        """Whether the solve met its convergence test."""
         return self.status == "converged"
 
     def raise_on_failure(self) -> "NewtonResult":
-        """This result if it converged, else its SolverError (with the residual history)."""
+        """This result if it converged.
+
+        Raises
+        ------
+        SolverError
+            The subclass FAILURES names for the status, with the message and the residual
+            history.
+        """
         if not self.converged:
             raise FAILURES[self.status](self.message, self.residual_history)
         return self
@@ -146,7 +223,20 @@ class NewtonResult:
 class TangentDescent:
     """Newton directions K du = -g, exact or (``inexact``) by CG preconditioned with the
     factorization kept from earlier in the solve (module docstring). The factorization
-    object is kept across solves (for a tangent of the same pattern); what it factored is not."""
+    object is kept across solves (for a tangent of the same pattern); what it factored is not.
+
+    Parameters
+    ----------
+    inexact
+        CG directions while Newton is in its stride (else every direction exact).
+    max_cg_iterations
+        Most preconditioned CG products of one direction before the tangent is refactored.
+    eta_max
+        Loosest relative linear tolerance of a CG direction.
+    indefinite
+        Keep the Newton direction of an indefinite tangent (for ResidualSearch) instead of
+        shifting the tangent towards a descent direction.
+    """
 
     def __init__(self, inexact: bool = True, max_cg_iterations: int = 12, eta_max: float = 0.5,
                  indefinite: bool = False):
@@ -173,6 +263,24 @@ class TangentDescent:
 
     def __call__(self, problem: EnergyProblem, u: np.ndarray, g: np.ndarray, r_norm: float,
                  r_previous: float | None, target: float, in_stride: bool) -> np.ndarray:
+        """The direction at u.
+
+        Parameters
+        ----------
+        problem, u, g
+            The problem, the iterate (m) and its gradient (N).
+        r_norm, r_previous
+            ||g|| (N) here and at the iterate before (None at the first).
+        target
+            The convergence tolerance on ||g|| (N), which floors CG's tolerance at half of it.
+        in_stride
+            The last step was a full one and lowered the residual (CG may be used).
+
+        Returns
+        -------
+        np.ndarray
+            du (m), zero on the held dofs; a descent direction unless ``indefinite``.
+        """
         comm = problem.comm
         K = problem.tangent(u)
         if self._fact is not None and self._fact.A is not K:    # a new matrix: a new factorization
@@ -261,8 +369,24 @@ class EnergySearch:
 
     def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
                  in_stride: bool) -> Step | None:
-        """The accepted point along du from u (g the gradient, r_norm its norm, phi the
-        potential at u if known), or None if no step lowered the energy."""
+        """The accepted point along du from u.
+
+        Parameters
+        ----------
+        problem, u, du
+            The problem, the iterate (m) and the direction (m).
+        g, r_norm
+            The gradient at u (N) and its norm.
+        phi
+            The potential at u (J) if known, else None.
+        in_stride
+            The last step was a full one and lowered the residual (the full-step rules apply).
+
+        Returns
+        -------
+        Step or None
+            The accepted point, or None if no step lowered the energy.
+        """
         comm = problem.comm
         if self.full_step_rules and in_stride:
             trial = u + du
@@ -339,7 +463,14 @@ class ResidualSearch:
     def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
                  in_stride: bool) -> Step | None:
         """The first of the points u + du, u + du/2, ... whose residual norm is below
-        (1 - DECREASE a) r_norm, or None."""
+        (1 - DECREASE a) r_norm (arguments as EnergySearch's; ``phi`` and ``in_stride`` are
+        not used).
+
+        Returns
+        -------
+        Step or None
+            The accepted point, or None if none of MAX_HALVINGS steps lowered ||g||.
+        """
         alpha = 1.0
         for _ in range(self.MAX_HALVINGS):
             trial = u + alpha * du
@@ -351,23 +482,64 @@ class ResidualSearch:
         return None
 
 
-class Newton:
-    """Newton's method: a descent composed with a search (module docstring)."""
+NONLINEAR = ("hand", "snes")
 
-    def __init__(self, descent: TangentDescent, search: EnergySearch):
+
+class Newton:
+    """Newton's method: a descent composed with a search (module docstring).
+
+    Parameters
+    ----------
+    descent
+        The directions (exact, or inexact by preconditioned CG).
+    search
+        The step along them (on the energy, or on the residual norm).
+    nonlinear
+        "hand" (the default): this module's iteration; "snes": PETSc's SNES newtonls
+        configured to match (``_SnesSolve``): the same problem, convergence test and held
+        dofs, the descent's choices as KSP settings and the search's merit as its line search.
+    """
+
+    def __init__(self, descent: TangentDescent, search: EnergySearch | ResidualSearch,
+                 nonlinear: str = "hand"):
+        if nonlinear not in NONLINEAR:
+            raise ValueError(f"nonlinear must be one of {NONLINEAR}, got {nonlinear!r}")
         self.descent = descent
         self.search = search
+        self.nonlinear = nonlinear
 
     def run(self, problem: EnergyProblem, u: np.ndarray, *, rtol: float = 1e-10, atol: float = 0.0,
             max_iterations: int = 50, stall_window: int | None = None) -> NewtonResult:
         """Minimize the problem's energy from u (held dofs already at their values).
 
-        Converged when ||g|| <= rtol * scale + atol (or g = 0). ``stall_window``: give up
-        (status "stalled") when the residual has not halved over that many iterations.
-        Converging Newton halves it every iteration or two; near a limit point or through
-        collapsing tets it wanders instead, and an optimizer's trial point is better
-        rejected at once than after the whole cap."""
+        Converged when ||g|| <= rtol * scale + atol (or g = 0). Converging Newton halves the
+        residual every iteration or two; near a limit point or through collapsing tets it
+        wanders instead, and an optimizer's trial point is better rejected at once than
+        after the whole cap (``stall_window``).
+
+        Parameters
+        ----------
+        problem
+            The energy problem.
+        u
+            The start (dof array, m).
+        rtol, atol
+            Relative (to the gradient's scale) and absolute (N) tolerances on ||g||.
+        max_iterations
+            The iteration cap (status "max_iterations").
+        stall_window
+            Give up (status "stalled") when the residual has not halved over that many
+            iterations; None: never.
+
+        Returns
+        -------
+        NewtonResult
+            The solve, converged or not (it never raises for a hard case, never returns NaN).
+        """
         with np.errstate(over="ignore", invalid="ignore"):    # overflow: inf, then a failed status
+            if self.nonlinear == "snes":
+                return _SnesSolve(problem, self.descent, self.search.MERIT == "energy").run(
+                    u, rtol, atol, max_iterations, stall_window)
             return self._run(problem, u, rtol, atol, max_iterations, stall_window)
 
     def _run(self, problem, u, rtol, atol, max_iterations, stall_window) -> NewtonResult:
@@ -408,3 +580,189 @@ class Newton:
             u, phi, grad, full_step = step.u, step.potential, step.gradient, step.full
         return NewtonResult(u, status, message, len(history) - 1, history, time.perf_counter() - t0,
                             self.descent.factorizations, self.descent.cg_iterations, problem)
+
+
+class _SnesSolve:
+    """One solve by PETSc's SNES newtonls (``Newton(..., nonlinear="snes")``).
+
+    The problem's gradient is SNES's function and, with an energy merit, its potential the
+    objective of the "bt" line search (backtracking on it; without one, on ||g||^2). The
+    convergence test is Newton.run's (||g|| <= rtol * scale + atol, the stall window, the
+    iteration cap). Directions: exact (KSP preonly, PC cholesky: CHOLMOD on one rank, MUMPS
+    LDL^T on several or where CHOLMOD finds the tangent not positive definite), or with an
+    inexact descent KSP cg on the current tangent K, preconditioned by the factorization of
+    a copy K_old (``setOperators(K, K_old)``) refreshed only when the last CG direction
+    failed or took more than ``max_cg_iterations`` products, or the residual did not fall,
+    to Eisenstat-Walker's choice-2 tolerance (capped at ``eta_max``, floored at half the
+    convergence tolerance). No shift of an indefinite tangent: a direction that is not a
+    descent one can end the solve ("line_search_failed").
+
+    The solve runs in legs, each a SNES on the same vectors, matrices and KSP: the energy's
+    change along a Newton step, about ||g||^2 / (2 lambda_min), is lost in the round-off of
+    its assembly once the residual is below ROUND_OFF_RESIDUAL of its scale, where bt on
+    the energy would fail, so a leg on the energy ends there and the next backtracks on
+    ||g||^2 (EnergySearch does the same when it sees the round-off); a leg whose CHOLMOD
+    factorization fails (K not positive definite) is followed by one with MUMPS' LDL^T.
+    """
+
+    PREFIX = "fenics_face_snes_"
+    ROUND_OFF_RESIDUAL = 1e-6
+
+    def __init__(self, problem: EnergyProblem, descent: TangentDescent, energy_merit: bool):
+        self.problem, self.descent, self.energy_merit = problem, descent, energy_merit
+        self.method = default_method(problem.comm.size)
+        self.history: list[float] = []
+        self.scale = 0.0
+        self.factorizations = self.linear_iterations = 0
+        self.status, self.message = "max_iterations", ""
+        self.leg_done = False
+        self._assembled_at: np.ndarray | None = None
+
+    def function(self, snes, x, f) -> None:
+        grad = self.problem.gradient(x.getArray(readonly=True).copy())
+        f.getArray()[:] = grad.g
+        self.scale = grad.scale
+
+    def objective(self, snes, x) -> float:
+        phi = self.problem.potential(x.getArray(readonly=True).copy())
+        return phi if math.isfinite(phi) else math.inf
+
+    def jacobian(self, snes, x, J, P) -> None:
+        """Assemble K (= J) at x; refactor (copy K into P) unless the kept factorization of
+        P still serves a CG direction (class docstring)."""
+        if self._assembled_at is None:
+            self.problem.tangent(x.getArray(readonly=True).copy())
+        self._assembled_at = None           # (run() assembled K at the start)
+        ksp = snes.getKSP()
+        h = self.history
+        lagged = (self.descent.inexact and self.factorizations > 0 and ksp.getConvergedReason() > 0
+                  and ksp.getIterationNumber() <= self.descent.max_cg_iterations
+                  and len(h) >= 2 and h[-1] < h[-2])
+        if self.descent.inexact:
+            ksp.setTolerances(atol=0.5 * self.target)
+        if not lagged:
+            _copy_values(J, P)
+            self.factorizations += 1
+
+    @property
+    def target(self) -> float:
+        return self.rtol * self.scale + self.atol
+
+    def converged(self, snes, it, norms) -> int:
+        """Newton.run's test on ||g|| (SNES's fnorm), with its statuses; ends a leg on the
+        energy where its change is round-off (class docstring)."""
+        reason = PETSc.SNES.ConvergedReason
+        r_norm = float(norms[2])
+        self.history.append(r_norm)
+        n = len(self.history) - 1
+        if not math.isfinite(r_norm):
+            self.status, self.message = "diverged", f"residual became non-finite at Newton iteration {n}"
+            return reason.DIVERGED_FNORM_NAN
+        if r_norm <= self.target or r_norm == 0.0:
+            self.status = "converged"
+            return reason.CONVERGED_FNORM_ABS
+        if n >= self.max_iterations:
+            self.message = (f"Newton reached its cap of {self.max_iterations} iterations with residual "
+                            f"{r_norm:.3e} N (tolerance {self.rtol:.1e} relative)")
+            return reason.DIVERGED_MAX_IT
+        w = self.stall_window
+        if w is not None and n >= w and r_norm > 0.5 * self.history[-1 - w]:
+            self.status = "stalled"
+            self.message = f"Newton stalled: the residual {r_norm:.3e} N did not halve over {w} iterations"
+            return reason.DIVERGED_DTOL
+        if self.energy_merit and r_norm <= self.ROUND_OFF_RESIDUAL * self.scale:
+            self.leg_done = True
+            return reason.CONVERGED_ITS
+        return reason.ITERATING
+
+    def _snes(self, K: PETSc.Mat, P: PETSc.Mat, f: PETSc.Vec, ksp: PETSc.KSP | None) -> PETSc.SNES:
+        """A SNES for the next leg (on the energy while ``energy_merit``), on ``ksp`` if given."""
+        snes = PETSc.SNES().create(self.problem.comm)
+        snes.setOptionsPrefix(self.PREFIX)
+        snes.setType("newtonls")
+        if ksp is not None:
+            snes.setKSP(ksp)
+        snes.setFunction(self.function, f)
+        snes.setJacobian(self.jacobian, K, P)
+        if self.energy_merit:
+            snes.setObjective(self.objective)
+        snes.setConvergenceTest(self.converged)
+        snes.setTolerances(max_it=self.max_iterations, stol=0.0)
+        snes.setMaxKSPFailures(10 ** 6)        # a failed CG direction is still tried, then refactored
+        options = PETSc.Options(self.PREFIX)
+        if not options.hasName("snes_linesearch_type"):
+            options["snes_linesearch_type"] = "bt"
+        if self.descent.inexact:
+            snes.setUseEW(True)
+            snes.setParamsEW(version=2, rtol_0=self.descent.eta_max, rtol_max=self.descent.eta_max,
+                             gamma=1.0, alpha=2.0, threshold=0.999)
+        if ksp is None:
+            self._configure_ksp(snes.getKSP())
+        snes.setFromOptions()
+        return snes
+
+    def _configure_ksp(self, ksp: PETSc.KSP) -> None:
+        if self.descent.inexact:
+            ksp.setType("cg")
+            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+            ksp.setTolerances(rtol=self.descent.eta_max, max_it=self.descent.max_cg_iterations)
+        else:
+            ksp.setType("preonly")
+        configure_cholesky(ksp, self.method, self.PREFIX)
+
+    def run(self, u: np.ndarray, rtol: float, atol: float, max_iterations: int,
+            stall_window: int | None) -> NewtonResult:
+        """Newton.run by SNES from u (held dofs already at their values)."""
+        t0 = time.perf_counter()
+        self.rtol, self.atol = rtol, atol
+        self.max_iterations, self.stall_window = max_iterations, stall_window
+        K = self.problem.tangent(u)
+        self._assembled_at = u
+        P = K.convert("aij", PETSc.Mat()) if self.method == "cholmod" else K.duplicate(copy=True)
+        x, f = K.createVecs()
+        x.getArray()[:] = u
+        snes, ksp = None, None
+        while True:
+            snes = self._snes(K, P, f, ksp)
+            try:
+                snes.solve(None, x)
+            except PETSc.Error:
+                if self.method != "cholmod":
+                    raise
+                self.method, ksp = "mumps", None        # CHOLMOD: K is not positive definite
+                P.destroy()
+                P = K.duplicate(copy=True)
+            else:
+                if not self.leg_done:
+                    break
+                self.energy_merit, self.leg_done = False, False
+                ksp = snes.getKSP()
+            self.linear_iterations += snes.getLinearSolveIterations()
+            self.history.pop()          # the next leg tests its first residual again
+            snes.destroy()
+        u_out = x.getArray().copy()
+        self._finish(snes)
+        for obj in (snes, P, x, f):
+            obj.destroy()
+        cg = self.linear_iterations - self.factorizations if self.descent.inexact else 0
+        return NewtonResult(u_out, self.status, self.message, len(self.history) - 1, self.history,
+                            time.perf_counter() - t0, self.factorizations, cg, self.problem)
+
+    def _finish(self, snes: PETSc.SNES) -> None:
+        """The last leg's linear iterations and, for a failed line search, its status."""
+        self.linear_iterations += snes.getLinearSolveIterations()
+        if snes.getConvergedReason() == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
+            self.status = "line_search_failed"
+            merit = "energy" if self.energy_merit else "residual norm"
+            self.message = (f"no step along the Newton direction lowered the {merit} "
+                            f"(residual {self.history[-1]:.3e} N)")
+
+
+def _copy_values(K: PETSc.Mat, P: PETSc.Mat) -> None:
+    """P's values := K's (the same pattern; P may be AIJ where K is SBAIJ)."""
+    if K.getType() == P.getType():
+        K.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        return
+    fresh = K.convert(P.getType(), PETSc.Mat())   # (converting into P keeps P's old values)
+    fresh.copy(P, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+    fresh.destroy()

@@ -55,8 +55,9 @@ from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse
+from scipy.sparse.linalg import LinearOperator
 
-from ..solvers.levenberg_marquardt import JacobianOperator, levenberg_marquardt
+from ..solvers.levenberg_marquardt import levenberg_marquardt
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_SCENE = REPO / "meshes" / "ict_mouth.toml"
@@ -146,7 +147,7 @@ class _CountedJacobian:
     def __call__(self, x: np.ndarray):
         jac = self.jacobian(x)
         self.trace.jacobian_evaluations += 1
-        if not isinstance(jac, JacobianOperator):
+        if not isinstance(jac, LinearOperator):
             return jac
         trace = self.trace
 
@@ -158,12 +159,11 @@ class _CountedJacobian:
             trace.jacobian_products += 1
             return jac.rmatvec(w)
 
-        return JacobianOperator(tuple(jac.shape), matvec, rmatvec)
+        return LinearOperator(tuple(jac.shape), matvec=matvec, rmatvec=rmatvec, dtype=float)
 
 
-def _augmented_operator(op: JacobianOperator, gamma: scipy.sparse.csr_matrix):
+def _augmented_operator(op: LinearOperator, gamma: scipy.sparse.csr_matrix):
     """[J; Gamma] as a SciPy LinearOperator (only products, like ours)."""
-    from scipy.sparse.linalg import LinearOperator
 
     m, n = op.shape
 
@@ -205,7 +205,7 @@ def compare_solvers(
     it too: it asks for J only at accepted points, right after evaluating them).
     ``regularization`` is ours (None, a scalar sqrt(gamma), or a matrix Gamma); SciPy gets
     it as extra rows. ``bound`` boxes every variable in [-bound, bound]: a step clip for
-    ours, ``bounds=`` for SciPy. ``matrix_free``: the Jacobian is a JacobianOperator
+    ours, ``bounds=`` for SciPy. ``matrix_free``: the Jacobian is a LinearOperator
     (SciPy then uses LSMR, at most ``lsmr_maxiter`` iterations; None: SciPy's default).
     ``reset()`` is called before each run to restore the problem's state (warm starts);
     ``problem`` (a FaceProblem) supplies forward-solve and Newton counts.
@@ -249,7 +249,7 @@ def compare_solvers(
 
             def sp_jac(x, *_):
                 J = jac(x)
-                if isinstance(J, JacobianOperator):
+                if isinstance(J, LinearOperator):
                     return _augmented_operator(J, gamma)
                 return np.vstack([np.asarray(J, dtype=float), dense_gamma])
 

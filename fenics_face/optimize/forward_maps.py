@@ -58,7 +58,7 @@ import scipy.sparse
 
 from .control_loads import ControlLoads
 from ..errors import InputError, SolverError
-from ..solvers.levenberg_marquardt import JacobianOperator
+from scipy.sparse.linalg import LinearOperator
 from .material_parameters import MaterialParameters
 from ..fem.model import FleshModel, Material
 from ..solvers.linear_solver import Factorization
@@ -606,7 +606,7 @@ class FaceProblem:
             def rmatvec(w):
                 return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
 
-            return JacobianOperator((int(offsets[-1]), len(x)), matvec, rmatvec)
+            return LinearOperator((int(offsets[-1]), len(x)), matvec=matvec, rmatvec=rmatvec, dtype=float)
 
         return residual, jacobian
 

@@ -53,13 +53,14 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+from scipy.sparse.linalg import LinearOperator
 
 from . import checkpoint as checkpoint_io
 from ..errors import InputError, SolverError
 from .forward_maps import FaceProblem, TargetState
 from .control_loads import ControlLoads
 from ..solvers.blas_threads import single_threaded_blas
-from ..solvers.levenberg_marquardt import JacobianOperator, levenberg_marquardt
+from ..solvers.levenberg_marquardt import levenberg_marquardt
 from .material_parameters import KINDS as MATERIAL_KINDS, MaterialParameters
 from ..fem.model import Material
 from .observations import vertex_errors_cm
@@ -416,7 +417,7 @@ class Optimizer:
         def matvec(z):
             return p.model.sum_over_ranks(D0 @ rest_factorization.solve(P @ (F0 * z)))
 
-        op = JacobianOperator((len(b), P.shape[1]), matvec, adjoint)
+        op = LinearOperator((len(b), P.shape[1]), matvec=matvec, rmatvec=adjoint, dtype=float)
         g = adjoint(b).reshape(-1, 3)
         gamma_s = self.s.sparsity * float(np.linalg.norm(g, axis=1).max())
         z = np.zeros(P.shape[1])

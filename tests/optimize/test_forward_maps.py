@@ -22,7 +22,7 @@ import pytest
 import fenics_face.solvers.linear_solver as linear_solver
 from box_face_problem import held_floor, max_strain, pushed_start, smooth_log_material, solver_floor
 from fenics_face.optimize.forward_maps import FaceProblem
-from fenics_face.solvers.levenberg_marquardt import JacobianOperator
+from scipy.sparse.linalg import LinearOperator
 from taylor import assert_adjoint, assert_taylor_order_two
 
 
@@ -123,7 +123,7 @@ def test_material_map_taylor_order_two_and_adjoint(loaded_scene, monkeypatch):
     r0 = residual(p0)
     before = counter.constructed
     J = jacobian(p0)
-    assert isinstance(J, JacobianOperator)
+    assert isinstance(J, LinearOperator)
     m = problem.obs.size * len(targets)
     assert J.shape == (m, 2 * k) and r0.shape == (m,)
     # one factorization per target, made when the Jacobian is formed

@@ -15,12 +15,16 @@ from scipy.optimize import least_squares
 
 from fenics_face.solvers.levenberg_marquardt import (
     CONVERGED_STATUSES,
-    JacobianOperator,
     LMResult,
     levenberg_marquardt,
 )
 
 EPS = np.finfo(float).eps
+
+
+def linear_operator(shape, matvec, rmatvec):
+    """The one operator type LM takes: a SciPy LinearOperator from its two products."""
+    return spla.LinearOperator(shape, matvec=matvec, rmatvec=rmatvec, dtype=float)
 
 
 # ----------------------------------------------------------------------------- problems
@@ -35,10 +39,10 @@ def rosenbrock_jacobian(x: np.ndarray) -> np.ndarray:
 
 
 def as_operator(jacobian):
-    """Wrap a dense-Jacobian callable so it returns a JacobianOperator instead."""
+    """Wrap a dense-Jacobian callable so it returns a LinearOperator instead."""
     def operator(x):
         J = jacobian(x)
-        return JacobianOperator(J.shape, lambda v: J @ v, lambda w: J.T @ w)
+        return linear_operator(J.shape, lambda v: J @ v, lambda w: J.T @ w)
     return operator
 
 
@@ -83,7 +87,7 @@ class Recorder:
         def rmatvec(w):
             self.products += 1
             return J.T @ w
-        return JacobianOperator(J.shape, matvec, rmatvec)
+        return linear_operator(J.shape, matvec, rmatvec)
 
     def count(self, kind: str) -> int:
         return sum(1 for k, _ in self.log if k == kind)
@@ -185,7 +189,7 @@ def test_large_sparse_operator_path_matches_scipy():
         def rmatvec(w):
             rec_products[0] += 1
             return JT @ w
-        return JacobianOperator((m, n), matvec, rmatvec)
+        return linear_operator((m, n), matvec, rmatvec)
 
     x0 = np.zeros(n)
     res = levenberg_marquardt(residual, jacobian, x0, rtol=1e-12, atol=0.0,
@@ -248,7 +252,7 @@ def test_one_step_on_linear_problem_is_tikhonov_solution(form, operator):
     stacked = np.vstack([A, gamma_dense])
     exact = np.linalg.lstsq(stacked, np.concatenate([b, np.zeros(gamma_dense.shape[0])]),
                             rcond=None)[0]
-    jac = (lambda x: JacobianOperator(A.shape, lambda v: A @ v, lambda w: A.T @ w)) \
+    jac = (lambda x: linear_operator(A.shape, lambda v: A @ v, lambda w: A.T @ w)) \
         if operator else (lambda x: A)
     damping = 1e-12
     res = levenberg_marquardt(lambda x: A @ x - b, jac, np.ones(n), rtol=1e-14, atol=0.0,
@@ -473,7 +477,7 @@ def test_a_large_handed_over_damping_is_lowered_not_taken_for_convergence(operat
     tolerance. That is not convergence: the damping is lowered and the run reaches the
     minimum of r = x - 10 instead of stopping at x0 with no step."""
     J = np.array([[1.0]])
-    jac = (lambda x: JacobianOperator((1, 1), lambda v: J @ v, lambda w: J.T @ w)) if operator else (lambda x: J)
+    jac = (lambda x: linear_operator((1, 1), lambda v: J @ v, lambda w: J.T @ w)) if operator else (lambda x: J)
     res = levenberg_marquardt(lambda x: x - 10.0, jac, np.array([1.0]), rtol=1e-6, atol=0.0,
                               initial_damping=1e12, max_iterations=60)
     assert res.accepted >= 1

@@ -55,10 +55,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse
+from scipy.sparse.linalg import LinearOperator
 
 from .control_loads import ControlLoads
 from ..errors import InputError, SolverError
-from scipy.sparse.linalg import LinearOperator
 from .material_parameters import MaterialParameters
 from ..fem.model import FleshModel, Material
 from ..solvers.linear_solver import Factorization
@@ -394,45 +394,39 @@ class FaceProblem:
         if self.model.sum_over_ranks(float(np.any(~self.solver.free_mask[dofs]))) > 0:
             raise InputError("control nodes", "a control node is also fixed; forces there would do nothing")
         P = self.loads.operator(nodes)
-        state = {}
+        trials = _Trials(self, target.name, self.residual_size)
+        linear = {}      # the last Jacobian's du/dz ("X") at its z, for the predictor
 
         def forces_of(z):
             return P @ (self.force_scale * np.asarray(z, dtype=float))
 
         def residual(z):
             # first-order predictor from the last Jacobian: du = K^-1 P (z - z_accepted) F0
-            predictor = state["X"] @ (z - state["z"]) if "X" in state else None
-            try:
-                result = self.solve_target(target, forces_of(z), predictor, robust="result" not in state)
-            except SolverError:
-                if "result" not in state:     # the start point itself: nothing to fall back on
-                    raise
-                return np.full(self.residual_size, np.nan)   # LM rejects the step
-            if "result" in state and self.rejects(target, result):
-                return np.full(self.residual_size, np.nan)
-            state["result"] = result
-            self._last_evaluation[target.name] = (result, forces_of(z))
+            result = trials.solve(target, forces_of(z), _predictor(linear, z))
+            if result is None:
+                return trials.rejected()
+            trials.remember(result, forces_of(z))
             return self.scaled_residual(target, result.u)
 
         def jacobian(z):
-            result = state["result"]
-            target.u, target.result, target.forces = result.u, result, forces_of(z)
+            result = trials.adopt(target)
             X = result.factorization().solve_many(self.force_scale * P.toarray())
-            state["X"], state["z"] = X, np.array(z, dtype=float)
+            linear["X"], linear["z"] = X, np.array(z, dtype=float)
             return self.model.sum_over_ranks(np.asarray(self.residual_jacobian(target, result.u) @ X))
 
         return residual, jacobian, forces_of
 
     # ------------------------------------------------------------------ displacement map
     def displacement_map(self, target: TargetState, nodes: np.ndarray, gamma_f: float):
-        """(residual, jacobian) of z = d / length_scale, the held displacements of ``nodes``,
-        for LM (dense J). The residual is [scaled residual; sqrt(gamma_f) f(z) /
-        force_scale] with f the reactions, so that half its squared norm is the paper's E_f."""
+        """(residual, jacobian, held_of) of z = d / length_scale, the held displacements of
+        ``nodes``, for LM (dense J). The residual is [scaled residual; sqrt(gamma_f) f(z) /
+        force_scale] with f the reactions, so that half its squared norm is the paper's E_f.
+        held_of(z) is the held displacement dof array (m)."""
         dofs, positions = self.model.node_dof_positions(nodes)
         solver = self.held_solver(nodes)
         weight = float(np.sqrt(gamma_f))
-        size = self.residual_size + 3 * len(nodes)
-        state = {}
+        trials = _Trials(self, target.name, self.residual_size + 3 * len(nodes))
+        linear = {}      # the last Jacobian's du/dz ("X") at its z, for the predictor
 
         def held_of(z):
             d = np.zeros(self.model.num_dofs)
@@ -440,25 +434,16 @@ class FaceProblem:
             return d
 
         def residual(z):
-            predictor = state["X"] @ (z - state["z"]) if "X" in state else None
-            try:
-                result = self.solve_target(target, None, predictor, robust="result" not in state,
-                                           held=held_of(z))
-            except SolverError:
-                if "result" not in state:     # the start point itself: nothing to fall back on
-                    raise
-                return np.full(size, np.nan)   # LM rejects the step
-            if "result" in state and self.rejects(target, result):
-                return np.full(size, np.nan)
+            result = trials.solve(target, None, _predictor(linear, z), held_of(z))
+            if result is None:
+                return trials.rejected()
             f = self.reaction_forces(result.u, dofs)
-            state["result"] = result
-            self._last_evaluation[target.name] = (result, f)
+            trials.remember(result, f)
             return np.concatenate([self.scaled_residual(target, result.u),
                                    weight * self.model.node_values(f, nodes) / self.force_scale])
 
         def jacobian(z):
-            result = state["result"]
-            target.u, target.result, target.forces = result.u, result, self._last_evaluation[target.name][1]
+            result = trials.adopt(target)
             self.model.set_displacement(result.u)
             # rows of the held dofs = columns (K symmetric), this rank's columns of them
             K_c = self.model.own_columns(self.model.node_rows(self.model.tangent_scipy(), nodes).toarray())
@@ -467,7 +452,7 @@ class FaceProblem:
             X = result.factorization().solve_many(rhs)  # du/dd: -K_ff^-1 K_fc on the free dofs
             X[dofs, positions] = 1.0
             X *= self.length_scale
-            state["X"], state["z"] = X, np.array(z, dtype=float)
+            linear["X"], linear["z"] = X, np.array(z, dtype=float)
             sum_over_ranks = self.model.sum_over_ranks
             return np.vstack([sum_over_ranks(np.asarray(self.residual_jacobian(target, result.u) @ X)),
                               (weight / self.force_scale) * sum_over_ranks(K_c @ X)])
@@ -491,127 +476,207 @@ class FaceProblem:
         held kernel target's reactions (site_reactions) are then weighted by
         sqrt(reaction_weight)."""
         targets = list(self.targets.values())
-        weight = float(np.sqrt(gamma_f))
-        state = {}
-        loads, offset = [], 0          # per target: {"a": (first, count, P), "d": (first, count)} of x
+        layout = _JointLayout(self, targets, with_forces)
+        weight = float(np.sqrt(self.reaction_weight if with_forces else gamma_f))
+        sizes = [self.residual_size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
+        trials = _Trials(self, MATERIALS, sum(sizes))
+        linear = {}      # the last Jacobian's blocks at its x, for the predictor
+
+        def residual(x):
+            self.model.set_material(self.material_from_parameters(x[layout.num_forces:]))
+            parts, results, forces = [], [], []
+            for i, t in enumerate(targets):
+                # first-order predictor from the last Jacobian: du = K^-1 (P dz - dR/dp dp)
+                predictor = linear["blocks"][i].response(x - linear["x"]) if linear else None
+                f = layout.forces_at(i, x)
+                if t.held:
+                    result = trials.solve(t, f if self.holds_kernel_sites(t) else None, predictor,
+                                          layout.held_at(i, x))
+                else:
+                    result = trials.solve(t, f, predictor)
+                if result is None:
+                    return trials.rejected()
+                results.append(result)
+                forces.append(f)
+                parts.append(_material_rows(self, t, result.u, f, weight))
+            trials.remember(results, forces if with_forces else None)
+            return np.concatenate(parts)
+
+        def jacobian(x):
+            results = trials.adopt()
+            derivatives = self.materials.derivatives(x[layout.num_forces:])
+            blocks = [_material_block(self, t, result, layout.entry(i), derivatives, weight, layout.num_forces)
+                      for i, (t, result) in enumerate(zip(targets, results))]
+            linear["blocks"], linear["x"] = blocks, np.array(x, dtype=float)
+            return _stacked(blocks, len(x))
+
+        return residual, jacobian
+
+
+# ---------------------------------------------------------------------- the maps' helpers
+
+
+class _Trials:
+    """A forward map's trial evaluations for LM, with the one rule they all follow.
+
+    The first evaluation (LM's start point) solves robustly from rest or the last state,
+    and a failed solve raises: there is nothing to fall back on. A later trial whose solve
+    fails, or whose equilibrium the problem rejects (``FaceProblem.rejects``), gives a NaN
+    residual: LM rejects the step and tries a shorter one. An evaluation that succeeded is
+    remembered under ``key`` for ``FaceProblem.accept_last_evaluation`` (LM accepted it)
+    and for the Jacobian (LM asks for it right after evaluating the point).
+    """
+
+    def __init__(self, problem: FaceProblem, key: str, size: int):
+        self.problem, self.key, self.size = problem, key, int(size)
+        self.started = False     # an evaluation succeeded (the start point)
+        self.last = None         # its result(s)
+
+    def solve(self, target: TargetState, forces: np.ndarray | None, predictor: np.ndarray | None,
+              held: np.ndarray | None = None) -> NewtonResult | None:
+        """The target's trial equilibrium (``FaceProblem.solve_target``), or None when the
+        trial is to be rejected (a failed solve or an inadmissible state)."""
+        try:
+            result = self.problem.solve_target(target, forces, predictor, robust=not self.started,
+                                               held=held)
+        except SolverError:
+            if not self.started:     # the start point itself: nothing to fall back on
+                raise
+            return None
+        if self.started and self.problem.rejects(target, result):
+            return None
+        return result
+
+    def rejected(self) -> np.ndarray:
+        """The residual of a rejected trial: NaN (LM rejects the step)."""
+        return np.full(self.size, np.nan)
+
+    def remember(self, results, forces) -> None:
+        """Keep a successful evaluation: result(s) and the forces (dof arrays, N) with them."""
+        self.started, self.last = True, results
+        self.problem._last_evaluation[self.key] = (results, forces)
+
+    def adopt(self, target: TargetState | None = None):
+        """Make the last evaluation the targets' state (``accept_last_evaluation``: one target,
+        or with None the material map's every target) and return its result(s)."""
+        self.problem.accept_last_evaluation(target)
+        return self.last
+
+
+def _predictor(linear: dict, z: np.ndarray) -> np.ndarray | None:
+    """du ~ X (z - z_last), X the last Jacobian's du/dz (None before the first Jacobian)."""
+    return linear["X"] @ (z - linear["z"]) if linear else None
+
+
+class _JointLayout:
+    """Where each target's unknowns sit in x = [z of each target; p] (``material_map``).
+
+    With ``with_forces``, per target {"a": (first, count, P)}: its loads' z (P the load
+    columns times force_scale) and, held, {"d": (first, count)}: its sites' displacements /
+    length_scale; without, x = p and the targets keep their forces and held displacements.
+    """
+
+    def __init__(self, problem: FaceProblem, targets: list[TargetState], with_forces: bool):
+        self.problem, self.targets, self.with_forces = problem, targets, with_forces
+        self.loads, offset = [], 0
         if with_forces:
-            if any(t.held and not self.holds_kernel_sites(t) for t in targets):
+            if any(t.held and not problem.holds_kernel_sites(t) for t in targets):
                 raise InputError("optimization settings", "forces and materials are fitted together only "
                                                           "with kernel loads (control_load = \"kernel\") "
                                                           "or with control_mode = \"force\"")
-            weight = float(np.sqrt(self.reaction_weight))
             for t in targets:
-                P = (self.force_scale * self.loads.operator(t.control_nodes)).tocsr()
+                P = (problem.force_scale * problem.loads.operator(t.control_nodes)).tocsr()
                 entry = {"a": (offset, P.shape[1], P)}
                 offset += P.shape[1]
                 if t.held:
                     entry["d"] = (offset, P.shape[1])
                     offset += P.shape[1]
-                loads.append(entry)
-        num_forces = offset
+                self.loads.append(entry)
+        self.num_forces = offset
 
-        def part(t, u, f):
-            r = self.scaled_residual(t, u)
-            if not t.held:
-                return r
-            if self.holds_kernel_sites(t):
-                reactions = self.site_reactions(t, u, f)
-            else:
-                reactions = self.model.node_values(self.reaction_forces(u, self.control_dofs(t.control_nodes)),
-                                                   t.control_nodes)
-            return np.concatenate([r, (weight / self.force_scale) * reactions])
+    def entry(self, i: int) -> dict | None:
+        """Target i's places in x (None without ``with_forces``)."""
+        return self.loads[i] if self.with_forces else None
 
-        sizes = [self.residual_size + (len(t.control_nodes) * 3 if t.held else 0) for t in targets]
+    def forces_at(self, i: int, x: np.ndarray) -> np.ndarray:
+        """Target i's loads (dof array, N) at x."""
+        if not self.with_forces:
+            return self.targets[i].forces
+        first, count, P = self.loads[i]["a"]
+        return P @ x[first:first + count]
 
-        def forces_at(i, x):
-            if not with_forces:
-                return targets[i].forces
-            first, count, P = loads[i]["a"]
-            return P @ x[first:first + count]
-
-        def held_at(i, x):
-            t = targets[i]
-            if not with_forces or not t.held:
-                return self.held_displacements(t)
-            first, count = loads[i]["d"]
-            dofs, positions = self.model.node_dof_positions(t.control_nodes)
-            d = np.zeros(self.model.num_dofs)
-            d[dofs] = self.length_scale * x[first:first + count][positions]
-            return d
-
-        def residual(x):
-            self.model.set_material(self.material_from_parameters(x[num_forces:]))
-            parts, results, forces = [], [], []
-            blocks = state.get("blocks")
-            for i, t in enumerate(targets):
-                # first-order predictor from the last Jacobian: du = K^-1 (P dz - dR/dp dp)
-                predictor = None if blocks is None else blocks[i].response(x - state["x"])
-                f = forces_at(i, x)
-                try:
-                    if t.held:
-                        result = self.solve_target(t, f if self.holds_kernel_sites(t) else None, predictor,
-                                                   robust="results" not in state, held=held_at(i, x))
-                    else:
-                        result = self.solve_target(t, f, predictor, robust="results" not in state)
-                except SolverError:
-                    if "results" not in state:     # the start point itself: nothing to fall back on
-                        raise
-                    return np.full(sum(sizes), np.nan)   # LM rejects the step
-                if "results" in state and self.rejects(t, result):
-                    return np.full(sum(sizes), np.nan)
-                results.append(result)
-                forces.append(f)
-                parts.append(part(t, result.u, f))
-            state["results"] = results
-            self._last_evaluation[MATERIALS] = (results, forces if with_forces else None)
-            return np.concatenate(parts)
-
-        def jacobian(x):
-            ot = self.optimized_tets
-            dmu_da, dlam_da, dmu_db, dlam_db = self.materials.derivatives(x[num_forces:])
-            blocks = []
-            for i, (t, result) in enumerate(zip(targets, state["results"])):
-                self._adopt(t, result)
-                if with_forces:
-                    t.forces = forces_at(i, x)
-                solver = self.held_solver(t.control_nodes) if t.held else self.solver
-                self.model.set_displacement(result.u)
-                dmu, dlam = (m[:, ot] for m in self.model.material_sensitivities())
-                G = scipy.sparse.hstack([dmu @ scipy.sparse.diags(dmu_da) + dlam @ scipy.sparse.diags(dlam_da),
-                                         dmu @ scipy.sparse.diags(dmu_db) + dlam @ scipy.sparse.diags(dlam_db)]
-                                        ).tocsr()
-                D = self.residual_jacobian(t, result.u)
-                held = load = columns = None
-                if t.held:
-                    dofs, positions = self.model.node_dof_positions(t.control_nodes)
-                    K_c = self.model.own_columns(self.model.node_rows(self.model.tangent_scipy(), t.control_nodes))
-                    held = (K_c, G[dofs], positions, weight / self.force_scale)
-                if with_forces:
-                    first, count, P = loads[i]["a"]
-                    load = (first, count, _zero_rows(P, solver.constrained_dofs))
-                    if t.held:     # the sites' own load rows enter their reactions, and their columns
-                        held = held + (P[dofs],)
-                        first_d, count_d = loads[i]["d"]
-                        columns = (first_d, count_d, _zero_rows(K_c.T.tocsr(), solver.constrained_dofs),
-                                   dofs, positions, self.length_scale)
-                blocks.append(_MaterialLinearization(self.model, result.factorization(),
-                                                     _zero_rows(G, solver.constrained_dofs), D,
-                                                     solver.constrained_dofs, held, load, num_forces, columns))
-            state["blocks"], state["x"] = blocks, np.array(x, dtype=float)
-            offsets = np.concatenate([[0], np.cumsum(sizes)])
-
-            def matvec(v):
-                return np.concatenate([b.matvec(v) for b in blocks])
-
-            def rmatvec(w):
-                return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
-
-            return LinearOperator((int(offsets[-1]), len(x)), matvec=matvec, rmatvec=rmatvec, dtype=float)
-
-        return residual, jacobian
+    def held_at(self, i: int, x: np.ndarray) -> np.ndarray:
+        """Target i's held displacements (dof array, m) at x."""
+        t, model = self.targets[i], self.problem.model
+        if not self.with_forces or not t.held:
+            return self.problem.held_displacements(t)
+        first, count = self.loads[i]["d"]
+        dofs, positions = model.node_dof_positions(t.control_nodes)
+        d = np.zeros(model.num_dofs)
+        d[dofs] = self.problem.length_scale * x[first:first + count][positions]
+        return d
 
 
-class _MaterialLinearization:
+def _material_rows(problem: FaceProblem, t: TargetState, u: np.ndarray, f: np.ndarray,
+                   weight: float) -> np.ndarray:
+    """A target's rows of the material map's residual: its scaled residual and, held, its
+    weighted reactions (site_reactions beyond its loads f for held kernel sites)."""
+    r = problem.scaled_residual(t, u)
+    if not t.held:
+        return r
+    if problem.holds_kernel_sites(t):
+        reactions = problem.site_reactions(t, u, f)
+    else:
+        reactions = problem.model.node_values(problem.reaction_forces(u, problem.control_dofs(t.control_nodes)),
+                                              t.control_nodes)
+    return np.concatenate([r, (weight / problem.force_scale) * reactions])
+
+
+def _material_block(problem: FaceProblem, t: TargetState, result: NewtonResult, entry: dict | None,
+                    derivatives: tuple, weight: float, num_forces: int) -> "_MaterialLinearization":
+    """A target's d(rows)/dx at its equilibrium ``result`` (``entry``: its places in x, or None;
+    ``derivatives``: d(mu, lam)/d(a, b) of the material parameters)."""
+    model = problem.model
+    dmu_da, dlam_da, dmu_db, dlam_db = derivatives
+    solver = problem.held_solver(t.control_nodes) if t.held else problem.solver
+    model.set_displacement(result.u)
+    dmu, dlam = (m[:, problem.optimized_tets] for m in model.material_sensitivities())
+    G = scipy.sparse.hstack([dmu @ scipy.sparse.diags(dmu_da) + dlam @ scipy.sparse.diags(dlam_da),
+                             dmu @ scipy.sparse.diags(dmu_db) + dlam @ scipy.sparse.diags(dlam_db)]
+                            ).tocsr()
+    D = problem.residual_jacobian(t, result.u)
+    held = load = columns = None
+    if t.held:
+        dofs, positions = model.node_dof_positions(t.control_nodes)
+        K_c = model.own_columns(model.node_rows(model.tangent_scipy(), t.control_nodes))
+        held = (K_c, G[dofs], positions, weight / problem.force_scale)
+    if entry is not None:
+        first, count, P = entry["a"]
+        load = (first, count, _zero_rows(P, solver.constrained_dofs))
+        if t.held:     # the sites' own load rows enter their reactions, and their columns
+            held = held + (P[dofs],)
+            first_d, count_d = entry["d"]
+            columns = (first_d, count_d, _zero_rows(K_c.T.tocsr(), solver.constrained_dofs),
+                       dofs, positions, problem.length_scale)
+    return _MaterialLinearization(model, result.factorization(), _zero_rows(G, solver.constrained_dofs), D,
+                                  solver.constrained_dofs, held, load, num_forces, columns)
+
+
+def _stacked(blocks: list[LinearOperator], n: int) -> LinearOperator:
+    """[A_1; A_2; ...] of operators with n columns each, as one LinearOperator (the row
+    blocks' products summed for the transpose)."""
+    offsets = np.concatenate([[0], np.cumsum([b.shape[0] for b in blocks])]).astype(int)
+
+    def matvec(v):
+        return np.concatenate([b.matvec(v) for b in blocks])
+
+    def rmatvec(w):
+        return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
+
+    return LinearOperator((int(offsets[-1]), n), matvec=matvec, rmatvec=rmatvec, dtype=float)
+
+
+class _MaterialLinearization(LinearOperator):
     """One target's d(residual)/dx at an equilibrium, as products, x = [forces z; p].
 
     du/dp = -K^-1 G (G = dR/dp with the constrained rows zeroed, K the kept factorization),
@@ -636,6 +701,8 @@ class _MaterialLinearization:
         self.K_c_t = _rows_of_transpose(held[0]) if held is not None else None
         self.P_t = _rows_of_transpose(load[2]) if load is not None else None
         self.K_hc_t = _rows_of_transpose(columns[2]) if columns is not None else None
+        rows = D.shape[0] + (0 if held is None else held[0].shape[0])
+        super().__init__(np.dtype(float), (int(rows), num_forces + G.shape[1]))
 
     def _rhs(self, v: np.ndarray) -> np.ndarray:
         """P v_z - G v_p - K_hc v_d: the load change that moves the equilibrium by K^-1 of it."""
@@ -649,13 +716,14 @@ class _MaterialLinearization:
         return rhs
 
     def response(self, v: np.ndarray) -> np.ndarray:
+        """du = (du/dx) v, this rank's dofs (m per unit of x)."""
         du = self.fact.solve(self._rhs(v))
         if self.columns is not None:
             first, count, _, dofs, positions, length = self.columns
             du[dofs] += length * v[first:first + count][positions]
         return du
 
-    def matvec(self, v: np.ndarray) -> np.ndarray:
+    def _matvec(self, v: np.ndarray) -> np.ndarray:
         du = self.response(v)
         skin = self.D @ du
         if self.held is None:
@@ -668,7 +736,7 @@ class _MaterialLinearization:
             reactions[positions] -= self.held[4] @ v[first:first + count]
         return self.model.sum_over_ranks(np.concatenate([skin, w * reactions]))
 
-    def rmatvec(self, w: np.ndarray) -> np.ndarray:
+    def _rmatvec(self, w: np.ndarray) -> np.ndarray:
         m = self.D.shape[0]
         rhs = self.D_t @ w[:m]
         out = np.zeros(self.num_forces + self.G.shape[1])

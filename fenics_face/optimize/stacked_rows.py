@@ -5,22 +5,40 @@ Laplacian of the sampled skin x = X + B u), followed by rows of their own (the t
 barriers). Multiplied out, the normal and Laplacian blocks hold every sampling weight of
 every vertex they touch (about three times the nonzeros of B, dN/dx and L together);
 kept as factors, a product applies B once and each small left factor to its result.
+
+It is a ``scipy.sparse.linalg.LinearOperator`` (the one operator type of the fit): ``@``
+with a vector or a dense (columns, k) array, ``.T`` for the transposed products.
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse
+from scipy.sparse.linalg import LinearOperator
 
 
-def _csr(A):
+def _csr(A) -> scipy.sparse.csr_matrix:
     return scipy.sparse.csr_matrix(A)
 
 
-class StackedRows:
-    """``scale * [M_1 @ base; M_2 @ base; ...]`` stacked over ``extra`` rows (or none),
-    with each M_i a sparse matrix or None for the identity. Supports ``@`` with a vector
-    or a dense (columns, k) array, ``.shape`` and ``.T`` (the transposed operator), and
-    ``toarray()`` (for tests)."""
+class StackedRows(LinearOperator):
+    """``scale * [M_1 @ base; M_2 @ base; ...]`` stacked over ``extra`` rows (or none).
+
+    Parameters
+    ----------
+    base : sparse matrix
+        The shared right factor (rows, n).
+    left : list of sparse matrix or None
+        The left factors M_i; None stands for the identity.
+    scale : float
+        A factor on every block but ``extra``.
+    extra : sparse matrix, optional
+        Rows of their own (p, n) below the blocks.
+
+    Raises
+    ------
+    ValueError
+        When ``extra`` has another number of columns than ``base``.
+    """
 
     def __init__(self, base, left, scale: float = 1.0, extra=None):
         self.base = _csr(base)
@@ -34,8 +52,8 @@ class StackedRows:
         if self.extra is not None:
             sizes.append(self.extra.shape[0])
         self._offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-        self.shape = (int(self._offsets[-1]), n)
-        self._transposed = None
+        super().__init__(np.dtype(float), (int(self._offsets[-1]), n))
+        self._transposes = None
 
     def with_rows(self, extra) -> "StackedRows":
         """The same rows followed by the sparse rows ``extra`` (one set of extra rows)."""
@@ -43,7 +61,7 @@ class StackedRows:
             raise ValueError("StackedRows already has extra rows")
         return StackedRows(self.base, self.left, self.scale, extra)
 
-    def __matmul__(self, x):
+    def _matmat(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         s = self.scale * (self.base @ x)
         parts = [s if M is None else M @ s for M in self.left]
@@ -51,35 +69,29 @@ class StackedRows:
             parts.append(self.extra @ x)
         return np.concatenate(parts, axis=0)
 
-    @property
-    def T(self) -> "_TransposedStackedRows":
-        if self._transposed is None:
-            self._transposed = _TransposedStackedRows(self)
-        return self._transposed
+    _matvec = _matmat
 
-    def toarray(self) -> np.ndarray:
-        return self @ np.eye(self.shape[1])
-
-
-class _TransposedStackedRows:
-    """The transpose of a StackedRows, with row-ordered (CSR) copies of every factor's
-    transpose."""
-
-    def __init__(self, rows: StackedRows):
-        self._rows = rows
-        self.shape = (rows.shape[1], rows.shape[0])
-        self._base_t = rows.base.T.tocsr()
-        self._left_t = [None if M is None else M.T.tocsr() for M in rows.left]
-        self._extra_t = None if rows.extra is None else rows.extra.T.tocsr()
-
-    def __matmul__(self, w):
+    def _rmatmat(self, w: np.ndarray) -> np.ndarray:
+        # row-ordered (CSR) copies of every factor's transpose: a product with a transposed
+        # CSR view runs column by column, at less than half the speed
+        if self._transposes is None:
+            self._transposes = (self.base.T.tocsr(),
+                                [None if M is None else M.T.tocsr() for M in self.left],
+                                None if self.extra is None else self.extra.T.tocsr())
+        base_t, left_t, extra_t = self._transposes
         w = np.asarray(w, dtype=float)
-        rows, o = self._rows, self._rows._offsets
+        o = self._offsets
         acc = 0.0
-        for i, Mt in enumerate(self._left_t):
+        for i, Mt in enumerate(left_t):
             block = w[o[i]:o[i + 1]]
             acc = acc + (block if Mt is None else Mt @ block)
-        out = rows.scale * (self._base_t @ acc)
-        if self._extra_t is not None:
-            out = out + self._extra_t @ w[o[len(self._left_t)]:]
+        out = self.scale * (base_t @ acc)
+        if extra_t is not None:
+            out = out + extra_t @ w[o[len(left_t)]:]
         return out
+
+    _rmatvec = _rmatmat
+
+    def toarray(self) -> np.ndarray:
+        """The multiplied-out matrix, dense (for tests)."""
+        return self @ np.eye(self.shape[1])

@@ -13,9 +13,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.optimize import least_squares
 
+import fenics_face.solvers.levenberg_marquardt as lm_module
 from fenics_face.solvers.levenberg_marquardt import (
     CONVERGED_STATUSES,
     LMResult,
+    NielsenDamping,
+    StoppingTest,
     levenberg_marquardt,
 )
 
@@ -485,3 +488,164 @@ def test_a_large_handed_over_damping_is_lowered_not_taken_for_convergence(operat
     # before it shrink geometrically, so x lies within a few such steps of 10
     assert abs(res.x[0] - 10.0) < 1e-4
     assert res.success, res.message
+
+
+# ----------------------------------------------------------------------------- the parts
+
+
+def _step_model(inner_solver="cgls", seed=7):
+    """An operator linearization: random J (40 x 12), r, sparse Γ, at x; and its dense data."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((40, 12))
+    r = rng.standard_normal(40)
+    gamma = sp.csr_matrix(0.5 * np.diff(np.eye(12), axis=0))
+    x = rng.standard_normal(12)
+    reg = lm_module._Regularization(gamma, 12)
+    op = linear_operator(A.shape, lambda v: A @ v, lambda w: A.T @ w)
+    model = lm_module._OperatorModel(op, r, reg.apply(x), reg, inner_solver)
+    return model, A, r, gamma.toarray(), x
+
+
+def _exact_step(A, r, G, x, damping):
+    """(JᵀJ + ΓᵀΓ + λI)⁻¹ applied to −(Jᵀr + ΓᵀΓx), and the smallest eigenvalue of that matrix."""
+    H = A.T @ A + G.T @ G + damping * np.eye(A.shape[1])
+    g = A.T @ r + G.T @ (G @ x)
+    return np.linalg.solve(H, -g), float(np.linalg.eigvalsh(H)[0]), H, g
+
+
+@pytest.mark.parametrize("forcing", [1e-3, 1e-12])
+def test_cgls_step_meets_its_forcing_on_the_normal_equations(forcing):
+    model, A, r, G, x = _step_model()
+    damping = 0.3
+    delta, iterations = model.step(damping, forcing, 100)
+    exact, lam_min, H, g = _exact_step(A, r, G, x, damping)
+    normal_residual = np.linalg.norm(H @ delta + g)
+    # CGLS's own test, recomputed from the matrices (rounding: ~eps·‖H‖‖δ‖)
+    assert normal_residual <= forcing * np.linalg.norm(g) + 1e3 * EPS * np.linalg.norm(H, 2) * np.linalg.norm(delta)
+    # so the step error is at most that residual over the smallest eigenvalue
+    assert np.linalg.norm(delta - exact) <= normal_residual / lam_min * (1 + 1e-8) + 1e-12
+    assert 0 < iterations <= 12 + 2     # CG on 12 unknowns, plus a little for rounding
+    # Jδ accumulated by CGLS is J times the step (no extra product needed for the model)
+    products = model.jacobian_products
+    model.predicted_reduction(delta)
+    assert model.jacobian_products == products
+    np.testing.assert_allclose(model._last_j_delta, A @ delta, rtol=0, atol=1e3 * EPS * np.abs(A).sum())
+
+
+def test_cgls_step_respects_the_inner_cap_and_costs_two_products_an_iteration():
+    model, *_ = _step_model()
+    before = model.jacobian_products
+    _, iterations = model.step(1e-6, 1e-14, 3)
+    assert iterations == 3
+    assert model.jacobian_products - before == 2 * 3 - 1    # the last iteration needs no Jᵀ·w
+
+
+@pytest.mark.parametrize("inner_solver", ["lsmr", "lsqr"])
+def test_library_step_solves_the_same_damped_problem(inner_solver):
+    model, A, r, G, x = _step_model(inner_solver)
+    damping = 0.3
+    forcing = 1e-12
+    delta, iterations = model.step(damping, forcing, 100)
+    exact, lam_min, H, g = _exact_step(A, r, G, x, damping)
+    # SciPy's test ‖Āᵀr̄‖ ≤ atol·‖Ā‖·‖r̄‖ (Ā the damped matrix, r̄ ≤ ‖b‖): error ≤ that / λmin
+    a_norm = np.sqrt(np.linalg.norm(H, 2))
+    b_norm = np.linalg.norm(np.concatenate([r, G @ x]))
+    bound = forcing * a_norm * b_norm / lam_min + 1e3 * EPS * np.linalg.norm(exact)
+    assert np.linalg.norm(delta - exact) <= bound
+    assert 0 < iterations <= 100
+    # the predicted reduction needs Jδ: one more product, and the model's value
+    products = model.jacobian_products
+    predicted = model.predicted_reduction(delta)
+    assert model.jacobian_products == products + 1
+    Gd = G @ delta
+    expected = -(g @ delta) - 0.5 * (A @ delta) @ (A @ delta) - 0.5 * Gd @ Gd
+    assert predicted == pytest.approx(expected, rel=1e-12)
+
+
+def test_dense_step_is_the_exact_damped_step():
+    _, A, r, G, x = _step_model()
+    reg = lm_module._Regularization(sp.csr_matrix(G), 12)
+    model = lm_module._DenseModel(A, r, reg.apply(x), reg)
+    exact, lam_min, H, _ = _exact_step(A, r, G, x, 0.3)
+    delta, inner = model.step(0.3, 0.1, 5)
+    kappa = np.linalg.norm(H, 2) / lam_min
+    assert inner == 0
+    assert np.linalg.norm(delta - exact) <= 100 * kappa * EPS * np.linalg.norm(exact)
+
+
+@pytest.mark.parametrize("inner_solver", ["cgls", "lsmr", "lsqr"])
+def test_every_inner_solver_converges_on_the_large_sparse_problem(inner_solver):
+    n, m, residual, jacobian_sparse, gamma = _sparse_problem()
+
+    def jacobian(x):
+        J = jacobian_sparse(x)
+        return linear_operator((m, n), lambda v: J @ v, lambda w: J.T @ w)
+
+    # the reference: CGLS (test_large_sparse_operator_path_matches_scipy checks it against SciPy)
+    # (LSMR's and LSQR's test ‖Āᵀr̄‖ ≤ η‖Ā‖‖r̄‖ is far looser than CGLS's ‖Āᵀr̄‖ ≤ η‖g‖ at
+    # the same η: with the default forcing their steps are too rough for rtol = 1e-12 in 100
+    # iterations, so every method gets a tight forcing here)
+    reference = levenberg_marquardt(residual, jacobian, np.zeros(n), rtol=1e-12, atol=0.0,
+                                    regularization=gamma, max_inner_iterations=200, inner_rtol=1e-8)
+    res = levenberg_marquardt(residual, jacobian, np.zeros(n), rtol=1e-12, atol=0.0,
+                              regularization=gamma, max_inner_iterations=200, inner_rtol=1e-8,
+                              inner_solver=inner_solver)
+    assert res.success and reference.success, res.message
+    assert res.inner_iterations > 0
+    # both stop at rtol ~1e-12 relative on the cost
+    assert abs(res.cost - reference.cost) <= 1e-8 * reference.cost
+
+
+def test_unknown_inner_solver_is_refused():
+    with pytest.raises(ValueError, match="inner_solver"):
+        levenberg_marquardt(lambda x: x, lambda x: np.eye(1), np.ones(1), rtol=1e-6, atol=0.0,
+                            inner_solver="qr")
+
+
+def test_nielsen_damping_rule():
+    rule = NielsenDamping(8.0, floor=1.0)
+    rule.accept(1.0)                      # a perfect model: 1 − (2·1 − 1)³ = 0 → factor 1/3
+    assert rule.value == 8.0 / 3.0 and rule.nu == 2.0 and rule.at_accept == rule.value
+    rule.accept(0.5)                      # 1 − 0³ = 1: kept
+    assert rule.value == 8.0 / 3.0
+    rule.accept(0.25)                     # 1 − (−0.5)³ = 1.125: grows a little
+    assert rule.value == pytest.approx(8.0 / 3.0 * 1.125, rel=1e-15)
+    start = rule.value
+    assert rule.reject() is False and rule.value == 2.0 * start and rule.nu == 4.0
+    assert rule.reject() is False and rule.value == 8.0 * start and rule.nu == 8.0
+    rule.failed = True
+    rule.accept(1.0)                      # after a failed evaluation the damping is kept
+    assert rule.value == 8.0 * start and rule.failed is False and rule.nu == 2.0
+    while not rule.reject():              # stalls once past STALL_FACTOR times the accepted one
+        pass
+    assert lm_module.STALL_FACTOR * rule.at_accept < rule.value <= 2.0 * rule.nu * lm_module.STALL_FACTOR * rule.at_accept
+
+
+def test_nielsen_damping_lowers_to_its_floor_only():
+    rule = NielsenDamping(50.0, floor=2.0)
+    assert rule.too_large()
+    rule.nu = 16.0
+    rule.lower()
+    assert rule.value == 5.0 and rule.nu == 2.0
+    rule.lower()
+    assert rule.value == 2.0 and not rule.too_large()     # not below the estimate
+    rule.value, rule.failed = 10.0, True
+    assert not rule.too_large()           # short after failures: a real limit, not the damping
+
+
+def test_stopping_test():
+    stop = StoppingTest(rtol=1e-3, atol=1e-8, max_iterations=5)
+    assert stop.at_start(1e-9)[0] == "converged_atol"
+    assert stop.at_start(1.0) is None
+    assert StoppingTest(1e-3, 0.0, 0).at_start(1.0)[0] == "max_iterations"
+    assert stop.before_step(5, 1.0)[0] == "max_iterations"
+    assert stop.before_step(4, 0.0)[0] == "converged_step"
+    assert stop.before_step(4, 1e-30) is None
+    # ‖δ‖ < rtol (‖x‖ + rtol) = 1e-3 · (2 + 1e-3)
+    assert stop.is_small(2.0e-3, 2.0) and not stop.is_small(2.002e-3, 2.0)
+    assert stop.small_step(1e-4, 2.0)[0] == "converged_step"
+    assert stop.after_accept(1.0, 1e-9, 1, failed=False)[0] == "converged_atol"
+    assert stop.after_accept(1.0, 0.9995, 1, failed=False)[0] == "converged_rtol"
+    assert stop.after_accept(1.0, 0.9995, 1, failed=True) is None    # a step failures shortened
+    assert stop.after_accept(1.0, 0.5, 5, failed=False)[0] == "max_iterations"
+    assert stop.after_accept(1.0, 0.5, 4, failed=False) is None

@@ -52,6 +52,7 @@ are whole on every rank (each product summed over the ranks: ``FleshModel.sum_ov
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import scipy.sparse
@@ -386,10 +387,28 @@ class FaceProblem:
         return self.materials.material(p)
 
     # ------------------------------------------------------------------ force map
-    def force_map(self, target: TargetState, nodes: np.ndarray):
-        """(residual, jacobian, forces_of) of z = a / force_scale, the forces (N) of the
-        control sites ``nodes`` (point forces or kernel loads: ``self.loads``), for LM
-        (dense J). forces_of(z) is the load dof array (N)."""
+    def force_map(self, target: TargetState, nodes: np.ndarray) -> tuple[Callable, Callable, Callable]:
+        """The fit of one target's control loads as LM sees it.
+
+        Parameters
+        ----------
+        target : TargetState
+            The target whose equilibrium the loads move.
+        nodes : ndarray
+            The control sites (node indices); their loads are point forces or kernel loads
+            (``self.loads``).
+
+        Returns
+        -------
+        residual, jacobian, forces_of : callable
+            Of z = a / force_scale, the sites' forces (N): the scaled residual (NaN for a
+            rejected trial), its dense Jacobian, and the load dof array (N) of z.
+
+        Raises
+        ------
+        InputError
+            When a control node is also fixed.
+        """
         dofs = self.control_dofs(nodes)
         if self.model.sum_over_ranks(float(np.any(~self.solver.free_mask[dofs]))) > 0:
             raise InputError("control nodes", "a control node is also fixed; forces there would do nothing")
@@ -417,11 +436,32 @@ class FaceProblem:
         return residual, jacobian, forces_of
 
     # ------------------------------------------------------------------ displacement map
-    def displacement_map(self, target: TargetState, nodes: np.ndarray, gamma_f: float):
-        """(residual, jacobian, held_of) of z = d / length_scale, the held displacements of
-        ``nodes``, for LM (dense J). The residual is [scaled residual; sqrt(gamma_f) f(z) /
-        force_scale] with f the reactions, so that half its squared norm is the paper's E_f.
-        held_of(z) is the held displacement dof array (m)."""
+    def displacement_map(self, target: TargetState, nodes: np.ndarray,
+                         gamma_f: float) -> tuple[Callable, Callable, Callable]:
+        """The fit of one target's held control displacements as LM sees it.
+
+        Parameters
+        ----------
+        target : TargetState
+            The target whose control nodes are held.
+        nodes : ndarray
+            The held control nodes (node indices).
+        gamma_f : float
+            The weight of the reactions' term.
+
+        Returns
+        -------
+        residual, jacobian, held_of : callable
+            Of z = d / length_scale, the held displacements: the residual [scaled residual;
+            sqrt(gamma_f) f(z) / force_scale] with f the reactions (N), so that half its
+            squared norm is the paper's E_f (NaN for a rejected trial); its dense Jacobian;
+            and the held displacement dof array (m) of z.
+
+        Raises
+        ------
+        InputError
+            When a control node is also fixed.
+        """
         dofs, positions = self.model.node_dof_positions(nodes)
         solver = self.held_solver(nodes)
         weight = float(np.sqrt(gamma_f))
@@ -460,21 +500,40 @@ class FaceProblem:
         return residual, jacobian, held_of
 
     # ------------------------------------------------------------------ material map
-    def material_map(self, gamma_f: float = 0.0, *, with_forces: bool = False):
-        """(residual, jacobian) callables of p (all targets stacked) for LM (operator J).
+    def material_map(self, gamma_f: float = 0.0, *,
+                     with_forces: bool = False) -> tuple[Callable, Callable]:
+        """The fit of the materials (and with ``with_forces`` the loads) of all targets as LM
+        sees it.
 
         Per target the residual is its scaled residual, followed for a held target by
         sqrt(gamma_f) f(p) / force_scale: its reactions change with the material, and they
         are part of E_f, so the material step must see them (a free target's forces are
         fixed here).
 
-        ``with_forces``: the unknowns are x = [z of each target (in target order); p], z the
-        target's sites' forces / force_scale, and for a target with held kernel sites also
-        their displacements / length_scale, z = [forces; displacements]: forces,
-        displacements and materials in one least-squares problem. dx/dz_t = D K^-1 P_t
-        force_scale (and the held columns) join the same products, at no extra solve. A
-        held kernel target's reactions (site_reactions) are then weighted by
-        sqrt(reaction_weight)."""
+        Parameters
+        ----------
+        gamma_f : float
+            The weight of a held target's reactions (without ``with_forces``).
+        with_forces : bool
+            The unknowns are x = [z of each target (in target order); p], z the target's
+            sites' forces / force_scale, and for a target with held kernel sites also their
+            displacements / length_scale, z = [forces; displacements]: forces,
+            displacements and materials in one least-squares problem. dx/dz_t = D K^-1 P_t
+            force_scale (and the held columns) join the same products, at no extra solve.
+            A held kernel target's reactions (site_reactions) are then weighted by
+            sqrt(reaction_weight).
+
+        Returns
+        -------
+        residual, jacobian : callable
+            Of x (p, or [z; p]): the stacked residual (NaN for a rejected trial) and its
+            Jacobian as a ``scipy.sparse.linalg.LinearOperator``.
+
+        Raises
+        ------
+        InputError
+            ``with_forces`` with a target held under point forces.
+        """
         targets = list(self.targets.values())
         layout = _JointLayout(self, targets, with_forces)
         weight = float(np.sqrt(self.reaction_weight if with_forces else gamma_f))
@@ -536,9 +595,9 @@ class _Trials:
               held: np.ndarray | None = None) -> NewtonResult | None:
         """The target's trial equilibrium (``FaceProblem.solve_target``), or None when the
         trial is to be rejected (a failed solve or an inadmissible state)."""
+        extra = {} if held is None else {"held": held}     # (a free target: solve_target's default)
         try:
-            result = self.problem.solve_target(target, forces, predictor, robust=not self.started,
-                                               held=held)
+            result = self.problem.solve_target(target, forces, predictor, robust=not self.started, **extra)
         except SolverError:
             if not self.started:     # the start point itself: nothing to fall back on
                 raise

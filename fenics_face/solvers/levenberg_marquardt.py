@@ -683,10 +683,8 @@ def levenberg_marquardt(
         points, with no other residual evaluation (and no callback) in between.
     x0 : ndarray
         The start, a non-empty 1-D array where the residual is finite.
-    rtol, atol : float
-        Tolerances of the stopping test (below).
-    regularization : None, float, ndarray or sparse matrix
-        Γ; a scalar γ means γ·I.
+    rtol, atol, regularization : float, float, None, float, ndarray or sparse matrix
+        Tolerances of the stopping test (below); Γ (a scalar γ means γ·I).
     max_iterations : int
         The most steps tried (accepted + rejected).
     initial_damping : float, optional
@@ -710,17 +708,14 @@ def levenberg_marquardt(
     Returns
     -------
     LMResult
-        ``status`` is one of: ``converged_atol`` (an accepted cost, or the cost at x0,
-        below ``atol``); ``converged_rtol`` (an accepted step lowered the cost by less
-        than ``rtol`` times the cost before it, not a step that failed evaluations had
-        shortened); ``converged_step`` (‖δ‖ < rtol·(‖x‖ + rtol), checked before
-        evaluating the trial point; also a zero gradient; not when failed evaluations
-        made the damping that short, and not while the damping exceeds the point's
-        Nielsen estimate: then it is divided by ``DAMPING_RETRY_FACTOR``, not below the
-        estimate, and the step solved again, which counts as no iteration);
-        ``stalled`` (λ grew past ``STALL_FACTOR`` times the damping of the last accepted
-        step, or the step no longer changes x in floating point); ``callback_stop``;
-        ``max_iterations``.
+        ``status``: ``converged_atol`` (an accepted cost, or the cost at x0, below
+        ``atol``); ``converged_rtol`` (an accepted step lowered the cost by less than rtol
+        times the cost before it, not a step that failed evaluations had shortened);
+        ``converged_step`` (‖δ‖ < rtol·(‖x‖ + rtol) before evaluating, or a zero gradient;
+        not when failures made the damping that short, and not while the damping exceeds
+        the point's Nielsen estimate: then it is lowered and the step solved again);
+        ``stalled`` (λ past ``STALL_FACTOR`` times the last accepted damping, or x no
+        longer changes in floating point); ``callback_stop``; ``max_iterations``.
 
     Raises
     ------

@@ -21,7 +21,8 @@ import pytest
 
 import fenics_face.solvers.linear_solver as linear_solver
 from box_face_problem import held_floor, max_strain, pushed_start, smooth_log_material, solver_floor
-from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.errors import SolverError
+from fenics_face.optimize.forward_maps import FaceProblem, _Trials
 from scipy.sparse.linalg import LinearOperator
 from taylor import assert_adjoint, assert_taylor_order_two
 
@@ -392,3 +393,54 @@ def test_joint_map_with_held_kernel_sites_taylor_order_two_and_adjoint(loaded_sc
     floor = max(float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(held.u) @ du))),
                 solver_floor(problem, problem.targets["shear"].result, problem.targets["shear"].forces))
     assert_taylor_order_two(residual, x0, r0, v, Jv, floor)
+
+
+# =============================================================================== the trial rule
+
+
+class _StubProblem:
+    """What _Trials uses of a FaceProblem: solve_target, rejects, the kept evaluation."""
+
+    def __init__(self):
+        self.outcome = "ok"          # "ok", "fail" (SolverError) or "reject"
+        self.calls = []
+        self._last_evaluation = {}
+        self.accepted = []
+
+    def solve_target(self, target, forces, predictor, *, robust, **held):
+        self.calls.append((robust, held))
+        if self.outcome == "fail":
+            raise SolverError("no equilibrium")
+        return f"result {len(self.calls)}"
+
+    def rejects(self, target, result):
+        return self.outcome == "reject"
+
+    def accept_last_evaluation(self, target=None):
+        self.accepted.append(target)
+
+
+def test_trials_start_robustly_then_reject_failures_with_nan():
+    problem = _StubProblem()
+    trials = _Trials(problem, "T", 4)
+    problem.outcome = "reject"           # the start point is never rejected by rejects()...
+    assert trials.solve("target", None, None) == "result 1"
+    problem.outcome = "fail"             # ...but a failed solve there raises: nothing to fall back on
+    with pytest.raises(SolverError):
+        trials.solve("target", None, None)
+    problem.outcome = "ok"
+    trials.remember("result 3", "forces")
+    assert problem._last_evaluation["T"] == ("result 3", "forces")
+    assert [robust for robust, _ in problem.calls] == [True, True]
+    # after the start: warm (not robust) solves; a failed or rejected trial gives None ...
+    problem.outcome = "fail"
+    assert trials.solve("target", None, None) is None
+    problem.outcome = "reject"
+    assert trials.solve("target", None, None, held=np.zeros(2)) is None
+    assert problem.calls[-1][0] is False and "held" in problem.calls[-1][1]
+    assert "held" not in problem.calls[-2][1]      # a free target's solve gets no held argument
+    # ... a NaN residual of the map's size, and the kept evaluation is still the last good one
+    rejected = trials.rejected()
+    assert rejected.shape == (4,) and np.all(np.isnan(rejected))
+    assert problem._last_evaluation["T"] == ("result 3", "forces")
+    assert trials.adopt("target") == "result 3" and problem.accepted == ["target"]

@@ -45,8 +45,8 @@ from pathlib import Path
 import numpy as np
 
 from fenics_face import (FaceProblem, FaceSetup, FleshModel, Material, Optimizer, QuasiStaticSolver,
-                         SkinObservation, build_sampling_operator, build_scene_mesh, load_scene,
-                         settings_from_scene, write_outputs)
+                         SkinObservation, build_sampling_operator, build_scene_mesh, formulation_from_scene,
+                         load_scene, write_outputs)
 from fenics_face.errors import FenicsFaceError
 from fenics_face.io import health
 from fenics_face.io.report import table1
@@ -63,14 +63,22 @@ REPO = Path(__file__).resolve().parents[1]
 # (E = 60 kPa, nu = 0.4: the paper's flesh). `--quick` coarsens the mesh to 8 mm tets, which
 # follow the curved skin less closely: skin vertices may then lie up to 4 mm outside the
 # tets (their weights are extrapolated).
+#
+# Its `[optimization]` table is the fit's *formulation*: the sound preset (held control
+# sites with kernel loads, fitted jointly with soft-tissue materials inside tet barriers)
+# and what this scene changes (its control-node budgets); `formulation = "paper"` would
+# fit the poster's way. `--quick` also shortens the fit (fewer, shorter outer iterations:
+# `fenics_face.presets.QUICK_SETTINGS`).
 
 
 # %%
 def read_scene(path, quick: bool):
     scene = load_scene(path)
     print(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
+    print(scene.formulation.describe())
     if quick:
-        scene = dataclasses.replace(scene, **quick_mesh(scene))
+        scene = dataclasses.replace(scene, **quick_mesh(scene),
+                                    formulation=formulation_from_scene(scene, **QUICK_SETTINGS))
     return scene
 
 
@@ -104,7 +112,8 @@ def build_face(scene, log) -> FaceSetup:
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
-    problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized)
+    problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized,
+                          formulation=scene.formulation)
     log(f"model: P{model.degree}, {model.num_dofs} dofs, skin sampled at {observation.num_vertices} vertices")
     return FaceSetup(scene, scene_mesh, model, solver, observation, problem)
 
@@ -153,15 +162,14 @@ def solve_once(setup: FaceSetup, log) -> None:
 #    drives. Every evaluation is a full nonlinear equilibrium; the Jacobians reuse the
 #    factorized tangent.
 #
-# The settings come from the scene's `[optimization]` table (`--quick`: one short outer
-# iteration). A checkpoint is written after the search and after each outer iteration;
-# `--resume` continues from it.
+# The problem carries the scene's formulation (`--quick`: QUICK_SETTINGS shortens it). A
+# checkpoint is written after the search and after each outer iteration; `--resume`
+# continues from it.
 
 
 # %%
-def optimize(setup: FaceSetup, quick: bool, out: Path, resume: bool, log):
-    settings = settings_from_scene(setup.scene, **(QUICK_SETTINGS if quick else {}))
-    optimizer = Optimizer(setup.problem, settings, setup.control_candidates, log=log,
+def optimize(setup: FaceSetup, out: Path, resume: bool, log):
+    optimizer = Optimizer(setup.problem, setup.control_candidates, log=log,
                           checkpoint=out / "checkpoint.npz", resume=resume)
     return optimizer.run()
 
@@ -210,7 +218,7 @@ def main(argv=None) -> int:
         scene = read_scene(args.scene, args.quick)
         setup = build_face(scene, log)
         solve_once(setup, log)
-        result = optimize(setup, args.quick, out, args.resume, log)
+        result = optimize(setup, out, args.resume, log)
         report(setup, result, out)
     except FenicsFaceError as exc:
         print(f"smile.py: error: {exc}", file=sys.stderr)

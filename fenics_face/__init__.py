@@ -18,12 +18,13 @@ A forward solve::
     model = FleshModel(points, tets, Material.uniform(len(tets), 60e3, 0.4))
     u = QuasiStaticSolver(model, fixed_nodes).solve(model.to_dofs(forces)).u
 
-The paper's pipeline on a scene (``demos/smile.py`` walks through its steps)::
+The fit on a scene (``demos/smile.py`` walks through its steps), in the scene's
+formulation (its ``[optimization]``; ``setup_face(scene, formulation)`` for another)::
 
-    from fenics_face import load_scene, optimize_face, settings_from_scene, setup_face, write_outputs
+    from fenics_face import load_scene, optimize_face, setup_face, write_outputs
     scene = load_scene("meshes/ict_mouth.toml")
     setup = setup_face(scene)
-    result = optimize_face(setup, settings_from_scene(scene))
+    result = optimize_face(setup)
     write_outputs("results", setup, result)
 """
 from .errors import FenicsFaceError, InputError, SolverError
@@ -32,13 +33,14 @@ from .fem.model import FleshModel, Material
 from .fem.skin_sampling import build_sampling_operator
 from .optimize.forward_maps import FaceProblem
 from .optimize.observations import SkinObservation
-from .optimize.optimizer import OptimizationSettings, Optimizer
-from .pipeline import FaceSetup, optimize_face, settings_from_scene, setup_face, write_outputs
+from .optimize.formulation import PAPER, SOUND, Formulation
+from .optimize.optimizer import Optimizer
+from .pipeline import FaceSetup, formulation_from_scene, optimize_face, setup_face, write_outputs
 from .playback.play_scene import play_scene
 from .scene.scene_file import build_scene_mesh, load_scene
 from .solvers.quasi_static import QuasiStaticSolver
 
 __all__ = ["FenicsFaceError", "InputError", "SolverError", "box_tet_mesh", "FleshModel", "Material",
-           "build_sampling_operator", "FaceProblem", "SkinObservation", "OptimizationSettings", "Optimizer",
-           "FaceSetup", "optimize_face", "settings_from_scene", "setup_face", "write_outputs", "play_scene",
+           "build_sampling_operator", "FaceProblem", "SkinObservation", "Formulation", "SOUND", "PAPER", "Optimizer",
+           "FaceSetup", "optimize_face", "formulation_from_scene", "setup_face", "write_outputs", "play_scene",
            "build_scene_mesh", "load_scene", "QuasiStaticSolver"]

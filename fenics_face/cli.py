@@ -164,7 +164,7 @@ def cmd_optimize(args) -> int:
     """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports;
     under mpirun on the model distributed over the ranks (rank 0 prints and writes)."""
     from .io.health import format_health, from_summary
-    from .pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
+    from .pipeline import formulation_from_scene, optimize_face, setup_face, write_outputs
     from .io.report import table1
     from .scene.scene_file import load_scene
 
@@ -176,9 +176,9 @@ def cmd_optimize(args) -> int:
     overrides = dict(presets.QUICK_SETTINGS) if args.quick else {}
     if args.outer_iterations is not None:
         overrides["outer_iterations"] = args.outer_iterations
-    settings = settings_from_scene(scene, **overrides)     # checked before the (slow) meshing
-    setup = setup_face(scene, **_mesh_overrides(args, scene), log=say)
-    result = optimize_face(setup, settings, checkpoint=out / "checkpoint.npz", resume=args.resume, log=say)
+    formulation = formulation_from_scene(scene, **overrides)     # checked before the (slow) meshing
+    setup = setup_face(scene, formulation, **_mesh_overrides(args, scene), log=say)
+    result = optimize_face(setup, checkpoint=out / "checkpoint.npz", resume=args.resume, log=say)
     summary = write_outputs(out, setup, result)
     say()
     say(table1(summary))

@@ -18,7 +18,8 @@ from .errors import InputError
 from .optimize.forward_maps import FaceProblem
 from .fem.model import FleshModel, Material
 from .optimize.observations import SkinObservation
-from .optimize.optimizer import OptimizationResult, OptimizationSettings, Optimizer
+from .optimize.formulation import Formulation
+from .optimize.optimizer import OptimizationResult, Optimizer
 from .solvers.quasi_static import QuasiStaticSolver
 from .scene.scene_file import Scene, SceneMesh, build_scene_mesh
 from .fem.skin_sampling import build_sampling_operator
@@ -40,16 +41,32 @@ class FaceSetup:
         return self.scene_mesh.node_classes["control_candidates"]
 
 
-def settings_from_scene(scene: Scene, **overrides) -> OptimizationSettings:
-    """OptimizationSettings from the scene's [optimization] table, with overrides."""
-    settings = OptimizationSettings(**{**scene.optimization, **overrides})
-    settings.validate(f"{scene.source}: [optimization]")
-    return settings
+def formulation_from_scene(scene: Scene, **overrides) -> Formulation:
+    """The scene's formulation (its ``[optimization]``: a preset and what differs) with
+    flat overrides (e.g. ``--quick``'s ``outer_iterations=2``).
+
+    Parameters
+    ----------
+    scene : Scene
+    **overrides
+        Flat keys of the formulation (fenics_face.optimize.formulation).
+
+    Returns
+    -------
+    Formulation
+
+    Raises
+    ------
+    InputError
+        Naming the scene's [optimization] and the key.
+    """
+    return scene.formulation.replace(f"{scene.source}: [optimization]", **overrides)
 
 
-def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: float | None = None,
-               log=print, comm=None) -> FaceSetup:
-    """Mesh the flesh, build the FE model at the initial material, locate the skin.
+def setup_face(scene: Scene, formulation: Formulation | None = None, *, mesh_size: float | None = None,
+               skin_tolerance: float | None = None, log=print, comm=None) -> FaceSetup:
+    """Mesh the flesh, build the FE model at the initial material, locate the skin, and
+    the FaceProblem of ``formulation`` (default: the scene's, ``formulation_from_scene``).
 
     ``mesh_size`` (m) and ``skin_tolerance`` (m) override the scene's: a coarser mesh
     follows the curved skin less closely, so it needs a larger tolerance. ``comm`` (default
@@ -73,7 +90,8 @@ def setup_face(scene: Scene, *, mesh_size: float | None = None, skin_tolerance: 
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
-    problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized)
+    problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized,
+                          formulation=scene.formulation if formulation is None else formulation)
     ranks = f" on {model.comm.size} ranks" if model.comm.size > 1 else ""
     log(f"model ready: P{model.degree}, {model.num_dofs} dofs{ranks}, skin sampled at {observation.num_vertices} "
         f"vertices (largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
@@ -98,14 +116,16 @@ def _on_rank_zero(comm, make):
     return result
 
 
-def optimize_face(setup: FaceSetup, settings: OptimizationSettings, *, log=print,
-                  checkpoint: Path | None = None, resume: bool = False) -> OptimizationResult:
-    """Control-node search, then alternating force / material LM.
+def optimize_face(setup: FaceSetup, *, log=print, checkpoint: Path | None = None,
+                  resume: bool = False) -> OptimizationResult:
+    """Control-node search, then the force / material fits of the setup's formulation
+    (``setup.problem.formulation``), from the problem's initial material and fresh target
+    states: two calls on one setup give the same result.
 
     With ``checkpoint`` (a file, e.g. ``OUT/checkpoint.npz``) the state is saved after the
     search and after each outer iteration; ``resume`` continues from it.
     """
-    return Optimizer(setup.problem, settings, setup.control_candidates, log=log,
+    return Optimizer(setup.problem, setup.control_candidates, log=log,
                      checkpoint=checkpoint, resume=resume).run()
 
 

@@ -11,7 +11,8 @@ the starting point included; each is one full nonlinear equilibrium per target):
 * forces: E_f(z) = 1/2 ||r(z)||^2 + 1/2 gamma_f ||z||^2 for one target (default Smile),
   z the scaled forces on its control nodes, started from the control search's linear fit
   (the state at outer iteration 0 of the optimizer). The Jacobian is the dense
-  ``FaceProblem.force_map`` one; ours solves each damped step by QR, SciPy by its
+  ``FaceProblem.force_map`` one; ours solves each damped step from one eigendecomposition
+  of the Gram matrix J^T J + Gamma^T Gamma per Jacobian (``_DenseModel``), SciPy by its
   ``tr_solver="exact"`` (an SVD per Jacobian).
 * materials: E_m(p) = 1/2 ||r(p)||^2 + 1/2 gamma_m ||L p||^2 over every target, p the
   log-materials on the optimized tets, started from p = 0 with each target's forces
@@ -437,24 +438,28 @@ def write_outputs(out: Path, traces: list[Trace], level: float = 0.01) -> tuple[
 # ----------------------------------------------------------------------------- the ICT set-up
 
 
-def face_subproblems(setup, settings, *, target_name: str, log=print):
+def face_subproblems(setup, *, target_name: str, log=print):
     """Yield (name, kwargs for compare_solvers) for the force and material subproblems.
 
     A generator, so the material start (force fits for every target) is made only after
-    the force subproblem has been benchmarked. ``setup`` is a pipeline FaceSetup.
+    the force subproblem has been benchmarked. ``setup`` is a pipeline FaceSetup; the
+    subproblems are those of its problem's formulation at outer iteration 0.
     """
     from ..optimize.optimizer import Optimizer
     from ..optimize.tet_laplacian import material_smoothness
 
     p = setup.problem
-    opt = Optimizer(p, settings, setup.control_candidates, log=lambda s: None)
+    formulation = p.formulation
+    opt = Optimizer(p, setup.control_candidates, log=lambda s: None)
     if target_name not in p.targets:
         from ..errors import InputError
 
         raise InputError("--target", f"{target_name!r} is not a target of the scene "
                                      f"(targets: {', '.join(p.targets)})")
-    # control nodes and the linear force fit for every target, as Optimizer.run does
+    # control nodes and the linear force fit for every target, as Optimizer.run does (from
+    # the problem's initial state)
     t0 = time.perf_counter()
+    p.reset()
     rest = p.solver.solve(None)
     rest_fact = rest.factorization()
     z0 = {}
@@ -465,8 +470,8 @@ def face_subproblems(setup, settings, *, target_name: str, log=print):
         t.u, t.result = None, None
     log(f"control search: {', '.join(f'{t.name} {len(t.control_nodes)} nodes' for t in p.targets.values())}, "
         f"{time.perf_counter() - t0:.1f} s")
-    gamma_f = settings.gamma_f     # outer iteration 0
-    gamma_m = settings.gamma_m
+    gamma_f = formulation.fit.gamma_f     # outer iteration 0
+    gamma_m = formulation.fit.gamma_m
 
     # ---- (a) forces of one target
     target = p.targets[target_name]
@@ -489,17 +494,17 @@ def face_subproblems(setup, settings, *, target_name: str, log=print):
         t.u, t.result = None, None
         opt.fit_forces(t, z0[t.name], gamma_f, 0)
     log(f"material start: forces fitted by the optimizer's force LM (outer iteration 0, "
-        f"{settings.force_iterations} iterations each), {time.perf_counter() - t0:.1f} s")
-    saved = {t.name: (t.u.copy(), t.result, t.forces.copy()) for t in p.targets.values()}
-    initial_material = p.initial_material
+        f"{formulation.fit.force_iterations} iterations each), {time.perf_counter() - t0:.1f} s")
+    saved = {t.name: (t.control_nodes, t.u.copy(), t.result, t.forces.copy()) for t in p.targets.values()}
     # the sensitivity forms are JIT-compiled (or loaded) on first use: warm up, untimed
     p.model.set_displacement(target.u)
     p.model.material_sensitivities()
 
-    def reset_materials():
-        p.model.set_material(initial_material)
+    def reset_materials():      # the problem's initial material, the force fits' states
+        p.reset()
         for t in p.targets.values():
-            t.u, t.result, t.forces = saved[t.name][0].copy(), saved[t.name][1], saved[t.name][2].copy()
+            nodes, u, result, forces = saved[t.name]
+            t.control_nodes, t.u, t.result, t.forces = nodes, u.copy(), result, forces.copy()
 
     reset_materials()
     L = material_smoothness(p.model.tets[p.optimized_tets])
@@ -507,10 +512,10 @@ def face_subproblems(setup, settings, *, target_name: str, log=print):
     x0 = p.material_parameters()
     log(f"materials: {len(x0)} unknowns ({len(p.optimized_tets)} optimized tets), "
         f"{p.obs.size * len(p.targets)} residuals, gamma_m = {gamma_m:g}, "
-        f"bound |p| <= log({settings.material_bound:g})")
+        f"bound |p| <= log({formulation.materials.material_bound:g})")
     yield "materials", dict(residual=residual, jacobian=jacobian, x0=x0,
                             regularization=math.sqrt(gamma_m) * L if gamma_m > 0 else None,
-                            bound=math.log(settings.material_bound), matrix_free=True,
+                            bound=math.log(formulation.materials.material_bound), matrix_free=True,
                             inner_rtol=1e-2, max_inner_iterations=60, reset=reset_materials, problem=p)
     reset_materials()
 
@@ -565,21 +570,21 @@ def main(argv=None, prog: str | None = None) -> int:
     import os
 
     from ..errors import FenicsFaceError
-    from ..pipeline import settings_from_scene, setup_face
+    from ..pipeline import formulation_from_scene, setup_face
     from ..scene.scene_file import load_scene
 
     try:
         t0 = time.perf_counter()
         scene = load_scene(args.scene)
-        setup = setup_face(scene, mesh_size=args.mesh_size_m, skin_tolerance=args.skin_tolerance_m)
         overrides = {k: v for k, v in (("gamma_f", args.gamma_f), ("gamma_m", args.gamma_m)) if v is not None}
-        settings = settings_from_scene(scene, **overrides)
+        formulation = formulation_from_scene(scene, **overrides)
+        setup = setup_face(scene, formulation, mesh_size=args.mesh_size_m, skin_tolerance=args.skin_tolerance_m)
         threads = os.environ.get("OMP_NUM_THREADS", "unset")
         print(f"set-up: {time.perf_counter() - t0:.1f} s; OMP_NUM_THREADS={threads}; "
               f"budget {args.max_evals} residual evaluations per solver; rtol {args.rtol:g}")
         traces: list[Trace] = []
         remaining = set(wanted)
-        for name, kwargs in face_subproblems(setup, settings, target_name=args.target):
+        for name, kwargs in face_subproblems(setup, target_name=args.target):
             if name in remaining:
                 traces += compare_solvers(name, max_evals=args.max_evals, rtol=args.rtol,
                                           lsmr_maxiter=args.lsmr_maxiter or None, **kwargs)

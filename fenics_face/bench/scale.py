@@ -8,7 +8,7 @@ decides the optimized tets) is meshed at each size (default 12, 7.5, 5.4, 4 and 
 about 3,500, 6,600, 12,900, 24,400 and 48,900 tets) with the skin tolerance scaled for
 coarse meshes, max(scene skin tolerance, 0.5 x size), because coarse tets follow the
 curved skin less closely. Each size then runs the full pipeline (``setup_face``, then ``optimize_face``
-with the settings of the scene's [optimization] table through ``settings_from_scene``;
+with the formulation of the scene's [optimization] table through ``formulation_from_scene``;
 ``--outer-iterations`` overrides only that one). For each size it prints and writes
 (``DIR/scale.csv``) the tet count, control nodes, final max/mean vertex error (cm),
 wall time of the set-up (meshing, FE model, skin location) and of the optimization (s),
@@ -84,11 +84,10 @@ def single_target_scene(scene, target: str | None):
     if target not in scene.targets:
         raise InputError("--target", f"{target!r} is not a target of {scene.source} "
                                      f"(targets: {', '.join(scene.targets)})")
-    optimization = dict(scene.optimization)
-    for key, value in optimization.items():   # e.g. max_control_nodes_by_target
-        if isinstance(value, dict):
-            optimization[key] = {k: v for k, v in value.items() if k == target}
-    return dataclasses.replace(scene, targets={target: scene.targets[target]}, optimization=optimization)
+    caps = {k: v for k, v in scene.formulation.search.max_control_nodes_by_target if k == target}
+    formulation = dataclasses.replace(scene.formulation, search=dataclasses.replace(
+        scene.formulation.search, max_control_nodes_by_target=tuple(caps.items())))
+    return dataclasses.replace(scene, targets={target: scene.targets[target]}, formulation=formulation)
 
 
 def _peak_rss_mb() -> float:
@@ -99,19 +98,19 @@ def run_scale(scene, sizes_m, *, target: str | None = "Smile", outer_iterations:
               overrides: dict | None = None, log=print) -> list[ScaleRow]:
     """Set up and optimize ``scene`` (restricted to ``target``) at each mesh size; one row each.
 
-    ``outer_iterations`` (None: the scene's) and ``overrides`` (more OptimizationSettings
-    fields) are passed to ``settings_from_scene``. A size whose set-up or optimization
+    ``outer_iterations`` (None: the scene's) and ``overrides`` (more flat keys of the
+    formulation) are passed to ``formulation_from_scene``. A size whose set-up or optimization
     fails with a user-facing error gets a row with that error as its status.
     """
     from ..errors import FenicsFaceError
     from ..io.health import target_health
-    from ..pipeline import optimize_face, settings_from_scene, setup_face
+    from ..pipeline import formulation_from_scene, optimize_face, setup_face
 
     scene = single_target_scene(scene, target)
     extra = dict(overrides or {})
     if outer_iterations is not None:
         extra["outer_iterations"] = int(outer_iterations)
-    settings = settings_from_scene(scene, **extra)
+    formulation = formulation_from_scene(scene, **extra)
     name = target if target is not None else next(iter(scene.targets))
     rows = []
     for h in sizes_m:
@@ -120,13 +119,13 @@ def run_scale(scene, sizes_m, *, target: str | None = "Smile", outer_iterations:
         setup = result = None
         try:
             t0 = time.perf_counter()
-            setup = setup_face(scene, mesh_size=row.mesh_size_m, skin_tolerance=row.skin_tolerance_m,
+            setup = setup_face(scene, formulation, mesh_size=row.mesh_size_m, skin_tolerance=row.skin_tolerance_m,
                                log=lambda s: log("  " + s))
             row.setup_seconds = time.perf_counter() - t0
             counts = setup.scene_mesh.counts
             row.nodes, row.tets, row.optimized_tets = counts["nodes"], counts["tets"], counts["optimized_tets"]
             t0 = time.perf_counter()
-            result = optimize_face(setup, dataclasses.replace(settings), log=lambda s: None)
+            result = optimize_face(setup, log=lambda s: None)
             row.optimize_seconds = time.perf_counter() - t0
             outcome = result.targets[name]
             row.control_nodes = int(len(outcome.control_nodes))

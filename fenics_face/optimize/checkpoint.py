@@ -10,7 +10,7 @@ stage starts from).
 Resuming from it repeats exactly what the uninterrupted run would have done next.
 
 The file is written atomically (``checkpoint.npz``), and carries a fingerprint of the
-mesh, the targets and the settings: a checkpoint of another scene or other settings is
+mesh, the targets and the formulation: a checkpoint of another scene or another formulation is
 refused with a clear error instead of being silently continued.
 """
 from __future__ import annotations
@@ -44,10 +44,25 @@ class Checkpoint:
     material_damping: float = float("nan")   # the material LM's last damping (NaN: none yet)
 
 
-def fingerprint(model, targets: dict, settings) -> str:
+def fingerprint(model, targets: dict, formulation) -> str:
     """Hash of the mesh connectivity, the displacement degree, the target positions and
-    the settings (degree 1 adds nothing). The node coordinates are compared by ``load``
-    within SAME_MESH_TOLERANCE_M instead: they are not bit-reproducible."""
+    the formulation (every group's every setting, and its preset's name; degree 1 adds
+    nothing). The node coordinates are compared by ``load`` within SAME_MESH_TOLERANCE_M
+    instead: they are not bit-reproducible.
+
+    Parameters
+    ----------
+    model : FleshModel
+    targets : dict
+        Target name -> (n, 3) skin positions, m.
+    formulation : Formulation
+        The fit (fenics_face.optimize.formulation).
+
+    Returns
+    -------
+    str
+        24 hex digits.
+    """
     h = hashlib.sha256()
     h.update(mesh_fingerprint(model.points, model.tets).encode())   # coordinates: load(points=)
     degree = getattr(model, "degree", 1)
@@ -56,7 +71,7 @@ def fingerprint(model, targets: dict, settings) -> str:
     for name in sorted(targets):
         h.update(name.encode())
         h.update(np.ascontiguousarray(targets[name], dtype=np.float64).tobytes())
-    h.update(json.dumps(dataclasses.asdict(settings), sort_keys=True, default=str).encode())
+    h.update(json.dumps(dataclasses.asdict(formulation), sort_keys=True, default=str).encode())
     return h.hexdigest()[:24]
 
 
@@ -94,7 +109,7 @@ def load(path: Path, key: str, points: np.ndarray, tets: np.ndarray) -> Checkpoi
         raise InputError(path, "is not a fenics-face checkpoint of this version; delete it to start afresh")
     if str(data["fingerprint"]) != key or "points" not in data or \
             not same_mesh(data["points"], data["tets"], points, tets):
-        raise InputError(path, "was written for another mesh, other targets or other optimization settings "
+        raise InputError(path, "was written for another mesh, other targets or another formulation "
                                "(or another [flesh] degree); "
                                "delete it or run without --resume")
     names = [str(n) for n in data["target_names"]]

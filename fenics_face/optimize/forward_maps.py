@@ -57,6 +57,7 @@ import numpy as np
 import scipy.sparse
 
 from .control_loads import ControlLoads
+from .formulation import SOUND, Formulation
 from ..errors import InputError, SolverError
 from ..solvers.levenberg_marquardt import JacobianOperator
 from .material_parameters import MaterialParameters
@@ -89,20 +90,40 @@ class TargetState:
 
 
 class FaceProblem:
-    """Model + solver + skin observation + targets, with the scaled forward maps."""
+    """Model + solver + skin observation + targets + the formulation, with the scaled forward maps.
+
+    Constructed complete: the formulation's control loads, material parameterization, tet
+    barriers, trial-state rules and target weights are made here, once; an optimizer reads
+    the rest of ``formulation`` (fenics_face.optimize.optimizer). ``reset`` gives the model
+    back its initial material and every target a fresh state (each run starts there).
+
+    Parameters
+    ----------
+    model, solver, observation
+        The FE model (at its initial material, unless ``initial_material``), its solver
+        with the fixed nodes, and what the skin's state is compared by.
+    targets : dict
+        Target name -> (n, 3) skin positions, m.
+    optimized_tets : array
+        Mask or indices of the tets whose materials are fitted.
+    formulation : Formulation
+        The fit (default: the sound preset, ``fenics_face.optimize.formulation.SOUND``).
+    initial_material : Material, optional
+        The material runs start from (default: the model's at construction).
+    length_scale, force_scale : float
+        The optimizer's units (m, N; default force scale: E h length_scale).
+    newton_rtol, newton_max_iterations, trial_stall_window
+        The equilibrium solves' tolerance and caps (``solve_target``).
+    """
 
     def __init__(self, model: FleshModel, solver: QuasiStaticSolver, observation: SkinObservation,
                  targets: dict[str, np.ndarray], *, optimized_tets: np.ndarray,
+                 formulation: Formulation = SOUND, initial_material: Material | None = None,
                  length_scale: float = 1e-3, force_scale: float | None = None,
                  newton_rtol: float = 1e-10, newton_max_iterations: int = 25,
-                 trial_stall_window: int = 8, min_volume_ratio: float | None = None):
+                 trial_stall_window: int = 8):
         self.model = model
-        # A trial equilibrium with a tet whose volume ratio J falls below this (and below
-        # the accepted state's smallest J) is rejected like a failed solve: None, no floor.
-        self.min_volume_ratio = min_volume_ratio
-        # Trial equilibria by Newton on the residual (any equilibrium next to the predictor),
-        # kept only when stable with their control sites held (rejects); off: the paper's fit.
-        self.stable_only = False
+        self.formulation = formulation
         self._geometry = None
         self.solver = solver
         self.obs = observation
@@ -115,17 +136,17 @@ class FaceProblem:
         self.trial_stall_window = int(trial_stall_window)
         self.length_scale = float(length_scale)
         self.residual_scale = 1.0 / (self.length_scale * np.sqrt(observation.num_vertices))
+        self.initial_material = model.material if initial_material is None else initial_material
         if force_scale is None:
             # The force that moves a node of a typical tet by length_scale: E * h * length.
             edges = model.points[model.tets[:, 1]] - model.points[model.tets[:, 0]]
             h = float(np.mean(np.linalg.norm(edges, axis=1)))
-            mu, lam = float(np.mean(model.material.mu)), float(np.mean(model.material.lam))
+            mu, lam = float(np.mean(self.initial_material.mu)), float(np.mean(self.initial_material.lam))
             E = mu * (3.0 * lam + 2.0 * mu) / (lam + mu)
             force_scale = E * h * self.length_scale
         self.force_scale = float(force_scale)
         self.optimized_tets = np.flatnonzero(np.asarray(optimized_tets, dtype=bool)) \
             if np.asarray(optimized_tets).dtype == bool else np.asarray(optimized_tets, dtype=np.int64)
-        self.initial_material = model.material
         self.rest_obs = observation(np.zeros(model.num_dofs))
         self.targets = {
             name: TargetState(name, np.asarray(pos, float), observation.of_positions(np.asarray(pos, float)),
@@ -135,14 +156,63 @@ class FaceProblem:
         self.forward_solves = 0
         self._held_solvers: dict[bytes, QuasiStaticSolver] = {}
         self._last_evaluation: dict = {}
-        # the formulation (fenics_face.optimize.optimizer.configure sets it from the settings): the
-        # paper's point forces and free log mu, log lambda, no barrier
-        self.loads = ControlLoads(model, solver.constrained_dofs, 0.0)
-        self.materials = MaterialParameters(self.initial_material, self.optimized_tets)
+        self._build_formulation(formulation)
+
+    def _build_formulation(self, formulation: Formulation) -> None:
+        """The parts of the maps the formulation decides (at construction only)."""
+        control, materials, barriers = formulation.control, formulation.materials, formulation.barriers
+        self.loads = ControlLoads(self.model, self.solver.constrained_dofs, control.radius_m)
+        self.materials = MaterialParameters(self.initial_material, self.optimized_tets,
+                                            kind=materials.material_parameterization,
+                                            bound=materials.material_bound, nu_range=materials.nu_range)
         self.barrier: TetBarrier | None = None
+        if barriers.barrier_weight > 0:
+            self.barrier = TetBarrier(self.model, weight=barriers.barrier_weight,
+                                      j_active=barriers.barrier_j_active, j_floor=barriers.barrier_j_floor,
+                                      stretch_active=barriers.barrier_stretch_active,
+                                      stretch_limit=barriers.barrier_stretch_limit)
+        # A trial equilibrium with a tet whose volume ratio J falls below this (and below
+        # the accepted state's smallest J) is rejected like a failed solve: None, no floor.
+        self.min_volume_ratio = formulation.safeguards.min_volume_ratio
+        # Trial equilibria by Newton on the residual (any equilibrium next to the predictor),
+        # kept only when stable with their control sites held (rejects); off: the paper's fit.
+        self.stable_only = bool(formulation.safeguards.stable_only)
         # held kernel sites (control_mode = "displacement" with kernel loads): the weight of
         # their reactions, the point forces that hold the sites beyond their kernel loads
-        self.reaction_weight = 1.0
+        self.reaction_weight = float(control.reaction_weight)
+        self.balance_targets(formulation.fit.balance_targets)
+
+    def with_formulation(self, formulation: Formulation) -> "FaceProblem":
+        """A new problem on the same model, solver, observation, targets, optimized tets,
+        initial material and scales, constructed for ``formulation``.
+
+        Parameters
+        ----------
+        formulation : Formulation
+
+        Returns
+        -------
+        FaceProblem
+            Fresh target states; the model is shared (each run resets its material).
+        """
+        other = FaceProblem(self.model, self.solver, self.obs, {n: t.positions for n, t in self.targets.items()},
+                            optimized_tets=self.optimized_tets, formulation=formulation,
+                            initial_material=self.initial_material, length_scale=self.length_scale,
+                            force_scale=self.force_scale, newton_rtol=self.newton_rtol,
+                            newton_max_iterations=self.newton_max_iterations,
+                            trial_stall_window=self.trial_stall_window)
+        other._held_solvers = self._held_solvers     # they depend on the mesh and nodes only
+        return other
+
+    def reset(self) -> None:
+        """The state a run starts from: the model at the initial material, every target
+        with no control sites, no forces and no equilibrium yet (its weight is kept)."""
+        self.model.set_material(self.initial_material)
+        for t in self.targets.values():
+            t.forces = np.zeros(self.model.num_dofs)
+            t.control_nodes = np.zeros(0, dtype=np.int64)
+            t.u, t.result, t.held = None, None, False
+        self._last_evaluation = {}
 
     def holds_kernel_sites(self, target: TargetState) -> bool:
         """True for a target whose sites are held and also carry kernel loads (module docstring)."""

@@ -1,4 +1,9 @@
-"""The paper's optimization: sparse control nodes, then alternating force / material LM.
+"""The optimization: sparse control nodes, then the force / material LM fits.
+
+What is fitted and how is the problem's formulation (``FaceProblem.formulation``,
+fenics_face.optimize.formulation: its groups ``search``, ``control``, ``materials``,
+``barriers``, ``safeguards`` and ``fit`` hold the settings named below); each ``run``
+starts from the problem's initial material and fresh target states.
 
 1. Control nodes (per target), on the model linearized at rest (the paper's force
    Jacobian "assuming we start from a rest pose"), J0 = D0 K0^-1 E over all candidates:
@@ -31,7 +36,7 @@
    it worse is undone). An equilibrium solve that fails beyond recovery stops the run
    with the previous iteration's state and a ``solver_failed`` status.
 
-LM trial points (settings, all off by default): ``control_step_limit`` scales a held-
+LM trial points (the formulation's safeguards): ``control_step_limit`` scales a held-
 displacement step so that no control node moves by more than that fraction of the
 shortest rest edge of its tets; ``material_step_limit`` caps the change of any log mu or
 log lambda per step; ``min_volume_ratio`` rejects a trial equilibrium whose smallest tet
@@ -57,136 +62,11 @@ import scipy.sparse
 from . import checkpoint as checkpoint_io
 from ..errors import InputError, SolverError
 from .forward_maps import FaceProblem, TargetState
-from .control_loads import ControlLoads
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import JacobianOperator, levenberg_marquardt
-from .material_parameters import KINDS as MATERIAL_KINDS, MaterialParameters
 from ..fem.model import Material
 from .observations import vertex_errors_cm
 from .tet_laplacian import material_smoothness
-from .tet_barrier import TetBarrier
-
-
-@dataclass
-class OptimizationSettings:
-    """Knobs of the optimization; the scene's [optimization] table maps onto these."""
-
-    force_threshold_n: float = 0.02        # N: the paper's control-node threshold
-    max_control_nodes: int | None = None   # cap on control nodes per target
-    max_control_nodes_by_target: dict = field(default_factory=dict)  # per-target caps (override)
-    control_search: str = "greedy"         # "greedy" (group OMP) or "group_lasso" (IRLS)
-    control_mode: str = "force"            # "force" (the paper's unknowns) or "displacement" (held control nodes)
-    control_load: str = "point"            # force mode: "point" (the paper's nodal forces) or "kernel" (body force
-                                           # over a Wendland kernel of radius control_radius_m; fenics_face.optimize.control_loads)
-    control_radius_m: float = 0.01         # m: the kernel radius (control_load = "kernel")
-    reaction_weight: float = 1.0           # displacement mode with kernel loads: weight of the held sites'
-                                           # reactions (scaled units, like gamma_f; not decayed)
-    search_batch: int = 10                 # candidates added per greedy round
-    search_normalized: bool = True         # greedy score relative to each node's response norm
-    search_ridge: float = 1e-4             # ridge of the search's linear fits (scaled units, like gamma_f)
-    sparsity: float = 0.02                 # gamma_s as a fraction of its zero-solution bound
-    sparsity_rounds: int = 6
-    gamma_f: float = 1e-4                  # force regularization (scaled units)
-    gamma_m: float = 1e-2                  # material smoothness (scaled units)
-    gamma_decay: float = 0.3               # gammas are multiplied by this each outer iteration
-    outer_iterations: int = 3
-    force_iterations: int = 8              # LM iterations per force subproblem
-    material_iterations: int = 6           # LM iterations per material subproblem
-    optimize_materials: bool = True
-    balance_targets: bool = False          # True: each target's fit rows weighted so all targets start at the same
-                                           # fit cost (FaceProblem.balance_targets); False: the paper's plain sum
-    joint_fit: bool = False                # True: forces and materials in one LM per outer iteration (force
-                                           # mode); False: the paper's alternation of E_f and E_m
-    min_relative_progress: float = 1e-3
-    material_bound: float = 50.0           # mu (and for lame_log lambda) stay within [1/b, b] x initial
-    material_parameterization: str = "lame_log"   # "lame_log" (free log mu, log lambda) or "soft_tissue"
-                                                  # (mu within material_bound, nu in [poisson_min, poisson_max])
-    poisson_min: float = 0.3
-    poisson_max: float = 0.49
-    # The tet barriers (fenics_face.optimize.tet_barrier): 0 = off; else the weight of two residuals per
-    # tet, one growing as its volume ratio J falls from barrier_j_active to barrier_j_floor
-    # (crushed), one as its isochoric stretch grows from that of a volume-keeping stretch
-    # barrier_stretch_active to barrier_stretch_limit (torn); states beyond are rejected
-    barrier_weight: float = 0.0
-    barrier_j_active: float = 0.5
-    barrier_j_floor: float = 0.3
-    barrier_stretch_active: float = 2.0
-    barrier_stretch_limit: float = 3.0
-    # Safeguards of the LM trial points (None: off); see Optimizer.fit_forces / fit_materials.
-    control_step_limit: float | None = None   # a held control node moves at most this x its shortest tet edge per step
-    material_step_limit: float | None = None  # |change of log mu, log lambda| per step, at most this
-    min_volume_ratio: float | None = None     # trial equilibria whose smallest tet J falls below this are rejected
-    stable_only: bool = False                 # trial equilibria (any, by Newton on the residual) kept only when stable with the sites held
-
-    def validate(self, source: str = "optimization settings:") -> None:
-        checks = [
-            ("force_threshold_n", self.force_threshold_n > 0, "must be > 0 N (a zero threshold keeps every candidate)"),
-            ("sparsity", 0 <= self.sparsity < 1, "must lie in [0, 1)"),
-            ("gamma_f", self.gamma_f >= 0, "must be >= 0"),
-            ("search_ridge", self.search_ridge >= 0, "must be >= 0"),
-            ("gamma_m", self.gamma_m >= 0, "must be >= 0"),
-            ("gamma_decay", 0 < self.gamma_decay <= 1, "must lie in (0, 1]"),
-            ("outer_iterations", self.outer_iterations >= 0, "must be >= 0"),
-            ("force_iterations", self.force_iterations >= 1, "must be >= 1"),
-            ("material_iterations", self.material_iterations >= 1, "must be >= 1"),
-            ("sparsity_rounds", self.sparsity_rounds >= 1, "must be >= 1"),
-            ("material_bound", self.material_bound > 1, "must be > 1"),
-            ("control_radius_m", self.control_radius_m > 0,
-             "must be a positive length in m (the kernel radius; control_load = \"point\" for point forces)"),
-            ("poisson_min", -1 < self.poisson_min < self.poisson_max, "must lie in (-1, poisson_max)"),
-            ("poisson_max", self.poisson_min < self.poisson_max < 0.5, "must lie in (poisson_min, 0.5)"),
-            ("barrier_weight", self.barrier_weight >= 0, "must be >= 0 (0: no tet barriers)"),
-            ("reaction_weight", self.reaction_weight > 0, "must be > 0 (the weight of the held sites' reactions)"),
-            ("barrier_j_floor", 0 <= self.barrier_j_floor < self.barrier_j_active,
-             "must lie in [0, barrier_j_active) (a tet volume ratio J)"),
-            ("barrier_j_active", self.barrier_j_floor < self.barrier_j_active < 1,
-             "must lie in (barrier_j_floor, 1) (a tet volume ratio J)"),
-            ("barrier_stretch_active", 1 < self.barrier_stretch_active < self.barrier_stretch_limit,
-             "must lie in (1, barrier_stretch_limit) (a stretch)"),
-            ("barrier_stretch_limit", self.barrier_stretch_active < self.barrier_stretch_limit,
-             "must be above barrier_stretch_active (a stretch)"),
-        ]
-        optional = [
-            ("control_step_limit", lambda v: v > 0, "must be > 0 (a fraction of the shortest tet edge) or None"),
-            ("material_step_limit", lambda v: v > 0, "must be > 0 (in log mu, log lambda) or None"),
-            ("min_volume_ratio", lambda v: v < 1, "must be < 1 (a tet volume ratio J) or None"),
-        ]
-        for name, ok, why in optional:
-            value = getattr(self, name)
-            if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
-                                          and math.isfinite(value) and ok(value)):
-                raise InputError(f"{source} {name}", f"{value!r} {why}")
-        for name, ok, why in checks:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
-                raise InputError(f"{source} {name}", f"{value!r} {why}")
-        if self.max_control_nodes is not None and not self.max_control_nodes >= 1:
-            raise InputError(f"{source} max_control_nodes", f"{self.max_control_nodes!r} must be >= 1")
-        for name, cap in self.max_control_nodes_by_target.items():
-            if isinstance(cap, bool) or not isinstance(cap, int) or cap < 1:
-                raise InputError(f"{source} max_control_nodes_by_target {name}", f"{cap!r} must be an integer >= 1")
-        if self.control_search not in ("greedy", "group_lasso"):
-            raise InputError(f"{source} control_search",
-                             f"{self.control_search!r} is not a known search (known: 'greedy', 'group_lasso')")
-        if self.control_mode not in ("force", "displacement"):
-            raise InputError(f"{source} control_mode",
-                             f"{self.control_mode!r} is not a known mode (known: 'force', 'displacement')")
-        if self.control_load not in ("point", "kernel"):
-            raise InputError(f"{source} control_load",
-                             f"{self.control_load!r} is not a known load (known: 'point', 'kernel')")
-        held_kernel = self.control_mode == "displacement" and self.control_load == "kernel"
-        if held_kernel and not (self.joint_fit and self.optimize_materials):
-            raise InputError(f"{source} joint_fit", "held sites with kernel loads (control_mode = \"displacement\", "
-                                                    "control_load = \"kernel\") are fitted with the materials: "
-                                                    "needs joint_fit = true")
-        if self.joint_fit and self.control_mode != "force" and not held_kernel:
-            raise InputError(f"{source} joint_fit", "fits forces and materials together: needs control_mode = "
-                                                    "\"force\" or kernel loads")
-        if self.material_parameterization not in MATERIAL_KINDS:
-            raise InputError(f"{source} material_parameterization",
-                             f"{self.material_parameterization!r} is not known (known: {', '.join(MATERIAL_KINDS)})")
-        if isinstance(self.search_batch, bool) or not isinstance(self.search_batch, int) or self.search_batch < 1:
-            raise InputError(f"{source} search_batch", f"{self.search_batch!r} must be an integer >= 1")
 
 
 @dataclass
@@ -218,44 +98,39 @@ class OptimizationResult:
     control: dict = field(default_factory=dict)   # how the sites act: control_mode, control_load, control_radius_m
 
 
-def configure(problem: FaceProblem, settings: OptimizationSettings) -> None:
-    """Give ``problem`` the formulation the settings ask for: its control loads, material
-    parameterization, tet barriers and trial-state floor."""
-    radius = settings.control_radius_m if settings.control_load == "kernel" else 0.0
-    problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, radius)
-    problem.materials = MaterialParameters(problem.initial_material, problem.optimized_tets,
-                                           kind=settings.material_parameterization, bound=settings.material_bound,
-                                           nu_range=(settings.poisson_min, settings.poisson_max))
-    problem.barrier = None
-    if settings.barrier_weight > 0:
-        problem.barrier = TetBarrier(problem.model, weight=settings.barrier_weight,
-                                     j_active=settings.barrier_j_active, j_floor=settings.barrier_j_floor,
-                                     stretch_active=settings.barrier_stretch_active,
-                                     stretch_limit=settings.barrier_stretch_limit)
-    problem.min_volume_ratio = settings.min_volume_ratio
-    problem.reaction_weight = float(settings.reaction_weight)
-    problem.stable_only = bool(settings.stable_only)
-    problem.balance_targets(settings.balance_targets)
-
-
 class Optimizer:
     """Runs the pipeline on a FaceProblem. ``log`` receives one line of text per event."""
 
-    def __init__(self, problem: FaceProblem, settings: OptimizationSettings,
-                 control_candidates: np.ndarray, log=print, checkpoint: Path | str | None = None,
-                 resume: bool = False):
-        """``checkpoint``: a file written after the control search and each outer
-        iteration; with ``resume`` the run continues from it when it exists."""
-        settings.validate()
+    def __init__(self, problem: FaceProblem, control_candidates: np.ndarray, log=print,
+                 checkpoint: Path | str | None = None, resume: bool = False):
+        """The optimizer of ``problem`` with the problem's formulation (``problem.formulation``).
+
+        Parameters
+        ----------
+        problem : FaceProblem
+            Constructed for its formulation; each ``run`` starts from its ``reset`` state.
+        control_candidates : array
+            Mask or node ids of the nodes that may become control sites.
+        log : callable
+            Receives one line of text per event.
+        checkpoint : path, optional
+            A file written after the control search and each outer iteration.
+        resume : bool
+            Continue from ``checkpoint`` when it exists.
+
+        Raises
+        ------
+        InputError
+            No candidates, or ``resume`` without a checkpoint file.
+        """
         self.p = problem
-        self.s = settings
-        configure(problem, settings)
+        self.s = problem.formulation
         self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
             else np.asarray(control_candidates, dtype=np.int64)
         if len(self.candidates) == 0:
             raise InputError("node classes", "there are no control candidates (every node is fixed)")
         self.log = log
-        if settings.balance_targets and len(problem.targets) > 1:
+        if self.s.fit.balance_targets and len(problem.targets) > 1:
             log("targets balanced (weights of their fit rows): "
                 + ", ".join(f"{t.name} {t.weight:.3g}" for t in problem.targets.values()))
         self.progress: list[dict] = []
@@ -271,7 +146,7 @@ class Optimizer:
         if self.resume and self.checkpoint is None:
             raise InputError("resume", "needs a checkpoint file to resume from")
         self._key = checkpoint_io.fingerprint(problem.model, {n: t.positions for n, t in problem.targets.items()},
-                                              settings)
+                                              self.s)
 
     # ----------------------------------------------------------------- progress
     def _record(self, stage: str, target: TargetState, u: np.ndarray, objective: float) -> dict:
@@ -285,7 +160,7 @@ class Optimizer:
     # ----------------------------------------------------------------- step 1
     def control_budget(self, name: str) -> int | None:
         """The most control nodes target ``name`` may have (None: no cap)."""
-        return self.s.max_control_nodes_by_target.get(name, self.s.max_control_nodes)
+        return self.s.search.budget(name)
 
     def _rest_linearization(self, target: TargetState, rest_factorization):
         """(D0, b, adjoint): the Jacobian of the skin positions (the sampling operator B, scaled),
@@ -318,19 +193,19 @@ class Optimizer:
 
     def find_control_nodes(self, target: TargetState, rest_factorization) -> tuple[np.ndarray, np.ndarray]:
         """Sparse linear force fit at rest; returns (control nodes, their scaled forces z)."""
-        if self.s.control_search == "greedy":
+        if self.s.search.control_search == "greedy":
             idx, z = self._greedy_search(target, rest_factorization)
         else:
             idx, z = self._group_lasso_search(target, rest_factorization)
         # the paper's rule: a control node is a candidate whose force exceeds the threshold
         force_norms = self.p.force_scale * np.linalg.norm(z.reshape(-1, 3), axis=1)
-        keep = np.flatnonzero(force_norms > self.s.force_threshold_n)
+        keep = np.flatnonzero(force_norms > self.s.search.force_threshold_n)
         budget = self.control_budget(target.name)
         if budget is not None and len(keep) > budget:
             keep = keep[np.argsort(-force_norms[keep])[:budget]]
         if len(keep) == 0:
             raise InputError("optimization settings",
-                             f"no candidate force exceeds force_threshold_n = {self.s.force_threshold_n:g} N "
+                             f"no candidate force exceeds force_threshold_n = {self.s.search.force_threshold_n:g} N "
                              f"for target {target.name} (largest {force_norms.max():.3g} N); lower the threshold")
         keep = np.sort(keep)
         return self.candidates[idx[keep]], z.reshape(-1, 3)[keep].reshape(-1)
@@ -356,15 +231,15 @@ class Optimizer:
         # score: the decrease of the ridge-regularized fit from adding node j alone,
         # |g_j|^2 / (sigma_j^2 + gamma) with g_j = J0_j^T r and sigma_j^2 the mean squared
         # column norm of J0_j; without normalization, |g_j|^2.
-        ridge = s.search_ridge
-        if s.search_normalized:
+        ridge = s.search.search_ridge
+        if s.search.search_normalized:
             denominator = self._response_norms(D0, rest_factorization) ** 2 / 3.0 + ridge
         else:
             denominator = 1.0
         while len(chosen) < budget:
             score = np.sum(adjoint(r).reshape(-1, 3) ** 2, axis=1) / denominator
             score[chosen] = -1.0
-            new = np.argsort(-score)[: min(s.search_batch, budget - len(chosen))]
+            new = np.argsort(-score)[: min(s.search.search_batch, budget - len(chosen))]
             A_new = p.model.sum_over_ranks(D0 @ rest_factorization.solve_many(self._load_columns(new)))
             cross = A.T @ A_new
             gram = np.block([[gram, cross], [cross.T, A_new.T @ A_new]])
@@ -377,7 +252,7 @@ class Optimizer:
             r = A @ z - b
             new_cost = 0.5 * float(r @ r) + 0.5 * ridge * float(z @ z)
             self.log(f"  control search {target.name}: {len(chosen)} nodes, linear fit cost {new_cost:.4g}")
-            if cost - new_cost < s.min_relative_progress * cost:
+            if cost - new_cost < s.fit.min_relative_progress * cost:
                 break
             cost = new_cost
         order = np.argsort(chosen)
@@ -418,10 +293,10 @@ class Optimizer:
 
         op = JacobianOperator((len(b), P.shape[1]), matvec, adjoint)
         g = adjoint(b).reshape(-1, 3)
-        gamma_s = self.s.sparsity * float(np.linalg.norm(g, axis=1).max())
+        gamma_s = self.s.search.sparsity * float(np.linalg.norm(g, axis=1).max())
         z = np.zeros(P.shape[1])
         weights = np.full(len(self.candidates), max(gamma_s, 1e-12))  # first round: ridge
-        for round_ in range(self.s.sparsity_rounds):
+        for round_ in range(self.s.search.sparsity_rounds):
             gamma_diag = np.sqrt(np.repeat(weights, 3))
             res = levenberg_marquardt(lambda x: op.matvec(x) - b, lambda x: op, z, rtol=1e-6, atol=0.0,
                                       regularization=scipy.sparse.diags(gamma_diag), max_iterations=4,
@@ -430,9 +305,9 @@ class Optimizer:
             norms = np.linalg.norm(z.reshape(-1, 3), axis=1)
             eps = 1e-3 * max(float(norms.max()), 1e-30)
             weights = gamma_s / (norms + eps)
-            self.log(f"  control search {target.name}: round {round_ + 1}/{self.s.sparsity_rounds}, "
-                     f"{int(np.sum(F0 * norms > self.s.force_threshold_n))} nodes above "
-                     f"{self.s.force_threshold_n:g} N, fit cost {res.cost:.4g}")
+            self.log(f"  control search {target.name}: round {round_ + 1}/{self.s.search.sparsity_rounds}, "
+                     f"{int(np.sum(F0 * norms > self.s.search.force_threshold_n))} nodes above "
+                     f"{self.s.search.force_threshold_n:g} N, fit cost {res.cost:.4g}")
         return np.arange(len(self.candidates)), z
 
     # ----------------------------------------------------------------- step 2
@@ -444,7 +319,7 @@ class Optimizer:
         if target.held:
             residual, jacobian, _ = self.p.displacement_map(target, target.control_nodes, gamma_f)
             regularization = None
-            if self.s.control_step_limit is not None:
+            if self.s.safeguards.control_step_limit is not None:
                 step_filter = self._control_step_filter(target)
         else:
             residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
@@ -456,7 +331,7 @@ class Optimizer:
             self._record(stage, target, target.u, h["cost"])
 
         res = levenberg_marquardt(residual, jacobian, z0, rtol=1e-4, atol=0.0, regularization=regularization,
-                                  max_iterations=self.s.force_iterations, callback=callback,
+                                  max_iterations=self.s.fit.force_iterations, callback=callback,
                                   step_filter=step_filter)
         self.log(f"  forces {target.name} (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} ({res.status})")
         return res.x
@@ -466,7 +341,7 @@ class Optimizer:
         down so that no control node moves by more than ``control_step_limit`` times the
         shortest rest edge of its tets (a longer move can invert the tets next to it, where
         the trial solve stalls)."""
-        limit = self.s.control_step_limit * self.p.node_lengths(target.control_nodes) / self.p.length_scale
+        limit = self.s.safeguards.control_step_limit * self.p.node_lengths(target.control_nodes) / self.p.length_scale
 
         def step_filter(x, step):
             ratio = float(np.max(np.linalg.norm(step.reshape(-1, 3), axis=1) / limit))
@@ -484,7 +359,7 @@ class Optimizer:
         residual, jacobian = p.material_map(gamma_f)
         p_init = p.material_parameters()
         stage = f"materials[{outer}]"
-        step_filter = p.materials.step_filter(self.s.material_step_limit)
+        step_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
 
         def callback(h):      # LM accepted the point it evaluated last
             p.accept_last_evaluation()
@@ -493,7 +368,7 @@ class Optimizer:
 
         res = levenberg_marquardt(residual, jacobian, p_init, rtol=1e-4, atol=0.0,
                                   regularization=math.sqrt(gamma_m) * L if gamma_m > 0 else None,
-                                  max_iterations=self.s.material_iterations, callback=callback,
+                                  max_iterations=self.s.fit.material_iterations, callback=callback,
                                   step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60,
                                   initial_damping=self._material_damping)
         if res.accepted:
@@ -520,7 +395,7 @@ class Optimizer:
                                      for t, n in zip(targets, sizes)])
         regularization = scipy.sparse.block_diag(
             [scipy.sparse.diags(math.sqrt(gamma_f) * force_rows), math.sqrt(gamma_m) * L], format="csr")
-        material_filter = p.materials.step_filter(self.s.material_step_limit)
+        material_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
 
         def step_filter(x, step):
             out = step.copy()
@@ -535,7 +410,7 @@ class Optimizer:
                 self._record(stage, t, t.u, h["cost"])
 
         res = levenberg_marquardt(residual, jacobian, x0, rtol=1e-4, atol=0.0, regularization=regularization,
-                                  max_iterations=self.s.material_iterations, callback=callback,
+                                  max_iterations=self.s.fit.material_iterations, callback=callback,
                                   step_filter=step_filter, inner_rtol=1e-2, max_inner_iterations=60,
                                   initial_damping=self._material_damping)
         if res.accepted:
@@ -560,7 +435,7 @@ class Optimizer:
         if not self.p.holds_kernel_sites(target):
             return 0.0
         r = self.p.site_reactions(target, u, forces) / self.p.force_scale
-        return 0.5 * self.s.reaction_weight * float(r @ r)
+        return 0.5 * self.s.control.reaction_weight * float(r @ r)
 
     def total_cost_of(self, kept: tuple, gamma_f: float) -> float:
         """total_cost of a snapshot's state (its material must be the model's for u to be
@@ -618,7 +493,7 @@ class Optimizer:
             t.control_nodes = saved["control_nodes"].astype(np.int64)
             t.forces, z_of[t.name] = p.model.dofs_of(saved["forces"]), saved["z"].copy()
             t.u = p.model.dofs_of(saved["u"]) if saved["u"].size else None
-            t.held = self.s.control_mode == "displacement"
+            t.held = self.s.control.control_mode == "displacement"
         self.progress = list(cp.progress)
         self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
         self._t0 = time.perf_counter() - cp.elapsed_seconds
@@ -666,7 +541,7 @@ class Optimizer:
             if scaled:
                 self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to keep every tet above the barrier")
             t.u, t.result = result.u, result
-            if self.s.control_mode == "displacement":
+            if self.s.control.control_mode == "displacement":
                 # hold the control nodes where the fitted forces put them (kernel loads: and
                 # keep those forces, z = [forces; displacements])
                 t.held = True
@@ -680,6 +555,10 @@ class Optimizer:
     def run(self) -> OptimizationResult:
         p, s = self.p, self.s
         self._t0 = time.perf_counter()
+        # a run starts from the problem's initial material and fresh targets, never from an
+        # earlier run's state (its cached rest-state operators are the same every time)
+        p.reset()
+        self.progress, self._material_damping = [], None
         m = p.model
         cp = checkpoint_io.load(self.checkpoint, self._key, m.points, m.tets) if self.resume else None
         if cp is None:
@@ -691,17 +570,17 @@ class Optimizer:
             first, previous, status, finished = cp.outer_done, cp.previous_cost, cp.status, cp.finished
             status = status or "max_outer_iterations"
         if not finished:
-            for k in range(first, s.outer_iterations):
-                gamma_f = s.gamma_f * s.gamma_decay**k
-                gamma_m = s.gamma_m * s.gamma_decay**k
+            for k in range(first, s.fit.outer_iterations):
+                gamma_f = s.fit.gamma_f * s.fit.gamma_decay**k
+                gamma_m = s.fit.gamma_m * s.fit.gamma_decay**k
                 kept = self._snapshot(z_of)
                 try:
-                    if s.joint_fit and s.optimize_materials and len(p.optimized_tets):
+                    if s.fit.joint_fit and s.materials.optimize_materials and len(p.optimized_tets):
                         z_of = self.fit_jointly(z_of, gamma_f, gamma_m, k)
                     else:
                         for t in p.targets.values():
                             z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
-                        if s.optimize_materials and len(p.optimized_tets):
+                        if s.materials.optimize_materials and len(p.optimized_tets):
                             self.fit_materials(gamma_m, k, gamma_f)
                 except SolverError as exc:
                     # keep the best state so far (the one this iteration started from)
@@ -711,8 +590,8 @@ class Optimizer:
                              f"stopping with the result of the previous iteration")
                     break
                 cost = self.total_cost(gamma_f, z_of)
-                self.log(f"outer iteration {k + 1}/{s.outer_iterations}: total cost {cost:.5g}")
-                stop = previous - cost < s.min_relative_progress * previous
+                self.log(f"outer iteration {k + 1}/{s.fit.outer_iterations}: total cost {cost:.5g}")
+                stop = previous - cost < s.fit.min_relative_progress * previous
                 if stop:
                     status = "no_progress"
                     if cost > self.total_cost_of(kept, gamma_f):
@@ -725,12 +604,12 @@ class Optimizer:
                 self._save(k + 1, z_of, previous, status if stop else "", finished=stop)
                 if stop:
                     break
-            if s.outer_iterations == 0 and not p.loads.is_point and s.control_mode == "displacement":
+            if s.fit.outer_iterations == 0 and not p.loads.is_point and s.control.control_mode == "displacement":
                 pass      # held kernel sites: the search's equilibrium is the result
-            elif s.outer_iterations == 0:
+            elif s.fit.outer_iterations == 0:
                 for t in p.targets.values():
-                    z_of[t.name] = self.fit_forces(t, z_of[t.name], s.gamma_f, 0)
-            self._save(max(s.outer_iterations, first), z_of, previous, status, finished=True)
+                    z_of[t.name] = self.fit_forces(t, z_of[t.name], s.fit.gamma_f, 0)
+            self._save(max(s.fit.outer_iterations, first), z_of, previous, status, finished=True)
         outcomes = {}
         for t in p.targets.values():
             if t.u is None:    # resumed after the search only: no equilibrium yet
@@ -750,7 +629,7 @@ class Optimizer:
                 t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
                 p.model.node_values(t.u, t.control_nodes).reshape(-1, 3).copy(), t.u.copy(), pos,
                 vertex_errors_cm(pos, t.positions))
-        control = {"control_mode": s.control_mode, "control_load": s.control_load,
+        control = {"control_mode": s.control.control_mode, "control_load": s.control.control_load,
                    "control_radius_m": float(p.loads.radius)}
         return OptimizationResult(outcomes, p.model.material, self.progress,
                                   time.perf_counter() - self._t0, status, control)

@@ -58,9 +58,9 @@ import numpy as np
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from ..errors import InputError
 from ..solvers.blas_threads import single_threaded_blas
+from ..scene.scene_file import PLAYBACK_MODES as MODES
 from ..solvers.quasi_static import QuasiStaticSolver
 
-MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 #: With a sphere: a control node is released (free) while a skin vertex of one of its tets
 #: comes within this distance (m) of the sphere's surface over the frame (see ``play``).
 CONTACT_RELEASE_MARGIN_M = 2e-3

@@ -34,10 +34,11 @@ paths are relative to the TOML file's folder; all lengths SI)::
     [objective]
     normal_weight_m = 0.002       # m per unit normal change; 0 = positions only (no normals computed)
     laplacian_weight = 0.0        # weight of the skin's graph Laplacian (fenics_face.optimize.observations); 0 = none
-    [optimization]                # any field of fenics_face.optimize.optimizer.OptimizationSettings
-    force_threshold_n = 0.02
-    max_control_nodes = 130
-    outer_iterations = 3
+    [optimization]                # the fit (fenics_face.optimize.formulation): a preset and what differs
+    formulation = "sound"         # or "paper"
+    max_control_nodes = 130       # any flat key of the formulation's groups
+    [optimization.max_control_nodes_by_target]
+    Frown = 53
     [collider]                    # optional: a rigid sphere pressing on the skin in playback
     shape = "sphere"              # the only shape (optional key)
     radius_m = 0.012
@@ -58,7 +59,6 @@ and held before the first / after the last; their frame numbers must increase st
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 import tomllib
@@ -69,7 +69,8 @@ import numpy as np
 
 from ..fem.model import check_degree
 from ..errors import InputError
-from ..optimize.optimizer import OptimizationSettings
+from ..optimize.formulation import SOUND, Formulation, formulation_of
+from ..typed_values import typed
 from .flesh_mesh import (DEFAULT_MAX_TETS, FleshMesh, build_flesh_mesh, classify_nodes, distance_outside,
                          moving_vertices, optimized_tets)
 from .obj_io import read_obj, triangulate
@@ -78,17 +79,6 @@ __all__ = ["Scene", "SceneMesh", "ColliderSpec", "PlaybackSpec", "load_scene", "
            "flesh_mesh_of", "read_surface", "scene_from_arrays", "DEFAULTS"]
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-
-
-def _optimization_spec() -> dict:
-    """[optimization] keys: every field of OptimizationSettings, typed by its default."""
-    spec = {}
-    for f in dataclasses.fields(OptimizationSettings):
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        kind = {bool: "bool", int: "int", float: "float", str: "str", dict: "int_table"}.get(
-            type(default), "float" if "float" in str(f.type) else "int")  # None: optional, by annotation
-        spec[f.name] = (kind, default)
-    return spec
 
 
 # section -> key -> (type, default); type "float" accepts TOML ints too; None default = required/optional
@@ -106,14 +96,14 @@ DEFAULTS = {
     "material": {"youngs_modulus_pa": ("float", 60000.0), "poisson_ratio": ("float", 0.4),
                  "density_kg_m3": ("float", 1100.0)},
     "objective": {"normal_weight_m": ("float", 0.002), "laplacian_weight": ("float", 0.0)},
-    # the optimizer's own settings (fenics_face.optimize.optimizer.OptimizationSettings), names and defaults
-    "optimization": _optimization_spec(),
 }
 SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
 #: [collider] and [playback] keys -> type ("keyframes"/"weights" are checked by their own helpers)
 COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
 PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights"}
 COLLIDER_SHAPES = ("sphere",)
+#: [playback] mode (fenics_face.playback.player plays them)
+PLAYBACK_MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 
 
 @dataclass(frozen=True)
@@ -172,7 +162,7 @@ class Scene:
     density: float = 1100.0
     normal_weight: float = 0.002   # m: weight of face normals in the objective (0: positions only)
     laplacian_weight: float = 0.0  # weight of the skin's graph Laplacian in the objective (0: none)
-    optimization: dict = field(default_factory=lambda: {k: d for k, (_, d) in DEFAULTS["optimization"].items()})
+    formulation: Formulation = SOUND   # [optimization]: the fit (fenics_face.optimize.formulation)
     source: Path | str = "scene"
     collider: ColliderSpec | None = None    # [collider]; None: no contact is built
     playback: PlaybackSpec | None = None    # [playback]; None: the command line's defaults
@@ -204,35 +194,7 @@ def _where(path, section, key=None):
 
 
 def _typed(path, section, key, value, kind):
-    src = _where(path, section, key)
-    if kind == "str":
-        if not isinstance(value, str):
-            raise InputError(src, f"must be a string, got {type(value).__name__} {value!r}")
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise InputError(src, f"must be true or false, got {type(value).__name__} {value!r}")
-        return value
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InputError(src, f"must be an integer, got {type(value).__name__} {value!r}")
-        return value
-    if kind == "str_list":
-        if not isinstance(value, list) or not all(isinstance(x, str) for x in value):
-            raise InputError(src, f"must be a list of strings, got {value!r}")
-        return tuple(value)
-    if kind == "int_table":   # a TOML table of name = integer
-        if not isinstance(value, dict):
-            raise InputError(src, f"must be a table of name = integer, got {type(value).__name__} {value!r}")
-        return {k: _typed(path, section, f"{key}.{k}", v, "int") for k, v in value.items()}
-    if kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(src, f"must be a number, got {type(value).__name__} {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise InputError(src, f"must be finite, got {value!r}")
-        return value
-    raise AssertionError(kind)
+    return typed(_where(path, section, key), value, kind)
 
 
 def _section(path, doc, name, spec):
@@ -389,8 +351,6 @@ def _load_collider(path, doc) -> ColliderSpec | None:
 
 
 def _load_playback(path, doc, targets) -> PlaybackSpec | None:
-    from ..playback.player import MODES
-
     raw = _table(path, doc, "playback", PLAYBACK_KEYS)
     if raw is None:
         return None
@@ -400,8 +360,9 @@ def _load_playback(path, doc, targets) -> PlaybackSpec | None:
         _positive(path, "playback", "fps", fps)
     if "mode" in raw:
         mode = _typed(path, "playback", "mode", raw["mode"], "str")
-        if mode not in MODES:
-            raise InputError(_where(path, "playback", "mode"), f"unknown mode {mode!r} (known: {', '.join(MODES)})")
+        if mode not in PLAYBACK_MODES:
+            raise InputError(_where(path, "playback", "mode"),
+                             f"unknown mode {mode!r} (known: {', '.join(PLAYBACK_MODES)})")
     if "frames" in raw:
         frames = _typed(path, "playback", "frames", raw["frames"], "int")
         if frames < 1:
@@ -456,28 +417,66 @@ def read_surface(path: Path, scale: float, where: str) -> tuple:
 
 
 def load_scene(path, *, stored_meshes: bool = True) -> Scene:
-    """Read and validate a scene TOML. Raises ``InputError`` naming file, section and key.
-    ``stored_meshes=False`` leaves ``[flesh] meshes`` out (to make them anew)."""
+    """Read and validate a scene TOML, one parser per section.
+
+    Parameters
+    ----------
+    path : path
+        The scene file.
+    stored_meshes : bool
+        False leaves ``[flesh] meshes`` out (to make them anew).
+
+    Returns
+    -------
+    Scene
+
+    Raises
+    ------
+    InputError
+        Naming the file, section and key.
+    """
     path = Path(path)
+    doc = _read_toml(path)
+    name = _load_top(path, doc)
+    verts, tris, targets, skin_key = _load_skin(path, doc)
+    flesh = _load_flesh(path, doc, scale=UNITS[doc["skin"].get("units", "m")], stored_meshes=stored_meshes)
+    nodes = _load_nodes(path, doc)
+    material = _load_material(path, doc)
+    objective = _load_objective(path, doc)
+    check_degenerate_triangles(verts, tris, targets, objective["normal_weight"], _where(path, "skin", skin_key),
+                               lambda tn: _where(path, "targets", tn))
+    formulation = _load_optimization(path, doc, verts, tris, targets)
+    return Scene(name=name, skin_vertices=verts, skin_triangles=tris, targets=targets, **flesh, **nodes,
+                 **material, **objective, formulation=formulation, source=path,
+                 collider=_load_collider(path, doc), playback=_load_playback(path, doc, targets))
+
+
+def _read_toml(path: Path) -> dict:
     if not path.is_file():
         raise InputError(path, "scene file not found")
     try:
         with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
+            return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, f"not valid TOML: {exc}") from None
     except OSError as exc:
         raise InputError(path, f"cannot read: {exc}") from None
-    known_top = {"name", "skin", "targets", "collider", "playback", *DEFAULTS}
+
+
+def _load_top(path: Path, doc: dict) -> str:
+    """The top level: known sections only, and the scene's name."""
+    known_top = {"name", "skin", "targets", "collider", "playback", "optimization", *DEFAULTS}
     unknown = sorted(set(doc) - known_top)
     if unknown:
         raise InputError(_where(path, None, unknown[0]),
                          f"unknown key or section (known: {', '.join(sorted(known_top))})")
     if "name" not in doc:
         raise InputError(_where(path, None, "name"), "missing (the scene needs a name)")
-    name = _typed(path, None, "name", doc["name"], "str")
+    return _typed(path, None, "name", doc["name"], "str")
 
-    # [skin]
+
+def _load_skin(path: Path, doc: dict) -> tuple:
+    """[skin] and [targets]: (vertices m, triangles, targets, the [skin] key used)."""
     if "skin" not in doc or not isinstance(doc["skin"], dict):
         raise InputError(_where(path, "skin"), "missing table [skin] (with file = ... or obj = ...)")
     skin = doc["skin"]
@@ -492,56 +491,62 @@ def load_scene(path, *, stored_meshes: bool = True) -> Scene:
     units = skin.get("units", "m")
     if units not in UNITS:
         raise InputError(_where(path, "skin", "units"), f"must be one of {', '.join(UNITS)}, got {units!r}")
-    scale = UNITS[units]
-
     raw_targets = doc.get("targets")
     if not isinstance(raw_targets, dict) or not raw_targets:
         raise InputError(_where(path, "targets"), "missing or empty table [targets] (name = npz key or OBJ path)")
     for k, val in raw_targets.items():
         _typed(path, "targets", k, val, "str")
-
-    if "file" in skin:
-        npz_path = _resolve(path, "skin", "file", skin["file"])
-        try:
-            with np.load(npz_path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except Exception as exc:  # zipfile / format errors
-            raise InputError(_where(path, "skin", "file"), f"cannot read npz {npz_path}: {exc}") from None
-        for k in ("vertices", "triangles"):
-            if k not in arrays:
-                raise InputError(_where(path, "skin", "file"), f"{npz_path} has no array {k!r}")
-        verts = _check_array(f"{npz_path}: vertices", arrays["vertices"]) * scale
-        tris = np.asarray(arrays["triangles"])
-        if tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer):
-            raise InputError(f"{npz_path}: triangles", f"must be an (m, 3) integer array, got {tris.shape} {tris.dtype}")
-        tgt = {}
-        for tname, key in raw_targets.items():
-            if key not in arrays:
-                raise InputError(_where(path, "targets", tname),
-                                 f"{npz_path} has no array {key!r} (it has {', '.join(sorted(arrays))})")
-            tgt[tname] = _check_array(_where(path, "targets", tname), arrays[key]) * scale
-    else:
-        obj_path = _resolve(path, "skin", "obj", skin["obj"])
-        v, polys = read_obj(obj_path)
-        verts = v * scale
-        tris = triangulate(polys)
-        tgt = {}
-        for tname, rel in raw_targets.items():
-            tp = _resolve(path, "targets", tname, rel)
-            tv, _ = read_obj(tp)
-            tgt[tname] = _check_array(_where(path, "targets", tname), tv, len(verts)) * scale
+    read = _skin_from_npz if "file" in skin else _skin_from_obj
+    verts, tris, tgt = read(path, skin, raw_targets, UNITS[units])
     tris = tris.astype(np.int64)
     if len(tris) == 0 or len(verts) == 0:
         raise InputError(_where(path, "skin"), "the skin patch is empty")
     if tris.min() < 0 or tris.max() >= len(verts):
         raise InputError(_where(path, "skin"), f"triangle indices must lie in [0, {len(verts) - 1}]")
     targets = validate_targets(verts, tgt, lambda tn: _where(path, "targets", tn))
+    return verts, tris, targets, "file" if "file" in skin else "obj"
 
+
+def _skin_from_npz(path: Path, skin: dict, raw_targets: dict, scale: float) -> tuple:
+    """(vertices m, triangles, targets m) from [skin] file = an npz."""
+    npz_path = _resolve(path, "skin", "file", skin["file"])
+    try:
+        with np.load(npz_path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as exc:  # zipfile / format errors
+        raise InputError(_where(path, "skin", "file"), f"cannot read npz {npz_path}: {exc}") from None
+    for k in ("vertices", "triangles"):
+        if k not in arrays:
+            raise InputError(_where(path, "skin", "file"), f"{npz_path} has no array {k!r}")
+    verts = _check_array(f"{npz_path}: vertices", arrays["vertices"]) * scale
+    tris = np.asarray(arrays["triangles"])
+    if tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer):
+        raise InputError(f"{npz_path}: triangles", f"must be an (m, 3) integer array, got {tris.shape} {tris.dtype}")
+    tgt = {}
+    for tname, key in raw_targets.items():
+        if key not in arrays:
+            raise InputError(_where(path, "targets", tname),
+                             f"{npz_path} has no array {key!r} (it has {', '.join(sorted(arrays))})")
+        tgt[tname] = _check_array(_where(path, "targets", tname), arrays[key]) * scale
+    return verts, tris, tgt
+
+
+def _skin_from_obj(path: Path, skin: dict, raw_targets: dict, scale: float) -> tuple:
+    """(vertices m, triangles, targets m) from [skin] obj = an OBJ and one OBJ per target."""
+    obj_path = _resolve(path, "skin", "obj", skin["obj"])
+    v, polys = read_obj(obj_path)
+    verts = v * scale
+    tgt = {}
+    for tname, rel in raw_targets.items():
+        tp = _resolve(path, "targets", tname, rel)
+        tv, _ = read_obj(tp)
+        tgt[tname] = _check_array(_where(path, "targets", tname), tv, len(verts)) * scale
+    return verts, triangulate(polys), tgt
+
+
+def _load_flesh(path: Path, doc: dict, *, scale: float, stored_meshes: bool) -> dict:
+    """[flesh]: the Scene fields it sets."""
     fl = _section(path, doc, "flesh", DEFAULTS["flesh"])
-    nd = _section(path, doc, "nodes", DEFAULTS["nodes"])
-    mt = _section(path, doc, "material", DEFAULTS["material"])
-    ob = _section(path, doc, "objective", DEFAULTS["objective"])
-    op = _section(path, doc, "optimization", DEFAULTS["optimization"])
     _positive(path, "flesh", "thickness_m", fl["thickness_m"])
     _positive(path, "flesh", "mesh_size_m", fl["mesh_size_m"])
     degree = check_degree(fl["degree"], _where(path, "flesh", "degree"))
@@ -552,6 +557,13 @@ def load_scene(path, *, stored_meshes: bool = True) -> Scene:
     meshes = tuple(_resolve(path, "flesh", "meshes", m) for m in fl["meshes"]) if stored_meshes else ()
     if fl["max_tets"] < 1:
         raise InputError(_where(path, "flesh", "max_tets"), f"must be >= 1, got {fl['max_tets']!r}")
+    return dict(thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull, skull_surface=skull_surface,
+                meshes=meshes, max_tets=fl["max_tets"], degree=degree)
+
+
+def _load_nodes(path: Path, doc: dict) -> dict:
+    """[nodes]: the Scene fields it sets."""
+    nd = _section(path, doc, "nodes", DEFAULTS["nodes"])
     if nd["fixed"] not in ("skull_layer",):
         raise InputError(_where(path, "nodes", "fixed"), f"unknown rule {nd['fixed']!r} (known: 'skull_layer')")
     if nd["control"] not in ("all", "skin_side"):
@@ -563,41 +575,51 @@ def load_scene(path, *, stored_meshes: bool = True) -> Scene:
     for k in ("optimized_distance_m", "moving_threshold_m", "skin_tolerance_m"):
         if nd[k] < 0:
             raise InputError(_where(path, "nodes", k), f"must not be negative, got {nd[k]!r}")
+    return dict(fixed_rule=nd["fixed"], control_rule=nd["control"], control_distance=nd["control_distance_m"],
+                optimized_distance=nd["optimized_distance_m"], moving_threshold=nd["moving_threshold_m"],
+                skin_tolerance=nd["skin_tolerance_m"])
+
+
+def _load_material(path: Path, doc: dict) -> dict:
+    """[material]: the Scene fields it sets."""
+    mt = _section(path, doc, "material", DEFAULTS["material"])
     if not mt["youngs_modulus_pa"] > 0:
         raise InputError(_where(path, "material", "youngs_modulus_pa"), f"must be positive, got {mt['youngs_modulus_pa']!r}")
     if not -1.0 < mt["poisson_ratio"] < 0.5:
         raise InputError(_where(path, "material", "poisson_ratio"), f"must lie in (-1, 0.5), got {mt['poisson_ratio']!r}")
     _positive(path, "material", "density_kg_m3", mt["density_kg_m3"])
+    return dict(youngs_modulus=mt["youngs_modulus_pa"], poisson_ratio=mt["poisson_ratio"],
+                density=mt["density_kg_m3"])
+
+
+def _load_objective(path: Path, doc: dict) -> dict:
+    """[objective]: the Scene fields it sets."""
+    ob = _section(path, doc, "objective", DEFAULTS["objective"])
     for key in ("normal_weight_m", "laplacian_weight"):
         if ob[key] < 0:
             raise InputError(_where(path, "objective", key), f"must not be negative, got {ob[key]!r}")
-    check_degenerate_triangles(verts, tris, targets, ob["normal_weight_m"],
-                               _where(path, "skin", "file" if "file" in skin else "obj"),
-                               lambda tn: _where(path, "targets", tn))
-    OptimizationSettings(**op).validate(_where(path, "optimization"))
+    return dict(normal_weight=ob["normal_weight_m"], laplacian_weight=ob["laplacian_weight"])
+
+
+def _load_optimization(path: Path, doc: dict, verts: np.ndarray, tris: np.ndarray, targets: dict) -> Formulation:
+    """[optimization]: a preset (``formulation``, default "sound") and what differs
+    (fenics_face.optimize.formulation), checked against the skin and the targets."""
+    raw = doc.get("optimization", {})
+    if not isinstance(raw, dict):
+        raise InputError(_where(path, None, "optimization"), f"must be a table [optimization], got {type(raw).__name__}")
+    if "formulation" in raw:
+        _typed(path, "optimization", "formulation", raw["formulation"], "str")
+    formulation = formulation_of(raw, _where(path, "optimization"))
     patch_size = float(np.ptp(verts[np.unique(tris)], axis=0).max())
-    if op["control_load"] == "kernel" and op["control_radius_m"] > patch_size:
+    control = formulation.control
+    if control.control_load == "kernel" and control.control_radius_m > patch_size:
         raise InputError(_where(path, "optimization", "control_radius_m"),
-                         f"{op['control_radius_m']!r} m is larger than the skin patch ({patch_size:.3f} m across)")
-    for tname in op["max_control_nodes_by_target"]:
+                         f"{control.control_radius_m!r} m is larger than the skin patch ({patch_size:.3f} m across)")
+    for tname, _ in formulation.search.max_control_nodes_by_target:
         if tname not in targets:
             raise InputError(_where(path, "optimization", f"max_control_nodes_by_target.{tname}"),
                              f"names no target (targets: {', '.join(targets)})")
-    collider = _load_collider(path, doc)
-    playback = _load_playback(path, doc, targets)
-
-    return Scene(
-        name=name, skin_vertices=verts, skin_triangles=tris, targets=targets,
-        thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull, skull_surface=skull_surface,
-        meshes=meshes, max_tets=fl["max_tets"], degree=degree,
-        fixed_rule=nd["fixed"], control_rule=nd["control"], control_distance=nd["control_distance_m"],
-        optimized_distance=nd["optimized_distance_m"], moving_threshold=nd["moving_threshold_m"],
-        skin_tolerance=nd["skin_tolerance_m"],
-        youngs_modulus=mt["youngs_modulus_pa"], poisson_ratio=mt["poisson_ratio"], density=mt["density_kg_m3"],
-        normal_weight=ob["normal_weight_m"], laplacian_weight=ob["laplacian_weight"], optimization=dict(op),
-        source=path,
-        collider=collider, playback=playback,
-    )
+    return formulation
 
 
 def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **settings) -> Scene:

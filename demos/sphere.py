@@ -12,8 +12,9 @@ Two faces:
 * without ``--result`` (or with a folder this demo wrote, holding ``scene_arrays.npz``): a
   small synthetic "cheek", a 6 x 6 x 1.5 cm flesh slab (tets, clamped at the bottom =
   skull) with an embedded skin grid 0.1 mm under its top and a "Smile" target sculpted by
-  simulating known forces; the paper's optimizer finds the control nodes, their
-  displacements and mu, lambda (about 2 s). The Smile weight ramps 0 -> 1 over frames
+  simulating known forces; the optimizer, in the shipped scenes' formulation (the sound
+  preset, one outer iteration), finds the control sites, their displacements and kernel
+  loads, and mu, lambda. The Smile weight ramps 0 -> 1 over frames
   1-12, a 1 cm sphere comes down on the cheek (off the control nodes) at frames 12-20,
   presses 4 mm in, and leaves by frame 28.
 
@@ -80,7 +81,8 @@ def optimize_cheek(out: Path):
     from fenics_face.optimize.forward_maps import FaceProblem
     from fenics_face.fem.model import FleshModel, Material
     from fenics_face.optimize.observations import SkinObservation
-    from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+    from fenics_face.optimize.formulation import SOUND
+    from fenics_face.optimize.optimizer import Optimizer
     from fenics_face.solvers.quasi_static import QuasiStaticSolver
     from fenics_face.io.result_files import save_result
     from fenics_face.fem.skin_sampling import build_sampling_operator
@@ -89,11 +91,11 @@ def optimize_cheek(out: Path):
     model = FleshModel(points, tets, Material.uniform(len(tets), YOUNGS_PA, POISSON))
     obs = SkinObservation(build_sampling_operator(model, skin), tri, 0.002)
     problem = FaceProblem(model, QuasiStaticSolver(model, fixed), obs, {"Smile": target},
-                          optimized_tets=np.ones(len(tets), dtype=bool))
+                          optimized_tets=np.ones(len(tets), dtype=bool),
+                          formulation=SOUND.replace(outer_iterations=1))
     candidates = np.ones(len(points), dtype=bool)
     candidates[fixed] = False
-    result = Optimizer(problem, OptimizationSettings(force_threshold_n=0.01, outer_iterations=1),
-                       candidates, log=lambda s: None).run()
+    result = Optimizer(problem, candidates, log=lambda s: None).run()
     o = result.targets["Smile"]
     print(f"  optimized Smile: {len(o.control_nodes)} control nodes, max/mean error "
           f"{o.max_error_cm:.4f}/{o.mean_error_cm:.5f} cm, {result.wall_seconds:.1f} s")

@@ -12,6 +12,7 @@ import numpy as np
 from box_meshes import BOX_EXTENT, grid_surface
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.optimize.formulation import PAPER
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.observations import SkinObservation
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
@@ -35,7 +36,7 @@ def box_face_problem(box_mesh, skin_z: float):
         "shear": skin + np.array([5e-4, -2e-4, -3e-4]),
     }
     centroids = points[tets].mean(axis=1)
-    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003)
+    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003, formulation=PAPER)
     top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
     top = top[np.lexsort(points[top, :2].T)]
     return problem, top

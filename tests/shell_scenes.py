@@ -24,6 +24,7 @@ skin_tolerance_m = 0.005          # half the mesh size, the rule of --quick and 
 [objective]
 normal_weight_m = 0.002
 [optimization]
+formulation = "paper"             # the poster's fit: point forces, free log mu and log lambda (any nu)
 outer_iterations = 1
 force_iterations = 2
 material_iterations = 1

@@ -13,6 +13,7 @@ import numpy as np
 
 from box_meshes import make_box_mesh
 from fenics_face.optimize.forward_maps import FaceProblem
+from small_fit import small_fit
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.optimize.observations import SkinObservation
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
@@ -69,13 +70,16 @@ def make_slab_scene(seed: int = 0, num_forces: int = 5, force_n: float = 0.25) -
     return SlabScene(points, tets, skin, tri, fixed, nodes, forces, truth, target)
 
 
-def make_problem(scene: SlabScene, normal_weight_m: float = 0.002) -> tuple[FaceProblem, np.ndarray]:
-    """The FaceProblem starting from the flesh default, and the control-candidate mask."""
+def make_problem(scene: SlabScene, normal_weight_m: float = 0.002, *,
+                 formulation=None) -> tuple[FaceProblem, np.ndarray]:
+    """The FaceProblem starting from the flesh default, in ``formulation`` (default: the
+    small scenes' one, small_fit), and the control-candidate mask."""
     model = FleshModel(scene.points, scene.tets, Material.uniform(len(scene.tets), YOUNGS_PA, POISSON))
     solver = QuasiStaticSolver(model, scene.fixed)
     obs = SkinObservation(build_sampling_operator(model, scene.skin), scene.triangles, normal_weight_m)
     problem = FaceProblem(model, solver, obs, {"T": scene.target},
-                          optimized_tets=np.ones(len(scene.tets), dtype=bool))
+                          optimized_tets=np.ones(len(scene.tets), dtype=bool),
+                          formulation=small_fit() if formulation is None else formulation)
     candidates = np.ones(len(scene.points), dtype=bool)
     candidates[scene.fixed] = False
     return problem, candidates

@@ -211,8 +211,6 @@ def compare_solvers(
     ``reset()`` is called before each run to restore the problem's state (warm starts);
     ``problem`` (a FaceProblem) supplies forward-solve and Newton counts.
     """
-    from scipy.optimize import least_squares
-
     if max_evals < 2:
         raise ValueError(f"max_evals must be at least 2 (the start and one trial), got {max_evals!r}")
     x0 = np.asarray(x0, dtype=float)
@@ -233,39 +231,10 @@ def compare_solvers(
         jac = _CountedJacobian(trace, jacobian)
         newton0 = newton()
         rec = _Recorder(trace, residual, gamma, solves)
-        if solver == "ours":
-            step_filter = None
-            if bound is not None:
-                def step_filter(x, step):
-                    return np.clip(x + step, -bound, bound) - x
-            res = levenberg_marquardt(rec, jac, x0, rtol=rtol, atol=0.0, regularization=regularization,
-                                      max_iterations=max_evals - 1, step_filter=step_filter,
-                                      inner_rtol=inner_rtol, max_inner_iterations=max_inner_iterations)
-            trace.final_cost, trace.status, trace.x = float(res.cost), res.status, res.x
-        else:
-            dense_gamma = gamma.toarray() if not matrix_free else None
-
-            def fun(x):
-                return np.concatenate([rec(x), gamma @ x])
-
-            def sp_jac(x, *_):
-                J = jac(x)
-                if isinstance(J, JacobianOperator):
-                    return _augmented_operator(J, gamma)
-                return np.vstack([np.asarray(J, dtype=float), dense_gamma])
-
-            kwargs = dict(method="trf", jac=sp_jac, x_scale=1.0, ftol=rtol, xtol=rtol, gtol=rtol,
-                          max_nfev=max_evals, verbose=0)
-            if bound is not None:
-                kwargs["bounds"] = (-bound, bound)
-            if matrix_free:
-                kwargs["tr_solver"] = "lsmr"
-                if lsmr_maxiter:
-                    kwargs["tr_options"] = {"maxiter": int(lsmr_maxiter)}
-            res = least_squares(fun, x0, **kwargs)
-            trace.final_cost, trace.x = float(res.cost), res.x
-            trace.status = {-1: "improper_input", 0: "max_nfev", 1: "converged_gtol", 2: "converged_ftol",
-                            3: "converged_xtol", 4: "converged_ftol_xtol"}.get(res.status, str(res.status))
+        run = _run_ours if solver == "ours" else _run_scipy
+        run(trace, rec, jac, x0, gamma, regularization=regularization, bound=bound, matrix_free=matrix_free,
+            max_evals=max_evals, rtol=rtol, inner_rtol=inner_rtol, max_inner_iterations=max_inner_iterations,
+            lsmr_maxiter=lsmr_maxiter)
         trace.total_seconds = time.perf_counter() - rec.start
         trace.total_cpu_seconds = time.process_time() - rec.cpu_start
         trace.forward_solves = solves() - rec.solves0
@@ -276,6 +245,49 @@ def compare_solvers(
             f"({trace.forward_solves} forward solves), {trace.jacobian_evaluations} Jacobians ({trace.status})")
         traces.append(trace)
     return traces
+
+
+def _run_ours(trace: Trace, rec: _Recorder, jac: _CountedJacobian, x0: np.ndarray, gamma, *, regularization,
+              bound, max_evals: int, rtol: float, inner_rtol: float, max_inner_iterations: int, **_) -> None:
+    """Our LM on the recorded residual: its final cost, status and x into ``trace``."""
+    step_filter = None
+    if bound is not None:
+        def step_filter(x, step):
+            return np.clip(x + step, -bound, bound) - x
+    res = levenberg_marquardt(rec, jac, x0, rtol=rtol, atol=0.0, regularization=regularization,
+                              max_iterations=max_evals - 1, step_filter=step_filter,
+                              inner_rtol=inner_rtol, max_inner_iterations=max_inner_iterations)
+    trace.final_cost, trace.status, trace.x = float(res.cost), res.status, res.x
+
+
+def _run_scipy(trace: Trace, rec: _Recorder, jac: _CountedJacobian, x0: np.ndarray, gamma, *, bound,
+               matrix_free: bool, max_evals: int, rtol: float, lsmr_maxiter: int | None, **_) -> None:
+    """SciPy's trf on [r; Gamma x]: its final cost, status and x into ``trace``."""
+    from scipy.optimize import least_squares
+
+    dense_gamma = gamma.toarray() if not matrix_free else None
+
+    def fun(x):
+        return np.concatenate([rec(x), gamma @ x])
+
+    def sp_jac(x, *_):
+        J = jac(x)
+        if isinstance(J, JacobianOperator):
+            return _augmented_operator(J, gamma)
+        return np.vstack([np.asarray(J, dtype=float), dense_gamma])
+
+    kwargs = dict(method="trf", jac=sp_jac, x_scale=1.0, ftol=rtol, xtol=rtol, gtol=rtol,
+                  max_nfev=max_evals, verbose=0)
+    if bound is not None:
+        kwargs["bounds"] = (-bound, bound)
+    if matrix_free:
+        kwargs["tr_solver"] = "lsmr"
+        if lsmr_maxiter:
+            kwargs["tr_options"] = {"maxiter": int(lsmr_maxiter)}
+    res = least_squares(fun, x0, **kwargs)
+    trace.final_cost, trace.x = float(res.cost), res.x
+    trace.status = {-1: "improper_input", 0: "max_nfev", 1: "converged_gtol", 2: "converged_ftol",
+                    3: "converged_xtol", 4: "converged_ftol_xtol"}.get(res.status, str(res.status))
 
 
 REDUCTION_FRACTIONS = (0.5, 0.9, 0.99)
@@ -445,17 +457,15 @@ def face_subproblems(setup, *, target_name: str, log=print):
     the force subproblem has been benchmarked. ``setup`` is a pipeline FaceSetup; the
     subproblems are those of its problem's formulation at outer iteration 0.
     """
+    from ..errors import InputError
     from ..optimize.optimizer import Optimizer
     from ..optimize.tet_laplacian import material_smoothness
 
     p = setup.problem
     formulation = p.formulation
-    opt = Optimizer(p, setup.control_candidates, log=lambda s: None)
     if target_name not in p.targets:
-        from ..errors import InputError
-
-        raise InputError("--target", f"{target_name!r} is not a target of the scene "
-                                     f"(targets: {', '.join(p.targets)})")
+        raise InputError("--target", f"{target_name!r} is not a target of the scene (targets: {', '.join(p.targets)})")
+    opt = Optimizer(p, setup.control_candidates, log=lambda s: None)
     # control nodes and the linear force fit for every target, as Optimizer.run does (from
     # the problem's initial state)
     t0 = time.perf_counter()

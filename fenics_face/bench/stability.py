@@ -573,6 +573,7 @@ SLAB = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.01))
 def lm_force_case(E: float, cells=(8, 8, 2), skin_n: int = 12, iterations: int = 10, seed: int = 1) -> Row:
     """Force LM (dense Jacobian) on a slab whose target was made by known forces."""
     from ..optimize.forward_maps import FaceProblem
+    from ..optimize.formulation import PAPER
     from ..solvers.levenberg_marquardt import CONVERGED_STATUSES, levenberg_marquardt
     from ..optimize.observations import SkinObservation
     from ..solvers.quasi_static import QuasiStaticSolver
@@ -597,12 +598,15 @@ def lm_force_case(E: float, cells=(8, 8, 2), skin_n: int = 12, iterations: int =
     top = np.flatnonzero((points[:, 2] > z1 - 1e-9) & (np.abs(points[:, 0] - 0.02) < 0.012)
                          & (np.abs(points[:, 1] - 0.02) < 0.012))
     nodes = np.sort(rng.choice(top, 3, replace=False))
-    probe = FaceProblem(model, solver, obs, {}, optimized_tets=np.zeros(len(tets), dtype=bool))
+    # point forces on the nodes, as the force map of the paper's formulation
+    probe = FaceProblem(model, solver, obs, {}, optimized_tets=np.zeros(len(tets), dtype=bool),
+                        formulation=PAPER)
     f_true = np.zeros((len(points), 3))
     f_true[nodes] = 0.5 * probe.force_scale * rng.normal(size=(3, 3))  # ~0.5 mm motion
     u_true = solver.solve(model.to_dofs(f_true), rtol=RTOL).u
     target = sampler.positions(u_true)
-    problem = FaceProblem(model, solver, obs, {"T": target}, optimized_tets=np.zeros(len(tets), dtype=bool))
+    problem = FaceProblem(model, solver, obs, {"T": target}, optimized_tets=np.zeros(len(tets), dtype=bool),
+                          formulation=PAPER)
     state = problem.targets["T"]
     residual, jacobian, _ = problem.force_map(state, nodes)
     row = Row(f"lm_force E={E:.0e}Pa")

@@ -390,7 +390,8 @@ class FaceProblem:
         as much as a broad one in the fit of the materials they share; the broadest target
         (and a lone one) keeps weight 1, so the regularizations keep their scale. The tet
         barrier and site reaction rows are not weighted. ``balanced=False``: every weight 1
-        (the paper's plain sum)."""
+        (the paper's plain sum). Called at construction with the formulation's
+        ``fit.balance_targets``."""
         targets = list(self.targets.values())
         costs = np.array([float(np.sum((self.residual_scale * (self.rest_obs - t.y)) ** 2)) for t in targets])
         for t, c in zip(targets, costs):

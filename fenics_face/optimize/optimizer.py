@@ -610,6 +610,15 @@ class Optimizer:
                 for t in p.targets.values():
                     z_of[t.name] = self.fit_forces(t, z_of[t.name], s.fit.gamma_f, 0)
             self._save(max(s.fit.outer_iterations, first), z_of, previous, status, finished=True)
+        control = {"control_mode": s.control.control_mode, "control_load": s.control.control_load,
+                   "control_radius_m": float(p.loads.radius)}
+        return OptimizationResult(self._outcomes(z_of), p.model.material, self.progress,
+                                  time.perf_counter() - self._t0, status, control)
+
+    def _outcomes(self, z_of: dict) -> dict[str, TargetOutcome]:
+        """Each target's outcome at the final state (a state resumed after the search
+        only gets its equilibrium first)."""
+        p = self.p
         outcomes = {}
         for t in p.targets.values():
             if t.u is None:    # resumed after the search only: no equilibrium yet
@@ -629,7 +638,4 @@ class Optimizer:
                 t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
                 p.model.node_values(t.u, t.control_nodes).reshape(-1, 3).copy(), t.u.copy(), pos,
                 vertex_errors_cm(pos, t.positions))
-        control = {"control_mode": s.control.control_mode, "control_load": s.control.control_load,
-                   "control_radius_m": float(p.loads.radius)}
-        return OptimizationResult(outcomes, p.model.material, self.progress,
-                                  time.perf_counter() - self._t0, status, control)
+        return outcomes

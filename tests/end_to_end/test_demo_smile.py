@@ -28,9 +28,9 @@ def test_summary_has_the_table1_fields(demo_out):
     # the search must find control nodes, and never more than the scene's budget per target
     from fenics_face.scene.scene_file import load_scene
 
-    opt = load_scene(REPO / "meshes" / "ict_mouth.toml").optimization
+    search = load_scene(REPO / "meshes" / "ict_mouth.toml").formulation.search
     for t in summary["targets"]:
-        cap = opt["max_control_nodes_by_target"].get(t["name"], opt["max_control_nodes"])
+        cap = search.budget(t["name"])
         assert 1 <= t["control_nodes"] <= cap
         assert 0.0 < t["mean_error_cm"] < t["max_error_cm"]
         # even the quick fit is a plausible piece of flesh (fenics_face.health)

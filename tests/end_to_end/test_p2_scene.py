@@ -19,7 +19,7 @@ from fenics_face.errors import InputError
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.optimize.observations import SkinObservation
-from fenics_face.optimize.optimizer import OptimizationSettings
+from fenics_face.optimize.formulation import PAPER, SOUND
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from box_face_problem import (NORMAL_WEIGHT_M, TOP_Z, held_floor, load_targets, pushed_start, smooth_log_material,
@@ -80,7 +80,7 @@ def p2_problem(box_mesh):
     targets = {"raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),
                "shear": skin + np.array([5e-4, -2e-4, -3e-4])}
     centroids = points[tets].mean(axis=1)
-    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003)
+    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003, formulation=PAPER)
     top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
     top = top[np.lexsort(points[top, :2].T)]
     # the clamp holds the bottom vertices and the edge nodes between them
@@ -155,12 +155,13 @@ def test_p2_material_map_taylor_order_two_and_adjoint(p2_problem):
 def test_checkpoint_fingerprint_names_the_degree(box_mesh):
     points, tets = (np.array(a) for a in box_mesh)
     material = Material.uniform(len(tets), 6e4, 0.4)
-    settings = OptimizationSettings()
     targets = {"T": np.zeros((3, 3))}
-    p1 = fingerprint(FleshModel(points, tets, material), targets, settings)
-    p2 = fingerprint(FleshModel(points, tets, material, degree=2), targets, settings)
+    p1 = fingerprint(FleshModel(points, tets, material), targets, SOUND)
+    p2 = fingerprint(FleshModel(points, tets, material, degree=2), targets, SOUND)
     assert p1 != p2
-    assert p1 == fingerprint(FleshModel(points, tets, material), targets, settings)
+    assert p1 == fingerprint(FleshModel(points, tets, material), targets, SOUND)
+    assert p1 != fingerprint(FleshModel(points, tets, material), targets, PAPER)
+    assert p1 != fingerprint(FleshModel(points, tets, material), targets, SOUND.replace(gamma_f=2e-3))
 
 
 # =============================================================================== the scene path
@@ -169,15 +170,14 @@ def test_checkpoint_fingerprint_names_the_degree(box_mesh):
 @pytest.fixture(scope="module")
 def p2_run(tmp_path_factory):
     """A degree-2 shell scene optimized through the pipeline (setup_face ... write_outputs)."""
-    from fenics_face.pipeline import optimize_face, settings_from_scene, setup_face, write_outputs
+    from fenics_face.pipeline import optimize_face, setup_face, write_outputs
     from fenics_face.scene.scene_file import load_scene
 
     base = tmp_path_factory.mktemp("p2run")
     scene = load_scene(make_scene(base / "scene", edits=_degree_edit(2)))
     setup = setup_face(scene, log=lambda *a: None)
     out = base / "result"
-    result = optimize_face(setup, settings_from_scene(scene), log=lambda *a: None,
-                           checkpoint=out / "checkpoint.npz")
+    result = optimize_face(setup, log=lambda *a: None, checkpoint=out / "checkpoint.npz")
     write_outputs(out, setup, result)
     # playback reproduces the optimized state only where that equilibrium is not crushed
     from fenics_face.fem.tet_geometry import volume_ratios
@@ -190,12 +190,11 @@ def p2_run(tmp_path_factory):
 def test_p2_checkpoint_resumes_the_finished_run(p2_run):
     """The checkpoint holds the P2 equilibrium (all P2 dofs); resuming the finished run
     runs no LM step and gives the same state."""
-    from fenics_face.pipeline import optimize_face, settings_from_scene
+    from fenics_face.pipeline import optimize_face
 
     scene, setup, result, out = p2_run
     lines = []
-    again = optimize_face(setup, settings_from_scene(scene), log=lines.append,
-                          checkpoint=out / "checkpoint.npz", resume=True)
+    again = optimize_face(setup, log=lines.append, checkpoint=out / "checkpoint.npz", resume=True)
     assert any("resuming" in line for line in lines)
     assert not any(line.startswith(("  forces", "  materials")) for line in lines)
     np.testing.assert_array_equal(again.targets["Bump"].u, result.targets["Bump"].u)

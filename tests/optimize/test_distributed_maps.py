@@ -28,9 +28,10 @@ from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.optimize.control_loads import ControlLoads
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.observations import SkinObservation
-from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.optimize.formulation import PAPER
+from fenics_face.optimize.optimizer import Optimizer
 from fenics_face.optimize.tet_barrier import TetBarrier
-from fenics_face.pipeline import settings_from_scene, setup_face
+from fenics_face.pipeline import setup_face
 from fenics_face.scene.scene_file import load_scene
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from shell_scenes import make_scene
@@ -59,7 +60,7 @@ def face_problem(comm, data):
     solver = QuasiStaticSolver(model, np.flatnonzero(points[:, 2] < 1e-9))
     obs = SkinObservation(build_sampling_operator(model, skin), tris, 0.002)
     centroids = points[tets].mean(axis=1)
-    return FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.006)
+    return FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.006, formulation=PAPER)
 
 
 @pytest.fixture
@@ -172,12 +173,13 @@ def test_material_map_agrees(pair):
 
 def test_control_search_agrees(pair):
     dist, serial, _ = pair
-    settings = OptimizationSettings(force_threshold_n=1e-4, max_control_nodes=6, search_batch=2, outer_iterations=0)
+    formulation = PAPER.replace(force_threshold_n=1e-4, max_control_nodes=6, search_batch=2, outer_iterations=0,
+                                search_ridge=1e-4)
     out = []
     for problem in (dist, serial):
         candidates = np.ones(problem.model.num_nodes, dtype=bool)
         candidates[problem.solver.constrained_nodes] = False
-        optimizer = Optimizer(problem, settings, candidates, log=lambda line: None)
+        optimizer = Optimizer(problem.with_formulation(formulation), candidates, log=lambda line: None)
         rest = problem.solver.solve(None)
         out.append(optimizer.find_control_nodes(problem.targets["raise"], rest.factorization()))
     (nodes_d, z_d), (nodes_s, z_s) = out
@@ -198,8 +200,7 @@ def test_optimization_agrees(tmp_path_factory):
     out = []
     for comm in (COMM, MPI.COMM_SELF):
         setup = setup_face(scene, log=lambda line: None, comm=comm)
-        result = Optimizer(setup.problem, settings_from_scene(scene), setup.control_candidates,
-                           log=lambda line: None).run()
+        result = Optimizer(setup.problem, setup.control_candidates, log=lambda line: None).run()
         out.append(result.targets["Bump"])
     dist, serial = out
     np.testing.assert_array_equal(dist.control_nodes, serial.control_nodes)

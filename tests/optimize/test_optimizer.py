@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.optimize import formulation as formulations
+from fenics_face.optimize.optimizer import Optimizer
 from slab_scene import make_problem, make_slab_scene
+from small_fit import small_fit
 
 
 @pytest.fixture(scope="module")
@@ -17,9 +19,9 @@ def scene():
 @pytest.fixture(scope="module", params=["force", "displacement"])
 def recovered(scene, request):
     """The recovery run, with the paper's force unknowns and with held control nodes."""
-    problem, candidates = make_problem(scene)
-    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4, control_mode=request.param)
-    result = Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    problem, candidates = make_problem(scene, formulation=small_fit(force_threshold_n=0.01, outer_iterations=4,
+                                                                    control_mode=request.param))
+    result = Optimizer(problem, candidates, log=lambda s: None).run()
     result.problem = problem
     return result
 
@@ -77,18 +79,21 @@ def test_materials_stay_physical(recovered):
 
 @pytest.mark.parametrize("field,value", [("force_threshold_n", 0.0), ("gamma_f", -1.0), ("gamma_m", -0.1),
                                          ("gamma_decay", 0.0), ("sparsity", float("nan")),
-                                         ("control_mode", "torque")])
+                                         ("control_mode", "torque"), ("outer_iterations", 2.5)])
 def test_bad_settings_are_rejected_with_their_name(field, value):
-    settings = OptimizationSettings(**{field: value})
-    with pytest.raises(InputError, match=field):
-        settings.validate()
+    """Through the flat keys (as a scene gives them) and where the group is built."""
+    with pytest.raises(InputError, match=f"scene.toml: \\[optimization\\] {field}"):
+        formulations.SOUND.replace("scene.toml: [optimization]", **{field: value})
+    group = formulations.GROUPS[formulations.GROUP_OF[field]]
+    if field != "outer_iterations":      # (the flat keys are typed; in code a float count is accepted)
+        with pytest.raises(InputError, match=field):
+            group(**{field: value})
 
 
 def test_threshold_above_every_force_says_so(scene):
-    problem, candidates = make_problem(scene)
-    settings = OptimizationSettings(force_threshold_n=1e6, outer_iterations=1)
+    problem, candidates = make_problem(scene, formulation=small_fit(force_threshold_n=1e6, outer_iterations=1))
     with pytest.raises(InputError, match="force_threshold_n"):
-        Optimizer(problem, settings, candidates, log=lambda s: None).run()
+        Optimizer(problem, candidates, log=lambda s: None).run()
 
 
 def test_a_failed_solve_mid_run_keeps_the_previous_iteration(scene):
@@ -97,10 +102,10 @@ def test_a_failed_solve_mid_run_keeps_the_previous_iteration(scene):
     at the end of the last completed iteration, not a traceback."""
     from fenics_face.errors import MaxIterationsReached
 
-    problem, candidates = make_problem(scene)
+    problem, candidates = make_problem(scene, formulation=small_fit(force_threshold_n=0.01, outer_iterations=3,
+                                                                    min_relative_progress=0.0))
     lines = []
-    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=3, min_relative_progress=0.0)
-    optimizer = Optimizer(problem, settings, candidates, log=lines.append)
+    optimizer = Optimizer(problem, candidates, log=lines.append)
     real_solve = problem.solve_target
 
     def failing(target, forces, predictor=None, *, robust=False):
@@ -126,10 +131,9 @@ def test_unreachable_target_still_gives_a_finite_best_result(scene):
     import dataclasses
 
     far = dataclasses.replace(scene, target=scene.skin + np.array([0.0, 0.0, 0.05]))
-    problem, candidates = make_problem(far)
-    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=2, force_iterations=4,
-                                    material_iterations=2)
-    result = Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    problem, candidates = make_problem(far, formulation=small_fit(force_threshold_n=0.01, outer_iterations=2,
+                                                                  force_iterations=4, material_iterations=2))
+    result = Optimizer(problem, candidates, log=lambda s: None).run()
     out = result.targets["T"]
     assert result.status in {"max_outer_iterations", "no_progress"} or result.status.startswith("solver_failed")
     assert np.all(np.isfinite(out.errors_cm)) and np.all(np.isfinite(out.forces))
@@ -143,9 +147,9 @@ def test_response_norm_estimate_is_within_its_statistical_error(scene, load):
     """The randomized response norms against the exact ones (3 solves per candidate): the
     estimator's relative standard deviation is about sqrt(2 / (3 probes)) ~ 6 % here, so
     the mean error stays under 2 sigma and no candidate is off by more than 5 sigma."""
-    problem, candidates = make_problem(scene)
-    settings = OptimizationSettings(force_threshold_n=0.01, control_load=load, control_radius_m=0.01)
-    opt = Optimizer(problem, settings, candidates, log=lambda s: None)
+    problem, candidates = make_problem(scene, formulation=small_fit(force_threshold_n=0.01, control_load=load,
+                                                                    control_radius_m=0.01))
+    opt = Optimizer(problem, candidates, log=lambda s: None)
     fact = problem.solver.solve(None).factorization()
     D0 = (problem.residual_scale * problem.obs.sampler.matrix).tocsr()
     estimate = opt._response_norms(D0, fact)
@@ -162,11 +166,10 @@ def test_held_kernel_sites_fit_and_hold_playbacks_equilibrium(scene):
     lowers the error like the force fit; its state is the equilibrium playback drives
     (sites held at their displacements, the kernel loads on the other nodes); the sites'
     reactions (the point forces beyond the kernel loads) are small against those loads."""
-    problem, candidates = make_problem(scene)
-    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4, control_mode="displacement",
-                                    control_load="kernel", control_radius_m=0.006, joint_fit=True,
-                                    reaction_weight=0.1)
-    result = Optimizer(problem, settings, candidates, log=lambda s: None).run()
+    problem, candidates = make_problem(scene, formulation=small_fit(
+        force_threshold_n=0.01, outer_iterations=4, control_mode="displacement", control_load="kernel",
+        control_radius_m=0.006, joint_fit=True, reaction_weight=0.1))
+    result = Optimizer(problem, candidates, log=lambda s: None).run()
     out = result.targets["T"]
     initial = next(r for r in result.progress if r["stage"] == "initial")
     assert out.mean_error_cm < 0.1 * initial["mean_error_cm"]
@@ -185,6 +188,69 @@ def test_held_kernel_sites_fit_and_hold_playbacks_equilibrium(scene):
 
 
 def test_held_kernel_sites_need_the_joint_fit():
-    settings = OptimizationSettings(control_mode="displacement", control_load="kernel", joint_fit=False)
-    with pytest.raises(InputError, match="joint_fit"):
-        settings.validate()
+    with pytest.raises(InputError, match=r"scene.toml: \[optimization\] joint_fit"):
+        formulations.PAPER.replace("scene.toml: [optimization]", control_mode="displacement",
+                                   control_load="kernel", joint_fit=False)
+    with pytest.raises(InputError, match="joint_fit"):     # the sound preset without its joint fit
+        formulations.SOUND.replace(joint_fit=False)
+
+
+@pytest.mark.parametrize("preset", ["sound", "paper"])
+def test_two_runs_on_one_setup_give_the_same_summary(tmp_path, preset):
+    """A run starts from the problem's initial material and fresh target states: a second
+    ``optimize_face`` on the same setup repeats the first (not continuing from its fitted
+    materials, held sites or LM damping), to the last digit of every summary figure."""
+    import json
+
+    from fenics_face.pipeline import formulation_from_scene, optimize_face, setup_face, write_outputs
+    from fenics_face.scene.scene_file import load_scene
+    from shell_scenes import make_scene
+
+    scene = load_scene(make_scene(tmp_path / "scene"))
+    short = dict(outer_iterations=3, force_iterations=2, material_iterations=4, sparsity_rounds=2)
+    formulation = formulations.PRESETS[preset].replace(**short)
+    if preset == "paper":      # the shell scene's [optimization] names the paper's
+        assert formulation_from_scene(scene, **short) == formulation
+    setup = setup_face(scene, formulation, log=lambda s: None)
+    summaries = []
+    for run in ("first", "second"):
+        result = optimize_face(setup, log=lambda s: None)
+        summary = write_outputs(tmp_path / run, setup, result)
+        summaries.append(json.loads(json.dumps({k: v for k, v in summary.items() if k != "wall_seconds"})))
+    assert summaries[0]["targets"][0]["mean_error_cm"] > 0
+    # the fit moved the materials (a second run from them would end elsewhere)
+    assert np.abs(result.material.mu / setup.problem.initial_material.mu - 1.0).max() > 0.1
+    assert summaries[0] == summaries[1]
+    np.testing.assert_array_equal(setup.model.material.mu, result.material.mu)   # the model holds the fit
+
+
+def test_presets_and_flat_keys():
+    """The sound preset is the default; the paper's differs in what the README's comparison
+    row says (point forces, free log mu and log lambda, alternation, no barriers); flat
+    keys reach their groups, and the value is immutable."""
+    import dataclasses
+
+    sound, paper = formulations.SOUND, formulations.PAPER
+    assert formulations.formulation_of({}) == sound and formulations.Formulation() == sound
+    assert formulations.formulation_of({"formulation": "paper"}) == paper
+    assert (paper.control.control_load, paper.control.control_mode) == ("point", "force")
+    assert (paper.materials.material_parameterization, paper.materials.material_bound) == ("lame_log", 50.0)
+    assert not paper.fit.joint_fit and paper.barriers.barrier_weight == 0.0 and not paper.safeguards.stable_only
+    assert (sound.control.control_load, sound.control.control_mode) == ("kernel", "displacement")
+    assert sound.holds_kernel_sites and sound.fit.joint_fit and sound.safeguards.stable_only
+    f = formulations.formulation_of({"max_control_nodes": 130, "max_control_nodes_by_target": {"Frown": 53},
+                                     "gamma_f": 1})
+    assert f.search.budget("Frown") == 53 and f.search.budget("Smile") == 130
+    assert f.fit.gamma_f == 1.0 and isinstance(f.fit.gamma_f, float)
+    assert f.differences() == {"max_control_nodes": 130, "max_control_nodes_by_target": (("Frown", 53),),
+                               "gamma_f": 1.0}
+    assert set(f.flat()) == set(formulations.GROUP_OF)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        f.fit.gamma_f = 2.0
+    for table, key, problem in (({"formulation": "fast"}, "formulation", "not a known formulation"),
+                                ({"gama_f": 1.0}, "gama_f", "unknown key"),
+                                ({"stable_only": 1}, "stable_only", "must be true or false"),
+                                ({"max_control_nodes_by_target": {"Frown": 0}},
+                                 "max_control_nodes_by_target Frown", "must be an integer >= 1")):
+        with pytest.raises(InputError, match=rf"scene.toml: \[optimization\] {key}: .*{problem}"):
+            formulations.formulation_of(table, "scene.toml: [optimization]")

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
-from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.optimize.optimizer import Optimizer
 from slab_scene import make_problem, make_slab_scene
+from small_fit import small_fit
 
 SETTINGS = dict(force_threshold_n=0.01, outer_iterations=3, min_relative_progress=0.0,
                 force_iterations=3, material_iterations=2)
@@ -18,9 +19,8 @@ def scene():
 
 
 def run(scene, **kw):
-    problem, candidates = make_problem(scene)
-    return Optimizer(problem, OptimizationSettings(**SETTINGS), candidates, log=kw.pop("log", lambda s: None),
-                     **kw).run()
+    problem, candidates = make_problem(scene, formulation=small_fit(**SETTINGS))
+    return Optimizer(problem, candidates, log=kw.pop("log", lambda s: None), **kw).run()
 
 
 class Interrupt(KeyboardInterrupt):
@@ -77,19 +77,17 @@ def test_checkpoint_of_other_settings_is_refused(scene, tmp_path):
     cp = tmp_path / "checkpoint.npz"
     with pytest.raises(Interrupt):
         run(scene, checkpoint=cp, log=interrupt_after(1))
-    problem, candidates = make_problem(scene)
-    other = OptimizationSettings(**{**SETTINGS, "gamma_f": 1e-3})
-    with pytest.raises(InputError, match="another mesh, other targets or other optimization settings"):
-        Optimizer(problem, other, candidates, log=lambda s: None, checkpoint=cp, resume=True).run()
+    problem, candidates = make_problem(scene, formulation=small_fit(**{**SETTINGS, "gamma_f": 1e-3}))
+    with pytest.raises(InputError, match="another mesh, other targets or another formulation"):
+        Optimizer(problem, candidates, log=lambda s: None, checkpoint=cp, resume=True).run()
 
 
 def test_corrupt_checkpoint_is_a_clear_error(scene, tmp_path):
     cp = tmp_path / "checkpoint.npz"
     cp.write_bytes(b"not a checkpoint")
-    problem, candidates = make_problem(scene)
+    problem, candidates = make_problem(scene, formulation=small_fit(**SETTINGS))
     with pytest.raises(InputError, match="checkpoint.npz.*cannot be read"):
-        Optimizer(problem, OptimizationSettings(**SETTINGS), candidates, log=lambda s: None,
-                  checkpoint=cp, resume=True).run()
+        Optimizer(problem, candidates, log=lambda s: None, checkpoint=cp, resume=True).run()
 
 
 @pytest.mark.parametrize("shift_m,accepted", [(3e-16, True), (1e-6, False)])

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError, SolverError
-from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.optimize.formulation import SOUND
+from fenics_face.optimize.optimizer import Optimizer
 from fenics_face.fem.tet_geometry import shortest_edges, volume_ratios
 from fenics_face.solvers.newton import NewtonResult
 from slab_scene import make_problem, make_slab_scene
+from small_fit import small_fit
 
 # two tets sharing the face (1, 2, 3); node 4 is farther out, so its edges are longer
 POINTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
@@ -45,7 +47,7 @@ def slab():
 
 def _optimizer(slab, **settings):
     scene, problem, candidates = slab
-    return Optimizer(problem, OptimizationSettings(control_mode="displacement", **settings), candidates,
+    return Optimizer(problem.with_formulation(small_fit(control_mode="displacement", **settings)), candidates,
                      log=lambda s: None)
 
 
@@ -69,7 +71,7 @@ def test_control_step_is_scaled_to_the_trust_region(slab):
 
 def test_material_step_keeps_its_direction_and_the_bound(slab):
     opt = _optimizer(slab, material_step_limit=0.5, material_bound=2.0)
-    filt = opt.p.materials.step_filter(opt.s.material_step_limit)
+    filt = opt.p.materials.step_filter(opt.s.safeguards.material_step_limit)
     step = np.array([2.0, -1.0, 0.25, 0.0])
     np.testing.assert_allclose(filt(np.zeros(4), step), step / 4.0, rtol=1e-15)
     # then clipped to log(2) ~ 0.693 from x = 0.6
@@ -183,17 +185,17 @@ def test_residual_newton_returns_to_a_saddle_that_energy_newton_leaves(slab):
                                        ("material_step_limit", -1.0), ("min_volume_ratio", 1.0),
                                        ("min_volume_ratio", True)])
 def test_bad_safeguard_settings_name_the_setting(name, bad):
-    with pytest.raises(InputError, match=name):
-        OptimizationSettings(**{name: bad}).validate("scene.toml: [optimization]")
+    with pytest.raises(InputError, match=rf"scene.toml: \[optimization\] {name}"):
+        SOUND.replace("scene.toml: [optimization]", **{name: bad})
 
 
 def test_recovery_with_every_safeguard_on(slab):
     """The safeguards shorten steps but do not stop LM reaching an exactly reachable target."""
     scene = make_slab_scene()
-    problem, candidates = make_problem(scene)
-    settings = OptimizationSettings(force_threshold_n=0.01, outer_iterations=4, control_mode="displacement",
-                                    control_step_limit=0.5, material_step_limit=1.0, min_volume_ratio=0.05)
-    out = Optimizer(problem, settings, candidates, log=lambda s: None).run().targets["T"]
+    problem, candidates = make_problem(scene, formulation=small_fit(
+        force_threshold_n=0.01, outer_iterations=4, control_mode="displacement", control_step_limit=0.5,
+        material_step_limit=1.0, min_volume_ratio=0.05))
+    out = Optimizer(problem, candidates, log=lambda s: None).run().targets["T"]
     # the bar of test_optimization's recovery run (10 um mean, ~1 % of the 1 mm-scale motion)
     assert out.mean_error_cm < 1e-3
     assert out.max_error_cm < 1e-2

@@ -11,11 +11,12 @@ from box_meshes import make_box_mesh
 from fenics_face.playback.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
 from fenics_face.errors import InputError
 from fenics_face.fem.model import FleshModel, Material
-from fenics_face.optimize.optimizer import OptimizationSettings, Optimizer
+from fenics_face.optimize.optimizer import Optimizer
 from fenics_face.playback.player import load_weights_csv, play, weight_matrix
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from slab_scene import EXTENT, POISSON, YOUNGS_PA, make_problem, make_slab_scene
+from small_fit import small_fit
 
 FPS = 24.0
 TOP = EXTENT[1][2]
@@ -25,9 +26,8 @@ CX, CY = 0.03, 0.03
 @pytest.fixture(scope="module")
 def setup():
     scene = make_slab_scene()
-    problem, candidates = make_problem(scene)
-    opt = Optimizer(problem, OptimizationSettings(force_threshold_n=0.01, outer_iterations=1),
-                    candidates, log=lambda s: None).run()
+    problem, candidates = make_problem(scene, formulation=small_fit(force_threshold_n=0.01, outer_iterations=1))
+    opt = Optimizer(problem, candidates, log=lambda s: None).run()
     model = FleshModel(scene.points, scene.tets, opt.material)
     sampler = build_sampling_operator(model, scene.skin)
     return scene, opt, model, sampler

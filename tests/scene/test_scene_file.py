@@ -73,19 +73,40 @@ def test_ict_scene_loads_in_metres(ict):
     smile = np.linalg.norm(scene.targets["Smile"] - scene.skin_vertices, axis=1).max()
     assert smile == pytest.approx(0.0158, abs=5e-4)  # SOURCE.md: max smile move 1.58 cm
     assert scene.youngs_modulus == 60000.0 and scene.poisson_ratio == 0.4
-    # [optimization] values reach OptimizationSettings with their TOML types made right
-    assert isinstance(scene.optimization["outer_iterations"], int)
-    assert isinstance(scene.optimization["gamma_f"], float)
-    # optional safeguards (None by default) are typed by their annotation
-    assert scene.optimization["control_step_limit"] is None
-    assert isinstance(scene.optimization["material_step_limit"], float) and scene.optimization["material_step_limit"] == 1.0
-    # the shipped formulation (docs/physics.md)
-    assert scene.optimization["control_load"] == "kernel" and scene.optimization["control_radius_m"] == 0.01
-    assert scene.optimization["material_parameterization"] == "soft_tissue" and scene.optimization["joint_fit"] is True
+    # [optimization]: the sound formulation (the default) with the paper's control-node counts
+    f = scene.formulation
+    assert f.preset == "sound" and f.differences() == {"max_control_nodes": 130,
+                                                       "max_control_nodes_by_target": (("Frown", 53),)}
+    assert f.search.budget("Smile") == 130 and f.search.budget("Frown") == 53   # the paper's counts
     assert scene.laplacian_weight == 15.0
-    assert scene.optimization["min_volume_ratio"] is None
-    assert scene.optimization["max_control_nodes"] == 130                     # the paper's Smile count
-    assert scene.optimization["max_control_nodes_by_target"] == {"Frown": 53}  # and its Frown count
+
+
+#: what each shipped scene's [optimization] said before the formulation had a name: the
+#: sound preset must be exactly this (the Table 1 digits depend on every value and type)
+SHIPPED_BEFORE = dict(
+    force_threshold_n=0.01, max_control_nodes=130, control_mode="displacement", control_load="kernel",
+    control_radius_m=0.01, reaction_weight=0.1, search_batch=1, search_ridge=1e-3, joint_fit=True, gamma_f=1e-3,
+    gamma_m=1e-5, gamma_decay=0.3, outer_iterations=10, material_iterations=10,
+    material_parameterization="soft_tissue", material_bound=10.0, poisson_min=0.3, poisson_max=0.49,
+    material_step_limit=1.0, barrier_weight=1.0, stable_only=True, max_control_nodes_by_target=(("Frown", 53),),
+    # and the defaults they left alone
+    control_search="greedy", search_normalized=True, sparsity=0.02, sparsity_rounds=6, force_iterations=8,
+    optimize_materials=True, balance_targets=False, min_relative_progress=1e-3, barrier_j_active=0.5,
+    barrier_j_floor=0.3, barrier_stretch_active=2.0, barrier_stretch_limit=3.0, control_step_limit=None,
+    min_volume_ratio=None)
+
+
+@pytest.mark.parametrize("name", ["ict_mouth", "ict_face", "ict_mouth_skull"])
+def test_shipped_scenes_are_the_sound_formulation_in_a_few_keys(name):
+    import tomllib
+
+    with open(MESHES / f"{name}.toml", "rb") as fh:
+        table = tomllib.load(fh)["optimization"]
+    assert len(table) <= 6, sorted(table)
+    flat = load_scene(MESHES / f"{name}.toml", stored_meshes=False).formulation.flat()
+    assert flat == SHIPPED_BEFORE
+    assert all(type(flat[k]) is type(v) for k, v in SHIPPED_BEFORE.items()), \
+        {k: type(flat[k]) for k in SHIPPED_BEFORE}
 
 
 TABLE1_KEYS = ("surface_vertices", "nodes", "tets", "size_cm")   # the issue's bars: 10 % on these four
@@ -310,11 +331,30 @@ def test_stored_mesh_of_another_skin_or_thickness(shell_dir, tmp_path):
     ("[material]", "[optimization]\nmaterial_step_limit = -1\n[material]", "[optimization] material_step_limit",
      "must be > 0"),
     ("[material]", "[objective]\nnormal_weight_m = -1\n[material]", "[objective] normal_weight_m", "negative"),
+    ("[material]", '[optimization]\nformulation = "fast"\n[material]', "[optimization] formulation",
+     "not a known formulation (known: 'sound', 'paper')"),
+    ("[material]", "[optimization]\nformulation = 2\n[material]", "[optimization] formulation", "must be a string"),
+    ("[material]", "[optimization]\ngama_f = 1e-3\n[material]", "[optimization] gama_f", "unknown key"),
+    ("[material]", '[optimization]\ncontrol_load = "point"\n[material]', "[optimization] joint_fit",
+     "needs control_mode"),
 ])
 def test_bad_settings_name_file_section_key(shell_dir, old, new, where, problem):
     msg = scene_error(edit(shell_dir, old, new))
     assert str(shell_dir / "scene.toml") in msg
     assert where in msg and problem in msg
+
+
+def test_optimization_names_a_preset_and_what_differs(shell_dir):
+    """[optimization]: nothing is the sound formulation; formulation = "paper" the paper's,
+    and any flat key changes its group."""
+    from fenics_face.optimize.formulation import PAPER, SOUND
+
+    assert load_scene(shell_dir / "scene.toml").formulation == SOUND
+    paper = load_scene(edit(shell_dir, "[material]", '[optimization]\nformulation = "paper"\ngamma_f = 2\n'
+                                                     "[optimization.max_control_nodes_by_target]\nBump = 7\n"
+                                                     "[material]")).formulation
+    assert paper == PAPER.replace(gamma_f=2.0, max_control_nodes_by_target={"Bump": 7})
+    assert paper.describe() == "formulation 'paper' with max_control_nodes_by_target = (('Bump', 7),), gamma_f = 2.0"
 
 
 def test_displacement_degree(shell_dir):

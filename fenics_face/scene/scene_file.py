@@ -35,10 +35,10 @@ paths are relative to the TOML file's folder; all lengths SI)::
     normal_weight_m = 0.002       # m per unit normal change; 0 = positions only (no normals computed)
     laplacian_weight = 0.0        # weight of the skin's graph Laplacian (fenics_face.optimize.observations); 0 = none
     [optimization]                # the fit (fenics_face.optimize.formulation): a preset and what differs
-    formulation = "sound"         # or "paper"
-    max_control_nodes = 130       # any flat key of the formulation's groups
-    [optimization.max_control_nodes_by_target]
-    Frown = 53
+    formulation = "sound"         # or "paper"; then only what differs, in its flat keys, e.g.
+    # max_control_nodes = 130     # (default: no cap)
+    # [optimization.max_control_nodes_by_target]
+    # Frown = 53
     [collider]                    # optional: a rigid sphere pressing on the skin in playback
     shape = "sphere"              # the only shape (optional key)
     radius_m = 0.012
@@ -62,7 +62,7 @@ from __future__ import annotations
 import math
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

@@ -18,7 +18,7 @@ FOLDERS = {"fenics_face": ROOT / "fenics_face", "fenics_face.forms": ROOT / "for
 LAYERS = (
     # errors and small helpers that import nothing of fenics_face above them
     ("base", ("fenics_face.errors", "fenics_face.atomic_files", "fenics_face.mesh_identity",
-              "fenics_face.presets")),
+              "fenics_face.typed_values", "fenics_face.presets")),
     ("forms", ("fenics_face.forms",)),            # pure UFL: the energy and the other forms
     ("fem", ("fenics_face.fem",)),
     ("solvers", ("fenics_face.solvers",)),
@@ -34,10 +34,7 @@ LAYERS = (
 )
 
 #: (importer, imported) pairs known to run up the layers, each to be removed with its fix
-PENDING = {
-    # scene_file checks [playback] with the player's names; moved by the formulation work of issue 20
-    ("fenics_face.scene.scene_file", "fenics_face.playback.player"),
-}
+PENDING: set[tuple[str, str]] = set()
 
 
 def layer_of(module: str) -> int:

@@ -12,18 +12,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from box_face_problem import (
+    NORMAL_WEIGHT_M,
+    TOP_Z,
+    held_floor,
+    load_targets,
+    pushed_start,
+    smooth_log_material,
+    solver_floor,
+)
 from box_meshes import grid_surface, make_box_mesh
-from fenics_face.fem import compat
-from fenics_face.optimize.checkpoint import fingerprint
 from fenics_face.errors import InputError
-from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.fem import compat
 from fenics_face.fem.model import FleshModel, Material
-from fenics_face.optimize.observations import SkinObservation
-from fenics_face.optimize.formulation import PAPER, SOUND
-from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.skin_sampling import build_sampling_operator
-from box_face_problem import (NORMAL_WEIGHT_M, TOP_Z, held_floor, load_targets, pushed_start, smooth_log_material,
-                              solver_floor)
+from fenics_face.optimize.checkpoint import fingerprint
+from fenics_face.optimize.formulation import PAPER, SOUND
+from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from shell_scenes import make_scene, user_error
 from taylor import assert_adjoint, assert_taylor_order_two
 
@@ -59,8 +66,10 @@ def test_p2_sampling_is_exact_for_quadratic_fields():
     # the vertex values alone (a P1 sampling) are off by much more than round-off
     p1 = build_sampling_operator(FleshModel(points, tets, model.material), skin)
     assert np.abs(p1.positions(field(points).reshape(-1)) - skin - field(skin)).max() > 1e6 * error
-    # the ten basis values of each vertex's tet (B's x rows) sum to one
-    np.testing.assert_allclose(np.asarray(sampler.matrix[0::3].sum(axis=1)).ravel(), 1.0, rtol=0, atol=1e-15)
+    # the ten basis values of each vertex's tet (B's x rows) sum to one, to the round-off of
+    # adding ten values of magnitude <= 1 (P2 basis functions lie in [-1/8, 1])
+    np.testing.assert_allclose(np.asarray(sampler.matrix[0::3].sum(axis=1)).ravel(), 1.0, rtol=0,
+                               atol=10 * np.finfo(float).eps)
     assert np.all(np.diff(sampler.matrix[0::3].indptr) == 10)
 
 

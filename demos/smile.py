@@ -44,9 +44,20 @@ from pathlib import Path
 
 import numpy as np
 
-from fenics_face import (FaceProblem, FaceSetup, FleshModel, Material, Optimizer, QuasiStaticSolver,
-                         SkinObservation, build_sampling_operator, build_scene_mesh, formulation_from_scene,
-                         load_scene, write_outputs)
+from fenics_face import (
+    FaceProblem,
+    FaceSetup,
+    FleshModel,
+    Material,
+    Optimizer,
+    QuasiStaticSolver,
+    SkinObservation,
+    build_sampling_operator,
+    build_scene_mesh,
+    formulation_from_scene,
+    load_scene,
+    write_outputs,
+)
 from fenics_face.errors import FenicsFaceError
 from fenics_face.io import health
 from fenics_face.io.report import table1

@@ -43,12 +43,12 @@ YOUNGS_PA, POISSON = 6.0e4, 0.4
 
 def make_cheek(cells=(10, 10, 3), skin_n=24, seed=0):
     """(points, tets, skin, triangles, fixed, target): the synthetic cheek and its Smile."""
-    from mpi4py import MPI
     import dolfinx.mesh
+    from mpi4py import MPI
 
     from fenics_face.fem.model import FleshModel, Material
-    from fenics_face.solvers.quasi_static import QuasiStaticSolver
     from fenics_face.fem.skin_sampling import build_sampling_operator
+    from fenics_face.solvers.quasi_static import QuasiStaticSolver
 
     mesh = dolfinx.mesh.create_box(MPI.COMM_SELF, [list(EXTENT[0]), list(EXTENT[1])], list(cells),
                                    dolfinx.mesh.CellType.tetrahedron)
@@ -78,14 +78,14 @@ def make_cheek(cells=(10, 10, 3), skin_n=24, seed=0):
 
 
 def optimize_cheek(out: Path):
-    from fenics_face.optimize.forward_maps import FaceProblem
     from fenics_face.fem.model import FleshModel, Material
-    from fenics_face.optimize.observations import SkinObservation
+    from fenics_face.fem.skin_sampling import build_sampling_operator
+    from fenics_face.io.result_files import save_result
     from fenics_face.optimize.formulation import SOUND
+    from fenics_face.optimize.forward_maps import FaceProblem
+    from fenics_face.optimize.observations import SkinObservation
     from fenics_face.optimize.optimizer import Optimizer
     from fenics_face.solvers.quasi_static import QuasiStaticSolver
-    from fenics_face.io.result_files import save_result
-    from fenics_face.fem.skin_sampling import build_sampling_operator
 
     points, tets, skin, tri, fixed, target = make_cheek()
     model = FleshModel(points, tets, Material.uniform(len(tets), YOUNGS_PA, POISSON))
@@ -143,11 +143,11 @@ def play_scene_result(scene_path, result_dir, out: Path, mode=None, fps=None):
 
 def play_cheek(result_dir, out: Path, quick: bool, mode=None, fps=None):
     """The synthetic cheek: optimized here (or reused from ``result_dir``), its own tracks."""
-    from fenics_face.playback.dynamics import Sphere
     from fenics_face.fem.model import FleshModel, Material
-    from fenics_face.playback.player import play
-    from fenics_face.io.result_files import load_result
     from fenics_face.fem.skin_sampling import build_sampling_operator
+    from fenics_face.io.result_files import load_result
+    from fenics_face.playback.dynamics import Sphere
+    from fenics_face.playback.player import play
 
     mode, fps = mode or "dynamic", fps or 24.0
     print("1. the face (the synthetic cheek)")

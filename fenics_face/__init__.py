@@ -31,9 +31,9 @@ from .errors import FenicsFaceError, InputError, SolverError
 from .fem.compat import box_tet_mesh
 from .fem.model import FleshModel, Material
 from .fem.skin_sampling import build_sampling_operator
+from .optimize.formulation import PAPER, SOUND, Formulation
 from .optimize.forward_maps import FaceProblem
 from .optimize.observations import SkinObservation
-from .optimize.formulation import PAPER, SOUND, Formulation
 from .optimize.optimizer import Optimizer
 from .pipeline import FaceSetup, formulation_from_scene, optimize_face, setup_face, write_outputs
 from .playback.play_scene import play_scene

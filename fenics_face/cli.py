@@ -34,7 +34,7 @@ import numpy as np
 
 from . import presets
 from .errors import FenicsFaceError, InputError
-from .playback.play_scene import QUICK_RAMP_FRAMES   # frames per 0 -> 1 ramp of --quick's default tracks
+from .playback.play_scene import QUICK_RAMP_FRAMES  # frames per 0 -> 1 ramp of --quick's default tracks
 
 PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.player.MODES
 BENCHMARKS = {
@@ -190,8 +190,8 @@ def cmd_optimize(args) -> int:
     """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports;
     under mpirun on the model distributed over the ranks (rank 0 prints and writes)."""
     from .io.health import format_health, from_summary
-    from .pipeline import formulation_from_scene, optimize_face, setup_face, write_outputs
     from .io.report import table1
+    from .pipeline import formulation_from_scene, optimize_face, setup_face, write_outputs
     from .scene.scene_file import load_scene
 
     say = _rank_zero_print()
@@ -223,8 +223,8 @@ def _rank_zero_print():
 def cmd_check(args) -> int:
     """The health report of a result folder; exit status 1 when the state is not plausible flesh."""
     from .io.health import format_health, problems, result_file_health
-    from .playback.play_scene import result_file
     from .io.result_files import load_result
+    from .playback.play_scene import result_file
 
     path = result_file(args.result)
     report = result_file_health(load_result(path), source=path)
@@ -323,7 +323,8 @@ def _add_optimize(sub) -> None:
     p.add_argument("--quick", action="store_true",
                    help="a coarse, short run: tets of at least 8 mm (skin tolerance at least 4 mm), "
                         f"{presets.QUICK_SETTINGS['outer_iterations']} outer iteration, "
-                        f"{presets.QUICK_SETTINGS['force_iterations']} force and {presets.QUICK_SETTINGS['material_iterations']} "
+                        f"{presets.QUICK_SETTINGS['force_iterations']} force and "
+                        f"{presets.QUICK_SETTINGS['material_iterations']} "
                         "material LM iterations")
     _add_mesh_size_options(p)
     p.add_argument("--outer-iterations", type=_non_negative_int, metavar="N",

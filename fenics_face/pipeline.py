@@ -15,14 +15,14 @@ import numpy as np
 from mpi4py import MPI
 
 from .errors import InputError
-from .optimize.forward_maps import FaceProblem
 from .fem.model import FleshModel, Material
-from .optimize.observations import SkinObservation
-from .optimize.formulation import Formulation
-from .optimize.optimizer import OptimizationResult, Optimizer
-from .solvers.quasi_static import QuasiStaticSolver
-from .scene.scene_file import Scene, SceneMesh, build_scene_mesh
 from .fem.skin_sampling import build_sampling_operator
+from .optimize.formulation import Formulation
+from .optimize.forward_maps import FaceProblem
+from .optimize.observations import SkinObservation
+from .optimize.optimizer import OptimizationResult, Optimizer
+from .scene.scene_file import Scene, SceneMesh, build_scene_mesh
+from .solvers.quasi_static import QuasiStaticSolver
 
 
 @dataclass

@@ -105,7 +105,7 @@ def single_fan_vertices(quads: np.ndarray, n: int) -> np.ndarray:
             nb[qi] = {q[(i + 1) % 4], q[(i - 1) % 4]}
         parent = {qi: qi for qi in qs}
 
-        def find(a):
+        def find(a, parent=parent):   # this v's union-find (bound: find is used only within this iteration)
             while parent[a] != a:
                 parent[a] = parent[parent[a]]
                 a = parent[a]
@@ -187,7 +187,8 @@ def make_stored_meshes(region: str) -> None:
             q = sm.mesh.quality
             if not q["meets_quality_bars"]:
                 raise InputError(HERE / name, f"the mesh misses the quality bars (min dihedral "
-                                              f"{q['min_dihedral_deg']:.1f} deg, radius ratio {q['min_radius_ratio']:.3f})")
+                                              f"{q['min_dihedral_deg']:.1f} deg, "
+                                              f"radius ratio {q['min_radius_ratio']:.3f})")
             save_flesh_mesh(HERE / name, sm.mesh, sc.skin_vertices, sc.skin_triangles, sc.skull_surface)
             print(f"{HERE / name}: mesh size {size * 1000:.1f} mm, min dihedral {q['min_dihedral_deg']:.1f} deg, "
                   f"min radius ratio {q['min_radius_ratio']:.3f}, skin at most "

@@ -82,6 +82,9 @@ def collider_sections(polar_deg=20.0, radius=0.01, press=0.003) -> str:
     n = np.array([np.sin(a), 0.0, np.cos(a)])
     skin = 0.08 * n                                   # shell_patch: radius 0.08 m about the origin
     up, down = skin + n * (radius + 0.003), skin + n * (radius - press)
-    key = lambda f, c: f"[{f}, {c[0]:.6f}, {c[1]:.6f}, {c[2]:.6f}]"
+
+    def key(f, c):
+        return f"[{f}, {c[0]:.6f}, {c[1]:.6f}, {c[2]:.6f}]"
+
     return (f"\n[collider]\nradius_m = {radius}\npath = [{key(1, up)}, {key(3, up)}, {key(6, down)}, "
             f"{key(8, down)}, {key(10, up)}]\n[playback]\nfps = 24\n[playback.weights]\nBump = [[1, 0.0], [3, 1.0]]\n")

@@ -12,12 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from box_meshes import make_box_mesh
-from fenics_face.optimize.forward_maps import FaceProblem
-from small_fit import small_fit
 from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.observations import SkinObservation
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
-from fenics_face.fem.skin_sampling import build_sampling_operator
+from small_fit import small_fit
 
 EXTENT = ((0.0, 0.0, 0.0), (0.06, 0.06, 0.015))
 CELLS = (10, 10, 3)

@@ -104,8 +104,8 @@ def run_scene(scene_path, repeats: int) -> int:
     import resource
 
     from ..fem.model import FleshModel, Material
-    from ..solvers.quasi_static import QuasiStaticSolver
     from ..scene.scene_file import build_scene_mesh, load_scene
+    from ..solvers.quasi_static import QuasiStaticSolver
 
     scene = load_scene(scene_path)
     t0 = time.perf_counter()

@@ -173,7 +173,8 @@ def to_csv(rows: list[ScaleRow]) -> str:
 
 def to_text(rows: list[ScaleRow]) -> str:
     head = ["size (mm)", "skin tol (mm)", "nodes", "tets", "#OT", "#CN", "max err (cm)", "mean err (cm)",
-            "min J", "inverted", "J<0.3", "stretch", "lap ratio", "set-up (s)", "optimize (s)", "total (s)", "fwd solves", "peak RSS (MB)", "status"]
+            "min J", "inverted", "J<0.3", "stretch", "lap ratio", "set-up (s)", "optimize (s)", "total (s)",
+            "fwd solves", "peak RSS (MB)", "status"]
 
     def f(v, spec):
         return "-" if isinstance(v, float) and math.isnan(v) else format(v, spec)
@@ -181,7 +182,8 @@ def to_text(rows: list[ScaleRow]) -> str:
     table = [[f(r.mesh_size_m * 1e3, ".2f"), f(r.skin_tolerance_m * 1e3, ".2f"), str(r.nodes), str(r.tets),
               str(r.optimized_tets), str(r.control_nodes), f(r.max_error_cm, ".3f"), f(r.mean_error_cm, ".4f"),
               f(r.min_J, ".3f"), str(r.inverted_tets), str(r.tets_below_J_0_3), f(r.max_stretch, ".2f"),
-              f(r.laplacian_error_ratio, ".3f"), f(r.setup_seconds, ".1f"), f(r.optimize_seconds, ".1f"), f(r.total_seconds, ".1f"),
+              f(r.laplacian_error_ratio, ".3f"), f(r.setup_seconds, ".1f"), f(r.optimize_seconds, ".1f"),
+              f(r.total_seconds, ".1f"),
               str(r.forward_solves), f(r.peak_rss_mb, ".0f"), r.status] for r in rows]
     widths = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(head)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths))]

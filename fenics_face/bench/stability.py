@@ -401,8 +401,9 @@ def _contrast_fraction(tets: np.ndarray, stiff: np.ndarray) -> float:
 
 
 def contrast_cases(cells=(8, 8, 4), contrast: float = 1e4) -> list[Row]:
-    from ..fem.model import FleshModel, Material
     from fenics_face.forms import lame_from_youngs
+
+    from ..fem.model import FleshModel, Material
 
     points, tets, fixed, top = _block(cells)
     f = traction_forces(points, top, 0.01 * FLESH_E * _top_area() * LOAD_DIRECTION)
@@ -572,12 +573,12 @@ SLAB = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.01))
 
 def lm_force_case(E: float, cells=(8, 8, 2), skin_n: int = 12, iterations: int = 10, seed: int = 1) -> Row:
     """Force LM (dense Jacobian) on a slab whose target was made by known forces."""
-    from ..optimize.forward_maps import FaceProblem
-    from ..optimize.formulation import PAPER
-    from ..solvers.levenberg_marquardt import CONVERGED_STATUSES, levenberg_marquardt
-    from ..optimize.observations import SkinObservation
-    from ..solvers.quasi_static import QuasiStaticSolver
     from ..fem.skin_sampling import build_sampling_operator
+    from ..optimize.formulation import PAPER
+    from ..optimize.forward_maps import FaceProblem
+    from ..optimize.observations import SkinObservation
+    from ..solvers.levenberg_marquardt import CONVERGED_STATUSES, levenberg_marquardt
+    from ..solvers.quasi_static import QuasiStaticSolver
 
     t0 = time.perf_counter()
     points, tets = box_tet_mesh(SLAB, cells)

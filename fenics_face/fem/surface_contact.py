@@ -172,7 +172,7 @@ class SurfaceContact:
         """The skin and the obstacles as one ipctk mesh (skin vertices first), with
         obstacle-obstacle pairs filtered out."""
         parts, faces, offset = [self.skin_rest], [self.skin_triangles], self.num_skin
-        for i, ob in enumerate(self.obstacles):
+        for ob in self.obstacles:
             V, T = _checked_surface(ob.vertices, ob.triangles, f"contact obstacle {ob.name!r}")
             parts.append(V @ np.asarray(ob.rotation).T + ob.translation)
             faces.append(T + offset)

@@ -205,7 +205,8 @@ class TetBarriers:
                 1 < self.barrier_stretch_active < self.barrier_stretch_limit,
                 "must lie in (1, barrier_stretch_limit) (a stretch)")
         _number("barrier_stretch_limit", self.barrier_stretch_limit,
-                self.barrier_stretch_active < self.barrier_stretch_limit, "must be above barrier_stretch_active (a stretch)")
+                self.barrier_stretch_active < self.barrier_stretch_limit,
+                "must be above barrier_stretch_active (a stretch)")
 
 
 @dataclass(frozen=True)

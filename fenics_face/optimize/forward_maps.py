@@ -58,19 +58,18 @@ import numpy as np
 import scipy.sparse
 from scipy.sparse.linalg import LinearOperator
 
-from .control_loads import ControlLoads
-from .formulation import SOUND, Formulation
 from ..errors import InputError, SolverError
-from .material_parameters import MaterialParameters
 from ..fem.model import FleshModel, Material
+from ..fem.tet_geometry import shortest_edges, volume_ratios
 from ..solvers.linear_solver import Factorization
 from ..solvers.newton import NewtonResult
+from ..solvers.quasi_static import QuasiStaticSolver
+from .control_loads import ControlLoads
+from .formulation import SOUND, Formulation
+from .material_parameters import MaterialParameters
 from .observations import SkinObservation
 from .stacked_rows import StackedRows
-from ..solvers.quasi_static import QuasiStaticSolver
-from ..fem.tet_geometry import shortest_edges, volume_ratios
 from .tet_barrier import TetBarrier
-
 
 MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
 

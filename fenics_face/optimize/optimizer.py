@@ -60,12 +60,12 @@ import scipy.linalg
 import scipy.sparse
 from scipy.sparse.linalg import LinearOperator
 
-from . import checkpoint as checkpoint_io
 from ..errors import InputError, SolverError
-from .forward_maps import FaceProblem, TargetState
+from ..fem.model import Material
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import levenberg_marquardt
-from ..fem.model import Material
+from . import checkpoint as checkpoint_io
+from .forward_maps import FaceProblem, TargetState
 from .observations import vertex_errors_cm
 from .tet_laplacian import material_smoothness
 
@@ -276,7 +276,8 @@ class Optimizer:
             rng = np.random.default_rng(20261216)
             W = rng.standard_normal((D0.shape[0], self.NORM_PROBES))
             Y = rest_factorization.solve_many(np.asarray(D0.T @ W))
-            R = self.p.force_scale * self.p.model.sum_over_ranks(self._candidate_loads().T @ Y)  # (3 candidates, probes)
+            # R: (3 candidates, probes)
+            R = self.p.force_scale * self.p.model.sum_over_ranks(self._candidate_loads().T @ Y)
             out = np.sqrt(np.sum(R.reshape(-1, 3, self.NORM_PROBES) ** 2, axis=(1, 2)) / self.NORM_PROBES)
             self._norms = np.maximum(out, 1e-300)
         return self._norms

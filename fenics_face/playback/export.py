@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..fem import compat
 from ..atomic_files import atomic_directory_files, atomic_path, write_json
+from ..fem import compat
 from ..fem.xdmf_output import write_xdmf_time_series
 from ..scene.obj_io import write_obj
 

@@ -86,8 +86,8 @@ class ScenePlayback:
 
     def build(self, *, log=print):
         """Rebuild the mesh the result was optimized on and check that it is (FaceSetup)."""
-        from ..pipeline import setup_face
         from ..io.result_files import load_result
+        from ..pipeline import setup_face
 
         setup = setup_face(self.scene, **self.mesh_kw, log=log)
         try:
@@ -141,9 +141,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     InputError
         A result, track, mode or fps that cannot be played on this scene.
     """
-    from .player import MODES, load_weights_csv, ramps_in_turn, weight_matrix
     from ..io.result_files import check_result_degree, load_result
     from ..presets import mesh_overrides
+    from .player import MODES, load_weights_csv, ramps_in_turn, weight_matrix
 
     pb = scene.playback
     result_path = result_file(result)

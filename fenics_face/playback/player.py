@@ -55,11 +55,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from ..errors import InputError
-from ..solvers.blas_threads import single_threaded_blas
 from ..scene.scene_file import PLAYBACK_MODES as MODES
+from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.quasi_static import QuasiStaticSolver
+from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 
 #: With a sphere: a control node is released (free) while a skin vertex of one of its tets
 #: comes within this distance (m) of the sphere's surface over the frame (see ``play``).
@@ -155,7 +155,8 @@ def weight_matrix(weights_by_target: dict, target_names, num_frames: int | None 
         raise InputError(source, f"need at least one frame, got {num_frames}")
     for name, a in per_frame.items():
         if len(a) != num_frames:
-            raise InputError(f"{source}: track {name!r}", f"has {len(a)} weights for {num_frames} frames (wrong length)")
+            raise InputError(f"{source}: track {name!r}",
+                             f"has {len(a)} weights for {num_frames} frames (wrong length)")
     W = np.zeros((num_frames, len(names)))
     frames = np.arange(1, num_frames + 1, dtype=float)
     for name, a in per_frame.items():
@@ -193,7 +194,8 @@ def targets_from_result(result) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         nodes = np.asarray(nodes, dtype=np.int64)
         disp = np.asarray(disp, dtype=float).reshape(-1, 3)
         if len(nodes) != len(disp) or not np.all(np.isfinite(disp)):
-            raise InputError(f"result: target {name!r}", "control nodes and displacements do not match or are not finite")
+            raise InputError(f"result: target {name!r}",
+                             "control nodes and displacements do not match or are not finite")
         out[str(name)] = (nodes, disp)
     return out
 

@@ -47,7 +47,7 @@ def _triangle_edges(flat: np.ndarray, base: np.ndarray, corner_off: np.ndarray) 
             sel = cnt == ncount
             if not sel.any():
                 continue
-            I, V, S = ids[sel], val[sel], sneg[sel]
+            I, S = ids[sel], sneg[sel]
             order = np.argsort(~S, axis=1, kind="stable")         # negatives first
             I = np.take_along_axis(I, order, axis=1)
             if ncount == 1 or ncount == 3:

@@ -50,7 +50,8 @@ def read_obj(path) -> tuple[np.ndarray, list[np.ndarray]]:
                     try:
                         xyz = (float(parts[1]), float(parts[2]), float(parts[3]))
                     except ValueError:
-                        raise InputError(path, f"line {lineno}: malformed vertex coordinates {' '.join(parts[1:4])!r}") from None
+                        raise InputError(path, f"line {lineno}: malformed vertex coordinates "
+                                               f"{' '.join(parts[1:4])!r}") from None
                     if not all(np.isfinite(xyz)):
                         raise InputError(path, f"line {lineno}: vertex has NaN or infinite coordinates")
                     verts.append(xyz)
@@ -71,7 +72,8 @@ def read_obj(path) -> tuple[np.ndarray, list[np.ndarray]]:
                         else:
                             k = len(verts) + k  # relative to the vertices read so far
                             if k < 0:
-                                raise InputError(path, f"line {lineno}: relative face index {first} points before the first vertex")
+                                raise InputError(path, f"line {lineno}: relative face index {first} "
+                                                       "points before the first vertex")
                         idx.append(k)
                     polys.append((lineno, idx))
                 # vt, vn, g, o, s, usemtl, mtllib, ...: ignored
@@ -83,7 +85,8 @@ def read_obj(path) -> tuple[np.ndarray, list[np.ndarray]]:
     polygons = []
     for lineno, idx in polys:
         if max(idx) >= n:
-            raise InputError(path, f"line {lineno}: face index {max(idx) + 1} is out of range (the file has {n} vertices)")
+            raise InputError(path, f"line {lineno}: face index {max(idx) + 1} is out of range "
+                                   f"(the file has {n} vertices)")
         polygons.append(np.asarray(idx, dtype=np.int64))
     return np.asarray(verts, dtype=np.float64), polygons
 

@@ -32,7 +32,8 @@ __all__ = ["winding_numbers", "penetration_depths", "max_penetration_mm"]
 _BLOCK = 64
 
 
-def _checked(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _checked(points: np.ndarray, vertices: np.ndarray,
+             triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(points (p, 3), vertices (n, 3), triangles (m, 3) int64), or InputError."""
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     V = np.asarray(vertices, dtype=np.float64)

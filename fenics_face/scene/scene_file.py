@@ -67,12 +67,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fem.model import check_degree
 from ..errors import InputError
+from ..fem.model import check_degree
 from ..optimize.formulation import SOUND, Formulation, formulation_of
 from ..typed_values import typed
-from .flesh_mesh import (DEFAULT_MAX_TETS, FleshMesh, build_flesh_mesh, classify_nodes, distance_outside,
-                         moving_vertices, optimized_tets)
+from .flesh_mesh import (
+    DEFAULT_MAX_TETS,
+    FleshMesh,
+    build_flesh_mesh,
+    classify_nodes,
+    distance_outside,
+    moving_vertices,
+    optimized_tets,
+)
 from .obj_io import read_obj, triangulate
 
 __all__ = ["Scene", "SceneMesh", "ColliderSpec", "PlaybackSpec", "load_scene", "build_scene_mesh",
@@ -235,7 +242,8 @@ def _check_array(src, a, n=None):
         raise InputError(src, f"must be numeric, got {a.dtype}")
     a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
-        raise InputError(src, f"contains NaN or infinite values ({np.count_nonzero(~np.isfinite(a).all(axis=1))} vertices)")
+        raise InputError(src, f"contains NaN or infinite values "
+                              f"({np.count_nonzero(~np.isfinite(a).all(axis=1))} vertices)")
     return a
 
 
@@ -339,7 +347,8 @@ def _load_collider(path, doc) -> ColliderSpec | None:
             raise InputError(_where(path, "collider", key), "missing (a [collider] needs radius_m and path)")
     shape = _typed(path, "collider", "shape", raw["shape"], "str") if "shape" in raw else "sphere"
     if shape not in COLLIDER_SHAPES:
-        raise InputError(_where(path, "collider", "shape"), f"unknown shape {shape!r} (known: {', '.join(COLLIDER_SHAPES)})")
+        raise InputError(_where(path, "collider", "shape"),
+                         f"unknown shape {shape!r} (known: {', '.join(COLLIDER_SHAPES)})")
     radius = _typed(path, "collider", "radius_m", raw["radius_m"], "float")
     _positive(path, "collider", "radius_m", radius)
     stiffness = None
@@ -409,7 +418,8 @@ def read_surface(path: Path, scale: float, where: str) -> tuple:
         tris = triangulate(polys)
     v = _check_array(f"{path}: vertices", v) * scale
     if tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer) or len(tris) == 0:
-        raise InputError(f"{path}: triangles", f"must be a non-empty (m, 3) integer array, got {tris.shape} {tris.dtype}")
+        raise InputError(f"{path}: triangles",
+                         f"must be a non-empty (m, 3) integer array, got {tris.shape} {tris.dtype}")
     tris = tris.astype(np.int64)
     if tris.min() < 0 or tris.max() >= len(v):
         raise InputError(f"{path}: triangles", f"indices must lie in [0, {len(v) - 1}]")
@@ -567,7 +577,8 @@ def _load_nodes(path: Path, doc: dict) -> dict:
     if nd["fixed"] not in ("skull_layer",):
         raise InputError(_where(path, "nodes", "fixed"), f"unknown rule {nd['fixed']!r} (known: 'skull_layer')")
     if nd["control"] not in ("all", "skin_side"):
-        raise InputError(_where(path, "nodes", "control"), f"unknown rule {nd['control']!r} (known: 'all', 'skin_side')")
+        raise InputError(_where(path, "nodes", "control"),
+                         f"unknown rule {nd['control']!r} (known: 'all', 'skin_side')")
     if nd["control"] == "skin_side":
         if nd["control_distance_m"] is None:
             raise InputError(_where(path, "nodes", "control_distance_m"), "required when control = \"skin_side\"")
@@ -584,9 +595,11 @@ def _load_material(path: Path, doc: dict) -> dict:
     """[material]: the Scene fields it sets."""
     mt = _section(path, doc, "material", DEFAULTS["material"])
     if not mt["youngs_modulus_pa"] > 0:
-        raise InputError(_where(path, "material", "youngs_modulus_pa"), f"must be positive, got {mt['youngs_modulus_pa']!r}")
+        raise InputError(_where(path, "material", "youngs_modulus_pa"),
+                         f"must be positive, got {mt['youngs_modulus_pa']!r}")
     if not -1.0 < mt["poisson_ratio"] < 0.5:
-        raise InputError(_where(path, "material", "poisson_ratio"), f"must lie in (-1, 0.5), got {mt['poisson_ratio']!r}")
+        raise InputError(_where(path, "material", "poisson_ratio"),
+                         f"must lie in (-1, 0.5), got {mt['poisson_ratio']!r}")
     _positive(path, "material", "density_kg_m3", mt["density_kg_m3"])
     return dict(youngs_modulus=mt["youngs_modulus_pa"], poisson_ratio=mt["poisson_ratio"],
                 density=mt["density_kg_m3"])
@@ -606,7 +619,8 @@ def _load_optimization(path: Path, doc: dict, verts: np.ndarray, tris: np.ndarra
     (fenics_face.optimize.formulation), checked against the skin and the targets."""
     raw = doc.get("optimization", {})
     if not isinstance(raw, dict):
-        raise InputError(_where(path, None, "optimization"), f"must be a table [optimization], got {type(raw).__name__}")
+        raise InputError(_where(path, None, "optimization"),
+                         f"must be a table [optimization], got {type(raw).__name__}")
     if "formulation" in raw:
         _typed(path, "optimization", "formulation", raw["formulation"], "str")
     formulation = formulation_of(raw, _where(path, "optimization"))

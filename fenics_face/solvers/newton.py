@@ -575,7 +575,8 @@ class Newton:
             step = self.search(problem, u, du, grad.g, r_norm, phi, in_stride)
             if step is None:
                 status = "line_search_failed"
-                message = f"no step along the Newton direction lowered the {self.search.MERIT} (residual {r_norm:.3e} N)"
+                message = (f"no step along the Newton direction lowered the {self.search.MERIT} "
+                           f"(residual {r_norm:.3e} N)")
                 break
             u, phi, grad, full_step = step.u, step.potential, step.gradient, step.full
         return NewtonResult(u, status, message, len(history) - 1, history, time.perf_counter() - t0,

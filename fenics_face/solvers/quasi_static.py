@@ -16,8 +16,8 @@ import os
 
 import numpy as np
 
-from ..fem.constraints import Constraints
 from ..errors import InputError
+from ..fem.constraints import Constraints
 from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
 
 

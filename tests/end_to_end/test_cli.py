@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fenics_face.scene.analytic_scene import shell_patch
 from fenics_face.cli import PLAY_MODES, main
-from shell_scenes import collider_sections, make_scene, user_error
+from fenics_face.scene.analytic_scene import shell_patch
 from fenics_face.scene.scene_file import load_scene
+from shell_scenes import collider_sections, make_scene, user_error
+
 
 @pytest.fixture(scope="module")
 def optimized(tmp_path_factory):
@@ -443,7 +444,7 @@ def test_play_a_kernel_result_reproduces_the_optimized_equilibrium(optimized_ker
     assert gap < 1e-8, gap           # m: far below 0.01 mm
 
 
-# ----------------------------------------------------------------------------- skull surfaces and the mesher's bad input
+# ---------------------------------------------------------------------------- skull surfaces and the mesher's bad input
 
 
 def skull_scene(folder: Path, *, radius=0.07, shift=(0.0, 0.0, 0.0), flip=False, edits=()) -> Path:

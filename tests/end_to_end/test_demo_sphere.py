@@ -6,8 +6,8 @@ import contextlib
 import io
 import json
 
-from fenics_face.cli import main as cli_main
 from demo_scripts import load_demo
+from fenics_face.cli import main as cli_main
 from shell_scenes import collider_sections, make_scene
 
 
@@ -27,7 +27,8 @@ def test_scene_result_uses_the_scene_collider(tmp_path, capsys):
     with contextlib.redirect_stdout(io.StringIO()):
         assert cli_main(["optimize", str(scene), "--out", str(tmp_path / "result"), "--outer-iterations", "1"]) == 0
     out = tmp_path / "play"
-    assert load_demo("sphere").main(["--scene", str(scene), "--result", str(tmp_path / "result"), "--out", str(out)]) == 0
+    argv = ["--scene", str(scene), "--result", str(tmp_path / "result"), "--out", str(out)]
+    assert load_demo("sphere").main(argv) == 0
     summary = json.loads((out / "playback.json").read_text())
     assert len(summary["frames"]) == 10 and summary["contact"] is True and summary["max_penetration_mm"] < 0.5
     assert len(list((out / "frames").glob("frame_*.obj"))) == 10

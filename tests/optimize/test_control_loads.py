@@ -11,13 +11,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from box_face_problem import solver_floor
 from box_meshes import make_box_mesh
-from fenics_face.optimize.control_loads import ControlLoads
 from fenics_face.errors import InputError
 from fenics_face.fem.model import FleshModel, Material
-from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from fenics_face.fem.tet_geometry import volume_ratios
-from box_face_problem import solver_floor
+from fenics_face.optimize.control_loads import ControlLoads
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from taylor import assert_taylor_order_two
 
 EXTENT = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.015))     # m: a slab of flesh, clamped at z = 0

@@ -7,10 +7,10 @@ order, clamped bottom, a 7 x 7 skin grid just below the top observed with normal
 targets. The maps' residuals and Jacobians live in the spaces of the skin, the control
 sites and the materials, which do not depend on how the mesh is split, so they are
 compared entry by entry: the force map (with point loads, and with kernel loads and the
-tet barriers' rows) and the displacement map (residual, dense Jacobian), the material map with one free and one held target (residual, J v, J^T w), and
-the control search (the nodes it picks and their forces); and the whole optimization of
-the command-line tests' shell scene ends with the same control nodes and errors. Both
-sides take the same
+tet barriers' rows) and the displacement map (residual, dense Jacobian), the material map
+with one free and one held target (residual, J v, J^T w), and the control search (the
+nodes it picks and their forces); and the whole optimization of the command-line tests'
+shell scene ends with the same control nodes and errors. Both sides take the same
 Newton paths with the same forms, so they agree to round-off; 1e-10 relative leaves room
 for the conditioning of the tangent without hiding a numbering error (which gives O(1)).
 """
@@ -26,9 +26,9 @@ from box_meshes import grid_surface, shuffled_box_mesh
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.optimize.control_loads import ControlLoads
+from fenics_face.optimize.formulation import PAPER
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.observations import SkinObservation
-from fenics_face.optimize.formulation import PAPER
 from fenics_face.optimize.optimizer import Optimizer
 from fenics_face.optimize.tet_barrier import TetBarrier
 from fenics_face.pipeline import setup_face

@@ -18,15 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.sparse.linalg import LinearOperator
 
 import fenics_face.solvers.linear_solver as linear_solver
 from box_face_problem import held_floor, max_strain, pushed_start, smooth_log_material, solver_floor
 from fenics_face.errors import SolverError
 from fenics_face.optimize.forward_maps import FaceProblem, _Trials
-from scipy.sparse.linalg import LinearOperator
 from taylor import assert_adjoint, assert_taylor_order_two
-
-
 
 
 class CountFactorizations:

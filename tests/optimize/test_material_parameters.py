@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fenics_face.errors import InputError
-from fenics_face.optimize.material_parameters import MaterialParameters
-from fenics_face.fem.model import Material
 from box_face_problem import smooth_log_material
+from fenics_face.errors import InputError
+from fenics_face.fem.model import Material
+from fenics_face.optimize.material_parameters import MaterialParameters
 from taylor import TAYLOR_EPS, assert_adjoint, assert_taylor_order_two
 
 MU0, LAM0 = 60e3 / 2.8, 60e3 * 0.4 / (1.4 * 0.2)        # E = 60 kPa, nu = 0.4

@@ -66,7 +66,10 @@ def test_normals_jacobian_taylor_order_two():
     h = 3.5e-3                                  # grid edge length (m)
     J = normals_jacobian(pts, tris)
     assert J.shape == (3 * len(tris), 3 * len(pts))
-    f = lambda x: face_normals(x.reshape(-1, 3), tris).ravel()
+
+    def f(x):
+        return face_normals(x.reshape(-1, 3), tris).ravel()
+
     x0 = pts.ravel()
     eps = np.logspace(-2, -5, 7)
     for seed in range(3):
@@ -85,7 +88,10 @@ def test_normals_jacobian_matches_central_differences():
     J = normals_jacobian(pts, tris).toarray()
     x0 = pts.ravel()
     step = 1e-6 * 3.5e-3                       # 1e-6 of an edge
-    f = lambda x: face_normals(x.reshape(-1, 3), tris).ravel()
+
+    def f(x):
+        return face_normals(x.reshape(-1, 3), tris).ravel()
+
     fd = np.empty_like(J)
     for j in range(x0.size):
         e = np.zeros(x0.size)

@@ -11,12 +11,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from box_face_problem import solver_floor
 from fenics_face.errors import InputError
 from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.tet_geometry import (
+    deformation_gradients,
+    isochoric_stretch,
+    largest_stretches,
+    stretch_invariant,
+    volume_ratios,
+)
 from fenics_face.optimize.tet_barrier import TetBarrier
-from fenics_face.fem.tet_geometry import (deformation_gradients, isochoric_stretch, largest_stretches,
-                                      stretch_invariant, volume_ratios)
-from box_face_problem import solver_floor
 from taylor import TAYLOR_EPS, assert_taylor_order_two
 
 LOOSE = dict(stretch_active=2.0, stretch_limit=3.0)       # tear rows that stay zero in the crush tests

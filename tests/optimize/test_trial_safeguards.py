@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from fenics_face.errors import InputError, SolverError
+from fenics_face.fem.tet_geometry import shortest_edges, volume_ratios
 from fenics_face.optimize.formulation import SOUND
 from fenics_face.optimize.optimizer import Optimizer
-from fenics_face.fem.tet_geometry import shortest_edges, volume_ratios
 from fenics_face.solvers.newton import NewtonResult
 from slab_scene import make_problem, make_slab_scene
 from small_fit import small_fit

@@ -8,13 +8,13 @@ import pytest
 
 import fenics_face.playback.dynamics as dynamics
 from box_meshes import make_box_mesh
-from fenics_face.playback.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
 from fenics_face.errors import InputError
 from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.optimize.optimizer import Optimizer
+from fenics_face.playback.dynamics import DynamicsSettings, FleshDynamics, Sphere, StepPotential
 from fenics_face.playback.player import load_weights_csv, play, weight_matrix
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
-from fenics_face.fem.skin_sampling import build_sampling_operator
 from slab_scene import EXTENT, POISSON, YOUNGS_PA, make_problem, make_slab_scene
 from small_fit import small_fit
 
@@ -245,7 +245,7 @@ def test_inexact_newton_steps_as_plain_newton_does(setup):
         dyn.inexact_directions = inexact
         info = dyn.step(h, np.zeros(model.num_dofs), np.unique(scene.fixed))
         runs[inexact] = (dyn.u.copy(), dyn.factorizations, dyn.cg_iterations, info.iterations, dyn)
-    (u_in, f_in, cg_in, it_in, dyn), (u_pl, f_pl, cg_pl, it_pl, _) = runs[True], runs[False]
+    (u_in, f_in, cg_in, _, dyn), (u_pl, f_pl, cg_pl, it_pl, _) = runs[True], runs[False]
     assert it_pl >= 3 and f_pl == it_pl and cg_pl == 0
     assert cg_in > 0 and f_in < f_pl
     assert np.abs(u_pl).max() > 1e-3                        # the sphere pushed the skin in

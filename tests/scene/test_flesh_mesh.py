@@ -4,10 +4,19 @@ import time
 import numpy as np
 import pytest
 
-from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.errors import InputError
-from fenics_face.scene.flesh_mesh import (build_flesh_mesh, classify_nodes, distance_outside, moving_vertices,
-                                    optimized_tets, self_intersections, tet_quality, tet_volumes, write_xdmf)
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
+from fenics_face.scene.flesh_mesh import (
+    build_flesh_mesh,
+    classify_nodes,
+    distance_outside,
+    moving_vertices,
+    optimized_tets,
+    self_intersections,
+    tet_quality,
+    tet_volumes,
+    write_xdmf,
+)
 
 R, T, H = 0.08, 0.01, 0.01  # shell radius, flesh thickness, mesh size (m)
 
@@ -203,7 +212,7 @@ def test_write_xdmf(tmp_path, shell):
 def test_write_xdmf_failure_leaves_nothing(tmp_path, shell):
     _, _, mesh, _ = shell
     c = classify_nodes(mesh)
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError):  # meshio.Mesh: incompatible cell data
         write_xdmf(tmp_path / "m.xdmf", mesh, c, np.zeros(3))  # wrong number of cell values
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(InputError, match=".xdmf"):

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fenics_face.scene.analytic_scene import analytic_target, shell_patch
-from fenics_face.errors import InputError
 from fenics_face.cli import main as cli_main
+from fenics_face.errors import InputError
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.scene.obj_io import write_obj
 from fenics_face.scene.scene_file import build_scene_mesh, load_scene, scene_from_arrays
 

@@ -19,17 +19,16 @@ nu = 0.4), its tangent at rest, shifted to make it indefinite. The model is on o
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse
 import pytest
+import scipy.sparse
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from box_meshes import make_box_mesh
 from fenics_face.fem import compat
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.linear_solver import Factorization, cholmod_available
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
-
-from box_meshes import make_box_mesh
 
 EPS = np.finfo(np.float64).eps
 SERIAL_CHOICE = "cholmod" if cholmod_available() else "mumps"

@@ -25,14 +25,13 @@ import pytest
 import scipy.sparse.linalg
 from mpi4py import MPI
 
+from box_meshes import make_box_mesh
 from fenics_face.fem import compat
-from fenics_face.solvers.linear_solver import Factorization, preconditioned_cg
 from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.symmetric_matrix import add_upper_triangle
+from fenics_face.solvers.linear_solver import Factorization, preconditioned_cg
 from fenics_face.solvers.newton import forcing_term
 from fenics_face.solvers.quasi_static import Equilibrium, QuasiStaticSolver
-from fenics_face.fem.symmetric_matrix import add_upper_triangle
-
-from box_meshes import make_box_mesh
 
 EXTENT = ((0.0, 0.0, 0.0), (0.04, 0.04, 0.02))
 EPS = np.finfo(np.float64).eps

@@ -219,7 +219,10 @@ def test_large_sparse_operator_path_matches_scipy():
     J = jacobian_sparse(res.x)
     hessian = (J.T @ J + gamma.T @ gamma).tocsc()
     mu = spla.eigsh(hessian, k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0]
-    grad = lambda x: jacobian_sparse(x).T @ residual(x) + gamma.T @ (gamma @ x)
+
+    def grad(x):
+        return jacobian_sparse(x).T @ residual(x) + gamma.T @ (gamma @ x)
+
     bound = 2.0 * (np.linalg.norm(grad(res.x)) + np.linalg.norm(grad(ref.x))) / mu
     # ... plus the rounding floor of evaluating the gradient, ~eps·‖J‖‖r‖ / μ.
     bound += 1e3 * EPS * np.linalg.norm(ref.x)
@@ -618,7 +621,8 @@ def test_nielsen_damping_rule():
     assert rule.value == 8.0 * start and rule.failed is False and rule.nu == 2.0
     while not rule.reject():              # stalls once past STALL_FACTOR times the accepted one
         pass
-    assert lm_module.STALL_FACTOR * rule.at_accept < rule.value <= 2.0 * rule.nu * lm_module.STALL_FACTOR * rule.at_accept
+    assert (lm_module.STALL_FACTOR * rule.at_accept < rule.value
+            <= 2.0 * rule.nu * lm_module.STALL_FACTOR * rule.at_accept)
 
 
 def test_nielsen_damping_lowers_to_its_floor_only():

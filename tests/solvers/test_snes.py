@@ -25,13 +25,12 @@ import pytest
 import scipy.sparse.linalg
 from mpi4py import MPI
 
+from box_meshes import make_box_mesh
 from fenics_face.errors import InputError, MaxIterationsReached, NewtonStalled
 from fenics_face.fem import compat
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.solvers.newton import EnergySearch, Newton, TangentDescent
 from fenics_face.solvers.quasi_static import Equilibrium, QuasiStaticSolver, default_nonlinear
-
-from box_meshes import make_box_mesh
 
 EXTENT = ((0.0, 0.0, 0.0), (0.03, 0.03, 0.015))
 LOAD_N = (0.05, 0.05, -0.3)

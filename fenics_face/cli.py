@@ -35,8 +35,8 @@ import numpy as np
 from . import presets
 from .errors import FenicsFaceError, InputError
 from .playback.play_scene import QUICK_RAMP_FRAMES  # frames per 0 -> 1 ramp of --quick's default tracks
+from .scene.scene_file import PLAYBACK_MODES  # the playback modes a scene and --mode accept
 
-PLAY_MODES = ("dynamic", "dynamic_midpoint", "quasi_static")        # fenics_face.playback.player.MODES
 BENCHMARKS = {
     "forward": "fenics-face against the scikit-fem reference",
     "stability": "stiff and extreme cases (writes DIR/stability.csv)",
@@ -349,7 +349,7 @@ def _add_play(sub) -> None:
                    help="weight tracks: CSV with header frame,<target1>,... and keyframe rows (weights in "
                         "[0, 1], frames from 1); default: the scene's [playback.weights], else each target "
                         "ramps 0 -> 1 -> 0 in turn, half a second each way")
-    p.add_argument("--mode", choices=PLAY_MODES, default=None,
+    p.add_argument("--mode", choices=PLAYBACK_MODES, default=None,
                    help="dynamic (backward Euler), dynamic_midpoint or quasi_static (default: the scene's "
                         "[playback] mode, else dynamic)")
     p.add_argument("--fps", type=_positive_float, default=None,

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fenics_face.cli import PLAY_MODES, main
+from fenics_face.cli import main
 from fenics_face.scene.analytic_scene import shell_patch
 from fenics_face.scene.scene_file import load_scene
 from shell_scenes import collider_sections, make_scene, user_error
@@ -55,10 +55,13 @@ def test_help_for_every_subcommand(capsys, command, option):
     assert out.startswith("usage: fenics-face" + (f" {command}" if command else "")) and option in out
 
 
-def test_play_modes_match_playback():
+def test_play_offers_the_players_modes(capsys):
     from fenics_face.playback.player import MODES
 
-    assert set(PLAY_MODES) == set(MODES)
+    with pytest.raises(SystemExit):
+        main(["play", "--help"])
+    out = capsys.readouterr().out
+    assert "{" + ",".join(MODES) + "}" in out.replace("\n", "").replace(" ", "")
 
 
 # ----------------------------------------------------------------------------- the commands

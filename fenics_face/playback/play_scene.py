@@ -10,10 +10,10 @@ degree than the scene's ``[flesh] degree`` (checked before meshing); play
 (``fenics_face.playback.player.play``) and export into the output folder.
 
 Precedence of each choice:
-  weights:  ``weights`` (a CSV path or {target: track}) > ``[playback.weights]`` > each
+  weights:  ``weights`` (a CSV path: keyframes or a performance, or {target: track}) > ``[playback.weights]`` > each
             target ramping 0 -> 1 -> 0 in turn (half a second each way; ``quick``: 3 frames)
-  frames:   ``frames`` > ``[playback] frames`` > the last keyframe of the weights and of
-            the collider path (whichever is later)
+  frames:   ``frames`` > ``[playback] frames`` (not with a weights CSV) > the last keyframe
+            of the weights and of the collider path (whichever is later)
   fps:      ``fps`` > ``[playback] fps`` > 24;  mode: ``mode`` > ``[playback] mode`` > "dynamic"
   mesh:     ``mesh_size_m`` / ``skin_tolerance_m`` > ``quick``'s > result.npz's > the scene's
             (``fenics_face.presets.mesh_overrides``)
@@ -122,7 +122,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     result : path
         A result folder or its result.npz.
     weights : dict or path, optional
-        {target: track} or a weight CSV (default: the scene's [playback.weights], else ramps).
+        {target: track} or a weight CSV: ``frame``, ``time_s`` or Live Link Face
+        (``fenics_face.playback.performance.read_weights_file``, with the scene's
+        [playback.shapes]); default: the scene's [playback.weights], else ramps.
     fps, mode, frames : optional
         Instead of the scene's [playback] (then the defaults).
     quick : bool
@@ -143,7 +145,8 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     """
     from ..io.result_files import check_result_degree, load_result
     from ..presets import mesh_overrides
-    from .player import MODES, load_weights_csv, ramps_in_turn, weight_matrix
+    from .performance import read_weights_file
+    from .player import MODES, ramps_in_turn, weight_matrix
 
     pb = scene.playback
     result_path = result_file(result)
@@ -159,7 +162,7 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     default_tracks = False
     if weights is not None and not isinstance(weights, dict):
         source = str(weights)
-        tracks = load_weights_csv(weights)
+        tracks = read_weights_file(weights, names, fps=fps, shapes=pb.shapes if pb is not None else None)
     elif weights is not None:
         source, tracks = "weights", weights
     elif pb is not None and pb.weights:
@@ -168,8 +171,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
         ramp = QUICK_RAMP_FRAMES if quick else max(1, round(0.5 * fps))
         source, tracks, default_tracks = "default weights", ramps_in_turn(names, ramp), True
     sphere = sphere_from_scene(scene) if use_collider else None
-    if frames is None and pb is not None and pb.frames is not None:
-        frames = pb.frames
+    from_file = weights is not None and not isinstance(weights, dict)
+    if frames is None and pb is not None and pb.frames is not None and not from_file:
+        frames = pb.frames                    # a weight file plays to its own end
     if frames is None:
         n_weights, _ = weight_matrix(tracks, names, None, source)
         frames = max(n_weights, scene.collider.last_frame if sphere is not None else 1)

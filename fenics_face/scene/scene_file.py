@@ -50,6 +50,8 @@ paths are relative to the TOML file's folder; all lengths SI)::
     # frames = 36                 # default: the last keyframe of the weights and the path
     [playback.weights]            # target -> [frame, weight] keyframes (weights in [0, 1])
     Smile = [[1, 0.0], [12, 1.0]]
+    [playback.shapes]             # optional: a performance (--weights) drives a target by the
+    Smile = ["mouthSmile_L", "mouthSmile_R"]   # mean of these shapes (fenics_face.playback.performance)
 
 Only ``name``, ``[skin]`` and ``[targets]`` are required; the rest have the defaults
 shown. Without ``[collider]`` no contact is built (``Scene.collider`` is None); without
@@ -107,7 +109,7 @@ DEFAULTS = {
 SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
 #: [collider] and [playback] keys -> type ("keyframes"/"weights" are checked by their own helpers)
 COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
-PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights"}
+PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights", "shapes": "shapes"}
 COLLIDER_SHAPES = ("sphere",)
 #: [playback] mode (fenics_face.playback.player plays them)
 PLAYBACK_MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
@@ -135,6 +137,7 @@ class PlaybackSpec:
     mode: str | None = None
     frames: int | None = None
     weights: dict | None = None      # target -> [(frame, weight), ...]; None: not given
+    shapes: dict | None = None       # target -> (shape, ...): a performance drives it by their mean
 
     @property
     def last_frame(self) -> int | None:
@@ -393,7 +396,24 @@ def _load_playback(path, doc, targets) -> PlaybackSpec | None:
                     raise InputError(_where(path, "playback", key),
                                      f"keyframe {i} (frame {f:g}): weight {w!r} lies outside [0, 1]")
             weights[name] = [(f, w) for f, (w,) in keys]
-    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights)
+    shapes = _playback_shapes(path, raw["shapes"], targets) if "shapes" in raw else None
+    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights, shapes=shapes)
+
+
+def _playback_shapes(path, table, targets) -> dict[str, tuple[str, ...]]:
+    """[playback.shapes]: target = ["shape", ...] (fenics_face.playback.performance)."""
+    if not isinstance(table, dict):
+        raise InputError(_where(path, "playback", "shapes"),
+                         f"must be a table [playback.shapes] of target = [\"shape\", ...], got {type(table).__name__}")
+    shapes = {}
+    for name, value in table.items():
+        key = f"shapes.{name}"
+        if name not in targets:
+            raise InputError(_where(path, "playback", key), f"names no target (targets: {', '.join(targets)})")
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) and v for v in value):
+            raise InputError(_where(path, "playback", key), f"must be a non-empty list of shape names, got {value!r}")
+        shapes[name] = tuple(value)
+    return shapes
 
 
 # ----------------------------------------------------------------------------- loading

@@ -1,0 +1,340 @@
+r"""Captured performances in: weight files read into the keyframe tracks of the player.
+
+``read_weights_file`` reads three CSV layouts, told apart by the header:
+
+``frame,<name>,...``
+    Keyframes at integer playback frames (``fenics_face.playback.player.load_weights_csv``,
+    unchanged: weights outside [0, 1] are an error). When every column names a target
+    of the result, the tracks are returned as they are.
+``time_s,<name>,...``
+    Samples at times in seconds of the playback (t = 0 is frame 1, times >= 0).
+``Timecode,BlendShapeCount,<ARKit name>,...`` (Live Link Face)
+    One row per captured frame; ``Timecode`` is ``HH:MM:SS:FF`` or ``HH:MM:SS:FF.fff``:
+    hours, minutes, seconds, the frame number FF at the capture rate (``capture_fps``,
+    default 60: the file does not say it) and an optional sub-frame fraction .fff of a
+    frame, so t = 3600 HH + 60 MM + SS + (FF + 0.fff) / capture_fps. The first row is
+    frame 1 of the playback. ``BlendShapeCount`` and the head and eye rotation columns
+    (``HEAD_EYE_COLUMNS``, radians, not weights) are ignored without a warning.
+
+Samples in seconds (``time_s``, Live Link) are resampled linearly onto the playback's
+frames 1, 2, ... at ``fps`` (frame f at t = (f - 1) / fps, up to the last sample); a
+value outside [0, 1] is clipped, with one warning per column naming it and how many
+values were clipped.
+
+Which column drives which target (one rule for every layout): a column drives the
+*channel* of its own name and, if it is an ARKit name, the ICT FaceKit shapes
+``ARKIT_TO_ICT`` maps it to (``MouthSmileLeft`` -> ``mouthSmile_L``; ``BrowInnerUp`` and
+``CheekPuff`` drive both halves). A target of the result takes the channel of its own
+name; else, if the scene's ``[playback.shapes]`` lists ICT shapes for it (``Smile =
+["mouthSmile_L", "mouthSmile_R"]``), the mean of those channels (a missing one counts 0);
+else it gets no track (it stays at 0). Columns that drive no target are listed in one
+warning and ignored. Warnings go to ``warn`` (default ``warnings.warn`` with
+``PerformanceWarning``). Bad input (a missing time column, an empty file, a cell that is
+not a number, times that do not increase, a file that drives no target) is an
+``InputError`` naming the file, and the line and column where there is one.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import re
+import warnings
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .player import load_weights_csv
+
+#: Live Link Face's capture rate (fps) when the caller does not give one.
+DEFAULT_CAPTURE_FPS = 60.0
+
+#: The 52 ARKit blendshape names as Live Link Face writes its columns (PascalCase).
+ARKIT_NAMES = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft",
+    "EyeSquintLeft", "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight",
+    "EyeLookOutRight", "EyeLookUpRight", "EyeSquintRight", "EyeWideRight", "JawForward",
+    "JawRight", "JawLeft", "JawOpen", "MouthClose", "MouthFunnel", "MouthPucker", "MouthRight",
+    "MouthLeft", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft", "MouthFrownRight",
+    "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
+    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft",
+    "MouthPressRight", "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft",
+    "MouthUpperUpRight", "BrowDownLeft", "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft",
+    "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft", "CheekSquintRight", "NoseSneerLeft",
+    "NoseSneerRight", "TongueOut",
+)
+#: Live Link Face's head and eye rotation columns (radians): not weights, ignored.
+HEAD_EYE_COLUMNS = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
+                    "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
+#: ICT FaceKit's expression shapes (FaceXModel/<name>.obj), camelCase with _L/_R halves.
+ICT_SHAPES = (
+    "browDown_L", "browDown_R", "browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R",
+    "cheekPuff_L", "cheekPuff_R", "cheekSquint_L", "cheekSquint_R", "eyeBlink_L", "eyeBlink_R",
+    "eyeLookDown_L", "eyeLookDown_R", "eyeLookIn_L", "eyeLookIn_R", "eyeLookOut_L", "eyeLookOut_R",
+    "eyeLookUp_L", "eyeLookUp_R", "eyeSquint_L", "eyeSquint_R", "eyeWide_L", "eyeWide_R",
+    "jawForward", "jawLeft", "jawOpen", "jawRight", "mouthClose", "mouthDimple_L", "mouthDimple_R",
+    "mouthFrown_L", "mouthFrown_R", "mouthFunnel", "mouthLeft", "mouthLowerDown_L",
+    "mouthLowerDown_R", "mouthPress_L", "mouthPress_R", "mouthPucker", "mouthRight",
+    "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper", "mouthSmile_L",
+    "mouthSmile_R", "mouthStretch_L", "mouthStretch_R", "mouthUpperUp_L", "mouthUpperUp_R",
+    "noseSneer_L", "noseSneer_R",
+)
+#: ARKit name -> the ICT FaceKit shapes it drives (the same weight on each); () = ICT has none.
+ARKIT_TO_ICT: dict[str, tuple[str, ...]] = {
+    "EyeBlinkLeft": ("eyeBlink_L",), "EyeLookDownLeft": ("eyeLookDown_L",),
+    "EyeLookInLeft": ("eyeLookIn_L",), "EyeLookOutLeft": ("eyeLookOut_L",),
+    "EyeLookUpLeft": ("eyeLookUp_L",), "EyeSquintLeft": ("eyeSquint_L",), "EyeWideLeft": ("eyeWide_L",),
+    "EyeBlinkRight": ("eyeBlink_R",), "EyeLookDownRight": ("eyeLookDown_R",),
+    "EyeLookInRight": ("eyeLookIn_R",), "EyeLookOutRight": ("eyeLookOut_R",),
+    "EyeLookUpRight": ("eyeLookUp_R",), "EyeSquintRight": ("eyeSquint_R",), "EyeWideRight": ("eyeWide_R",),
+    "JawForward": ("jawForward",), "JawRight": ("jawRight",), "JawLeft": ("jawLeft",),
+    "JawOpen": ("jawOpen",), "MouthClose": ("mouthClose",), "MouthFunnel": ("mouthFunnel",),
+    "MouthPucker": ("mouthPucker",), "MouthRight": ("mouthRight",), "MouthLeft": ("mouthLeft",),
+    "MouthSmileLeft": ("mouthSmile_L",), "MouthSmileRight": ("mouthSmile_R",),
+    "MouthFrownLeft": ("mouthFrown_L",), "MouthFrownRight": ("mouthFrown_R",),
+    "MouthDimpleLeft": ("mouthDimple_L",), "MouthDimpleRight": ("mouthDimple_R",),
+    "MouthStretchLeft": ("mouthStretch_L",), "MouthStretchRight": ("mouthStretch_R",),
+    "MouthRollLower": ("mouthRollLower",), "MouthRollUpper": ("mouthRollUpper",),
+    "MouthShrugLower": ("mouthShrugLower",), "MouthShrugUpper": ("mouthShrugUpper",),
+    "MouthPressLeft": ("mouthPress_L",), "MouthPressRight": ("mouthPress_R",),
+    "MouthLowerDownLeft": ("mouthLowerDown_L",), "MouthLowerDownRight": ("mouthLowerDown_R",),
+    "MouthUpperUpLeft": ("mouthUpperUp_L",), "MouthUpperUpRight": ("mouthUpperUp_R",),
+    "BrowDownLeft": ("browDown_L",), "BrowDownRight": ("browDown_R",),
+    "BrowInnerUp": ("browInnerUp_L", "browInnerUp_R"),
+    "BrowOuterUpLeft": ("browOuterUp_L",), "BrowOuterUpRight": ("browOuterUp_R",),
+    "CheekPuff": ("cheekPuff_L", "cheekPuff_R"),
+    "CheekSquintLeft": ("cheekSquint_L",), "CheekSquintRight": ("cheekSquint_R",),
+    "NoseSneerLeft": ("noseSneer_L",), "NoseSneerRight": ("noseSneer_R",),
+    "TongueOut": (),
+}
+
+_TIMECODE = re.compile(r"^(\d+):(\d{1,2}):(\d{1,2}):(\d+)(?:\.(\d+))?$")
+Tracks = dict[str, list[tuple[float, float]]]
+
+
+class PerformanceWarning(UserWarning):
+    """A weight file's column that is ignored or clipped."""
+
+
+def parse_timecode(text: str, capture_fps: float = DEFAULT_CAPTURE_FPS) -> float:
+    """Seconds of a Live Link Face timecode ``HH:MM:SS:FF[.fff]`` (FF frames at ``capture_fps``).
+
+    Parameters
+    ----------
+    text : str
+        The timecode; ``.fff`` is a fraction of a frame.
+    capture_fps : float
+        The capture rate (frames per second) the FF field counts.
+
+    Returns
+    -------
+    float
+        3600 HH + 60 MM + SS + (FF + 0.fff) / capture_fps, in s.
+
+    Raises
+    ------
+    ValueError
+        Not a timecode, or a field out of range (minutes, seconds >= 60; FF >= capture_fps).
+    """
+    m = _TIMECODE.match(text.strip())
+    if m is None:
+        raise ValueError(f"{text!r} is not a timecode HH:MM:SS:FF[.fff]")
+    h, mi, s, ff = (int(g) for g in m.groups()[:4])
+    frac = float("0." + m.group(5)) if m.group(5) else 0.0
+    if mi >= 60 or s >= 60:
+        raise ValueError(f"{text!r}: minutes and seconds must be < 60")
+    if ff >= capture_fps:
+        raise ValueError(f"{text!r}: frame {ff} is not below the capture rate {capture_fps:g} fps "
+                         f"(give the capture rate)")
+    return 3600.0 * h + 60.0 * mi + s + (ff + frac) / capture_fps
+
+
+def read_weights_file(path, target_names: Iterable[str], *, fps: float,
+                      shapes: Mapping[str, Iterable[str]] | None = None,
+                      capture_fps: float = DEFAULT_CAPTURE_FPS,
+                      warn: Callable[[str], None] | None = None) -> Tracks:
+    """Keyframe tracks {target: [(frame, weight), ...]} from a weight or performance CSV.
+
+    Parameters
+    ----------
+    path : path
+        A ``frame``, ``time_s`` or Live Link Face CSV (module docstring).
+    target_names : iterable of str
+        The targets of the result.
+    fps : float
+        The playback's frame rate (frames per second), for the resampling.
+    shapes : mapping, optional
+        {target: [channel, ...]}: a target not named like a channel is driven by the mean
+        of these (the scene's ``[playback.shapes]``).
+    capture_fps : float
+        The capture rate of a Live Link Face timecode's frame field.
+    warn : callable, optional
+        Receives each warning's text (default: ``warnings.warn`` with PerformanceWarning).
+
+    Returns
+    -------
+    dict
+        {target: [(frame, weight), ...]} for the targets the file drives; weights in [0, 1].
+
+    Raises
+    ------
+    InputError
+        The file is missing, empty or malformed, or drives none of the targets.
+    """
+    path = Path(path)
+    names = [str(n) for n in target_names]
+    warn = warn or (lambda text: warnings.warn(text, PerformanceWarning, stacklevel=4))
+    if not path.is_file():
+        raise InputError(path, "weight file not found")
+    if _first_cell(path).lower() == "frame":       # today's keyframe reader, unchanged
+        tracks = load_weights_csv(path)
+        if all(n in names for n in tracks):
+            return tracks
+        frames = np.array([f for f, _ in next(iter(tracks.values()))])
+        columns = {n: np.array([w for _, w in t]) for n, t in tracks.items()}
+        return _keyframes(frames, _drive(path, columns, names, shapes, warn))
+    header, rows = _read_rows(path)
+    kind = _detect_format(path, header)
+    time_col = header.index("time_s" if kind == "time_s" else "Timecode")
+    skip = {"BlendShapeCount", *HEAD_EYE_COLUMNS} if kind == "livelink" else set()
+    value_cols = [i for i, c in enumerate(header) if i != time_col and c not in skip]
+    times = _times(path, rows, time_col, kind, capture_fps)
+    columns = {header[i]: _column(path, rows, i, header[i]) for i in value_cols}
+    _clip(path, columns, warn)
+    if kind == "livelink":
+        times = times - times[0]
+    frames, driven = _resample(times, _drive(path, columns, names, shapes, warn), fps)
+    return _keyframes(frames, driven)
+
+
+def _first_cell(path: Path) -> str:
+    """The first cell of the first non-blank line ('' for an empty file)."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        for cells in csv.reader(fh):
+            if cells and any(c.strip() for c in cells):
+                return cells[0].strip()
+    return ""
+
+
+def _read_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """(header, [(line number, cells), ...]) without blank lines; InputError if empty."""
+    rows = []
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.reader(fh)
+        for cells in reader:
+            if cells and any(c.strip() for c in cells):
+                rows.append((reader.line_num, [c.strip() for c in cells]))
+    if not rows:
+        raise InputError(path, "the file is empty (no header, no rows)")
+    header = rows[0][1]
+    if len(rows) < 2:
+        raise InputError(path, "the file has a header but no rows")
+    for lineno, cells in rows[1:]:
+        if len(cells) != len(header):
+            raise InputError(path, f"line {lineno}: expected {len(header)} columns, got {len(cells)}")
+    if len(set(header)) != len(header) or not all(header):
+        raise InputError(path, f"column names in the header must be distinct and non-empty: {header}")
+    return header, rows[1:]
+
+
+def _detect_format(path: Path, header: list[str]) -> str:
+    """'time_s' or 'livelink' from the header; InputError otherwise."""
+    if header[0].lower() == "time_s":
+        header[0] = "time_s"
+        return "time_s"
+    lower = [c.lower() for c in header]
+    if "timecode" in lower:
+        header[lower.index("timecode")] = "Timecode"
+        if "blendshapecount" in lower:
+            header[lower.index("blendshapecount")] = "BlendShapeCount"
+        return "livelink"
+    if "blendshapecount" in lower or any(c in ARKIT_NAMES for c in header):
+        raise InputError(path, "a Live Link Face CSV needs a 'Timecode' column")
+    raise InputError(path, "the first column must be 'frame' (integer frames) or 'time_s' (seconds), "
+                           "or the file a Live Link Face CSV with a 'Timecode' column")
+
+
+def _times(path: Path, rows, col: int, kind: str, capture_fps: float) -> np.ndarray:
+    """Sample times (s) of the rows, checked finite, >= 0 (time_s) and increasing."""
+    if not (math.isfinite(capture_fps) and capture_fps > 0):
+        raise InputError("capture_fps", f"{capture_fps!r} must be > 0")
+    times = []
+    for lineno, cells in rows:
+        text = cells[col]
+        try:
+            t = parse_timecode(text, capture_fps) if kind == "livelink" else float(text)
+        except ValueError as exc:
+            what = str(exc) if kind == "livelink" else f"{text!r} is not a number"
+            raise InputError(path, f"line {lineno}, column {'Timecode' if kind == 'livelink' else 'time_s'}: "
+                                   f"{what}") from None
+        if not math.isfinite(t) or t < 0:
+            raise InputError(path, f"line {lineno}, column time_s: {text!r} must be a finite time >= 0 s")
+        if times and t <= times[-1]:
+            raise InputError(path, f"line {lineno}: the time {text!r} does not increase "
+                                   f"(times must increase strictly)")
+        times.append(t)
+    return np.array(times)
+
+
+def _column(path: Path, rows, col: int, name: str) -> np.ndarray:
+    """The values of one column; InputError naming the line and column of a non-number."""
+    values = np.empty(len(rows))
+    for k, (lineno, cells) in enumerate(rows):
+        try:
+            values[k] = float(cells[col])
+        except ValueError:
+            values[k] = math.nan
+        if not math.isfinite(values[k]):
+            raise InputError(path, f"line {lineno}, column {name!r}: {cells[col]!r} is not a number")
+    return values
+
+
+def _clip(path: Path, columns: dict[str, np.ndarray], warn) -> None:
+    """Clip every column to [0, 1] in place, one warning per column that had to be."""
+    for name, values in columns.items():
+        outside = int(np.count_nonzero((values < 0.0) | (values > 1.0)))
+        if outside:
+            warn(f"{path}: column {name!r}: {outside} value(s) outside [0, 1] clipped")
+            np.clip(values, 0.0, 1.0, out=values)
+
+
+def _drive(path: Path, columns: dict[str, np.ndarray], names: list[str], shapes, warn) -> dict[str, np.ndarray]:
+    """{target: weights} by the rule of the module docstring; warns once of unused columns."""
+    channels, origin = {}, {}
+    for col, values in columns.items():
+        for ch in (col, *ARKIT_TO_ICT.get(col, ())):
+            channels.setdefault(ch, values)
+            origin.setdefault(ch, col)
+    driven, used = {}, set()
+    for target in names:
+        if target in channels:
+            driven[target] = channels[target]
+            used.add(origin[target])
+        elif shapes and target in shapes:
+            listed = list(shapes[target])
+            present = [ch for ch in listed if ch in channels]
+            if present:
+                driven[target] = sum(channels[ch] for ch in present) / len(listed)
+                used.update(origin[ch] for ch in present)
+    if not driven:
+        raise InputError(path, f"no column drives a target of the result (targets: {', '.join(names)}; "
+                               f"columns: {', '.join(columns)})")
+    unused = [c for c in columns if c not in used]
+    if unused:
+        warn(f"{path}: {len(unused)} column(s) drive no target and are ignored: {', '.join(unused)}")
+    return driven
+
+
+def _resample(times_s: np.ndarray, driven: dict[str, np.ndarray], fps: float):
+    """(frames 1..N, {target: weights at those frames}): linear in time, frame f at (f - 1) / fps."""
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError("fps", f"{fps!r} must be > 0")
+    num_frames = int(math.floor(times_s[-1] * fps + 1e-9)) + 1
+    frames = np.arange(1, num_frames + 1, dtype=float)
+    t = (frames - 1.0) / fps
+    return frames, {n: np.interp(t, times_s, w) for n, w in driven.items()}
+
+
+def _keyframes(frames: np.ndarray, driven: dict[str, np.ndarray]) -> Tracks:
+    return {n: [(float(f), float(w)) for f, w in zip(frames, ws)] for n, ws in driven.items()}

@@ -1,0 +1,91 @@
+"""Write smile_frown_livelink.csv: a 3 s performance in Live Link Face's CSV layout (60 fps).
+
+A smile (MouthSmileLeft/Right) rises over 0.25-0.75 s, holds and falls by 1.35 s; a frown
+(MouthFrownLeft/Right) rises over 1.5-2.0 s, holds and falls by 2.7 s; the face rests to
+3 s. Around them: two blinks, a little jaw and cheek motion with the smile, the brows
+with the frown, and a slow head sway (radians). Every blendshape value lies in [0, 1].
+Deterministic (no random numbers): run ``python3 meshes/performances/make_performance.py``.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+CAPTURE_FPS = 60
+SECONDS = 3.0
+START = (10, 20, 30)            # the timecode of the first row: 10:20:30:00 (a time of day)
+HERE = Path(__file__).resolve().parent
+
+ARKIT = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft",
+    "EyeSquintLeft", "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight",
+    "EyeLookOutRight", "EyeLookUpRight", "EyeSquintRight", "EyeWideRight", "JawForward",
+    "JawRight", "JawLeft", "JawOpen", "MouthClose", "MouthFunnel", "MouthPucker", "MouthRight",
+    "MouthLeft", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft", "MouthFrownRight",
+    "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
+    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft",
+    "MouthPressRight", "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft",
+    "MouthUpperUpRight", "BrowDownLeft", "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft",
+    "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft", "CheekSquintRight", "NoseSneerLeft",
+    "NoseSneerRight", "TongueOut",
+)
+HEAD_EYE = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
+            "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
+
+
+def smooth(t: float, a: float, b: float) -> float:
+    """0 before a, 1 after b, a smoothstep between."""
+    x = min(1.0, max(0.0, (t - a) / (b - a)))
+    return x * x * (3.0 - 2.0 * x)
+
+
+def pulse(t: float, rise: tuple[float, float], fall: tuple[float, float]) -> float:
+    """Rises over ``rise``, holds at 1, falls over ``fall`` (s)."""
+    return smooth(t, *rise) * (1.0 - smooth(t, *fall))
+
+
+def pose(t: float) -> dict[str, float]:
+    """The weights (and head/eye rotations, rad) at time t (s)."""
+    smile = pulse(t, (0.25, 0.75), (1.05, 1.35))
+    frown = pulse(t, (1.5, 2.0), (2.3, 2.7))
+    blink = max(pulse(t, (0.10, 0.15), (0.15, 0.22)), pulse(t, (1.40, 1.45), (1.45, 1.52)))
+    w = dict.fromkeys(ARKIT, 0.0)
+    w["MouthSmileLeft"], w["MouthSmileRight"] = smile, 0.96 * smile     # a slightly lopsided smile
+    w["MouthFrownLeft"], w["MouthFrownRight"] = 0.95 * frown, frown
+    w["EyeBlinkLeft"] = w["EyeBlinkRight"] = blink
+    w["CheekSquintLeft"] = w["CheekSquintRight"] = 0.4 * smile
+    w["EyeSquintLeft"] = w["EyeSquintRight"] = 0.3 * smile
+    w["JawOpen"] = 0.05 + 0.1 * smile
+    w["BrowDownLeft"] = w["BrowDownRight"] = 0.5 * frown
+    w["BrowInnerUp"] = 0.3 * frown
+    w["MouthShrugLower"] = 0.4 * frown
+    w["CheekPuff"] = 0.02
+    rot = dict.fromkeys(HEAD_EYE, 0.0)
+    rot["HeadYaw"] = 0.05 * math.sin(2.0 * math.pi * t / SECONDS)
+    rot["HeadPitch"] = -0.03 * math.sin(math.pi * t / SECONDS)
+    rot["LeftEyeYaw"] = rot["RightEyeYaw"] = 0.1 * math.sin(4.0 * math.pi * t / SECONDS)
+    return w | rot
+
+
+def timecode(k: int) -> str:
+    """The timecode of row k: START + k frames, with Live Link Face's sub-frame field .000."""
+    h, m, s = START
+    total_s, ff = divmod(k, CAPTURE_FPS)
+    s += total_s
+    m, s = m + s // 60, s % 60
+    h, m = h + m // 60, m % 60
+    return f"{h:02d}:{m:02d}:{s:02d}:{ff:02d}.000"
+
+
+def main() -> None:
+    """Write the CSV beside this script."""
+    lines = [",".join(("Timecode", "BlendShapeCount", *ARKIT, *HEAD_EYE))]
+    for k in range(int(round(SECONDS * CAPTURE_FPS)) + 1):
+        values = pose(k / CAPTURE_FPS)
+        cells = [f"{values[n]:.6f}" for n in (*ARKIT, *HEAD_EYE)]
+        lines.append(",".join((timecode(k), str(len(ARKIT) + len(HEAD_EYE)), *cells)))
+    (HERE / "smile_frown_livelink.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""Performances in: the ARKit -> ICT map, Live Link Face and time_s CSVs, bad files."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from fenics_face.errors import InputError
+from fenics_face.playback.performance import (
+    ARKIT_NAMES,
+    ARKIT_TO_ICT,
+    ICT_SHAPES,
+    PerformanceWarning,
+    parse_timecode,
+    read_weights_file,
+)
+from fenics_face.playback.player import weight_matrix
+
+ROOT = Path(__file__).resolve().parents[2]
+SHIPPED = ROOT / "meshes" / "performances" / "smile_frown_livelink.csv"
+#: ../shared/data/ict-facekit from a clone (or from a worktree one level deeper)
+ICT_DATA = next((p / "shared" / "data" / "ict-facekit" for p in (ROOT.parent, ROOT.parent.parent)
+                 if (p / "shared" / "data" / "ict-facekit").is_dir()), ROOT / "missing")
+MOUTH = {"Smile": ["mouthSmile_L", "mouthSmile_R"], "Frown": ["mouthFrown_L", "mouthFrown_R"]}
+
+
+def _write(tmp_path, text, name="perf.csv"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _collect(path, names, **kw):
+    """(tracks, warnings) of read_weights_file with a list-collecting warn."""
+    seen = []
+    tracks = read_weights_file(path, names, warn=seen.append, **kw)
+    return tracks, seen
+
+
+# ---------------------------------------------------------------------------- the name map
+def test_arkit_names_are_the_52_and_map_to_ict_shapes():
+    assert len(ARKIT_NAMES) == len(set(ARKIT_NAMES)) == 52
+    assert set(ARKIT_TO_ICT) == set(ARKIT_NAMES)
+    assert len(set(ICT_SHAPES)) == len(ICT_SHAPES) == 53
+    unmapped = sorted(n for n, shapes in ARKIT_TO_ICT.items() if not shapes)
+    assert unmapped == ["TongueOut"]
+    for shapes in ARKIT_TO_ICT.values():
+        assert set(shapes) <= set(ICT_SHAPES)
+    driven = [s for shapes in ARKIT_TO_ICT.values() for s in shapes]
+    assert sorted(driven) == sorted(ICT_SHAPES)        # every ICT shape driven, once
+
+
+def test_arkit_to_ict_naming_rule_and_both_halves():
+    assert ARKIT_TO_ICT["MouthSmileLeft"] == ("mouthSmile_L",)
+    assert ARKIT_TO_ICT["MouthSmileRight"] == ("mouthSmile_R",)
+    assert ARKIT_TO_ICT["JawOpen"] == ("jawOpen",)
+    assert ARKIT_TO_ICT["BrowInnerUp"] == ("browInnerUp_L", "browInnerUp_R")
+    assert ARKIT_TO_ICT["CheekPuff"] == ("cheekPuff_L", "cheekPuff_R")
+    directions = {"JawLeft", "JawRight", "MouthLeft", "MouthRight"}    # a motion, not a half
+    for name, shapes in ARKIT_TO_ICT.items():          # camelCase, Left/Right halves -> _L/_R
+        if len(shapes) == 1:
+            expected = name[0].lower() + name[1:]
+            if name not in directions:
+                expected = re.sub(r"Left$", "_L", re.sub(r"Right$", "_R", expected))
+            assert shapes[0] == expected
+
+
+@pytest.mark.skipif(not ICT_DATA.is_dir(), reason="the shared ICT FaceKit data is not on this machine")
+def test_the_shared_ict_shapes_are_in_the_shape_list():
+    files = [p.name.split(".")[0] for p in ICT_DATA.glob("*.obj.gz") if p.name != "generic_neutral_mesh.obj.gz"]
+    assert len(files) == 26 and set(files) <= set(ICT_SHAPES)
+
+
+# ---------------------------------------------------------------------------- Live Link Face
+def test_timecode():
+    assert parse_timecode("00:00:01:30.000", 60) == pytest.approx(1.5)
+    assert parse_timecode("01:02:03:06.5", 60) == pytest.approx(3723 + 6.5 / 60)
+    assert parse_timecode("00:00:00:12", 24) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="capture rate"):
+        parse_timecode("00:00:00:61.000", 60)
+    with pytest.raises(ValueError, match="not a timecode"):
+        parse_timecode("1.5", 60)
+
+
+def test_livelink_is_resampled_onto_playback_frames(tmp_path):
+    # 4 captured frames at 60 fps, from 10:00:00:58 (crossing a second), sampled at 30 fps
+    csv = _write(tmp_path, "Timecode,BlendShapeCount,MouthSmileLeft,MouthSmileRight,BrowInnerUp,HeadYaw\n"
+                           "10:00:00:58.000,61,0.0,0.0,0.2,-0.3\n"
+                           "10:00:00:59.000,61,0.3,0.1,0.2,-0.3\n"
+                           "10:00:01:00.000,61,0.6,0.2,0.2,0.4\n"
+                           "10:00:01:01.000,61,0.9,0.3,0.2,0.4\n")
+    tracks, seen = _collect(csv, ["mouthSmile_L", "Smile", "browInnerUp_R"], fps=30.0, shapes=MOUTH)
+    assert [f for f, _ in tracks["mouthSmile_L"]] == [1.0, 2.0]    # t = 0 and 1/30 s (the last is 0.05 s)
+    assert [w for _, w in tracks["mouthSmile_L"]] == pytest.approx([0.0, 0.6])
+    assert [w for _, w in tracks["Smile"]] == pytest.approx([0.0, 0.4])   # mean of 0.6 and 0.2
+    assert [w for _, w in tracks["browInnerUp_R"]] == pytest.approx([0.2, 0.2])
+    assert seen == []                         # HeadYaw (radians) and BlendShapeCount are not weights
+    n, W = weight_matrix(tracks, ["mouthSmile_L", "Smile", "browInnerUp_R"], None, "perf")
+    assert n == 2 and W[1] == pytest.approx([0.6, 0.4, 0.2])
+
+
+def test_livelink_capture_rate(tmp_path):
+    csv = _write(tmp_path, "Timecode,BlendShapeCount,JawOpen\n00:00:00:00.000,61,0\n00:00:00:12.000,61,1\n")
+    tracks, _ = _collect(csv, ["jawOpen"], fps=24.0, capture_fps=24.0)   # 0.5 s: frames 1..13
+    assert len(tracks["jawOpen"]) == 13 and tracks["jawOpen"][6][1] == pytest.approx(0.5)
+    with pytest.raises(InputError, match="perf.csv.*line 3.*Timecode.*capture rate"):
+        read_weights_file(_write(tmp_path, "Timecode,JawOpen\n00:00:00:00.000,0\n00:00:00:30.000,1\n"),
+                          ["jawOpen"], fps=24.0, capture_fps=24.0)
+
+
+def test_shipped_performance_parses_with_weights_in_range():
+    tracks, seen = _collect(SHIPPED, ["Smile", "Frown"], fps=24.0, shapes=MOUTH)
+    assert len(seen) == 1 and "TongueOut" in seen[0] and "MouthSmileLeft" not in seen[0]
+    n, W = weight_matrix(tracks, ["Smile", "Frown"], None, str(SHIPPED))
+    assert n == 73                                        # 3 s at 24 fps
+    assert W.min() >= 0.0 and W.max() <= 1.0
+    assert W[:, 0].max() > 0.9 and W[:, 1].max() > 0.9    # smile, then frown
+    assert W[:, 0].argmax() < W[:, 1].argmax()
+    header = SHIPPED.read_text().splitlines()[0].split(",")
+    assert header[:2] == ["Timecode", "BlendShapeCount"] and set(ARKIT_NAMES) <= set(header)
+    assert "HeadYaw" in header
+
+
+# ---------------------------------------------------------------------------- plain CSVs
+def test_time_s_format(tmp_path):
+    csv = _write(tmp_path, "time_s,Smile,mouthFrown_L\n0,0,1\n0.5,1,0\n")
+    tracks, _ = _collect(csv, ["Smile", "Frown"], fps=10.0, shapes=MOUTH)
+    assert [f for f, _ in tracks["Smile"]] == [float(f) for f in range(1, 7)]
+    assert tracks["Smile"][2][1] == pytest.approx(0.4)     # frame 3: t = 0.2 s
+    assert tracks["Frown"][0][1] == pytest.approx(0.5)     # mouthFrown_L alone: half the mean
+
+
+def test_frame_format_unchanged_and_mapped(tmp_path):
+    csv = _write(tmp_path, "frame,Smile\n1,0\n4,0.6\n")
+    assert read_weights_file(csv, ["Smile", "Frown"], fps=24.0) == {"Smile": [(1.0, 0.0), (4.0, 0.6)]}
+    ict = _write(tmp_path, "frame,mouthSmile_L,mouthSmile_R\n1,0,0\n5,1,0.5\n", "ict.csv")
+    tracks, _ = _collect(ict, ["Smile"], fps=24.0, shapes=MOUTH)
+    assert tracks == {"Smile": [(1.0, 0.0), (5.0, 0.75)]}
+    with pytest.raises(InputError, match="bad.csv.*Smile.*outside"):     # frame files stay strict
+        read_weights_file(_write(tmp_path, "frame,Smile\n1,1.5\n", "bad.csv"), ["Smile"], fps=24.0)
+
+
+# ---------------------------------------------------------------------------- bad files
+def test_out_of_range_values_are_clipped_with_one_warning(tmp_path):
+    csv = _write(tmp_path, "time_s,Smile,Frown\n0,-0.2,0.5\n0.1,1.3,0.5\n0.2,1.1,0.5\n")
+    with pytest.warns(PerformanceWarning, match=r"perf.csv: column 'Smile': 3 value\(s\) outside \[0, 1\]") as rec:
+        tracks = read_weights_file(csv, ["Smile", "Frown"], fps=10.0)
+    assert len(rec) == 1
+    assert [w for _, w in tracks["Smile"]] == pytest.approx([0.0, 1.0, 1.0])
+
+
+def test_unknown_columns_are_warned_once(tmp_path):
+    csv = _write(tmp_path, "Timecode,BlendShapeCount,MouthSmileLeft,TongueOut,Wink,EyeBlinkLeft\n"
+                           "00:00:00:00.000,61,0.1,0,0,0\n00:00:00:01.000,61,0.2,0,0,0\n")
+    tracks, seen = _collect(csv, ["mouthSmile_L"], fps=60.0)
+    assert list(tracks) == ["mouthSmile_L"]
+    assert len(seen) == 1 and "3 column(s) drive no target" in seen[0]
+    assert all(n in seen[0] for n in ("TongueOut", "Wink", "EyeBlinkLeft"))
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("", "empty"),
+    ("time_s,Smile\n", "no rows"),
+    ("Smile,Frown\n0,1\n", "first column must be 'frame'.*'time_s'"),
+    ("BlendShapeCount,JawOpen\n61,0.5\n", "needs a 'Timecode' column"),
+    ("time_s,Smile\n0,0.1\n0.1,abc\n", "line 3, column 'Smile': 'abc' is not a number"),
+    ("time_s,Smile\n0,0.1\n0.1,\n", "line 3, column 'Smile': '' is not a number"),
+    ("time_s,Smile\n0,nan\n", "line 2, column 'Smile': 'nan' is not a number"),
+    ("time_s,Smile\n0,0.1\n0.2,0.1\n0.2,0.3\n", "line 4: the time '0.2' does not increase"),
+    ("time_s,Smile\n-1,0.1\n", "line 2, column time_s.*>= 0"),
+    ("time_s,Smile\n0,0.1,0.3\n", "line 2: expected 2 columns, got 3"),
+    ("Timecode,JawOpen\n00:00:00:02.000,0\n00:00:00:01.000,1\n", "line 3: the time .* does not increase"),
+    ("Timecode,JawOpen\nnoon,0\n", "line 2, column Timecode: 'noon' is not a timecode"),
+    ("time_s,Wink\n0,0.1\n", "no column drives a target"),
+])
+def test_bad_files_are_one_line_errors(tmp_path, text, problem):
+    csv = _write(tmp_path, text, "bad.csv")
+    with pytest.raises(InputError, match="bad.csv.*" + problem) as info:
+        read_weights_file(csv, ["Smile", "jawOpen"], fps=24.0)
+    assert "\n" not in str(info.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(InputError, match="nope.csv.*not found"):
+        read_weights_file(tmp_path / "nope.csv", ["Smile"], fps=24.0)

@@ -184,3 +184,21 @@ def test_bad_files_are_one_line_errors(tmp_path, text, problem):
 def test_missing_file(tmp_path):
     with pytest.raises(InputError, match="nope.csv.*not found"):
         read_weights_file(tmp_path / "nope.csv", ["Smile"], fps=24.0)
+
+
+# ---------------------------------------------------------------------------- the scene's map
+def test_scene_playback_shapes(tmp_path):
+    from fenics_face.scene.scene_file import load_scene
+
+    scene = load_scene(ROOT / "meshes" / "ict_mouth.toml")
+    assert scene.playback.shapes == {k: tuple(v) for k, v in MOUTH.items()}
+    text = (ROOT / "meshes" / "ict_mouth.toml").read_text()
+    bad = tmp_path / "ict_mouth.toml"
+    for npz in ("ict_mouth.npz", "ict_mouth_flesh_4.8mm.npz", "ict_mouth_flesh_8mm.npz"):
+        (tmp_path / npz).symlink_to(ROOT / "meshes" / npz)
+    bad.write_text(text.replace('Frown = ["mouthFrown_L", "mouthFrown_R"]', 'Wink = ["eyeBlink_L"]'))
+    with pytest.raises(InputError, match=r"shapes.Wink.*names no target"):
+        load_scene(bad)
+    bad.write_text(text.replace('Frown = ["mouthFrown_L", "mouthFrown_R"]', "Frown = []"))
+    with pytest.raises(InputError, match=r"shapes.Frown.*non-empty list"):
+        load_scene(bad)

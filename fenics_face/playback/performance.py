@@ -4,8 +4,9 @@ r"""Captured performances in: weight files read into the keyframe tracks of the 
 
 ``frame,<name>,...``
     Keyframes at integer playback frames (``fenics_face.playback.player.load_weights_csv``,
-    unchanged: weights outside [0, 1] are an error). When every column names a target
-    of the result, the tracks are returned as they are.
+    unchanged: weights outside [0, 1] are an error). Unless every column drives a target
+    by the rule below, the tracks are returned as they are (a column that names no target
+    stays ``weight_matrix``'s "unknown target" error).
 ``time_s,<name>,...``
     Samples at times in seconds of the playback (t = 0 is frame 1, times >= 0).
 ``Timecode,BlendShapeCount,<ARKit name>,...`` (Live Link Face)
@@ -184,7 +185,7 @@ def read_weights_file(path, target_names: Iterable[str], *, fps: float,
     """
     path = Path(path)
     names = [str(n) for n in target_names]
-    warn = warn or (lambda text: warnings.warn(text, PerformanceWarning, stacklevel=4))
+    warn = warn or (lambda text: warnings.warn(text, PerformanceWarning, stacklevel=3))
     if not path.is_file():
         raise InputError(path, "weight file not found")
     if _first_cell(path).lower() == "frame":       # today's keyframe reader, unchanged
@@ -192,8 +193,9 @@ def read_weights_file(path, target_names: Iterable[str], *, fps: float,
         if all(n in names for n in tracks):
             return tracks
         frames = np.array([f for f, _ in next(iter(tracks.values()))])
-        columns = {n: np.array([w for _, w in t]) for n, t in tracks.items()}
-        return _keyframes(frames, _drive(path, columns, names, shapes, warn))
+        driven, unused = _drive({n: np.array([w for _, w in t]) for n, t in tracks.items()}, names, shapes)
+        # strict, as before: a column that drives no target is weight_matrix's "unknown target"
+        return tracks if unused or not driven else _keyframes(frames, driven)
     header, rows = _read_rows(path)
     kind = _detect_format(path, header)
     time_col = header.index("time_s" if kind == "time_s" else "Timecode")
@@ -204,7 +206,13 @@ def read_weights_file(path, target_names: Iterable[str], *, fps: float,
     _clip(path, columns, warn)
     if kind == "livelink":
         times = times - times[0]
-    frames, driven = _resample(times, _drive(path, columns, names, shapes, warn), fps)
+    driven, unused = _drive(columns, names, shapes)
+    if not driven:
+        raise InputError(path, f"no column drives a target of the result (targets: {', '.join(names)}; "
+                               f"columns: {', '.join(columns)})")
+    if unused:
+        warn(f"{path}: {len(unused)} column(s) drive no target and are ignored: {', '.join(unused)}")
+    frames, driven = _resample(times, driven, fps)
     return _keyframes(frames, driven)
 
 
@@ -299,8 +307,8 @@ def _clip(path: Path, columns: dict[str, np.ndarray], warn) -> None:
             np.clip(values, 0.0, 1.0, out=values)
 
 
-def _drive(path: Path, columns: dict[str, np.ndarray], names: list[str], shapes, warn) -> dict[str, np.ndarray]:
-    """{target: weights} by the rule of the module docstring; warns once of unused columns."""
+def _drive(columns: dict[str, np.ndarray], names: list[str], shapes) -> tuple[dict[str, np.ndarray], list[str]]:
+    """({target: weights} by the rule of the module docstring, [columns that drive no target])."""
     channels, origin = {}, {}
     for col, values in columns.items():
         for ch in (col, *ARKIT_TO_ICT.get(col, ())):
@@ -317,13 +325,7 @@ def _drive(path: Path, columns: dict[str, np.ndarray], names: list[str], shapes,
             if present:
                 driven[target] = sum(channels[ch] for ch in present) / len(listed)
                 used.update(origin[ch] for ch in present)
-    if not driven:
-        raise InputError(path, f"no column drives a target of the result (targets: {', '.join(names)}; "
-                               f"columns: {', '.join(columns)})")
-    unused = [c for c in columns if c not in used]
-    if unused:
-        warn(f"{path}: {len(unused)} column(s) drive no target and are ignored: {', '.join(unused)}")
-    return driven
+    return driven, [c for c in columns if c not in used]
 
 
 def _resample(times_s: np.ndarray, driven: dict[str, np.ndarray], fps: float):

@@ -202,3 +202,11 @@ def test_scene_playback_shapes(tmp_path):
     bad.write_text(text.replace('Frown = ["mouthFrown_L", "mouthFrown_R"]', "Frown = []"))
     with pytest.raises(InputError, match=r"shapes.Frown.*non-empty list"):
         load_scene(bad)
+
+
+def test_frame_format_stays_strict_on_unknown_columns(tmp_path):
+    csv = _write(tmp_path, "frame,Smile,Smirk\n1,0,0\n3,1,1\n")
+    tracks = read_weights_file(csv, ["Smile"], fps=24.0, shapes=MOUTH)
+    assert set(tracks) == {"Smile", "Smirk"}              # unchanged: weight_matrix refuses Smirk
+    with pytest.raises(InputError, match="Smirk.*unknown target"):
+        weight_matrix(tracks, ["Smile"], None, str(csv))

@@ -346,9 +346,11 @@ def _add_play(sub) -> None:
     p.add_argument("--result", required=True, help="folder holding result.npz (from `fenics-face optimize`)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--weights", metavar="CSV",
-                   help="weight tracks: CSV with header frame,<target1>,... and keyframe rows (weights in "
-                        "[0, 1], frames from 1); default: the scene's [playback.weights], else each target "
-                        "ramps 0 -> 1 -> 0 in turn, half a second each way")
+                   help="weight tracks: a keyframe CSV (header frame,<target1>,...; weights in [0, 1], "
+                        "frames from 1), a timed CSV (time_s,<target or ICT shape>,...) or a Live Link "
+                        "Face capture (Timecode, BlendShapeCount, ARKit names; resampled to --fps); "
+                        "default: the scene's [playback.weights], else each target ramps 0 -> 1 -> 0 in "
+                        "turn, half a second each way")
     p.add_argument("--mode", choices=PLAYBACK_MODES, default=None,
                    help="dynamic (backward Euler), dynamic_midpoint or quasi_static (default: the scene's "
                         "[playback] mode, else dynamic)")

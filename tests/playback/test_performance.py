@@ -19,9 +19,6 @@ from fenics_face.playback.player import weight_matrix
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "meshes" / "performances" / "smile_frown_livelink.csv"
-#: ../shared/data/ict-facekit from a clone (or from a worktree one level deeper)
-ICT_DATA = next((p / "shared" / "data" / "ict-facekit" for p in (ROOT.parent, ROOT.parent.parent)
-                 if (p / "shared" / "data" / "ict-facekit").is_dir()), ROOT / "missing")
 MOUTH = {"Smile": ["mouthSmile_L", "mouthSmile_R"], "Frown": ["mouthFrown_L", "mouthFrown_R"]}
 
 
@@ -66,10 +63,16 @@ def test_arkit_to_ict_naming_rule_and_both_halves():
             assert shapes[0] == expected
 
 
-@pytest.mark.skipif(not ICT_DATA.is_dir(), reason="the shared ICT FaceKit data is not on this machine")
-def test_the_shared_ict_shapes_are_in_the_shape_list():
-    files = [p.name.split(".")[0] for p in ICT_DATA.glob("*.obj.gz") if p.name != "generic_neutral_mesh.obj.gz"]
-    assert len(files) == 26 and set(files) <= set(ICT_SHAPES)
+#: the 26 ICT FaceKit shapes the project was given (../shared/data/ict-facekit/SOURCE.md), by name
+ICT_GIVEN = ["browDown_L", "browDown_R", "browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R",
+             "cheekSquint_L", "cheekSquint_R", "jawLeft", "jawOpen", "mouthClose", "mouthFrown_L", "mouthFrown_R",
+             "mouthFunnel", "mouthLeft", "mouthLowerDown_L", "mouthLowerDown_R", "mouthRollLower",
+             "mouthShrugLower", "mouthShrugUpper", "mouthSmile_L", "mouthSmile_R", "mouthUpperUp_L",
+             "mouthUpperUp_R", "noseSneer_L", "noseSneer_R"]
+
+
+def test_the_given_ict_shapes_are_in_the_shape_list():
+    assert len(set(ICT_GIVEN)) == 26 and set(ICT_GIVEN) <= set(ICT_SHAPES)
 
 
 # ---------------------------------------------------------------------------- Live Link Face

@@ -13,6 +13,11 @@ from .errors import InputError
 KINDS = ("str", "bool", "int", "float", "str_list", "int_table")
 
 
+def is_number(value) -> bool:
+    """Whether ``value`` is a finite int or float (a bool is not a number here)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def typed(source: str, value, kind: str):
     """``value`` checked against ``kind`` and converted (float: a finite float; str_list:
     a tuple; int_table: a dict of name -> int).

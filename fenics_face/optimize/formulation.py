@@ -26,11 +26,10 @@ takes the same flat keys (``--quick``'s overrides).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
 from ..errors import InputError
-from ..typed_values import typed
+from ..typed_values import is_number, typed
 from .material_parameters import KINDS as MATERIAL_KINDS
 
 SEARCHES = ("greedy", "group_lasso")
@@ -40,7 +39,7 @@ LOADS = ("point", "kernel")
 
 def _number(name: str, value, ok: bool, why: str) -> None:
     """InputError(name) unless ``value`` is a finite number and ``ok``."""
-    if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+    if not (is_number(value) and ok):
         raise InputError(name, f"{value!r} {why}")
 
 
@@ -51,11 +50,7 @@ def _integer(name: str, value, least: int) -> None:
 
 def _optional(name: str, value, ok, why: str) -> None:
     if value is not None:
-        _number(name, value, _number_ok(value) and ok(value), f"{why} or None")
-
-
-def _number_ok(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        _number(name, value, is_number(value) and ok(value), f"{why} or None")
 
 
 def _choice(name: str, value, known: tuple, what: str) -> None:

@@ -18,7 +18,6 @@ and their Jacobian has this rank's dof columns (``FleshModel.tet_rows``).
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 
 import numpy as np
@@ -31,14 +30,11 @@ from ..fem.form_compiler import compile_form
 from ..fem.model import FleshModel
 from ..fem.tet_geometry import isochoric_stretch, stretch_invariant, volume_ratios
 from ..forms.control import crush_barrier, tear_barrier
+from ..typed_values import is_number
 
 #: tets with J below this (or a stretch above WATCH_STRETCH) in a run's start states get rows
 WATCH_J = 0.8
 WATCH_STRETCH = 1.6
-
-
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 class TetBarrier:
@@ -68,13 +64,13 @@ class TetBarrier:
     def __init__(self, model: FleshModel, *, weight: float, j_active: float, j_floor: float,
                  stretch_active: float, stretch_limit: float, watch_j: float = WATCH_J,
                  watch_stretch: float = WATCH_STRETCH):
-        if not (_number(j_floor) and _number(j_active) and 0.0 <= j_floor < j_active < 1.0):
+        if not (is_number(j_floor) and is_number(j_active) and 0.0 <= j_floor < j_active < 1.0):
             raise InputError("tet barrier", f"need 0 <= j_floor < j_active < 1, got j_floor = {j_floor!r}, "
                                             f"j_active = {j_active!r}")
-        if not (_number(stretch_active) and _number(stretch_limit) and 1.0 < stretch_active < stretch_limit):
+        if not (is_number(stretch_active) and is_number(stretch_limit) and 1.0 < stretch_active < stretch_limit):
             raise InputError("tet barrier", f"need 1 < stretch_active < stretch_limit, got {stretch_active!r}, "
                                             f"{stretch_limit!r}")
-        if not (_number(weight) and weight > 0.0):
+        if not (is_number(weight) and weight > 0.0):
             raise InputError("tet barrier", f"weight must be a positive number, got {weight!r}")
         self.model = model
         self.weight = float(weight)

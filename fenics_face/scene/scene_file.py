@@ -72,7 +72,7 @@ import numpy as np
 from ..errors import InputError
 from ..fem.model import check_degree
 from ..optimize.formulation import SOUND, Formulation, formulation_of
-from ..typed_values import typed
+from ..typed_values import is_number, typed
 from .flesh_mesh import (
     DEFAULT_MAX_TETS,
     FleshMesh,
@@ -315,10 +315,6 @@ def _table(path, doc, name, spec) -> dict | None:
     return raw
 
 
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _keyframes(path, section, key, value, width: int, what: str) -> list[tuple[float, tuple]]:
     """[[frame, v1, ..., v_width], ...] -> [(frame, (v1, ...)), ...]: numbers, frames >= 1
     and strictly increasing. ``what`` describes one row in messages, e.g. "[frame, x, y, z]"."""
@@ -329,7 +325,7 @@ def _keyframes(path, section, key, value, width: int, what: str) -> list[tuple[f
     for i, row in enumerate(value, start=1):
         if not isinstance(row, list) or len(row) != width + 1:
             raise InputError(src, f"keyframe {i}: must be {what}, got {row!r}")
-        if not all(_number(x) for x in row):
+        if not all(is_number(x) for x in row):
             raise InputError(src, f"keyframe {i}: {row!r} must hold finite numbers only")
         if row[0] < 1:
             raise InputError(src, f"keyframe {i}: frame {row[0]!r} must be >= 1 (frames are numbered from 1)")

@@ -100,7 +100,7 @@ def optimize_cheek(out: Path):
     print(f"  optimized Smile: {len(o.control_nodes)} control nodes, max/mean error "
           f"{o.max_error_cm:.4f}/{o.mean_error_cm:.5f} cm, {result.wall_seconds:.1f} s")
     save_result(out / "result.npz", model, result, "synthetic cheek")
-    from fenics_face.io.atomic_files import atomic_path
+    from fenics_face.atomic_files import atomic_path
     with atomic_path(out / "scene_arrays.npz") as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, skin=skin, triangles=tri, fixed=fixed)

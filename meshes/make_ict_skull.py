@@ -29,8 +29,8 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 from make_ict_mouth import CM  # noqa: E402
 
+from fenics_face.atomic_files import atomic_path  # noqa: E402
 from fenics_face.errors import InputError  # noqa: E402
-from fenics_face.io.atomic_files import atomic_path  # noqa: E402
 from fenics_face.scene.analytic_scene import shell_patch  # noqa: E402
 from fenics_face.scene.flesh_mesh import crossing_triangles  # noqa: E402
 from fenics_face.scene.surface_distance import SurfaceDistance  # noqa: E402

@@ -401,7 +401,7 @@ def write_plot(path: Path, traces: list[Trace], level: float = 0.01) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..io.atomic_files import atomic_path
+    from ..atomic_files import atomic_path
 
     subs = list(dict.fromkeys(t.subproblem for t in traces))
     fig, axes = plt.subplots(2, len(subs), figsize=(5.5 * len(subs), 7.6), squeeze=False)
@@ -438,7 +438,7 @@ def write_plot(path: Path, traces: list[Trace], level: float = 0.01) -> None:
 
 
 def write_outputs(out: Path, traces: list[Trace], level: float = 0.01) -> tuple[Path, Path]:
-    from ..io.atomic_files import write_text
+    from ..atomic_files import write_text
 
     out = Path(out)
     csv_path, png_path = out / "bench_lm.csv", out / "bench_lm.png"

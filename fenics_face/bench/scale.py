@@ -197,7 +197,7 @@ def write_plot(path: Path, rows: list[ScaleRow], title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..io.atomic_files import atomic_path
+    from ..atomic_files import atomic_path
 
     ok = sorted((r for r in rows if math.isfinite(r.mean_error_cm) and math.isfinite(r.total_seconds)),
                 key=lambda r: r.tets)
@@ -223,7 +223,7 @@ def write_plot(path: Path, rows: list[ScaleRow], title: str = "") -> None:
 
 
 def write_outputs(out: Path, rows: list[ScaleRow], title: str = "") -> tuple[Path, Path]:
-    from ..io.atomic_files import write_text
+    from ..atomic_files import write_text
 
     out = Path(out)
     csv_path, png_path = out / "scale.csv", out / "scale.png"

@@ -713,7 +713,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv=None, prog: str | None = None) -> int:
-    from ..io.atomic_files import write_text
+    from ..atomic_files import write_text
 
     args = build_parser(prog).parse_args(argv)
     t0 = time.perf_counter()

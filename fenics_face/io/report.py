@@ -1,6 +1,6 @@
 """Reports of an optimization run: the paper's Table 1 row, error maps, error against time.
 
-All files are written atomically (``fenics_face.io.atomic_files``); numbers carry their unit in the name
+All files are written atomically (``fenics_face.atomic_files``); numbers carry their unit in the name
 or the label (errors in cm as in the paper, times in s).
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .atomic_files import atomic_path, write_json, write_text
+from ..atomic_files import atomic_path, write_json, write_text
 
 if TYPE_CHECKING:
     from ..optimize.optimizer import OptimizationResult

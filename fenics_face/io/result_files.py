@@ -18,7 +18,7 @@ from ..atomic_files import atomic_directory_files, atomic_path
 from ..errors import InputError
 from ..fem import compat
 from ..fem.xdmf_output import write_xdmf_functions
-from ..mesh_identity import SAME_MESH_TOLERANCE_M, mesh_fingerprint, same_mesh  # noqa: F401 (re-exported)
+from ..mesh_identity import mesh_fingerprint, same_mesh
 
 
 def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,

@@ -46,9 +46,10 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..fem.mesh_topology import surface_edges
+from ..fem.tet_geometry import closest_point_on_triangles
 from .flesh_region import flesh_field
 from .isosurface import zero_level_surface
-from .surface_distance import SurfaceDistance, closest_point_on_triangles
+from .surface_distance import SurfaceDistance
 from .tet_quality import improve_quality, quality_histogram, tet_measures, tet_quality, tet_score, tet_volumes
 
 __all__ = [

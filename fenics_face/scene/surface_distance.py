@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from ..fem.tet_geometry import closest_point_on_triangles
 
-__all__ = ["SurfaceDistance", "closest_point_on_triangles"]
+__all__ = ["SurfaceDistance"]
 
 
 def _barycentric(p, a, b, c):

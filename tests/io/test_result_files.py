@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from box_meshes import make_box_mesh
-from fenics_face.io.result_files import SAME_MESH_TOLERANCE_M, same_mesh
+from fenics_face.mesh_identity import SAME_MESH_TOLERANCE_M, same_mesh
 from slab_scene import CELLS, EXTENT
 
 

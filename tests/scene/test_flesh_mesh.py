@@ -58,7 +58,7 @@ def test_mesh_size_scales_the_mesh(shell):
 
 def exact_distance(points, v, t):
     """Distance (m) from each point to the triangle surface (v, t), by brute force over all triangles."""
-    from fenics_face.scene.surface_distance import closest_point_on_triangles
+    from fenics_face.fem.tet_geometry import closest_point_on_triangles
 
     best = np.full(len(points), np.inf)
     for tri in t:

@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 
+from fenics_face.fem.tet_geometry import closest_point_on_triangles
 from fenics_face.scene.analytic_scene import shell_patch
 from fenics_face.scene.flesh_mesh import surface_edges
 from fenics_face.scene.isosurface import zero_level_surface
-from fenics_face.scene.surface_distance import SurfaceDistance, closest_point_on_triangles
+from fenics_face.scene.surface_distance import SurfaceDistance
 from fenics_face.scene.tet_quality import improve_quality, tet_quality, tet_score
 
 R = 0.08

@@ -74,6 +74,11 @@ class QuasiStaticSolver:
                  nonlinear: str | None = None):
         self.model = model
         self.nonlinear = default_nonlinear() if nonlinear is None else nonlinear
+        if self.nonlinear == "snes" and model.comm.size > 1:
+            # distributed, a SNES solve of the block test was seen to hang in a collective
+            # (both ranks spinning in SNESSolve): refused until that is understood
+            raise InputError("nonlinear", "the SNES path runs on one rank only; under mpirun the "
+                                          "hand-written Newton (nonlinear=\"hand\") solves")
         self.constraints = Constraints(model, constrained_nodes, clamped_nodes)
         self.constrained_nodes = self.constraints.nodes
         self.constrained_dofs = self.constraints.dofs

@@ -14,9 +14,8 @@ What is checked, and against what:
 * a wrong ``nonlinear`` is refused.
 
 Mesh: a 3 x 3 x 1.5 cm block of 6 x 6 x 3 hexes (6 tets each), bottom clamped, E = 60 kPa,
-nu = 0.4, a (0.05, 0.05, -0.3) N point load at the top centre. The solves run on every rank
-(COMM_WORLD, so under mpirun the SNES path runs distributed, with MUMPS); the smallest
-eigenvalue comes from a copy of the problem on each rank alone (COMM_SELF).
+nu = 0.4, a (0.05, 0.05, -0.3) N point load at the top centre, on each rank alone
+(COMM_SELF); under mpirun the SNES path is refused on a distributed model (test).
 """
 from __future__ import annotations
 
@@ -51,7 +50,7 @@ def _problem(comm):
 
 @pytest.fixture(scope="module")
 def block():
-    return _problem(MPI.COMM_WORLD)
+    return _problem(MPI.COMM_SELF)
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +118,15 @@ def test_snes_gives_up_with_the_named_errors(block):
         _solve(model, bottom, crush, "snes", False, stall_window=3, max_iterations=50)
     history = info.value.history
     assert 3 <= len(history) - 1 < 50 and history[-1] > 0.5 * history[-4]
+
+
+def test_snes_is_refused_on_a_distributed_model():
+    model, bottom, _ = _problem(MPI.COMM_WORLD)
+    if model.comm.size == 1:
+        assert QuasiStaticSolver(model, bottom, nonlinear="snes").nonlinear == "snes"
+    else:
+        with pytest.raises(InputError, match="one rank only"):
+            QuasiStaticSolver(model, bottom, nonlinear="snes")
 
 
 def test_a_wrong_nonlinear_is_refused(monkeypatch):

@@ -18,7 +18,7 @@ FOLDERS = {"fenics_face": ROOT / "fenics_face", "fenics_face.forms": ROOT / "for
 LAYERS = (
     # errors and small helpers that import nothing of fenics_face above them
     ("base", ("fenics_face.errors", "fenics_face.atomic_files", "fenics_face.mesh_identity",
-              "fenics_face.typed_values", "fenics_face.presets")),
+              "fenics_face.typed_values", "fenics_face.presets", "fenics_face.shaded_render")),
     ("forms", ("fenics_face.forms",)),            # pure UFL: the energy and the other forms
     ("fem", ("fenics_face.fem",)),
     ("solvers", ("fenics_face.solvers",)),

@@ -22,6 +22,7 @@ from .optimize.forward_maps import FaceProblem
 from .optimize.observations import SkinObservation
 from .optimize.optimizer import OptimizationResult, Optimizer
 from .scene.scene_file import Scene, SceneMesh, build_scene_mesh
+from .shaded_render import write_sculpt_beside_simulation
 from .solvers.quasi_static import QuasiStaticSolver
 
 
@@ -130,7 +131,8 @@ def optimize_face(setup: FaceSetup, *, log=print, checkpoint: Path | None = None
 
 
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
-    """summary.json (Table 1 row and health report), error_vs_time.csv/png, error maps,
+    """summary.json (Table 1 row and health report), error_vs_time.csv/png, error maps, shaded
+    faces (sculpt beside simulation, face_TARGET.png),
     result.npz and result.xdmf under ``out`` (collective: rank 0 writes all but the XDMF
     files, which the ranks write together)."""
     from .io import health, report, result_files
@@ -158,6 +160,8 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
         for name, o in result.targets.items():
             report.write_error_map(out / f"error_map_{name}.png", name, scene.skin_vertices, scene.skin_triangles,
                                    scene.targets[name], o.skin_positions, o.errors_cm)
+            write_sculpt_beside_simulation(out / f"face_{name}.png", name, scene.skin_triangles,
+                                           scene.targets[name], o.skin_positions, o.errors_cm)
     result_files.save_result(out / "result.npz", model, result, scene.name,
                              mesh_size=scene.mesh_size, skin_tolerance=scene.skin_tolerance,
                              skin=(scene.skin_vertices, scene.skin_triangles, scene.targets), mu_start=mu_start)

@@ -52,7 +52,8 @@ def test_the_optimization_lowers_the_error(demo_out):
 
 def test_all_outputs_are_written(demo_out):
     for name in ["summary.json", "error_vs_time.csv", "error_vs_time.png", "error_map_Smile.png",
-                 "error_map_Frown.png", "result.npz", "result.xdmf", "result.h5", "checkpoint.npz"]:
+                 "error_map_Frown.png", "face_Smile.png", "face_Frown.png", "result.npz", "result.xdmf", "result.h5",
+                 "checkpoint.npz"]:
         assert (demo_out / name).stat().st_size > 0, name
     assert not list(demo_out.glob(".*")), "a temporary file was left behind"
     with np.load(demo_out / "result.npz") as r:

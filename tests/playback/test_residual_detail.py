@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from box_meshes import grid_surface, make_box_mesh
 from fenics_face.errors import InputError
 from fenics_face.playback.residual_detail import ResidualDetail, polar_rotations
-from box_meshes import grid_surface, make_box_mesh
 
 ROUND_OFF_M = 1e-15      # a few ulps of 2 cm coordinates (ulp 3.5e-18 m) after two rotations
 

@@ -233,3 +233,25 @@ def write_sculpt_beside_simulation(path: str | Path, name: str, triangles: np.nd
         Panel(simulated, triangles, f"error: max {errors_cm.max():.3f} cm, mean {errors_cm.mean():.4f} cm",
               values=errors_cm, label="error (cm)", vmax=float(max(errors_cm.max(), 1e-12))),
     ])
+
+
+def write_contact_sheet(path: str | Path, triangles: np.ndarray, frames: list[tuple[str, np.ndarray]], *,
+                        columns: int = 4, extra: list | None = None) -> None:
+    """Chosen frames of a playback as a grid of shaded faces, one camera for all (a PNG).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The PNG.
+    triangles : numpy.ndarray
+        The skin's triangles.
+    frames : list of (str, numpy.ndarray)
+        Each frame's title (e.g. ``"frame 12, t = 0.46 s"``) and skin positions (n, 3), m.
+    columns : int
+        Frames per row.
+    extra : list, optional
+        Per frame, a list of more (positions, triangles, rgb) surfaces (the teeth), or None.
+    """
+    extra = [[] for _ in frames] if extra is None else extra
+    write_panels(path, [Panel(x, triangles, title, extra=list(e)) for (title, x), e in zip(frames, extra)],
+                 columns=columns, panel_inches=3.2)

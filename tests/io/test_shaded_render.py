@@ -68,3 +68,15 @@ def test_no_panel_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="at least one panel"):
         write_panels(tmp_path / "x.png", [])
     assert not list(tmp_path.iterdir())
+
+
+def test_contact_sheet_lays_frames_out_in_rows(tmp_path):
+    import matplotlib.image
+
+    from fenics_face.shaded_render import write_contact_sheet
+
+    frames = [(f"frame {k}", SQUARE + [0.0, 0.001 * k, 0.0]) for k in range(6)]
+    teeth = [[(SQUARE * 0.5, SQUARE_TRIS, (0.95, 0.95, 0.9))] for _ in frames]
+    write_contact_sheet(tmp_path / "sheet.png", SQUARE_TRIS, frames, columns=3, extra=teeth)
+    image = matplotlib.image.imread(tmp_path / "sheet.png")
+    assert 1.2 < image.shape[1] / image.shape[0] < 1.8          # three columns, two rows

@@ -49,7 +49,7 @@ fi
 
 # The model and solver tests, the optimizer's distributed maps and the distributed playback,
 # written for any number of ranks (DOLFINx's CI runs its tests the same way).
-MPI_TESTS="tests/fem tests/solvers tests/optimize/test_distributed_maps.py tests/playback/test_distributed_playback.py"
+MPI_TESTS="tests/fem tests/solvers tests/optimize/test_distributed_maps.py tests/optimize/test_target_groups.py tests/playback/test_distributed_playback.py"
 
 mpi_tests() {
   local mpirun opts

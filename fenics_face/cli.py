@@ -188,9 +188,13 @@ def cmd_mesh(args) -> int:
 
 def cmd_optimize(args) -> int:
     """The steps of demos/smile.py: scene -> flesh + model -> settings -> optimization -> reports;
-    under mpirun on the model distributed over the ranks (rank 0 prints and writes)."""
+    under mpirun the targets split over groups of ranks (``--target-groups``; 1: the model
+    distributed over every rank); rank 0 prints the summary and its group writes."""
+    from mpi4py import MPI
+
     from .io.health import format_health, from_summary
     from .io.report import table1
+    from .optimize.target_groups import TargetGroups
     from .pipeline import formulation_from_scene, optimize_face, setup_face, write_outputs
     from .scene.scene_file import load_scene
 
@@ -203,8 +207,16 @@ def cmd_optimize(args) -> int:
     if args.outer_iterations is not None:
         overrides["outer_iterations"] = args.outer_iterations
     formulation = formulation_from_scene(scene, **overrides)     # checked before the (slow) meshing
-    setup = setup_face(scene, formulation, **_mesh_overrides(args, scene), log=say)
-    result = optimize_face(setup, checkpoint=out / "checkpoint.npz", resume=args.resume, log=say)
+    groups = TargetGroups.split(MPI.COMM_WORLD, list(scene.targets), args.target_groups)
+    if groups.is_grouped:
+        say(f"{groups.count} target groups of {MPI.COMM_WORLD.size // groups.count}"
+            f"{'+' if MPI.COMM_WORLD.size % groups.count else ''} rank(s)")
+    setup = setup_face(scene, formulation, **_mesh_overrides(args, scene), log=say, groups=groups)
+    # each group's first rank reports its own targets' progress
+    group_say = print if groups.is_grouped and groups.comm.rank == 0 else say
+    result = optimize_face(setup, checkpoint=out / "checkpoint.npz", resume=args.resume, log=group_say)
+    if groups.index != 0:
+        return 0                     # the first group writes every target's results
     summary = write_outputs(out, setup, result)
     say()
     say(table1(summary))
@@ -332,6 +344,10 @@ def _add_optimize(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from DIR/checkpoint.npz (written after the control-node "
                         "search and after each outer iteration); same scene and options required")
+    p.add_argument("--target-groups", type=_positive_int, metavar="G",
+                   help="under mpirun: split the ranks into G groups, each fitting its share of the targets "
+                        "(the shared material step sums over them); default: one group per rank, at most "
+                        "one per target; 1: every target on the model distributed over all ranks")
     p.set_defaults(func=cmd_optimize)
 
 

@@ -21,6 +21,7 @@ from .optimize.formulation import Formulation
 from .optimize.forward_maps import FaceProblem
 from .optimize.observations import SkinObservation
 from .optimize.optimizer import OptimizationResult, Optimizer
+from .optimize.target_groups import TargetGroups
 from .scene.scene_file import Scene, SceneMesh, build_scene_mesh
 from .shaded_render import write_sculpt_beside_simulation
 from .solvers.quasi_static import QuasiStaticSolver
@@ -36,6 +37,7 @@ class FaceSetup:
     solver: QuasiStaticSolver
     observation: SkinObservation
     problem: FaceProblem
+    groups: TargetGroups | None = None   # the targets over groups of ranks (None: every target here)
 
     @property
     def control_candidates(self) -> np.ndarray:
@@ -65,15 +67,20 @@ def formulation_from_scene(scene: Scene, **overrides) -> Formulation:
 
 
 def setup_face(scene: Scene, formulation: Formulation | None = None, *, mesh_size: float | None = None,
-               skin_tolerance: float | None = None, log=print, comm=None) -> FaceSetup:
+               skin_tolerance: float | None = None, log=print, comm=None,
+               groups: TargetGroups | None = None) -> FaceSetup:
     """Mesh the flesh, build the FE model at the initial material, locate the skin, and
     the FaceProblem of ``formulation`` (default: the scene's, ``formulation_from_scene``).
 
     ``mesh_size`` (m) and ``skin_tolerance`` (m) override the scene's: a coarser mesh
     follows the curved skin less closely, so it needs a larger tolerance. ``comm`` (default
     COMM_WORLD): the ranks of the model (collective): rank 0 meshes, the mesh goes to every
-    rank, and the model is distributed over them (docs/mpi.md).
+    rank, and the model is distributed over them (docs/mpi.md). ``groups``: the targets split
+    over groups of ranks (``TargetGroups.split``): the model lives on this rank's group
+    (``groups.comm``) and the problem holds the group's targets (``groups.mine``).
     """
+    if groups is not None:
+        comm = groups.comm
     comm = MPI.COMM_WORLD if comm is None else comm
     if mesh_size is not None:
         scene = dataclasses.replace(scene, mesh_size=mesh_size)
@@ -91,13 +98,15 @@ def setup_face(scene: Scene, formulation: Formulation | None = None, *, mesh_siz
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
-    problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized,
+    targets = scene.targets if groups is None else {name: scene.targets[name] for name in groups.mine}
+    problem = FaceProblem(model, solver, observation, targets, optimized_tets=scene_mesh.optimized,
                           formulation=scene.formulation if formulation is None else formulation)
     ranks = f" on {model.comm.size} ranks" if model.comm.size > 1 else ""
     log(f"model ready: P{model.degree}, {model.num_dofs} dofs{ranks}, skin sampled at {observation.num_vertices} "
         f"vertices (largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
         f"{time.perf_counter() - t0:.1f} s")
-    return FaceSetup(scene, scene_mesh, model, solver, observation, problem)
+    return FaceSetup(scene, scene_mesh, model, solver, observation, problem,
+                     TargetGroups.single(comm, list(scene.targets)) if groups is None else groups)
 
 
 def _on_rank_zero(comm, make):
@@ -126,8 +135,33 @@ def optimize_face(setup: FaceSetup, *, log=print, checkpoint: Path | None = None
     With ``checkpoint`` (a file, e.g. ``OUT/checkpoint.npz``) the state is saved after the
     search and after each outer iteration; ``resume`` continues from it.
     """
-    return Optimizer(setup.problem, setup.control_candidates, log=log,
-                     checkpoint=checkpoint, resume=resume).run()
+    groups = setup.groups or TargetGroups.single(setup.model.comm, list(setup.problem.targets))
+    if groups.is_grouped:
+        log = _group_log(log, groups)
+    result = Optimizer(setup.problem, setup.control_candidates, log=log, checkpoint=checkpoint, resume=resume,
+                       groups=groups).run()
+    return _gathered(setup, result) if groups.is_grouped else result
+
+
+def _group_log(log, groups: TargetGroups):
+    """``log`` on the first rank of every group, each line prefixed by its group."""
+    if groups.comm.rank != 0:
+        return lambda *args, **kwargs: None
+    prefix = f"[targets {', '.join(groups.mine)}]"
+    return lambda line="", *args, **kwargs: log(f"{prefix} {line}", *args, **kwargs)
+
+
+def _gathered(setup: FaceSetup, result: OptimizationResult) -> OptimizationResult:
+    """Every group's targets, progress and wall time in one result, on every rank (collective):
+    targets in scene order, dof arrays in this rank's numbering."""
+    model, groups = setup.model, setup.groups
+    mine = {name: dataclasses.replace(o, u=model.gather_dofs(o.u)) for name, o in result.targets.items()}
+    parts = groups.gather((mine, result.progress, result.wall_seconds))
+    outcomes = {name: o for targets, _, _ in parts for name, o in targets.items()}
+    targets = {name: dataclasses.replace(outcomes[name], u=model.dofs_of(outcomes[name].u)) for name in groups.names}
+    progress = sorted((row for _, rows, _ in parts for row in rows), key=lambda row: row["wall_seconds"])
+    return dataclasses.replace(result, targets=targets, progress=progress,
+                               wall_seconds=max(seconds for _, _, seconds in parts))
 
 
 def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> dict:
@@ -146,14 +180,7 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
     checked = health.health_report(model.points, model.tets, scene.skin_vertices, scene.skin_triangles, state,
                                    result.material.mu, result.material.lam, mu_start)
     for name, o in result.targets.items():
-        # 0: a state playback, which holds the sites, can stay at
-        checked["targets"][name]["unstable_modes_sites_held"] = setup.problem.held_negative_pivots(o.control_nodes, o.u)
-        t = setup.problem.targets[name]
-        if setup.problem.holds_kernel_sites(t):
-            # the force the held sites need beyond their kernel loads (small: a kernel-load equilibrium)
-            reactions = setup.problem.site_reactions(t, o.u, setup.problem.loads.loads(o.control_nodes, o.forces))
-            checked["targets"][name]["largest_site_reaction_n"] = float(np.linalg.norm(reactions.reshape(-1, 3),
-                                                                                       axis=1).max())
+        checked["targets"][name].update(o.site_checks)     # (Optimizer: the control sites' health)
     if first:
         out.mkdir(parents=True, exist_ok=True)
         report.write_progress(out, result.progress)

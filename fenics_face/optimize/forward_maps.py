@@ -408,10 +408,11 @@ class FaceProblem:
             return D
         return D.with_rows(self.barrier.jacobian(u))
 
-    def watch_barrier(self, states) -> None:
-        """Fix the tet barrier's rows for the next least-squares run (TetBarrier.select)."""
+    def watch_barrier(self, states, combine=None) -> None:
+        """Fix the tet barrier's rows for the next least-squares run (TetBarrier.select;
+        ``combine``: the union of the watched tets with other target groups')."""
         if self.barrier is not None:
-            self.barrier.select(states)
+            self.barrier.select(states, combine)
 
     def skin_positions(self, u: np.ndarray) -> np.ndarray:
         return self.obs.sampler.positions(u)

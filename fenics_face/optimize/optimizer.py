@@ -67,6 +67,7 @@ from ..solvers.levenberg_marquardt import levenberg_marquardt
 from . import checkpoint as checkpoint_io
 from .forward_maps import FaceProblem, TargetState
 from .observations import vertex_errors_cm
+from .target_groups import TargetGroups
 from .tet_laplacian import material_smoothness
 
 
@@ -79,6 +80,7 @@ class TargetOutcome:
     u: np.ndarray                    # dof array, m
     skin_positions: np.ndarray       # (n, 3) m
     errors_cm: np.ndarray            # (n,) per-vertex distance to the target, cm
+    site_checks: dict = field(default_factory=dict)   # the control sites' health (pipeline.optimize_face)
 
     @property
     def max_error_cm(self) -> float:
@@ -103,7 +105,7 @@ class Optimizer:
     """Runs the pipeline on a FaceProblem. ``log`` receives one line of text per event."""
 
     def __init__(self, problem: FaceProblem, control_candidates: np.ndarray, log=print,
-                 checkpoint: Path | str | None = None, resume: bool = False):
+                 checkpoint: Path | str | None = None, resume: bool = False, groups: TargetGroups | None = None):
         """The optimizer of ``problem`` with the problem's formulation (``problem.formulation``).
 
         Parameters
@@ -118,6 +120,10 @@ class Optimizer:
             A file written after the control search and each outer iteration.
         resume : bool
             Continue from ``checkpoint`` when it exists.
+        groups : TargetGroups, optional
+            With several groups of ranks, the problem holds this group's targets
+            (``groups.mine``) and the material step is shared with the other groups
+            (fenics_face.optimize.target_groups); default: one group, every target here.
 
         Raises
         ------
@@ -126,6 +132,10 @@ class Optimizer:
         """
         self.p = problem
         self.s = problem.formulation
+        self.groups = TargetGroups.single(problem.model.comm, list(problem.targets)) if groups is None else groups
+        if list(self.groups.mine) != list(problem.targets):
+            raise InputError("target groups", f"this group fits {list(self.groups.mine)}, the problem holds "
+                                              f"{list(problem.targets)}")
         self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
             else np.asarray(control_candidates, dtype=np.int64)
         if len(self.candidates) == 0:
@@ -143,6 +153,9 @@ class Optimizer:
         # steps of norm ~100 in log mu, log lambda all fail)
         self._material_damping: float | None = None
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        if self.checkpoint is not None and self.groups.is_grouped:     # one file per group
+            c = self.checkpoint
+            self.checkpoint = c.with_name(f"{c.stem}.group{self.groups.index + 1}of{self.groups.count}{c.suffix}")
         self.resume = bool(resume)
         if self.resume and self.checkpoint is None:
             raise InputError("resume", "needs a checkpoint file to resume from")
@@ -357,8 +370,8 @@ class Optimizer:
         ot_tets = p.model.tets[p.optimized_tets]
         L = material_smoothness(ot_tets)
         targets = list(p.targets.values())
-        p.watch_barrier([t.u for t in targets])
-        residual, jacobian = p.material_map(gamma_f)
+        p.watch_barrier([t.u for t in targets], self.groups.any)
+        residual, jacobian = self.groups.stacked_map(*p.material_map(gamma_f), slice(0, 0), 0, 0)
         p_init = p.material_parameters()
         stage = f"materials[{outer}]"
         step_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
@@ -385,16 +398,22 @@ class Optimizer:
         1/2 ||y - x(z, p)||^2 + 1/2 gamma_f ||z||^2 + 1/2 gamma_m ||L p||^2."""
         p = self.p
         targets = list(p.targets.values())
-        p.watch_barrier([t.u for t in targets])
-        residual, jacobian = p.material_map(with_forces=True)
+        p.watch_barrier([t.u for t in targets], self.groups.any)
         sizes = [len(z_of[t.name]) for t in targets]
-        num_forces = int(sum(sizes))
-        x0 = np.concatenate([z_of[t.name] for t in targets] + [p.material_parameters()])
+        num_local = int(sum(sizes))
+        # every group's site unknowns, in scene order, then the shared materials
+        everyone = self.groups.gather([(z_of[t.name], t.held) for t in targets])
+        first = int(sum(len(z) for part in everyone[:self.groups.index] for z, _ in part))
+        all_z = [(z, held) for part in everyone for z, held in part]
+        num_forces = int(sum(len(z) for z, _ in all_z))
+        residual, jacobian = self.groups.stacked_map(*p.material_map(with_forces=True),
+                                                     slice(first, first + num_local), num_forces, num_local)
+        x0 = np.concatenate([z for z, _ in all_z] + [p.material_parameters()])
         L = material_smoothness(p.model.tets[p.optimized_tets])
         # gamma_f on the forces; a held kernel target's displacements (the second half of its z)
         # are not regularized
-        force_rows = np.concatenate([np.ones(n) if not t.held else np.repeat([1.0, 0.0], n // 2)
-                                     for t, n in zip(targets, sizes)])
+        force_rows = np.concatenate([np.ones(len(z)) if not held else np.repeat([1.0, 0.0], len(z) // 2)
+                                     for z, held in all_z])
         regularization = scipy.sparse.block_diag(
             [scipy.sparse.diags(math.sqrt(gamma_f) * force_rows), math.sqrt(gamma_m) * L], format="csr")
         material_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
@@ -420,7 +439,7 @@ class Optimizer:
         p.model.set_material(p.material_from_parameters(res.x[num_forces:]))
         self.log(f"  forces and materials (outer {outer}): {res.accepted} steps, cost {res.cost:.5g} "
                  f"({res.status}), {res.inner_iterations} CGLS iterations")
-        bounds = np.cumsum([0] + sizes)
+        bounds = first + np.cumsum([0] + sizes)
         return {t.name: res.x[bounds[i]:bounds[i + 1]].copy() for i, t in enumerate(targets)}
 
     def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -450,13 +469,14 @@ class Optimizer:
             for t in self.p.targets.values():
                 forces, u, _ = ts[t.name]
                 if u is None:
-                    return math.inf
+                    total = math.inf      # (the groups still add up their costs together)
+                    break
                 r = self.p.scaled_residual(t, u)
                 z = self._scaled_site_forces(t, forces, z_of[t.name])
                 total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, u, forces)
         finally:
             self.p.model.set_material(current)
-        return total
+        return self.groups.sum(total)
 
     def total_cost(self, gamma_f: float, z_of: dict) -> float:
         """Sum over the targets of E_f at the current state (the barrier rows included)."""
@@ -465,7 +485,7 @@ class Optimizer:
             r = self.p.scaled_residual(t, t.u)
             z = self._scaled_site_forces(t, t.forces, z_of[t.name])
             total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, t.u, t.forces)
-        return total
+        return self.groups.sum(total)
 
     # ----------------------------------------------------------------- driver
     def _save(self, outer_done: int, z_of: dict, previous: float, status: str = "", finished: bool = False):
@@ -561,10 +581,9 @@ class Optimizer:
         # earlier run's state (its cached rest-state operators are the same every time)
         p.reset()
         self.progress, self._material_damping = [], None
-        m = p.model
-        cp = checkpoint_io.load(self.checkpoint, self._key, m.points, m.tets) if self.resume else None
+        cp = self._load_checkpoint()
         if cp is None:
-            z_of = self._control_search()
+            z_of = self.groups.collective(self._control_search)
             first, previous, status, finished = 0, math.inf, "max_outer_iterations", False
             self._save(0, z_of, previous)
         else:
@@ -580,8 +599,7 @@ class Optimizer:
                     if s.fit.joint_fit and s.materials.optimize_materials and len(p.optimized_tets):
                         z_of = self.fit_jointly(z_of, gamma_f, gamma_m, k)
                     else:
-                        for t in p.targets.values():
-                            z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, k)
+                        z_of = self.groups.collective(self._fit_each_target, z_of, gamma_f, k)
                         if s.materials.optimize_materials and len(p.optimized_tets):
                             self.fit_materials(gamma_m, k, gamma_f)
                 except SolverError as exc:
@@ -609,13 +627,31 @@ class Optimizer:
             if s.fit.outer_iterations == 0 and not p.loads.is_point and s.control.control_mode == "displacement":
                 pass      # held kernel sites: the search's equilibrium is the result
             elif s.fit.outer_iterations == 0:
-                for t in p.targets.values():
-                    z_of[t.name] = self.fit_forces(t, z_of[t.name], s.fit.gamma_f, 0)
+                z_of = self.groups.collective(self._fit_each_target, z_of, s.fit.gamma_f, 0)
             self._save(max(s.fit.outer_iterations, first), z_of, previous, status, finished=True)
         control = {"control_mode": s.control.control_mode, "control_load": s.control.control_load,
                    "control_radius_m": float(p.loads.radius)}
         return OptimizationResult(self._outcomes(z_of), p.model.material, self.progress,
                                   time.perf_counter() - self._t0, status, control)
+
+    def _fit_each_target(self, z_of: dict, gamma_f: float, outer: int) -> dict:
+        """E_f of each of this group's targets, one after the other (fit_forces)."""
+        z_of = dict(z_of)
+        for t in self.p.targets.values():
+            z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, outer)
+        return z_of
+
+    def _load_checkpoint(self) -> "checkpoint_io.Checkpoint | None":
+        """This group's checkpoint when resuming (None: start afresh); every group must
+        resume from the same outer iteration, or none does."""
+        m = self.p.model
+        cp = self.groups.collective(checkpoint_io.load, self.checkpoint, self._key, m.points, m.tets) \
+            if self.resume else None
+        states = self.groups.gather(None if cp is None else (cp.outer_done, cp.finished))
+        if len(set(states)) > 1:
+            raise InputError(self.checkpoint, f"the target groups' checkpoints are at different points "
+                                              f"({states}: the run was stopped while saving); run without --resume")
+        return cp
 
     def _outcomes(self, z_of: dict) -> dict[str, TargetOutcome]:
         """Each target's outcome at the final state (a state resumed after the search
@@ -640,4 +676,17 @@ class Optimizer:
                 t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
                 p.model.node_values(t.u, t.control_nodes).reshape(-1, 3).copy(), t.u.copy(), pos,
                 vertex_errors_cm(pos, t.positions))
+            outcomes[t.name].site_checks = self._site_checks(t, outcomes[t.name])
         return outcomes
+
+    def _site_checks(self, t: TargetState, o: TargetOutcome) -> dict:
+        """The control sites' health at a target's outcome (collective on the model's ranks):
+        the unstable modes with the sites held (0: a state playback, which holds them, can
+        stay at) and, with kernel sites, the largest force they need beyond their kernel
+        loads (N; small at a kernel-load equilibrium)."""
+        p = self.p
+        checks = {"unstable_modes_sites_held": p.held_negative_pivots(o.control_nodes, o.u)}
+        if p.holds_kernel_sites(t):
+            reactions = p.site_reactions(t, o.u, p.loads.loads(o.control_nodes, o.forces))
+            checks["largest_site_reaction_n"] = float(np.linalg.norm(reactions.reshape(-1, 3), axis=1).max())
+        return checks

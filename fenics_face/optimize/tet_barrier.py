@@ -120,13 +120,16 @@ class TetBarrier:
         J, stretch = self.measures(u)
         return bool(J.min() > self.j_floor and stretch.max() < self.i_limit)
 
-    def select(self, states: Iterable[np.ndarray | None]) -> None:
+    def select(self, states: Iterable[np.ndarray | None], combine=None) -> None:
         """Give rows to the tets near either barrier in one of the states.
 
         Parameters
         ----------
         states : iterable of numpy.ndarray or None
             Displacement dof arrays (m); None entries are skipped.
+        combine : callable, optional
+            Maps a per-tet bool mask to its union with the other target groups' masks
+            (``TargetGroups.any``), so that every group watches the same tets.
         """
         crushed = np.zeros(self.model.num_tets, dtype=bool)
         torn = np.zeros(self.model.num_tets, dtype=bool)
@@ -135,6 +138,8 @@ class TetBarrier:
                 J, stretch = self.measures(u)
                 crushed |= J < self.watch_j
                 torn |= stretch > self.watch_i
+        if combine is not None:
+            crushed, torn = combine(crushed), combine(torn)
         self.rows = (np.flatnonzero(crushed), np.flatnonzero(torn))
 
     @property

@@ -1,0 +1,182 @@
+"""The targets of a fit split over groups of ranks: each group fits its share, the shared
+material step sees them all.
+
+``mpirun -n K`` splits the ranks into G groups (``MPI.Comm.Split``): group g holds a
+contiguous block of the targets, in scene order, and its own copy of the flesh model on
+its ranks (one rank per group: a serial model; several: the model distributed over them,
+docs/mpi.md). A target's control search, its force fits and its equilibria are its group's
+alone. The materials are one flesh: the material (and joint) least-squares problem stacks
+every target's rows, so its residual is gathered from the groups and its transposed
+products summed over them. Every group then runs the same Levenberg-Marquardt on the same
+numbers: the sums are taken in group order on every rank (an allgather, then a fixed-order
+sum, not an MPI reduction whose order may differ by rank), so all groups take identical
+steps and the result does not depend on how the targets were split, to round-off.
+
+Ranks with the same place in their group form the ``across`` communicator: that is where
+the groups exchange. With G = 1 (one rank, or ``--target-groups 1``) every function here is
+the identity and the fit is exactly the ungrouped one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from mpi4py import MPI
+from scipy.sparse.linalg import LinearOperator
+
+from ..errors import InputError, SolverError
+
+
+@dataclass
+class TargetGroups:
+    """Which targets this rank's group fits, and the exchanges between groups.
+
+    Attributes: ``comm``, this group's ranks (the model's communicator); ``across``, this
+    rank and its counterparts in the other groups; ``index`` and ``count``, this group's
+    place and the number of groups; ``names``, every target in scene order; ``mine``, this
+    group's targets.
+    """
+
+    comm: MPI.Comm
+    across: MPI.Comm
+    index: int
+    count: int
+    names: tuple
+    mine: tuple
+
+    @classmethod
+    def split(cls, world: MPI.Comm, names: list[str], count: int | None = None) -> "TargetGroups":
+        """Split ``world`` into ``count`` groups over the targets ``names`` (collective).
+
+        Parameters
+        ----------
+        world : mpi4py.MPI.Comm
+            All the ranks of the run.
+        names : list of str
+            The targets, in scene order.
+        count : int, optional
+            The number of groups; default min(ranks, targets). Each has world.size // count
+            ranks or one more.
+
+        Returns
+        -------
+        TargetGroups
+
+        Raises
+        ------
+        InputError
+            ``count`` below 1 or above the number of ranks or of targets.
+        """
+        names = tuple(names)
+        count = min(world.size, len(names)) if count is None else int(count)
+        if not 1 <= count <= min(world.size, max(len(names), 1)):
+            raise InputError("--target-groups", f"must be between 1 and {min(world.size, len(names))} "
+                                                f"(the ranks: {world.size}, the targets: {len(names)}), got {count}")
+        index = world.rank * count // world.size
+        comm = world.Split(color=index, key=world.rank) if count > 1 else world
+        across = world.Split(color=comm.rank, key=index) if count > 1 else MPI.COMM_SELF
+        bounds = [len(names) * g // count for g in range(count + 1)]
+        return cls(comm, across, index, count, names, names[bounds[index]:bounds[index + 1]])
+
+    @classmethod
+    def single(cls, comm: MPI.Comm, names: list[str]) -> "TargetGroups":
+        """One group holding every target (the ungrouped fit)."""
+        names = tuple(names)
+        return cls(comm, MPI.COMM_SELF, 0, 1, names, names)
+
+    @property
+    def is_grouped(self) -> bool:
+        return self.count > 1
+
+    def gather(self, value) -> list:
+        """``value`` of every group, in group order (every rank gets the list)."""
+        return [value] if self.count == 1 else self.across.allgather(value)
+
+    def concatenate(self, array: np.ndarray) -> np.ndarray:
+        """The groups' arrays one after the other (group order)."""
+        return np.asarray(array) if self.count == 1 else np.concatenate(self.gather(np.asarray(array)))
+
+    def sum(self, value):
+        """The sum over the groups of a float or array, in group order on every rank."""
+        if self.count == 1:
+            return value
+        parts = self.gather(value)
+        total = parts[0]
+        for part in parts[1:]:
+            total = total + part
+        return total
+
+    def any(self, mask: np.ndarray) -> np.ndarray:
+        """The union over the groups of a bool array."""
+        if self.count == 1:
+            return mask
+        return np.logical_or.reduce(self.gather(np.asarray(mask, dtype=bool)))
+
+    def collective(self, function, *args):
+        """``function(*args)`` on every group; a SolverError or InputError one group raises is
+        raised by every group (so no group waits for the others in an exchange)."""
+        if self.count == 1:
+            return function(*args)
+        value, failure = None, None
+        try:
+            value = function(*args)
+        except (SolverError, InputError) as exc:
+            failure = (type(exc).__name__, exc.source if isinstance(exc, InputError) else None,
+                       exc.problem if isinstance(exc, InputError) else str(exc))
+        failures = [(g, f) for g, f in enumerate(self.gather(failure)) if f is not None]
+        if failures:
+            g, (kind, source, problem) = failures[0]
+            if kind == "InputError" or source is not None:
+                raise InputError(source, problem)
+            raise SolverError(f"(target group {g}) {problem}")
+        return value
+
+    def stacked_map(self, residual, jacobian, force_slice: slice, num_forces: int, num_local_forces: int):
+        """The groups' least-squares maps as one: rows stacked in group order.
+
+        Each group's map takes x_local = [its targets' site unknowns; p]; the stacked map takes
+        x = [every target's site unknowns, in scene order; p], this group's at ``force_slice``.
+
+        Parameters
+        ----------
+        residual, jacobian : callable
+            This group's residual(x_local) and jacobian(x_local) (a LinearOperator).
+        force_slice : slice
+            Where this group's site unknowns sit in x.
+        num_forces, num_local_forces : int
+            The number of site unknowns of all targets and of this group's.
+
+        Returns
+        -------
+        residual, jacobian : callable
+            Of the whole x.
+        """
+        if self.count == 1:
+            return residual, jacobian
+
+        def local(x):
+            x = np.asarray(x, dtype=float)
+            return np.concatenate([x[force_slice], x[num_forces:]])
+
+        def stacked_residual(x):
+            return self.concatenate(self.collective(residual, local(x)))
+
+        def stacked_jacobian(x):
+            J = jacobian(local(x))
+            rows = self.gather(J.shape[0])
+            first = int(sum(rows[:self.index]))
+            n = len(x)
+
+            def matvec(v):
+                return self.concatenate(J.matvec(local(v)))
+
+            def rmatvec(w):
+                g = J.rmatvec(np.asarray(w, dtype=float).reshape(-1)[first:first + J.shape[0]])
+                whole = np.zeros(n)
+                whole[force_slice] = g[:num_local_forces]
+                whole[num_forces:] = g[num_local_forces:]
+                return self.sum(whole)
+
+            return LinearOperator((int(sum(rows)), n), matvec=matvec, rmatvec=rmatvec, dtype=float)
+
+        return stacked_residual, stacked_jacobian

@@ -1,0 +1,91 @@
+"""Targets fitted in groups of ranks (fenics_face.optimize.target_groups) against one rank.
+
+CI runs this file under ``mpirun -n 2`` (two groups of one rank, each fitting one target)
+and serially (one group: the same code path as the ungrouped fit). The scene: the
+command-line tests' shell cap with two targets and the shipped ("sound") formulation, whose
+joint LM over both targets' sites and the shared materials is the exchange under test.
+The groups run the same LM on the same gathered numbers, so they agree with the one-rank
+fit to round-off amplified by the fit; 1e-6 relative is issue 22's bar.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from fenics_face.errors import InputError
+from fenics_face.optimize.target_groups import TargetGroups
+from fenics_face.pipeline import optimize_face, setup_face
+from fenics_face.scene.analytic_scene import analytic_target, shell_patch
+from fenics_face.scene.scene_file import load_scene
+
+COMM = MPI.COMM_WORLD
+SCENE = """name = "pair"
+[skin]
+file = "pair.npz"
+[targets]
+Bump = "bump"
+Dent = "dent"
+[flesh]
+thickness_m = 0.01
+mesh_size_m = 0.01
+[nodes]
+optimized_distance_m = 0.01
+skin_tolerance_m = 0.005
+[optimization]
+outer_iterations = 2
+force_iterations = 2
+material_iterations = 2
+max_control_nodes = 12
+"""
+
+
+def _rel(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    folder = COMM.bcast(str(tmp_path_factory.mktemp("pair")) if COMM.rank == 0 else None)
+    if COMM.rank == 0:
+        v, t = shell_patch(n=6)
+        bump = analytic_target(v)
+        dent = v - 0.6 * (bump - v) + np.array([0.0005, 0.0, 0.0]) * ((bump - v) != 0).any(axis=1)[:, None]
+        np.savez(Path(folder) / "pair.npz", vertices=v, triangles=t, bump=bump, dent=dent)
+        (Path(folder) / "scene.toml").write_text(SCENE)
+    COMM.Barrier()
+    return load_scene(Path(folder) / "scene.toml")
+
+
+def test_split_gives_each_group_a_contiguous_share():
+    groups = TargetGroups.split(COMM, ["a", "b", "c", "d", "e"])
+    shares = groups.gather(groups.mine)
+    assert [name for share in shares for name in share] == ["a", "b", "c", "d", "e"]
+    assert groups.count == min(COMM.size, 5) and len(shares) == groups.count
+    assert max(map(len, shares)) - min(map(len, shares)) <= 1
+
+
+def test_too_many_groups_is_an_input_error():
+    with pytest.raises(InputError, match="--target-groups"):
+        TargetGroups.split(COMM, ["a"], count=COMM.size + 1)
+
+
+def test_grouped_fit_equals_the_one_rank_fit(scene):
+    quiet = lambda *args, **kwargs: None       # noqa: E731
+    reference = optimize_face(setup_face(scene, log=quiet, comm=MPI.COMM_SELF), log=quiet)
+    groups = TargetGroups.split(COMM, list(scene.targets))
+    grouped = optimize_face(setup_face(scene, log=quiet, groups=groups), log=quiet)
+    assert list(grouped.targets) == ["Bump", "Dent"]
+    for name, ref in reference.targets.items():
+        got = grouped.targets[name]
+        np.testing.assert_array_equal(got.control_nodes, ref.control_nodes)
+        assert ref.mean_error_cm > 0
+        assert _rel(got.errors_cm, ref.errors_cm) <= 1e-6, name
+        assert _rel(got.skin_positions, ref.skin_positions) <= 1e-6, name
+    assert _rel(grouped.material.mu, reference.material.mu) <= 1e-6
+    assert _rel(grouped.material.lam, reference.material.lam) <= 1e-6
+    stages = {row["stage"] for row in grouped.progress}
+    assert {row["target"] for row in grouped.progress} == {"Bump", "Dent"} and "control_search" in stages

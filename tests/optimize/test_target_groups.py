@@ -89,3 +89,34 @@ def test_grouped_fit_equals_the_one_rank_fit(scene):
     assert _rel(grouped.material.lam, reference.material.lam) <= 1e-6
     stages = {row["stage"] for row in grouped.progress}
     assert {row["target"] for row in grouped.progress} == {"Bump", "Dent"} and "control_search" in stages
+
+
+class Interrupt(KeyboardInterrupt):
+    pass
+
+
+def test_grouped_resume_after_a_kill_reaches_the_uninterrupted_result(scene, tmp_path_factory):
+    """Every group stops at its first outer iteration's report (before that iteration's
+    checkpoint), then all resume from their own checkpoints: the same result as a run that
+    was never stopped, and no control search is redone."""
+    folder = Path(COMM.bcast(str(tmp_path_factory.mktemp("resume")) if COMM.rank == 0 else None))
+    quiet = lambda *args, **kwargs: None       # noqa: E731
+    groups = TargetGroups.split(COMM, list(scene.targets))
+    setup = setup_face(scene, log=quiet, groups=groups)
+    whole = optimize_face(setup, log=quiet)
+
+    def stop_at_first_outer(line, *args, **kwargs):
+        if "outer iteration 1/" in line:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        optimize_face(setup, log=stop_at_first_outer, checkpoint=folder / "checkpoint.npz")
+    lines = []
+    resumed = optimize_face(setup, log=lambda line="", *a, **k: lines.append(line),
+                            checkpoint=folder / "checkpoint.npz", resume=True)
+    assert any("resuming from" in line for line in lines)
+    assert not any("control search" in line for line in lines)
+    for name, ref in whole.targets.items():
+        np.testing.assert_array_equal(resumed.targets[name].control_nodes, ref.control_nodes)
+        assert _rel(resumed.targets[name].errors_cm, ref.errors_cm) <= 1e-9, name
+    assert _rel(resumed.material.mu, whole.material.mu) <= 1e-9

@@ -496,7 +496,7 @@ class Optimizer:
         targets = {t.name: {"control_nodes": t.control_nodes, "z": z_of[t.name],
                             "forces": model.gather_dofs(t.forces),
                             "u": np.zeros(0) if t.u is None else model.gather_dofs(t.u)}
-                   for t in self.p.targets.values()}
+                   for t in self.p.targets.values() if t.name in z_of}     # (mid-search: those searched)
         if model.comm.rank != 0:      # the arrays are whole on every rank: rank 0 writes them
             return
         checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
@@ -506,11 +506,12 @@ class Optimizer:
 
     def _restore(self, cp: "checkpoint_io.Checkpoint") -> dict:
         p = self.p
-        if set(cp.targets) != set(p.targets):
+        searching = cp.outer_done < 0          # saved during the control search: the targets searched
+        if not (set(cp.targets) <= set(p.targets) if searching else set(cp.targets) == set(p.targets)):
             raise InputError(self.checkpoint, f"holds targets {sorted(cp.targets)}, the scene {sorted(p.targets)}")
         p.model.set_material(Material(cp.mu.copy(), cp.lam.copy()))
         z_of = {}
-        for t in p.targets.values():
+        for t in (t for t in p.targets.values() if t.name in cp.targets):
             saved = cp.targets[t.name]
             t.control_nodes = saved["control_nodes"].astype(np.int64)
             t.forces, z_of[t.name] = p.model.dofs_of(saved["forces"]), saved["z"].copy()
@@ -519,8 +520,10 @@ class Optimizer:
         self.progress = list(cp.progress)
         self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
         self._t0 = time.perf_counter() - cp.elapsed_seconds
-        self.log(f"resuming from {self.checkpoint}: {cp.outer_done} outer iteration(s) done"
-                 + (f", run had finished ({cp.status})" if cp.finished else ""))
+        done = f"the control search of {len(cp.targets)} of {len(p.targets)} target(s) done" if searching \
+            else f"{cp.outer_done} outer iteration(s) done"
+        finished = f", run had finished ({cp.status})" if cp.finished else ""
+        self.log(f"resuming from {self.checkpoint}: {done}{finished}")
         return z_of
 
     def _snapshot(self, z_of: dict) -> tuple:
@@ -535,12 +538,15 @@ class Optimizer:
             t.forces, t.u, t.result = ts[t.name]
         return z_of
 
-    def _control_search(self) -> dict:
+    def _control_search(self, z_of: dict | None = None) -> dict:
+        """Each target's control sites and start, but those already in ``z_of`` (a resumed
+        search); a checkpoint is written after each target but the last (outer_done -1)."""
         p = self.p
         rest = p.solver.solve(None)
         rest_fact = rest.factorization()
-        z_of = {}
-        for t in p.targets.values():
+        z_of = {} if z_of is None else dict(z_of)
+        todo = [t for t in p.targets.values() if t.name not in z_of]
+        for t in todo:
             self._record("initial", t, rest.u, 0.5 * float(np.sum(p.scaled_residual(t, rest.u) ** 2)))
             t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
             # the linear fit, restricted to the control nodes, starts the nonlinear one
@@ -570,6 +576,8 @@ class Optimizer:
                 d = p.model.node_values(t.u, t.control_nodes) / p.length_scale
                 z_of[t.name] = np.concatenate([z_of[t.name], d]) if not p.loads.is_point else d
             self._record("control_search", t, u_linear, float("nan"))
+            if t is not todo[-1]:
+                self._save(-1, z_of, math.inf)          # a resumed run redoes no searched target
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
 
@@ -581,9 +589,10 @@ class Optimizer:
         # earlier run's state (its cached rest-state operators are the same every time)
         p.reset()
         self.progress, self._material_damping = [], None
-        cp = self._load_checkpoint()
-        if cp is None:
-            z_of = self.groups.collective(self._control_search)
+        cp, searching = self._load_checkpoint()
+        if searching:
+            searched = self.groups.collective(lambda: None if cp is None else self._restore(cp))
+            z_of = self.groups.collective(self._control_search, searched)
             first, previous, status, finished = 0, math.inf, "max_outer_iterations", False
             self._save(0, z_of, previous)
         else:
@@ -641,17 +650,20 @@ class Optimizer:
             z_of[t.name] = self.fit_forces(t, z_of[t.name], gamma_f, outer)
         return z_of
 
-    def _load_checkpoint(self) -> "checkpoint_io.Checkpoint | None":
-        """This group's checkpoint when resuming (None: start afresh); every group must
-        resume from the same outer iteration, or none does."""
+    def _load_checkpoint(self) -> "tuple[checkpoint_io.Checkpoint | None, bool]":
+        """This group's checkpoint when resuming (None: start afresh), and whether the run is
+        (still) in its control search: some group has no checkpoint or one written during the
+        search, and then every group goes through the search (a finished group's is empty).
+        Past the search every group must resume from the same outer iteration."""
         m = self.p.model
         cp = self.groups.collective(checkpoint_io.load, self.checkpoint, self._key, m.points, m.tets) \
             if self.resume else None
         states = self.groups.gather(None if cp is None else (cp.outer_done, cp.finished))
-        if len(set(states)) > 1:
+        searching = any(s is None or s[0] < 0 for s in states)
+        if len(set(states)) > 1 and not (searching and all(s is None or s[0] <= 0 for s in states)):
             raise InputError(self.checkpoint, f"the target groups' checkpoints are at different points "
                                               f"({states}: the run was stopped while saving); run without --resume")
-        return cp
+        return cp, searching
 
     def _outcomes(self, z_of: dict) -> dict[str, TargetOutcome]:
         """Each target's outcome at the final state (a state resumed after the search

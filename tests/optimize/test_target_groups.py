@@ -120,3 +120,28 @@ def test_grouped_resume_after_a_kill_reaches_the_uninterrupted_result(scene, tmp
         np.testing.assert_array_equal(resumed.targets[name].control_nodes, ref.control_nodes)
         assert _rel(resumed.targets[name].errors_cm, ref.errors_cm) <= 1e-9, name
     assert _rel(resumed.material.mu, whole.material.mu) <= 1e-9
+
+
+def test_a_run_stopped_during_the_control_search_redoes_no_searched_target(scene, tmp_path):
+    """A checkpoint after each target's search (one rank; under mpirun each rank alone): a run
+    stopped after Bump's search resumes with Dent's and ends where an unstopped run ends."""
+    folder = tmp_path / f"rank{COMM.rank}"
+    quiet = lambda *args, **kwargs: None       # noqa: E731
+    setup = setup_face(scene, log=quiet, comm=MPI.COMM_SELF)
+    whole = optimize_face(setup, log=quiet)
+
+    def stop_after_bump(line, *args, **kwargs):
+        if line.startswith("  Bump:") and "control nodes" in line:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        optimize_face(setup, log=stop_after_bump, checkpoint=folder / "checkpoint.npz")
+    lines = []
+    resumed = optimize_face(setup, log=lambda line="", *a, **k: lines.append(line),
+                            checkpoint=folder / "checkpoint.npz", resume=True)
+    assert any("the control search of 1 of 2 target(s) done" in line for line in lines)
+    assert not any("control search Bump" in line for line in lines)
+    assert any("control search Dent" in line for line in lines)
+    for name, ref in whole.targets.items():
+        np.testing.assert_array_equal(resumed.targets[name].control_nodes, ref.control_nodes)
+        assert _rel(resumed.targets[name].errors_cm, ref.errors_cm) <= 1e-9, name

@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.sparse
 from petsc4py import PETSc
 
 from ..errors import InputError
@@ -76,22 +77,38 @@ class Constraints:
         self.free[self.dofs] = False
         self.bcs = [compat.dirichlet_bc_blocks(self.blocks, compat.function(V, "zero"))]
 
-    def tangent_matrix(self) -> PETSc.Mat:
+    def tangent_matrix(self, extra_pattern: scipy.sparse.csr_matrix | None = None) -> PETSc.Mat:
         """A new PETSc matrix for the tangent under these constraints.
 
         On one rank a symmetric block matrix without the held blocks' couplings
         (``symmetric_matrix``: it assembles and factors about twice as fast), on several
         DOLFINx's own matrix.
 
+        Parameters
+        ----------
+        extra_pattern : scipy.sparse.csr_matrix, optional
+            Block couplings beyond the tet graph's (``symmetric_matrix.block_pattern``, e.g.
+            of a contact Hessian) that the pattern must hold too; one rank only.
+
         Returns
         -------
         petsc4py.PETSc.Mat
             Empty, with the tangent's pattern.
+
+        Raises
+        ------
+        ValueError
+            An ``extra_pattern`` on several ranks.
         """
         if self.model.comm.size == 1:
-            from .symmetric_matrix import constrained_symmetric_matrix
+            from .symmetric_matrix import constrained_symmetric_matrix, union_pattern
 
-            return constrained_symmetric_matrix(self.model.block_graph, 3, self.blocks)
+            graph = self.model.block_graph
+            if extra_pattern is not None:
+                graph = union_pattern(graph, extra_pattern)
+            return constrained_symmetric_matrix(graph, 3, self.blocks)
+        if extra_pattern is not None:
+            raise ValueError("tangent_matrix: an extra pattern works on one rank only")
         return compat.create_petsc_matrix(self.model.tangent_form)
 
     def assemble_tangent(self, A: PETSc.Mat) -> PETSc.Mat:

@@ -45,6 +45,11 @@ leaving the active set keep the energy twice differentiable.
 
 One MPI rank: B has a column per dof (skin_sampling.SamplingOperator.global_matrix on one
 rank). The module does no communication.
+
+Reproducibility: ipctk's parallel loops (TBB) sum the pairs' terms in an order that varies
+from run to run, so a solve's last digits (and its Newton path) did too; a SurfaceContact
+sets ipctk to one thread (``ipctk.set_num_threads(1)``, for the whole process), which makes
+every evaluation the same sum in the same order.
 """
 from __future__ import annotations
 
@@ -164,6 +169,7 @@ class SurfaceContact:
         self.num_skin, self.num_dofs = len(X), B.shape[1]
         self.dhat_m, self.kappa_pa = float(dhat_m), float(kappa_pa)
         self.obstacles = list(obstacles)
+        ipctk.set_num_threads(1)             # the same sums in the same order (module docstring)
         self.mesh = self._collision_mesh()
         self.potential = ipctk.BarrierPotential(self.dhat_m, self.kappa_pa, use_physical_barrier=True)
         self._cache = (None, None)          # (collision-mesh vertices, their NormalCollisions)

@@ -5,6 +5,12 @@ blocks, so their couplings to every other block are zero. Storing only the upper
 and leaving those couplings out of the pattern (rather than storing zeros) keeps them out
 of the sparse factorization: such a matrix assembles and factors about twice as fast as
 DOLFINx's full AIJ matrix. One rank only (the pattern is built from the local dofmap).
+
+A term that couples blocks no cell joins (contact of the embedded skin: a vertex of the
+upper lip against a face of the lower one) needs a larger pattern: ``block_pattern`` gives
+a sparse matrix's block pattern, ``union_pattern`` joins patterns, and the matrix is made
+again from the union (``constrained_symmetric_matrix`` of it), a new matrix whose
+factorization analyses its pattern anew.
 """
 from __future__ import annotations
 
@@ -39,6 +45,51 @@ def block_coupling_graph(V: dolfinx.fem.FunctionSpace) -> scipy.sparse.csr_matri
     graph.sort_indices()
     graph.data[:] = 1
     return graph
+
+
+def block_pattern(X: scipy.sparse.spmatrix, block_size: int, num_blocks: int) -> scipy.sparse.csr_matrix:
+    """The block pattern of a sparse matrix, made symmetric.
+
+    Parameters
+    ----------
+    X : scipy.sparse.spmatrix
+        (block_size num_blocks) square; its stored zeros are left out.
+    block_size : int
+        Dofs per block.
+    num_blocks : int
+        Blocks per side.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        (num_blocks x num_blocks) pattern, sorted, values 1 (int8): block (i, j) and (j, i)
+        wherever X has a non-zero entry between a dof of block i and one of block j.
+    """
+    coo = scipy.sparse.coo_matrix(X)
+    nz = coo.data != 0
+    r, c = coo.row[nz] // block_size, coo.col[nz] // block_size
+    rows, cols = np.concatenate([r, c]), np.concatenate([c, r])
+    pattern = scipy.sparse.csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)),
+                                      shape=(num_blocks, num_blocks))
+    pattern.sum_duplicates()
+    pattern.sort_indices()
+    pattern.data[:] = 1
+    return pattern
+
+
+def union_pattern(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> scipy.sparse.csr_matrix:
+    """The union of two block patterns of one shape (sorted, values 1, int8)."""
+    union = (a.astype(np.int8) + b.astype(np.int8)).tocsr()
+    union.sort_indices()
+    union.data[:] = 1
+    return union
+
+
+def pattern_covers(pattern: scipy.sparse.csr_matrix, wanted: scipy.sparse.csr_matrix) -> bool:
+    """Whether every entry of the block pattern ``wanted`` is in ``pattern`` (same shape)."""
+    if wanted.nnz == 0:
+        return True
+    return (wanted.astype(np.int8) - wanted.multiply(pattern).astype(np.int8)).count_nonzero() == 0
 
 
 def constrained_symmetric_matrix(graph: scipy.sparse.csr_matrix, block_size: int,
@@ -83,7 +134,7 @@ def constrained_symmetric_matrix(graph: scipy.sparse.csr_matrix, block_size: int
     return A
 
 
-def add_upper_triangle(Y: PETSc.Mat, X: scipy.sparse.csr_matrix) -> None:
+def add_upper_triangle(Y: PETSc.Mat, X: scipy.sparse.csr_matrix, checked: bool = True) -> None:
     """Y += X for a symmetric SciPy matrix X and a symmetric block matrix Y.
 
     Insertion is by rows of the upper triangle (MatSetValuesCSR). (MatAXPY of an AIJ X into
@@ -95,6 +146,9 @@ def add_upper_triangle(Y: PETSc.Mat, X: scipy.sparse.csr_matrix) -> None:
         From ``constrained_symmetric_matrix``; its pattern must hold X's upper triangle.
     X : scipy.sparse.csr_matrix
         Symmetric, of Y's shape.
+    checked : bool
+        Check that Y's pattern holds X (False: the caller made Y's pattern from X's,
+        ``block_pattern``, and the check's cost is saved).
 
     Raises
     ------
@@ -104,8 +158,17 @@ def add_upper_triangle(Y: PETSc.Mat, X: scipy.sparse.csr_matrix) -> None:
     U = scipy.sparse.triu(X, format="csr")
     U.eliminate_zeros()
     U.sort_indices()
-    # Y drops insertions outside its pattern (DOLFINx's assembly relies on that); here
-    # one would be lost silently, so check the block pattern first.
+    if checked:
+        _check_inside(Y, U)
+    Y.setValuesCSR(U.indptr.astype(PETSc.IntType), U.indices.astype(PETSc.IntType), U.data,
+                   addv=PETSc.InsertMode.ADD_VALUES)
+    Y.assemble()
+
+
+def _check_inside(Y: PETSc.Mat, U: scipy.sparse.csr_matrix) -> None:
+    """ValueError unless the block pattern of Y holds the upper-triangular U."""
+    # Y drops insertions outside its pattern (DOLFINx's assembly relies on that); in
+    # add_upper_triangle one would be lost silently, so the block pattern is checked first.
     bs = Y.getBlockSize()
     ia, ja = Y.getRowIJ(symmetric=False, compressed=True)
     n = len(ia) - 1
@@ -114,6 +177,3 @@ def add_upper_triangle(Y: PETSc.Mat, X: scipy.sparse.csr_matrix) -> None:
     wanted = scipy.sparse.csr_matrix((np.ones(coo.nnz), (coo.row // bs, coo.col // bs)), shape=(n, n))
     if (wanted - wanted.multiply(pattern)).count_nonzero():
         raise ValueError("add_upper_triangle: X has entries outside the pattern of Y")
-    Y.setValuesCSR(U.indptr.astype(PETSc.IntType), U.indices.astype(PETSc.IntType), U.data,
-                   addv=PETSc.InsertMode.ADD_VALUES)
-    Y.assemble()

@@ -36,6 +36,13 @@ interpolant's minimizer. ``ResidualSearch`` backtracks on ||g|| instead: compose
 ``indefinite`` descent it converges to the equilibrium next to the start, a minimum of Phi
 or a saddle (an optimizer's trial state, stable only with its control sites held).
 
+A problem with contact (``max_step``, e.g. ``contact_term.ContactTerm.max_step``) caps
+every step first: both searches start from the collision-free step alpha_max <= 1 along
+du instead of 1 (the barrier is infinite where surfaces touch, but a step can jump past
+it: the energy beyond a crossing is finite again), and a capped step is not a full one
+(the full-step rules apply to alpha_max = 1 only). Without ``max_step`` (or None) every
+operation is the same as with no cap.
+
 ``Newton(descent, search).run(...)`` never returns NaN and never raises for a hard case: its
 ``NewtonResult`` has a ``status`` ("converged", or why it stopped) and the solve's
 statistics; ``raise_on_failure()`` turns a failed status into its named SolverError.
@@ -93,6 +100,8 @@ class EnergyProblem(Protocol):
 
     comm: MPI.Comm
     free: np.ndarray
+    #: Optional (absent or None: no cap): ``max_step(u, du) -> float`` in [0, 1], the
+    #: longest step along du from u the problem admits (contact's collision-free step).
 
     def potential(self, u: np.ndarray) -> float:
         """The energy Phi(u) (J), NaN or inf where it is not defined (an inverted tet)."""
@@ -127,6 +136,26 @@ def dot(comm: MPI.Comm, a: np.ndarray, b: np.ndarray) -> float:
 def norm(comm: MPI.Comm, a: np.ndarray) -> float:
     """The Euclidean norm of a dof array over all ranks (``dot(comm, a, a)`` ** 0.5)."""
     return math.sqrt(dot(comm, a, a))
+
+
+def max_step(problem: EnergyProblem, u: np.ndarray, du: np.ndarray) -> float:
+    """The step cap of ``problem`` along du from u (its ``max_step``, module docstring): 1.0
+    when it has none.
+
+    Parameters
+    ----------
+    problem
+        The energy problem.
+    u, du
+        The iterate and the direction (dof arrays, m).
+
+    Returns
+    -------
+    float
+        The longest admissible step in [0, 1].
+    """
+    cap = getattr(problem, "max_step", None)
+    return 1.0 if cap is None else float(cap(u, du))
 
 
 def _all(comm, flag: bool) -> bool:
@@ -388,7 +417,8 @@ class EnergySearch:
             The accepted point, or None if no step lowered the energy.
         """
         comm = problem.comm
-        if self.full_step_rules and in_stride:
+        alpha_max = max_step(problem, u, du)
+        if self.full_step_rules and in_stride and alpha_max == 1.0:
             trial = u + du
             grad = problem.gradient(trial)
             if norm(comm, grad.g) <= 0.5 * r_norm:
@@ -396,7 +426,7 @@ class EnergySearch:
         if phi is None:
             phi = problem.potential(u)
         slope = dot(comm, g, du)
-        found = self.backtrack(problem, u, du, slope, r_norm, phi)
+        found = self.backtrack(problem, u, du, slope, r_norm, phi, alpha_max)
         if found is None:
             return None
         trial, phi_trial, alpha = found
@@ -404,11 +434,13 @@ class EnergySearch:
             return self.refine_overshoot(problem, u, du, slope, phi, trial, phi_trial)
         return Step(trial, phi_trial, None, alpha == 1.0)
 
-    def backtrack(self, problem: EnergyProblem, u, du, slope: float, r_norm: float, phi0: float):
-        """(point, potential, step length) of the first of the steps 1, 1/2, 1/4, ... that
-        passes Armijo's test, or, when the change of the potential is lost in round-off,
-        lowers the residual norm; None if none of MAX_HALVINGS does."""
-        alpha = 1.0
+    def backtrack(self, problem: EnergyProblem, u, du, slope: float, r_norm: float, phi0: float,
+                  alpha_max: float = 1.0):
+        """(point, potential, step length) of the first of the steps a, a/2, a/4, ... (a =
+        ``alpha_max``, the problem's step cap) that passes Armijo's test, or, when the change
+        of the potential is lost in round-off, lowers the residual norm; None if none of
+        MAX_HALVINGS does."""
+        alpha = alpha_max
         for _ in range(self.MAX_HALVINGS):
             trial = u + alpha * du
             phi = problem.potential(trial)
@@ -462,16 +494,16 @@ class ResidualSearch:
 
     def __call__(self, problem: EnergyProblem, u, du, g, r_norm: float, phi: float | None,
                  in_stride: bool) -> Step | None:
-        """The first of the points u + du, u + du/2, ... whose residual norm is below
-        (1 - DECREASE a) r_norm (arguments as EnergySearch's; ``phi`` and ``in_stride`` are
-        not used).
+        """The first of the points u + a du, u + a du/2, ... (a the problem's step cap,
+        ``max_step``, 1 without one) whose residual norm is below (1 - DECREASE a) r_norm
+        (arguments as EnergySearch's; ``phi`` and ``in_stride`` are not used).
 
         Returns
         -------
         Step or None
             The accepted point, or None if none of MAX_HALVINGS steps lowered ||g||.
         """
-        alpha = 1.0
+        alpha = max_step(problem, u, du)
         for _ in range(self.MAX_HALVINGS):
             trial = u + alpha * du
             grad = problem.gradient(trial)

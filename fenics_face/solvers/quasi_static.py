@@ -9,6 +9,14 @@ the full-step rules, or, with ``inexact_directions = False``, plain Newton (ever
 exact, the plain backtracking); with ``nonlinear="snes"`` the same iteration is PETSc's SNES
 (newton._SnesSolve). It converges or raises one of the SolverError subclasses,
 each saying why; it never returns NaN.
+
+With a ``contact`` (``fenics_face.fem.surface_contact.SurfaceContact``, or anything with
+its energy / gradient / hessian / collision_free_step) the potential is Pi(u) - f.u +
+E_c(u): the residual gets the contact forces, the tangent the exact contact Hessian (in a
+matrix whose pattern grows as pairs appear: ``contact_term``), and every line search starts
+from the collision-free step, so no iterate passes through a surface. A contact solve must
+start intersection-free; it runs on one rank, with the hand-written Newton. Without one
+every operation is as without contact support.
 """
 from __future__ import annotations
 
@@ -16,13 +24,15 @@ import os
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, SolverError
 from ..fem.constraints import Constraints
+from .contact_term import ONE_RANK, ContactTerm
 from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
 
 
 class Equilibrium:
-    """The energy problem of one solve: Pi(u) - f.u over the free dofs (newton.EnergyProblem)."""
+    """The energy problem of one solve: Pi(u) - f.u (+ the contact energy) over the free
+    dofs (newton.EnergyProblem)."""
 
     def __init__(self, solver: "QuasiStaticSolver", forces: np.ndarray):
         self.model = solver.model
@@ -32,24 +42,48 @@ class Equilibrium:
         self.forces = forces
         self.force_norm = norm(self.comm, forces)
         self._solver = solver
+        #: The solver's contact term when it has a contact (else None), kept for this solve.
+        self.contact: ContactTerm | None = solver.contact_term
+        #: newton.max_step: the collision-free step with a contact, else no cap.
+        self.max_step = None if self.contact is None else self.contact.max_step
+        self._frozen_hessian: tuple[np.ndarray, object] | None = None
 
     def potential(self, u: np.ndarray) -> float:
         self.model.set_displacement(u)
-        return self.model.energy() - dot(self.comm, self.forces, u)
+        if self.contact is None:
+            return self.model.energy() - dot(self.comm, self.forces, u)
+        return self.model.energy() + self.contact.energy(u) - dot(self.comm, self.forces, u)
 
     def gradient(self, u: np.ndarray) -> Gradient:
         """R(u) - f, zero on the held dofs; its scale is the larger of ||f|| and the norm of
-        the internal forces (reactions included): both scale with the load, so tiny loads
-        are solved as accurately as large ones."""
+        the internal forces (reactions included; with contact, the larger of the flesh's
+        and the contact's): both scale with the load, so tiny loads are solved as
+        accurately as large ones."""
         self.model.set_displacement(u)
         internal = self.model.internal_force()
-        g = internal - self.forces
+        if self.contact is None:
+            g = internal - self.forces
+            g[self.constraints.dofs] = 0.0
+            return Gradient(g, max(self.force_norm, norm(self.comm, internal)))
+        contact = self.contact.gradient(u)
+        g = internal + contact - self.forces
         g[self.constraints.dofs] = 0.0
-        return Gradient(g, max(self.force_norm, norm(self.comm, internal)))
+        return Gradient(g, max(self.force_norm, norm(self.comm, internal), norm(self.comm, contact)))
 
     def tangent(self, u: np.ndarray):
         self.model.set_displacement(u)
-        return self._solver.assemble_tangent()
+        if self.contact is None:
+            return self._solver.assemble_tangent()
+        frozen = self._frozen_hessian
+        H = frozen[1] if frozen is not None and np.array_equal(frozen[0], u) else None
+        return self.contact.tangent(u, self.constraints.assemble_tangent, H)
+
+    def freeze_contact(self, u: np.ndarray) -> None:
+        """Keep the contact Hessian at u for later tangents at u (the result's
+        factorization for the adjoint), so that a contact changed after the solve (an
+        obstacle posed for another target) does not change this solve's tangent."""
+        if self.contact is not None:
+            self._frozen_hessian = (np.array(u, copy=True), self.contact.hessian(u))
 
 
 class QuasiStaticSolver:
@@ -68,10 +102,20 @@ class QuasiStaticSolver:
         The Newton iteration: "hand" (newton.Newton's own, the default) or "snes" (PETSc's
         SNES newtonls with KSP, configured alike; docs/physics.md, "What stays
         hand-written", has the comparison); None: ``default_nonlinear()``.
+    contact
+        A contact energy added to every solve (module docstring; ``contact_term.Contact``:
+        energy, gradient, hessian, collision_free_step), or None; settable as
+        ``solver.contact``.
+
+    Raises
+    ------
+    InputError
+        A contact on several ranks or with the SNES iteration; the SNES iteration on
+        several ranks; a constrained node outside the mesh.
     """
 
     def __init__(self, model, constrained_nodes: np.ndarray, clamped_nodes: np.ndarray | None = None,
-                 nonlinear: str | None = None):
+                 nonlinear: str | None = None, contact=None):
         self.model = model
         self.nonlinear = default_nonlinear() if nonlinear is None else nonlinear
         if self.nonlinear == "snes" and model.comm.size > 1:
@@ -89,6 +133,31 @@ class QuasiStaticSolver:
         self._K = None
         self.newton = Newton(TangentDescent(), EnergySearch(), self.nonlinear)
         self._any_newton = None     # Newton on the residual norm (solve(..., any_equilibrium=True))
+        self._contact_term: ContactTerm | None = None
+        self.contact = contact
+
+    @property
+    def contact(self):
+        """The contact energy added to every solve (None: none)."""
+        return None if self._contact_term is None else self._contact_term.contact
+
+    @contact.setter
+    def contact(self, value) -> None:
+        if value is None:
+            self._contact_term = None
+            return
+        if self.model.comm.size > 1:
+            raise InputError("contact", ONE_RANK)
+        if self.nonlinear != "hand":
+            raise InputError("contact", "a contact solve needs the hand-written Newton (nonlinear=\"hand\"): "
+                                        "SNES's line search does not take the collision-free step")
+        if self._contact_term is None or self._contact_term.contact is not value:
+            self._contact_term = ContactTerm(value, self.constraints)
+
+    @property
+    def contact_term(self) -> ContactTerm | None:
+        """The contact as a term of the solves (its tangent matrix and statistics), or None."""
+        return self._contact_term
 
     @property
     def inexact_directions(self) -> bool:
@@ -111,7 +180,10 @@ class QuasiStaticSolver:
 
     def assemble_tangent(self):
         """The tangent at the model's current displacement with the constrained rows and
-        columns set to identity, in the solver's matrix (made on first use)."""
+        columns set to identity, in the solver's matrix (made on first use); with a
+        contact, its exact Hessian added (in the contact term's matrix)."""
+        if self._contact_term is not None:
+            return self._contact_term.tangent(self.model.displacement(), self.constraints.assemble_tangent)
         if self._K is None:
             self._K = self.constraints.tangent_matrix()
         return self.constraints.assemble_tangent(self._K)
@@ -137,10 +209,45 @@ class QuasiStaticSolver:
         f[self.constrained_dofs] = 0.0
         u = np.zeros(n) if u0 is None else dof_array(comm, u0, n, "initial displacement u0")
         p = np.zeros(n) if prescribed is None else dof_array(comm, prescribed, n, "prescribed displacement")
-        u = self.constraints.start(u, p)
-        result = self._newton_for(any_equilibrium).run(Equilibrium(self, f), u, rtol=rtol, atol=atol,
+        start = self.constraints.start(u, p)
+        problem = Equilibrium(self, f)
+        if problem.contact is not None:
+            check_contact_start(problem.contact.contact, u, start)
+        result = self._newton_for(any_equilibrium).run(problem, start, rtol=rtol, atol=atol,
                                                        max_iterations=max_iterations, stall_window=stall_window)
-        return result.raise_on_failure()
+        result.raise_on_failure()
+        problem.freeze_contact(result.u)
+        return result
+
+
+def check_contact_start(contact, u: np.ndarray, start: np.ndarray) -> None:
+    """Raise unless a contact solve can start at ``start``, reached from ``u`` by moving the
+    held nodes: the straight path from u to start crosses no surface (the contact's
+    collision-free step is 1), and, when the contact can tell (``has_intersections``), u is
+    intersection-free.
+
+    Parameters
+    ----------
+    contact
+        The contact (``contact_term.Contact``).
+    u, start
+        The caller's start and the start with the held nodes at their prescribed values
+        (dof arrays, m).
+
+    Raises
+    ------
+    SolverError
+        When the start passes through a surface.
+    """
+    has_intersections = getattr(contact, "has_intersections", None)
+    if has_intersections is not None and has_intersections(u):
+        raise SolverError("the start of the contact solve has a surface through another; a contact solve "
+                          "must start intersection-free")
+    if not np.array_equal(u, start):
+        alpha = contact.collision_free_step(u, start - u)
+        if not alpha >= 1.0:
+            raise SolverError(f"the prescribed displacement of the held nodes carries a surface into another "
+                              f"(collision-free over {alpha:.3g} of it): apply it in smaller load steps")
 
 
 def default_nonlinear() -> str:

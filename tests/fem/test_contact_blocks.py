@@ -18,45 +18,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.sparse
 import scipy.sparse.linalg
-from mpi4py import MPI
 
-from box_meshes import make_box_mesh
-from fenics_face.fem.model import FleshModel, Material
-from fenics_face.fem.skin_sampling import build_sampling_operator
-from fenics_face.fem.surface_contact import DEFAULT_DHAT_M, SurfaceContact, barrier_stiffness
+from contact_blocks import UPPER, two_blocks
+from fenics_face.fem.surface_contact import DEFAULT_DHAT_M
 from taylor import assert_taylor_order_two
 
-E_PA, NU = 6.0e4, 0.4
-LOWER = ((0.0, 0.0, 0.0), (0.01, 0.01, 0.005))
-UPPER = ((0.002, 0.002, 0.006), (0.008, 0.008, 0.011))
+LOWER_TOP_Z = 0.005
 PUSH_M, STEPS = 2e-3, 1          # one load step: the collision-free step is what stops the pass
-
-
-def boundary_triangles(tets: np.ndarray) -> np.ndarray:
-    """The faces of a tet mesh that belong to one tet only."""
-    faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]])
-    _, first, count = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_counts=True)
-    return faces[first[count == 1]]
-
-
-def two_blocks():
-    """(model, contact, lower-bottom nodes, upper-top nodes, upper nodes)."""
-    pa, ta = make_box_mesh(LOWER, (4, 4, 2))
-    pb, tb = make_box_mesh(UPPER, (3, 3, 2))
-    points, tets = np.vstack([pa, pb]), np.vstack([ta, tb + len(pa)])
-    model = FleshModel(points, tets, Material.uniform(len(tets), E_PA, NU), comm=MPI.COMM_SELF)
-    tris = boundary_triangles(tets)
-    nodes = np.unique(tris)
-    renumber = np.full(len(points), -1)
-    renumber[nodes] = np.arange(len(nodes))
-    B = build_sampling_operator(model, points[nodes]).global_matrix
-    contact = SurfaceContact(points[nodes], renumber[tris], B, kappa_pa=barrier_stiffness(E_PA))
-    upper = np.arange(len(pa), len(points))
-    bottom = np.flatnonzero(np.abs(points[:, 2]) < 1e-12)
-    top = upper[np.abs(points[upper, 2] - UPPER[1][2]) < 1e-12]
-    return model, contact, bottom, top, upper
 
 
 def total(model, contact, u):
@@ -110,11 +79,11 @@ def test_pressed_blocks_do_not_pass_through(pressed):
     gap = contact.minimum_distance(u)
     assert 0 < gap < DEFAULT_DHAT_M, gap
     x = pts + model.to_nodal(u)
-    lower_top = np.flatnonzero(np.abs(pts[:, 2] - LOWER[1][2]) < 1e-12)
+    lower_top = np.flatnonzero(np.abs(pts[:, 2] - LOWER_TOP_Z) < 1e-12)
     under = lower_top[np.all((pts[lower_top, :2] > 0.002) & (pts[lower_top, :2] < 0.008), axis=1)]
     upper_bottom = upper[np.abs(pts[upper, 2] - UPPER[0][2]) < 1e-12]
     assert x[upper_bottom, 2].min() > x[under, 2].max()               # still above: no passing through
-    assert x[lower_top, 2].min() < LOWER[1][2] - 2e-4                 # the lower block was pressed in
+    assert x[lower_top, 2].min() < LOWER_TOP_Z - 2e-4                 # the lower block was pressed in
     # reactions balance: what pushes the top down is what the fixed bottom holds up
     model.set_displacement(u)
     f = model.internal_force() + contact.gradient(u)

@@ -1,0 +1,183 @@
+"""A contact energy as one term of an energy problem (``newton.EnergyProblem``): its energy,
+gradient, exact Hessian in the tangent, and the collision-free step that caps every line
+search. The quasi-static solve (``quasi_static.Equilibrium``) and the dynamics step add it
+the same way.
+
+The contact is any object with
+
+* ``energy(u) -> float`` (J),
+* ``gradient(u) -> ndarray`` (N, a dof array),
+* ``hessian(u) -> scipy.sparse`` (N/m, n_dofs x n_dofs; None for no pair),
+* ``collision_free_step(u, du) -> float`` in [0, 1]: the straight path from u to
+  u + alpha du crosses no surface,
+
+as ``fem.surface_contact.SurfaceContact`` has (the IPC barrier of the embedded skin).
+
+The Hessian couples dofs that no tet joins (a vertex of the upper lip against a face of the
+lower one), so the tangent matrix's pattern is the tet graph united with every contact
+coupling seen so far: when a Hessian brings a new block coupling, the matrix is made again
+from the union (``ContactTerm.matrix``), and the factorization of the new matrix analyses
+its pattern anew (``newton.TangentDescent`` makes a new ``Factorization`` for a new matrix);
+couplings are never dropped, so once the active pairs have been seen the pattern, and
+CHOLMOD's symbolic analysis, stay. The rows and columns of the held dofs are left out of
+the Hessian (they are identity in the tangent).
+
+One rank only: SurfaceContact's embedding has a column per dof of one rank.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+import scipy.sparse
+from petsc4py import PETSc
+
+from ..errors import InputError
+from ..fem.constraints import Constraints
+from ..fem.symmetric_matrix import add_upper_triangle, block_pattern, pattern_covers, union_pattern
+
+#: The message of a contact solve under mpirun.
+ONE_RANK = ("contact runs on one rank only (the skin's embedding has a column per dof of one rank); "
+            "run this scene without mpirun")
+
+
+class Contact(Protocol):
+    """What a contact term needs of a contact (module docstring)."""
+
+    def energy(self, u: np.ndarray) -> float:
+        """The contact energy (J)."""
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        """Its gradient (N), a dof array."""
+
+    def hessian(self, u: np.ndarray) -> scipy.sparse.spmatrix | None:
+        """Its exact Hessian (N/m) on the dofs, or None when nothing is in contact."""
+
+    def collision_free_step(self, u: np.ndarray, du: np.ndarray) -> float:
+        """A step in [0, 1] whose straight path from u crosses no surface."""
+
+
+@dataclass
+class ContactStats:
+    """What a ContactTerm spent, over its life.
+
+    Attributes
+    ----------
+    pattern_growths
+        Times the tangent matrix was made again for new contact couplings.
+    pattern_seconds
+        Wall time (s) of those rebuilds (the new factorization's analysis is the descent's).
+    hessians, hessian_seconds
+        Contact Hessians evaluated (B^T H B, restricted to the free dofs) and their time (s).
+    steps, step_seconds
+        Collision-free steps (CCD) computed and their time (s).
+    """
+
+    pattern_growths: int = 0
+    pattern_seconds: float = 0.0
+    hessians: int = 0
+    hessian_seconds: float = 0.0
+    steps: int = 0
+    step_seconds: float = 0.0
+
+
+class ContactTerm:
+    """A contact's energy, gradient, Hessian and step cap for one set of constraints, and
+    the tangent matrix whose pattern holds them (module docstring).
+
+    Parameters
+    ----------
+    contact : Contact
+        The contact (e.g. ``fem.surface_contact.SurfaceContact``).
+    constraints : Constraints
+        The held dofs of the problem the term is added to.
+
+    Raises
+    ------
+    InputError
+        On several ranks (contact runs on one).
+    """
+
+    def __init__(self, contact: Contact, constraints: Constraints):
+        if constraints.model.comm.size > 1:
+            raise InputError("contact", ONE_RANK)
+        self.contact = contact
+        self.constraints = constraints
+        self._free = scipy.sparse.diags(constraints.free.astype(np.float64))
+        self._num_blocks = constraints.model.num_dofs // 3
+        self._pattern = constraints.model.block_graph     # tet graph, then every contact coupling seen
+        self._matrix: PETSc.Mat | None = None
+        self.stats = ContactStats()
+
+    def energy(self, u: np.ndarray) -> float:
+        """The contact energy at u (J)."""
+        return float(self.contact.energy(u))
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        """The contact's gradient at u (N), a dof array (held dofs included: reactions)."""
+        return np.asarray(self.contact.gradient(u), dtype=np.float64)
+
+    def hessian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The exact contact Hessian at u (N/m), zero in the held rows and columns."""
+        t0 = time.perf_counter()
+        H = self.contact.hessian(u)
+        if H is None:
+            H = scipy.sparse.csr_matrix(self._free.shape)
+        H = (self._free @ scipy.sparse.csr_matrix(H) @ self._free).tocsr()
+        H.eliminate_zeros()
+        self.stats.hessians += 1
+        self.stats.hessian_seconds += time.perf_counter() - t0
+        return H
+
+    def max_step(self, u: np.ndarray, du: np.ndarray) -> float:
+        """The longest step in [0, 1] along du from u whose path crosses no surface (the
+        contact's collision-free step), for the line search (``newton.EnergySearch``)."""
+        t0 = time.perf_counter()
+        alpha = float(self.contact.collision_free_step(u, du))
+        self.stats.steps += 1
+        self.stats.step_seconds += time.perf_counter() - t0
+        return min(1.0, max(0.0, alpha)) if np.isfinite(alpha) else 0.0
+
+    def matrix(self, H: scipy.sparse.csr_matrix) -> PETSc.Mat:
+        """The constrained tangent matrix whose pattern holds the tet graph and ``H``'s
+        couplings: the one made before if it does, else a new one of the union of every
+        coupling seen (module docstring)."""
+        wanted = block_pattern(H, 3, self._num_blocks)
+        if self._matrix is not None and pattern_covers(self._pattern, wanted):
+            return self._matrix
+        t0 = time.perf_counter()
+        self._pattern = union_pattern(self._pattern, wanted)
+        self._matrix = self.constraints.tangent_matrix(self._pattern)
+        self.stats.pattern_growths += 1
+        self.stats.pattern_seconds += time.perf_counter() - t0
+        return self._matrix
+
+    def tangent(self, u: np.ndarray, assemble: Callable[[PETSc.Mat], PETSc.Mat],
+                hessian: scipy.sparse.csr_matrix | None = None) -> PETSc.Mat:
+        """The problem's tangent at u plus the contact Hessian, in this term's matrix.
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            The displacement (m), a dof array; the model must be set to it (``assemble``
+            reads the model).
+        assemble : callable
+            Assembles the rest of the tangent into the matrix it is given (zeroing it first,
+            held rows and columns identity) and returns it, e.g.
+            ``constraints.assemble_tangent``; whatever it adds must lie in the tet graph.
+        hessian : scipy.sparse.csr_matrix, optional
+            The contact Hessian at u from ``hessian(u)``, if already evaluated.
+
+        Returns
+        -------
+        petsc4py.PETSc.Mat
+            The tangent (N/m), held rows and columns identity; a new matrix when the
+            pattern grew.
+        """
+        H = self.hessian(u) if hessian is None else hessian
+        A = assemble(self.matrix(H))
+        if H.nnz:
+            add_upper_triangle(A, H, checked=False)
+        return A

@@ -27,10 +27,11 @@ def boundary_triangles(tets: np.ndarray) -> np.ndarray:
     return faces[first[count == 1]]
 
 
-def two_blocks(degree: int = 1):
-    """(model, contact, lower-bottom nodes, upper-top nodes, upper nodes)."""
-    pa, ta = make_box_mesh(LOWER, (4, 4, 2))
-    pb, tb = make_box_mesh(UPPER, (3, 3, 2))
+def two_blocks(degree: int = 1, lower_cells=(4, 4, 2), upper_cells=(3, 3, 2)):
+    """(model, contact, lower-bottom nodes, upper-top nodes, upper nodes), the blocks made
+    of ``lower_cells`` and ``upper_cells`` hexes (6 tets each)."""
+    pa, ta = make_box_mesh(LOWER, lower_cells)
+    pb, tb = make_box_mesh(UPPER, upper_cells)
     points, tets = np.vstack([pa, pb]), np.vstack([ta, tb + len(pa)])
     model = FleshModel(points, tets, Material.uniform(len(tets), E_PA, NU), degree=degree, comm=MPI.COMM_SELF)
     tris = boundary_triangles(tets)

@@ -105,10 +105,11 @@ class ContactTerm:
             raise InputError("contact", ONE_RANK)
         self.contact = contact
         self.constraints = constraints
-        self._free = scipy.sparse.diags(constraints.free.astype(np.float64))
+        self._free = constraints.free
         self._num_blocks = constraints.model.num_dofs // 3
         self._pattern = constraints.model.block_graph     # tet graph, then every contact coupling seen
         self._matrix: PETSc.Mat | None = None
+        self._covered: tuple[np.ndarray, np.ndarray] | None = None   # (indptr, indices) of a Hessian inside it
         self.stats = ContactStats()
 
     def energy(self, u: np.ndarray) -> float:
@@ -122,10 +123,11 @@ class ContactTerm:
     def hessian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
         """The exact contact Hessian at u (N/m), zero in the held rows and columns."""
         t0 = time.perf_counter()
+        n = len(self._free)
         H = self.contact.hessian(u)
-        if H is None:
-            H = scipy.sparse.csr_matrix(self._free.shape)
-        H = (self._free @ scipy.sparse.csr_matrix(H) @ self._free).tocsr()
+        H = scipy.sparse.csr_matrix((n, n)) if H is None else scipy.sparse.csr_matrix(H, copy=True)
+        rows = np.repeat(np.arange(n), np.diff(H.indptr))
+        H.data[~(self._free[rows] & self._free[H.indices])] = 0.0
         H.eliminate_zeros()
         self.stats.hessians += 1
         self.stats.hessian_seconds += time.perf_counter() - t0
@@ -144,14 +146,18 @@ class ContactTerm:
         """The constrained tangent matrix whose pattern holds the tet graph and ``H``'s
         couplings: the one made before if it does, else a new one of the union of every
         coupling seen (module docstring)."""
+        covered = self._covered
+        if (self._matrix is not None and covered is not None and np.array_equal(covered[0], H.indptr)
+                and np.array_equal(covered[1], H.indices)):
+            return self._matrix          # the same pattern as a Hessian already inside
         wanted = block_pattern(H, 3, self._num_blocks)
-        if self._matrix is not None and pattern_covers(self._pattern, wanted):
-            return self._matrix
-        t0 = time.perf_counter()
-        self._pattern = union_pattern(self._pattern, wanted)
-        self._matrix = self.constraints.tangent_matrix(self._pattern)
-        self.stats.pattern_growths += 1
-        self.stats.pattern_seconds += time.perf_counter() - t0
+        if self._matrix is None or not pattern_covers(self._pattern, wanted):
+            t0 = time.perf_counter()
+            self._pattern = union_pattern(self._pattern, wanted)
+            self._matrix = self.constraints.tangent_matrix(self._pattern)
+            self.stats.pattern_growths += 1
+            self.stats.pattern_seconds += time.perf_counter() - t0
+        self._covered = (H.indptr.copy(), H.indices.copy())
         return self._matrix
 
     def tangent(self, u: np.ndarray, assemble: Callable[[PETSc.Mat], PETSc.Mat],

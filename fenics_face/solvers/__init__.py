@@ -1,4 +1,5 @@
 """The solvers: Newton's method on an energy (``newton``), the quasi-static equilibrium of
-the flesh it solves (``quasi_static``), the kept factorization (CHOLMOD or MUMPS) and preconditioned CG
+the flesh it solves (``quasi_static``), a contact energy as a term of any energy problem
+(``contact_term``), the kept factorization (CHOLMOD or MUMPS) and preconditioned CG
 (``linear_solver``), and Levenberg-Marquardt for regularized least squares
 (``levenberg_marquardt``)."""

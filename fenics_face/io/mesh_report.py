@@ -20,12 +20,26 @@ from ..presets import mesh_overrides
 from ..scene.flesh_mesh import write_xdmf
 from ..scene.shipped_mesh import save_flesh_mesh
 
-__all__ = ["write_mesh_outputs", "format_counts_table", "run_mesh"]
+__all__ = ["write_mesh_outputs", "format_counts_table", "mandible_line", "run_mesh"]
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def _draw_mandible(ax, pts_cm: np.ndarray, classes: dict, i: int, j: int) -> None:
+    """The mandible nodes ([jaw]) over a view of mesh.png, if the scene has them."""
+    if "mandible" in classes:
+        m = classes["mandible"]
+        ax.scatter(pts_cm[m, i], pts_cm[m, j], s=3, c="tab:purple", label=f"mandible ({m.sum()})", zorder=3)
+
+
+def mandible_line(counts: dict) -> str | None:
+    """The `mesh` command's line on the mandible ([jaw]), None without one."""
+    if "mandible_nodes" not in counts:
+        return None
+    return f"mandible: {counts['mandible_nodes']} nodes (the skull side's other nodes are the fixed cranium)"
 
 
 def _plot_png(path: Path, scene, scene_mesh) -> None:
@@ -46,6 +60,7 @@ def _plot_png(path: Path, scene, scene_mesh) -> None:
         ax.scatter(pts[f, i], pts[f, j], s=3, c="tab:blue", label=f"fixed (skull layer, {f.sum()})", zorder=3)
         if fr.any():
             ax.scatter(pts[fr, i], pts[fr, j], s=3, c="tab:green", label=f"free ({fr.sum()})", zorder=2)
+        _draw_mandible(ax, pts, cls, i, j)
         ax.set_xlabel(f"{name_i} (cm)")
         ax.set_ylabel(f"{name_j} (cm)")
         ax.set_aspect("equal")
@@ -186,6 +201,8 @@ def run_mesh(scene, out_dir, *, mesh_size_m: float | None = None, skin_tolerance
         f"({'meets' if q.get('meets_quality_bars') else 'BELOW'} the bars 5 deg / 0.1), "
         f"skin vertices at most {np.max(sm.skin_outside_m) * 1000:.2f} mm outside the tets, "
         f"meshed in {sm.mesh_time_s:.1f} s")
+    if mandible_line(counts):
+        log(mandible_line(counts))
     line = _compare_with_stored(scene, sm)
     if line:
         log(line)

@@ -778,7 +778,8 @@ def moving_vertices(skin_vertices, targets: dict, threshold) -> np.ndarray:
 
 
 def write_xdmf(path, mesh: FleshMesh, node_classes: dict, optimized) -> None:
-    """XDMF (+ HDF5) for ParaView: point data fixed/control/free (0/1), cell data optimized (0/1).
+    """XDMF (+ HDF5) for ParaView: point data fixed/control/free (+ mandible when the classes have it)
+    (0/1), cell data optimized (0/1).
 
     Atomic: both files are written under temporary names in the same folder and then
     renamed (the .h5 first, then the .xdmf that points at it).
@@ -794,14 +795,17 @@ def write_xdmf(path, mesh: FleshMesh, node_classes: dict, optimized) -> None:
     tmp_x = Path(tmpdir) / path.name
     tmp_h = Path(tmpdir) / h5.name
     try:
+        point_data = {
+            "fixed": node_classes["fixed"].astype(np.int32),
+            "control": node_classes["control_candidates"].astype(np.int32),
+            "free": node_classes["free"].astype(np.int32),
+        }
+        if "mandible" in node_classes:
+            point_data["mandible"] = node_classes["mandible"].astype(np.int32)
         m = meshio.Mesh(
             mesh.points,
             [("tetra", np.asarray(mesh.tets, dtype=np.int64))],
-            point_data={
-                "fixed": node_classes["fixed"].astype(np.int32),
-                "control": node_classes["control_candidates"].astype(np.int32),
-                "free": node_classes["free"].astype(np.int32),
-            },
+            point_data=point_data,
             cell_data={"optimized": [np.asarray(optimized).astype(np.int32)]},
         )
         meshio.write(tmp_x, m, file_format="xdmf")

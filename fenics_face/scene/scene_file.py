@@ -8,8 +8,9 @@ paths are relative to the TOML file's folder; all lengths SI)::
     file = "ict_mouth.npz"        # npz with `vertices`, `triangles` (+ target arrays); or
     # obj = "neutral.obj"         # an OBJ/OBJ.gz (quads are fan-triangulated)
     units = "m"                   # "m" | "cm" | "mm" (of the npz arrays or OBJ files)
-    [targets]                     # name -> npz key (skin.file) or OBJ path (skin.obj)
-    Smile = "smile"
+    [targets]                     # name -> npz key (skin.file) or OBJ path (skin.obj), or (npz)
+    Smile = "smile"               # a list of source shapes: neutral + sum(S - neutral)
+    # jawOpen_mouthClose = ["jawOpen", "mouthClose"]   (fenics_face.scene.shape_sums)
     [flesh]
     thickness_m = 0.015           # no skull surface: the skull is the skin's inward offset by this
     mesh_size_m = 0.0048          # gives the Table-1 size on the ICT patch
@@ -82,9 +83,12 @@ from .flesh_mesh import (
     moving_vertices,
     optimized_tets,
 )
+from .jaw import JAW_KEYS, Jaw, jaw_poses, load_jaw, select_mandible
 from .obj_io import read_obj, triangulate
+from .shape_sums import shape_names, shape_sum
+from .teeth import TEETH_KEYS, Teeth, check_clear_of_skin, load_teeth
 
-__all__ = ["Scene", "SceneMesh", "ColliderSpec", "PlaybackSpec", "load_scene", "build_scene_mesh",
+__all__ = ["Scene", "SceneMesh", "ColliderSpec", "PlaybackSpec", "Contact", "load_scene", "build_scene_mesh",
            "flesh_mesh_of", "read_surface", "scene_from_arrays", "DEFAULTS"]
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -111,6 +115,8 @@ SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
 COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
 PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights", "shapes": "shapes"}
 COLLIDER_SHAPES = ("sphere",)
+#: [contact] keys -> kind
+CONTACT_KEYS = {"self": "bool", "teeth": "bool", "dhat_m": "float", "kappa_scale": "float"}
 #: [playback] mode (fenics_face.playback.player plays them)
 PLAYBACK_MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 
@@ -146,6 +152,16 @@ class PlaybackSpec:
         return int(math.ceil(max(k[-1][0] for k in self.weights.values())))
 
 
+@dataclass(frozen=True)
+class Contact:
+    """The scene's [contact]: which IPC barrier contact the solves carry (fenics_face.fem.surface_contact)."""
+
+    self_contact: bool              # [contact] self: the skin against itself (lips against lips)
+    teeth: bool                     # the skin against the teeth ([teeth] needed)
+    dhat_m: float                   # barrier activation distance (m; default surface_contact.DEFAULT_DHAT_M)
+    kappa_scale: float              # kappa / the flesh's Young's modulus (surface_contact.barrier_stiffness)
+
+
 @dataclass
 class Scene:
     """A validated scene. Lengths in m, moduli in Pa, density in kg/m^3."""
@@ -176,6 +192,10 @@ class Scene:
     source: Path | str = "scene"
     collider: ColliderSpec | None = None    # [collider]; None: no contact is built
     playback: PlaybackSpec | None = None    # [playback]; None: the command line's defaults
+    teeth: Teeth | None = None              # [teeth] (fenics_face.scene.teeth); None: no teeth
+    jaw: Jaw | None = None                  # [jaw] (fenics_face.scene.jaw); None: every skull-side node fixed
+    jaw_poses: dict | None = None           # target -> JawPose (x = R X + t of rest points); None without [jaw]
+    contact: Contact | None = None          # [contact]; None: no lip or teeth contact
 
     def where(self, section: str, key: str) -> str:
         """The InputError source naming a setting of this scene."""
@@ -187,7 +207,7 @@ class SceneMesh:
     """The flesh mesh of a scene with its node classes and regions."""
 
     mesh: FleshMesh
-    node_classes: dict  # fixed / control_candidates / free: bool (N,)
+    node_classes: dict  # fixed / control_candidates / free (+ mandible with [jaw]): bool (N,)
     optimized: np.ndarray  # bool (T,): tets whose material is optimized (#OT)
     moving: np.ndarray  # bool (n,): skin vertices moved by some target
     skin_outside_m: np.ndarray  # (n,) distance of each skin vertex outside the tets (0 inside), m
@@ -337,6 +357,48 @@ def _keyframes(path, section, key, value, width: int, what: str) -> list[tuple[f
     return rows
 
 
+def _typed_table(path, doc, name, spec) -> dict | None:
+    """The optional table ``name`` with its values checked against ``spec``'s kinds
+    ("vector" values are left to their section's parser)."""
+    raw = _table(path, doc, name, spec)
+    if raw is None:
+        return None
+    return {k: v if spec[k] == "vector" else _typed(path, name, k, v, spec[k]) for k, v in raw.items()}
+
+
+def _load_mouth(path, doc, verts, tris) -> dict:
+    """[teeth], [jaw] (with each target's jaw pose) and [contact]: the Scene fields they set,
+    None where a section is absent. The rest skin must be clear of the teeth."""
+    raw_targets = {k: shape_names(v, _where(path, "targets", k)) for k, v in doc["targets"].items()}
+    teeth = load_teeth(_typed_table(path, doc, "teeth", TEETH_KEYS), raw_targets, base=path.parent,
+                       where=lambda key: _where(path, "teeth", key), scale=UNITS[doc["skin"].get("units", "m")])
+    if teeth is not None:
+        check_clear_of_skin(verts, tris, teeth, _where(path, "teeth", "file"))
+    jaw = load_jaw(_typed_table(path, doc, "jaw", JAW_KEYS), lambda key: _where(path, "jaw", key),
+                   has_teeth=teeth is not None)
+    poses = jaw_poses(jaw, teeth, raw_targets, lambda target: _where(path, "targets", target))
+    contact = _load_contact(path, doc, teeth is not None)
+    return dict(teeth=teeth, jaw=jaw, jaw_poses=poses, contact=contact)
+
+
+def _load_contact(path, doc, has_teeth: bool) -> Contact | None:
+    """[contact]: self (default true), teeth (default: whether there are [teeth]), dhat_m, kappa_scale."""
+    raw = _typed_table(path, doc, "contact", CONTACT_KEYS)
+    if raw is None:
+        return None
+    from ..fem.surface_contact import DEFAULT_DHAT_M, DEFAULT_KAPPA_SCALE
+
+    contact = Contact(self_contact=raw.get("self", True), teeth=raw.get("teeth", has_teeth),
+                      dhat_m=raw.get("dhat_m", DEFAULT_DHAT_M), kappa_scale=raw.get("kappa_scale", DEFAULT_KAPPA_SCALE))
+    if contact.teeth and not has_teeth:
+        raise InputError(_where(path, "contact", "teeth"), "is true but the scene has no [teeth] section")
+    if not (contact.self_contact or contact.teeth):
+        raise InputError(_where(path, "contact", "self"), "and teeth are both false: leave [contact] out instead")
+    _positive(path, "contact", "dhat_m", contact.dhat_m)
+    _positive(path, "contact", "kappa_scale", contact.kappa_scale)
+    return contact
+
+
 def _load_collider(path, doc) -> ColliderSpec | None:
     raw = _table(path, doc, "collider", COLLIDER_KEYS)
     if raw is None:
@@ -472,9 +534,10 @@ def load_scene(path, *, stored_meshes: bool = True) -> Scene:
     check_degenerate_triangles(verts, tris, targets, objective["normal_weight"], _where(path, "skin", skin_key),
                                lambda tn: _where(path, "targets", tn))
     formulation = _load_optimization(path, doc, verts, tris, targets)
+    mouth = _load_mouth(path, doc, verts, tris)
     return Scene(name=name, skin_vertices=verts, skin_triangles=tris, targets=targets, **flesh, **nodes,
                  **material, **objective, formulation=formulation, source=path,
-                 collider=_load_collider(path, doc), playback=_load_playback(path, doc, targets))
+                 collider=_load_collider(path, doc), playback=_load_playback(path, doc, targets), **mouth)
 
 
 def _read_toml(path: Path) -> dict:
@@ -491,7 +554,8 @@ def _read_toml(path: Path) -> dict:
 
 def _load_top(path: Path, doc: dict) -> str:
     """The top level: known sections only, and the scene's name."""
-    known_top = {"name", "skin", "targets", "collider", "playback", "optimization", *DEFAULTS}
+    known_top = {"name", "skin", "targets", "collider", "playback", "optimization", "teeth", "jaw", "contact",
+                 *DEFAULTS}
     unknown = sorted(set(doc) - known_top)
     if unknown:
         raise InputError(_where(path, None, unknown[0]),
@@ -520,8 +584,7 @@ def _load_skin(path: Path, doc: dict) -> tuple:
     raw_targets = doc.get("targets")
     if not isinstance(raw_targets, dict) or not raw_targets:
         raise InputError(_where(path, "targets"), "missing or empty table [targets] (name = npz key or OBJ path)")
-    for k, val in raw_targets.items():
-        _typed(path, "targets", k, val, "str")
+    raw_targets = {k: shape_names(val, _where(path, "targets", k)) for k, val in raw_targets.items()}
     read = _skin_from_npz if "file" in skin else _skin_from_obj
     verts, tris, tgt = read(path, skin, raw_targets, UNITS[units])
     tris = tris.astype(np.int64)
@@ -549,11 +612,9 @@ def _skin_from_npz(path: Path, skin: dict, raw_targets: dict, scale: float) -> t
     if tris.ndim != 2 or tris.shape[1] != 3 or not np.issubdtype(tris.dtype, np.integer):
         raise InputError(f"{npz_path}: triangles", f"must be an (m, 3) integer array, got {tris.shape} {tris.dtype}")
     tgt = {}
-    for tname, key in raw_targets.items():
-        if key not in arrays:
-            raise InputError(_where(path, "targets", tname),
-                             f"{npz_path} has no array {key!r} (it has {', '.join(sorted(arrays))})")
-        tgt[tname] = _check_array(_where(path, "targets", tname), arrays[key]) * scale
+    for tname, names in raw_targets.items():
+        where = _where(path, "targets", tname)
+        tgt[tname] = _check_array(where, shape_sum(arrays, names, file=npz_path, where=where)) * scale
     return verts, tris, tgt
 
 
@@ -564,6 +625,9 @@ def _skin_from_obj(path: Path, skin: dict, raw_targets: dict, scale: float) -> t
     verts = v * scale
     tgt = {}
     for tname, rel in raw_targets.items():
+        if not isinstance(rel, str):
+            raise InputError(_where(path, "targets", tname), "a list of source shapes needs [skin] file = an npz "
+                                                             "with a 'neutral' array (an OBJ skin names one file)")
         tp = _resolve(path, "targets", tname, rel)
         tv, _ = read_obj(tp)
         tgt[tname] = _check_array(_where(path, "targets", tname), tv, len(verts)) * scale
@@ -661,6 +725,10 @@ def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **sett
         settings["degree"] = check_degree(settings["degree"], f"{name}: [flesh] degree")
     check_degenerate_triangles(v, t, tg, settings.get("normal_weight", Scene.normal_weight),
                                f"{name}: skin triangles", lambda tn: f"{name}: [targets] {tn}")
+    if settings.get("teeth") is not None:
+        check_clear_of_skin(v, t, settings["teeth"], f"{name}: [teeth] file")
+    if settings.get("jaw") is not None and "jaw_poses" not in settings:
+        settings["jaw_poses"] = jaw_poses(settings["jaw"], settings.get("teeth"), tg, lambda tn: f"{name}: [targets] {tn}")
     return Scene(name=name, skin_vertices=v, skin_triangles=t, targets=tg, source=name, **settings)
 
 
@@ -688,11 +756,19 @@ def flesh_mesh_of(scene: Scene, *, remesh: bool = False) -> tuple[FleshMesh, Pat
 
 def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
     """Flesh mesh (stored or new, ``flesh_mesh_of``) + node classes + optimized region (+ a check
-    that the skin lies in the tets)."""
+    that the skin lies in the tets).
+
+    With [jaw] the skull-side nodes split into ``node_classes["fixed"]`` (the cranium) and
+    ``node_classes["mandible"]`` (fenics_face.scene.jaw.select_mandible; ``counts["mandible_nodes"]``);
+    a plane selecting none or all of them is an InputError naming [jaw] mandible.
+    """
     t0 = time.perf_counter()
     mesh, stored = flesh_mesh_of(scene, remesh=remesh)
     classes = classify_nodes(mesh, fixed=scene.fixed_rule, control=scene.control_rule,
                              control_distance=scene.control_distance, skin_vertices=scene.skin_vertices)
+    if scene.jaw is not None:       # the skull side split: cranium (fixed) and mandible
+        classes["mandible"] = select_mandible(scene.jaw, mesh.points, classes["fixed"], scene.where("jaw", "mandible"))
+        classes["fixed"] = classes["fixed"] & ~classes["mandible"]
     moving = moving_vertices(scene.skin_vertices, scene.targets, scene.moving_threshold)
     opt = optimized_tets(mesh, scene.skin_vertices, moving, scene.optimized_distance)
     outside = distance_outside(mesh.points, mesh.tets, scene.skin_vertices)
@@ -713,5 +789,7 @@ def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
         "optimized_tets": int(np.count_nonzero(opt)),
         "size_cm": round(size_cm, 2),
     }
+    if "mandible" in classes:
+        counts["mandible_nodes"] = int(np.count_nonzero(classes["mandible"]))
     return SceneMesh(mesh=mesh, node_classes=classes, optimized=opt, moving=moving, skin_outside_m=outside,
                      counts=counts, mesh_time_s=elapsed, stored=stored)

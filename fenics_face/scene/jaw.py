@@ -1,0 +1,186 @@
+"""The jaw ([jaw]): which skull-side nodes are the mandible, and each target's jaw pose.
+
+Schema::
+
+    [jaw]
+    mandible = "plane"                 # the only rule: skull-side nodes on the normal's side of a plane
+    plane_point_m = [0.0, -0.04, 0.08] # a point of the plane (m)
+    plane_normal = [0.0, -0.6, 0.8]    # towards the mandible (any length)
+    pose = "teeth"                     # "teeth": each target's pose is the rigid fit of its sculpted
+                                       # lower teeth ([teeth]); "fitted": an unknown of the force fit
+
+A pose maps rest points X to the target: x = R X + t (R a rotation, t in m). ``pose =
+"teeth"`` takes it from ``fit_rigid(rest lower teeth, the target's lower teeth)``
+(fenics_face.scene.rigid_fit); a largest residual past [teeth] rigid_tolerance_m means the
+target's teeth do not move rigidly, an InputError naming the file and the target. With
+``pose = "fitted"`` each target starts at the identity (``teeth_residual_m`` None).
+
+The skull-side nodes (the mesh's inner surface, ``FleshMesh.skull_nodes``) are split into the
+mandible (``(x - plane_point_m) . plane_normal > 0``) and the cranium (the rest, held fixed).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..typed_values import is_number, typed
+from .rigid_fit import fit_rigid
+
+__all__ = ["Jaw", "JawPose", "JAW_KEYS", "MANDIBLE_RULES", "POSE_SOURCES", "load_jaw", "jaw_poses",
+           "select_mandible"]
+
+#: [jaw] keys -> kind ("vector" is three finite numbers)
+JAW_KEYS = {"mandible": "str", "plane_point_m": "vector", "plane_normal": "vector", "pose": "str"}
+MANDIBLE_RULES = ("plane",)
+#: where each target's jaw pose comes from
+POSE_SOURCES = ("teeth", "fitted")
+
+
+@dataclass(frozen=True)
+class Jaw:
+    """How the mandible is found among the skull-side nodes, and where the poses come from."""
+
+    mandible: str                  # "plane"
+    plane_point_m: np.ndarray      # (3,) m
+    plane_normal: np.ndarray       # (3,) unit, towards the mandible
+    pose: str = "teeth"            # "teeth" | "fitted"
+
+
+@dataclass(frozen=True)
+class JawPose:
+    """A rigid jaw motion x = R X + t of rest points X."""
+
+    rotation: np.ndarray                   # (3, 3), det +1
+    translation: np.ndarray                # (3,) m
+    teeth_residual_m: float | None = None  # largest residual of the teeth's rigid fit (m); None: not fitted to teeth
+
+    @classmethod
+    def identity(cls) -> JawPose:
+        """The rest pose."""
+        return cls(np.eye(3), np.zeros(3), None)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """R X + t for rest points X (n, 3), m."""
+        return np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
+
+
+def _vector(where: str, value) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != 3 or not all(is_number(x) for x in value):
+        raise InputError(where, f"must be three finite numbers [x, y, z], got {value!r}")
+    return np.array(value, dtype=np.float64)
+
+
+def load_jaw(raw: dict | None, where, *, has_teeth: bool) -> Jaw | None:
+    """The [jaw] table read.
+
+    Parameters
+    ----------
+    raw : dict or None
+        The table's keys (unknown keys already refused); None: no jaw.
+    where : callable
+        ``where(key)`` names ``[jaw] key`` of the scene file in errors.
+    has_teeth : bool
+        Whether the scene has [teeth] (``pose = "teeth"`` needs them).
+
+    Returns
+    -------
+    Jaw or None
+
+    Raises
+    ------
+    InputError
+        A missing, mistyped or unknown value, naming the key.
+    """
+    if raw is None:
+        return None
+    mandible = typed(where("mandible"), raw.get("mandible", "plane"), "str")
+    if mandible not in MANDIBLE_RULES:
+        raise InputError(where("mandible"), f"unknown rule {mandible!r} (known: {', '.join(MANDIBLE_RULES)})")
+    for key in ("plane_point_m", "plane_normal"):
+        if key not in raw:
+            raise InputError(where(key), f"missing (mandible = {mandible!r} needs plane_point_m and plane_normal)")
+    point = _vector(where("plane_point_m"), raw["plane_point_m"])
+    normal = _vector(where("plane_normal"), raw["plane_normal"])
+    length = float(np.linalg.norm(normal))
+    if not length > 0:
+        raise InputError(where("plane_normal"), f"must not be zero, got {raw['plane_normal']!r}")
+    pose = typed(where("pose"), raw.get("pose", "teeth"), "str")
+    if pose not in POSE_SOURCES:
+        raise InputError(where("pose"), f"unknown pose source {pose!r} (known: {', '.join(POSE_SOURCES)})")
+    if pose == "teeth" and not has_teeth:
+        raise InputError(where("pose"), "pose = \"teeth\" needs a [teeth] section (or pose = \"fitted\")")
+    return Jaw(mandible, point, normal / length, pose)
+
+
+def jaw_poses(jaw: Jaw | None, teeth, target_names, where) -> dict | None:
+    """Each target's jaw pose.
+
+    Parameters
+    ----------
+    jaw : Jaw or None
+        None: no poses (returns None).
+    teeth : Teeth or None
+        The rest lower teeth and each target's (``pose = "teeth"``).
+    target_names : iterable of str
+        The targets.
+    where : callable
+        ``where(target)`` names the target in errors (the scene file and the target).
+
+    Returns
+    -------
+    dict or None
+        Target -> JawPose.
+
+    Raises
+    ------
+    InputError
+        A target whose lower teeth do not move rigidly (residual past [teeth] rigid_tolerance_m).
+    """
+    if jaw is None:
+        return None
+    if jaw.pose == "fitted":
+        return {name: JawPose.identity() for name in target_names}
+    poses = {}
+    for name in target_names:
+        fit = fit_rigid(teeth.lower_vertices, teeth.lower_by_target[name], tolerance_m=teeth.rigid_tolerance_m,
+                        source=f"{where(name)}: lower teeth")
+        poses[name] = JawPose(fit.rotation, fit.translation, fit.max_residual_m)
+    return poses
+
+
+def select_mandible(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, where: str) -> np.ndarray:
+    """The mandible nodes: skull-side nodes on the normal's side of [jaw]'s plane.
+
+    Parameters
+    ----------
+    jaw : Jaw
+        The plane.
+    points : (N, 3) array
+        The mesh nodes (m).
+    skull_side : bool (N,) array
+        The skull-side nodes (the mesh's inner surface).
+    where : str
+        Names the [jaw] setting in errors.
+
+    Returns
+    -------
+    bool (N,) array
+        The mandible nodes (a subset of ``skull_side``).
+
+    Raises
+    ------
+    InputError
+        When the plane selects no skull-side node, or all of them (no cranium is left).
+    """
+    side = (np.asarray(points, dtype=np.float64) - jaw.plane_point_m) @ jaw.plane_normal > 0
+    skull_side = np.asarray(skull_side, dtype=bool)
+    mandible = skull_side & side
+    k, total = int(np.count_nonzero(mandible)), int(np.count_nonzero(skull_side))
+    if k == 0 or k == total:
+        plane = (f"the plane through {np.round(jaw.plane_point_m, 4).tolist()} m with normal "
+                 f"{np.round(jaw.plane_normal, 3).tolist()}")
+        raise InputError(where, f"{plane} selects {'none' if k == 0 else 'all'} of the {total} skull-side nodes "
+                                f"(the mandible must be some of them, the cranium the others)")
+    return mandible

@@ -74,6 +74,7 @@ from ..errors import InputError
 from ..fem.model import check_degree
 from ..optimize.formulation import SOUND, Formulation, formulation_of
 from ..typed_values import is_number, typed
+from .contact_spec import CONTACT_KEYS, Contact, check_rest, load_contact
 from .flesh_mesh import (
     DEFAULT_MAX_TETS,
     FleshMesh,
@@ -115,8 +116,6 @@ SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
 COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
 PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights", "shapes": "shapes"}
 COLLIDER_SHAPES = ("sphere",)
-#: [contact] keys -> kind
-CONTACT_KEYS = {"self": "bool", "teeth": "bool", "dhat_m": "float", "kappa_scale": "float"}
 #: [playback] mode (fenics_face.playback.player plays them)
 PLAYBACK_MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
 
@@ -150,16 +149,6 @@ class PlaybackSpec:
         if not self.weights:
             return None
         return int(math.ceil(max(k[-1][0] for k in self.weights.values())))
-
-
-@dataclass(frozen=True)
-class Contact:
-    """The scene's [contact]: which IPC barrier contact the solves carry (fenics_face.fem.surface_contact)."""
-
-    self_contact: bool              # [contact] self: the skin against itself (lips against lips)
-    teeth: bool                     # the skin against the teeth ([teeth] needed)
-    dhat_m: float                   # barrier activation distance (m; default surface_contact.DEFAULT_DHAT_M)
-    kappa_scale: float              # kappa / the flesh's Young's modulus (surface_contact.barrier_stiffness)
 
 
 @dataclass
@@ -377,26 +366,11 @@ def _load_mouth(path, doc, verts, tris) -> dict:
     jaw = load_jaw(_typed_table(path, doc, "jaw", JAW_KEYS), lambda key: _where(path, "jaw", key),
                    has_teeth=teeth is not None)
     poses = jaw_poses(jaw, teeth, raw_targets, lambda target: _where(path, "targets", target))
-    contact = _load_contact(path, doc, teeth is not None)
+    contact = load_contact(_typed_table(path, doc, "contact", CONTACT_KEYS), lambda key: _where(path, "contact", key),
+                           has_teeth=teeth is not None)
+    if contact is not None:
+        check_rest(contact, verts, tris, teeth, lambda key: _where(path, "contact", key))
     return dict(teeth=teeth, jaw=jaw, jaw_poses=poses, contact=contact)
-
-
-def _load_contact(path, doc, has_teeth: bool) -> Contact | None:
-    """[contact]: self (default true), teeth (default: whether there are [teeth]), dhat_m, kappa_scale."""
-    raw = _typed_table(path, doc, "contact", CONTACT_KEYS)
-    if raw is None:
-        return None
-    from ..fem.surface_contact import DEFAULT_DHAT_M, DEFAULT_KAPPA_SCALE
-
-    contact = Contact(self_contact=raw.get("self", True), teeth=raw.get("teeth", has_teeth),
-                      dhat_m=raw.get("dhat_m", DEFAULT_DHAT_M), kappa_scale=raw.get("kappa_scale", DEFAULT_KAPPA_SCALE))
-    if contact.teeth and not has_teeth:
-        raise InputError(_where(path, "contact", "teeth"), "is true but the scene has no [teeth] section")
-    if not (contact.self_contact or contact.teeth):
-        raise InputError(_where(path, "contact", "self"), "and teeth are both false: leave [contact] out instead")
-    _positive(path, "contact", "dhat_m", contact.dhat_m)
-    _positive(path, "contact", "kappa_scale", contact.kappa_scale)
-    return contact
 
 
 def _load_collider(path, doc) -> ColliderSpec | None:
@@ -727,8 +701,11 @@ def scene_from_arrays(name, skin_vertices, skin_triangles, targets: dict, **sett
                                f"{name}: skin triangles", lambda tn: f"{name}: [targets] {tn}")
     if settings.get("teeth") is not None:
         check_clear_of_skin(v, t, settings["teeth"], f"{name}: [teeth] file")
+    if settings.get("contact") is not None:
+        check_rest(settings["contact"], v, t, settings.get("teeth"), lambda key: f"{name}: [contact] {key}")
     if settings.get("jaw") is not None and "jaw_poses" not in settings:
-        settings["jaw_poses"] = jaw_poses(settings["jaw"], settings.get("teeth"), tg, lambda tn: f"{name}: [targets] {tn}")
+        settings["jaw_poses"] = jaw_poses(settings["jaw"], settings.get("teeth"), tg,
+                                          lambda tn: f"{name}: [targets] {tn}")
     return Scene(name=name, skin_vertices=v, skin_triangles=t, targets=tg, source=name, **settings)
 
 

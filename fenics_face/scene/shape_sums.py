@@ -45,7 +45,8 @@ def shape_names(value, where: str) -> str | tuple[str, ...]:
     if isinstance(value, str):
         return value
     if not isinstance(value, list) or not value or not all(isinstance(s, str) and s for s in value):
-        raise InputError(where, f"must be a string (an array name) or a non-empty list of source-shape names, got {value!r}")
+        raise InputError(where, f"must be a string (an array name) or a non-empty list of source-shape names, "
+                                f"got {value!r}")
     repeated = sorted({s for s in value if value.count(s) > 1})
     if repeated:
         raise InputError(where, f"names source shape {repeated[0]!r} more than once")

@@ -97,7 +97,8 @@ TEETH_BAD = [
     ({}, [("kappa_scale = 1.0", "kappa_scale = -2")], "[contact] kappa_scale", "positive"),
     ({}, [("self = true", "self = 1")], "[contact] self", "true or false"),
     ({}, [("self = true", "self = false"), ("teeth = true", "teeth = false")], "[contact] self", "both false"),
-    ({}, [("[teeth]\nfile = \"mouth.npz\"\nrigid_tolerance_m = 0.0005\n", ""), ("pose = \"teeth\"", "pose = \"fitted\"")],
+    ({}, [("[teeth]\nfile = \"mouth.npz\"\nrigid_tolerance_m = 0.0005\n", ""),
+          ("pose = \"teeth\"", "pose = \"fitted\"")],
      "[contact] teeth", "no [teeth]"),
 ]
 
@@ -138,3 +139,23 @@ def test_obj_skin_refuses_a_list(tmp_path):
     (tmp_path / "scene.toml").write_text("name = \"o\"\n[skin]\nobj = \"neutral.obj\"\n[targets]\nB = [\"bump\"]\n")
     with pytest.raises(InputError, match=r"scene.toml: \[targets\] B: a list of source shapes needs \[skin\] file"):
         load_scene(tmp_path / "scene.toml")
+
+
+def test_rest_contact_checks(tmp_path, capsys):
+    """The ICT neutral's mouth patch passes through itself (its lips overlap by 0.14 mm,
+    issue 21); the shell's rest is 8 mm from the teeth and has edges of 8 mm, so a dhat of 1 cm
+    finds pairs closer than it, skin-skin (self) and skin-teeth (self = false)."""
+    from fenics_face.scene.contact_spec import Contact, check_rest
+
+    ict = np.load(Path(__file__).resolve().parents[2] / "meshes" / "ict_mouth.npz")
+    with pytest.raises(InputError, match=r"^ict: \[contact\] self: the rest skin passes through itself"):
+        check_rest(Contact(True, False, 2e-4, 1.0), ict["vertices"], ict["triangles"], None,
+                   lambda key: f"ict: [contact] {key}")
+    out = tmp_path / "out"
+    toml = make_mouth_scene(tmp_path / "a", edits=[("dhat_m = 0.0002", "dhat_m = 0.01")])
+    user_error(capsys, ["mesh", toml, "--out", out], out, toml, "[contact] dhat_m", "pairs of the rest skin are closer")
+    toml = make_mouth_scene(tmp_path / "b", edits=[("dhat_m = 0.0002", "dhat_m = 0.01"),
+                                                    ("self = true", "self = false")])
+    user_error(capsys, ["mesh", toml, "--out", out], out, toml, "[contact] dhat_m", "skin-teeth pairs are closer")
+    toml = make_mouth_scene(tmp_path / "c", edits=[("dhat_m = 0.0002", "dhat_m = 0.002")])
+    assert load_scene(toml).contact.dhat_m == 0.002

@@ -54,6 +54,12 @@ paths are relative to the TOML file's folder; all lengths SI)::
     [playback.shapes]             # optional: a performance (--weights) drives a target by the
     Smile = ["mouthSmile_L", "mouthSmile_R"]   # mean of these shapes (fenics_face.playback.performance)
 
+The mouth (optional, each None in the Scene when absent; schemas in their modules):
+``[teeth]`` (fenics_face.scene.teeth: rigid upper and lower rows from an npz, each target's
+sculpted lower teeth), ``[jaw]`` (fenics_face.scene.jaw: the mandible part of the skull-side
+nodes, each target's jaw pose ``Scene.jaw_poses``), ``[contact]``
+(fenics_face.scene.contact_spec: lip and teeth contact).
+
 Only ``name``, ``[skin]`` and ``[targets]`` are required; the rest have the defaults
 shown. Without ``[collider]`` no contact is built (``Scene.collider`` is None); without
 ``[playback]`` (``Scene.playback`` None) `play` uses its command-line defaults. Frames

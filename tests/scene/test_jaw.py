@@ -146,3 +146,25 @@ def test_load_errors_name_file_section_key(tmp_path):
     toml = make_mouth_scene(tmp_path, edits=[("Bump = [\"bump\"]", "Bump = 3")])
     with pytest.raises(InputError, match=r"scene.toml: \[targets\] Bump: must be a string"):
         load_scene(toml)
+
+
+def test_scene_from_arrays_takes_teeth_jaw_contact():
+    from fenics_face.scene.contact_spec import Contact
+    from fenics_face.scene.jaw import Jaw
+    from fenics_face.scene.scene_file import scene_from_arrays
+    from fenics_face.scene.teeth import Teeth
+
+    a = mouth_arrays()
+    teeth = Teeth(a["upper_teeth_vertices"], a["upper_teeth_triangles"], a["lower_teeth_vertices"],
+                  a["lower_teeth_triangles"], {"Open": a["lower_teeth_jawOpen"]})
+    jaw = Jaw("plane", np.zeros(3), np.array([0.0, -1.0, 0.0]), "teeth")
+    scene = scene_from_arrays("arrays", a["vertices"], a["triangles"], {"Open": a["jawOpen"]}, teeth=teeth, jaw=jaw,
+                              contact=Contact(True, True, 2e-4, 1.0), thickness=0.01, mesh_size=0.01,
+                              skin_tolerance=0.005)
+    R, t = motion("jawOpen")
+    np.testing.assert_allclose(scene.jaw_poses["Open"].rotation, R, rtol=0, atol=1e-12)
+    far = Jaw("plane", np.array([0.0, -0.5, 0.0]), np.array([0.0, -1.0, 0.0]), "teeth")
+    scene = scene_from_arrays("arrays", a["vertices"], a["triangles"], {"Open": a["jawOpen"]}, teeth=teeth, jaw=far,
+                              thickness=0.01, mesh_size=0.01, skin_tolerance=0.005)
+    with pytest.raises(InputError, match=r"^arrays: \[jaw\] mandible: the plane .* selects none of the \d+ skull-side"):
+        build_scene_mesh(scene)

@@ -136,7 +136,8 @@ def jaw_poses(jaw: Jaw | None, teeth, target_names, where) -> dict | None:
     Raises
     ------
     InputError
-        A target whose lower teeth do not move rigidly (residual past [teeth] rigid_tolerance_m).
+        A target whose lower teeth do not move rigidly (residual past [teeth] rigid_tolerance_m),
+        or without lower teeth.
     """
     if jaw is None:
         return None
@@ -144,6 +145,8 @@ def jaw_poses(jaw: Jaw | None, teeth, target_names, where) -> dict | None:
         return {name: JawPose.identity() for name in target_names}
     poses = {}
     for name in target_names:
+        if teeth is None or name not in teeth.lower_by_target:
+            raise InputError(where(name), "pose = \"teeth\" needs this target's sculpted lower teeth ([teeth])")
         fit = fit_rigid(teeth.lower_vertices, teeth.lower_by_target[name], tolerance_m=teeth.rigid_tolerance_m,
                         source=f"{where(name)}: lower teeth")
         poses[name] = JawPose(fit.rotation, fit.translation, fit.max_residual_m)

@@ -168,3 +168,5 @@ def test_scene_from_arrays_takes_teeth_jaw_contact():
                               thickness=0.01, mesh_size=0.01, skin_tolerance=0.005)
     with pytest.raises(InputError, match=r"^arrays: \[jaw\] mandible: the plane .* selects none of the \d+ skull-side"):
         build_scene_mesh(scene)
+    with pytest.raises(InputError, match=r"^arrays: \[targets\] Open: pose = \"teeth\" needs this target's"):
+        scene_from_arrays("arrays", a["vertices"], a["triangles"], {"Open": a["jawOpen"]}, jaw=jaw)

@@ -55,6 +55,21 @@ kappa ~ E/h would give penetrations ~ strain * h (mm on face meshes); the mesh s
 enters through the vertex spring kappa A_s, whose ratio to the flesh's nodal stiffness
 (lambda + 2 mu) h is reported (``conditioning_ratio``; ~20 on the slab).
 
+Surface contact (the lips against each other and the teeth; only when playback is given a
+``contact``, e.g. ``fenics_face.fem.surface_contact.SurfaceContact``): any object with
+``energy(u)`` (J), ``gradient(u)`` (dof array, N), ``hessian(u)`` (scipy sparse on the dofs,
+N/m, exact) and ``collision_free_step(u, du)`` in [0, 1]. Phi gets its energy, the gradient its
+gradient and the step tangent its exact Hessian; the tangent's matrix pattern grows by the
+node pairs the Hessian couples (they need not share a tet: a lip vertex against the other
+lip), so the matrix is remade when a new pair appears. The line search starts from
+``collision_free_step`` (``CollisionFreeSearch``), so no iterate passes a surface through
+another. Rigid obstacles that move (the lower teeth with the jaw) are posed per substep by
+``obstacle_poses(t)`` (index -> (R, t)); the start of a step (held nodes at their new
+values, teeth at their new pose) must be reachable from the last state without a crossing
+(additive CCD over the straight path of every vertex), else the substep is refused and
+halved, as is a substep whose end state has an intersection (``has_intersections``). One MPI
+rank only (an InputError otherwise).
+
 Substeps (``advance``): a frame is split so that neither the prescribed nodes nor the
 sphere move more than ``max_step_displacement_m`` (default 1/4 of the mean tet edge) per
 substep; a substep whose Newton solve fails, or whose free nodes move more than that, is
@@ -64,7 +79,7 @@ Units: SI throughout (m, s, kg, N, J).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,9 +95,9 @@ from ..fem.constraints import Constraints
 from ..fem.form_compiler import compile_form
 from ..fem.model import FleshModel
 from ..fem.skin_sampling import SamplingOperator
-from ..fem.symmetric_matrix import add_upper_triangle
+from ..fem.symmetric_matrix import add_upper_triangle, constrained_symmetric_matrix
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
-from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
+from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, Step, TangentDescent, dot, norm
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
 PENETRATION_TOLERANCE_M = 0.5e-3
@@ -436,17 +451,21 @@ class FleshDynamics:
     clamped_nodes : numpy.ndarray, optional
         (P2) The constrained nodes between which edge nodes are held too (playback: the skull
         layer); None holds the edges between any constrained nodes (``fem.constraints``).
+    contact : SurfaceContact-like, optional
+        Barrier contact of the skin with itself and rigid obstacles (module docstring).
 
     Raises
     ------
     InputError
-        Bad settings, or a sphere without the skin.
+        Bad settings, a sphere without the skin, or surface contact on several ranks.
     """
 
     def __init__(self, model: FleshModel, settings: DynamicsSettings | None = None, *,
                  sampler: SamplingOperator | None = None, skin_triangles: np.ndarray | None = None,
                  sphere: Sphere | None = None, fps: float = 24.0,
-                 clamped_nodes: np.ndarray | None = None):
+                 clamped_nodes: np.ndarray | None = None, contact=None):
+        if contact is not None and model.comm.size > 1:
+            raise InputError("contact", "skin contact runs on one MPI rank; play this scene without mpirun")
         self.model = model
         self.clamped_nodes = None if clamped_nodes is None else np.unique(np.asarray(clamped_nodes, dtype=np.int64))
         self.s = settings or DynamicsSettings()
@@ -488,13 +507,19 @@ class FleshDynamics:
         #: an extra external nodal load (dof array, N) on the free nodes, or None; playback
         #: holds released control nodes with it (fenics_face.playback.player)
         self.external_force: np.ndarray | None = None
+        #: the skin's barrier contact (module docstring), or None
+        self.surface_contact = contact
+        #: t (s) -> {obstacle index: (R (3, 3), t (3,) m)}: the moving obstacles' poses, or None
+        self.obstacle_poses: Callable[[float], Mapping[int, tuple]] | None = None
+        # the block pairs the contact Hessian has coupled so far, outside the tets' pattern
+        self._contact_graph: scipy.sparse.csr_matrix | None = None
         # The constraints of each constraint set met so far, and the step tangent's matrix
         # for the current one (made when the set changes).
         self._constraints: dict[bytes, Constraints] = {}
         self._T = None
         self._T_key = None
         #: Newton for the step potential: inexact directions, backtracking on the energy
-        self.newton = Newton(TangentDescent(), EnergySearch(full_step_rules=False))
+        self.newton = Newton(TangentDescent(), CollisionFreeSearch(full_step_rules=False))
         #: counts over this object's life: factorizations, preconditioned CG products
         self.factorizations = 0
         self.cg_iterations = 0
@@ -542,7 +567,7 @@ class FleshDynamics:
         return 0.5 * dot(self.model.comm, v, self.apply(self.M, v))
 
     def total_energy(self, t: float | None = None) -> float:
-        """Kinetic + elastic + gravity (+ contact at the sphere's position at t) energy (J).
+        """Kinetic + elastic + gravity (+ sphere contact at t, + surface contact) energy (J).
 
         Parameters
         ----------
@@ -558,6 +583,8 @@ class FleshDynamics:
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(self.t if t is None else t, self.fps)
             e += self.contact.energy(self.u)
+        if self.surface_contact is not None:
+            e += self.surface_contact.energy(self.u)
         return e
 
     def skin_penetration(self, u: np.ndarray | None = None, t: float | None = None) -> float:
@@ -614,8 +641,36 @@ class FleshDynamics:
         if key != self._T_key:
             if self._T is not None:
                 self._T.destroy()
-            self._T, self._T_key = constraints.tangent_matrix(), key
+            if self._contact_graph is None:
+                self._T = constraints.tangent_matrix()
+            else:       # the tets' pattern and the contact pairs met so far (module docstring)
+                graph = (self.model.block_graph + self._contact_graph).tocsr()
+                graph.data[:] = 1
+                self._T = constrained_symmetric_matrix(graph, 3, constraints.blocks)
+            self._T_key = key
         return self._T
+
+    def cover_contact_pattern(self, H: scipy.sparse.spmatrix) -> None:
+        """Grow the step tangent's pattern to hold the block couplings of ``H`` (dofs, one rank).
+
+        The matrix is remade at the next ``step_tangent_matrix`` only when ``H`` couples a
+        block pair the pattern does not hold yet.
+
+        Parameters
+        ----------
+        H : scipy.sparse.spmatrix
+            A contact Hessian on the dofs (N/m).
+        """
+        coo = scipy.sparse.coo_matrix(H)
+        nb = self.model.num_dofs // 3
+        want = scipy.sparse.csr_matrix((np.ones(coo.nnz), (coo.row // 3, coo.col // 3)), shape=(nb, nb))
+        have = self.model.block_graph if self._contact_graph is None else \
+            self.model.block_graph + self._contact_graph
+        if (want - want.multiply(have.astype(bool))).count_nonzero():
+            grown = want if self._contact_graph is None else self._contact_graph + want
+            grown.data[:] = 1
+            self._contact_graph = grown.tocsr()
+            self._T_key = None
 
     # ------------------------------------------------------------------ one step
     def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
@@ -677,7 +732,10 @@ class FleshDynamics:
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
         problem = StepPotential(self, constraints, quads, lin)
-        result = self.newton.run(problem, constraints.start(y0, target), rtol=self.s.newton_rtol, atol=1e-14,
+        start = constraints.start(y0, target)
+        if self.surface_contact is not None:
+            start = self.collision_free_start(u, start, constraints.start(u, target), tstar)
+        result = self.newton.run(problem, start, rtol=self.s.newton_rtol, atol=1e-14,
                                  max_iterations=max_iterations or self.s.max_newton_iterations)
         self.factorizations += result.factorizations
         self.cg_iterations += result.cg_iterations
@@ -696,7 +754,64 @@ class FleshDynamics:
         if not (finite if self.model.comm.size == 1 else self.model.comm.allreduce(finite, op=MPI.LAND)):
             raise NewtonDiverged("the step produced non-finite displacements")
         self.u, self.v, self.t = u_new, v_new, self.t + h
+        if self.surface_contact is not None:
+            self.pose_obstacles(self.t)
         return result
+
+    def pose_obstacles(self, t: float) -> None:
+        """Place the moving obstacles of the surface contact at their poses at time ``t`` (s).
+
+        Parameters
+        ----------
+        t : float
+            Time (s).
+        """
+        if self.obstacle_poses is None:
+            return
+        for index, (R, tr) in self.obstacle_poses(t).items():
+            self.surface_contact.set_obstacle_pose(index, R, tr)
+
+    def collision_free_start(self, u: np.ndarray, start: np.ndarray, still: np.ndarray, t_new: float) -> np.ndarray:
+        """A step's start reachable from ``u`` without a crossing; the obstacles left at their poses at ``t_new``.
+
+        The straight path of every collision-mesh vertex, from the skin at ``u`` and the
+        obstacles at the current time's poses to the skin at the start and the obstacles at
+        ``t_new``'s, is checked by additive CCD: first ``start`` (the inertial prediction),
+        then ``still`` (the free dofs left at ``u``).
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            The last state (m), intersection-free.
+        start, still : numpy.ndarray
+            Two candidate starts (m), the held dofs at their new values.
+        t_new : float
+            The time (s) of the step's obstacle poses.
+
+        Returns
+        -------
+        numpy.ndarray
+            The first candidate whose path is free.
+
+        Raises
+        ------
+        SolverError
+            Neither is: the held nodes or the obstacles would pass through the skin (the
+            caller halves the substep).
+        """
+        import ipctk
+
+        c = self.surface_contact
+        self.pose_obstacles(self.t)
+        V0 = c.vertices(u)
+        self.pose_obstacles(t_new)
+        for candidate in (start, still):
+            alpha = ipctk.compute_collision_free_stepsize(c.mesh, V0, c.vertices(candidate),
+                                                          narrow_phase_ccd=ipctk.AdditiveCCD())
+            if alpha >= 1.0:
+                return candidate
+        raise SolverError(f"the held nodes or the teeth would pass through the skin between t = {self.t:.5f} s "
+                          f"and {t_new:.5f} s")
 
     def max_increment(self, u_before: np.ndarray, constrained_nodes: np.ndarray) -> float:
         """The largest nodal displacement change (m) of the free nodes from ``u_before`` to u.
@@ -772,12 +887,15 @@ class FleshDynamics:
             try:
                 info = self.step(h, prescribed_at(self.t + h), constrained_nodes, scheme)
                 increment = self.max_increment(saved[0], constrained_nodes)
-                ok = increment <= self.max_step_m
+                ok = increment <= self.max_step_m and not (
+                    self.surface_contact is not None and self.surface_contact.has_intersections(self.u))
                 newton += info.iterations
             except SolverError:
                 ok, info = False, None
             if not ok:
                 self.u, self.v, self.t = saved
+                if self.surface_contact is not None:
+                    self.pose_obstacles(self.t)
                 rejected += 1
                 h *= 0.5
                 if h < h_min:
@@ -817,6 +935,8 @@ class StepPotential:
         self.constraints = constraints
         self.free = constraints.free
         self.quads, self.lin, self.contact = quads, lin, dynamics.contact
+        #: the skin's barrier contact (its line search: CollisionFreeSearch), or None
+        self.surface_contact = dynamics.surface_contact
         self._dynamics = dynamics
 
     def potential(self, y: np.ndarray) -> float:
@@ -838,6 +958,8 @@ class StepPotential:
             e += 0.5 * dot(self.comm, d, self._dynamics.apply(A, d))
         if self.contact is not None:
             e += self.contact.energy(y)
+        if self.surface_contact is not None:
+            e += self.surface_contact.energy(y)
         return e
 
     def gradient(self, y: np.ndarray) -> Gradient:
@@ -861,6 +983,8 @@ class StepPotential:
             g += self._dynamics.apply(A, y - c)
         if self.contact is not None:
             g += self.contact.gradient(y)
+        if self.surface_contact is not None:
+            g += self.surface_contact.gradient(y)
         scale = max(norm(self.comm, f_int), norm(self.comm, g - f_int))
         g[~self.free] = 0.0
         return Gradient(g, scale)
@@ -882,6 +1006,10 @@ class StepPotential:
             The step tangent matrix, held rows and columns identity (N/m).
         """
         self.model.set_displacement(y)
+        H_surface = None
+        if self.surface_contact is not None:      # first: it may grow the matrix's pattern
+            H_surface = self.surface_contact.hessian(y)
+            self._dynamics.cover_contact_pattern(H_surface)
         T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
         extra = None
         for A, _ in self.quads:
@@ -890,6 +1018,8 @@ class StepPotential:
             H = self.contact.hessian(y)
             if H is not None:
                 extra = H if extra is None else extra + H
+        if H_surface is not None:
+            extra = H_surface if extra is None else extra + H_surface
         if extra is not None:
             rows = scipy.sparse.diags(self.free.astype(float))
             columns = scipy.sparse.diags(self.model.global_dofs(self.free.astype(float)))
@@ -901,3 +1031,27 @@ class StepPotential:
                                addv=PETSc.InsertMode.ADD_VALUES)
                 T.assemble()
         return T
+
+
+class CollisionFreeSearch(EnergySearch):
+    """EnergySearch along a direction first shortened to the problem's collision-free step.
+
+    With a ``surface_contact`` on the problem, the direction du becomes alpha du with alpha =
+    ``surface_contact.collision_free_step(u, du)`` (no surface crosses another on the way),
+    then the energy is backtracked from there; without one it is EnergySearch exactly.
+    """
+
+    def __call__(self, problem, u, du, g, r_norm: float, phi: float | None, in_stride: bool) -> Step | None:
+        """The accepted point along the shortened du from u (arguments as EnergySearch's).
+
+        Returns
+        -------
+        Step or None
+            The accepted point, or None if no step lowered the energy.
+        """
+        contact = getattr(problem, "surface_contact", None)
+        if contact is not None:
+            alpha = min(1.0, float(contact.collision_free_step(u, du)))
+            if alpha < 1.0:
+                du = alpha * du
+        return super().__call__(problem, u, du, g, r_norm, phi, in_stride)

@@ -40,6 +40,27 @@ gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRA
 ``released_control_nodes`` counts them. The skull nodes are never released. Without a
 sphere nothing changes.
 
+The jaw (issue 21; only when playback is given ``mandible_nodes``): each target has a jaw
+pose (R_i, t_i), blended with the weights of the moment (``fenics_face.playback.jaw_blend``:
+linear in the rotation vector and the translation, as Phace blends jaw parameters); the
+mandible nodes are held at R X + t - X of that pose, besides the control nodes at their
+w_i-scaled displacements (a node in both follows the jaw), and the contact's lower-teeth
+obstacle (``jaw_obstacle``) is posed the same way in every substep, at the weights
+interpolated to the substep's time, so the CCD of each substep sees a small motion.
+
+Skin contact (only when playback is given ``contact``, e.g. a SurfaceContact of the skin and
+the teeth): every frame is played through the dynamics (quasi-static mode: static
+substeps), whose step potential carries the contact's energy, gradient and exact Hessian
+and whose line search keeps to its collision-free step (``fenics_face.playback.dynamics``);
+a substep that would leave an intersection is refused and halved. The first frame is
+reached from rest in static substeps (weights ramped from 0 over one frame time). Per
+frame, ``playback.json`` then has ``skin_self_intersections`` (intersecting skin
+edge-triangle pairs), ``lip_penetration_mm`` (over those pairs, the larger of the two
+depths of the edge's ends behind the triangle's plane on the side they passed to, i.e. the
+shorter end's distance to the plane: how far the skin is through itself; 0 without an
+intersection), ``teeth_penetration_mm`` (the deepest skin vertex inside a posed obstacle,
+``scene.obstacle_penetration``) and ``substeps``.
+
 P2 results play the same way on a degree-2 FleshModel (``[flesh] degree = 2``): the
 control nodes are vertices, and besides them only the edge nodes between skull nodes are
 held (``fixed_nodes`` are the clamped set; fenics_face.fem.constraints); the edge nodes next to
@@ -59,7 +80,9 @@ from ..errors import InputError
 from ..scene.scene_file import PLAYBACK_MODES as MODES
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.quasi_static import QuasiStaticSolver
+from .contact_report import skin_contact_report
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
+from .jaw_blend import JawBlend, pose_record, rigid_displacement
 
 #: With a sphere: a control node is released (free) while a skin vertex of one of its tets
 #: comes within this distance (m) of the sphere's surface over the frame (see ``play``).
@@ -257,14 +280,22 @@ class PlaybackResult:
     penalty_stiffness_n_m3: float | None
     target_names: list[str] = field(default_factory=list)
     rest_skin: np.ndarray | None = None   # (n, 3) m
+    jaw_poses: list | None = None         # per frame (R (3, 3), t (3,) m) of the jaw, with a jaw
+    teeth: list | None = None             # [(name, rest vertices (m), triangles, moves with the jaw)]
 
     def summary(self) -> dict:
-        return {"frames": self.frames, "max_penetration_mm": self.max_penetration_mm,
-                "max_substep_penetration_mm": self.max_substep_penetration_mm,
-                "wall_seconds": self.wall_seconds, "mode": self.mode, "fps": self.fps,
-                "contact": self.contact_built, "penalty_stiffness_n_m3": self.penalty_stiffness_n_m3,
-                "sphere_radius_m": self.sphere_radius_m, "targets": self.target_names,
-                "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
+        """The playback.json dict: the frames' rows and the run's figures."""
+        out = {"frames": self.frames, "max_penetration_mm": self.max_penetration_mm,
+               "max_substep_penetration_mm": self.max_substep_penetration_mm,
+               "wall_seconds": self.wall_seconds, "mode": self.mode, "fps": self.fps,
+               "contact": self.contact_built, "penalty_stiffness_n_m3": self.penalty_stiffness_n_m3,
+               "sphere_radius_m": self.sphere_radius_m, "targets": self.target_names,
+               "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
+        if self.frames and "skin_self_intersections" in self.frames[0]:       # skin contact played
+            for key in ("skin_self_intersections", "lip_penetration_mm", "teeth_penetration_mm", "substeps"):
+                if key in self.frames[0]:
+                    out[f"max_{key}"] = max(r[key] for r in self.frames)
+        return out
 
 
 def _check_playback(model, result, mode: str, fps: float) -> None:
@@ -310,7 +341,8 @@ class Player:
     Parameters
     ----------
     model, sampler, skin_triangles, result, weights_by_target, fixed_nodes, fps, mode, sphere,
-    num_frames, settings, source, release_control_in_contact
+    num_frames, settings, source, release_control_in_contact, mandible_nodes, jaw_poses, contact,
+    jaw_obstacle
         As for ``play``.
 
     Raises
@@ -322,7 +354,8 @@ class Player:
     def __init__(self, model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes,
                  fps: float = 24.0, mode: str = "dynamic", sphere: Sphere | None = None,
                  num_frames: int | None = None, settings: DynamicsSettings | None = None,
-                 source: str = "weights", release_control_in_contact: bool = True):
+                 source: str = "weights", release_control_in_contact: bool = True,
+                 mandible_nodes=None, jaw_poses=None, contact=None, jaw_obstacle: int | None = 1):
         _check_playback(model, result, mode, fps)
         _set_result_material(model, result)
         self.model, self.sampler, self.skin_triangles = model, sampler, skin_triangles
@@ -335,9 +368,10 @@ class Player:
         self.num_frames, self.W = weight_matrix(weights_by_target, self.names, num_frames, source)
         self.fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
         self.n = model.num_dofs
+        self._set_jaw(mandible_nodes, jaw_poses, contact, jaw_obstacle, source)
         # the control nodes are held at w_i times their displacements; kernel sites add their
         # loads on the flesh around them (module docstring)
-        self.loads = driving_loads(model, result, self.fixed)
+        self.loads = driving_loads(model, result, self.held)
         self.disp_dofs = []
         for name in self.names:
             nodes, d = targets[name]
@@ -353,9 +387,11 @@ class Player:
         self.blend = {}     # re-engaging node -> (offset (3,) m from its path, time s the blend began)
         self.blend_time = RELEASE_BLEND_FRAMES / fps
         s = _scheme_settings(settings, mode)
-        use_dynamics = mode != "quasi_static" or sphere is not None
+        use_dynamics = mode != "quasi_static" or sphere is not None or contact is not None
         self.dyn = FleshDynamics(model, s, sampler=sampler, skin_triangles=skin_triangles, sphere=sphere, fps=fps,
-                                 clamped_nodes=self.fixed) if use_dynamics else None
+                                 clamped_nodes=self.held, contact=contact) if use_dynamics else None
+        if contact is not None and self.jaw is not None and jaw_obstacle is not None:
+            self.dyn.obstacle_poses = lambda tt: {jaw_obstacle: self.jaw.pose(self.weights_at(tt))}
         self.solvers = {}                       # quasi-static solvers by the set of active targets
         self.frames, self.U = [], np.zeros((self.num_frames, self.n))
         self.centres = np.zeros((self.num_frames, 3)) if sphere is not None else None
@@ -364,6 +400,26 @@ class Player:
         self.worst_sub = 0.0                    # the deepest penetration (m) over every substep
         self.released = np.zeros(0, dtype=np.int64)
         self.hold = np.zeros(self.n)            # the held reaction forces of the released control nodes (N)
+        self.jaw_frames = []                    # per frame the jaw's (R, t), with a jaw
+
+    def _set_jaw(self, mandible_nodes, jaw_poses, contact, jaw_obstacle, source) -> None:
+        """The jaw (module docstring): ``mandible`` nodes, their dofs and rest points, the
+        poses' blend; ``held`` = the skull and mandible nodes; the contact and its jaw obstacle."""
+        self.contact, self.jaw, self.jaw_obstacle = contact, None, jaw_obstacle
+        self.mandible = np.zeros(0, dtype=np.int64)
+        if mandible_nodes is not None and len(mandible_nodes):
+            self.mandible = np.setdiff1d(np.unique(np.asarray(mandible_nodes, dtype=np.int64)), self.fixed)
+            self.jaw = JawBlend(self.names, jaw_poses or {}, f"{source}: jaw poses")
+            dofs, positions = self.model.node_dof_positions(self.mandible)
+            self.mandible_dofs, self.mandible_positions = dofs, positions
+            self.mandible_rest = self.model.points[self.mandible]
+        elif jaw_poses:
+            raise InputError(f"{source}: jaw poses", "jaw poses need the mandible nodes they move")
+        if contact is not None and jaw_obstacle is not None and self.jaw is not None:
+            if not 0 <= jaw_obstacle < len(contact.obstacles):
+                raise InputError("contact", f"the jaw's obstacle {jaw_obstacle} is not one of the contact's "
+                                            f"{len(contact.obstacles)} obstacles")
+        self.held = np.union1d(self.fixed, self.mandible)
 
     # ------------------------------------------------------------------ what the weights ask for
     def prescribed(self, w: np.ndarray) -> np.ndarray:
@@ -372,6 +428,9 @@ class Player:
         for wi, (_, dofs, d) in zip(w, self.disp_dofs):
             if wi != 0.0:
                 np.add.at(p, dofs, wi * d)
+        if self.jaw is not None:          # the mandible at the blended pose (a control node there follows it)
+            R, t = self.jaw.pose(w)
+            p[self.mandible_dofs] = rigid_displacement(self.mandible_rest, R, t).reshape(-1)[self.mandible_positions]
         return p
 
     def driving(self, w: np.ndarray) -> np.ndarray | None:
@@ -381,14 +440,17 @@ class Player:
         return sum(wi * self.loads[name] for wi, name in zip(w, self.names))
 
     def constrained(self, active: np.ndarray) -> np.ndarray:
-        """The held nodes: the fixed ones and the control nodes of the ``active`` targets."""
-        parts = [self.fixed] + [self.disp_dofs[i][0] for i in np.flatnonzero(active)]
+        """The held nodes: the fixed ones, the mandible's and the control nodes of the ``active`` targets."""
+        parts = [self.held] + [self.disp_dofs[i][0] for i in np.flatnonzero(active)]
         return np.unique(np.concatenate(parts))
 
     def weights_at(self, t: float) -> np.ndarray:
-        """The target weights at time ``t`` (s), linear between frames, held after the last."""
+        """The target weights at time ``t`` (s), linear between frames, held after the last;
+        before frame 1 (t < 0) ramped from 0 at t = -1 / fps (the first frame's approach)."""
         F, W = self.num_frames, self.W
         x = t * self.fps  # 0-based fractional frame
+        if x < 0:
+            return max(0.0, 1.0 + x) * W[0]
         k = min(int(math.floor(x)), F - 1)
         if k >= F - 1:
             return W[F - 1]
@@ -465,7 +527,7 @@ class Player:
             # the kernel loads, held over the frame's substeps, with the released nodes' reactions
             self.dyn.external_force = self.driving(w_now) + (self.hold if self.release and len(self.released)
                                                              else 0.0)
-        if self.mode == "quasi_static" and self.sphere is None:
+        if self.mode == "quasi_static" and self.sphere is None and self.contact is None:
             self._solve_quasi_static(active, cn, w_now, row)
         elif k == 0:
             self._settle_first_frame(cn, w_now, row)
@@ -479,7 +541,7 @@ class Player:
         """Equilibrium at the frame's weights, warm-started from the last frame."""
         key = tuple(np.flatnonzero(active))
         if key not in self.solvers:
-            self.solvers[key] = QuasiStaticSolver(self.model, cn, clamped_nodes=self.fixed)
+            self.solvers[key] = QuasiStaticSolver(self.model, cn, clamped_nodes=self.held)
         res = self.solvers[key].solve(self.driving(w_now), u0=self.u, prescribed=self.prescribed(w_now))
         self.u = res.u
         row.update(substeps=1, newton_iterations=res.iterations)
@@ -489,10 +551,15 @@ class Player:
         a static solve with a generous Newton cap, ending at t = 0 (the sphere at frame 1)."""
         dyn = self.dyn
         dyn.t = -1.0 / self.fps
-        info = dyn.step(1.0 / self.fps, self.prescribed(w_now), cn, scheme="static", max_iterations=200)
+        if self.contact is not None:      # from rest in static substeps that keep out of crossings
+            dyn.pose_obstacles(dyn.t)
+            adv = dyn.advance(0.0, self.path, cn, scheme="static")
+            row.update(substeps=adv.substeps, rejected_substeps=adv.rejected, newton_iterations=adv.newton_iterations)
+        else:
+            info = dyn.step(1.0 / self.fps, self.prescribed(w_now), cn, scheme="static", max_iterations=200)
+            row.update(substeps=1, newton_iterations=info.iterations)
         dyn.t, dyn.v = 0.0, np.zeros(self.n)
         self.u = dyn.u
-        row.update(substeps=1, newton_iterations=info.iterations)
 
     def _advance(self, t, cn, row) -> None:
         """The dynamics (or static substeps, for quasi-static with a sphere) up to ``t`` (s)."""
@@ -516,6 +583,12 @@ class Player:
             row["sphere_centre_m"] = self.centres[k].tolist()
         self.worst_sub = max(self.worst_sub, pen)
         row["max_penetration_mm"] = 1e3 * pen
+        if self.jaw is not None:
+            R, tr = self.jaw.pose(self.W[k])
+            self.jaw_frames.append((R, tr))
+            row["jaw_pose"] = pose_record(R, tr)
+        if self.contact is not None:
+            row.update(skin_contact_report(self.contact, self.u))
         if self.dyn is not None and self.mode != "quasi_static":
             row["energy_j"] = self.dyn.total_energy(t)
 
@@ -533,19 +606,25 @@ class Player:
         F, sampler, dyn, sphere = self.num_frames, self.sampler, self.dyn, self.sphere
         skin = np.stack([sampler.positions(x) for x in self.U]) if sampler is not None else np.zeros((F, 0, 3))
         contact = dyn is not None and dyn.contact is not None
+        teeth = None
+        if self.contact is not None and self.contact.obstacles:
+            teeth = [(ob.name, np.asarray(ob.vertices), np.asarray(ob.triangles),
+                      self.jaw is not None and i == self.jaw_obstacle) for i, ob in enumerate(self.contact.obstacles)]
         return PlaybackResult(
             self.frames, self.U, skin, self.centres, sphere.radius_m if sphere else None,
             max((r["max_penetration_mm"] for r in self.frames), default=0.0), 1e3 * self.worst_sub,
             time.perf_counter() - t_start, self.mode, float(self.fps), bool(contact),
             dyn.contact.stiffness if contact else None, self.names,
-            sampler.rest_positions if sampler is not None else None)
+            sampler.rest_positions if sampler is not None else None,
+            self.jaw_frames if self.jaw is not None else None, teeth)
 
 
 @single_threaded_blas()           # one BLAS thread, unless the environment sets them
 def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nodes, fps: float = 24.0,
          mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,
-         source: str = "weights", release_control_in_contact: bool = True) -> PlaybackResult:
+         source: str = "weights", release_control_in_contact: bool = True, mandible_nodes=None,
+         jaw_poses=None, contact=None, jaw_obstacle: int | None = 1) -> PlaybackResult:
     """Play weight tracks through the optimized face; optionally export to ``out_dir``.
 
     Parameters
@@ -581,6 +660,15 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         Where the tracks came from, for the messages.
     release_control_in_contact : bool
         Free the control nodes under the sphere (module docstring).
+    mandible_nodes : int array, optional
+        The jaw's skull-side nodes (input ids), held at the blended jaw pose (module docstring).
+    jaw_poses : mapping, optional
+        target -> its jaw pose (``rotation`` (3, 3), ``translation`` (3,) m, or a pair); a
+        target without one leaves the jaw at rest.
+    contact : SurfaceContact-like, optional
+        The skin's barrier contact with itself and the teeth (module docstring).
+    jaw_obstacle : int, optional
+        The index of the contact's obstacle that moves with the jaw (the lower teeth).
 
     Returns
     -------
@@ -589,12 +677,13 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     Raises
     ------
     InputError
-        A mode, fps, weight track or result that cannot be played.
+        A mode, fps, weight track, result or jaw that cannot be played, or contact on several ranks.
     """
     t_start = time.perf_counter()
     player = Player(model, sampler, skin_triangles, result, weights_by_target, fixed_nodes=fixed_nodes, fps=fps,
                     mode=mode, sphere=sphere, num_frames=num_frames, settings=settings, source=source,
-                    release_control_in_contact=release_control_in_contact)
+                    release_control_in_contact=release_control_in_contact, mandible_nodes=mandible_nodes,
+                    jaw_poses=jaw_poses, contact=contact, jaw_obstacle=jaw_obstacle)
     player.run(progress)
     result_obj = player.outcome(t_start)
     if out_dir is not None:

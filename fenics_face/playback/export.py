@@ -7,7 +7,10 @@ All files are written atomically (a reader never sees a half-written file):
   playback.usda          the skin as a UsdGeomMesh with time-sampled points, in CENTIMETRES
                          (metersPerUnit = 0.01, the USD/DCC convention), timeCodesPerSecond
                          = framesPerSecond = fps, time code = frame number; a UsdGeomSphere
-                         with time-sampled translate for the collider
+                         with time-sampled translate for the collider; with teeth (a scene
+                         with contact) /Face/UpperTeeth (static) and the jaw /Face/Jaw, an
+                         Xform whose time-sampled transform is the frame's jaw pose, holding
+                         /Face/Jaw/LowerTeeth at rest (the teeth that move with the jaw)
   playback_strip.png     a few frames, skin coloured by displacement magnitude (cm), with the
                          sphere's outline, and (with a sphere in contact) a row of sections through
                          the sphere's deepest press showing the dent (matplotlib, Agg)
@@ -99,6 +102,8 @@ def write_usd(path: Path, result: PlaybackResult, triangles: np.ndarray) -> None
         pts = mesh.CreatePointsAttr()
         for k, x in enumerate(result.skin_positions):
             pts.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(100.0 * x, dtype=np.float32)), Usd.TimeCode(k + 1))
+        if result.teeth is not None or result.jaw_poses is not None:
+            _write_jaw(stage, result)
         if result.sphere_centres is not None:
             sph = UsdGeom.Sphere.Define(stage, "/Face/Collider")
             sph.CreateRadiusAttr(100.0 * result.sphere_radius_m)
@@ -106,6 +111,46 @@ def write_usd(path: Path, result: PlaybackResult, triangles: np.ndarray) -> None
             for k, c in enumerate(result.sphere_centres):
                 op.Set(Gf.Vec3d(*(100.0 * c)), Usd.TimeCode(k + 1))
         stage.GetRootLayer().Save()
+
+
+def jaw_matrix_cm(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """The USD 4 x 4 transform (row vectors, cm) of a jaw pose x = R X + t (m).
+
+    Parameters
+    ----------
+    rotation, translation : numpy.ndarray
+        The pose: (3, 3) and (3,) m.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (4, 4): [[R^T, 0], [100 t, 1]] (USD multiplies row vectors from the left).
+    """
+    M = np.eye(4)
+    M[:3, :3] = np.asarray(rotation, dtype=float).T
+    M[3, :3] = 100.0 * np.asarray(translation, dtype=float)
+    return M
+
+
+def _write_jaw(stage, result: PlaybackResult) -> None:
+    """The teeth meshes (cm) and the jaw Xform with its per-frame transform (``write_usd``)."""
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    jaw = UsdGeom.Xform.Define(stage, "/Face/Jaw")
+    if result.jaw_poses is not None:
+        op = jaw.AddTransformOp()
+        for k, (R, t) in enumerate(result.jaw_poses):
+            op.Set(Gf.Matrix4d(jaw_matrix_cm(R, t).tolist()), Usd.TimeCode(k + 1))
+    for name, vertices, triangles, moves in result.teeth or []:
+        label = "LowerTeeth" if moves else ("UpperTeeth" if name == "upper_teeth" else
+                                             "".join(p.capitalize() for p in str(name).split("_")) or "Teeth")
+        mesh = UsdGeom.Mesh.Define(stage, f"/Face/Jaw/{label}" if moves else f"/Face/{label}")
+        tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tri)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(tri.ravel().tolist()))
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(100.0 * np.asarray(vertices),
+                                                                            dtype=np.float32)))
 
 
 def deepest_contact_frame(result: PlaybackResult, triangles: np.ndarray | None = None) -> int | None:

@@ -608,8 +608,9 @@ class Player:
         contact = dyn is not None and dyn.contact is not None
         teeth = None
         if self.contact is not None and self.contact.obstacles:
-            teeth = [(ob.name, np.asarray(ob.vertices), np.asarray(ob.triangles),
-                      self.jaw is not None and i == self.jaw_obstacle) for i, ob in enumerate(self.contact.obstacles)]
+            moves = [self.jaw is not None and i == self.jaw_obstacle for i in range(len(self.contact.obstacles))]
+            teeth = [(ob.name, np.asarray(ob.vertices) if m else ob.positions(), np.asarray(ob.triangles), m)
+                     for ob, m in zip(self.contact.obstacles, moves)]
         return PlaybackResult(
             self.frames, self.U, skin, self.centres, sphere.radius_m if sphere else None,
             max((r["max_penetration_mm"] for r in self.frames), default=0.0), 1e3 * self.worst_sub,

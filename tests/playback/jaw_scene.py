@@ -57,7 +57,7 @@ def hinge_pose(front_drop_m: float):
     return SimpleNamespace(rotation=R, translation=HINGE - R @ HINGE, teeth_residual_m=None)
 
 
-def jaw_scene(cells_lower=(4, 2, 2), cells_upper=(4, 2, 2)):
+def jaw_scene(cells_lower=(4, 2, 2), cells_upper=(5, 3, 2)):
     """(model, sampler, triangles, fixed nodes, mandible nodes, contact, poses)."""
     pa, ta = make_box_mesh(LOWER, cells_lower)
     pb, tb = make_box_mesh(UPPER, cells_upper)

@@ -19,6 +19,11 @@ Precedence of each choice:
             (``fenics_face.presets.mesh_overrides``)
   collider: the scene's ``[collider]`` unless ``use_collider=False``; no collider: no contact
             operator is built at all.
+  jaw:      a scene with ``[jaw]`` plays its mandible nodes (``node_classes["mandible"]``) at
+            the blend of ``scene.jaw_poses`` (``fenics_face.playback.jaw_blend``); a scene
+            with ``[contact]`` plays the skin contact the setup's solver carries
+            (``setup.solver.contact``: the skin against itself and the teeth, the lower teeth
+            obstacle 1 moving with the jaw). A scene without them plays as before.
 """
 from __future__ import annotations
 
@@ -82,6 +87,10 @@ class ScenePlayback:
             text += f", weights from {self.source}"
         if self.sphere is not None:
             text += f", sphere of radius {self.sphere.radius_m * 100:g} cm"
+        if getattr(self.scene, "jaw", None) is not None:
+            text += ", with the jaw"
+        if getattr(self.scene, "contact", None) is not None:
+            text += ", with skin contact"
         return text
 
     def build(self, *, log=print):
@@ -103,11 +112,15 @@ class ScenePlayback:
         from .player import play
 
         setup = setup or self.build(log=log)
+        classes = setup.scene_mesh.node_classes
+        mandible = np.flatnonzero(classes["mandible"]) if "mandible" in classes else None
         return play(setup.model, setup.observation.sampler, self.scene.skin_triangles, self.result, self.tracks,
-                    fixed_nodes=np.flatnonzero(setup.scene_mesh.node_classes["fixed"]), fps=self.fps,
+                    fixed_nodes=np.flatnonzero(classes["fixed"]), fps=self.fps,
                     mode=self.mode, sphere=self.sphere, num_frames=self.num_frames,
                     settings=DynamicsSettings(density_kg_m3=self.scene.density), out_dir=out_dir,
-                    progress=progress, source=self.source)
+                    progress=progress, source=self.source, mandible_nodes=mandible,
+                    jaw_poses=getattr(self.scene, "jaw_poses", None) if mandible is not None else None,
+                    contact=getattr(setup.solver, "contact", None))
 
 
 def prepare_playback(scene, result, *, weights=None, fps: float | None = None, mode: str | None = None,

@@ -732,10 +732,7 @@ class FleshDynamics:
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
         problem = StepPotential(self, constraints, quads, lin)
-        start = constraints.start(y0, target)
-        if self.surface_contact is not None:
-            start = self.collision_free_start(u, start, constraints.start(u, target), tstar)
-        result = self.newton.run(problem, start, rtol=self.s.newton_rtol, atol=1e-14,
+        result = self.newton.run(problem, self.collision_free_start(constraints, u, y0, target, tstar), rtol=self.s.newton_rtol, atol=1e-14,
                                  max_iterations=max_iterations or self.s.max_newton_iterations)
         self.factorizations += result.factorizations
         self.cg_iterations += result.cg_iterations
@@ -754,8 +751,7 @@ class FleshDynamics:
         if not (finite if self.model.comm.size == 1 else self.model.comm.allreduce(finite, op=MPI.LAND)):
             raise NewtonDiverged("the step produced non-finite displacements")
         self.u, self.v, self.t = u_new, v_new, self.t + h
-        if self.surface_contact is not None:
-            self.pose_obstacles(self.t)
+        self.pose_obstacles(self.t)
         return result
 
     def pose_obstacles(self, t: float) -> None:
@@ -766,32 +762,39 @@ class FleshDynamics:
         t : float
             Time (s).
         """
-        if self.obstacle_poses is None:
+        if self.obstacle_poses is None or self.surface_contact is None:
             return
         for index, (R, tr) in self.obstacle_poses(t).items():
             self.surface_contact.set_obstacle_pose(index, R, tr)
 
-    def collision_free_start(self, u: np.ndarray, start: np.ndarray, still: np.ndarray, t_new: float) -> np.ndarray:
-        """A step's start reachable from ``u`` without a crossing; the obstacles left at their poses at ``t_new``.
+    def collision_free_start(self, constraints: Constraints, u: np.ndarray, y0: np.ndarray, target: np.ndarray,
+                             t_new: float) -> np.ndarray:
+        """A step's start, the held dofs at ``target``, reachable from ``u`` without a crossing.
 
-        The straight path of every collision-mesh vertex, from the skin at ``u`` and the
-        obstacles at the current time's poses to the skin at the start and the obstacles at
-        ``t_new``'s, is checked by additive CCD: first ``start`` (the inertial prediction),
-        then ``still`` (the free dofs left at ``u``).
+        Without surface contact: ``constraints.start(y0, target)``. With it, the moving
+        obstacles are left at their poses at ``t_new``, and the straight path of every
+        collision-mesh vertex, from the skin at ``u`` and the obstacles at the current time's
+        poses to the skin at the start and the obstacles at ``t_new``'s, is checked by
+        additive CCD: first the start from ``y0`` (the inertial prediction), then the one
+        from ``u`` (the free dofs left where they are).
 
         Parameters
         ----------
+        constraints : Constraints
+            The step's held dofs.
         u : numpy.ndarray
             The last state (m), intersection-free.
-        start, still : numpy.ndarray
-            Two candidate starts (m), the held dofs at their new values.
+        y0 : numpy.ndarray
+            The predicted state (m).
+        target : numpy.ndarray
+            The held dofs' new values (m; other entries not used).
         t_new : float
             The time (s) of the step's obstacle poses.
 
         Returns
         -------
         numpy.ndarray
-            The first candidate whose path is free.
+            The first start whose path is free.
 
         Raises
         ------
@@ -799,13 +802,15 @@ class FleshDynamics:
             Neither is: the held nodes or the obstacles would pass through the skin (the
             caller halves the substep).
         """
+        if self.surface_contact is None:
+            return constraints.start(y0, target)
         import ipctk
 
         c = self.surface_contact
         self.pose_obstacles(self.t)
         V0 = c.vertices(u)
         self.pose_obstacles(t_new)
-        for candidate in (start, still):
+        for candidate in (constraints.start(y0, target), constraints.start(u, target)):
             alpha = ipctk.compute_collision_free_stepsize(c.mesh, V0, c.vertices(candidate),
                                                           narrow_phase_ccd=ipctk.AdditiveCCD())
             if alpha >= 1.0:

@@ -98,9 +98,10 @@ def test_step_potential_with_skin_contact_passes_taylor(mouth):
     held = np.union1d(fixed, mandible)
     u = np.zeros(model.num_dofs)
     lower = model.node_dofs(np.flatnonzero(model.points[:, 2] < 0.0051))
-    # the lower lip 0.1 mm below the upper one, shifted sideways: with the lips' box edges
-    # exactly above each other (parallel edge-edge pairs) ipctk's Hessian is not the
-    # derivative of its gradient (a first-order Taylor remainder; seen on this scene)
+    # the lower lip 0.1 mm below the upper one, shifted sideways: with vertices exactly above
+    # vertices and edges (the blocks' aligned box edges) the pairs sit where their distance
+    # changes type (point-point, point-edge, edge-edge), where it is C^1 only, and the
+    # remainder of the Hessian is first order (seen on this scene unshifted)
     u[lower[2::3]], u[lower[0::3]], u[lower[1::3]] = GAP_M - 1e-4, 7e-4, 2.8e-4
     assert not contact.has_intersections(u) and contact.num_active(u) > 10
     h = 1.0 / 96
@@ -182,3 +183,28 @@ def test_exports_carry_the_teeth_and_the_jaw(mouth, played):
     world = np.hstack([rest_cm, np.ones((len(rest_cm), 1))]) @ M
     assert np.allclose(world[:, :3], 100 * (contact.obstacles[1].vertices @ R.T + t), atol=1e-4)
     assert Gf is not None
+
+
+def test_a_sum_target_with_control_nodes_plays(mouth):
+    """``jawOpen_mouthClose`` (a target that is a sum of shapes): jawOpen's jaw pose and control
+    nodes on the lower lip's front held up by 2 mm against the opening; played 0 -> 1 -> 0."""
+    model, sampler, tris, fixed, mandible, contact, poses = mouth
+    pts = model.points
+    front = np.flatnonzero((np.abs(pts[:, 1] - 0.01) < 1e-12) & (np.abs(pts[:, 2] - 0.005) < 1e-12))
+    pose = poses["jawOpen"]
+    d = rigid_displacement(pts[front], pose.rotation, pose.translation) + np.array([0.0, 0.0, 2e-3])
+    result = {"targets": {"jawOpen_mouthClose": {"control_nodes": front, "control_displacements_m": d}}}
+    tracks = {"jawOpen_mouthClose": [(1, 0.0), (6, 1.0), (11, 0.0)]}
+    res = play(model, sampler, tris, result, tracks, fixed_nodes=fixed, fps=FPS, mode="dynamic",
+               mandible_nodes=mandible, jaw_poses={"jawOpen_mouthClose": pose}, contact=contact)
+    blend = JawBlend(["jawOpen_mouthClose"], {"jawOpen_mouthClose": pose})
+    for row, u in zip(res.frames, res.displacements):
+        w = row["weights"]["jawOpen_mouthClose"]
+        x = model.to_nodal(u)
+        assert np.abs(x[front] - w * d).max() < 1e-15                  # the control nodes at w d
+        R, t = blend.pose(np.array([w]))
+        assert np.abs(x[mandible] - rigid_displacement(pts[mandible], R, t)).max() < 1e-15
+        assert row["skin_self_intersections"] == 0 and row["teeth_penetration_mm"] == 0.0
+        assert row["substeps"] <= 8
+    top = model.to_nodal(res.displacements[5])[front, 2]
+    assert -2.5e-3 < top.min() and top.max() < -1.5e-3        # the lip's front 2 mm below rest, not 4

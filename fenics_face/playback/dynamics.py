@@ -944,6 +944,24 @@ class StepPotential:
         self.surface_contact = dynamics.surface_contact
         self._dynamics = dynamics
 
+    def max_step(self, y: np.ndarray, dy: np.ndarray) -> float:
+        """The longest step in [0, 1] along dy from y whose path crosses no surface (the
+        surface contact's collision-free step; 1 without one).
+
+        Parameters
+        ----------
+        y, dy : numpy.ndarray
+            The iterate and the direction (dof arrays, m).
+
+        Returns
+        -------
+        float
+        """
+        if self.surface_contact is None:
+            return 1.0
+        alpha = float(self.surface_contact.collision_free_step(y, dy))
+        return min(1.0, max(0.0, alpha)) if math.isfinite(alpha) else 0.0
+
     def potential(self, y: np.ndarray) -> float:
         """Phi(y) (J).
 
@@ -1041,9 +1059,9 @@ class StepPotential:
 class CollisionFreeSearch(EnergySearch):
     """EnergySearch along a direction first shortened to the problem's collision-free step.
 
-    With a ``surface_contact`` on the problem, the direction du becomes alpha du with alpha =
-    ``surface_contact.collision_free_step(u, du)`` (no surface crosses another on the way),
-    then the energy is backtracked from there; without one it is EnergySearch exactly.
+    The direction du becomes alpha du with alpha = ``problem.max_step(u, du)``
+    (``StepPotential.max_step``: no surface crosses another on the way), then the energy is
+    backtracked from there; for alpha = 1 (no surface contact) it is EnergySearch exactly.
     """
 
     def __call__(self, problem, u, du, g, r_norm: float, phi: float | None, in_stride: bool) -> Step | None:
@@ -1054,9 +1072,8 @@ class CollisionFreeSearch(EnergySearch):
         Step or None
             The accepted point, or None if no step lowered the energy.
         """
-        contact = getattr(problem, "surface_contact", None)
-        if contact is not None:
-            alpha = min(1.0, float(contact.collision_free_step(u, du)))
-            if alpha < 1.0:
-                du = alpha * du
+        cap = getattr(problem, "max_step", None)
+        alpha = 1.0 if cap is None else cap(u, du)
+        if alpha < 1.0:
+            du = alpha * du
         return super().__call__(problem, u, du, g, r_norm, phi, in_stride)

@@ -250,17 +250,20 @@ def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
     return out
 
 
-def weight_one_gap(model, sampler, result, fixed_nodes, name: str) -> float:
+def weight_one_gap(model, sampler, result, fixed_nodes, name: str, **jaw) -> float:
     """Largest distance (m) between the skin of target ``name`` at weight 1 (every other
     target at 0), solved quasi-statically as playback drives it, and the skin the optimizer
     reported for it (``target<i>_skin_m`` of result.npz): how exactly playback reproduces the fit.
-    The weight ramps over WEIGHT_ONE_FRAMES quasi-static frames, each warm-started from the last."""
+    The weight ramps over WEIGHT_ONE_FRAMES quasi-static frames, each warm-started from the last;
+    ``jaw``: play's ``mandible_nodes``, ``jaw_poses``, ``contact`` (and the triangles as
+    ``skin_triangles``) for a scene with a jaw."""
     data = result["targets"][name] if isinstance(result, dict) else result.targets[name]
     fitted = data["skin_m"] if isinstance(data, dict) else data.skin_positions
     names = list(result["targets"] if isinstance(result, dict) else result.targets)
     ramp = {n: [(1, 1.0 / WEIGHT_ONE_FRAMES * (n == name)), (WEIGHT_ONE_FRAMES, float(n == name))] for n in names}
-    played = play(model, sampler, None, result, ramp, fixed_nodes=fixed_nodes, mode="quasi_static",
-                  num_frames=WEIGHT_ONE_FRAMES)
+    triangles = jaw.pop("skin_triangles", None)
+    played = play(model, sampler, triangles, result, ramp, fixed_nodes=fixed_nodes, mode="quasi_static",
+                  num_frames=WEIGHT_ONE_FRAMES, **jaw)
     return float(np.linalg.norm(played.skin_positions[-1] - np.asarray(fitted), axis=1).max())
 
 

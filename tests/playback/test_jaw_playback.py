@@ -208,3 +208,19 @@ def test_a_sum_target_with_control_nodes_plays(mouth):
         assert row["substeps"] <= 8
     top = model.to_nodal(res.displacements[5])[front, 2]
     assert -2.5e-3 < top.min() and top.max() < -1.5e-3        # the lip's front 2 mm below rest, not 4
+
+
+def test_quasi_static_playback_with_contact_keeps_the_lips_apart(mouth):
+    model, sampler, tris, fixed, mandible, contact, poses = mouth
+    tracks = {"jawClose": [(1, 0.0), (4, 1.0)]}
+    res = play(model, sampler, tris, empty_result(NAMES), tracks, fixed_nodes=fixed, fps=FPS, mode="quasi_static",
+               mandible_nodes=mandible, jaw_poses=poses, contact=contact)
+    assert all(r["skin_self_intersections"] == 0 and r["substeps"] <= 8 for r in res.frames)
+    u = res.displacements[-1]
+    assert 0 < contact.minimum_distance(u) < contact.dhat_m and "energy_j" not in res.frames[-1]
+    # a static state: the flesh and contact forces balance on the free nodes
+    model.set_displacement(u)
+    r = model.internal_force() + contact.gradient(u)
+    free = np.ones(model.num_dofs, bool)
+    free[model.node_dofs(np.union1d(fixed, mandible))] = False
+    assert np.linalg.norm(r[free]) < 1e-6 * np.linalg.norm(model.internal_force())

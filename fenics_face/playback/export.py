@@ -18,6 +18,7 @@ All files are written atomically (a reader never sees a half-written file):
 """
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -132,6 +133,28 @@ def jaw_matrix_cm(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return M
 
 
+def prim_name(name: str, fallback: str) -> str:
+    """A USD prim name from an obstacle's name: its words in CamelCase ("upper teeth",
+    "upper_teeth" -> "UpperTeeth"), ``fallback`` when it has none.
+
+    Parameters
+    ----------
+    name : str
+        The obstacle's name.
+    fallback : str
+        A valid prim name.
+
+    Returns
+    -------
+    str
+        Letters, digits and underscores, not starting with a digit.
+    """
+    label = "".join(w[:1].upper() + w[1:] for w in re.split(r"[^A-Za-z0-9]+", str(name)) if w)
+    if not label:
+        return fallback
+    return f"_{label}" if label[0].isdigit() else label
+
+
 def _write_jaw(stage, result: PlaybackResult) -> None:
     """The teeth meshes (cm) and the jaw Xform with its per-frame transform (``write_usd``)."""
     from pxr import Gf, Usd, UsdGeom, Vt
@@ -141,9 +164,12 @@ def _write_jaw(stage, result: PlaybackResult) -> None:
         op = jaw.AddTransformOp()
         for k, (R, t) in enumerate(result.jaw_poses):
             op.Set(Gf.Matrix4d(jaw_matrix_cm(R, t).tolist()), Usd.TimeCode(k + 1))
-    for name, vertices, triangles, moves in result.teeth or []:
-        label = "LowerTeeth" if moves else ("UpperTeeth" if name == "upper_teeth" else
-                                             "".join(p.capitalize() for p in str(name).split("_")) or "Teeth")
+    used = set()
+    for i, (name, vertices, triangles, moves) in enumerate(result.teeth or []):
+        label = "LowerTeeth" if moves else prim_name(name, f"Obstacle{i}")
+        if label in used:
+            label = f"{label}{i}"
+        used.add(label)
         mesh = UsdGeom.Mesh.Define(stage, f"/Face/Jaw/{label}" if moves else f"/Face/{label}")
         tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
         mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tri)))

@@ -224,3 +224,10 @@ def test_quasi_static_playback_with_contact_keeps_the_lips_apart(mouth):
     free = np.ones(model.num_dofs, bool)
     free[model.node_dofs(np.union1d(fixed, mandible))] = False
     assert np.linalg.norm(r[free]) < 1e-6 * np.linalg.norm(model.internal_force())
+
+
+@pytest.mark.parametrize("name, label", [("upper teeth", "UpperTeeth"), ("upper_teeth", "UpperTeeth"),
+                                         ("3 molars", "_3Molars"), (" - ", "Obstacle0")])
+def test_obstacle_names_make_valid_prim_names(name, label):
+    from fenics_face.playback.export import prim_name
+    assert prim_name(name, "Obstacle0") == label

@@ -295,6 +295,7 @@ class PlaybackResult:
                "sphere_radius_m": self.sphere_radius_m, "targets": self.target_names,
                "units": {"time": "s", "penetration": "mm", "stiffness": "N/m^3", "positions": "m"}}
         if self.frames and "skin_self_intersections" in self.frames[0]:       # skin contact played
+            out["skin_contact"] = True            # ("contact" is the sphere's)
             for key in ("skin_self_intersections", "lip_penetration_mm", "teeth_penetration_mm", "substeps"):
                 if key in self.frames[0]:
                     out[f"max_{key}"] = max(r[key] for r in self.frames)

@@ -166,7 +166,7 @@ def test_exports_carry_the_teeth_and_the_jaw(mouth, played):
     model, sampler, tris, fixed, mandible, contact, poses = mouth
     res, out = played
     summary = json.loads((out / "playback.json").read_text())
-    assert summary["max_skin_self_intersections"] == 0 and summary["max_substeps"] <= 8
+    assert summary["skin_contact"] and summary["max_skin_self_intersections"] == 0 and summary["max_substeps"] <= 8
     assert set(summary["frames"][3]) >= {"skin_self_intersections", "lip_penetration_mm", "teeth_penetration_mm",
                                          "substeps", "jaw_pose"}
     from pxr import Gf, Usd, UsdGeom

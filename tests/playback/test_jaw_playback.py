@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 import pytest
+from jaw_scene import CLOSE_RISE_M, GAP_M, empty_result, jaw_scene
 
 from fenics_face.errors import InputError
 from fenics_face.playback.contact_report import lip_penetration_m, skin_contact_report
@@ -28,7 +29,6 @@ from fenics_face.playback.dynamics import FleshDynamics, StepPotential
 from fenics_face.playback.export import jaw_matrix_cm
 from fenics_face.playback.jaw_blend import JawBlend, rigid_displacement, rotation_matrix, rotation_vector
 from fenics_face.playback.player import play
-from jaw_scene import CLOSE_RISE_M, GAP_M, empty_result, hinge_pose, jaw_scene
 from taylor import assert_taylor_order_two
 
 FPS = 24.0

@@ -732,7 +732,8 @@ class FleshDynamics:
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
         problem = StepPotential(self, constraints, quads, lin)
-        result = self.newton.run(problem, self.collision_free_start(constraints, u, y0, target, tstar), rtol=self.s.newton_rtol, atol=1e-14,
+        start = self.collision_free_start(constraints, u, y0, target, tstar)
+        result = self.newton.run(problem, start, rtol=self.s.newton_rtol, atol=1e-14,
                                  max_iterations=max_iterations or self.s.max_newton_iterations)
         self.factorizations += result.factorizations
         self.cg_iterations += result.cg_iterations

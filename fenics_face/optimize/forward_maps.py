@@ -66,12 +66,14 @@ from ..solvers.newton import NewtonResult
 from ..solvers.quasi_static import QuasiStaticSolver
 from .control_loads import ControlLoads
 from .formulation import SOUND, Formulation
+from .jaw_pose import JawState, MandibleMotion, rigid_derivative, rotation_matrix
 from .material_parameters import MaterialParameters
 from .observations import SkinObservation
 from .stacked_rows import StackedRows
 from .tet_barrier import TetBarrier
 
 MATERIALS = "materials"    # key of the material map's last evaluation (targets use their names)
+JAW_OBSTACLE = 1           # the contact's obstacle posed with the jaw: the lower teeth (0: the upper)
 
 
 @dataclass
@@ -87,6 +89,7 @@ class TargetState:
     result: NewtonResult | None = None     # solve at the current parameters
     held: bool = False                    # control nodes held at u (displacement control), forces their reactions
     weight: float = 1.0                   # of its fit rows in E_f and E_m (FaceProblem.balance_targets)
+    jaw: JawState | None = None           # its jaw pose (a problem with mandible nodes), jaw_pose
 
 
 class FaceProblem:
@@ -114,6 +117,20 @@ class FaceProblem:
         The optimizer's units (m, N; default force scale: E h length_scale).
     newton_rtol, newton_max_iterations, trial_stall_window
         The equilibrium solves' tolerance and caps (``solve_target``).
+    mandible_nodes : array, optional
+        The jaw's nodes (constrained nodes of ``solver``): each target prescribes them at its
+        jaw pose, R X + t - X (``jaw_pose``), and poses the lower teeth of the solver's
+        contact (obstacle JAW_OBSTACLE) alike before each of its solves.
+    jaw_poses : dict, optional
+        Target name -> pose (``rotation`` (3, 3), ``translation`` (3,) m, ``teeth_residual_m``,
+        the scene's JawPose); a target without one starts at the identity.
+    fit_jaw_pose : bool
+        The poses are unknowns of the force fit (``force_map``), starting at ``jaw_poses``.
+
+    Raises
+    ------
+    InputError
+        A mandible node that the solver does not constrain.
     """
 
     def __init__(self, model: FleshModel, solver: QuasiStaticSolver, observation: SkinObservation,
@@ -121,7 +138,8 @@ class FaceProblem:
                  formulation: Formulation = SOUND, initial_material: Material | None = None,
                  length_scale: float = 1e-3, force_scale: float | None = None,
                  newton_rtol: float = 1e-10, newton_max_iterations: int = 25,
-                 trial_stall_window: int = 8):
+                 trial_stall_window: int = 8, mandible_nodes: np.ndarray | None = None,
+                 jaw_poses: dict | None = None, fit_jaw_pose: bool = False):
         self.model = model
         self.formulation = formulation
         self._geometry = None
@@ -156,7 +174,27 @@ class FaceProblem:
         self.forward_solves = 0
         self._held_solvers: dict[bytes, QuasiStaticSolver] = {}
         self._last_evaluation: dict = {}
+        self._last_jaw: dict = {}
+        self._set_up_jaw(mandible_nodes, jaw_poses, fit_jaw_pose)
         self._build_formulation(formulation)
+
+    def _set_up_jaw(self, mandible_nodes, jaw_poses, fit_jaw_pose: bool) -> None:
+        """The mandible's motion and each target's starting jaw pose (none without mandible nodes)."""
+        self.mandible_nodes, self.jaw_poses, self.fit_jaw_pose = mandible_nodes, dict(jaw_poses or {}), fit_jaw_pose
+        self.mandible: MandibleMotion | None = None
+        if mandible_nodes is None:
+            return
+        self.mandible = MandibleMotion(self.model, mandible_nodes, self.length_scale)
+        held = self.model.sum_over_ranks(float(np.any(self.solver.free_mask[self.control_dofs(self.mandible.nodes)])))
+        if held > 0:
+            raise InputError("mandible nodes", "every mandible node must be a constrained node of the solver")
+        for name, t in self.targets.items():
+            t.jaw = JawState.of_pose(self.jaw_poses.get(name), fitted=bool(fit_jaw_pose))
+
+    @property
+    def contact(self):
+        """The solver's contact (``QuasiStaticSolver.contact``), or None."""
+        return getattr(self.solver, "contact", None)
 
     def _build_formulation(self, formulation: Formulation) -> None:
         """The parts of the maps the formulation decides (at construction only)."""
@@ -200,7 +238,8 @@ class FaceProblem:
                             initial_material=self.initial_material, length_scale=self.length_scale,
                             force_scale=self.force_scale, newton_rtol=self.newton_rtol,
                             newton_max_iterations=self.newton_max_iterations,
-                            trial_stall_window=self.trial_stall_window)
+                            trial_stall_window=self.trial_stall_window, mandible_nodes=self.mandible_nodes,
+                            jaw_poses=self.jaw_poses, fit_jaw_pose=self.fit_jaw_pose)
         other._held_solvers = self._held_solvers     # they depend on the mesh and nodes only
         return other
 
@@ -212,7 +251,10 @@ class FaceProblem:
             t.forces = np.zeros(self.model.num_dofs)
             t.control_nodes = np.zeros(0, dtype=np.int64)
             t.u, t.result, t.held = None, None, False
+            if t.jaw is not None:
+                t.jaw = JawState.of_pose(self.jaw_poses.get(t.name), fitted=self.fit_jaw_pose)
         self._last_evaluation = {}
+        self._last_jaw = {}
 
     def holds_kernel_sites(self, target: TargetState) -> bool:
         """True for a target whose sites are held and also carry kernel loads (module docstring)."""
@@ -235,6 +277,8 @@ class FaceProblem:
         if target is not None:
             result, forces = self._last_evaluation[target.name]
             target.u, target.result, target.forces = result.u, result, forces
+            if self._last_jaw.get(target.name) is not None:
+                target.jaw = self._last_jaw[target.name]
             return
         results, forces = self._last_evaluation[MATERIALS]
         for i, (t, result) in enumerate(zip(self.targets.values(), results)):
@@ -252,11 +296,14 @@ class FaceProblem:
     # ------------------------------------------------------------------ basics
     def solve_target(self, target: TargetState, forces: np.ndarray | None,
                      predictor: np.ndarray | None = None, *, robust: bool = False,
-                     held: np.ndarray | None = None) -> NewtonResult:
+                     held: np.ndarray | None = None, jaw: JawState | None = None) -> NewtonResult:
         """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
 
         ``held``: a dof array (m) of the displacements at which the target's control nodes
         are held (displacement control; ``forces`` is then None).
+
+        ``jaw``: the jaw pose of this solve (default: the target's, ``target.jaw``); with
+        mandible nodes they are prescribed at it, and the contact's lower teeth placed at it.
 
         ``predictor``: a first-order guess of the change from the last u (the tangent's
         response to the change of forces or materials, from the kept factorization); Newton
@@ -276,6 +323,9 @@ class FaceProblem:
         self.forward_solves += 1
         self.model.free_petsc_garbage()     # the factorizations of earlier trials
         solver = self.solver if held is None else self.held_solver(target.control_nodes)
+        jaw = target.jaw if jaw is None else jaw
+        prescribed = self._prescribed(held, jaw)
+        self._pose_obstacle(jaw)
         result = None
         stall = None if robust or target.u is None else self.trial_stall_window
         # a trial point near an accepted state (stable_only): the equilibrium next to the
@@ -284,35 +334,54 @@ class FaceProblem:
         any_equilibrium = self.stable_only and stall is not None
         if predictor is not None and target.u is not None:
             try:
-                result = solver.solve(forces, u0=target.u + predictor, prescribed=held,
+                result = solver.solve(forces, u0=target.u + predictor, prescribed=prescribed,
                                       rtol=self.newton_rtol, max_iterations=self.newton_max_iterations,
                                       stall_window=stall, any_equilibrium=any_equilibrium)
             except (SolverError, InputError):   # InputError: a non-finite predictor
                 result = None
         if result is None:
             try:
-                result = solver.solve(forces, u0=target.u, prescribed=held, rtol=self.newton_rtol,
+                result = solver.solve(forces, u0=target.u, prescribed=prescribed, rtol=self.newton_rtol,
                                       max_iterations=self.newton_max_iterations, stall_window=stall,
                                       any_equilibrium=any_equilibrium)
             except SolverError:
                 if target.u is not None and not robust:
                     raise
-                result = self._solve_by_load_steps(solver, forces, held)
+                result = self._solve_by_load_steps(solver, forces, held, jaw)
         self.newton_iterations += result.iterations
         return result
+
+    def _prescribed(self, held: np.ndarray | None, jaw: JawState | None, fraction: float = 1.0):
+        """The constrained nodes' displacements (dof array, m) of a solve: ``held`` on the
+        control nodes and the jaw at ``fraction`` of its pose on the mandible (``held`` alone,
+        possibly None, without a jaw)."""
+        if self.mandible is None or jaw is None:
+            return held
+        d = self.mandible.prescribed(jaw, fraction)
+        return d if held is None else held + d
+
+    def _pose_obstacle(self, jaw: JawState | None, fraction: float = 1.0) -> None:
+        """Place the contact's lower teeth at ``fraction`` of the jaw pose (no contact or jaw: nothing)."""
+        contact = self.contact
+        if contact is None or jaw is None or len(getattr(contact, "obstacles", ())) <= JAW_OBSTACLE:
+            return
+        contact.set_obstacle_pose(JAW_OBSTACLE, rotation_matrix(fraction * jaw.rotation_vector),
+                                  fraction * jaw.translation)
 
     MAX_LOAD_HALVINGS = 6
 
     def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
-                             held: np.ndarray | None) -> NewtonResult:
-        """The load (forces and held displacements together) in increments from rest."""
+                             held: np.ndarray | None, jaw: JawState | None = None) -> NewtonResult:
+        """The load (forces, held displacements and the jaw pose together) in increments from
+        rest: at fraction s the jaw (and the lower teeth) at (s r, s t)."""
         done, step, u = 0.0, 0.5, None
         iterations = 0
         while True:
             trial = min(1.0, done + step)
+            self._pose_obstacle(jaw, trial)
             try:
                 result = solver.solve(None if forces is None else trial * forces, u0=u,
-                                      prescribed=None if held is None else trial * held,
+                                      prescribed=self._prescribed(None if held is None else trial * held, jaw, trial),
                                       rtol=self.newton_rtol, max_iterations=self.newton_max_iterations)
             except SolverError:
                 step *= 0.5
@@ -427,9 +496,10 @@ class FaceProblem:
             if self.model.sum_over_ranks(float(np.any(~self.solver.free_mask[self.control_dofs(nodes)]))) > 0:
                 raise InputError("control nodes", "a control node is also fixed")
             # (P2: the edge nodes next to held control nodes stay free, as in playback)
+            contact = {} if self.contact is None else {"contact": self.contact}
             self._held_solvers[key] = QuasiStaticSolver(
                 self.model, np.concatenate([self.solver.constrained_nodes, nodes]),
-                clamped_nodes=self.solver.constrained_nodes)
+                clamped_nodes=self.solver.constrained_nodes, **contact)
         return self._held_solvers[key]
 
     def held_displacements(self, target: TargetState) -> np.ndarray:
@@ -444,9 +514,47 @@ class FaceProblem:
         forces that hold nodes there (at an equilibrium of the other nodes)."""
         self.model.set_displacement(u)
         r = self.model.assemble_residual().getArray()
+        if self.contact is not None:      # the contact's forces on the nodes are internal too
+            r = r + self.contact.gradient(u)
         f = np.zeros(self.model.num_dofs)
         f[dofs] = r[dofs]
         return f
+
+    def full_tangent(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The tangent (N/m) at u with no constraints, the contact's Hessian included (this
+        rank's dof rows, a column per global dof)."""
+        self.model.set_displacement(u)
+        K = self.model.tangent_scipy()
+        if self.contact is not None:
+            K = (K + self.contact.hessian(u)).tocsr()
+        return K
+
+    def jaw_response(self, target: TargetState, result: NewtonResult) -> np.ndarray:
+        """(dofs, 6) m: du/dz of the target's equilibrium ``result`` (solved by ``self.solver``)
+        for its jaw pose unknowns z (``MandibleMotion.derivative``): with c the constrained dofs,
+        du_c = dp_c/dz and du_f = -K_ff^-1 (K_fc dp_c/dz + dR_f/dz|_u), the last term the change
+        of the contact forces as the lower teeth move (B^T H_skin,teeth dY/dz), from the kept
+        factorization (of the tangent with contact)."""
+        if self.model.comm.size > 1:
+            raise InputError("jaw pose", "a fitted jaw pose runs on one rank")
+        jaw, constrained = target.jaw, self.solver.constrained_dofs
+        dp = np.zeros((self.model.num_dofs, 6))
+        dp[constrained] = self.mandible.derivative(jaw)[constrained]
+        rhs = -(self.full_tangent(result.u) @ dp)
+        contact = self.contact
+        if contact is not None and len(getattr(contact, "obstacles", ())) > JAW_OBSTACLE:
+            self._pose_obstacle(jaw)
+            first = contact.num_skin + sum(len(ob.vertices) for ob in contact.obstacles[:JAW_OBSTACLE])
+            teeth = contact.obstacles[JAW_OBSTACLE]
+            H = contact.vertex_hessian(result.u).tocsr()
+            H = H[: 3 * contact.num_skin, 3 * first:3 * (first + len(teeth.vertices))]
+            dY = np.column_stack([c.reshape(-1) for c in rigid_derivative(teeth.vertices, jaw)])
+            dY = dY * self.mandible.scales
+            rhs -= contact.embedding.T @ (H @ dY)
+        rhs[constrained] = 0.0
+        X = result.factorization().solve_many(rhs)
+        X[constrained] += dp[constrained]
+        return X
 
     # ------------------------------------------------------------------ materials
     def material_parameters(self) -> np.ndarray:
@@ -472,7 +580,9 @@ class FaceProblem:
         -------
         residual, jacobian, forces_of : callable
             Of z = a / force_scale, the sites' forces (N): the scaled residual (NaN for a
-            rejected trial), its dense Jacobian, and the load dof array (N) of z.
+            rejected trial), its dense Jacobian, and the load dof array (N) of z. A target
+            whose jaw pose is fitted (``target.jaw.fitted``) has six more unknowns at the end
+            of z, its pose / ``mandible.scales`` (``jaw_of``), with the columns ``jaw_response``.
 
         Raises
         ------
@@ -485,25 +595,39 @@ class FaceProblem:
         P = self.loads.operator(nodes)
         trials = _Trials(self, target.name, self.residual_size)
         linear = {}      # the last Jacobian's du/dz ("X") at its z, for the predictor
+        fitted = target.jaw is not None and target.jaw.fitted
+        m = P.shape[1]
 
         def forces_of(z):
-            return P @ (self.force_scale * np.asarray(z, dtype=float))
+            z = np.asarray(z, dtype=float)
+            return P @ (self.force_scale * (z[:m] if fitted else z))
+
+        def jaw_of(z):
+            pose = np.asarray(z, dtype=float)[m:] * self.mandible.scales
+            return JawState(pose[:3], pose[3:], True, target.jaw.teeth_residual_m)
 
         def residual(z):
             # first-order predictor from the last Jacobian: du = K^-1 P (z - z_accepted) F0
-            result = trials.solve(target, forces_of(z), _predictor(linear, z))
+            jaw = jaw_of(z) if fitted else None
+            result = trials.solve(target, forces_of(z), _predictor(linear, z), jaw=jaw)
             if result is None:
                 return trials.rejected()
-            trials.remember(result, forces_of(z))
+            trials.remember(result, forces_of(z), jaw)
             return self.scaled_residual(target, result.u)
 
         def jacobian(z):
             result = trials.adopt(target)
             X = result.factorization().solve_many(self.force_scale * P.toarray())
+            if fitted:
+                X = np.hstack([X, self.jaw_response(target, result)])
             linear["X"], linear["z"] = X, np.array(z, dtype=float)
             return self.model.sum_over_ranks(np.asarray(self.residual_jacobian(target, result.u) @ X))
 
         return residual, jacobian, forces_of
+
+    def jaw_unknowns(self, target: TargetState) -> np.ndarray:
+        """(6,) the target's jaw pose as the force map's unknowns, [r; t] / mandible.scales."""
+        return np.r_[target.jaw.rotation_vector, target.jaw.translation] / self.mandible.scales
 
     # ------------------------------------------------------------------ displacement map
     def displacement_map(self, target: TargetState, nodes: np.ndarray,
@@ -554,9 +678,8 @@ class FaceProblem:
 
         def jacobian(z):
             result = trials.adopt(target)
-            self.model.set_displacement(result.u)
             # rows of the held dofs = columns (K symmetric), this rank's columns of them
-            K_c = self.model.own_columns(self.model.node_rows(self.model.tangent_scipy(), nodes).toarray())
+            K_c = self.model.own_columns(self.model.node_rows(self.full_tangent(result.u), nodes).toarray())
             rhs = -K_c.T
             rhs[solver.constrained_dofs] = 0.0
             X = result.factorization().solve_many(rhs)  # du/dd: -K_ff^-1 K_fc on the free dofs
@@ -662,10 +785,12 @@ class _Trials:
         self.last = None         # its result(s)
 
     def solve(self, target: TargetState, forces: np.ndarray | None, predictor: np.ndarray | None,
-              held: np.ndarray | None = None) -> NewtonResult | None:
-        """The target's trial equilibrium (``FaceProblem.solve_target``), or None when the
-        trial is to be rejected (a failed solve or an inadmissible state)."""
+              held: np.ndarray | None = None, jaw: JawState | None = None) -> NewtonResult | None:
+        """The target's trial equilibrium (``FaceProblem.solve_target``; ``jaw``: a trial jaw
+        pose), or None when the trial is to be rejected (a failed solve or an inadmissible state)."""
         extra = {} if held is None else {"held": held}     # (a free target: solve_target's default)
+        if jaw is not None:
+            extra["jaw"] = jaw
         try:
             result = self.problem.solve_target(target, forces, predictor, robust=not self.started, **extra)
         except SolverError:
@@ -680,10 +805,12 @@ class _Trials:
         """The residual of a rejected trial: NaN (LM rejects the step)."""
         return np.full(self.size, np.nan)
 
-    def remember(self, results, forces) -> None:
-        """Keep a successful evaluation: result(s) and the forces (dof arrays, N) with them."""
+    def remember(self, results, forces, jaw: JawState | None = None) -> None:
+        """Keep a successful evaluation: result(s), the forces (dof arrays, N) with them and a
+        trial jaw pose (a fitted one; None: the target's)."""
         self.started, self.last = True, results
         self.problem._last_evaluation[self.key] = (results, forces)
+        self.problem._last_jaw[self.key] = jaw
 
     def adopt(self, target: TargetState | None = None):
         """Make the last evaluation the targets' state (``accept_last_evaluation``: one target,
@@ -777,7 +904,7 @@ def _material_block(problem: FaceProblem, t: TargetState, result: NewtonResult, 
     held = load = columns = None
     if t.held:
         dofs, positions = model.node_dof_positions(t.control_nodes)
-        K_c = model.own_columns(model.node_rows(model.tangent_scipy(), t.control_nodes))
+        K_c = model.own_columns(model.node_rows(problem.full_tangent(result.u), t.control_nodes))
         held = (K_c, G[dofs], positions, weight / problem.force_scale)
     if entry is not None:
         first, count, P = entry["a"]

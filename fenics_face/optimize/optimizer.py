@@ -50,6 +50,7 @@ iteration, and ``resume`` continues from it (fenics_face.optimize.checkpoint).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -66,6 +67,7 @@ from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import levenberg_marquardt
 from . import checkpoint as checkpoint_io
 from .forward_maps import FaceProblem, TargetState
+from .jaw_pose import JawState
 from .observations import vertex_errors_cm
 from .tet_laplacian import material_smoothness
 
@@ -79,6 +81,7 @@ class TargetOutcome:
     u: np.ndarray                    # dof array, m
     skin_positions: np.ndarray       # (n, 3) m
     errors_cm: np.ndarray            # (n,) per-vertex distance to the target, cm
+    jaw: JawState | None = None      # the jaw pose of the fitted state (a scene with a jaw)
 
     @property
     def max_error_cm(self) -> float:
@@ -122,7 +125,8 @@ class Optimizer:
         Raises
         ------
         InputError
-            No candidates, or ``resume`` without a checkpoint file.
+            No candidates, ``resume`` without a checkpoint file, or a fitted jaw pose with
+            held control sites.
         """
         self.p = problem
         self.s = problem.formulation
@@ -131,6 +135,10 @@ class Optimizer:
         if len(self.candidates) == 0:
             raise InputError("node classes", "there are no control candidates (every node is fixed)")
         self.log = log
+        if any(t.jaw is not None and t.jaw.fitted for t in problem.targets.values()) \
+                and self.s.control.control_mode != "force":
+            raise InputError("[jaw] pose", "a fitted jaw pose is an unknown of the force fit: needs "
+                                           "control_mode = \"force\" (held sites keep the pose fixed)")
         if self.s.fit.balance_targets and len(problem.targets) > 1:
             log("targets balanced (weights of their fit rows): "
                 + ", ".join(f"{t.name} {t.weight:.3g}" for t in problem.targets.values()))
@@ -138,6 +146,7 @@ class Optimizer:
         self._t0 = time.perf_counter()
         self._norms = None
         self._loads = None   # the candidates' load operator (_candidate_loads)
+        self._jaw_starts: dict = {}   # jaw targets' equilibria with no load (_jaw_start)
         # the damping the last material LM ended with: the next one starts there (the
         # free estimate of a first damping is far too small for this operator: its first
         # steps of norm ~100 in log mu, log lambda all fail)
@@ -168,11 +177,13 @@ class Optimizer:
         the scaled offset of the target's positions from rest, and w -> F0 P^T K0^-1 D0^T w
         over the candidates' load columns. The search fits positions only: which sites
         can move the skin where the sculpt goes (normals and Laplacian rows would triple
-        its cost and change little in that choice)."""
+        its cost and change little in that choice). A target with a jaw pose measures the
+        offset from its jaw-only equilibrium (the mandible posed, no load: ``_jaw_start``)."""
         p = self.p
         sampler = p.obs.sampler
         D0 = (p.residual_scale * sampler.matrix).tocsr()
-        b = p.residual_scale * (target.positions - sampler.rest_positions).reshape(-1)
+        start = sampler.rest_positions if target.jaw is None else p.skin_positions(self._jaw_start(target).u)
+        b = p.residual_scale * (target.positions - start).reshape(-1)
         F0 = p.force_scale
         P = self._candidate_loads()
 
@@ -180,6 +191,12 @@ class Optimizer:
             return F0 * p.model.sum_over_ranks(P.T @ rest_factorization.solve(D0.T @ w))
 
         return D0, b, adjoint
+
+    def _jaw_start(self, target: TargetState):
+        """The target's equilibrium with its jaw posed and no load (solved once per search)."""
+        if self._jaw_starts.get(target.name) is None:
+            self._jaw_starts[target.name] = self.p.solve_target(target, None, robust=True)
+        return self._jaw_starts[target.name]
 
     def _candidate_loads(self):
         """The load operator of every candidate site (dofs x 3 candidates), made once."""
@@ -326,6 +343,8 @@ class Optimizer:
         else:
             residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
             regularization = math.sqrt(gamma_f) if gamma_f > 0 else None
+            if self._fits_jaw(target) and regularization is not None:   # gamma_f on the forces, not the pose
+                regularization = scipy.sparse.diags(np.r_[np.full(len(z0) - 6, regularization), np.zeros(6)])
         stage = f"forces[{outer}]"
 
         def callback(h):      # LM accepted the point it evaluated last
@@ -423,13 +442,20 @@ class Optimizer:
         bounds = np.cumsum([0] + sizes)
         return {t.name: res.x[bounds[i]:bounds[i + 1]].copy() for i, t in enumerate(targets)}
 
+    def _fits_jaw(self, target: TargetState) -> bool:
+        """True when the target's jaw pose is an unknown of its force fit (the last six of z)."""
+        return target.jaw is not None and target.jaw.fitted and not target.held
+
     def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """The control sites' forces / force_scale: the unknowns z (force mode) or the held
-        nodes' reactions (displacement mode), which gamma_f ||f||^2 penalizes."""
+        """The control sites' forces / force_scale: the unknowns z (force mode; without a
+        fitted jaw pose's six) or the held nodes' reactions (displacement mode), which
+        gamma_f ||f||^2 penalizes."""
         if self.p.holds_kernel_sites(target):
             return np.asarray(z, dtype=float)[: len(z) // 2]
         if target.held:
             return self.p.model.node_values(forces, target.control_nodes) / self.p.force_scale
+        if self._fits_jaw(target):
+            return np.asarray(z, dtype=float)[:-6]
         return np.asarray(z, dtype=float)
 
     def _reaction_cost(self, target: TargetState, u: np.ndarray, forces: np.ndarray) -> float:
@@ -521,7 +547,8 @@ class Optimizer:
         rest_fact = rest.factorization()
         z_of = {}
         for t in p.targets.values():
-            self._record("initial", t, rest.u, 0.5 * float(np.sum(p.scaled_residual(t, rest.u) ** 2)))
+            u_start = rest.u if t.jaw is None else self._jaw_start(t).u
+            self._record("initial", t, u_start, 0.5 * float(np.sum(p.scaled_residual(t, u_start) ** 2)))
             t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
             # the linear fit, restricted to the control nodes, starts the nonlinear one
             t.forces = np.zeros(p.model.num_dofs)
@@ -549,6 +576,8 @@ class Optimizer:
                 t.held = True
                 d = p.model.node_values(t.u, t.control_nodes) / p.length_scale
                 z_of[t.name] = np.concatenate([z_of[t.name], d]) if not p.loads.is_point else d
+            elif self._fits_jaw(t):
+                z_of[t.name] = np.concatenate([z_of[t.name], p.jaw_unknowns(t)])
             self._record("control_search", t, u_linear, float("nan"))
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
@@ -560,7 +589,7 @@ class Optimizer:
         # a run starts from the problem's initial material and fresh targets, never from an
         # earlier run's state (its cached rest-state operators are the same every time)
         p.reset()
-        self.progress, self._material_damping = [], None
+        self.progress, self._material_damping, self._jaw_starts = [], None, {}
         m = p.model
         cp = checkpoint_io.load(self.checkpoint, self._key, m.points, m.tets) if self.resume else None
         if cp is None:
@@ -639,5 +668,5 @@ class Optimizer:
             outcomes[t.name] = TargetOutcome(
                 t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
                 p.model.node_values(t.u, t.control_nodes).reshape(-1, 3).copy(), t.u.copy(), pos,
-                vertex_errors_cm(pos, t.positions))
+                vertex_errors_cm(pos, t.positions), None if t.jaw is None else dataclasses.replace(t.jaw))
         return outcomes

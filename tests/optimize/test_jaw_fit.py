@@ -1,0 +1,156 @@
+"""The jaw in the fit (fenics_face.optimize.jaw_pose, FaceProblem's mandible nodes).
+
+Scene: the default 2 x 2 x 1 cm box, bottom clamped (the cranium); the "mandible" is the
+side face x = 0 above the bottom (10 nodes), a constrained node set prescribed at each
+target's jaw pose R X + t - X. The pose (about 0.6 mm at the mandible, rotation about the
+box corner) moves the skin grid 0.1 mm below the top. Taylor tests (order 2) of the force
+map and the material map with that pose as data, and of the force map with the pose an
+unknown (six more columns, du/dz = -K_ff^-1 K_fc dp_c/dz). The eps range and its floor are
+those of test_forward_maps.py (tests/taylor.py).
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from box_face_problem import NORMAL_WEIGHT_M, TOP_Z, load_targets, smooth_log_material, solver_floor
+from box_meshes import grid_surface
+from fenics_face.errors import InputError
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.optimize.formulation import PAPER
+from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.optimize.jaw_pose import JawState, left_jacobian, rigid_derivative, rotation_matrix, rotation_vector
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from taylor import TAYLOR_EPS, assert_taylor_order_two
+
+POSE = SimpleNamespace(rotation=rotation_matrix([0.01, -0.03, 0.005]), translation=np.array([3e-4, -1e-4, 2e-4]),
+                       teeth_residual_m=1e-5)
+
+
+def jaw_problem(box_mesh, *, fit_jaw_pose=False, poses=None):
+    """(problem, top nodes sorted by y then x, mandible nodes) on the box with a jaw."""
+    points, tets = (np.array(a) for a in box_mesh)
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    bottom = np.flatnonzero(points[:, 2] < 1e-9)
+    mandible = np.flatnonzero((points[:, 0] < 1e-9) & (points[:, 2] > 1e-9))
+    solver = QuasiStaticSolver(model, np.concatenate([bottom, mandible]))
+    skin, tris = grid_surface(5, 5, TOP_Z - 1e-4)
+    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
+    bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
+    targets = {"raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),
+               "shear": skin + np.array([5e-4, -2e-4, -3e-4])}
+    centroids = points[tets].mean(axis=1)
+    poses = {"raise": POSE, "shear": POSE} if poses is None else poses
+    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003, formulation=PAPER,
+                          mandible_nodes=mandible, jaw_poses=poses, fit_jaw_pose=fit_jaw_pose)
+    top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
+    top = top[np.lexsort(points[top, :2].T)]
+    return problem, top, mandible
+
+
+# ----------------------------------------------------------------------------- rotations
+
+
+def test_rotation_vector_round_trip_and_left_jacobian():
+    rng = np.random.default_rng(3)
+    for r in [np.zeros(3), 1e-9 * rng.standard_normal(3), 0.3 * rng.standard_normal(3), np.array([0, 0, 3.0])]:
+        R = rotation_matrix(r)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-15)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-14)
+        np.testing.assert_allclose(rotation_vector(R), r, atol=1e-12)
+    # d(R X)/dr by central differences: the rigid derivative's rotation columns
+    r = np.array([0.2, -0.5, 0.3])
+    X = rng.standard_normal((4, 3))
+    jaw = JawState(r, np.zeros(3))
+    columns = rigid_derivative(X, jaw)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        fd = (X @ rotation_matrix(r + e).T - X @ rotation_matrix(r - e).T) / 2e-6
+        np.testing.assert_allclose(columns[k], fd, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(left_jacobian(np.zeros(3)), np.eye(3))
+
+
+def test_prescribed_mandible_displacement_is_the_rigid_motion(box_mesh):
+    problem, _, mandible = jaw_problem(box_mesh)
+    t = problem.targets["raise"]
+    result = problem.solve_target(t, None)
+    X = problem.model.points[mandible]
+    u = problem.model.to_nodal(result.u)[mandible]
+    np.testing.assert_allclose(u, X @ POSE.rotation.T + POSE.translation - X, rtol=0, atol=1e-15)
+    # the skin moved by the jaw alone
+    assert np.abs(problem.skin_positions(result.u) - problem.obs.sampler.rest_positions).max() > 1e-4
+    # the ramp (from rest, in load steps) reaches the same equilibrium
+    ramped = problem._solve_by_load_steps(problem.solver, None, None, t.jaw)
+    np.testing.assert_allclose(ramped.u, result.u, rtol=0, atol=1e-12)
+
+
+def test_mandible_must_be_constrained(box_mesh):
+    problem, _, mandible = jaw_problem(box_mesh)
+    bottom = np.flatnonzero(problem.model.points[:, 2] < 1e-9)
+    with pytest.raises(InputError, match="mandible"):
+        FaceProblem(problem.model, QuasiStaticSolver(problem.model, bottom), problem.obs,
+                    {"a": problem.targets["raise"].positions}, optimized_tets=problem.optimized_tets,
+                    mandible_nodes=mandible)
+
+
+# ----------------------------------------------------------------------------- the pose as data
+
+
+def test_force_map_taylor_order_two_with_jaw_pose(box_mesh):
+    problem, top, _ = jaw_problem(box_mesh)
+    target = problem.targets["raise"]
+    nodes = top[[2, 6, 12, 18, 22]]
+    residual, jacobian, forces_of = problem.force_map(target, nodes)
+    rng = np.random.default_rng(10)
+    z0 = 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes)) + 0.3 * rng.standard_normal(3 * len(nodes)))
+    r0 = residual(z0)
+    J = jacobian(z0)
+    floor = solver_floor(problem, target.result, target.forces)
+    v = np.abs(z0).mean() * rng.standard_normal(z0.size)
+    assert_taylor_order_two(residual, z0, r0, v, J @ v, floor)
+
+
+def test_material_map_taylor_order_two_with_jaw_pose(box_mesh):
+    problem, top, _ = jaw_problem(box_mesh)
+    load_targets(problem, top)
+    residual, jacobian = problem.material_map()
+    p0 = smooth_log_material(problem)
+    r0 = residual(p0)
+    J = jacobian(p0)
+    q = 0.5 * np.random.default_rng(21).standard_normal(len(p0))
+    floor = max(solver_floor(problem, t.result, t.forces) for t in problem.targets.values())
+    assert_taylor_order_two(residual, p0, r0, q, J.matvec(q), floor)
+
+
+# ----------------------------------------------------------------------------- a fitted pose
+
+
+def test_fitted_jaw_pose_taylor_order_two(box_mesh):
+    problem, top, _ = jaw_problem(box_mesh, fit_jaw_pose=True)
+    target = problem.targets["raise"]
+    nodes = top[[2, 6, 12, 18, 22]]
+    residual, jacobian, forces_of = problem.force_map(target, nodes)
+    rng = np.random.default_rng(11)
+    zf = 0.12 * (np.tile([0.0, 0.0, 1.0], len(nodes)) + 0.3 * rng.standard_normal(3 * len(nodes)))
+    z0 = np.r_[zf, problem.jaw_unknowns(target)]
+    assert 0.1 < np.abs(z0[-6:]).max() < 2.0      # the scaled pose is of order one
+    r0 = residual(z0)
+    J = jacobian(z0)
+    assert J.shape == (problem.residual_size, len(z0))
+    floor = solver_floor(problem, target.result, target.forces)
+    # the pose's columns alone, then every unknown together
+    v = np.zeros_like(z0)
+    v[-6:] = 0.5 * rng.standard_normal(6)
+    assert_taylor_order_two(residual, z0, r0, v, J @ v, floor)
+    w = np.abs(z0).mean() * rng.standard_normal(z0.size)
+    assert_taylor_order_two(residual, z0, r0, w, J @ w, floor)
+    # the accepted point's pose is the target's
+    residual(z0 + 0.1 * v)
+    jacobian(z0 + 0.1 * v)
+    np.testing.assert_allclose(problem.jaw_unknowns(target), (z0 + 0.1 * v)[-6:], rtol=1e-14, atol=1e-14)
+    assert TAYLOR_EPS[0] == 0.1

@@ -7,6 +7,7 @@ under mpirun (the model distributed, docs/mpi.md).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,17 +87,110 @@ def setup_face(scene: Scene, formulation: Formulation | None = None, *, mesh_siz
         f"({scene_mesh.counts['optimized_tets']} optimized), {time.perf_counter() - t0:.1f} s")
     material = Material.uniform(len(mesh.tets), scene.youngs_modulus, scene.poisson_ratio)
     model = FleshModel(mesh.points, mesh.tets, material, degree=scene.degree, comm=comm)
-    solver = QuasiStaticSolver(model, np.flatnonzero(scene_mesh.node_classes["fixed"]))
     sampler = build_sampling_operator(model, scene.skin_vertices, tolerance=scene.skin_tolerance,
                                       source=scene.where("nodes", "skin_tolerance_m"))
+    jaw = _jaw_setup(scene, scene_mesh)
+    contact = surface_contact(scene, model, sampler)
+    solver = _solver(scene, model, np.concatenate([np.flatnonzero(scene_mesh.node_classes["fixed"]),
+                                                   jaw["mandible_nodes"]]), contact)
     observation = SkinObservation(sampler, scene.skin_triangles, scene.normal_weight, scene.laplacian_weight)
+    jaw_args = {} if jaw["mandible_nodes"].size == 0 else jaw
     problem = FaceProblem(model, solver, observation, scene.targets, optimized_tets=scene_mesh.optimized,
-                          formulation=scene.formulation if formulation is None else formulation)
+                          formulation=scene.formulation if formulation is None else formulation, **jaw_args)
     ranks = f" on {model.comm.size} ranks" if model.comm.size > 1 else ""
     log(f"model ready: P{model.degree}, {model.num_dofs} dofs{ranks}, skin sampled at {observation.num_vertices} "
         f"vertices (largest distance outside the tets {sampler.max_outside_distance * 1e3:.2f} mm), "
         f"{time.perf_counter() - t0:.1f} s")
     return FaceSetup(scene, scene_mesh, model, solver, observation, problem)
+
+
+# ---------------------------------------------------------------- the jaw and contact (issue 21)
+# The glue that reads the scene's [jaw], [teeth] and [contact] (Scene.jaw, .jaw_poses, .teeth,
+# .contact; SceneMesh.node_classes["mandible"]): a scene without them gets none of it.
+
+
+def _jaw_setup(scene: Scene, scene_mesh: SceneMesh) -> dict:
+    """FaceProblem's jaw arguments: mandible_nodes (empty without a [jaw]), jaw_poses and
+    fit_jaw_pose (the scene's [jaw] pose = "fitted")."""
+    mandible = scene_mesh.node_classes.get("mandible")
+    jaw = getattr(scene, "jaw", None)
+    if mandible is None or jaw is None:
+        return {"mandible_nodes": np.zeros(0, dtype=np.int64)}
+    return {"mandible_nodes": np.flatnonzero(mandible), "jaw_poses": dict(getattr(scene, "jaw_poses", None) or {}),
+            "fit_jaw_pose": getattr(jaw, "pose", "teeth") == "fitted"}
+
+
+def surface_contact(scene: Scene, model: FleshModel, sampler):
+    """The scene's contact (its [contact]), or None: the skin's barrier against itself and, with
+    [contact] teeth, the upper (obstacle 0, identity pose) and lower teeth (obstacle 1, posed per
+    target by FaceProblem), kappa = barrier_stiffness(E, kappa_scale), dhat from the scene.
+
+    Parameters
+    ----------
+    scene : Scene
+    model : FleshModel
+    sampler : SamplingOperator
+        The skin's embedding (its B is the contact's).
+
+    Returns
+    -------
+    SurfaceContact or None
+
+    Raises
+    ------
+    InputError
+        Under mpirun (contact runs on one rank), or [contact] teeth without [teeth].
+    """
+    settings = getattr(scene, "contact", None)
+    with_self = getattr(settings, "self_contact", getattr(settings, "self", True))
+    if settings is None or not (with_self or getattr(settings, "teeth", False)):
+        return None
+    from .fem.surface_contact import Obstacle, SurfaceContact, barrier_stiffness
+
+    if model.comm.size > 1:
+        raise InputError(f"{scene.source}: [contact]", "contact runs on one rank; run without mpirun")
+    if not with_self:
+        raise InputError(f"{scene.source}: [contact] self", "the teeth's contact comes with the skin's "
+                                                            "self-contact (SurfaceContact): self = false is not "
+                                                            "supported with teeth = true")
+    obstacles = []
+    if getattr(settings, "teeth", False):
+        teeth = getattr(scene, "teeth", None)
+        if teeth is None:
+            raise InputError(f"{scene.source}: [contact] teeth", "needs the scene's [teeth]")
+        obstacles = [Obstacle(teeth.upper_vertices, teeth.upper_triangles, "upper teeth"),
+                     Obstacle(teeth.lower_vertices, teeth.lower_triangles, "lower teeth")]
+    kappa = barrier_stiffness(scene.youngs_modulus, getattr(settings, "kappa_scale", 1.0))
+    return SurfaceContact(scene.skin_vertices, scene.skin_triangles, sampler.global_matrix,
+                          dhat_m=settings.dhat_m, kappa_pa=kappa, obstacles=obstacles)
+
+
+def _solver(scene: Scene, model: FleshModel, constrained: np.ndarray, contact) -> QuasiStaticSolver:
+    """The quasi-static solver of the constrained nodes (cranium and mandible), with ``contact``."""
+    if contact is None:
+        return QuasiStaticSolver(model, constrained)
+    if "contact" not in inspect.signature(QuasiStaticSolver).parameters:
+        raise InputError(f"{scene.source}: [contact]", "this build's quasi-static solver takes no contact")
+    return QuasiStaticSolver(model, constrained, contact=contact)
+
+
+def contact_figures(setup: "FaceSetup", skin_positions: np.ndarray, jaw) -> dict:
+    """A fitted target's skin_self_intersections and teeth_penetration_mm (io.health.contact_health)
+    for a scene with [contact] or [teeth]; {} for one without."""
+    from .io.health import contact_health
+    from .optimize.jaw_pose import rotation_matrix
+
+    scene = setup.scene
+    teeth = getattr(scene, "teeth", None)
+    if getattr(scene, "contact", None) is None and teeth is None:
+        return {}
+    surfaces = None
+    if teeth is not None:
+        lower = np.asarray(teeth.lower_vertices, dtype=np.float64)
+        if jaw is not None:
+            lower = lower @ rotation_matrix(jaw.rotation_vector).T + jaw.translation
+        surfaces = [(teeth.upper_vertices, teeth.upper_triangles), (lower, teeth.lower_triangles)]
+    return contact_health(skin_positions, scene.skin_triangles, surfaces)
 
 
 def _on_rank_zero(comm, make):
@@ -152,6 +246,7 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
             reactions = setup.problem.site_reactions(t, o.u, setup.problem.loads.loads(o.control_nodes, o.forces))
             checked["targets"][name]["largest_site_reaction_n"] = float(np.linalg.norm(reactions.reshape(-1, 3),
                                                                                        axis=1).max())
+        checked["targets"][name].update(contact_figures(setup, o.skin_positions, getattr(o, "jaw", None)))
     if first:
         out.mkdir(parents=True, exist_ok=True)
         report.write_progress(out, result.progress)

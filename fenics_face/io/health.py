@@ -9,7 +9,10 @@ moves less than it, or little more: a node far beyond is flesh the fit has torn 
 and, where the caller has the model (``fenics-face optimize``, not ``check``), the number
 of unstable modes of the state with its control sites held (``unstable_modes_sites_held``). For the
 material: the ranges of mu, lambda (Pa) and nu over all tets, and of mu against its
-start. ``problems`` lists, in words, every figure outside soft-tissue plausibility, so
+start. For a scene with a mouth (``contact_health``): the number of intersecting skin
+edge / triangle pairs of the fitted skin (``skin_self_intersections``) and, with teeth, the
+deepest skin vertex inside the posed teeth (``teeth_penetration_mm``); any of either is a
+problem. ``problems`` lists, in words, every figure outside soft-tissue plausibility, so
 that a caller can print them loudly; an empty list is a healthy state.
 """
 from __future__ import annotations
@@ -35,7 +38,9 @@ TARGET_KEYS = ("min_J", "inverted_tets", "tets_below_J_0_3", "max_stretch", "tet
                "largest_control_force_n", "laplacian_error_ratio", "max_flesh_displacement_m",
                "max_sculpt_displacement_m")
 OPTIONAL_TARGET_KEYS = ("unstable_modes_sites_held",      # where the model was at hand
-                        "largest_site_reaction_n")        # held kernel sites: the hold beyond the kernel load
+                        "largest_site_reaction_n",        # held kernel sites: the hold beyond the kernel load
+                        "skin_self_intersections",        # a scene with contact or teeth (contact_health)
+                        "teeth_penetration_mm")           # a scene with teeth
 MATERIAL_KEYS = ("mu_pa", "lambda_pa", "nu", "mu_over_start")
 
 
@@ -131,6 +136,11 @@ def problems(health: dict) -> list[str]:
         if h.get("unstable_modes_sites_held"):
             out.append(f"{name}: the state is UNSTABLE with its control sites held ({h['unstable_modes_sites_held']} "
                        f"negative tangent eigenvalues): playback would snap away from it")
+        if h.get("skin_self_intersections"):
+            out.append(f"{name}: the skin PASSES THROUGH ITSELF ({h['skin_self_intersections']} intersecting "
+                       f"edge / triangle pairs)")
+        if h.get("teeth_penetration_mm"):
+            out.append(f"{name}: a skin vertex is {h['teeth_penetration_mm']:.3f} mm INSIDE THE TEETH")
         if h["max_flesh_displacement_m"] > FLESH_OVER_SKIN * h["max_sculpt_displacement_m"]:
             out.append(f"{name}: a flesh node moves {100 * h['max_flesh_displacement_m']:.2f} cm, more than "
                        f"{FLESH_OVER_SKIN:g} x the sculpt's largest skin move "
@@ -168,7 +178,11 @@ def format_health(health: dict) -> str:
                      + (f", unstable modes with the sites held {h['unstable_modes_sites_held']}"
                         if "unstable_modes_sites_held" in h else "")
                      + (f", largest site reaction {h['largest_site_reaction_n']:.3g} N"
-                        if "largest_site_reaction_n" in h else ""))
+                        if "largest_site_reaction_n" in h else "")
+                     + (f", skin self-intersections {h['skin_self_intersections']}"
+                        if "skin_self_intersections" in h else "")
+                     + (f", teeth penetration {h['teeth_penetration_mm']:.3f} mm"
+                        if "teeth_penetration_mm" in h else ""))
     m = health["material"]
     lines.append(f"material: mu {m['mu_pa'][0]:.4g} .. {m['mu_pa'][1]:.4g} Pa ({m['mu_over_start'][0]:.3g} .. "
                  f"{m['mu_over_start'][1]:.3g} x start), lambda {m['lambda_pa'][0]:.4g} .. {m['lambda_pa'][1]:.4g} Pa, "
@@ -177,6 +191,57 @@ def format_health(health: dict) -> str:
     lines += [f"WARNING: {p}" for p in found] if found else ["healthy: no tet inverted or crushed, "
                                                              "materials inside the soft-tissue range"]
     return "\n".join(lines)
+
+
+def skin_self_intersections(positions: np.ndarray, triangles: np.ndarray) -> int:
+    """The number of (edge, triangle) pairs of a triangle surface that cross (sharing a
+    vertex is adjacency, not a crossing): 0 for a skin that does not pass through itself.
+
+    Parameters
+    ----------
+    positions : numpy.ndarray
+        The surface's vertices (m), shape (n, 3).
+    triangles : numpy.ndarray
+        Its triangles, shape (m, 3).
+
+    Returns
+    -------
+    int
+    """
+    import scipy.sparse
+
+    from ..fem.surface_contact import SurfaceContact
+
+    V = np.asarray(positions, dtype=np.float64)
+    # the skin alone, embedded by the identity: its intersection test at u = 0
+    surface = SurfaceContact(V, triangles, scipy.sparse.identity(V.size, format="csr"), kappa_pa=1.0)
+    return int(len(surface.intersecting_pairs(np.zeros(V.size))))
+
+
+def contact_health(skin_positions: np.ndarray, skin_triangles: np.ndarray, teeth: list | None = None) -> dict:
+    """The fitted skin against itself and the teeth.
+
+    Parameters
+    ----------
+    skin_positions : numpy.ndarray
+        The fitted skin (m), shape (n, 3).
+    skin_triangles : numpy.ndarray
+        Its triangles.
+    teeth : list of (vertices, triangles), optional
+        The teeth surfaces at the target's pose (m; upper, lower); None: no teeth.
+
+    Returns
+    -------
+    dict
+        ``skin_self_intersections`` (int) and, with teeth, ``teeth_penetration_mm`` (the
+        deepest skin vertex inside any of them, ``obstacle_penetration.max_penetration_mm``).
+    """
+    out = {"skin_self_intersections": skin_self_intersections(skin_positions, skin_triangles)}
+    if teeth:
+        from ..scene.obstacle_penetration import max_penetration_mm
+
+        out["teeth_penetration_mm"] = float(max(max_penetration_mm(skin_positions, V, T) for V, T in teeth))
+    return out
 
 
 def health_report(points: np.ndarray, tets: np.ndarray, rest_skin: np.ndarray, skin_triangles: np.ndarray,

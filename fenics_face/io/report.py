@@ -43,6 +43,7 @@ def summary_dict(counts: dict, result: OptimizationResult, health: dict | None =
         target (min_J, inverted_tets, tets_below_J_0_3, largest_control_force_n,
         laplacian_error_ratio, ...) and the top level (mu_pa, lambda_pa, nu, mu_over_start as
         [min, max], and health_problems: the implausible figures, empty when healthy).
+        A target with a jaw pose (``TargetOutcome.jaw``) gets ``jaw_pose`` (``JawState.summary``).
 
     Returns
     -------
@@ -56,6 +57,9 @@ def summary_dict(counts: dict, result: OptimizationResult, health: dict | None =
         "wall_seconds": round(result.wall_seconds, 3),
         "status": result.status,
     }
+    for entry, o in zip(summary["targets"], result.targets.values()):
+        if getattr(o, "jaw", None) is not None:      # a scene with a jaw
+            entry["jaw_pose"] = o.jaw.summary()
     if health is not None:
         from .health import problems
 

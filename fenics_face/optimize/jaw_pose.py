@@ -96,13 +96,13 @@ class JawState:
         return rotation_matrix(self.rotation_vector)
 
     def summary(self) -> dict:
-        """summary.json's ``jaw_pose``: rotation_deg, axis, translation_m, teeth_residual_cm."""
+        """summary.json's ``jaw_pose``: rotation_deg (about ``axis``, a unit vector), translation_m
+        (x = R X + t), teeth_residual_cm (the rigid fit's largest residual; None for a fitted pose)."""
         angle = float(np.linalg.norm(self.rotation_vector))
         axis = self.rotation_vector / angle if angle > 0 else np.array([1.0, 0.0, 0.0])
         residual = None if self.teeth_residual_m is None else 100.0 * float(self.teeth_residual_m)
         return {"rotation_deg": float(np.degrees(angle)), "axis": [float(a) for a in axis],
-                "translation_m": [float(a) for a in self.translation], "teeth_residual_cm": residual,
-                "fitted": bool(self.fitted)}
+                "translation_m": [float(a) for a in self.translation], "teeth_residual_cm": residual}
 
 
 class MandibleMotion:

@@ -810,7 +810,8 @@ class _Trials:
         trial jaw pose (a fitted one; None: the target's)."""
         self.started, self.last = True, results
         self.problem._last_evaluation[self.key] = (results, forces)
-        self.problem._last_jaw[self.key] = jaw
+        if jaw is not None:          # (a fitted pose's every trial has one)
+            self.problem._last_jaw[self.key] = jaw
 
     def adopt(self, target: TargetState | None = None):
         """Make the last evaluation the targets' state (``accept_last_evaluation``: one target,

@@ -154,3 +154,36 @@ def test_fitted_jaw_pose_taylor_order_two(box_mesh):
     jacobian(z0 + 0.1 * v)
     np.testing.assert_allclose(problem.jaw_unknowns(target), (z0 + 0.1 * v)[-6:], rtol=1e-14, atol=1e-14)
     assert TAYLOR_EPS[0] == 0.1
+
+
+def test_optimizer_recovers_a_fitted_jaw_pose(box_mesh):
+    """A target made by the jaw pose alone, fitted from the identity pose with forces on the top
+    nodes and the pose unknown: the pose comes back (the forces stay near zero)."""
+    from fenics_face.optimize.optimizer import Optimizer
+    from small_fit import small_fit
+
+    problem, top, mandible = jaw_problem(box_mesh)
+    sculpt = problem.skin_positions(problem.solve_target(problem.targets["raise"], None).u)
+    fit = FaceProblem(problem.model, problem.solver, problem.obs, {"jaw": sculpt},
+                      optimized_tets=problem.optimized_tets,
+                      formulation=small_fit(optimize_materials=False, outer_iterations=2),
+                      mandible_nodes=mandible, fit_jaw_pose=True)
+    assert np.array_equal(fit.targets["jaw"].jaw.rotation_vector, np.zeros(3))
+    candidates = np.zeros(problem.model.num_nodes, dtype=bool)
+    candidates[top] = True
+    outcome = Optimizer(fit, candidates, log=lambda line: None).run().targets["jaw"]
+    # measured: max error 1.3e-7 cm, pose within 3e-6 rad and 3e-8 m
+    assert outcome.max_error_cm < 1e-4
+    np.testing.assert_allclose(outcome.jaw.rotation_vector, [0.01, -0.03, 0.005], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(outcome.jaw.translation, POSE.translation, rtol=0, atol=1e-6)
+    assert outcome.jaw.teeth_residual_m is None and outcome.jaw.fitted
+
+
+def test_fitted_jaw_pose_needs_force_mode(box_mesh):
+    from fenics_face.optimize.formulation import SOUND
+    from fenics_face.optimize.optimizer import Optimizer
+
+    problem, top, mandible = jaw_problem(box_mesh, fit_jaw_pose=True)
+    held = problem.with_formulation(SOUND)
+    with pytest.raises(InputError, match="force"):
+        Optimizer(held, top, log=lambda line: None)

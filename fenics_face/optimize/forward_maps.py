@@ -281,7 +281,10 @@ class FaceProblem:
                 target.jaw = self._last_jaw[target.name]
             return
         results, forces = self._last_evaluation[MATERIALS]
+        jaws = self._last_jaw.get(MATERIALS) or [None] * len(results)
         for i, (t, result) in enumerate(zip(self.targets.values(), results)):
+            if jaws[i] is not None:
+                t.jaw = jaws[i]
             self._adopt(t, result)
             if forces is not None:
                 t.forces = forces[i]
@@ -325,7 +328,7 @@ class FaceProblem:
         solver = self.solver if held is None else self.held_solver(target.control_nodes)
         jaw = target.jaw if jaw is None else jaw
         prescribed = self._prescribed(held, jaw)
-        self._pose_obstacle(jaw)
+        self.pose_contact(jaw)
         result = None
         stall = None if robust or target.u is None else self.trial_stall_window
         # a trial point near an accepted state (stable_only): the equilibrium next to the
@@ -360,8 +363,10 @@ class FaceProblem:
         d = self.mandible.prescribed(jaw, fraction)
         return d if held is None else held + d
 
-    def _pose_obstacle(self, jaw: JawState | None, fraction: float = 1.0) -> None:
-        """Place the contact's lower teeth at ``fraction`` of the jaw pose (no contact or jaw: nothing)."""
+    def pose_contact(self, jaw: JawState | None, fraction: float = 1.0) -> None:
+        """Place the contact's lower teeth at ``fraction`` of the jaw pose ``jaw`` (a target's
+        ``jaw``; no contact or no jaw: nothing). Each solve of a target does it; so must a
+        caller that evaluates the contact at a target's state after other targets' solves."""
         contact = self.contact
         if contact is None or jaw is None or len(getattr(contact, "obstacles", ())) <= JAW_OBSTACLE:
             return
@@ -378,7 +383,7 @@ class FaceProblem:
         iterations = 0
         while True:
             trial = min(1.0, done + step)
-            self._pose_obstacle(jaw, trial)
+            self.pose_contact(jaw, trial)
             try:
                 result = solver.solve(None if forces is None else trial * forces, u0=u,
                                       prescribed=self._prescribed(None if held is None else trial * held, jaw, trial),
@@ -529,32 +534,37 @@ class FaceProblem:
             K = (K + self.contact.hessian(u)).tocsr()
         return K
 
-    def jaw_response(self, target: TargetState, result: NewtonResult) -> np.ndarray:
-        """(dofs, 6) m: du/dz of the target's equilibrium ``result`` (solved by ``self.solver``)
-        for its jaw pose unknowns z (``MandibleMotion.derivative``): with c the constrained dofs,
-        du_c = dp_c/dz and du_f = -K_ff^-1 (K_fc dp_c/dz + dR_f/dz|_u), the last term the change
-        of the contact forces as the lower teeth move (B^T H_skin,teeth dY/dz), from the kept
-        factorization (of the tangent with contact)."""
+    def jaw_response(self, target: TargetState, result: NewtonResult, solver: QuasiStaticSolver | None = None,
+                     with_direct: bool = False):
+        """(dofs, 6) m: du/dz of the target's equilibrium ``result`` (solved by ``solver``, default
+        ``self.solver``) for its jaw pose unknowns z (``MandibleMotion.derivative``): with c the
+        constrained dofs, du_c = dp_c/dz and du_f = -K_ff^-1 (K_fc dp_c/dz + T_f), with
+        T = B^T H_skin,teeth dY/dz the change of the contact forces as the lower teeth move,
+        from the kept factorization (of the tangent with contact). ``with_direct``: also T
+        (dofs, 6) N, which the reactions of held nodes see besides K_c du."""
         if self.model.comm.size > 1:
             raise InputError("jaw pose", "a fitted jaw pose runs on one rank")
-        jaw, constrained = target.jaw, self.solver.constrained_dofs
+        jaw = target.jaw
+        constrained = (self.solver if solver is None else solver).constrained_dofs
         dp = np.zeros((self.model.num_dofs, 6))
         dp[constrained] = self.mandible.derivative(jaw)[constrained]
+        self.pose_contact(jaw)
         rhs = -(self.full_tangent(result.u) @ dp)
+        direct = np.zeros_like(dp)
         contact = self.contact
         if contact is not None and len(getattr(contact, "obstacles", ())) > JAW_OBSTACLE:
-            self._pose_obstacle(jaw)
             first = contact.num_skin + sum(len(ob.vertices) for ob in contact.obstacles[:JAW_OBSTACLE])
             teeth = contact.obstacles[JAW_OBSTACLE]
             H = contact.vertex_hessian(result.u).tocsr()
             H = H[: 3 * contact.num_skin, 3 * first:3 * (first + len(teeth.vertices))]
             dY = np.column_stack([c.reshape(-1) for c in rigid_derivative(teeth.vertices, jaw)])
             dY = dY * self.mandible.scales
-            rhs -= contact.embedding.T @ (H @ dY)
+            direct = np.asarray(contact.embedding.T @ (H @ dY))
+            rhs -= direct
         rhs[constrained] = 0.0
         X = result.factorization().solve_many(rhs)
         X[constrained] += dp[constrained]
-        return X
+        return (X, direct) if with_direct else X
 
     # ------------------------------------------------------------------ materials
     def material_parameters(self) -> np.ndarray:
@@ -678,6 +688,7 @@ class FaceProblem:
 
         def jacobian(z):
             result = trials.adopt(target)
+            self.pose_contact(target.jaw)
             # rows of the held dofs = columns (K symmetric), this rank's columns of them
             K_c = self.model.own_columns(self.model.node_rows(self.full_tangent(result.u), nodes).toarray())
             rhs = -K_c.T
@@ -736,22 +747,23 @@ class FaceProblem:
 
         def residual(x):
             self.model.set_material(self.material_from_parameters(x[layout.num_forces:]))
-            parts, results, forces = [], [], []
+            parts, results, forces, jaws = [], [], [], []
             for i, t in enumerate(targets):
                 # first-order predictor from the last Jacobian: du = K^-1 (P dz - dR/dp dp)
                 predictor = linear["blocks"][i].response(x - linear["x"]) if linear else None
                 f = layout.forces_at(i, x)
+                jaws.append(layout.jaw_at(i, x))
                 if t.held:
                     result = trials.solve(t, f if self.holds_kernel_sites(t) else None, predictor,
-                                          layout.held_at(i, x))
+                                          layout.held_at(i, x), jaw=jaws[-1])
                 else:
-                    result = trials.solve(t, f, predictor)
+                    result = trials.solve(t, f, predictor, jaw=jaws[-1])
                 if result is None:
                     return trials.rejected()
                 results.append(result)
                 forces.append(f)
                 parts.append(_material_rows(self, t, result.u, f, weight))
-            trials.remember(results, forces if with_forces else None)
+            trials.remember(results, forces if with_forces else None, jaws if layout.fits_jaw else None)
             return np.concatenate(parts)
 
         def jacobian(x):
@@ -829,8 +841,9 @@ class _JointLayout:
     """Where each target's unknowns sit in x = [z of each target; p] (``material_map``).
 
     With ``with_forces``, per target {"a": (first, count, P)}: its loads' z (P the load
-    columns times force_scale) and, held, {"d": (first, count)}: its sites' displacements /
-    length_scale; without, x = p and the targets keep their forces and held displacements.
+    columns times force_scale), held, {"d": (first, count)}: its sites' displacements /
+    length_scale, and with a fitted jaw pose {"jaw": (first, 6)}: the pose / mandible.scales;
+    without, x = p and the targets keep their forces, held displacements and poses.
     """
 
     def __init__(self, problem: FaceProblem, targets: list[TargetState], with_forces: bool):
@@ -848,8 +861,20 @@ class _JointLayout:
                 if t.held:
                     entry["d"] = (offset, P.shape[1])
                     offset += P.shape[1]
+                if t.jaw is not None and t.jaw.fitted:
+                    entry["jaw"] = (offset, 6)
+                    offset += 6
                 self.loads.append(entry)
         self.num_forces = offset
+        self.fits_jaw = any("jaw" in entry for entry in self.loads)
+
+    def jaw_at(self, i: int, x: np.ndarray) -> JawState | None:
+        """Target i's jaw pose at x (None: its own, not an unknown here)."""
+        if not self.with_forces or "jaw" not in self.loads[i]:
+            return None
+        first, count = self.loads[i]["jaw"]
+        pose = x[first:first + count] * self.problem.mandible.scales
+        return JawState(pose[:3], pose[3:], True, self.targets[i].jaw.teeth_residual_m)
 
     def entry(self, i: int) -> dict | None:
         """Target i's places in x (None without ``with_forces``)."""
@@ -896,6 +921,7 @@ def _material_block(problem: FaceProblem, t: TargetState, result: NewtonResult, 
     model = problem.model
     dmu_da, dlam_da, dmu_db, dlam_db = derivatives
     solver = problem.held_solver(t.control_nodes) if t.held else problem.solver
+    problem.pose_contact(t.jaw)      # (the contact's Hessian and forces at this target's pose)
     model.set_displacement(result.u)
     dmu, dlam = (m[:, problem.optimized_tets] for m in model.material_sensitivities())
     G = scipy.sparse.hstack([dmu @ scipy.sparse.diags(dmu_da) + dlam @ scipy.sparse.diags(dlam_da),
@@ -915,8 +941,16 @@ def _material_block(problem: FaceProblem, t: TargetState, result: NewtonResult, 
             first_d, count_d = entry["d"]
             columns = (first_d, count_d, _zero_rows(K_c.T.tocsr(), solver.constrained_dofs),
                        dofs, positions, problem.length_scale)
+    jaw = None
+    if entry is not None and "jaw" in entry:     # a fitted jaw pose: du/dz and, held, the reactions' direct term
+        X, direct = problem.jaw_response(t, result, solver, with_direct=True)
+        reactions = None
+        if t.held:
+            reactions = np.zeros((held[0].shape[0], 6))
+            reactions[positions] = direct[dofs]
+        jaw = (entry["jaw"][0], X, reactions)
     return _MaterialLinearization(model, result.factorization(), _zero_rows(G, solver.constrained_dofs), D,
-                                  solver.constrained_dofs, held, load, num_forces, columns)
+                                  solver.constrained_dofs, held, load, num_forces, columns, jaw)
 
 
 def _stacked(blocks: list[LinearOperator], n: int) -> LinearOperator:
@@ -942,14 +976,17 @@ class _MaterialLinearization(LinearOperator):
     df_c/dp = G_c + K_c du/dp (rows of dR/dp and of the tangent at the control dofs).
     Held kernel sites (``columns``): their displacements d (length_scale z_d) are unknowns
     too, du/dd = -K^-1 K_:c on the free dofs and the identity on the sites, and the
-    reactions lose the sites' own load rows, df_c/dz = K_c du/dz - P_c.
+    reactions lose the sites' own load rows, df_c/dz = K_c du/dz - P_c. A fitted jaw pose
+    (``jaw``: first, X = du/dz_jaw (dofs, 6), and for a held target the reactions' direct
+    term (3k, 6), the contact forces' change at fixed u) adds X v_jaw to du.
 
     On several ranks G, P, du are this rank's dof rows, D, K_c this rank's dof columns of
     every row, G_c the rows of the control dofs this rank owns (at ``positions`` of the
     reactions): each product is this rank's part, summed over the ranks."""
 
-    def __init__(self, model, fact, G, D, constrained, held, load=None, num_forces=0, columns=None):
+    def __init__(self, model, fact, G, D, constrained, held, load=None, num_forces=0, columns=None, jaw=None):
         self.model, self.fact, self.G, self.D, self.constrained, self.held = model, fact, G, D, constrained, held
+        self.jaw = jaw
         self.load, self.num_forces = load, num_forces       # (first, count, P) of this target's z
         self.columns = columns     # (first, count, K_hc, dofs, positions, length) of held site displacements
         # the transposes as row-ordered matrices of their own (CGLS applies each hundreds of
@@ -978,6 +1015,9 @@ class _MaterialLinearization(LinearOperator):
         if self.columns is not None:
             first, count, _, dofs, positions, length = self.columns
             du[dofs] += length * v[first:first + count][positions]
+        if self.jaw is not None:
+            first, X, _ = self.jaw
+            du = du + X @ v[first:first + 6]
         return du
 
     def _matvec(self, v: np.ndarray) -> np.ndarray:
@@ -988,6 +1028,8 @@ class _MaterialLinearization(LinearOperator):
         K_c, G_c, positions, w = self.held[:4]
         reactions = K_c @ du
         reactions[positions] += G_c @ v[self.num_forces:]
+        if self.jaw is not None and self.jaw[2] is not None:
+            reactions = reactions + self.jaw[2] @ v[self.jaw[0]:self.jaw[0] + 6]
         if len(self.held) > 4:
             first, count, _ = self.load
             reactions[positions] -= self.held[4] @ v[first:first + count]
@@ -1008,6 +1050,11 @@ class _MaterialLinearization(LinearOperator):
         if self.columns is not None:
             first, count, _, dofs, positions, length = self.columns
             out[first:first + count][positions] += length * rhs[dofs]
+        if self.jaw is not None:
+            first, X, direct = self.jaw
+            out[first:first + 6] += X.T @ rhs
+            if direct is not None:
+                out[first:first + 6] += direct.T @ a
         rhs = np.asarray(rhs).copy()
         rhs[self.constrained] = 0.0
         adjoint = self.fact.solve(rhs)

@@ -132,13 +132,16 @@ class Optimizer:
         self.s = problem.formulation
         self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
             else np.asarray(control_candidates, dtype=np.int64)
+        if problem.mandible is not None:     # the jaw's nodes are held at its pose: never control sites
+            self.candidates = np.setdiff1d(self.candidates, problem.mandible.nodes)
         if len(self.candidates) == 0:
             raise InputError("node classes", "there are no control candidates (every node is fixed)")
         self.log = log
         if any(t.jaw is not None and t.jaw.fitted for t in problem.targets.values()) \
-                and self.s.control.control_mode != "force":
-            raise InputError("[jaw] pose", "a fitted jaw pose is an unknown of the force fit: needs "
-                                           "control_mode = \"force\" (held sites keep the pose fixed)")
+                and self.s.control.control_mode != "force" and problem.loads.is_point:
+            raise InputError("[jaw] pose", "a fitted jaw pose is an unknown of the force fit or the joint fit: "
+                                           "needs control_mode = \"force\" or kernel loads (held point sites "
+                                           "would keep the pose fixed)")
         if self.s.fit.balance_targets and len(problem.targets) > 1:
             log("targets balanced (weights of their fit rows): "
                 + ", ".join(f"{t.name} {t.weight:.3g}" for t in problem.targets.values()))
@@ -412,8 +415,7 @@ class Optimizer:
         L = material_smoothness(p.model.tets[p.optimized_tets])
         # gamma_f on the forces; a held kernel target's displacements (the second half of its z)
         # are not regularized
-        force_rows = np.concatenate([np.ones(n) if not t.held else np.repeat([1.0, 0.0], n // 2)
-                                     for t, n in zip(targets, sizes)])
+        force_rows = np.concatenate([self._force_rows(t, n) for t, n in zip(targets, sizes)])
         regularization = scipy.sparse.block_diag(
             [scipy.sparse.diags(math.sqrt(gamma_f) * force_rows), math.sqrt(gamma_m) * L], format="csr")
         material_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
@@ -443,25 +445,40 @@ class Optimizer:
         return {t.name: res.x[bounds[i]:bounds[i + 1]].copy() for i, t in enumerate(targets)}
 
     def _fits_jaw(self, target: TargetState) -> bool:
-        """True when the target's jaw pose is an unknown of its force fit (the last six of z)."""
-        return target.jaw is not None and target.jaw.fitted and not target.held
+        """True when the target's jaw pose is an unknown of its fit (the last six of its z): free
+        sites (force_map, or the joint fit) or held kernel sites (the joint fit)."""
+        return target.jaw is not None and target.jaw.fitted and (not target.held or self.p.holds_kernel_sites(target))
+
+    def _site_unknowns(self, target: TargetState, z: np.ndarray) -> np.ndarray:
+        """The target's z without a fitted jaw pose's six."""
+        z = np.asarray(z, dtype=float)
+        return z[:-6] if self._fits_jaw(target) else z
+
+    def _force_rows(self, target: TargetState, n: int) -> np.ndarray:
+        """1 where gamma_f regularizes the target's n unknowns of the joint fit: its forces, not
+        a held kernel target's displacements (the second half of its sites' z) or a jaw pose."""
+        k = n - 6 if self._fits_jaw(target) else n
+        rows = np.ones(k) if not target.held else np.repeat([1.0, 0.0], k // 2)
+        return np.r_[rows, np.zeros(n - k)]
 
     def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The control sites' forces / force_scale: the unknowns z (force mode; without a
         fitted jaw pose's six) or the held nodes' reactions (displacement mode), which
         gamma_f ||f||^2 penalizes."""
+        z = self._site_unknowns(target, z)
         if self.p.holds_kernel_sites(target):
-            return np.asarray(z, dtype=float)[: len(z) // 2]
+            return z[: len(z) // 2]
         if target.held:
             return self.p.model.node_values(forces, target.control_nodes) / self.p.force_scale
-        if self._fits_jaw(target):
-            return np.asarray(z, dtype=float)[:-6]
-        return np.asarray(z, dtype=float)
+        return z
 
-    def _reaction_cost(self, target: TargetState, u: np.ndarray, forces: np.ndarray) -> float:
-        """1/2 reaction_weight ||reactions / force_scale||^2 of held kernel sites (else 0)."""
+    def _reaction_cost(self, target: TargetState, u: np.ndarray, forces: np.ndarray,
+                       jaw: JawState | None = None) -> float:
+        """1/2 reaction_weight ||reactions / force_scale||^2 of held kernel sites (else 0), the
+        contact's teeth at ``jaw`` (default: the target's)."""
         if not self.p.holds_kernel_sites(target):
             return 0.0
+        self.p.pose_contact(target.jaw if jaw is None else jaw)
         r = self.p.site_reactions(target, u, forces) / self.p.force_scale
         return 0.5 * self.s.control.reaction_weight * float(r @ r)
 
@@ -474,12 +491,12 @@ class Optimizer:
         self.p.model.set_material(material)      # (the reactions of held kernel sites depend on it)
         try:
             for t in self.p.targets.values():
-                forces, u, _ = ts[t.name]
+                forces, u, _, jaw = ts[t.name]
                 if u is None:
                     return math.inf
                 r = self.p.scaled_residual(t, u)
                 z = self._scaled_site_forces(t, forces, z_of[t.name])
-                total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, u, forces)
+                total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, u, forces, jaw)
         finally:
             self.p.model.set_material(current)
         return total
@@ -522,6 +539,9 @@ class Optimizer:
             t.forces, z_of[t.name] = p.model.dofs_of(saved["forces"]), saved["z"].copy()
             t.u = p.model.dofs_of(saved["u"]) if saved["u"].size else None
             t.held = self.s.control.control_mode == "displacement"
+            if self._fits_jaw(t):      # the pose the saved state is at (the last six of z)
+                pose = z_of[t.name][-6:] * p.mandible.scales
+                t.jaw = JawState(pose[:3], pose[3:], True, t.jaw.teeth_residual_m)
         self.progress = list(cp.progress)
         self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
         self._t0 = time.perf_counter() - cp.elapsed_seconds
@@ -530,7 +550,8 @@ class Optimizer:
         return z_of
 
     def _snapshot(self, z_of: dict) -> tuple:
-        ts = {t.name: (t.forces.copy(), None if t.u is None else t.u.copy(), t.result)
+        ts = {t.name: (t.forces.copy(), None if t.u is None else t.u.copy(), t.result,
+                       None if t.jaw is None else dataclasses.replace(t.jaw))
               for t in self.p.targets.values()}
         return self.p.model.material, ts, {k: v.copy() for k, v in z_of.items()}
 
@@ -538,7 +559,7 @@ class Optimizer:
         material, ts, z_of = kept
         self.p.model.set_material(material)
         for t in self.p.targets.values():
-            t.forces, t.u, t.result = ts[t.name]
+            t.forces, t.u, t.result, t.jaw = ts[t.name]
         return z_of
 
     def _control_search(self) -> dict:
@@ -576,7 +597,7 @@ class Optimizer:
                 t.held = True
                 d = p.model.node_values(t.u, t.control_nodes) / p.length_scale
                 z_of[t.name] = np.concatenate([z_of[t.name], d]) if not p.loads.is_point else d
-            elif self._fits_jaw(t):
+            if self._fits_jaw(t):
                 z_of[t.name] = np.concatenate([z_of[t.name], p.jaw_unknowns(t)])
             self._record("control_search", t, u_linear, float("nan"))
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
@@ -657,7 +678,8 @@ class Optimizer:
                     held = np.zeros(p.model.num_dofs)
                     dofs, positions = p.model.node_dof_positions(t.control_nodes)
                     kernel = p.holds_kernel_sites(t)
-                    held[dofs] = p.length_scale * z_of[t.name][len(z_of[t.name]) // 2 if kernel else 0:][positions]
+                    z = self._site_unknowns(t, z_of[t.name])
+                    held[dofs] = p.length_scale * z[len(z) // 2 if kernel else 0:][positions]
                     t.u = p.solve_target(t, t.forces if kernel else None, robust=True, held=held).u
                     if not kernel:
                         t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))

@@ -156,34 +156,91 @@ def test_fitted_jaw_pose_taylor_order_two(box_mesh):
     assert TAYLOR_EPS[0] == 0.1
 
 
-def test_optimizer_recovers_a_fitted_jaw_pose(box_mesh):
-    """A target made by the jaw pose alone, fitted from the identity pose with forces on the top
-    nodes and the pose unknown: the pose comes back (the forces stay near zero)."""
+@pytest.mark.parametrize("preset", ["paper_forces", "sound_joint"])
+def test_optimizer_recovers_a_fitted_jaw_pose(box_mesh, preset):
+    """A target made by the jaw pose alone, fitted from the identity pose with the pose unknown
+    (the paper's force LM; the sound preset's joint fit of held kernel sites and materials):
+    the pose comes back. Candidates: the top nodes, the mandible's among them left out."""
+    from fenics_face.optimize.formulation import SOUND
     from fenics_face.optimize.optimizer import Optimizer
     from small_fit import small_fit
 
+    formulation = small_fit(optimize_materials=False, outer_iterations=2) if preset == "paper_forces" else \
+        SOUND.replace(outer_iterations=3, force_threshold_n=0.002, search_batch=5, control_radius_m=0.006)
     problem, top, mandible = jaw_problem(box_mesh)
     sculpt = problem.skin_positions(problem.solve_target(problem.targets["raise"], None).u)
     fit = FaceProblem(problem.model, problem.solver, problem.obs, {"jaw": sculpt},
-                      optimized_tets=problem.optimized_tets,
-                      formulation=small_fit(optimize_materials=False, outer_iterations=2),
+                      optimized_tets=problem.optimized_tets, formulation=formulation,
                       mandible_nodes=mandible, fit_jaw_pose=True)
     assert np.array_equal(fit.targets["jaw"].jaw.rotation_vector, np.zeros(3))
     candidates = np.zeros(problem.model.num_nodes, dtype=bool)
     candidates[top] = True
+    assert np.any(candidates[mandible])
     outcome = Optimizer(fit, candidates, log=lambda line: None).run().targets["jaw"]
-    # measured: max error 1.3e-7 cm, pose within 3e-6 rad and 3e-8 m
+    # measured: max error 1.3e-7 cm (paper) / 8.7e-7 cm (sound), pose within 1e-4 rad and 1e-6 m
     assert outcome.max_error_cm < 1e-4
-    np.testing.assert_allclose(outcome.jaw.rotation_vector, [0.01, -0.03, 0.005], rtol=0, atol=1e-4)
-    np.testing.assert_allclose(outcome.jaw.translation, POSE.translation, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(outcome.jaw.rotation_vector, [0.01, -0.03, 0.005], rtol=0, atol=3e-4)
+    np.testing.assert_allclose(outcome.jaw.translation, POSE.translation, rtol=0, atol=3e-6)
     assert outcome.jaw.teeth_residual_m is None and outcome.jaw.fitted
 
 
-def test_fitted_jaw_pose_needs_force_mode(box_mesh):
-    from fenics_face.optimize.formulation import SOUND
+def test_fitted_jaw_pose_needs_free_or_kernel_sites(box_mesh):
     from fenics_face.optimize.optimizer import Optimizer
 
     problem, top, mandible = jaw_problem(box_mesh, fit_jaw_pose=True)
-    held = problem.with_formulation(SOUND)
-    with pytest.raises(InputError, match="force"):
+    held = problem.with_formulation(PAPER.replace(control_mode="displacement"))
+    with pytest.raises(InputError, match="fitted jaw pose"):
         Optimizer(held, top, log=lambda line: None)
+
+
+def test_joint_map_with_fitted_jaw_poses_taylor_order_two_and_adjoint(box_mesh):
+    """The joint fit (material_map(with_forces=True)) with both targets' poses unknown, one
+    target's kernel sites held: x = [a, d, pose (raise); a, pose (shear); p]."""
+    from fenics_face.optimize.control_loads import ControlLoads
+    from taylor import assert_adjoint
+
+    problem, top, _ = jaw_problem(box_mesh, fit_jaw_pose=True)
+    problem.loads = ControlLoads(problem.model, problem.solver.constrained_dofs, 0.006)
+    problem.reaction_weight = 0.7
+    nodes = top[[6, 12, 18]]
+    dofs = problem.control_dofs(nodes)
+    rng = np.random.default_rng(43)
+    zs = []
+    for t, direction in zip(problem.targets.values(), ([0.0, 0.0, 1.0], [1.0, -0.5, -0.5])):
+        t.control_nodes = nodes
+        zs.append(0.3 * (np.tile(direction, len(nodes)) + 0.3 * rng.standard_normal(3 * len(nodes))))
+    held = problem.targets["raise"]
+    pushed = problem.solve_target(held, problem.loads.loads(nodes, problem.force_scale * zs[0].reshape(-1, 3)))
+    held.held, held.u = True, pushed.u
+    d0 = pushed.u[dofs] / problem.length_scale + 0.05 * rng.standard_normal(len(dofs))
+    zs[0] = np.concatenate([zs[0], d0, problem.jaw_unknowns(held)])
+    zs[1] = np.concatenate([zs[1], problem.jaw_unknowns(problem.targets["shear"])])
+    residual, jacobian = problem.material_map(with_forces=True)
+    x0 = np.concatenate(zs + [smooth_log_material(problem)])
+    r0 = residual(x0)
+    J = jacobian(x0)
+    m_obs = problem.obs.size
+    assert J.shape == (2 * m_obs + len(dofs), len(x0))
+    assert_adjoint(J, 44)
+    # the poses' columns alone (the first target's, then the second's), then everything
+    n_z = sum(len(z) for z in zs)
+    floors = []
+    for t in problem.targets.values():
+        model = problem.model
+        model.set_displacement(t.u)
+        left = model.internal_force() - t.forces
+        left[(problem.held_solver(nodes) if t.held else problem.solver).constrained_dofs] = 0.0
+        du = t.result.factorization().solve(left)
+        floors.append(float(np.linalg.norm(problem.residual_scale * (problem.obs.jacobian(t.u) @ du))))
+    floor = max(floors)
+    first = len(zs[0])
+    for where in (slice(first - 6, first), slice(n_z - 6, n_z)):
+        v = np.zeros_like(x0)
+        v[where] = 0.5 * rng.standard_normal(6)
+        Jv = J.matvec(v)
+        assert np.abs(Jv).max() > 0
+        assert_taylor_order_two(residual, x0, r0, v, Jv, floor)
+    v = np.concatenate([0.1 * rng.standard_normal(n_z), 0.2 * rng.standard_normal(len(x0) - n_z)])
+    assert_taylor_order_two(residual, x0, r0, v, J.matvec(v), floor)
+    # the accepted point's poses are the targets'
+    np.testing.assert_allclose(problem.jaw_unknowns(held), x0[first - 6:first], rtol=0, atol=1e-15)

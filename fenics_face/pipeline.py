@@ -238,6 +238,7 @@ def write_outputs(out: Path, setup: FaceSetup, result: OptimizationResult) -> di
     checked = health.health_report(model.points, model.tets, scene.skin_vertices, scene.skin_triangles, state,
                                    result.material.mu, result.material.lam, mu_start)
     for name, o in result.targets.items():
+        setup.problem.pose_contact(setup.problem.targets[name].jaw)   # (a contact's teeth at this target's pose)
         # 0: a state playback, which holds the sites, can stay at
         checked["targets"][name]["unstable_modes_sites_held"] = setup.problem.held_negative_pivots(o.control_nodes, o.u)
         t = setup.problem.targets[name]

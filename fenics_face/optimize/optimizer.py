@@ -564,6 +564,8 @@ class Optimizer:
 
     def _control_search(self) -> dict:
         p = self.p
+        if p.mandible is not None:     # the rest state: a contact's lower teeth at rest too
+            p.pose_contact(JawState(np.zeros(3), np.zeros(3)))
         rest = p.solver.solve(None)
         rest_fact = rest.factorization()
         z_of = {}
@@ -576,6 +578,8 @@ class Optimizer:
             t.u = None
             t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
             u_linear = rest_fact.solve(t.forces)
+            if t.jaw is not None:       # the linear fit's prediction from the jaw-only equilibrium
+                u_linear = u_linear + self._jaw_start(t).u
             # the nonlinear equilibrium of the linear fit starts the fit; where it would
             # crush or tear a tet past the tet barrier, the forces are scaled down until not
             result = p.solve_target(t, t.forces, robust=True)

@@ -50,6 +50,7 @@ iteration, and ``resume`` continues from it (fenics_face.optimize.checkpoint).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -66,6 +67,7 @@ from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import levenberg_marquardt
 from . import checkpoint as checkpoint_io
 from .forward_maps import FaceProblem, TargetState
+from .jaw_pose import JawState
 from .observations import vertex_errors_cm
 from .target_groups import TargetGroups
 from .tet_laplacian import material_smoothness
@@ -80,7 +82,8 @@ class TargetOutcome:
     u: np.ndarray                    # dof array, m
     skin_positions: np.ndarray       # (n, 3) m
     errors_cm: np.ndarray            # (n,) per-vertex distance to the target, cm
-    site_checks: dict = field(default_factory=dict)   # the control sites' health (pipeline.optimize_face)
+    jaw: JawState | None = None      # the jaw pose of the fitted state (a scene with a jaw)
+    site_checks: dict = field(default_factory=dict)   # the control sites' health (Optimizer._site_checks)
 
     @property
     def max_error_cm(self) -> float:
@@ -128,7 +131,8 @@ class Optimizer:
         Raises
         ------
         InputError
-            No candidates, or ``resume`` without a checkpoint file.
+            No candidates, ``resume`` without a checkpoint file, or a fitted jaw pose with
+            held control sites.
         """
         self.p = problem
         self.s = problem.formulation
@@ -138,9 +142,16 @@ class Optimizer:
                                               f"{list(problem.targets)}")
         self.candidates = np.flatnonzero(control_candidates) if np.asarray(control_candidates).dtype == bool \
             else np.asarray(control_candidates, dtype=np.int64)
+        if problem.mandible is not None:     # the jaw's nodes are held at its pose: never control sites
+            self.candidates = np.setdiff1d(self.candidates, problem.mandible.nodes)
         if len(self.candidates) == 0:
             raise InputError("node classes", "there are no control candidates (every node is fixed)")
         self.log = log
+        if any(t.jaw is not None and t.jaw.fitted for t in problem.targets.values()) \
+                and self.s.control.control_mode != "force" and problem.loads.is_point:
+            raise InputError("[jaw] pose", "a fitted jaw pose is an unknown of the force fit or the joint fit: "
+                                           "needs control_mode = \"force\" or kernel loads (held point sites "
+                                           "would keep the pose fixed)")
         if self.s.fit.balance_targets and len(problem.targets) > 1:
             log("targets balanced (weights of their fit rows): "
                 + ", ".join(f"{t.name} {t.weight:.3g}" for t in problem.targets.values()))
@@ -148,6 +159,7 @@ class Optimizer:
         self._t0 = time.perf_counter()
         self._norms = None
         self._loads = None   # the candidates' load operator (_candidate_loads)
+        self._jaw_starts: dict = {}   # jaw targets' equilibria with no load (_jaw_start)
         # the damping the last material LM ended with: the next one starts there (the
         # free estimate of a first damping is far too small for this operator: its first
         # steps of norm ~100 in log mu, log lambda all fail)
@@ -181,11 +193,13 @@ class Optimizer:
         the scaled offset of the target's positions from rest, and w -> F0 P^T K0^-1 D0^T w
         over the candidates' load columns. The search fits positions only: which sites
         can move the skin where the sculpt goes (normals and Laplacian rows would triple
-        its cost and change little in that choice)."""
+        its cost and change little in that choice). A target with a jaw pose measures the
+        offset from its jaw-only equilibrium (the mandible posed, no load: ``_jaw_start``)."""
         p = self.p
         sampler = p.obs.sampler
         D0 = (p.residual_scale * sampler.matrix).tocsr()
-        b = p.residual_scale * (target.positions - sampler.rest_positions).reshape(-1)
+        start = sampler.rest_positions if target.jaw is None else p.skin_positions(self._jaw_start(target).u)
+        b = p.residual_scale * (target.positions - start).reshape(-1)
         F0 = p.force_scale
         P = self._candidate_loads()
 
@@ -193,6 +207,12 @@ class Optimizer:
             return F0 * p.model.sum_over_ranks(P.T @ rest_factorization.solve(D0.T @ w))
 
         return D0, b, adjoint
+
+    def _jaw_start(self, target: TargetState):
+        """The target's equilibrium with its jaw posed and no load (solved once per search)."""
+        if self._jaw_starts.get(target.name) is None:
+            self._jaw_starts[target.name] = self.p.solve_target(target, None, robust=True)
+        return self._jaw_starts[target.name]
 
     def _candidate_loads(self):
         """The load operator of every candidate site (dofs x 3 candidates), made once."""
@@ -339,6 +359,8 @@ class Optimizer:
         else:
             residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
             regularization = math.sqrt(gamma_f) if gamma_f > 0 else None
+            if self._fits_jaw(target) and regularization is not None:   # gamma_f on the forces, not the pose
+                regularization = scipy.sparse.diags(np.r_[np.full(len(z0) - 6, regularization), np.zeros(6)])
         stage = f"forces[{outer}]"
 
         def callback(h):      # LM accepted the point it evaluated last
@@ -402,18 +424,18 @@ class Optimizer:
         sizes = [len(z_of[t.name]) for t in targets]
         num_local = int(sum(sizes))
         # every group's site unknowns, in scene order, then the shared materials
-        everyone = self.groups.gather([(z_of[t.name], t.held) for t in targets])
+        everyone = self.groups.gather([(z_of[t.name], self._force_rows(t, len(z_of[t.name]))) for t in targets])
         first = int(sum(len(z) for part in everyone[:self.groups.index] for z, _ in part))
-        all_z = [(z, held) for part in everyone for z, held in part]
-        num_forces = int(sum(len(z) for z, _ in all_z))
+        all_z = [z for part in everyone for z, _ in part]
+        all_rows = [rows for part in everyone for _, rows in part]     # where gamma_f acts (_force_rows)
+        num_forces = int(sum(len(z) for z in all_z))
         residual, jacobian = self.groups.stacked_map(*p.material_map(with_forces=True),
                                                      slice(first, first + num_local), num_forces, num_local)
-        x0 = np.concatenate([z for z, _ in all_z] + [p.material_parameters()])
+        x0 = np.concatenate(all_z + [p.material_parameters()])
         L = material_smoothness(p.model.tets[p.optimized_tets])
         # gamma_f on the forces; a held kernel target's displacements (the second half of its z)
         # are not regularized
-        force_rows = np.concatenate([np.ones(len(z)) if not held else np.repeat([1.0, 0.0], len(z) // 2)
-                                     for z, held in all_z])
+        force_rows = np.concatenate(all_rows)
         regularization = scipy.sparse.block_diag(
             [scipy.sparse.diags(math.sqrt(gamma_f) * force_rows), math.sqrt(gamma_m) * L], format="csr")
         material_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
@@ -442,19 +464,41 @@ class Optimizer:
         bounds = first + np.cumsum([0] + sizes)
         return {t.name: res.x[bounds[i]:bounds[i + 1]].copy() for i, t in enumerate(targets)}
 
+    def _fits_jaw(self, target: TargetState) -> bool:
+        """True when the target's jaw pose is an unknown of its fit (the last six of its z): free
+        sites (force_map, or the joint fit) or held kernel sites (the joint fit)."""
+        return target.jaw is not None and target.jaw.fitted and (not target.held or self.p.holds_kernel_sites(target))
+
+    def _site_unknowns(self, target: TargetState, z: np.ndarray) -> np.ndarray:
+        """The target's z without a fitted jaw pose's six."""
+        z = np.asarray(z, dtype=float)
+        return z[:-6] if self._fits_jaw(target) else z
+
+    def _force_rows(self, target: TargetState, n: int) -> np.ndarray:
+        """1 where gamma_f regularizes the target's n unknowns of the joint fit: its forces, not
+        a held kernel target's displacements (the second half of its sites' z) or a jaw pose."""
+        k = n - 6 if self._fits_jaw(target) else n
+        rows = np.ones(k) if not target.held else np.repeat([1.0, 0.0], k // 2)
+        return np.r_[rows, np.zeros(n - k)]
+
     def _scaled_site_forces(self, target: TargetState, forces: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """The control sites' forces / force_scale: the unknowns z (force mode) or the held
-        nodes' reactions (displacement mode), which gamma_f ||f||^2 penalizes."""
+        """The control sites' forces / force_scale: the unknowns z (force mode; without a
+        fitted jaw pose's six) or the held nodes' reactions (displacement mode), which
+        gamma_f ||f||^2 penalizes."""
+        z = self._site_unknowns(target, z)
         if self.p.holds_kernel_sites(target):
-            return np.asarray(z, dtype=float)[: len(z) // 2]
+            return z[: len(z) // 2]
         if target.held:
             return self.p.model.node_values(forces, target.control_nodes) / self.p.force_scale
-        return np.asarray(z, dtype=float)
+        return z
 
-    def _reaction_cost(self, target: TargetState, u: np.ndarray, forces: np.ndarray) -> float:
-        """1/2 reaction_weight ||reactions / force_scale||^2 of held kernel sites (else 0)."""
+    def _reaction_cost(self, target: TargetState, u: np.ndarray, forces: np.ndarray,
+                       jaw: JawState | None = None) -> float:
+        """1/2 reaction_weight ||reactions / force_scale||^2 of held kernel sites (else 0), the
+        contact's teeth at ``jaw`` (default: the target's)."""
         if not self.p.holds_kernel_sites(target):
             return 0.0
+        self.p.pose_contact(target.jaw if jaw is None else jaw)
         r = self.p.site_reactions(target, u, forces) / self.p.force_scale
         return 0.5 * self.s.control.reaction_weight * float(r @ r)
 
@@ -467,13 +511,13 @@ class Optimizer:
         self.p.model.set_material(material)      # (the reactions of held kernel sites depend on it)
         try:
             for t in self.p.targets.values():
-                forces, u, _ = ts[t.name]
+                forces, u, _, jaw = ts[t.name]
                 if u is None:
                     total = math.inf      # (the groups still add up their costs together)
                     break
                 r = self.p.scaled_residual(t, u)
                 z = self._scaled_site_forces(t, forces, z_of[t.name])
-                total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, u, forces)
+                total += 0.5 * float(r @ r) + 0.5 * gamma_f * float(z @ z) + self._reaction_cost(t, u, forces, jaw)
         finally:
             self.p.model.set_material(current)
         return self.groups.sum(total)
@@ -517,6 +561,9 @@ class Optimizer:
             t.forces, z_of[t.name] = p.model.dofs_of(saved["forces"]), saved["z"].copy()
             t.u = p.model.dofs_of(saved["u"]) if saved["u"].size else None
             t.held = self.s.control.control_mode == "displacement"
+            if self._fits_jaw(t):      # the pose the saved state is at (the last six of z)
+                pose = z_of[t.name][-6:] * p.mandible.scales
+                t.jaw = JawState(pose[:3], pose[3:], True, t.jaw.teeth_residual_m)
         self.progress = list(cp.progress)
         self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
         self._t0 = time.perf_counter() - cp.elapsed_seconds
@@ -527,7 +574,8 @@ class Optimizer:
         return z_of
 
     def _snapshot(self, z_of: dict) -> tuple:
-        ts = {t.name: (t.forces.copy(), None if t.u is None else t.u.copy(), t.result)
+        ts = {t.name: (t.forces.copy(), None if t.u is None else t.u.copy(), t.result,
+                       None if t.jaw is None else dataclasses.replace(t.jaw))
               for t in self.p.targets.values()}
         return self.p.model.material, ts, {k: v.copy() for k, v in z_of.items()}
 
@@ -535,25 +583,30 @@ class Optimizer:
         material, ts, z_of = kept
         self.p.model.set_material(material)
         for t in self.p.targets.values():
-            t.forces, t.u, t.result = ts[t.name]
+            t.forces, t.u, t.result, t.jaw = ts[t.name]
         return z_of
 
     def _control_search(self, z_of: dict | None = None) -> dict:
         """Each target's control sites and start, but those already in ``z_of`` (a resumed
         search); a checkpoint is written after each target but the last (outer_done -1)."""
         p = self.p
+        if p.mandible is not None:     # the rest state: a contact's lower teeth at rest too
+            p.pose_contact(JawState(np.zeros(3), np.zeros(3)))
         rest = p.solver.solve(None)
         rest_fact = rest.factorization()
         z_of = {} if z_of is None else dict(z_of)
         todo = [t for t in p.targets.values() if t.name not in z_of]
         for t in todo:
-            self._record("initial", t, rest.u, 0.5 * float(np.sum(p.scaled_residual(t, rest.u) ** 2)))
+            u_start = rest.u if t.jaw is None else self._jaw_start(t).u
+            self._record("initial", t, u_start, 0.5 * float(np.sum(p.scaled_residual(t, u_start) ** 2)))
             t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
             # the linear fit, restricted to the control nodes, starts the nonlinear one
             t.forces = np.zeros(p.model.num_dofs)
             t.u = None
             t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
             u_linear = rest_fact.solve(t.forces)
+            if t.jaw is not None:       # the linear fit's prediction from the jaw-only equilibrium
+                u_linear = u_linear + self._jaw_start(t).u
             # the nonlinear equilibrium of the linear fit starts the fit; where it would
             # crush or tear a tet past the tet barrier, the forces are scaled down until not
             result = p.solve_target(t, t.forces, robust=True)
@@ -575,6 +628,8 @@ class Optimizer:
                 t.held = True
                 d = p.model.node_values(t.u, t.control_nodes) / p.length_scale
                 z_of[t.name] = np.concatenate([z_of[t.name], d]) if not p.loads.is_point else d
+            if self._fits_jaw(t):
+                z_of[t.name] = np.concatenate([z_of[t.name], p.jaw_unknowns(t)])
             self._record("control_search", t, u_linear, float("nan"))
             if t is not todo[-1]:
                 self._save(-1, z_of, math.inf)          # a resumed run redoes no searched target
@@ -588,7 +643,7 @@ class Optimizer:
         # a run starts from the problem's initial material and fresh targets, never from an
         # earlier run's state (its cached rest-state operators are the same every time)
         p.reset()
-        self.progress, self._material_damping = [], None
+        self.progress, self._material_damping, self._jaw_starts = [], None, {}
         cp, searching = self._load_checkpoint()
         if searching:
             searched = self.groups.collective(lambda: None if cp is None else self._restore(cp))
@@ -676,7 +731,8 @@ class Optimizer:
                     held = np.zeros(p.model.num_dofs)
                     dofs, positions = p.model.node_dof_positions(t.control_nodes)
                     kernel = p.holds_kernel_sites(t)
-                    held[dofs] = p.length_scale * z_of[t.name][len(z_of[t.name]) // 2 if kernel else 0:][positions]
+                    z = self._site_unknowns(t, z_of[t.name])
+                    held[dofs] = p.length_scale * z[len(z) // 2 if kernel else 0:][positions]
                     t.u = p.solve_target(t, t.forces if kernel else None, robust=True, held=held).u
                     if not kernel:
                         t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))
@@ -687,7 +743,7 @@ class Optimizer:
             outcomes[t.name] = TargetOutcome(
                 t.name, t.control_nodes.copy(), site_forces.reshape(-1, 3),
                 p.model.node_values(t.u, t.control_nodes).reshape(-1, 3).copy(), t.u.copy(), pos,
-                vertex_errors_cm(pos, t.positions))
+                vertex_errors_cm(pos, t.positions), None if t.jaw is None else dataclasses.replace(t.jaw))
             outcomes[t.name].site_checks = self._site_checks(t, outcomes[t.name])
         return outcomes
 
@@ -697,6 +753,7 @@ class Optimizer:
         stay at) and, with kernel sites, the largest force they need beyond their kernel
         loads (N; small at a kernel-load equilibrium)."""
         p = self.p
+        p.pose_contact(t.jaw)              # (a contact's teeth at this target's pose)
         checks = {"unstable_modes_sites_held": p.held_negative_pivots(o.control_nodes, o.u)}
         if p.holds_kernel_sites(t):
             reactions = p.site_reactions(t, o.u, p.loads.loads(o.control_nodes, o.forces))

@@ -170,13 +170,19 @@ def cut_patch(neutral_cm: np.ndarray, quads: np.ndarray, region: str = "mouth"):
 
 def make_stored_meshes(region: str) -> None:
     """Mesh each scene of ``region`` at the sizes of REGIONS and write the stored meshes."""
+    make_stored_meshes_of(REGIONS[region][1])
+
+
+def make_stored_meshes_of(scenes: dict) -> None:
+    """Mesh each scene (a TOML name in meshes/) at the sizes given, {toml: {stored file: mesh size m}},
+    and write the stored meshes (each must be listed in the scene's [flesh] meshes)."""
     import dataclasses
 
     from fenics_face.io.mesh_report import format_counts_table
     from fenics_face.scene.scene_file import build_scene_mesh, load_scene
     from fenics_face.scene.shipped_mesh import save_flesh_mesh
 
-    for toml, files in REGIONS[region][1].items():
+    for toml, files in scenes.items():
         scene = load_scene(HERE / toml, stored_meshes=False)
         listed = {Path(m).name for m in scene_mesh_names(HERE / toml)}
         for name, size in files.items():

@@ -120,11 +120,21 @@ def write_mesh_outputs(scene, scene_mesh, out_dir) -> dict:
 
 
 def format_counts_table(counts: dict) -> str:
-    """The counts as in the paper's Table 1: ``#Verts #Nodes #Tetras #OT Size(cm)``."""
+    """The counts as in the paper's Table 1: ``#Verts #Nodes #Tetras #OT Size(cm)``, then, when the
+    counts hold them, the lips' separation and thickness (``fenics_face.scene.lip_check``) and the
+    mandible's node count."""
     head = f"{'#Verts':>8} {'#Nodes':>8} {'#Tetras':>8} {'#OT':>8} {'Size(cm)':>9}"
     row = (f"{counts['surface_vertices']:>8d} {counts['nodes']:>8d} {counts['tets']:>8d} "
            f"{counts['optimized_tets']:>8d} {counts['size_cm']:>9.1f}")
-    return head + "\n" + row
+    lines = [head, row]
+    if "lip_facing_pairs" in counts:
+        lines.append(f"lips: {counts['lip_bridging_pairs']} of {counts['lip_facing_pairs']} facing skin vertex pairs "
+                     f"bridged by a tet (0: the upper and lower lip share no tet); lip thickness "
+                     f"{counts['lip_thickness_tets_min']} tets at least, median {counts['lip_thickness_tets_median']:g} "
+                     f"(along the inward normals of {counts['lip_vertices']} lip skin vertices)")
+    if "mandible_nodes" in counts:
+        lines.append(f"mandible: {counts['mandible_nodes']} nodes")
+    return "\n".join(lines)
 
 
 def _compare_with_stored(scene, sm) -> str | None:

@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..fem.mesh_topology import surface_edges
 from ..fem.tet_geometry import closest_point_on_triangles
+from .facing_skin import facing_pairs
 from .flesh_region import flesh_field
 from .isosurface import zero_level_surface
 from .surface_distance import SurfaceDistance
@@ -302,11 +303,39 @@ class _GmshFailed(Exception):
     pass
 
 
-def _gmsh_remesh_and_fill(pts, tris, mesh_size, feature_angle_deg):
+@dataclass
+class _LipRefinement:
+    """Finer tets at the lips: ``size`` (m) within ``reach`` (m) of the lip points (m, (k, 3)),
+    growing linearly to ``mesh_size`` at twice that distance."""
+
+    points: np.ndarray
+    size: float
+    reach: float
+    mesh_size: float
+
+
+def _gmsh_lip_field(gmsh, lips: _LipRefinement) -> None:
+    """gmsh's background size field for ``lips``: a Threshold of the Distance to the lip points
+    (free geometric points, in no surface: gmsh meshes no tet at them)."""
+    tags = [gmsh.model.geo.addPoint(*map(float, p)) for p in lips.points]
+    gmsh.model.geo.synchronize()
+    f = gmsh.model.mesh.field
+    dist = f.add("Distance")
+    f.setNumbers(dist, "PointsList", tags)
+    thr = f.add("Threshold")
+    f.setNumber(thr, "InField", dist)
+    for name, value in (("SizeMin", lips.size), ("SizeMax", lips.mesh_size), ("DistMin", lips.reach),
+                        ("DistMax", 2.0 * lips.reach)):
+        f.setNumber(thr, name, value)
+    f.setAsBackgroundMesh(thr)
+
+
+def _gmsh_remesh_and_fill(pts, tris, mesh_size, feature_angle_deg, lips=None):
     """gmsh: remesh the closed surface (pts, tris) at ``mesh_size`` and tetrahedralize inside.
 
     The surface is split into patches at edges sharper than ``feature_angle_deg`` (and
-    further where gmsh needs it to reparametrize each patch by one map). Returns
+    further where gmsh needs it to reparametrize each patch by one map). ``lips`` (a
+    ``_LipRefinement``, optional) makes the tets finer near the lips. Returns
     (points, tets); raises _GmshFailed with gmsh's message."""
     gmsh = _gmsh_session()
     try:
@@ -321,7 +350,10 @@ def _gmsh_remesh_and_fill(pts, tris, mesh_size, feature_angle_deg):
         loop = gmsh.model.geo.addSurfaceLoop(surfaces)
         gmsh.model.geo.addVolume([loop])
         gmsh.model.geo.synchronize()
-        for name, value in (("Mesh.MeshSizeMax", mesh_size), ("Mesh.MeshSizeMin", mesh_size / 3.0),
+        if lips is not None:
+            _gmsh_lip_field(gmsh, lips)
+        size_min = mesh_size / 3.0 if lips is None else min(mesh_size / 3.0, lips.size / 2.0)
+        for name, value in (("Mesh.MeshSizeMax", mesh_size), ("Mesh.MeshSizeMin", size_min),
                             ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.MeshSizeExtendFromBoundary", 0),
                             ("Mesh.MeshSizeFromPoints", 0), ("Mesh.Algorithm", 6), ("Mesh.Algorithm3D", 1),
                             ("Mesh.Optimize", 1), ("General.NumThreads", 1), ("Mesh.RandomSeed", 1)):
@@ -475,32 +507,54 @@ def _checked_layer(v, t, thickness, mesh_size, skull, source, ksrc, max_tets):
     return _Layer(vs, ts, skin, thickness, skull_sd, depth, contacts)
 
 
-def _flesh_region(layer: _Layer, mesh_size, ksrc):
+def _lip_refinement(layer: _Layer, mesh_size, lip_mesh_size, source):
+    """The lips to keep apart and mesh finer (``lip_mesh_size`` m; None: none): the skin
+    vertices facing another part of the skin across a gap narrower than the mesh size
+    (``facing_skin.facing_pairs``: the gaps the closing would fill), refined within one mesh size."""
+    if lip_mesh_size is None:
+        return None
+    lip_mesh_size = _check_size("lip_mesh_size", lip_mesh_size, source)
+    if lip_mesh_size > mesh_size:
+        raise InputError(source, f"lip_mesh_size {lip_mesh_size * 1000:.2f} mm must not exceed the mesh size "
+                                 f"{mesh_size * 1000:.2f} mm")
+    pairs = facing_pairs(layer.vs, layer.ts, mesh_size)
+    return _LipRefinement(points=layer.vs[np.unique(pairs)], size=lip_mesh_size, reach=mesh_size,
+                          mesh_size=mesh_size)
+
+
+def _flesh_region(layer: _Layer, mesh_size, ksrc, lips=None):
     """Step 2: the flesh region sampled on a grid (``flesh_region.flesh_field``) and the
-    grid spacing asked for (m)."""
+    grid spacing asked for (m); with ``lips`` the grid resolves a third of the lip size and
+    the closing keeps the gap between the lips open."""
     spacing = min(mesh_size / 3.0, layer.depth / 5.0)   # the layer at least five grid cells thick
+    if lips is not None:
+        spacing = min(spacing, lips.size / 3.0)
     field_ = flesh_field(layer.skin, thickness=layer.thickness, mesh_size=mesh_size, spacing=spacing,
-                         skull=layer.skull_sd, depth=layer.depth)
+                         skull=layer.skull_sd, depth=layer.depth,
+                         keep_open=lips.points if lips is not None else None)
     if field_.touches_border:
         raise InputError(ksrc, "the skull does not close the flesh: behind part of the skin no skull surface "
                                "is found (the skull must cover the whole patch)")
     return field_, spacing
 
 
-def _tetrahedralize(field_, mesh_size, source):
+def _tetrahedralize(field_, mesh_size, source, lips=None):
     """Steps 2-3: the region's boundary surface, remeshed and filled by gmsh (GMSH_ATTEMPTS in
     turn until one succeeds), and the flat boundary tets peeled off. Returns (points, tets,
     peeled, failed attempts' messages, the surface stride and feature angle that worked)."""
     points = tets = None
     errors = []
-    for stride, angle in GMSH_ATTEMPTS:
+    # with lips kept apart the surface is taken on the full grid first: a coarser one closes the
+    # gap near the mouth corners
+    attempts = GMSH_ATTEMPTS if lips is None else sorted(GMSH_ATTEMPTS, key=lambda a: a[0])
+    for stride, angle in attempts:
         # the boundary is extracted on every stride-th grid point (gmsh's classification of the
         # surface takes most of the meshing time, and grows with its triangle count)
         P, T = zero_level_surface(field_.phi[::stride, ::stride, ::stride], field_.origin, field_.spacing * stride)
         if len(T) == 0:
             raise InputError(source, "no flesh region behind the skin (is the skin wound inward?)")
         try:
-            points, tets = _gmsh_remesh_and_fill(P, T, mesh_size, angle)
+            points, tets = _gmsh_remesh_and_fill(P, T, mesh_size, angle, lips)
             break
         except _GmshFailed as exc:
             errors.append(f"{exc} (surface grid {field_.spacing * stride * 1000:.2f} mm, feature angle {angle:g} deg)")
@@ -571,7 +625,8 @@ def _repair_shapes(points, tets, on_skull, skin_side, project):
 
 
 def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_size=0.005, skull=None,
-                     source="skin", skull_source=None, max_tets=DEFAULT_MAX_TETS) -> FleshMesh:
+                     source="skin", skull_source=None, max_tets=DEFAULT_MAX_TETS,
+                     lip_mesh_size=None) -> FleshMesh:
     """Tetrahedralize the flesh under a skin patch (the steps of the module docstring).
 
     Parameters
@@ -590,6 +645,11 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
         Where the skin and the skull came from, for the messages.
     max_tets : int
         The largest tet count the mesh size may ask for.
+    lip_mesh_size : float, optional
+        Keep the lips apart and mesh them finer (m): where the skin faces itself across a gap
+        narrower than the mesh size (the lips of an open mouth, ``facing_skin``) the closing
+        leaves the gap empty and the tets are this size within one mesh size of it. None: the
+        closing fills every gap narrower than a tet (the lips of a closed mouth are joined).
 
     Returns
     -------
@@ -608,8 +668,9 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
         thickness = _check_size("thickness", thickness, source)
     ksrc = skull_source or source
     layer = _checked_layer(v, t, thickness, mesh_size, skull, source, ksrc, max_tets)
-    field_, spacing = _flesh_region(layer, mesh_size, ksrc)
-    points, tets, peeled, errors, stride, angle = _tetrahedralize(field_, mesh_size, source)
+    lips = _lip_refinement(layer, mesh_size, lip_mesh_size, source)
+    field_, spacing = _flesh_region(layer, mesh_size, ksrc, lips)
+    points, tets, peeled, errors, stride, angle = _tetrahedralize(field_, mesh_size, source, lips)
     on_skull, skin_side, project = _label_boundary(points, tets, layer, spacing)
     points, tets, on_skull, skin_side, peeled2, moved, released_n = _repair_shapes(
         points, tets, on_skull, skin_side, project)
@@ -628,6 +689,8 @@ def build_flesh_mesh(skin_vertices, skin_triangles, *, thickness=0.015, mesh_siz
                 "thickness_m": layer.thickness, "grid_spacing_m": spacing, "skull": skull is not None,
                 "skin_contact_pairs": layer.contacts[0], "skin_contact_depth_m": layer.contacts[1],
                 "gmsh_attempts_failed": len(errors), "gmsh_surface_stride": stride, "gmsh_feature_angle_deg": angle}
+    if lips is not None:
+        settings.update(lip_mesh_size_m=lips.size, lip_vertices=int(len(lips.points)))
     return FleshMesh(points=points, tets=tets, skull_nodes=on_skull, quality=q, skin_side_nodes=skin_side,
                      mesh_time_s=time.perf_counter() - t0, settings=settings)
 

@@ -18,7 +18,8 @@ A grid point x belongs to the flesh when
 The region is then *closed* at half the mesh size (a morphological closing with exact
 Euclidean distance transforms): gaps and cavities narrower than one tet, such as the
 slit between touching lips or a nostril, are filled with flesh, since tets of that size
-cannot follow them (the skin vertices there are embedded in the filled flesh). Only the
+cannot follow them (the skin vertices there are embedded in the filled flesh), except
+near the ``keep_open`` skin points: the gap between lips that must stay apart. Only the
 largest connected piece is kept. ``flesh_field`` returns a smoothed signed distance to
 the region's boundary on the grid, negative inside, whose zero level set is the flesh
 boundary handed to the tetrahedralizer.
@@ -30,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from .surface_distance import SurfaceDistance
 
@@ -88,7 +90,8 @@ def grid_for(lo: ArrayLike, hi: ArrayLike, spacing: float, pad: float) -> tuple[
 
 def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: float, spacing: float,
                 skull: SurfaceDistance | None = None, depth: float | None = None,
-                rim_margin: float | None = None, skin_margin: float | None = None) -> FleshField:
+                rim_margin: float | None = None, skin_margin: float | None = None,
+                keep_open: np.ndarray | None = None) -> FleshField:
     """The flesh region (module docstring) on a grid, closed at mesh_size / 2.
 
     The region reaches ``rim_margin`` beyond the rim walls and ``skin_margin`` in front of the
@@ -114,6 +117,11 @@ def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: fl
         Default mesh_size / 2 (m).
     skin_margin : float, optional
         Default half a grid spacing (m).
+    keep_open : numpy.ndarray, optional
+        Skin points (m, shape (k, 3)) whose gap the closing must not fill: the sides of a gap
+        where the skin faces itself (the lips across an open mouth,
+        ``fenics_face.scene.facing_skin``). Points the closing adds within half the mesh size
+        of them stay outside the flesh. None: the closing fills every gap narrower than a tet.
 
     Returns
     -------
@@ -146,7 +154,12 @@ def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: fl
     # closing at half the mesh size: dilate, then erode, with exact distances (in m)
     r_vox = close_r / spacing
     grown = ndimage.distance_transform_edt(~mask) <= r_vox
-    mask = ndimage.distance_transform_edt(grown) > r_vox
+    closed = ndimage.distance_transform_edt(grown) > r_vox
+    if keep_open is not None and len(keep_open):
+        filled = np.flatnonzero((closed & ~mask).ravel())
+        near, _ = cKDTree(np.asarray(keep_open, dtype=np.float64)).query(x[filled], distance_upper_bound=close_r)
+        closed.reshape(-1)[filled[np.isfinite(near)]] = False
+    mask = closed
     lab, n = ndimage.label(mask)
     if n > 1:
         sizes = np.bincount(lab.ravel())

@@ -20,6 +20,9 @@ paths are relative to the TOML file's folder; all lengths SI)::
     meshes = ["flesh_4.8mm.npz"]  # stored meshes (fenics_face.scene.shipped_mesh): the one made at the
                                   # scene's mesh size is used instead of meshing (same on every machine)
     max_tets = 1000000            # a mesh size asking for more tets is refused
+    # lip_mesh_size_m = 0.0024    # keep the lips of an open mouth apart (no tet joins them) and
+                                  # mesh them at this size (fenics_face.scene.flesh_mesh); default:
+                                  # none (gaps narrower than a tet are filled)
     [nodes]
     fixed = "skull_layer"
     control = "all"               # or "skin_side" with control_distance_m
@@ -93,7 +96,8 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # section -> key -> (type, default); type "float" accepts TOML ints too; None default = required/optional
 DEFAULTS = {
     "flesh": {"thickness_m": ("float", 0.015), "mesh_size_m": ("float", 0.0048), "skull": ("str", None),
-              "degree": ("int", 1), "meshes": ("str_list", ()), "max_tets": ("int", DEFAULT_MAX_TETS)},
+              "degree": ("int", 1), "meshes": ("str_list", ()), "max_tets": ("int", DEFAULT_MAX_TETS),
+              "lip_mesh_size_m": ("float", None)},
     "nodes": {
         "fixed": ("str", "skull_layer"),
         "control": ("str", "all"),
@@ -160,6 +164,7 @@ class Scene:
     skull_surface: tuple | None = None   # (vertices (k, 3) m, triangles (l, 3) int64) of that file
     meshes: tuple = ()             # stored flesh meshes ([flesh] meshes, fenics_face.scene.shipped_mesh)
     max_tets: int = DEFAULT_MAX_TETS
+    lip_mesh_size: float | None = None   # [flesh] lip_mesh_size_m: lips kept apart, meshed at this size (m)
     degree: int = 1                # displacement degree: 1 (P1) or 2 (P2)
     fixed_rule: str = "skull_layer"
     control_rule: str = "all"
@@ -583,8 +588,14 @@ def _load_flesh(path: Path, doc: dict, *, scale: float, stored_meshes: bool) -> 
     meshes = tuple(_resolve(path, "flesh", "meshes", m) for m in fl["meshes"]) if stored_meshes else ()
     if fl["max_tets"] < 1:
         raise InputError(_where(path, "flesh", "max_tets"), f"must be >= 1, got {fl['max_tets']!r}")
+    lip = fl["lip_mesh_size_m"]
+    if lip is not None:
+        _positive(path, "flesh", "lip_mesh_size_m", lip)
+        if lip > fl["mesh_size_m"]:
+            raise InputError(_where(path, "flesh", "lip_mesh_size_m"),
+                             f"must not exceed mesh_size_m ({fl['mesh_size_m']!r}), got {lip!r}")
     return dict(thickness=fl["thickness_m"], mesh_size=fl["mesh_size_m"], skull=skull, skull_surface=skull_surface,
-                meshes=meshes, max_tets=fl["max_tets"], degree=degree)
+                meshes=meshes, max_tets=fl["max_tets"], degree=degree, lip_mesh_size=lip)
 
 
 def _load_nodes(path: Path, doc: dict) -> dict:
@@ -676,12 +687,12 @@ def flesh_mesh_of(scene: Scene, *, remesh: bool = False) -> tuple[FleshMesh, Pat
     where = scene.where("flesh", "meshes")
     if not remesh and scene.meshes:
         chosen = select_stored_mesh(scene.meshes, scene.mesh_size, scene.thickness, scene.skull_surface is not None,
-                                    where)
+                                    where, lip_mesh_size=scene.lip_mesh_size)
         if chosen is not None:
             return load_flesh_mesh(chosen, scene.skin_vertices, scene.skin_triangles, scene.skull_surface), chosen
     mesh = build_flesh_mesh(scene.skin_vertices, scene.skin_triangles, thickness=scene.thickness,
                             mesh_size=scene.mesh_size, skull=scene.skull_surface, max_tets=scene.max_tets,
-                            source=f"{scene.source}: [flesh]",
+                            source=f"{scene.source}: [flesh]", lip_mesh_size=scene.lip_mesh_size,
                             skull_source=scene.where("flesh", "skull") if scene.skull is not None else None)
     return mesh, None
 
@@ -713,5 +724,11 @@ def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
         "optimized_tets": int(np.count_nonzero(opt)),
         "size_cm": round(size_cm, 2),
     }
+    if scene.lip_mesh_size is not None:
+        from .lip_check import lip_separation
+
+        counts.update(lip_separation(mesh.points, mesh.tets, scene.skin_vertices, scene.skin_triangles,
+                                     max_gap=scene.mesh_size, lip_size=scene.lip_mesh_size,
+                                     depth=scene.thickness))
     return SceneMesh(mesh=mesh, node_classes=classes, optimized=opt, moving=moving, skin_outside_m=outside,
                      counts=counts, mesh_time_s=elapsed, stored=stored)

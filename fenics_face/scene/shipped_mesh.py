@@ -215,7 +215,7 @@ def load_flesh_mesh(path: str | Path, skin_vertices: np.ndarray, skin_triangles:
 
 
 def select_stored_mesh(paths: Iterable[str | Path], mesh_size: float, thickness: float, has_skull: bool,
-                       where: str) -> Path | None:
+                       where: str, *, lip_mesh_size: float | None = None) -> Path | None:
     """The stored mesh made at the scene's mesh size, if there is one.
 
     Parameters
@@ -230,6 +230,8 @@ def select_stored_mesh(paths: Iterable[str | Path], mesh_size: float, thickness:
         Whether the scene has a skull surface.
     where : str
         What an error names (the scene key).
+    lip_mesh_size : float, optional
+        The scene's lip mesh size (m; None: lips not kept apart), compared with the file's.
 
     Returns
     -------
@@ -239,7 +241,8 @@ def select_stored_mesh(paths: Iterable[str | Path], mesh_size: float, thickness:
     Raises
     ------
     InputError
-        A file for that size made with another thickness or with(out) a skull.
+        A file for that size made with another thickness, with(out) a skull, or with another
+        lip mesh size.
     """
     for p in paths:
         s = stored_settings(p)
@@ -251,5 +254,11 @@ def select_stored_mesh(paths: Iterable[str | Path], mesh_size: float, thickness:
         if not has_skull and abs(float(s.get("thickness_m") or 0.0) - thickness) > _SIZE_TOL:
             raise InputError(where, f"{p} was made with thickness {float(s.get('thickness_m') or 0) * 1000:.2f} mm, "
                                     f"the scene asks for {thickness * 1000:.2f} mm: regenerate it or remove it")
+        made = s.get("lip_mesh_size_m")
+        if (made is None) != (lip_mesh_size is None) or (made is not None and abs(made - lip_mesh_size) > _SIZE_TOL):
+            def mm(x):
+                return "none" if x is None else f"{x * 1000:.2f} mm"
+            raise InputError(where, f"{p} was made with lip mesh size {mm(made)}, the scene asks for "
+                                    f"{mm(lip_mesh_size)}: regenerate it or remove it")
         return Path(p)
     return None

@@ -23,7 +23,18 @@ opposite edge, closer than the contact's dhat).
 Rest pose: ``neutral + ALPHA * (jawOpen - neutral)``, the mouth slightly open (the neutral
 lips touch and overlap by 0.14 mm). ALPHA is the smallest round value at which the rest skin
 has no self-intersection and no pair of non-adjacent primitives closer than the contact's
-dhat (0.2 mm), measured with ipctk (``rest_check``; the script refuses a pose that fails).
+dhat (0.2 mm), measured with ipctk (``rest_check``; the script refuses a pose that fails):
+
+| ALPHA | self-intersection | pairs closer than 0.2 mm | where |
+| --- | --- | --- | --- |
+| 0 (neutral) | yes | 806 | the lips, pressed together |
+| 0.05 | no | 128 | the lips |
+| 0.1 | no | 20 | the lips |
+| 0.15, 0.2, 0.25 | no | 2 (0.17-0.20 mm) | one in each mouth corner's crease (ICT 5702/5727, 6207/6232) |
+| 0.3 | no | 0 | |
+
+At 0.3 the lips are 2.5 mm apart at the corners and at least 5.9 mm within half the corners'
+x (``lip_gap_cm``: skin vertices facing each other across the opening).
 
 Output (compressed npz, float64, METRES): ``vertices`` (rest), ``triangles`` int32, one
 array per source shape of ``SHAPES`` (the sculpt's full skin positions), the teeth
@@ -51,6 +62,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 import make_ict_mouth as mouth  # noqa: E402
+
 from fenics_face.errors import InputError  # noqa: E402
 from fenics_face.scene.obj_io import read_obj, triangulate  # noqa: E402
 
@@ -172,7 +184,8 @@ def teeth_clearance(skin_m, skin_t, teeth_m, teeth_t):
     from fenics_face.scene.obstacle_penetration import penetration_depths
 
     inside = int(np.count_nonzero(penetration_depths(skin_m, teeth_m, teeth_t) > 0))
-    return inside, len(crossing_triangles(skin_m, skin_t, teeth_m, teeth_t)), float(cKDTree(teeth_m).query(skin_m)[0].min())
+    crossing = len(crossing_triangles(skin_m, skin_t, teeth_m, teeth_t))
+    return inside, crossing, float(cKDTree(teeth_m).query(skin_m)[0].min())
 
 
 def teeth_shells(neutral_cm, polys, jaw_cm, keep_near_cm):
@@ -241,15 +254,16 @@ def write_lips(src: Path, out_path: Path) -> None:
     clear = teeth_clearance(out["vertices"], tris, teeth_v, teeth_t)
     print(f"{out_path}: {len(used)} vertices ({np.count_nonzero(ring[used] > 0)} of the socket's first "
           f"{SOCKET_RINGS} rings), {len(tris)} triangles, boundary loops (edges): {mouth.boundary_loops(tris)}")
-    print(f"  rest = neutral + {ALPHA} (jawOpen - neutral): lip gap {gap[0] * 10:.2f} mm (smallest, "
-          f"at the corners), {gap[1] * 10:.2f} mm (smallest within |x| < half the corners'); self-intersection {check['intersects']}, pairs "
-          f"within dhat {DHAT_M * 1000:.1f} mm: {check['pairs_within_dhat']}")
+    print(f"  rest = neutral + {ALPHA} (jawOpen - neutral): lip gap {gap[0] * 10:.2f} mm (smallest, at the "
+          f"corners), {gap[1] * 10:.2f} mm (smallest within |x| < half the corners'); self-intersection "
+          f"{check['intersects']}, pairs within dhat {DHAT_M * 1000:.1f} mm: {check['pairs_within_dhat']}")
     print(f"  teeth: upper {len(upper)} shells ({len(up_ids)} vertices, {len(up_t)} triangles), lower "
-          f"{len(lower)} shells ({len(lo_ids)} vertices, {len(lo_t)} triangles); jawOpen's lower teeth: "
-          f"{fit.angle_deg:.1f} deg, rigid residual at most {fit.max_residual_m * 1000:.2f} mm; the rest's (the rigid fit of the "
-          f"blend's lower teeth): {rest_fit.angle_deg:.2f} deg, residual {rest_fit.max_residual_m * 1000:.3f} mm")
-    print(f"  rest skin and teeth: {clear[0]} skin vertices inside the teeth, {clear[1]} crossing triangle pairs, "
-          f"closest skin vertex {clear[2] * 1000:.2f} mm from a teeth vertex")
+          f"{len(lower)} shells ({len(lo_ids)} vertices, {len(lo_t)} triangles)")
+    print(f"  jawOpen's lower teeth: {fit.angle_deg:.1f} deg, rigid residual at most "
+          f"{fit.max_residual_m * 1000:.2f} mm; the rest's (the rigid fit of the blend's lower teeth): "
+          f"{rest_fit.angle_deg:.2f} deg, residual {rest_fit.max_residual_m * 1000:.3f} mm")
+    print(f"  rest skin and teeth: {clear[0]} skin vertices inside the teeth, {clear[1]} crossing triangle "
+          f"pairs, closest skin vertex {clear[2] * 1000:.2f} mm from a teeth vertex")
 
 
 def _save(out_path: Path, arrays: dict) -> None:

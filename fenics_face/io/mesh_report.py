@@ -130,7 +130,8 @@ def format_counts_table(counts: dict) -> str:
     if "lip_facing_pairs" in counts:
         lines.append(f"lips: {counts['lip_bridging_pairs']} of {counts['lip_facing_pairs']} facing skin vertex pairs "
                      f"bridged by a tet (0: the upper and lower lip share no tet); lip thickness "
-                     f"{counts['lip_thickness_tets_min']} tets at least, median {counts['lip_thickness_tets_median']:g} "
+                     f"{counts['lip_thickness_tets_min']} tets at least, "
+                     f"median {counts['lip_thickness_tets_median']:g} "
                      f"(along the inward normals of {counts['lip_vertices']} lip skin vertices)")
     if "mandible_nodes" in counts:
         lines.append(f"mandible: {counts['mandible_nodes']} nodes")

@@ -88,6 +88,19 @@ def grid_for(lo: ArrayLike, hi: ArrayLike, spacing: float, pad: float) -> tuple[
     return lo, tuple(int(s) for s in shape)
 
 
+def _closed(mask, close_r, spacing, x, keep_open):
+    """The closing of ``mask`` at radius ``close_r`` (m; dilate, then erode, exact distances), but
+    for the points it would add within ``close_r`` of a ``keep_open`` point (grid points ``x``)."""
+    r_vox = close_r / spacing
+    grown = ndimage.distance_transform_edt(~mask) <= r_vox
+    closed = ndimage.distance_transform_edt(grown) > r_vox
+    if keep_open is not None and len(keep_open):
+        filled = np.flatnonzero((closed & ~mask).ravel())
+        near, _ = cKDTree(np.asarray(keep_open, dtype=np.float64)).query(x[filled], distance_upper_bound=close_r)
+        closed.reshape(-1)[filled[np.isfinite(near)]] = False
+    return closed
+
+
 def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: float, spacing: float,
                 skull: SurfaceDistance | None = None, depth: float | None = None,
                 rim_margin: float | None = None, skin_margin: float | None = None,
@@ -151,15 +164,7 @@ def flesh_field(skin: SurfaceDistance, *, thickness: float | None, mesh_size: fl
         _, _, side_k, rim_k, _ = skull.query(x[cand], upper_bound=np.inf)
         inside[cand] = (side_k > 0) & ~rim_k
     mask = inside.reshape(shape)
-    # closing at half the mesh size: dilate, then erode, with exact distances (in m)
-    r_vox = close_r / spacing
-    grown = ndimage.distance_transform_edt(~mask) <= r_vox
-    closed = ndimage.distance_transform_edt(grown) > r_vox
-    if keep_open is not None and len(keep_open):
-        filled = np.flatnonzero((closed & ~mask).ravel())
-        near, _ = cKDTree(np.asarray(keep_open, dtype=np.float64)).query(x[filled], distance_upper_bound=close_r)
-        closed.reshape(-1)[filled[np.isfinite(near)]] = False
-    mask = closed
+    mask = _closed(mask, close_r, spacing, x, keep_open)
     lab, n = ndimage.label(mask)
     if n > 1:
         sizes = np.bincount(lab.ravel())

@@ -101,7 +101,7 @@ def _scene_text(extra: str) -> str:
             f"[flesh]\nmesh_size_m = 0.0048\n{extra}\n")
 
 
-@pytest.mark.parametrize("value, problem", [("-0.001", "must be positive"), ('"fine"', "float"),
+@pytest.mark.parametrize("value, problem", [("-0.001", "must be positive"), ('"fine"', "must be a number"),
                                             ("0.01", "must not exceed mesh_size_m")])
 def test_bad_lip_mesh_size_names_file_and_key(tmp_path, value, problem):
     from fenics_face.scene.scene_file import load_scene
@@ -138,3 +138,19 @@ def test_shipped_lips_mesh_loads_with_lips_apart(tmp_path):
     assert k["lip_thickness_tets_min"] >= 2
     assert sm.mesh.quality["meets_quality_bars"]
     assert k["tets"] < 30_000
+
+
+@pytest.mark.parametrize("made, asked", [(0.0024, None), (None, 0.0024), (0.0024, 0.002)])
+def test_stored_mesh_with_another_lip_size_is_refused(tmp_path, made, asked):
+    import json
+
+    from fenics_face.scene.shipped_mesh import select_stored_mesh
+
+    settings = {"mesh_size_m": 0.0048, "thickness_m": 0.015, "skull": False}
+    if made is not None:
+        settings["lip_mesh_size_m"] = made
+    f = tmp_path / "stored.npz"
+    np.savez(f, settings=np.array(json.dumps(settings)))
+    with pytest.raises(InputError, match="lip mesh size"):
+        select_stored_mesh([f], 0.0048, 0.015, False, "scene: [flesh] meshes", lip_mesh_size=asked)
+    assert select_stored_mesh([f], 0.0048, 0.015, False, "w", lip_mesh_size=made) == f

@@ -128,10 +128,12 @@ def format_counts_table(counts: dict) -> str:
            f"{counts['optimized_tets']:>8d} {counts['size_cm']:>9.1f}")
     lines = [head, row]
     if "lip_facing_pairs" in counts:
-        lines.append(f"lips: {counts['lip_bridging_pairs']} of {counts['lip_facing_pairs']} facing skin vertex pairs "
-                     f"bridged by a tet (0: the upper and lower lip share no tet); lip thickness "
+        counted = counts['lip_facing_pairs'] - counts['lip_corner_pairs']
+        lines.append(f"lips: {counts['lip_bridging_pairs']} of {counted} "
+                     f"facing skin vertex pairs bridged by a tet (0: the upper and lower lip share no tet; "
+                     f"{counts['lip_corner_pairs']} pairs at the mouth corners not counted); lip thickness "
                      f"{counts['lip_thickness_tets_min']} tets at least, "
-                     f"median {counts['lip_thickness_tets_median']:g} "
+                     f"median {counts['lip_thickness_tets_median']:g}, {counts['lip_lines_below_two_tets']} below two "
                      f"(along the inward normals of {counts['lip_vertices']} lip skin vertices)")
     if "mandible_nodes" in counts:
         lines.append(f"mandible: {counts['mandible_nodes']} nodes")

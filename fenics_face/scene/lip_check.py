@@ -5,15 +5,19 @@ that face each other across an empty gap narrower than ``max_gap`` (the upper an
 lip across an open mouth; of each pair, the vertex whose normal points down is on the upper
 lip). Two measures, on the tets:
 
-* **bridging pairs**: a pair is bridged when a point of the straight segment between its two
-  vertices, away from them (at 20 %, 35 %, 50 %, 65 % and 80 % of its length), lies inside
-  a tet, or when the two vertices lie in the same tet. A mesh whose upper and lower lip share
-  no tet has none;
+* **bridging pairs**: a pair is bridged when the midpoint of the straight segment between
+  its two vertices lies inside a tet, or when the two vertices lie in the same tet. A mesh
+  whose upper and lower lip share no tet has none. Pairs at the mouth corners are not
+  counted (``lip_corner_pairs``): there the lips meet, the gap narrowing to zero, and a
+  vertex whose nearest facing partner is closer than ``CORNER_GAP_LIP_SIZES`` lip tet sizes
+  lies where the grid that shapes the flesh cannot hold both sides apart (each side's flesh
+  reaches about a grid spacing into the gap);
 * **thickness in tets**: from each lip skin vertex (the skin vertices within one mesh size of
   a facing vertex: the lips' outer, red and inner surfaces) a straight line goes into the
   flesh along the vertex's inward normal, sampled every tenth of the lip mesh size, until it
   leaves the tets (or reaches ``depth``); the thickness is the number of distinct tets it
-  passes through. Reported: the smallest and the median over the lip vertices whose line
+  passes through. Reported: the smallest, the median and how many are below two, over the
+  lip vertices whose line
   enters the tets (a vertex outside the tets, within the skin tolerance, whose line misses
   them has no measure).
 """
@@ -28,6 +32,8 @@ __all__ = ["locate_points", "lip_separation"]
 
 #: where along a facing pair's segment a tet must not be (fractions of its length)
 SEGMENT_SAMPLES = (0.5,)
+#: the mouth corners: where the gap between the lips is narrower than this many lip tet sizes
+CORNER_GAP_LIP_SIZES = 1.25
 
 
 def locate_points(points: np.ndarray, tets: np.ndarray, query: np.ndarray, *, k: int = 24) -> np.ndarray:
@@ -102,16 +108,23 @@ def lip_separation(points: np.ndarray, tets: np.ndarray, skin_vertices: np.ndarr
     Returns
     -------
     dict
-        ``lip_facing_pairs``, ``lip_bridging_pairs``, ``lip_vertices``, ``lip_thickness_tets_min``,
-        ``lip_thickness_tets_median`` (0 when the skin faces itself nowhere).
+        ``lip_facing_pairs``, ``lip_corner_pairs``, ``lip_bridging_pairs`` (of the pairs not at the
+        corners), ``lip_vertices``, ``lip_thickness_tets_min``,
+        ``lip_thickness_tets_median``, ``lip_lines_below_two_tets`` (0 when the skin faces itself nowhere).
     """
     v = np.asarray(skin_vertices, dtype=np.float64)
     pairs = facing_pairs(v, skin_triangles, max_gap)
-    out = {"lip_facing_pairs": int(len(pairs)), "lip_bridging_pairs": 0, "lip_vertices": 0,
-           "lip_thickness_tets_min": 0, "lip_thickness_tets_median": 0.0}
+    out = {"lip_facing_pairs": int(len(pairs)), "lip_corner_pairs": 0, "lip_bridging_pairs": 0, "lip_vertices": 0,
+           "lip_thickness_tets_min": 0, "lip_thickness_tets_median": 0.0, "lip_lines_below_two_tets": 0}
     if not len(pairs):
         return out
-    a, b = v[pairs[:, 0]], v[pairs[:, 1]]
+    gap = np.linalg.norm(v[pairs[:, 0]] - v[pairs[:, 1]], axis=1)
+    local = np.full(len(v), np.inf)
+    np.minimum.at(local, pairs[:, 0], gap)
+    np.minimum.at(local, pairs[:, 1], gap)
+    open_ = np.minimum(local[pairs[:, 0]], local[pairs[:, 1]]) >= CORNER_GAP_LIP_SIZES * lip_size
+    out["lip_corner_pairs"] = int(np.count_nonzero(~open_))
+    a, b = v[pairs[open_, 0]], v[pairs[open_, 1]]
     seg = np.concatenate([a + f * (b - a) for f in SEGMENT_SAMPLES])
     inside = (locate_points(points, tets, seg) >= 0).reshape(len(SEGMENT_SAMPLES), -1).any(axis=0)
     ends = locate_points(points, tets, np.concatenate([a, b])).reshape(2, -1)
@@ -124,5 +137,6 @@ def lip_separation(points: np.ndarray, tets: np.ndarray, skin_vertices: np.ndarr
     thick = _thickness_in_tets(points, tets, v[lip], -nrm[lip], 0.1 * lip_size, depth)
     thick = thick[thick > 0] if np.any(thick > 0) else thick    # lines that never enter the tets: no measure
     out.update(lip_bridging_pairs=int(np.count_nonzero(inside)), lip_vertices=int(len(lip)),
-               lip_thickness_tets_min=int(thick.min()), lip_thickness_tets_median=float(np.median(thick)))
+               lip_thickness_tets_min=int(thick.min()), lip_thickness_tets_median=float(np.median(thick)),
+               lip_lines_below_two_tets=int(np.count_nonzero(thick < 2)))
     return out

@@ -20,7 +20,7 @@ MESH = 0.008         # m, away from the lips: one tet through the layer
 LIP = 0.002          # m, at the lips
 
 
-def synthetic_mouth(a=0.012, b=0.5 * GAP, h=0.002, n_t=48, front_rings=9, tube_rings=4):
+def synthetic_mouth(a=0.012, b=0.5 * GAP, h=0.002, n_t=48, front_rings=5, tube_rings=4):
     """A flat skin (z = 0, outward +z) with an elliptic mouth slit (semi-axes a, b) whose walls
     run back into the flesh as a tube THICK deep (the inner lip surface): the slit's upper and
     lower walls face each other GAP apart, its ends are the mouth corners."""

@@ -135,11 +135,24 @@ def write_mesh_outputs(scene, scene_mesh, out_dir) -> dict:
 
 
 def format_counts_table(counts: dict) -> str:
-    """The counts as in the paper's Table 1: ``#Verts #Nodes #Tetras #OT Size(cm)``."""
+    """The counts as in the paper's Table 1: ``#Verts #Nodes #Tetras #OT Size(cm)``, then, when the
+    counts hold them, the lips' separation and thickness (``fenics_face.scene.lip_check``) and the
+    mandible's node count."""
     head = f"{'#Verts':>8} {'#Nodes':>8} {'#Tetras':>8} {'#OT':>8} {'Size(cm)':>9}"
     row = (f"{counts['surface_vertices']:>8d} {counts['nodes']:>8d} {counts['tets']:>8d} "
            f"{counts['optimized_tets']:>8d} {counts['size_cm']:>9.1f}")
-    return head + "\n" + row
+    lines = [head, row]
+    if "lip_facing_pairs" in counts:
+        counted = counts['lip_facing_pairs'] - counts['lip_corner_pairs']
+        lines.append(f"lips: {counts['lip_bridging_pairs']} of {counted} "
+                     f"facing skin vertex pairs bridged by a tet (0: the upper and lower lip share no tet; "
+                     f"{counts['lip_corner_pairs']} pairs at the mouth corners not counted); lip thickness "
+                     f"{counts['lip_thickness_tets_min']} tets at least, "
+                     f"median {counts['lip_thickness_tets_median']:g}, {counts['lip_lines_below_two_tets']} below two "
+                     f"(along the inward normals of {counts['lip_vertices']} lip skin vertices)")
+    if "mandible_nodes" in counts:
+        lines.append(f"mandible: {counts['mandible_nodes']} nodes")
+    return "\n".join(lines)
 
 
 def _compare_with_stored(scene, sm) -> str | None:

@@ -150,8 +150,8 @@ def format_counts_table(counts: dict) -> str:
                      f"{counts['lip_thickness_tets_min']} tets at least, "
                      f"median {counts['lip_thickness_tets_median']:g}, {counts['lip_lines_below_two_tets']} below two "
                      f"(along the inward normals of {counts['lip_vertices']} lip skin vertices)")
-    if "mandible_nodes" in counts:
-        lines.append(f"mandible: {counts['mandible_nodes']} nodes")
+    if mandible_line(counts):
+        lines.append(mandible_line(counts))
     return "\n".join(lines)
 
 
@@ -214,8 +214,6 @@ def run_mesh(scene, out_dir, *, mesh_size_m: float | None = None, skin_tolerance
         f"({'meets' if q.get('meets_quality_bars') else 'BELOW'} the bars 5 deg / 0.1), "
         f"skin vertices at most {np.max(sm.skin_outside_m) * 1000:.2f} mm outside the tets, "
         f"meshed in {sm.mesh_time_s:.1f} s")
-    if mandible_line(counts):
-        log(mandible_line(counts))
     line = _compare_with_stored(scene, sm)
     if line:
         log(line)

@@ -6,6 +6,8 @@ Schema::
     mandible = "plane"                 # the only rule: skull-side nodes on the normal's side of a plane
     plane_point_m = [0.0, -0.04, 0.08] # a point of the plane (m)
     plane_normal = [0.0, -0.6, 0.8]    # towards the mandible (any length)
+    gap_m = 0.01                       # skull-side nodes closer than gap_m / 2 to the plane are
+                                       # neither: free flesh between the bones (default 0)
     pose = "teeth"                     # "teeth": each target's pose is the rigid fit of its sculpted
                                        # lower teeth ([teeth]); "fitted": an unknown of the force fit
 
@@ -16,7 +18,11 @@ target's teeth do not move rigidly, an InputError naming the file and the target
 ``pose = "fitted"`` each target starts at the identity (``teeth_residual_m`` None).
 
 The skull-side nodes (the mesh's inner surface, ``FleshMesh.skull_nodes``) are split into the
-mandible (``(x - plane_point_m) . plane_normal > 0``) and the cranium (the rest, held fixed).
+mandible (``(x - plane_point_m) . plane_normal > gap_m / 2``), the cranium (below ``-gap_m / 2``,
+held fixed) and, between them, a band of free nodes: where the offset skull surface crosses the
+mouth (the teeth rows, the cheeks' flesh over the gap between the jaws) there is no bone, and
+holding nodes a few millimetres apart on both bones would shear the tets between them by the
+jaw's whole motion there (a 7.5 degree closing moves the front of the mandible by 1 cm).
 """
 from __future__ import annotations
 
@@ -32,7 +38,7 @@ __all__ = ["Jaw", "JawPose", "JAW_KEYS", "MANDIBLE_RULES", "POSE_SOURCES", "load
            "select_mandible"]
 
 #: [jaw] keys -> kind ("vector" is three finite numbers)
-JAW_KEYS = {"mandible": "str", "plane_point_m": "vector", "plane_normal": "vector", "pose": "str"}
+JAW_KEYS = {"mandible": "str", "plane_point_m": "vector", "plane_normal": "vector", "pose": "str", "gap_m": "float"}
 MANDIBLE_RULES = ("plane",)
 #: where each target's jaw pose comes from
 POSE_SOURCES = ("teeth", "fitted")
@@ -46,6 +52,7 @@ class Jaw:
     plane_point_m: np.ndarray      # (3,) m
     plane_normal: np.ndarray       # (3,) unit, towards the mandible
     pose: str = "teeth"            # "teeth" | "fitted"
+    gap_m: float = 0.0             # m: the band of free skull-side nodes about the plane (module docstring)
 
 
 @dataclass(frozen=True)
@@ -111,7 +118,10 @@ def load_jaw(raw: dict | None, where, *, has_teeth: bool) -> Jaw | None:
         raise InputError(where("pose"), f"unknown pose source {pose!r} (known: {', '.join(POSE_SOURCES)})")
     if pose == "teeth" and not has_teeth:
         raise InputError(where("pose"), "pose = \"teeth\" needs a [teeth] section (or pose = \"fitted\")")
-    return Jaw(mandible, point, normal / length, pose)
+    gap = raw.get("gap_m", 0.0)
+    if not (is_number(gap) and gap >= 0):
+        raise InputError(where("gap_m"), f"must be a length >= 0 in m, got {gap!r}")
+    return Jaw(mandible, point, normal / length, pose, float(gap))
 
 
 def jaw_poses(jaw: Jaw | None, teeth, target_names, where) -> dict | None:
@@ -177,7 +187,7 @@ def select_mandible(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, where:
     InputError
         When the plane selects no skull-side node, or all of them (no cranium is left).
     """
-    side = (np.asarray(points, dtype=np.float64) - jaw.plane_point_m) @ jaw.plane_normal > 0
+    side = (np.asarray(points, dtype=np.float64) - jaw.plane_point_m) @ jaw.plane_normal > 0.5 * jaw.gap_m
     skull_side = np.asarray(skull_side, dtype=bool)
     mandible = skull_side & side
     k, total = int(np.count_nonzero(mandible)), int(np.count_nonzero(skull_side))
@@ -187,3 +197,9 @@ def select_mandible(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, where:
         raise InputError(where, f"{plane} selects {'none' if k == 0 else 'all'} of the {total} skull-side nodes "
                                 f"(the mandible must be some of them, the cranium the others)")
     return mandible
+
+
+def jaw_band(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray) -> np.ndarray:
+    """The skull-side nodes within ``gap_m / 2`` of [jaw]'s plane: free, neither bone (bool (N,))."""
+    distance = (np.asarray(points, dtype=np.float64) - jaw.plane_point_m) @ jaw.plane_normal
+    return np.asarray(skull_side, dtype=bool) & (np.abs(distance) <= 0.5 * jaw.gap_m) & (jaw.gap_m > 0)

@@ -93,7 +93,7 @@ from .flesh_mesh import (
     moving_vertices,
     optimized_tets,
 )
-from .jaw import JAW_KEYS, Jaw, jaw_poses, load_jaw, select_mandible
+from .jaw import JAW_KEYS, Jaw, jaw_band, jaw_poses, load_jaw, select_mandible
 from .obj_io import read_obj, triangulate
 from .shape_sums import shape_names, shape_sum
 from .teeth import TEETH_KEYS, Teeth, check_clear_of_skin, load_teeth
@@ -762,7 +762,9 @@ def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
                              control_distance=scene.control_distance, skin_vertices=scene.skin_vertices)
     if scene.jaw is not None:       # the skull side split: cranium (fixed) and mandible
         classes["mandible"] = select_mandible(scene.jaw, mesh.points, classes["fixed"], scene.where("jaw", "mandible"))
-        classes["fixed"] = classes["fixed"] & ~classes["mandible"]
+        band = jaw_band(scene.jaw, mesh.points, classes["fixed"])          # free: no bone between the jaws
+        classes["fixed"] = classes["fixed"] & ~classes["mandible"] & ~band
+        classes["free"] = classes["free"] | band
     moving = moving_vertices(scene.skin_vertices, scene.targets, scene.moving_threshold)
     opt = optimized_tets(mesh, scene.skin_vertices, moving, scene.optimized_distance)
     outside = distance_outside(mesh.points, mesh.tets, scene.skin_vertices)

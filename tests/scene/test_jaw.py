@@ -81,6 +81,24 @@ def test_mandible_nodes_split_the_skull_side(tmp_path):
     assert total == len(pts)
 
 
+def test_a_gap_frees_the_skull_side_nodes_between_the_jaws(tmp_path):
+    """[jaw] gap_m: skull-side nodes closer than gap_m / 2 to the plane (y = 0) are neither
+    cranium nor mandible but free flesh; the others split as without a gap."""
+    gap = 0.01
+    scene = load_scene(make_mouth_scene(tmp_path, edits=[("pose = \"teeth\"", f"pose = \"teeth\"\ngap_m = {gap}")]))
+    assert scene.jaw.gap_m == gap
+    sm = build_scene_mesh(scene)
+    cls, pts = sm.node_classes, sm.mesh.points
+    skull = classify_nodes(sm.mesh)["fixed"]
+    band = skull & (np.abs(pts[:, 1]) <= gap / 2)
+    assert band.any() and (skull & ~band).any()
+    assert np.array_equal(cls["mandible"], skull & (pts[:, 1] < -gap / 2))
+    assert np.array_equal(cls["fixed"], skull & (pts[:, 1] > gap / 2))
+    assert not (band & (cls["fixed"] | cls["mandible"] | cls["control_candidates"])).any() and cls["free"][band].all()
+    total = sum(np.count_nonzero(cls[k]) for k in ("fixed", "mandible", "control_candidates", "free"))
+    assert total == len(pts)
+
+
 def test_mesh_command_prints_and_writes_the_mandible(tmp_path, capsys):
     from fenics_face.cli import main
 
@@ -109,6 +127,7 @@ BAD = [
     ([("mandible = \"plane\"", "mandible = \"sphere\"")], {}, "[jaw] mandible", "unknown rule"),
     ([("pose = \"teeth\"", "pose = \"guessed\"")], {}, "[jaw] pose", "unknown pose"),
     ([("pose = \"teeth\"", "pose = \"teeth\"\nhinge = 1")], {}, "[jaw] hinge", "unknown key"),
+    ([("pose = \"teeth\"", "pose = \"teeth\"\ngap_m = -0.01")], {}, "[jaw] gap_m", "length >= 0"),
     ([("[teeth]\nfile = \"mouth.npz\"\nrigid_tolerance_m = 0.0005\n", ""), ("teeth = true\n", "")], {},
      "[jaw] pose", "needs a [teeth]"),
     ([("Open = [\"jawOpen\"]", "Open = [\"jawOpen\", \"missing\"]")], {}, "[targets] Open", "no array 'missing'"),

@@ -58,12 +58,14 @@ enters through the vertex spring kappa A_s, whose ratio to the flesh's nodal sti
 Surface contact (the lips against each other and the teeth; only when playback is given a
 ``contact``, e.g. ``fenics_face.fem.surface_contact.SurfaceContact``): any object with
 ``energy(u)`` (J), ``gradient(u)`` (dof array, N), ``hessian(u)`` (scipy sparse on the dofs,
-N/m, exact) and ``collision_free_step(u, du)`` in [0, 1]. Phi gets its energy, the gradient its
-gradient and the step tangent its exact Hessian; the tangent's matrix pattern grows by the
-node pairs the Hessian couples (they need not share a tet: a lip vertex against the other
-lip), so the matrix is remade when a new pair appears. The line search starts from
-``collision_free_step`` (``CollisionFreeSearch``), so no iterate passes a surface through
-another. Rigid obstacles that move (the lower teeth with the jaw) are posed per substep by
+N/m, exact) and ``collision_free_step(u, du)`` in [0, 1]. It enters the step potential as the
+quasi-static solve's contact does, through the same term (``solvers.contact_term.ContactTerm``,
+one per constraint set): Phi gets its energy, the gradient its gradient and the step tangent
+its exact Hessian in the term's matrix, whose pattern grows by the node pairs the Hessian
+couples (they need not share a tet: a lip vertex against the other lip); and the problem's
+``max_step`` is the term's collision-free step, from which the Newton's energy search starts
+(``solvers.newton.max_step``), so no iterate passes a surface through another. Rigid
+obstacles that move (the lower teeth with the jaw) are posed per substep by
 ``obstacle_poses(t)`` (index -> (R, t)); the start of a step (held nodes at their new
 values, teeth at their new pose) must be reachable from the last state without a crossing
 (additive CCD over the straight path of every vertex), else the substep is refused and
@@ -95,9 +97,10 @@ from ..fem.constraints import Constraints
 from ..fem.form_compiler import compile_form
 from ..fem.model import FleshModel
 from ..fem.skin_sampling import SamplingOperator
-from ..fem.symmetric_matrix import add_upper_triangle, constrained_symmetric_matrix
+from ..fem.symmetric_matrix import add_upper_triangle
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
-from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, Step, TangentDescent, dot, norm
+from ..solvers.contact_term import ContactTerm
+from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
 PENETRATION_TOLERANCE_M = 0.5e-3
@@ -511,15 +514,16 @@ class FleshDynamics:
         self.surface_contact = contact
         #: t (s) -> {obstacle index: (R (3, 3), t (3,) m)}: the moving obstacles' poses, or None
         self.obstacle_poses: Callable[[float], Mapping[int, tuple]] | None = None
-        # the block pairs the contact Hessian has coupled so far, outside the tets' pattern
-        self._contact_graph: scipy.sparse.csr_matrix | None = None
-        # The constraints of each constraint set met so far, and the step tangent's matrix
-        # for the current one (made when the set changes).
+        # The constraints of each constraint set met so far, the step tangent's matrix for
+        # the current one (made when the set changes; without surface contact), and the
+        # surface contact's term of each set (it holds that set's matrix).
         self._constraints: dict[bytes, Constraints] = {}
         self._T = None
         self._T_key = None
-        #: Newton for the step potential: inexact directions, backtracking on the energy
-        self.newton = Newton(TangentDescent(), CollisionFreeSearch(full_step_rules=False))
+        self._contact_terms: dict[bytes, ContactTerm] = {}
+        #: Newton for the step potential: inexact directions, backtracking on the energy from
+        #: the problem's step cap (the surface contact's collision-free step)
+        self.newton = Newton(TangentDescent(), EnergySearch(full_step_rules=False))
         #: counts over this object's life: factorizations, preconditioned CG products
         self.factorizations = 0
         self.cg_iterations = 0
@@ -626,7 +630,9 @@ class FleshDynamics:
         return self._constraints[key]
 
     def step_tangent_matrix(self, constraints: Constraints) -> PETSc.Mat:
-        """The symmetric block matrix of the step tangent for this constraint set (made when the set changes).
+        """The symmetric block matrix of the step tangent for this constraint set, without
+        surface contact (made when the set changes; with it, the set's ``contact_term``
+        holds the matrix).
 
         Parameters
         ----------
@@ -641,36 +647,30 @@ class FleshDynamics:
         if key != self._T_key:
             if self._T is not None:
                 self._T.destroy()
-            if self._contact_graph is None:
-                self._T = constraints.tangent_matrix()
-            else:       # the tets' pattern and the contact pairs met so far (module docstring)
-                graph = (self.model.block_graph + self._contact_graph).tocsr()
-                graph.data[:] = 1
-                self._T = constrained_symmetric_matrix(graph, 3, constraints.blocks)
+            self._T = constraints.tangent_matrix()
             self._T_key = key
         return self._T
 
-    def cover_contact_pattern(self, H: scipy.sparse.spmatrix) -> None:
-        """Grow the step tangent's pattern to hold the block couplings of ``H`` (dofs, one rank).
-
-        The matrix is remade at the next ``step_tangent_matrix`` only when ``H`` couples a
-        block pair the pattern does not hold yet.
+    def contact_term(self, constraints: Constraints) -> ContactTerm | None:
+        """The surface contact as a term of the step potential for this constraint set (kept
+        per set: its tangent matrix's pattern holds every contact coupling the set has
+        seen), or None without surface contact.
 
         Parameters
         ----------
-        H : scipy.sparse.spmatrix
-            A contact Hessian on the dofs (N/m).
+        constraints : Constraints
+            The constraint set (from ``constraints``).
+
+        Returns
+        -------
+        ContactTerm or None
         """
-        coo = scipy.sparse.coo_matrix(H)
-        nb = self.model.num_dofs // 3
-        want = scipy.sparse.csr_matrix((np.ones(coo.nnz), (coo.row // 3, coo.col // 3)), shape=(nb, nb))
-        have = self.model.block_graph if self._contact_graph is None else \
-            self.model.block_graph + self._contact_graph
-        if (want - want.multiply(have.astype(bool))).count_nonzero():
-            grown = want if self._contact_graph is None else self._contact_graph + want
-            grown.data[:] = 1
-            self._contact_graph = grown.tocsr()
-            self._T_key = None
+        if self.surface_contact is None:
+            return None
+        key = constraints.nodes.tobytes()
+        if key not in self._contact_terms:
+            self._contact_terms[key] = ContactTerm(self.surface_contact, constraints)
+        return self._contact_terms[key]
 
     # ------------------------------------------------------------------ one step
     def step(self, h: float, prescribed: np.ndarray, constrained_nodes: np.ndarray,
@@ -920,12 +920,14 @@ class FleshDynamics:
 class StepPotential:
     """The incremental potential Phi(y) of one time step (module docstring) as an energy problem.
 
-    The problem ``fenics_face.solvers.newton`` minimizes.
+    The problem ``fenics_face.solvers.newton`` minimizes; with surface contact its
+    ``max_step`` is the contact term's collision-free step (``ContactTerm.max_step``), which
+    caps Newton's line search.
 
     Parameters
     ----------
     dynamics : FleshDynamics
-        The model, the contact and the matrix products.
+        The model, the contacts and the matrix products.
     constraints : Constraints
         The held dofs.
     quads : list of (scipy.sparse.spmatrix, numpy.ndarray)
@@ -941,27 +943,11 @@ class StepPotential:
         self.constraints = constraints
         self.free = constraints.free
         self.quads, self.lin, self.contact = quads, lin, dynamics.contact
-        #: the skin's barrier contact (its line search: CollisionFreeSearch), or None
-        self.surface_contact = dynamics.surface_contact
+        #: the skin's barrier contact as a term of this constraint set, or None
+        self.contact_term = dynamics.contact_term(constraints)
+        #: newton.max_step: the collision-free step with surface contact, else no cap
+        self.max_step = None if self.contact_term is None else self.contact_term.max_step
         self._dynamics = dynamics
-
-    def max_step(self, y: np.ndarray, dy: np.ndarray) -> float:
-        """The longest step in [0, 1] along dy from y whose path crosses no surface (the
-        surface contact's collision-free step; 1 without one).
-
-        Parameters
-        ----------
-        y, dy : numpy.ndarray
-            The iterate and the direction (dof arrays, m).
-
-        Returns
-        -------
-        float
-        """
-        if self.surface_contact is None:
-            return 1.0
-        alpha = float(self.surface_contact.collision_free_step(y, dy))
-        return min(1.0, max(0.0, alpha)) if math.isfinite(alpha) else 0.0
 
     def potential(self, y: np.ndarray) -> float:
         """Phi(y) (J).
@@ -982,8 +968,8 @@ class StepPotential:
             e += 0.5 * dot(self.comm, d, self._dynamics.apply(A, d))
         if self.contact is not None:
             e += self.contact.energy(y)
-        if self.surface_contact is not None:
-            e += self.surface_contact.energy(y)
+        if self.contact_term is not None:
+            e += self.contact_term.energy(y)
         return e
 
     def gradient(self, y: np.ndarray) -> Gradient:
@@ -1007,8 +993,8 @@ class StepPotential:
             g += self._dynamics.apply(A, y - c)
         if self.contact is not None:
             g += self.contact.gradient(y)
-        if self.surface_contact is not None:
-            g += self.surface_contact.gradient(y)
+        if self.contact_term is not None:
+            g += self.contact_term.gradient(y)
         scale = max(norm(self.comm, f_int), norm(self.comm, g - f_int))
         g[~self.free] = 0.0
         return Gradient(g, scale)
@@ -1016,8 +1002,10 @@ class StepPotential:
     def tangent(self, y: np.ndarray) -> PETSc.Mat:
         """The step tangent at y.
 
-        The flesh tangent plus the quadratic terms' matrices and the contact Hessian (all
-        coupling only nodes of one tet: inside its pattern).
+        The flesh tangent and the surface contact's exact Hessian (``ContactTerm.tangent``,
+        in its matrix; without surface contact the set's ``step_tangent_matrix``), plus the
+        quadratic terms' matrices and the sphere's Hessian (coupling only nodes of one tet:
+        inside the tet pattern).
 
         Parameters
         ----------
@@ -1030,11 +1018,10 @@ class StepPotential:
             The step tangent matrix, held rows and columns identity (N/m).
         """
         self.model.set_displacement(y)
-        H_surface = None
-        if self.surface_contact is not None:      # first: it may grow the matrix's pattern
-            H_surface = self.surface_contact.hessian(y)
-            self._dynamics.cover_contact_pattern(H_surface)
-        T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
+        if self.contact_term is not None:
+            T = self.contact_term.tangent(y, self.constraints.assemble_tangent)
+        else:
+            T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
         extra = None
         for A, _ in self.quads:
             extra = A if extra is None else extra + A
@@ -1042,8 +1029,6 @@ class StepPotential:
             H = self.contact.hessian(y)
             if H is not None:
                 extra = H if extra is None else extra + H
-        if H_surface is not None:
-            extra = H_surface if extra is None else extra + H_surface
         if extra is not None:
             rows = scipy.sparse.diags(self.free.astype(float))
             columns = scipy.sparse.diags(self.model.global_dofs(self.free.astype(float)))
@@ -1055,26 +1040,3 @@ class StepPotential:
                                addv=PETSc.InsertMode.ADD_VALUES)
                 T.assemble()
         return T
-
-
-class CollisionFreeSearch(EnergySearch):
-    """EnergySearch along a direction first shortened to the problem's collision-free step.
-
-    The direction du becomes alpha du with alpha = ``problem.max_step(u, du)``
-    (``StepPotential.max_step``: no surface crosses another on the way), then the energy is
-    backtracked from there; for alpha = 1 (no surface contact) it is EnergySearch exactly.
-    """
-
-    def __call__(self, problem, u, du, g, r_norm: float, phi: float | None, in_stride: bool) -> Step | None:
-        """The accepted point along the shortened du from u (arguments as EnergySearch's).
-
-        Returns
-        -------
-        Step or None
-            The accepted point, or None if no step lowered the energy.
-        """
-        cap = getattr(problem, "max_step", None)
-        alpha = 1.0 if cap is None else cap(u, du)
-        if alpha < 1.0:
-            du = alpha * du
-        return super().__call__(problem, u, du, g, r_norm, phi, in_stride)

@@ -4,6 +4,11 @@
 (1: P1, 2: P2; a file without it is P1), the optimized per-tet mu and lambda (Pa), and per
 target the control nodes (vertices), their forces (N) and displacements (m), plus a
 fingerprint of the scene so that a result is never replayed on another scene or degree.
+A scene with a jaw adds each target's jaw pose of the fitted state (``target{i}_jaw_rotation_vector_rad``,
+the rotation vector r with R = exp([r]_x), and ``target{i}_jaw_translation_m``, x = R X + t for rest
+points X): fitted poses (``[jaw] pose = "fitted"``) exist nowhere else, and playback reads them
+(``load_result`` gives them as ``jaw_rotation_vector_rad`` and ``jaw_translation_m`` of the target);
+a file without them (a scene without a jaw, or one written before) loads as before.
 ``result.xdmf`` holds the displacement of each target (at the vertices; for P2 DOLFINx
 writes the vertex values), mu, lambda and the control nodes, and names the degree in the
 displacement's name.
@@ -24,13 +29,29 @@ from ..mesh_identity import mesh_fingerprint, same_mesh
 def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float | None = None,
                 skin_tolerance: float | None = None, skin: tuple | None = None,
                 mu_start: np.ndarray | None = None) -> None:
-    """``mesh_size`` and ``skin_tolerance`` (m): how the mesh was built, so that playback
-    can rebuild the same mesh without being told. ``skin``: (rest positions (n, 3) m,
-    triangles, {target: sculpted positions (n, 3) m}) and ``mu_start`` (Pa per tet, the
-    material the fit started from), so that ``fenics-face check`` can judge the result from
-    its folder alone. The result's ``control`` (how the
-    control sites act: ``control_mode``, ``control_load``, ``control_radius_m``) is kept too,
-    so that playback drives them the same way. Collective: rank 0 writes the file."""
+    """Write result.npz (module docstring).
+
+    Parameters
+    ----------
+    path : Path
+        The file to write (atomically; rank 0 writes it).
+    model : FleshModel
+        The fitted model (its mesh and degree).
+    result : OptimizationResult
+        The fit: its material, its targets (control sites, forces, displacements, the fitted
+        skin and, in a scene with a jaw, the jaw pose ``TargetOutcome.jaw``) and ``control``
+        (how the control sites act: ``control_mode``, ``control_load``, ``control_radius_m``,
+        so that playback drives them the same way).
+    scene_name : str
+        The scene's name.
+    mesh_size, skin_tolerance : float, optional
+        How the mesh was built (m), so that playback can rebuild the same mesh untold.
+    skin : tuple, optional
+        (rest positions (n, 3) m, triangles, {target: sculpted positions (n, 3) m}), so that
+        ``fenics-face check`` can judge the result from its folder alone.
+    mu_start : numpy.ndarray, optional
+        The material the fit started from (Pa per tet).
+    """
     arrays = {
         "points": model.points, "tets": model.tets, "mu": result.material.mu, "lam": result.material.lam,
         "scene_name": np.array(scene_name), "fingerprint": np.array(mesh_fingerprint(model.points, model.tets)),
@@ -54,6 +75,9 @@ def save_result(path: Path, model, result, scene_name: str, *, mesh_size: float 
         arrays[f"target{i}_skin_m"] = o.skin_positions
         if skin is not None:
             arrays[f"target{i}_sculpt_m"] = np.asarray(skin[2][o.name])
+        if getattr(o, "jaw", None) is not None:          # a scene with a jaw (module docstring)
+            arrays[f"target{i}_jaw_rotation_vector_rad"] = np.asarray(o.jaw.rotation_vector, dtype=np.float64)
+            arrays[f"target{i}_jaw_translation_m"] = np.asarray(o.jaw.translation, dtype=np.float64)
     if model.comm.rank != 0:
         return
     with atomic_path(path) as tmp:
@@ -77,8 +101,29 @@ def check_result_degree(path, data: dict, degree: int, scene_source="the scene")
 
 def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray | None = None,
                 degree: int | None = None) -> dict:
-    """Read result.npz; with points/tets given, refuse a result made on another mesh, with
-    ``degree`` one made with another displacement degree."""
+    """Read result.npz.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    points, tets : numpy.ndarray, optional
+        The scene's mesh (m): a result made on another mesh is refused.
+    degree : int, optional
+        The scene's displacement degree: a result made with another is refused.
+
+    Returns
+    -------
+    dict
+        The file's arrays, and ``targets``: {name: {control_nodes, forces_n,
+        control_displacements_m, and those of vertex_displacements_m, skin_m, sculpt_m,
+        jaw_rotation_vector_rad, jaw_translation_m the file holds}}.
+
+    Raises
+    ------
+    InputError
+        No file, an unreadable one, missing entries, another mesh or another degree.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no optimization result here (run `fenics-face optimize` first)")
@@ -101,7 +146,7 @@ def load_result(path: Path, points: np.ndarray | None = None, tets: np.ndarray |
             "forces_n": data[f"target{i}_forces_n"],
             "control_displacements_m": data[f"target{i}_control_displacements_m"],
         }
-        for key in ("vertex_displacements_m", "skin_m", "sculpt_m"):
+        for key in ("vertex_displacements_m", "skin_m", "sculpt_m", "jaw_rotation_vector_rad", "jaw_translation_m"):
             if f"target{i}_{key}" in data:
                 targets[str(name)][key] = data[f"target{i}_{key}"]
     data["targets"] = targets

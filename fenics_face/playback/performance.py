@@ -22,17 +22,37 @@ frames 1, 2, ... at ``fps`` (frame f at t = (f - 1) / fps, up to the last sample
 value outside [0, 1] is clipped, with one warning per column naming it and how many
 values were clipped.
 
-Which column drives which target (one rule for every layout): a column drives the
-*channel* of its own name and, if it is an ARKit name, the ICT FaceKit shapes
-``ARKIT_TO_ICT`` maps it to (``MouthSmileLeft`` -> ``mouthSmile_L``; ``BrowInnerUp`` and
-``CheekPuff`` drive both halves). A target of the result takes the channel of its own
-name; else, if the scene's ``[playback.shapes]`` lists ICT shapes for it (``Smile =
-["mouthSmile_L", "mouthSmile_R"]``), the mean of those channels (a missing one counts 0);
-else it gets no track (it stays at 0). Columns that drive no target are listed in one
-warning and ignored. Warnings go to ``warn`` (default ``warnings.warn`` with
-``PerformanceWarning``). Bad input (a missing time column, an empty file, a cell that is
-not a number, times that do not increase, a file that drives no target) is an
-``InputError`` naming the file, and the line and column where there is one.
+Which column drives which target (one rule for every layout). A column is a *channel* of
+its own name and, if it is an ARKit name, of the ICT FaceKit shapes ``ARKIT_TO_ICT`` maps it
+to (``MouthSmileLeft`` -> ``mouthSmile_L``; ``BrowInnerUp`` and ``CheekPuff`` drive both
+halves). Each target of the result has a *composition*, the source shapes it is the sum of
+(``compositions``: the scene's ``[playback.shapes]`` or its ``[targets]`` list, e.g.
+``jawOpen_mouthClose = ["jawOpen", "mouthClose"]``; a target without one is the one shape of
+its own name). Per row of the file (keyframe or sample) the channels' weights s on the
+shapes become target weights w by non-negative least squares,
+
+    w = argmin_{w >= 0} |sum_i w_i a_i - s|,    a_i = the indicator of target i's shapes,
+
+over the shapes of the compositions (a shape without a channel counts 0), solved by
+``scipy.optimize.nnls`` on each group of targets that share shapes (a group of one target
+is its closed form: the mean of its shapes' weights, w = sum_{s in A} s / |A|). So a sum
+of shapes played at w is the capture wherever the capture is such a sum: jawOpen 0.8 and
+mouthClose 0.5 give jawOpen 0.3 and jawOpen_mouthClose 0.5; mouthLowerDown_L = _R = 0.4
+give mouthLowerDown = [L, R] 0.4; and Smile = [mouthSmile_L, mouthSmile_R] takes the mean
+of the halves (their difference, a lopsided smile the rig has no shape for, is left out
+silently). A row that needs a negative target weight (mouthClose without jawOpen: ICT's
+corrective does not work alone) is played as the nearest non-negative sum, and one
+warning names the targets, how many rows and the largest shortfall. The rows' target
+weights are then resampled (linear, so wherever the capture is a sum of the targets the
+resampled weights reproduce the resampled capture exactly).
+
+A column that names a target and is no shape of any composition is that target's weight
+itself (a target column, as in a ``frame`` file of target names), outside the rule. A
+target none of whose shapes has a channel gets no track (it stays at 0). Columns that
+drive no target are listed in one warning and ignored. Warnings go to ``warn`` (default
+``warnings.warn`` with ``PerformanceWarning``). Bad input (a missing time column, an empty
+file, a cell that is not a number, times that do not increase, a file that drives no
+target) is an ``InputError`` naming the file, and the line and column where there is one.
 """
 from __future__ import annotations
 
@@ -44,12 +64,18 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
+import scipy.optimize
+import scipy.sparse
+import scipy.sparse.csgraph
 
 from ..errors import InputError
 from .player import load_weights_csv
 
 #: Live Link Face's capture rate (fps) when the caller does not give one.
 DEFAULT_CAPTURE_FPS = 60.0
+#: A row whose non-negative fit leaves more residual than the unconstrained least squares by
+#: over this (a weight, dimensionless) needs a negative target weight: warned (module docstring).
+UNREACHABLE_TOLERANCE = 1e-9
 
 #: The 52 ARKit blendshape names as Live Link Face writes its columns (PascalCase).
 ARKIT_NAMES = (
@@ -152,7 +178,7 @@ def parse_timecode(text: str, capture_fps: float = DEFAULT_CAPTURE_FPS) -> float
 
 
 def read_weights_file(path, target_names: Iterable[str], *, fps: float,
-                      shapes: Mapping[str, Iterable[str]] | None = None,
+                      compositions: Mapping[str, Iterable[str]] | None = None,
                       capture_fps: float = DEFAULT_CAPTURE_FPS,
                       warn: Callable[[str], None] | None = None) -> Tracks:
     """Keyframe tracks {target: [(frame, weight), ...]} from a weight or performance CSV.
@@ -165,9 +191,10 @@ def read_weights_file(path, target_names: Iterable[str], *, fps: float,
         The targets of the result.
     fps : float
         The playback's frame rate (frames per second), for the resampling.
-    shapes : mapping, optional
-        {target: [channel, ...]}: a target not named like a channel is driven by the mean
-        of these (the scene's ``[playback.shapes]``).
+    compositions : mapping, optional
+        {target: [shape, ...]}: the source shapes each target is the sum of (the scene's
+        ``[playback.shapes]`` and ``[targets]`` lists, ``play_scene.target_compositions``); a
+        target not listed is the shape of its own name (module docstring).
     capture_fps : float
         The capture rate of a Live Link Face timecode's frame field.
     warn : callable, optional
@@ -193,7 +220,8 @@ def read_weights_file(path, target_names: Iterable[str], *, fps: float,
         if all(n in names for n in tracks):
             return tracks
         frames = np.array([f for f, _ in next(iter(tracks.values()))])
-        driven, unused = _drive({n: np.array([w for _, w in t]) for n, t in tracks.items()}, names, shapes)
+        driven, unused = _drive({n: np.array([w for _, w in t]) for n, t in tracks.items()}, names, compositions,
+                                path, warn)
         # strict, as before: a column that drives no target is weight_matrix's "unknown target"
         return tracks if unused or not driven else _keyframes(frames, driven)
     header, rows = _read_rows(path)
@@ -206,7 +234,7 @@ def read_weights_file(path, target_names: Iterable[str], *, fps: float,
     _clip(path, columns, warn)
     if kind == "livelink":
         times = times - times[0]
-    driven, unused = _drive(columns, names, shapes)
+    driven, unused = _drive(columns, names, compositions, path, warn)
     if not driven:
         raise InputError(path, f"no column drives a target of the result (targets: {', '.join(names)}; "
                                f"columns: {', '.join(columns)})")
@@ -307,25 +335,67 @@ def _clip(path: Path, columns: dict[str, np.ndarray], warn) -> None:
             np.clip(values, 0.0, 1.0, out=values)
 
 
-def _drive(columns: dict[str, np.ndarray], names: list[str], shapes) -> tuple[dict[str, np.ndarray], list[str]]:
-    """({target: weights} by the rule of the module docstring, [columns that drive no target])."""
+def _drive(columns: dict[str, np.ndarray], names: list[str], compositions, path, warn
+           ) -> tuple[dict[str, np.ndarray], list[str]]:
+    """({target: weights per row} by the rule of the module docstring, [columns that drive no target])."""
     channels, origin = {}, {}
     for col, values in columns.items():
         for ch in (col, *ARKIT_TO_ICT.get(col, ())):
             channels.setdefault(ch, values)
             origin.setdefault(ch, col)
-    driven, used = {}, set()
-    for target in names:
-        if target in channels:
-            driven[target] = channels[target]
-            used.add(origin[target])
-        elif shapes and target in shapes:
-            listed = list(shapes[target])
-            present = [ch for ch in listed if ch in channels]
-            if present:
-                driven[target] = sum(channels[ch] for ch in present) / len(listed)
-                used.update(origin[ch] for ch in present)
-    return driven, [c for c in columns if c not in used]
+    comp = {t: tuple(dict.fromkeys((compositions or {}).get(t, (t,)))) for t in names}
+    shapes = {ch for c in comp.values() for ch in c}
+    direct = [t for t in names if t in channels and t not in shapes]     # target columns
+    driven = {t: channels[t] for t in direct}
+    used = {origin[t] for t in direct}
+    summed = [t for t in names if t not in driven and any(ch in channels for ch in comp[t])]
+    for group in _sharing_groups(summed, comp):
+        if len(group) == 1:                    # the closed form: the mean of the shapes' weights
+            listed = comp[group[0]]
+            driven[group[0]] = sum(channels[ch] for ch in listed if ch in channels) / len(listed)
+        else:
+            driven.update(_nonnegative_fit(group, comp, channels, path, warn))
+        used.update(origin[ch] for t in group for ch in comp[t] if ch in channels)
+    return {t: driven[t] for t in names if t in driven}, [c for c in columns if c not in used]
+
+
+def _sharing_groups(targets: list[str], comp: dict[str, tuple[str, ...]]) -> list[list[str]]:
+    """The targets split into groups connected by shared shapes (in the targets' order)."""
+    if not targets:
+        return []
+    index = {t: k for k, t in enumerate(targets)}
+    owners: dict[str, list[int]] = {}
+    for t in targets:
+        for ch in comp[t]:
+            owners.setdefault(ch, []).append(index[t])
+    rows = [k for ks in owners.values() for k in ks[1:]]
+    cols = [ks[0] for ks in owners.values() for _ in ks[1:]]
+    graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(targets), len(targets)))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return [[t for t in targets if label[index[t]] == g] for g in dict.fromkeys(label)]
+
+
+def _nonnegative_fit(group: list[str], comp, channels, path, warn) -> dict[str, np.ndarray]:
+    """{target: weights per row} of a group of targets sharing shapes: per row the
+    non-negative least-squares fit of their compositions to the shapes' weights (module
+    docstring), with one warning when rows need a negative target weight."""
+    shapes = list(dict.fromkeys(ch for t in group for ch in comp[t]))
+    A = np.array([[1.0 if ch in comp[t] else 0.0 for t in group] for ch in shapes])
+    rows = len(next(channels[ch] for ch in shapes if ch in channels))
+    S = np.array([channels[ch] if ch in channels else np.zeros(rows) for ch in shapes]).T    # (rows, shapes)
+    W = np.empty((rows, len(group)))
+    shortfall = np.empty(rows)
+    free = np.linalg.lstsq(A, S.T, rcond=None)[0].T                    # unconstrained least squares
+    for k in range(rows):
+        W[k], residual = scipy.optimize.nnls(A, S[k])
+        shortfall[k] = residual - np.linalg.norm(A @ free[k] - S[k])
+    bad = np.flatnonzero(shortfall > UNREACHABLE_TOLERANCE)
+    if len(bad):
+        worst = int(bad[np.argmax(shortfall[bad])])
+        warn(f"{path}: {len(bad)} row(s) of the shapes {', '.join(shapes)} are no non-negative sum of the targets "
+             f"{', '.join(group)} (a target would need a negative weight; worst: row {worst + 1}, "
+             f"{shortfall[worst]:.3g} further off): played as the nearest non-negative sum")
+    return {t: W[:, i] for i, t in enumerate(group)}
 
 
 def _resample(times_s: np.ndarray, driven: dict[str, np.ndarray], fps: float):

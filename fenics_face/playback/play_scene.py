@@ -11,7 +11,10 @@ degree than the scene's ``[flesh] degree`` (checked before meshing); play
 
 Precedence of each choice:
   weights:  ``weights`` (a CSV path: keyframes or a performance, or {target: track}) > ``[playback.weights]`` > each
-            target ramping 0 -> 1 -> 0 in turn (half a second each way; ``quick``: 3 frames)
+            target ramping 0 -> 1 -> 0 in turn (half a second each way; ``quick``: 3 frames).
+            A performance's shape weights become target weights by the targets'
+            compositions (``target_compositions``: ``[playback.shapes]`` > the ``[targets]``
+            list > the target's own name; ``fenics_face.playback.performance``)
   frames:   ``frames`` > ``[playback] frames`` (not with a weights CSV) > the last keyframe
             of the weights and of the collider path (whichever is later)
   fps:      ``fps`` > ``[playback] fps`` > 24;  mode: ``mode`` > ``[playback] mode`` > "dynamic"
@@ -20,10 +23,15 @@ Precedence of each choice:
   collider: the scene's ``[collider]`` unless ``use_collider=False``; no collider: no contact
             operator is built at all.
   jaw:      a scene with ``[jaw]`` plays its mandible nodes (``node_classes["mandible"]``) at
-            the blend of ``scene.jaw_poses`` (``fenics_face.playback.jaw_blend``); a scene
-            with ``[contact]`` plays the skin contact the setup's solver carries
-            (``setup.solver.contact``: the skin against itself and the teeth, the lower teeth
-            obstacle 1 moving with the jaw). A scene without them plays as before.
+            the blend of the targets' jaw poses (``fenics_face.playback.jaw_blend``): with
+            ``pose = "fitted"`` the poses the fit found, stored in result.npz (a result
+            without them is refused: optimize again); with ``pose = "teeth"`` the scene's
+            (``scene.jaw_poses``, the rigid fits of the sculpted teeth), which must agree
+            with the result's, when it stores them, to ``JAW_POSE_TOLERANCE`` (else the
+            teeth changed since the fit: an InputError). A scene with ``[contact]`` plays
+            the skin contact the setup's solver carries (``setup.solver.contact``: the skin
+            against itself and the teeth, the lower teeth obstacle 1 moving with the jaw).
+            A scene without them plays as before.
 """
 from __future__ import annotations
 
@@ -39,12 +47,104 @@ from ..errors import InputError
 QUICK_RAMP_FRAMES = 3
 DEFAULT_FPS = 24.0
 DEFAULT_MODE = "dynamic"
+#: How far (rad for the rotation vector, m for the translation) a scene's teeth pose may be
+#: from the pose its result stores: round-off is ~1e-16, a changed sculpt moves the teeth by
+#: far more than this.
+JAW_POSE_TOLERANCE = 1e-9
 
 
 def result_file(path) -> Path:
     """``DIR`` or ``DIR/result.npz`` -> the result file."""
     p = Path(path)
     return p if p.suffix == ".npz" else p / "result.npz"
+
+
+def jaw_poses_to_play(scene, result: dict, result_path) -> dict | None:
+    """The jaw pose of each of the result's targets, for playback (module docstring, "jaw").
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene: its ``[jaw]`` (None: no poses) and, for ``pose = "teeth"``, its
+        ``jaw_poses``.
+    result : dict
+        ``load_result``'s dict (its targets' ``jaw_rotation_vector_rad`` and
+        ``jaw_translation_m``, when stored).
+    result_path : path
+        The result file, named in errors.
+
+    Returns
+    -------
+    dict or None
+        target -> (R (3, 3), t (3,) m), or None for a scene without a jaw.
+
+    Raises
+    ------
+    InputError
+        A fitted pose that the result does not store, or a teeth pose that differs from the
+        result's.
+    """
+    from .jaw_blend import rotation_matrix, rotation_vector
+
+    jaw = getattr(scene, "jaw", None)
+    if jaw is None:
+        return None
+    stored = {name: (np.asarray(t["jaw_rotation_vector_rad"], float), np.asarray(t["jaw_translation_m"], float))
+              for name, t in result["targets"].items() if "jaw_rotation_vector_rad" in t and "jaw_translation_m" in t}
+    if jaw.pose == "fitted":
+        missing = [name for name in result["targets"] if name not in stored]
+        if missing:
+            raise InputError(result_path, f"holds no jaw pose for {', '.join(missing)} (the scene's [jaw] pose is "
+                                          f"\"fitted\"; a result written before the poses were stored): optimize "
+                                          f"again")
+        return {name: (rotation_matrix(r), t) for name, (r, t) in stored.items()}
+    poses = {name: (p.rotation, p.translation) for name, p in (scene.jaw_poses or {}).items()
+             if name in result["targets"]}
+    for name, (r, t) in stored.items():
+        R_scene, t_scene = poses.get(name, (np.eye(3), np.zeros(3)))
+        gap = max(float(np.abs(rotation_vector(R_scene) - r).max()), float(np.abs(t_scene - t).max()))
+        if gap > JAW_POSE_TOLERANCE:
+            raise InputError(result_path, f"target {name!r}: the jaw pose of the scene's teeth differs from the "
+                                          f"fitted one by {gap:.3g} (rad or m; the teeth changed since the fit): "
+                                          f"optimize again")
+    return poses
+
+
+def target_compositions(scene) -> dict[str, tuple[str, ...]]:
+    """The source shapes each target is the sum of, for a performance's weights
+    (``performance.read_weights_file``): the scene's ``[playback.shapes]`` where it lists a
+    target, else the target's ``[targets]`` list (``jawOpen_mouthClose = ["jawOpen",
+    "mouthClose"]``); a target with neither (a plain array name) is absent, i.e. the shape of
+    its own name.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (its ``[targets]`` lists are read from ``scene.source``, the TOML file,
+        when it is one).
+
+    Returns
+    -------
+    dict
+        target -> shape names.
+    """
+    import tomllib
+
+    from ..scene.shape_sums import shape_names
+
+    listed: dict[str, tuple[str, ...]] = {}
+    source = Path(str(scene.source))
+    if source.suffix == ".toml" and source.is_file():     # load_scene checked it
+        with open(source, "rb") as fh:
+            table = tomllib.load(fh).get("targets", {})
+        for name, value in table.items():
+            shapes = shape_names(value, f"{source}: [targets] {name}")
+            if name in scene.targets and not isinstance(shapes, str):
+                listed[name] = tuple(shapes)
+    pb = scene.playback
+    if pb is not None and pb.shapes:
+        listed.update({name: tuple(v) for name, v in pb.shapes.items()})
+    return listed
 
 
 def sphere_from_scene(scene):
@@ -73,6 +173,7 @@ class ScenePlayback:
     sphere: object | None
     mesh_kw: dict = field(default_factory=dict)
     default_tracks: bool = False
+    jaw_poses: dict | None = None           # target -> (R, t m), ``jaw_poses_to_play``
 
     @property
     def target_names(self) -> list[str]:
@@ -119,7 +220,7 @@ class ScenePlayback:
                     mode=self.mode, sphere=self.sphere, num_frames=self.num_frames,
                     settings=DynamicsSettings(density_kg_m3=self.scene.density), out_dir=out_dir,
                     progress=progress, source=self.source, mandible_nodes=mandible,
-                    jaw_poses=getattr(self.scene, "jaw_poses", None) if mandible is not None else None,
+                    jaw_poses=self.jaw_poses if mandible is not None else None,
                     contact=getattr(setup.solver, "contact", None))
 
 
@@ -136,8 +237,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
         A result folder or its result.npz.
     weights : dict or path, optional
         {target: track} or a weight CSV: ``frame``, ``time_s`` or Live Link Face
-        (``fenics_face.playback.performance.read_weights_file``, with the scene's
-        [playback.shapes]); default: the scene's [playback.weights], else ramps.
+        (``fenics_face.playback.performance.read_weights_file``, with the targets'
+        compositions, ``target_compositions``); default: the scene's [playback.weights],
+        else ramps.
     fps, mode, frames : optional
         Instead of the scene's [playback] (then the defaults).
     quick : bool
@@ -175,7 +277,7 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     default_tracks = False
     if weights is not None and not isinstance(weights, dict):
         source = str(weights)
-        tracks = read_weights_file(weights, names, fps=fps, shapes=pb.shapes if pb is not None else None)
+        tracks = read_weights_file(weights, names, fps=fps, compositions=target_compositions(scene))
     elif weights is not None:
         source, tracks = "weights", weights
     elif pb is not None and pb.weights:
@@ -195,7 +297,8 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     recorded = {key: float(res[f"{key}_m"]) for key in ("mesh_size", "skin_tolerance") if f"{key}_m" in res}
     kw = mesh_overrides(scene, quick=quick, mesh_size_m=mesh_size_m, skin_tolerance_m=skin_tolerance_m,
                         recorded=recorded)
-    return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks)
+    return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks,
+                         jaw_poses_to_play(scene, res, result_path))
 
 
 def play_scene(scene, result, out_dir=None, *, progress=None, log=print, **options):

@@ -93,14 +93,16 @@ def test_livelink_is_resampled_onto_playback_frames(tmp_path):
                            "10:00:00:59.000,61,0.3,0.1,0.2,-0.3\n"
                            "10:00:01:00.000,61,0.6,0.2,0.2,0.4\n"
                            "10:00:01:01.000,61,0.9,0.3,0.2,0.4\n")
-    tracks, seen = _collect(csv, ["mouthSmile_L", "Smile", "browInnerUp_R"], fps=30.0, shapes=MOUTH)
+    tracks, seen = _collect(csv, ["mouthSmile_L", "Smile", "browInnerUp_R"], fps=30.0, compositions=MOUTH)
     assert [f for f, _ in tracks["mouthSmile_L"]] == [1.0, 2.0]    # t = 0 and 1/30 s (the last is 0.05 s)
-    assert [w for _, w in tracks["mouthSmile_L"]] == pytest.approx([0.0, 0.6])
-    assert [w for _, w in tracks["Smile"]] == pytest.approx([0.0, 0.4])   # mean of 0.6 and 0.2
+    # mouthSmile_L is a shape of Smile too: the targets share it, and 0.4 mouthSmile_L + 0.2 Smile
+    # (= 0.2 (L + R)) is the capture's 0.6 L + 0.2 R (the mean rule gave 0.6 and 0.4: L twice)
+    assert [w for _, w in tracks["mouthSmile_L"]] == pytest.approx([0.0, 0.4])
+    assert [w for _, w in tracks["Smile"]] == pytest.approx([0.0, 0.2])
     assert [w for _, w in tracks["browInnerUp_R"]] == pytest.approx([0.2, 0.2])
     assert seen == []                         # HeadYaw (radians) and BlendShapeCount are not weights
     n, W = weight_matrix(tracks, ["mouthSmile_L", "Smile", "browInnerUp_R"], None, "perf")
-    assert n == 2 and W[1] == pytest.approx([0.6, 0.4, 0.2])
+    assert n == 2 and W[1] == pytest.approx([0.4, 0.2, 0.2])
 
 
 def test_livelink_capture_rate(tmp_path):
@@ -113,7 +115,7 @@ def test_livelink_capture_rate(tmp_path):
 
 
 def test_shipped_performance_parses_with_weights_in_range():
-    tracks, seen = _collect(SHIPPED, ["Smile", "Frown"], fps=24.0, shapes=MOUTH)
+    tracks, seen = _collect(SHIPPED, ["Smile", "Frown"], fps=24.0, compositions=MOUTH)
     assert len(seen) == 1 and "TongueOut" in seen[0] and "MouthSmileLeft" not in seen[0]
     n, W = weight_matrix(tracks, ["Smile", "Frown"], None, str(SHIPPED))
     assert n == 73                                        # 3 s at 24 fps
@@ -128,7 +130,7 @@ def test_shipped_performance_parses_with_weights_in_range():
 # ---------------------------------------------------------------------------- plain CSVs
 def test_time_s_format(tmp_path):
     csv = _write(tmp_path, "time_s,Smile,mouthFrown_L\n0,0,1\n0.5,1,0\n")
-    tracks, _ = _collect(csv, ["Smile", "Frown"], fps=10.0, shapes=MOUTH)
+    tracks, _ = _collect(csv, ["Smile", "Frown"], fps=10.0, compositions=MOUTH)
     assert [f for f, _ in tracks["Smile"]] == [float(f) for f in range(1, 7)]
     assert tracks["Smile"][2][1] == pytest.approx(0.4)     # frame 3: t = 0.2 s
     assert tracks["Frown"][0][1] == pytest.approx(0.5)     # mouthFrown_L alone: half the mean
@@ -138,7 +140,7 @@ def test_frame_format_unchanged_and_mapped(tmp_path):
     csv = _write(tmp_path, "frame,Smile\n1,0\n4,0.6\n")
     assert read_weights_file(csv, ["Smile", "Frown"], fps=24.0) == {"Smile": [(1.0, 0.0), (4.0, 0.6)]}
     ict = _write(tmp_path, "frame,mouthSmile_L,mouthSmile_R\n1,0,0\n5,1,0.5\n", "ict.csv")
-    tracks, _ = _collect(ict, ["Smile"], fps=24.0, shapes=MOUTH)
+    tracks, _ = _collect(ict, ["Smile"], fps=24.0, compositions=MOUTH)
     assert tracks == {"Smile": [(1.0, 0.0), (5.0, 0.75)]}
     with pytest.raises(InputError, match="bad.csv.*Smile.*outside"):     # frame files stay strict
         read_weights_file(_write(tmp_path, "frame,Smile\n1,1.5\n", "bad.csv"), ["Smile"], fps=24.0)
@@ -209,7 +211,71 @@ def test_scene_playback_shapes(tmp_path):
 
 def test_frame_format_stays_strict_on_unknown_columns(tmp_path):
     csv = _write(tmp_path, "frame,Smile,Smirk\n1,0,0\n3,1,1\n")
-    tracks = read_weights_file(csv, ["Smile"], fps=24.0, shapes=MOUTH)
+    tracks = read_weights_file(csv, ["Smile"], fps=24.0, compositions=MOUTH)
     assert set(tracks) == {"Smile", "Smirk"}              # unchanged: weight_matrix refuses Smirk
     with pytest.raises(InputError, match="Smirk.*unknown target"):
         weight_matrix(tracks, ["Smile"], None, str(csv))
+
+
+# ---------------------------------------------------------------------------- summed targets
+#: the lips scene's targets as sums of source shapes (meshes/ict_lips.toml [targets])
+LIPS = {"jawOpen": ["jawOpen"], "jawOpen_mouthClose": ["jawOpen", "mouthClose"],
+        "mouthLowerDown": ["mouthLowerDown_L", "mouthLowerDown_R"]}
+LIPS_NAMES = list(LIPS)
+
+
+def _first_weights(tracks):
+    return {n: t[0][1] for n, t in tracks.items()}
+
+
+def test_shape_weights_become_the_weights_of_summed_targets(tmp_path):
+    """jawOpen 0.8 + mouthClose 0.5 -> jawOpen 0.3, jawOpen_mouthClose 0.5 (their sum plays the
+    capture: 0.3 jawOpen + 0.5 (jawOpen + mouthClose)); mouthLowerDown_L = _R = 0.4 -> 0.4."""
+    csv = _write(tmp_path, "time_s,jawOpen,mouthClose,mouthLowerDown_L,mouthLowerDown_R\n"
+                           "0,0.8,0.5,0.4,0.4\n0.5,0,0,0,0\n")
+    tracks, seen = _collect(csv, LIPS_NAMES, fps=24.0, compositions=LIPS)
+    w = _first_weights(tracks)
+    assert seen == []
+    assert w["jawOpen"] == pytest.approx(0.3, abs=1e-15) and w["jawOpen_mouthClose"] == pytest.approx(0.5, abs=1e-15)
+    assert w["mouthLowerDown"] == 0.4                            # one target alone: the mean, exactly
+    assert w["jawOpen"] + w["jawOpen_mouthClose"] == pytest.approx(0.8, abs=1e-15)
+    # the same capture as Live Link Face columns (ARKit names) and as a frame file of shapes
+    live = _write(tmp_path, "Timecode,BlendShapeCount,JawOpen,MouthClose,MouthLowerDownLeft,MouthLowerDownRight\n"
+                            "00:00:00:00.000,61,0.8,0.5,0.4,0.4\n00:00:00:30.000,61,0,0,0,0\n", "live.csv")
+    frame = _write(tmp_path, "frame,jawOpen,mouthClose,mouthLowerDown_L,mouthLowerDown_R\n1,0.8,0.5,0.4,0.4\n"
+                             "13,0,0,0,0\n", "frame.csv")
+    for path in (live, frame):
+        other, seen = _collect(path, LIPS_NAMES, fps=24.0, compositions=LIPS)
+        assert seen == [] and _first_weights(other) == pytest.approx(w, abs=1e-15)
+
+
+def test_a_lopsided_smile_on_the_sum_of_halves_is_the_mean_without_a_warning(tmp_path):
+    csv = _write(tmp_path, "time_s,mouthSmile_L,mouthSmile_R,mouthFrown_L\n0,1.0,0.5,0.3\n0.1,0.2,0.1,0\n")
+    tracks, seen = _collect(csv, ["Smile", "Frown"], fps=10.0, compositions=MOUTH)
+    assert seen == []
+    assert [w for _, w in tracks["Smile"]] == [0.75, (0.2 + 0.1) / 2]     # the mean rule's digits
+    assert tracks["Frown"][0][1] == 0.15                                   # a missing half counts 0
+
+
+def test_an_unreachable_combination_is_the_nearest_sum_warned_once(tmp_path):
+    """mouthClose without jawOpen needs jawOpen at a negative weight: the nearest non-negative
+    sum is jawOpen_mouthClose 0.25 (min (w1 + w2)^2 + (w2 - 0.5)^2 over w >= 0), one warning."""
+    csv = _write(tmp_path, "time_s,jawOpen,mouthClose\n0,0,0.5\n0.1,0,0.5\n0.2,0.6,0.2\n")
+    tracks, seen = _collect(csv, LIPS_NAMES, fps=10.0, compositions=LIPS)
+    assert len(seen) == 1 and "2 row(s)" in seen[0] and "jawOpen_mouthClose" in seen[0] and "negative" in seen[0]
+    assert tracks["jawOpen"][0][1] == pytest.approx(0.0, abs=1e-15)
+    assert tracks["jawOpen_mouthClose"][0][1] == pytest.approx(0.25, abs=1e-15)
+    assert tracks["jawOpen"][2][1] == pytest.approx(0.4, abs=1e-15)           # reachable again
+    assert tracks["jawOpen_mouthClose"][2][1] == pytest.approx(0.2, abs=1e-15)
+    assert "mouthLowerDown" not in tracks                                     # no shape of it: no track
+
+
+def test_the_lips_scene_compositions_come_from_its_targets():
+    from fenics_face.playback.play_scene import target_compositions
+    from fenics_face.scene.scene_file import load_scene
+
+    comp = target_compositions(load_scene(ROOT / "meshes" / "ict_lips.toml"))
+    for name, shapes in LIPS.items():
+        assert comp[name] == tuple(shapes)
+    assert target_compositions(load_scene(ROOT / "meshes" / "ict_mouth.toml")) == {k: tuple(v)
+                                                                                 for k, v in MOUTH.items()}

@@ -4,6 +4,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fenics_face.errors import InputError
@@ -279,3 +280,22 @@ def test_the_lips_scene_compositions_come_from_its_targets():
         assert comp[name] == tuple(shapes)
     assert target_compositions(load_scene(ROOT / "meshes" / "ict_mouth.toml")) == {k: tuple(v)
                                                                                  for k, v in MOUTH.items()}
+
+
+def test_the_lips_playback_is_the_rule_of_its_source_shapes(tmp_path):
+    """meshes/ict_lips.toml's [playback.weights] are the target weights of the source-shape
+    keyframes jawOpen 0 -> 1 (frame 10) held to 16 -> 0 (25), mouthClose 0 to frame 10 -> 1
+    (16) -> 0 (25): on every frame of the second."""
+    from fenics_face.scene.scene_file import load_scene
+
+    scene = load_scene(ROOT / "meshes" / "ict_lips.toml")
+    names = list(scene.targets)
+    csv = _write(tmp_path, "frame,jawOpen,mouthClose\n1,0,0\n10,1,0\n16,1,1\n25,0,0\n")
+    tracks, seen = _collect(csv, names, fps=24.0, compositions=LIPS)
+    assert seen == []
+    assert scene.playback.frames == 25 and scene.playback.fps == 24.0 and scene.playback.mode == "dynamic"
+    n, W = weight_matrix(tracks, names, 25, str(csv))
+    n_scene, W_scene = weight_matrix(scene.playback.weights, names, 25, "ict_lips.toml")
+    assert n == n_scene == 25 and np.abs(W - W_scene).max() < 1e-15
+    jaw = W[:, names.index("jawOpen")] + W[:, names.index("jawOpen_mouthClose")]   # the jaw's opening
+    assert jaw.max() == 1.0 and jaw[0] == jaw[-1] == 0.0

@@ -189,7 +189,7 @@ class ScenePlayback:
         if self.sphere is not None:
             text += f", sphere of radius {self.sphere.radius_m * 100:g} cm"
         if getattr(self.scene, "jaw", None) is not None:
-            text += ", with the jaw"
+            text += ", with the jaw" + (" (the result's fitted poses)" if self.scene.jaw.pose == "fitted" else "")
         if getattr(self.scene, "contact", None) is not None:
             text += ", with skin contact"
         return text

@@ -35,7 +35,7 @@ import numpy as np
 from . import presets
 from .errors import FenicsFaceError, InputError
 from .playback.play_scene import QUICK_RAMP_FRAMES  # frames per 0 -> 1 ramp of --quick's default tracks
-from .scene.scene_file import PLAYBACK_MODES  # the playback modes a scene and --mode accept
+from .scene.scene_file import PLAYBACK_DETAILS, PLAYBACK_MODES  # what a scene, --detail and --mode accept
 
 BENCHMARKS = {
     "forward": "fenics-face against the scikit-fem reference",
@@ -258,7 +258,8 @@ def cmd_play(args) -> int:
     # everything is checked before the (slow) meshing
     plan = prepare_playback(scene, args.result, weights=args.weights, fps=args.fps, mode=args.mode,
                             frames=args.frames, quick=args.quick, mesh_size_m=args.mesh_size_m,
-                            skin_tolerance_m=args.skin_tolerance_m, use_collider=not args.no_collider)
+                            skin_tolerance_m=args.skin_tolerance_m, use_collider=not args.no_collider,
+                            detail=args.detail)
     say(plan.describe())
     setup = plan.build(log=say)         # the mesh, checked against the result's, before anything is written
 
@@ -281,7 +282,7 @@ def cmd_play(args) -> int:
     say(f"{len(res.frames)} frames, max penetration {res.max_penetration_mm:.3f} mm, "
           f"playback {res.wall_seconds:.1f} s")
     say(f"wrote {out}/playback.xdmf (+ .h5), frames/frame_*.obj, playback.usda, playback_strip.png, "
-          f"playback.json")
+          f"contact_sheet.png, playback.json")
     return 0
 
 
@@ -357,7 +358,7 @@ def _add_play(sub) -> None:
                                    "weight tracks (control nodes prescribed at sum_i w_i d_i; with the "
                                    "scene's [collider], a rigid sphere pressing on the skin) and write DIR/"
                                    "playback.xdmf/.h5, frames/frame_NNNN.obj, playback.usda (cm), "
-                                   "playback_strip.png and playback.json.")
+                                   "playback_strip.png, contact_sheet.png and playback.json.")
     p.add_argument("scene", help="scene TOML file the result was optimized on")
     p.add_argument("--result", required=True, help="folder holding result.npz (from `fenics-face optimize`)")
     p.add_argument("--out", required=True, help="output folder")
@@ -375,6 +376,10 @@ def _add_play(sub) -> None:
     p.add_argument("--frames", type=_positive_int, metavar="N",
                    help="number of frames (default: the scene's [playback] frames, else up to the last "
                         "keyframe of the weights and of the [collider] path)")
+    p.add_argument("--detail", choices=PLAYBACK_DETAILS, default=None,
+                   help="residual: add each sculpt's residual (sculpt - fitted skin), carried by the flesh's "
+                        "local rotations, to the simulated skin (default: the scene's [playback] detail, "
+                        "else none)")
     p.add_argument("--no-collider", action="store_true",
                    help="leave out the scene's [collider] sphere (no contact is built)")
     p.add_argument("--quick", action="store_true",

@@ -4,9 +4,15 @@ All files are written atomically (a reader never sees a half-written file):
 
   playback.xdmf/.h5      the displacement (m) of the flesh at each frame time (s), ParaView
   frames/frame_0001.obj  the deformed skin per frame (m), 1-based frame numbers
-  playback.usda          the skin as a UsdGeomMesh with time-sampled points, in CENTIMETRES
-                         (metersPerUnit = 0.01, the USD/DCC convention), timeCodesPerSecond
-                         = framesPerSecond = fps, time code = frame number; a UsdGeomSphere
+  playback.usda          the skin as a UsdGeomMesh /Face/Skin with time-sampled points, in
+                         CENTIMETRES (metersPerUnit = 0.01, the USD/DCC convention),
+                         timeCodesPerSecond = framesPerSecond = fps, time code = frame number;
+                         /Face/Skin is the simulated skin, with ``detail = "residual"`` the
+                         detailed one (the physics-only skin is then /Face/SkinPhysicsOnly,
+                         invisible); when the result holds the sculpts, /Face/BlendshapeMix is
+                         the plain blendshape mix rest + sum w_i (sculpt_i - rest) of the same
+                         weights (time-sampled, for comparison); each mesh's USD documentation
+                         says which it is; a UsdGeomSphere
                          with time-sampled translate for the collider; with teeth (a scene
                          with contact) /Face/UpperTeeth (static) and the jaw /Face/Jaw, an
                          Xform whose time-sampled transform is the frame's jaw pose, holding
@@ -14,6 +20,10 @@ All files are written atomically (a reader never sees a half-written file):
   playback_strip.png     a few frames, skin coloured by displacement magnitude (cm), with the
                          sphere's outline, and (with a sphere in contact) a row of sections through
                          the sphere's deepest press showing the dent (matplotlib, Agg)
+  contact_sheet.png      chosen frames as shaded faces with the teeth, one camera
+                         (``shaded_render.write_contact_sheet``; default ``sheet_frames``: 8
+                         evenly spaced and the frame of deepest contact), titled with the
+                         frame number and time (s)
   playback.json          {"frames": [...], "max_penetration_mm", "wall_seconds", ...}
 """
 from __future__ import annotations
@@ -95,14 +105,12 @@ def write_usd(path: Path, result: PlaybackResult, triangles: np.ndarray) -> None
         stage.SetEndTimeCode(F)
         root = UsdGeom.Xform.Define(stage, "/Face")
         stage.SetDefaultPrim(root.GetPrim())
-        mesh = UsdGeom.Mesh.Define(stage, "/Face/Skin")
-        tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tri)))
-        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(tri.ravel().tolist()))
-        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-        pts = mesh.CreatePointsAttr()
-        for k, x in enumerate(result.skin_positions):
-            pts.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(100.0 * x, dtype=np.float32)), Usd.TimeCode(k + 1))
+        for prim_path, frames, doc, visible in skin_meshes(result):
+            mesh = _time_sampled_mesh(stage, prim_path, triangles, frames)
+            mesh.GetPrim().SetDocumentation(doc)
+            if not visible:
+                mesh.CreateVisibilityAttr(UsdGeom.Tokens.invisible)
+        stage.GetRootLayer().documentation = " ".join(doc for _, _, doc, _ in skin_meshes(result))
         if result.teeth is not None or result.jaw_poses is not None:
             _write_jaw(stage, result)
         if result.sphere_centres is not None:
@@ -112,6 +120,50 @@ def write_usd(path: Path, result: PlaybackResult, triangles: np.ndarray) -> None
             for k, c in enumerate(result.sphere_centres):
                 op.Set(Gf.Vec3d(*(100.0 * c)), Usd.TimeCode(k + 1))
         stage.GetRootLayer().Save()
+
+
+def skin_meshes(result: PlaybackResult) -> list[tuple[str, np.ndarray, str, bool]]:
+    """The skin meshes of the USD stage: (prim path, (F, n, 3) positions m, documentation, visible).
+
+    Parameters
+    ----------
+    result : PlaybackResult
+        The played frames.
+
+    Returns
+    -------
+    list of tuple
+        /Face/Skin (the simulated skin: the detailed one with detail on), then with detail on
+        /Face/SkinPhysicsOnly (hidden), then /Face/BlendshapeMix when the mix is known.
+    """
+    detailed = result.detail != "none" and result.physics_skin is not None
+    skin_doc = ("/Face/Skin: the simulated skin" + (f" with the sculpts' {result.detail} detail on top of the "
+                                                     f"physics (detail = {result.detail!r})." if detailed
+                                                     else ", physics only (no detail)."))
+    out = [("/Face/Skin", result.skin_positions, skin_doc, True)]
+    if detailed:
+        out.append(("/Face/SkinPhysicsOnly", result.physics_skin,
+                    "/Face/SkinPhysicsOnly: the simulated skin without the detail (hidden).", False))
+    if result.blendshape_mix is not None:
+        out.append(("/Face/BlendshapeMix", result.blendshape_mix,
+                    "/Face/BlendshapeMix: the plain blendshape mix rest + sum_i w_i (sculpt_i - rest) of "
+                    "the same weights, no simulation (for comparison).", True))
+    return out
+
+
+def _time_sampled_mesh(stage, prim_path: str, triangles: np.ndarray, frames: np.ndarray):
+    """A UsdGeom.Mesh at ``prim_path`` whose points (cm) are sampled at time codes 1, 2, ..."""
+    from pxr import Usd, UsdGeom, Vt
+
+    mesh = UsdGeom.Mesh.Define(stage, prim_path)
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(tri)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(tri.ravel().tolist()))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    pts = mesh.CreatePointsAttr()
+    for k, x in enumerate(frames):
+        pts.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(100.0 * x, dtype=np.float32)), Usd.TimeCode(k + 1))
+    return mesh
 
 
 def jaw_matrix_cm(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -357,8 +409,90 @@ def write_strip(path: Path, result: PlaybackResult, triangles: np.ndarray, num_p
     plt.close(fig)
 
 
+#: the contact sheet's default number of evenly spaced frames (besides the deepest contact)
+SHEET_FRAMES = 8
+#: the teeth's colour on the contact sheet (linear RGB)
+TEETH_RGB = (0.93, 0.91, 0.84)
+
+
+def default_sheet_frames(result: PlaybackResult, count: int = SHEET_FRAMES) -> np.ndarray:
+    """The contact sheet's default frames: ``count`` evenly spaced and the frame of deepest contact.
+
+    Deepest contact: with a sphere, ``deepest_contact_frame``; with skin contact, the frame of
+    the largest lip or teeth penetration (when one is > 0); else none.
+
+    Parameters
+    ----------
+    result : PlaybackResult
+        The played frames.
+    count : int
+        Evenly spaced frames (first and last included).
+
+    Returns
+    -------
+    numpy.ndarray
+        0-based frame numbers, increasing, distinct.
+    """
+    F = len(result.skin_positions)
+    picks = list(np.linspace(0, F - 1, min(int(count), F)).round().astype(int))
+    deep = deepest_contact_frame(result)
+    if deep is None and result.frames and "lip_penetration_mm" in result.frames[0]:
+        depth = [max(r.get("lip_penetration_mm", 0.0), r.get("teeth_penetration_mm", 0.0)) for r in result.frames]
+        deep = int(np.argmax(depth)) if max(depth) > 0 else None
+    if deep is not None:
+        picks.append(deep)
+    return np.unique(np.asarray(picks, dtype=np.int64))
+
+
+def _teeth_at(result: PlaybackResult, k: int) -> list:
+    """The teeth surfaces (positions m, triangles, rgb) at frame ``k`` (0-based): the jaw's posed."""
+    out = []
+    for _, vertices, triangles, moves in result.teeth or []:
+        x = np.asarray(vertices, dtype=np.float64)
+        if moves and result.jaw_poses is not None:
+            R, t = result.jaw_poses[k]
+            x = x @ np.asarray(R).T + np.asarray(t)
+        out.append((x, np.asarray(triangles), TEETH_RGB))
+    return out
+
+
+def write_sheet(path: Path, result: PlaybackResult, triangles: np.ndarray, frames=None) -> None:
+    """contact_sheet.png: chosen frames as shaded faces (``shaded_render.write_contact_sheet``).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The PNG (written atomically).
+    result : PlaybackResult
+        The played frames (the skin shown is ``skin_positions``: the detailed one with detail on).
+    triangles : numpy.ndarray
+        The skin's triangles, shape (t, 3).
+    frames : sequence of int, optional
+        The frames to show, numbered from 1 (default: ``default_sheet_frames``).
+
+    Raises
+    ------
+    InputError
+        A frame that was not played.
+    """
+    from ..errors import InputError
+    from ..shaded_render import write_contact_sheet
+
+    F = len(result.skin_positions)
+    if frames is None:
+        picks = default_sheet_frames(result)
+    else:
+        picks = np.asarray(list(frames), dtype=np.int64).reshape(-1) - 1
+        bad = [int(k) + 1 for k in picks if not 0 <= k < F]
+        if bad or not len(picks):
+            raise InputError("contact sheet frames", f"{bad or 'none given'}: the frames played are 1..{F}")
+    shown = [(f"frame {k + 1}, t = {result.frames[k]['time_s']:.3f} s", result.skin_positions[k]) for k in picks]
+    write_contact_sheet(path, triangles, shown, columns=min(4, len(shown)),
+                        extra=[_teeth_at(result, k) for k in picks])
+
+
 def export_playback(out_dir: str | Path, model: FleshModel, result: PlaybackResult, triangles: np.ndarray, *,
-                    usd: bool = True) -> dict:
+                    usd: bool = True, sheet_frames=None) -> dict:
     """Write every export of a playback into ``out_dir`` (collective).
 
     The ranks write the XDMF files together, rank 0 the others (OBJ frames, USD, the strip,
@@ -376,6 +510,8 @@ def export_playback(out_dir: str | Path, model: FleshModel, result: PlaybackResu
         The skin's triangles, shape (t, 3).
     usd : bool
         Whether to write playback.usda.
+    sheet_frames : sequence of int, optional
+        The contact sheet's frames, from 1 (default: 8 evenly spaced and the deepest contact).
 
     Returns
     -------
@@ -392,6 +528,7 @@ def export_playback(out_dir: str | Path, model: FleshModel, result: PlaybackResu
     if usd:
         write_usd(out / "playback.usda", result, triangles)
     write_strip(out / "playback_strip.png", result, triangles)
+    write_sheet(out / "contact_sheet.png", result, triangles, sheet_frames)
     summary["export_seconds"] = time.perf_counter() - t0
     write_json(out / "playback.json", summary)
     return summary

@@ -73,6 +73,7 @@ class ScenePlayback:
     sphere: object | None
     mesh_kw: dict = field(default_factory=dict)
     default_tracks: bool = False
+    detail: str = "none"                 # [playback] detail / --detail (fenics_face.playback.detail_frames)
 
     @property
     def target_names(self) -> list[str]:
@@ -91,6 +92,8 @@ class ScenePlayback:
             text += ", with the jaw"
         if getattr(self.scene, "contact", None) is not None:
             text += ", with skin contact"
+        if self.detail != "none":
+            text += f", with the sculpts' {self.detail} detail"
         return text
 
     def build(self, *, log=print):
@@ -120,12 +123,13 @@ class ScenePlayback:
                     settings=DynamicsSettings(density_kg_m3=self.scene.density), out_dir=out_dir,
                     progress=progress, source=self.source, mandible_nodes=mandible,
                     jaw_poses=getattr(self.scene, "jaw_poses", None) if mandible is not None else None,
-                    contact=getattr(setup.solver, "contact", None))
+                    contact=getattr(setup.solver, "contact", None), detail=self.detail)
 
 
 def prepare_playback(scene, result, *, weights=None, fps: float | None = None, mode: str | None = None,
                      frames: int | None = None, quick: bool = False, mesh_size_m: float | None = None,
-                     skin_tolerance_m: float | None = None, use_collider: bool = True) -> ScenePlayback:
+                     skin_tolerance_m: float | None = None, use_collider: bool = True,
+                     detail: str | None = None) -> ScenePlayback:
     """Load the result and check every choice (module docstring) without meshing.
 
     Parameters
@@ -146,6 +150,8 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
         The mesh (m) instead of the one result.npz records (``presets.mesh_overrides``).
     use_collider : bool
         Play the scene's [collider] sphere, if any.
+    detail : str, optional
+        "none" or "residual" instead of the scene's [playback] detail (then "none").
 
     Returns
     -------
@@ -158,6 +164,7 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     """
     from ..io.result_files import check_result_degree, load_result
     from ..presets import mesh_overrides
+    from .detail_frames import check_detail
     from .performance import read_weights_file
     from .player import MODES, ramps_in_turn, weight_matrix
 
@@ -195,7 +202,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     recorded = {key: float(res[f"{key}_m"]) for key in ("mesh_size", "skin_tolerance") if f"{key}_m" in res}
     kw = mesh_overrides(scene, quick=quick, mesh_size_m=mesh_size_m, skin_tolerance_m=skin_tolerance_m,
                         recorded=recorded)
-    return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks)
+    detail = check_detail(detail if detail is not None else (pb.detail if pb and pb.detail else "none"))
+    return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks,
+                         detail)
 
 
 def play_scene(scene, result, out_dir=None, *, progress=None, log=print, **options):

@@ -81,6 +81,8 @@ from ..scene.scene_file import PLAYBACK_MODES as MODES
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.quasi_static import QuasiStaticSolver
 from .contact_report import skin_contact_report
+from .detail_frames import blendshape_mix, check_detail, detailed_skins, mix_comparison, residual_detail, \
+    result_sculpts
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from .jaw_blend import JawBlend, pose_record, rigid_displacement
 
@@ -285,6 +287,9 @@ class PlaybackResult:
     rest_skin: np.ndarray | None = None   # (n, 3) m
     jaw_poses: list | None = None         # per frame (R (3, 3), t (3,) m) of the jaw, with a jaw
     teeth: list | None = None             # [(name, rest vertices (m), triangles, moves with the jaw)]
+    detail: str = "none"                  # "residual": skin_positions carry the sculpts' detail
+    physics_skin: np.ndarray | None = None    # (F, n, 3) m, the skin without the detail (detail on)
+    blendshape_mix: np.ndarray | None = None  # (F, n, 3) m, rest + sum w_i (sculpt_i - rest) (sculpts known)
 
     def summary(self) -> dict:
         """The playback.json dict: the frames' rows and the run's figures."""
@@ -299,6 +304,10 @@ class PlaybackResult:
             for key in ("skin_self_intersections", "lip_penetration_mm", "teeth_penetration_mm", "substeps"):
                 if key in self.frames[0]:
                     out[f"max_{key}"] = max(r[key] for r in self.frames)
+        if self.detail != "none":
+            out["detail"] = self.detail
+            for key in ("physics_to_mix_max_cm", "detailed_to_mix_max_cm"):
+                out[f"max_{key}"] = max((r[key] for r in self.frames), default=0.0)
         return out
 
 
@@ -359,8 +368,10 @@ class Player:
                  fps: float = 24.0, mode: str = "dynamic", sphere: Sphere | None = None,
                  num_frames: int | None = None, settings: DynamicsSettings | None = None,
                  source: str = "weights", release_control_in_contact: bool = True,
-                 mandible_nodes=None, jaw_poses=None, contact=None, jaw_obstacle: int | None = 1):
+                 mandible_nodes=None, jaw_poses=None, contact=None, jaw_obstacle: int | None = 1,
+                 detail: str = "none", sculpts: dict | None = None):
         _check_playback(model, result, mode, fps)
+        self.detail = check_detail(detail)
         _set_result_material(model, result)
         self.model, self.sampler, self.skin_triangles = model, sampler, skin_triangles
         self.fps, self.mode, self.sphere = fps, mode, sphere
@@ -405,6 +416,19 @@ class Player:
         self.released = np.zeros(0, dtype=np.int64)
         self.hold = np.zeros(self.n)            # the held reaction forces of the released control nodes (N)
         self.jaw_frames = []                    # per frame the jaw's (R, t), with a jaw
+        self._set_detail(result, sculpts)
+
+    def _set_detail(self, result, sculpts) -> None:
+        """The sculpts (for the blendshape mix) and, with detail on, the targets' residuals
+        (``fenics_face.playback.detail_frames``), checked before anything is played."""
+        self.sculpts = result_sculpts(result, sculpts) if self.sampler is not None else None
+        self.residuals = None
+        if self.detail == "none":
+            return
+        if self.sampler is None or self.skin_triangles is None or self.sculpts is None:
+            raise InputError("playback detail", f"{self.detail!r} needs the skin and every target's sculpt "
+                                                f"(a result saved with its sculpts, or play's sculpts)")
+        self.residuals = residual_detail(self.model, self.sampler, result, self.sculpts)
 
     def _set_jaw(self, mandible_nodes, jaw_poses, contact, jaw_obstacle, source) -> None:
         """The jaw (module docstring): ``mandible`` nodes, their dofs and rest points, the
@@ -609,6 +633,10 @@ class Player:
         """The frames played, as a PlaybackResult (wall time from ``t_start``, perf_counter s)."""
         F, sampler, dyn, sphere = self.num_frames, self.sampler, self.dyn, self.sphere
         skin = np.stack([sampler.positions(x) for x in self.U]) if sampler is not None else np.zeros((F, 0, 3))
+        detailed, mix = self._with_detail(skin)
+        physics = None
+        if detailed is not None:                  # the detailed skin is the played one
+            physics, skin = skin, detailed
         contact = dyn is not None and dyn.contact is not None
         teeth = None
         if self.contact is not None and self.contact.obstacles:
@@ -621,7 +649,20 @@ class Player:
             time.perf_counter() - t_start, self.mode, float(self.fps), bool(contact),
             dyn.contact.stiffness if contact else None, self.names,
             sampler.rest_positions if sampler is not None else None,
-            self.jaw_frames if self.jaw is not None else None, teeth)
+            self.jaw_frames if self.jaw is not None else None, teeth, self.detail,
+            physics, mix)
+
+    def _with_detail(self, skin: np.ndarray):
+        """(the detailed skins or None, the blendshape mixes or None) of the frames played;
+        with detail on, each frame's row gets its ``mix_comparison`` (collective)."""
+        mix = blendshape_mix(self.sampler.rest_positions, self.sculpts, self.names, self.W) \
+            if self.sculpts is not None else None
+        if self.residuals is None:
+            return None, mix
+        detailed = detailed_skins(self.model, self.residuals, self.names, self.W, self.U, skin)
+        for row, y, x, xd in zip(self.frames, mix, skin, detailed):
+            row.update(mix_comparison(self.sampler.rest_positions, self.skin_triangles, y, x, xd))
+        return detailed, mix
 
 
 @single_threaded_blas()           # one BLAS thread, unless the environment sets them
@@ -629,7 +670,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
          mode: str = "dynamic", sphere: Sphere | None = None, num_frames: int | None = None,
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,
          source: str = "weights", release_control_in_contact: bool = True, mandible_nodes=None,
-         jaw_poses=None, contact=None, jaw_obstacle: int | None = 1) -> PlaybackResult:
+         jaw_poses=None, contact=None, jaw_obstacle: int | None = 1, detail: str = "none",
+         sculpts: dict | None = None, sheet_frames=None) -> PlaybackResult:
     """Play weight tracks through the optimized face; optionally export to ``out_dir``.
 
     Parameters
@@ -674,6 +716,15 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         The skin's barrier contact with itself and the teeth (module docstring).
     jaw_obstacle : int, optional
         The index of the contact's obstacle that moves with the jaw (the lower teeth).
+    detail : str
+        "none" (default) or "residual": every frame's skin carries the sculpts' residuals
+        (``fenics_face.playback.detail_frames``; each frame's row then compares the physics-only
+        and the detailed skin with the plain blendshape mix).
+    sculpts : dict, optional
+        Target name -> sculpt (n_skin, 3) m, for a result that does not hold them (an
+        OptimizationResult); they give the blendshape mix and the residuals.
+    sheet_frames : sequence of int, optional
+        The frames (from 1) of the export's contact sheet (default: ``export.default_sheet_frames``).
 
     Returns
     -------
@@ -682,17 +733,23 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     Raises
     ------
     InputError
-        A mode, fps, weight track, result or jaw that cannot be played, or contact on several ranks.
+        A mode, fps, weight track, result or jaw that cannot be played, contact on several ranks, or
+        a detail without the sculpts it needs.
     """
     t_start = time.perf_counter()
     player = Player(model, sampler, skin_triangles, result, weights_by_target, fixed_nodes=fixed_nodes, fps=fps,
                     mode=mode, sphere=sphere, num_frames=num_frames, settings=settings, source=source,
                     release_control_in_contact=release_control_in_contact, mandible_nodes=mandible_nodes,
-                    jaw_poses=jaw_poses, contact=contact, jaw_obstacle=jaw_obstacle)
+                    jaw_poses=jaw_poses, contact=contact, jaw_obstacle=jaw_obstacle, detail=detail,
+                    sculpts=sculpts)
+    if sheet_frames is not None:          # checked before the playback
+        bad = [f for f in sheet_frames if not 1 <= int(f) <= player.num_frames]
+        if bad or not len(sheet_frames):
+            raise InputError("contact sheet frames", f"{bad or 'none given'}: the frames are 1..{player.num_frames}")
     player.run(progress)
     result_obj = player.outcome(t_start)
     if out_dir is not None:
         from .export import export_playback
-        export_playback(out_dir, model, result_obj, skin_triangles)
+        export_playback(out_dir, model, result_obj, skin_triangles, sheet_frames=sheet_frames)
         result_obj.wall_seconds = time.perf_counter() - t_start
     return result_obj

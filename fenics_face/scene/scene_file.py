@@ -52,6 +52,8 @@ paths are relative to the TOML file's folder; all lengths SI)::
     fps = 24.0
     mode = "dynamic"              # "dynamic" | "dynamic_midpoint" | "quasi_static"
     # frames = 36                 # default: the last keyframe of the weights and the path
+    # detail = "residual"         # the sculpt's detail on the simulated skin (default "none";
+                                  # fenics_face.playback.detail_frames)
     [playback.weights]            # target -> [frame, weight] keyframes (weights in [0, 1])
     Smile = [[1, 0.0], [12, 1.0]]
     [playback.shapes]             # optional: a performance (--weights) drives a target by the
@@ -124,10 +126,13 @@ DEFAULTS = {
 SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
 #: [collider] and [playback] keys -> type ("keyframes"/"weights" are checked by their own helpers)
 COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
-PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights", "shapes": "shapes"}
+PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights", "shapes": "shapes",
+                 "detail": "str"}
 COLLIDER_SHAPES = ("sphere",)
 #: [playback] mode (fenics_face.playback.player plays them)
 PLAYBACK_MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
+#: [playback] detail: "none" (the simulated skin) or "residual" (plus each sculpt's residual)
+PLAYBACK_DETAILS = ("none", "residual")
 
 
 @dataclass(frozen=True)
@@ -153,6 +158,7 @@ class PlaybackSpec:
     frames: int | None = None
     weights: dict | None = None      # target -> [(frame, weight), ...]; None: not given
     shapes: dict | None = None       # target -> (shape, ...): a performance drives it by their mean
+    detail: str | None = None        # one of PLAYBACK_DETAILS; None: not given (the command line's)
 
     @property
     def last_frame(self) -> int | None:
@@ -440,7 +446,13 @@ def _load_playback(path, doc, targets) -> PlaybackSpec | None:
                                      f"keyframe {i} (frame {f:g}): weight {w!r} lies outside [0, 1]")
             weights[name] = [(f, w) for f, (w,) in keys]
     shapes = _playback_shapes(path, raw["shapes"], targets) if "shapes" in raw else None
-    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights, shapes=shapes)
+    detail = None
+    if "detail" in raw:
+        detail = _typed(path, "playback", "detail", raw["detail"], "str")
+        if detail not in PLAYBACK_DETAILS:
+            raise InputError(_where(path, "playback", "detail"),
+                             f"unknown detail {detail!r} (known: {', '.join(PLAYBACK_DETAILS)})")
+    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights, shapes=shapes, detail=detail)
 
 
 def _playback_shapes(path, table, targets) -> dict[str, tuple[str, ...]]:

@@ -499,3 +499,11 @@ def test_ict_scene_has_a_sphere_on_the_cheek(ict):
     assert gaps[0] > 0.005 and gaps[-1] > 0.005                     # starts and ends clear of it
     assert np.linalg.norm(scene.skin_vertices - centres[0], axis=1).min() > c.radius_m
     assert np.all(centres[:, 0] > 0.04)                             # on the cheek, not the mouth
+
+
+def test_playback_detail_key(shell_dir):
+    assert load_scene(with_sections(shell_dir)).playback.detail is None
+    s = load_scene(with_sections(shell_dir, old='mode = "quasi_static"', new='mode = "quasi_static"\ndetail = "residual"'))
+    assert s.playback.detail == "residual"
+    msg = scene_error(with_sections(shell_dir, old='mode = "quasi_static"', new='mode = "quasi_static"\ndetail = "fine"'))
+    assert "[playback] detail" in msg and "unknown detail 'fine'" in msg

@@ -40,10 +40,11 @@ def uniform_laplacian(triangles: np.ndarray, num_vertices: int) -> scipy.sparse.
 
 
 def laplacian_error_ratio(rest: np.ndarray, target: np.ndarray, simulated: np.ndarray,
-                          triangles: np.ndarray) -> float:
+                          triangles: np.ndarray, laplacian: scipy.sparse.csr_matrix | None = None) -> float:
     """mean |L x_sim - L y| / mean |L y - L x_rest| (module docstring); inf if the target
-    changes no Laplacian."""
-    L = uniform_laplacian(triangles, len(rest))
+    changes no Laplacian. ``laplacian``: ``uniform_laplacian(triangles, len(rest))`` when
+    the caller has it already (many frames of one skin)."""
+    L = uniform_laplacian(triangles, len(rest)) if laplacian is None else laplacian
     change = np.linalg.norm(L @ (np.asarray(target) - rest), axis=1).mean()
     error = np.linalg.norm(L @ (np.asarray(simulated) - target), axis=1).mean()
     return float(error / change) if change > 0 else float("inf")

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from ..optimize.surface_laplacian import laplacian_error_ratio
+from ..optimize.surface_laplacian import laplacian_error_ratio, uniform_laplacian
 from ..scene.scene_file import PLAYBACK_DETAILS as DETAILS
 from .residual_detail import ResidualDetail
 
@@ -169,13 +169,8 @@ def detailed_skins(model, detail: ResidualDetail, names, W: np.ndarray, displace
     return out
 
 
-def _ratio(rest, mix, skin, triangles):
-    r = laplacian_error_ratio(rest, mix, skin, triangles)
-    return r if np.isfinite(r) else None
-
-
 def mix_comparison(rest: np.ndarray, triangles: np.ndarray, mix: np.ndarray, physics: np.ndarray,
-                   detailed: np.ndarray) -> dict:
+                   detailed: np.ndarray, laplacian=None) -> dict:
     """One frame's physics-only and detailed skins against the blendshape mix (module docstring).
 
     Parameters
@@ -186,6 +181,8 @@ def mix_comparison(rest: np.ndarray, triangles: np.ndarray, mix: np.ndarray, phy
         The skin's triangles (m, 3).
     mix, physics, detailed : numpy.ndarray
         The frame's blendshape mix, physics-only skin and detailed skin (n, 3), m.
+    laplacian : scipy.sparse.csr_matrix, optional
+        ``uniform_laplacian(triangles, len(rest))``, built once for many frames.
 
     Returns
     -------
@@ -193,10 +190,12 @@ def mix_comparison(rest: np.ndarray, triangles: np.ndarray, mix: np.ndarray, phy
         ``physics_to_mix_max_cm``, ``physics_to_mix_mean_cm``, ``physics_laplacian_ratio`` and the
         same three ``detailed_...`` (a ratio is None when the mix is the rest shape).
     """
+    L = uniform_laplacian(triangles, len(rest)) if laplacian is None else laplacian
     row = {}
     for label, skin in (("physics", physics), ("detailed", detailed)):
         d = 100.0 * np.linalg.norm(skin - mix, axis=1)
         row[f"{label}_to_mix_max_cm"] = float(d.max()) if len(d) else 0.0
         row[f"{label}_to_mix_mean_cm"] = float(d.mean()) if len(d) else 0.0
-        row[f"{label}_laplacian_ratio"] = _ratio(rest, mix, skin, triangles)
+        ratio = laplacian_error_ratio(rest, mix, skin, triangles, laplacian=L)
+        row[f"{label}_laplacian_ratio"] = ratio if np.isfinite(ratio) else None
     return row

@@ -444,6 +444,35 @@ def default_sheet_frames(result: PlaybackResult, count: int = SHEET_FRAMES) -> n
     return np.unique(np.asarray(picks, dtype=np.int64))
 
 
+def sheet_indices(frames, num_frames: int) -> np.ndarray:
+    """The 0-based indices of contact sheet ``frames`` (numbered from 1), checked.
+
+    Parameters
+    ----------
+    frames : sequence of int
+        Frame numbers, 1 .. ``num_frames``.
+    num_frames : int
+        The frames played.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``frames`` - 1.
+
+    Raises
+    ------
+    InputError
+        No frame, or one that is not an integer in 1 .. ``num_frames``.
+    """
+    from ..errors import InputError
+
+    values = list(np.asarray(frames, dtype=object).reshape(-1))
+    bad = [f for f in values if not (isinstance(f, (int, np.integer)) and 1 <= f <= num_frames)]
+    if bad or not values:
+        raise InputError("contact sheet frames", f"{bad or 'none given'}: give frames 1..{num_frames}")
+    return np.asarray(values, dtype=np.int64) - 1
+
+
 def _teeth_at(result: PlaybackResult, k: int) -> list:
     """The teeth surfaces (positions m, triangles, rgb) at frame ``k`` (0-based): the jaw's posed."""
     out = []
@@ -475,17 +504,9 @@ def write_sheet(path: Path, result: PlaybackResult, triangles: np.ndarray, frame
     InputError
         A frame that was not played.
     """
-    from ..errors import InputError
     from ..shaded_render import write_contact_sheet
 
-    F = len(result.skin_positions)
-    if frames is None:
-        picks = default_sheet_frames(result)
-    else:
-        picks = np.asarray(list(frames), dtype=np.int64).reshape(-1) - 1
-        bad = [int(k) + 1 for k in picks if not 0 <= k < F]
-        if bad or not len(picks):
-            raise InputError("contact sheet frames", f"{bad or 'none given'}: the frames played are 1..{F}")
+    picks = default_sheet_frames(result) if frames is None else sheet_indices(frames, len(result.skin_positions))
     shown = [(f"frame {k + 1}, t = {result.frames[k]['time_s']:.3f} s", result.skin_positions[k]) for k in picks]
     write_contact_sheet(path, triangles, shown, columns=min(4, len(shown)),
                         extra=[_teeth_at(result, k) for k in picks])

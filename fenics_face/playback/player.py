@@ -77,6 +77,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..optimize.surface_laplacian import uniform_laplacian
 from ..scene.scene_file import PLAYBACK_MODES as MODES
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.quasi_static import QuasiStaticSolver
@@ -84,6 +85,7 @@ from .contact_report import skin_contact_report
 from .detail_frames import blendshape_mix, check_detail, detailed_skins, mix_comparison, residual_detail, \
     result_sculpts
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
+from .export import export_playback, sheet_indices
 from .jaw_blend import JawBlend, pose_record, rigid_displacement
 
 #: With a sphere: a control node is released (free) while a skin vertex of one of its tets
@@ -660,8 +662,10 @@ class Player:
         if self.residuals is None:
             return None, mix
         detailed = detailed_skins(self.model, self.residuals, self.names, self.W, self.U, skin)
+        rest, tri = self.sampler.rest_positions, self.skin_triangles
+        L = uniform_laplacian(tri, len(rest))
         for row, y, x, xd in zip(self.frames, mix, skin, detailed):
-            row.update(mix_comparison(self.sampler.rest_positions, self.skin_triangles, y, x, xd))
+            row.update(mix_comparison(rest, tri, y, x, xd, laplacian=L))
         return detailed, mix
 
 
@@ -717,14 +721,11 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
     jaw_obstacle : int, optional
         The index of the contact's obstacle that moves with the jaw (the lower teeth).
     detail : str
-        "none" (default) or "residual": every frame's skin carries the sculpts' residuals
-        (``fenics_face.playback.detail_frames``; each frame's row then compares the physics-only
-        and the detailed skin with the plain blendshape mix).
+        "none" (default) or "residual": the skin carries the sculpts' residuals (``detail_frames``).
     sculpts : dict, optional
-        Target name -> sculpt (n_skin, 3) m, for a result that does not hold them (an
-        OptimizationResult); they give the blendshape mix and the residuals.
+        Target -> sculpt (n_skin, 3) m, for a result without them (the mix and the residuals).
     sheet_frames : sequence of int, optional
-        The frames (from 1) of the export's contact sheet (default: ``export.default_sheet_frames``).
+        The contact sheet's frames, from 1 (default: ``export.default_sheet_frames``).
 
     Returns
     -------
@@ -742,14 +743,11 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
                     release_control_in_contact=release_control_in_contact, mandible_nodes=mandible_nodes,
                     jaw_poses=jaw_poses, contact=contact, jaw_obstacle=jaw_obstacle, detail=detail,
                     sculpts=sculpts)
-    if sheet_frames is not None:          # checked before the playback
-        bad = [f for f in sheet_frames if not 1 <= int(f) <= player.num_frames]
-        if bad or not len(sheet_frames):
-            raise InputError("contact sheet frames", f"{bad or 'none given'}: the frames are 1..{player.num_frames}")
+    if sheet_frames is not None:
+        sheet_indices(sheet_frames, player.num_frames)       # checked before the playback
     player.run(progress)
     result_obj = player.outcome(t_start)
     if out_dir is not None:
-        from .export import export_playback
         export_playback(out_dir, model, result_obj, skin_triangles, sheet_frames=sheet_frames)
         result_obj.wall_seconds = time.perf_counter() - t_start
     return result_obj

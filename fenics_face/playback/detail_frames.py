@@ -29,8 +29,8 @@ from ..optimize.surface_laplacian import laplacian_error_ratio, uniform_laplacia
 from ..scene.scene_file import PLAYBACK_DETAILS as DETAILS
 from .residual_detail import ResidualDetail
 
-__all__ = ["DETAILS", "check_detail", "result_sculpts", "blendshape_mix", "residual_detail", "detailed_skins",
-           "mix_comparison"]
+__all__ = ["DETAILS", "check_detail", "result_sculpts", "blendshape_mix", "frame_tets", "residual_detail",
+           "detailed_skins", "mix_comparison"]
 
 
 def check_detail(detail: str) -> str:
@@ -100,6 +100,51 @@ def blendshape_mix(rest: np.ndarray, sculpts: dict, names, W: np.ndarray) -> np.
     return rest[None] + np.einsum("fi,inj->fnj", np.asarray(W, dtype=np.float64), deltas)
 
 
+#: barycentric slack (dimensionless) within which a skin vertex counts as inside a tet (``frame_tets``)
+INSIDE_TOLERANCE = 1e-9
+
+
+def frame_tets(points: np.ndarray, tets: np.ndarray, positions: np.ndarray, hint: np.ndarray) -> np.ndarray:
+    """The tet whose rotation carries each skin vertex's detail, the same on any number of ranks.
+
+    A vertex on a face or edge shared by several tets is held by any of them, and the sampler
+    picks one by rank (same positions, other rotations): here it is the lowest-numbered input
+    tet that holds the vertex (barycentric coordinates >= -INSIDE_TOLERANCE, of the most
+    inside ones); a vertex outside the mesh keeps ``hint``'s tet.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        Flesh nodes at rest (N, 3), m.
+    tets : numpy.ndarray
+        Tets (T, 4 or 10): their first four entries are the corners.
+    positions : numpy.ndarray
+        The skin at rest (n, 3), m.
+    hint : numpy.ndarray
+        The sampler's tet of each vertex (n,).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n,) input tet ids.
+    """
+    corners = np.asarray(tets)[:, :4]
+    order = np.argsort(corners.ravel(), kind="stable")
+    starts = np.searchsorted(corners.ravel()[order], np.arange(len(points) + 1))
+    tet_of = order // 4                                  # node -> its tets: tet_of[starts[n]:starts[n + 1]]
+    out = np.asarray(hint, dtype=np.int64).copy()
+    for k, (p, t) in enumerate(zip(np.asarray(positions, dtype=np.float64), out)):
+        cand = np.unique(np.concatenate([tet_of[starts[n]:starts[n + 1]] for n in corners[t]]))
+        X = points[corners[cand]]
+        D = np.stack([X[:, 1] - X[:, 0], X[:, 2] - X[:, 0], X[:, 3] - X[:, 0]], axis=2)
+        lam = np.linalg.solve(D, (p - X[:, 0])[:, :, None])[:, :, 0]
+        score = np.minimum(1.0 - lam.sum(axis=1), lam.min(axis=1))
+        best = score.max()
+        if best >= -INSIDE_TOLERANCE:
+            out[k] = cand[score >= min(best, 0.0) - INSIDE_TOLERANCE].min()
+    return out
+
+
 def residual_detail(model, sampler, result, sculpts: dict) -> ResidualDetail:
     """The ResidualDetail of every target of ``result`` (collective: ``model.to_nodal``).
 
@@ -108,10 +153,13 @@ def residual_detail(model, sampler, result, sculpts: dict) -> ResidualDetail:
     model : FleshModel
         The model played (its input points and tets; the corners of a P2 tet).
     sampler : SamplingOperator
-        The skin's sampling operator (``tets``: each skin vertex's tet).
+        The skin's sampling operator (its rest skin; ``tets``: each skin vertex's tet, made
+        the same on any number of ranks by ``frame_tets``).
     result : dict or OptimizationResult
         Each target's fitted displacement (``vertex_displacements_m`` (N, 3), or the
-        outcome's dof array ``u``) and fitted skin (``skin_m`` / ``skin_positions``).
+        outcome's dof array ``u``); the fitted skin is ``sampler``'s at that displacement
+        (a P2 result file: its ``skin_m``), so the residual matches the skin played on any
+        number of ranks.
     sculpts : dict
         Target name -> sculpt (n_skin, 3), m (``result_sculpts``).
 
@@ -130,13 +178,17 @@ def residual_detail(model, sampler, result, sculpts: dict) -> ResidualDetail:
             if "vertex_displacements_m" not in t or "skin_m" not in t:
                 raise InputError(f"result: target {name!r}", "has no fitted displacement and skin for the "
                                                              "residual detail (optimize again)")
-            u, skin = t["vertex_displacements_m"], t["skin_m"]
+            u = np.asarray(t["vertex_displacements_m"], dtype=np.float64)
+            # P1: the fitted skin as this run's sampler sees the fit (its tets on K ranks may
+            # differ from the fit's for a vertex outside the mesh); P2: the stored skin
+            skin = sampler.positions(model.to_dofs(u)) if model.degree == 1 else t["skin_m"]
         else:
-            u, skin = model.to_nodal(t.u), t.skin_positions
+            u, skin = model.to_nodal(t.u), sampler.positions(t.u)
         if name not in sculpts:
             raise InputError(f"result: target {name!r}", "has no sculpt for the residual detail")
         fitted[str(name)] = (u, skin, sculpts[name])
-    return ResidualDetail.from_fit(model.points, model.tets, sampler.tets, fitted)
+    skin_tets = frame_tets(model.points, model.tets, sampler.rest_positions, sampler.tets)
+    return ResidualDetail.from_fit(model.points, model.tets, skin_tets, fitted)
 
 
 def detailed_skins(model, detail: ResidualDetail, names, W: np.ndarray, displacements: np.ndarray,

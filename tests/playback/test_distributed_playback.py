@@ -79,3 +79,22 @@ def test_dynamic_playback_with_a_sphere_agrees(scene):
         assert abs(a["energy_j"] - b["energy_j"]) <= TOLERANCE * abs(b["energy_j"])
     assert _rel(dist.skin_positions - dist.rest_skin, serial.skin_positions - serial.rest_skin) <= TOLERANCE
     assert dist.max_penetration_mm == pytest.approx(serial.max_penetration_mm, rel=1e-8)
+
+
+def test_residual_detail_agrees_and_plays_the_sculpt(scene):
+    """The sculpt's detail (fenics_face.playback.detail_frames) on K ranks: at weight 1 the
+    sculpt to 1e-6 m (the issue's bar), and the same skins as one rank."""
+    points, tets, skin, tris, fixed, result, _ = scene
+    model, fit = _play(scene, MPI.COMM_SELF, mode="quasi_static")      # the "fit": weight 1 at frame 3
+    rng = np.random.default_rng(5)
+    sculpt = fit.skin_positions[2] + 2e-4 * rng.standard_normal(fit.skin_positions[2].shape)
+    target = dict(result["targets"]["Lift"], vertex_displacements_m=model.to_nodal(fit.displacements[2]),
+                  skin_m=fit.skin_positions[2], sculpt_m=sculpt)
+    detailed = {"targets": {"Lift": target}}
+    scene_d = scene[:5] + (detailed,) + scene[6:]
+    _, dist = _play(scene_d, COMM, mode="quasi_static", detail="residual")
+    _, serial = _play(scene_d, MPI.COMM_SELF, mode="quasi_static", detail="residual")
+    for res in (dist, serial):
+        assert np.linalg.norm(res.skin_positions[2] - sculpt, axis=1).max() < 1e-6
+        assert np.linalg.norm(res.physics_skin[2] - sculpt, axis=1).max() > 1e-4    # the detail matters
+    assert _rel(dist.skin_positions - dist.rest_skin, serial.skin_positions - serial.rest_skin) <= TOLERANCE

@@ -142,3 +142,20 @@ def test_contact_sheet_frames_and_no_half_written_sheet(setup, tmp_path, monkeyp
     with pytest.raises(OSError, match="disk full"):
         write_sheet(tmp_path / "sheet.png", res, setup[0].triangles)
     assert list(tmp_path.iterdir()) == []               # neither the sheet nor a temporary file
+
+
+def test_frame_tets_pick_the_lowest_tet_holding_a_vertex():
+    from box_meshes import make_box_mesh
+    from fenics_face.playback.detail_frames import frame_tets
+
+    points, tets = make_box_mesh()
+    corners = points[tets]
+    face_point = corners[7, [0, 1, 2]].mean(axis=0)               # on a face of tet 7 (inside the box or on it)
+    inside = corners[11].mean(axis=0)                             # strictly inside tet 11 only
+    outside = np.array([-1.0, -1.0, -1.0])                        # far outside: the hint is kept
+    holders = [t for t in range(len(tets)) if np.all(np.linalg.solve(
+        np.column_stack([np.ones(4), corners[t]]).T, np.r_[1.0, face_point]) >= -1e-12)]
+    assert 7 in holders and len(holders) >= 2           # a shared face: the sampler could pick either
+    for hint in holders:
+        got = frame_tets(points, tets, np.array([face_point, inside, outside]), np.array([hint, 11, 5]))
+        assert list(got) == [min(holders), 11, 5]

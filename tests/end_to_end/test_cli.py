@@ -129,6 +129,21 @@ def test_play_default_tracks(optimized, tmp_path, capsys):
     assert "7 frames" in capsys.readouterr().out
 
 
+def test_play_detail_residual(optimized, tmp_path):
+    scene, result, _ = optimized
+    out = tmp_path / "play"
+    assert main(["play", str(scene), "--result", str(result), "--out", str(out), "--quick", "--mode",
+                 "quasi_static", "--detail", "residual"]) == 0
+    summary = json.loads((out / "playback.json").read_text())
+    full = summary["frames"][3]                    # Bump at weight 1: the detailed skin is the sculpt
+    assert summary["detail"] == "residual" and full["weights"]["Bump"] == 1.0
+    assert full["detailed_to_mix_max_cm"] < 1e-4 < full["physics_to_mix_max_cm"]
+    assert (out / "contact_sheet.png").stat().st_size > 0
+    with pytest.raises(SystemExit):                # argparse: not one of none, residual
+        main(["play", str(scene), "--result", str(result), "--out", str(tmp_path / "bad"), "--detail", "fine"])
+    assert not (tmp_path / "bad").exists()
+
+
 def test_play_weights_csv(optimized, tmp_path):
     scene, result, _ = optimized
     csv = tmp_path / "w.csv"

@@ -174,6 +174,7 @@ class ScenePlayback:
     mesh_kw: dict = field(default_factory=dict)
     default_tracks: bool = False
     jaw_poses: dict | None = None           # target -> (R, t m), ``jaw_poses_to_play``
+    detail: str = "none"                 # [playback] detail / --detail (fenics_face.playback.detail_frames)
 
     @property
     def target_names(self) -> list[str]:
@@ -192,6 +193,8 @@ class ScenePlayback:
             text += ", with the jaw" + (" (the result's fitted poses)" if self.scene.jaw.pose == "fitted" else "")
         if getattr(self.scene, "contact", None) is not None:
             text += ", with skin contact"
+        if self.detail != "none":
+            text += f", with the sculpts' {self.detail} detail"
         return text
 
     def build(self, *, log=print):
@@ -221,12 +224,13 @@ class ScenePlayback:
                     settings=DynamicsSettings(density_kg_m3=self.scene.density), out_dir=out_dir,
                     progress=progress, source=self.source, mandible_nodes=mandible,
                     jaw_poses=self.jaw_poses if mandible is not None else None,
-                    contact=getattr(setup.solver, "contact", None))
+                    contact=getattr(setup.solver, "contact", None), detail=self.detail)
 
 
 def prepare_playback(scene, result, *, weights=None, fps: float | None = None, mode: str | None = None,
                      frames: int | None = None, quick: bool = False, mesh_size_m: float | None = None,
-                     skin_tolerance_m: float | None = None, use_collider: bool = True) -> ScenePlayback:
+                     skin_tolerance_m: float | None = None, use_collider: bool = True,
+                     detail: str | None = None) -> ScenePlayback:
     """Load the result and check every choice (module docstring) without meshing.
 
     Parameters
@@ -248,6 +252,8 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
         The mesh (m) instead of the one result.npz records (``presets.mesh_overrides``).
     use_collider : bool
         Play the scene's [collider] sphere, if any.
+    detail : str, optional
+        "none" or "residual" instead of the scene's [playback] detail (then "none").
 
     Returns
     -------
@@ -260,6 +266,7 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     """
     from ..io.result_files import check_result_degree, load_result
     from ..presets import mesh_overrides
+    from .detail_frames import check_detail
     from .performance import read_weights_file
     from .player import MODES, ramps_in_turn, weight_matrix
 
@@ -297,8 +304,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     recorded = {key: float(res[f"{key}_m"]) for key in ("mesh_size", "skin_tolerance") if f"{key}_m" in res}
     kw = mesh_overrides(scene, quick=quick, mesh_size_m=mesh_size_m, skin_tolerance_m=skin_tolerance_m,
                         recorded=recorded)
+    detail = check_detail(detail if detail is not None else (pb.detail if pb and pb.detail else "none"))
     return ScenePlayback(scene, result_path, res, tracks, source, num_frames, fps, mode, sphere, kw, default_tracks,
-                         jaw_poses_to_play(scene, res, result_path))
+                         jaw_poses_to_play(scene, res, result_path), detail)
 
 
 def play_scene(scene, result, out_dir=None, *, progress=None, log=print, **options):

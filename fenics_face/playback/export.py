@@ -91,7 +91,7 @@ def write_usd(path: Path, result: PlaybackResult, triangles: np.ndarray) -> None
     triangles : numpy.ndarray
         The skin's triangles, shape (t, 3).
     """
-    from pxr import Gf, Usd, UsdGeom, Vt
+    from pxr import Gf, Usd, UsdGeom
 
     path = Path(path)
     F = len(result.skin_positions)

@@ -82,8 +82,7 @@ from ..scene.scene_file import PLAYBACK_MODES as MODES
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.quasi_static import QuasiStaticSolver
 from .contact_report import skin_contact_report
-from .detail_frames import blendshape_mix, check_detail, detailed_skins, mix_comparison, residual_detail, \
-    result_sculpts
+from .detail_frames import blendshape_mix, check_detail, detailed_skins, mix_comparison, residual_detail, result_sculpts
 from .dynamics import DynamicsSettings, FleshDynamics, Sphere
 from .export import export_playback, sheet_indices
 from .jaw_blend import JawBlend, pose_record, rigid_displacement

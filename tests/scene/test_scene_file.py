@@ -503,7 +503,8 @@ def test_ict_scene_has_a_sphere_on_the_cheek(ict):
 
 def test_playback_detail_key(shell_dir):
     assert load_scene(with_sections(shell_dir)).playback.detail is None
-    s = load_scene(with_sections(shell_dir, old='mode = "quasi_static"', new='mode = "quasi_static"\ndetail = "residual"'))
+    mode = 'mode = "quasi_static"'
+    s = load_scene(with_sections(shell_dir, old=mode, new=mode + '\ndetail = "residual"'))
     assert s.playback.detail == "residual"
-    msg = scene_error(with_sections(shell_dir, old='mode = "quasi_static"', new='mode = "quasi_static"\ndetail = "fine"'))
+    msg = scene_error(with_sections(shell_dir, old=mode, new=mode + '\ndetail = "fine"'))
     assert "[playback] detail" in msg and "unknown detail 'fine'" in msg

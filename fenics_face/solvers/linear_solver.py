@@ -121,6 +121,7 @@ class Factorization:
         """Factor with ``method``; a CHOLMOD factorization that fails (not positive
         definite) is replaced by MUMPS' LDL^T when the solver is "auto"."""
         if self.ksp is not None:
+            self.ksp.getPC().reset()     # (a destroy alone keeps a failed CHOLMOD factor's memory)
             self.ksp.destroy()
         ksp = PETSc.KSP().create(self.A.getComm())
         ksp.setOperators(self._operator(method))
@@ -130,6 +131,10 @@ class Factorization:
         try:
             ksp.setUp()
         except PETSc.Error:
+            # PETSc's CHOLMOD interface frees a failed (not positive definite) factorization
+            # only on a reset of its PC: without it, about 2 MB per try at 20,000 dofs, GBs
+            # over a solve whose tangents stay indefinite
+            pc.reset()
             ksp.destroy()
             if method == "cholmod" and self._fallback:
                 self.ksp = None

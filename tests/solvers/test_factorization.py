@@ -148,3 +148,31 @@ def test_refactorization_follows_new_values(tangent):
     A.shift(-2.0 * np.linalg.eigvalsh(dense)[-1])       # negative definite: not for Cholesky
     fact.refactor()
     assert fact.method == "mumps" and fact.negative_pivots() == len(dense)
+
+
+def _resident_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 1e6
+
+
+@pytest.mark.skipif(not cholmod_available(), reason="needs CHOLMOD")
+def test_failed_cholesky_attempts_do_not_keep_memory():
+    """Each refactorization of an indefinite matrix tries CHOLMOD first, fails and falls back
+    to LDL^T; the failed factor must be freed. Without the PC reset, 200 tries at 20,000 dofs
+    kept about 850 MB; with it about 110 MB still stay (PETSc's supernodal CHOLMOD path keeps
+    some of a failed factor even so: docs/results.md), so the bound is a third of the former."""
+    n = 20000
+    diagonal = np.full(n, 4.0)
+    diagonal[:10] = -4.0
+    M = scipy.sparse.diags([diagonal, -np.ones(n - 1), -np.ones(n - 1)], [0, 1, -1], format="csr")
+    A = PETSc.Mat().createAIJ(size=M.shape, csr=(M.indptr.astype(PETSc.IntType),
+                                                 M.indices.astype(PETSc.IntType), M.data), comm=MPI.COMM_SELF)
+    A.assemble()
+    fact = Factorization(A)
+    for _ in range(20):          # warm up the allocators
+        fact.refactor()
+    before = _resident_mb()
+    for _ in range(200):
+        fact.refactor()
+    assert fact.method == "mumps"
+    assert _resident_mb() - before < 300.0

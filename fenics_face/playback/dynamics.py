@@ -706,29 +706,8 @@ class FleshDynamics:
         constraints = self.constraints(constrained_nodes)
         cdofs = constraints.vertex_dofs
         u, v = self.u, self.v
-        quads = []
         lin = -self.gravity_force if self.external_force is None else -(self.gravity_force + self.external_force)
-        target = np.zeros_like(u)
-        if scheme == "backward_euler":
-            tstar = self.t + h
-            y0 = u + h * v
-            quads.append((self.M / h**2, y0.copy()))
-            if self.D is not None:
-                quads.append((self.D / h, u))
-            target[cdofs] = prescribed[cdofs]
-        elif scheme == "midpoint":
-            tstar = self.t + 0.5 * h
-            y0 = u + 0.5 * h * v
-            quads.append((4.0 * self.M / h**2, y0.copy()))
-            if self.D is not None:
-                quads.append((2.0 * self.D / h, u))
-            target[cdofs] = 0.5 * (u[cdofs] + prescribed[cdofs])
-        elif scheme == "static":
-            tstar = self.t + h
-            y0 = u.copy()
-            target[cdofs] = prescribed[cdofs]
-        else:
-            raise InputError("dynamics", f"unknown scheme {scheme!r}; use one of {SCHEMES}")
+        tstar, y0, quads, target = self._scheme_terms(scheme, h, prescribed, cdofs)
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
         problem = StepPotential(self, constraints, quads, lin)
@@ -754,6 +733,33 @@ class FleshDynamics:
         self.u, self.v, self.t = u_new, v_new, self.t + h
         self.pose_obstacles(self.t)
         return result
+
+    def _scheme_terms(self, scheme: str, h: float, prescribed: np.ndarray, cdofs: np.ndarray):
+        """The step's (t*, start y0, quadratic terms, held values at t*) of ``scheme`` (``step``)."""
+        u, v = self.u, self.v
+        quads = []
+        target = np.zeros_like(u)
+        if scheme == "backward_euler":
+            tstar = self.t + h
+            y0 = u + h * v
+            quads.append((self.M / h**2, y0.copy()))
+            if self.D is not None:
+                quads.append((self.D / h, u))
+            target[cdofs] = prescribed[cdofs]
+        elif scheme == "midpoint":
+            tstar = self.t + 0.5 * h
+            y0 = u + 0.5 * h * v
+            quads.append((4.0 * self.M / h**2, y0.copy()))
+            if self.D is not None:
+                quads.append((2.0 * self.D / h, u))
+            target[cdofs] = 0.5 * (u[cdofs] + prescribed[cdofs])
+        elif scheme == "static":
+            tstar = self.t + h
+            y0 = u.copy()
+            target[cdofs] = prescribed[cdofs]
+        else:
+            raise InputError("dynamics", f"unknown scheme {scheme!r}; use one of {SCHEMES}")
+        return tstar, y0, quads, target
 
     def pose_obstacles(self, t: float) -> None:
         """Place the moving obstacles of the surface contact at their poses at time ``t`` (s).

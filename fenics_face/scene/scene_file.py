@@ -84,6 +84,7 @@ import numpy as np
 from ..errors import InputError
 from ..fem.model import check_degree
 from ..optimize.formulation import SOUND, Formulation, formulation_of
+from ..solvers.blas_threads import single_threaded_blas
 from ..typed_values import is_number, typed
 from .contact_spec import CONTACT_KEYS, Contact, check_rest, load_contact
 from .flesh_mesh import (
@@ -760,6 +761,7 @@ def flesh_mesh_of(scene: Scene, *, remesh: bool = False) -> tuple[FleshMesh, Pat
     return mesh, None
 
 
+@single_threaded_blas()       # batched 3x3 algebra: OpenBLAS threads only cost here (and stall on a busy machine)
 def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
     """Flesh mesh (stored or new, ``flesh_mesh_of``) + node classes + optimized region (+ a check
     that the skin lies in the tets).

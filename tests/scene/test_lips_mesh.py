@@ -115,22 +115,10 @@ def test_bad_lip_mesh_size_names_file_and_key(tmp_path, value, problem):
     assert problem in msg
 
 
-def test_shipped_lips_mesh_loads_with_lips_apart(tmp_path):
+def test_shipped_lips_mesh_loads_with_lips_apart():
     from fenics_face.scene.scene_file import build_scene_mesh, load_scene
 
-    text = (MESHES / "ict_lips.toml").read_text()
-    toml = tmp_path / "ict_lips.toml"
-    # plain-string targets (the list form is the scene loader's, elsewhere); the stored mesh by path
-    lines = []
-    for line in text.splitlines():
-        if line.startswith(("neutral =", "jawOpen =", "jawOpen_mouthClose", "jawLeft", "mouthFunnel",
-                            "mouthRollLower", "mouthLowerDown", "mouthUpperUp")):
-            key, val = line.split("=", 1)
-            line = f'{key.strip()} = "{val.split(chr(34))[1]}"'
-        line = line.replace('"ict_lips', f'"{MESHES}/ict_lips')
-        lines.append(line)
-    toml.write_text("\n".join(lines) + "\n")
-    sm = build_scene_mesh(load_scene(toml))
+    sm = build_scene_mesh(load_scene(MESHES / "ict_lips.toml"))
     assert sm.stored is not None and sm.stored.name == "ict_lips_flesh_4.8mm.npz"
     k = sm.counts
     assert k["lip_facing_pairs"] > 50

@@ -227,7 +227,9 @@ def optimize_face(setup: FaceSetup, *, log=print, checkpoint: Path | None = None
     states: two calls on one setup give the same result.
 
     With ``checkpoint`` (a file, e.g. ``OUT/checkpoint.npz``) the state is saved after the
-    search and after each outer iteration; ``resume`` continues from it.
+    search and after each outer iteration; ``resume`` continues from it. With the setup's
+    targets in several groups (``setup_face(groups=...)``) each group fits its share, one
+    checkpoint file per group, and the result holds every target, on every rank.
     """
     groups = setup.groups or TargetGroups.single(setup.model.comm, list(setup.problem.targets))
     if groups.is_grouped:

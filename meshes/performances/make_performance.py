@@ -4,33 +4,22 @@ A smile (MouthSmileLeft/Right) rises over 0.25-0.75 s, holds and falls by 1.35 s
 (MouthFrownLeft/Right) rises over 1.5-2.0 s, holds and falls by 2.7 s; the face rests to
 3 s. Around them: two blinks, a little jaw and cheek motion with the smile, the brows
 with the frown, and a slow head sway (radians). Every blendshape value lies in [0, 1].
-Deterministic (no random numbers): run ``python3 meshes/performances/make_performance.py``.
+Deterministic (no random numbers): run ``.venv/bin/python meshes/performances/make_performance.py``.
 """
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
+from fenics_face.playback.performance import ARKIT_NAMES, HEAD_EYE_COLUMNS
+
 CAPTURE_FPS = 60
 SECONDS = 3.0
 START = (10, 20, 30)            # the timecode of the first row: 10:20:30:00 (a time of day)
 HERE = Path(__file__).resolve().parent
 
-ARKIT = (
-    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft",
-    "EyeSquintLeft", "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight",
-    "EyeLookOutRight", "EyeLookUpRight", "EyeSquintRight", "EyeWideRight", "JawForward",
-    "JawRight", "JawLeft", "JawOpen", "MouthClose", "MouthFunnel", "MouthPucker", "MouthRight",
-    "MouthLeft", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft", "MouthFrownRight",
-    "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
-    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft",
-    "MouthPressRight", "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft",
-    "MouthUpperUpRight", "BrowDownLeft", "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft",
-    "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft", "CheekSquintRight", "NoseSneerLeft",
-    "NoseSneerRight", "TongueOut",
-)
-HEAD_EYE = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
-            "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
+ARKIT = ARKIT_NAMES           # the columns, in Live Link Face's order (fenics_face.playback.performance)
+HEAD_EYE = HEAD_EYE_COLUMNS
 
 
 def smooth(t: float, a: float, b: float) -> float:

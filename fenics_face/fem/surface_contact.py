@@ -70,6 +70,8 @@ DEFAULT_DHAT_M = 2e-4
 DEFAULT_KAPPA_SCALE = 1.0
 #: Hessian projections: none, or each pair's local Hessian made PSD by clamping or by taking
 #: the absolute value of its negative eigenvalues (ipctk.PSDProjectionMethod).
+#: The additive CCD's conservative rescaling: it stops a pair at (1 - this) of its distance.
+CCD_RESCALING = 0.9
 PROJECTIONS = {"none": ipctk.PSDProjectionMethod.NONE, "clamp": ipctk.PSDProjectionMethod.CLAMP,
                "abs": ipctk.PSDProjectionMethod.ABS}
 
@@ -171,6 +173,12 @@ class SurfaceContact:
         self.obstacles = list(obstacles)
         ipctk.set_num_threads(1)             # the same sums in the same order (module docstring)
         self.mesh = self._collision_mesh()
+        #: The rest skin's mean edge length (m), the range of the cheap proximity bound
+        #: before a CCD (``collision_free_fraction``).
+        edges = ipctk.edges(np.asfortranarray(F.astype(np.int32)))
+        self.mean_edge_m = float(np.mean(np.linalg.norm(X[edges[:, 0]] - X[edges[:, 1]], axis=1)))
+        #: The longest move (m) of a vertex in one ``collision_free_step``: twice the mean edge.
+        self.max_move_m = 2.0 * self.mean_edge_m
         self.potential = ipctk.BarrierPotential(self.dhat_m, self.kappa_pa, use_physical_barrier=True)
         self._cache = (None, None)          # (collision-mesh vertices, their NormalCollisions)
 
@@ -303,14 +311,51 @@ class SurfaceContact:
 
     def collision_free_step(self, u: np.ndarray, du: np.ndarray) -> float:
         """A step alpha in [0, 1] such that the straight path from x(u) to x(u + alpha du)
-        crosses no surface; 1 when the whole step is free. x(u) must be intersection-free.
+        crosses no surface and moves no vertex more than ``max_move_m``; 1 when the whole
+        step is both. x(u) must be intersection-free.
+
+        The length cap is a trust region of the solves the step serves: a Newton direction
+        that moves a skin vertex further than a few edge lengths (far from a solution, when
+        the tangent is nearly singular, directions of metres were seen) is not trusted
+        beyond that anyway, and the CCD's cost grows with the length of the path it sweeps
+        (on the lips scene a 14 mm path cost 90 times a 5 mm one). The collision-free
+        fraction of the capped path is ``collision_free_fraction``'s.
+        """
+        V0, V1 = self.vertices(u), self.vertices(np.asarray(u) + np.asarray(du))
+        move = float(np.sqrt(np.max(np.sum((V1 - V0) ** 2, axis=1), initial=0.0)))
+        cap = 1.0 if move <= self.max_move_m else self.max_move_m / move
+        if cap < 1.0:
+            V1 = V0 + cap * (V1 - V0)
+        return cap * self.collision_free_fraction(V0, V1)
+
+    def collision_free_fraction(self, V0: np.ndarray, V1: np.ndarray) -> float:
+        """The fraction alpha in [0, 1] of the straight path of every collision-mesh vertex
+        from V0 to V1 (m, ``vertices`` layout: skin, then the obstacles) that crosses no
+        surface; 1 when the whole path is free. V0 must be intersection-free.
 
         The narrow phase is ipctk's additive CCD (Li et al. 2021), conservative by
         construction: the step stops where a pair has closed to a tenth of its distance at
-        u (it returns 0.9 of the time of impact), so the next iterate keeps a positive gap.
+        V0 (it returns 0.9 of the time of impact), so the next iterate keeps a positive gap.
         Tight-inclusion CCD, ipctk's default, takes seconds on flat sheets pressed face to
         face (parallel edge-edge pairs), a common case for lips; the additive one does not.
+
+        Before it, a bound that gives the same answer without the CCD when the step is
+        short: no vertex moves more than m, so no pair's distance falls by more than 2 m;
+        a pair farther apart than 2 m / 0.9 at V0 keeps more than a tenth of its distance,
+        which the CCD would not stop. When no pair is that close (a proximity query at V0,
+        run only while 2 m / 0.9 is below the skin's mean edge length, where it stays
+        cheap), the path is free and alpha is 1; the CCD of such a step, whose cost grows
+        with the swept volume, is what it saves (most Newton steps near a solution).
         """
-        V0, V1 = self.vertices(u), self.vertices(np.asarray(u) + np.asarray(du))
-        return float(ipctk.compute_collision_free_stepsize(self.mesh, V0, V1,
-                                                           narrow_phase_ccd=ipctk.AdditiveCCD()))
+        V0, V1 = np.asfortranarray(V0, dtype=np.float64), np.asfortranarray(V1, dtype=np.float64)
+        move = float(np.sqrt(np.max(np.sum((V1 - V0) ** 2, axis=1), initial=0.0)))
+        if move == 0.0:
+            return 1.0
+        reach = 2.0 * move / CCD_RESCALING
+        if reach < self.mean_edge_m:
+            near = ipctk.NormalCollisions()
+            near.build(self.mesh, V0, reach)
+            if len(near) == 0:
+                return 1.0
+        return float(ipctk.compute_collision_free_stepsize(
+            self.mesh, V0, V1, narrow_phase_ccd=ipctk.AdditiveCCD(conservative_rescaling=CCD_RESCALING)))

@@ -310,7 +310,9 @@ class FaceProblem:
 
         ``predictor``: a first-order guess of the change from the last u (the tangent's
         response to the change of forces or materials, from the kept factorization); Newton
-        then starts at u + predictor, and from u alone if that start fails.
+        then starts at u + predictor, and from u alone if that start fails. Without one, a
+        jump of the jaw (from rest, or to another pose) starts from its linear response
+        (``QuasiStaticSolver.linear_start``).
 
         From a warm start a failed Newton solve raises (an optimizer's trial point far from
         the last one: the optimizer rejects it and takes a shorter step), unless
@@ -346,7 +348,7 @@ class FaceProblem:
             try:
                 result = solver.solve(forces, u0=target.u, prescribed=prescribed, rtol=self.newton_rtol,
                                       max_iterations=self.newton_max_iterations, stall_window=stall,
-                                      any_equilibrium=any_equilibrium)
+                                      any_equilibrium=any_equilibrium, linear_start=self.mandible is not None)
             except SolverError:
                 if target.u is not None and not robust:
                     raise
@@ -374,11 +376,19 @@ class FaceProblem:
                                   fraction * jaw.translation)
 
     MAX_LOAD_HALVINGS = 6
+    #: Newton's cap in a load increment: while its residual halves every
+    #: 2 ``trial_stall_window`` iterations an increment converging slowly goes on (contact
+    #: caps the steps of a lip closing in on the teeth: many short steps that converge),
+    #: where one stopped at ``newton_max_iterations`` would be halved and solved again.
+    LOAD_STEP_ITERATIONS = 100
 
     def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
                              held: np.ndarray | None, jaw: JawState | None = None) -> NewtonResult:
         """The load (forces, held displacements and the jaw pose together) in increments from
-        rest: at fraction s the jaw (and the lower teeth) at (s r, s t)."""
+        rest: at fraction s the jaw (and the lower teeth) at (s r, s t). With a jaw each
+        increment starts from the last equilibrium's linear response to the mandible's step
+        (``QuasiStaticSolver.linear_start``); the loads of a scene without one are stepped
+        from the last equilibrium itself."""
         done, step, u = 0.0, 0.5, None
         iterations = 0
         while True:
@@ -387,7 +397,8 @@ class FaceProblem:
             try:
                 result = solver.solve(None if forces is None else trial * forces, u0=u,
                                       prescribed=self._prescribed(None if held is None else trial * held, jaw, trial),
-                                      rtol=self.newton_rtol, max_iterations=self.newton_max_iterations)
+                                      rtol=self.newton_rtol, max_iterations=self.LOAD_STEP_ITERATIONS,
+                                      stall_window=2 * self.trial_stall_window, linear_start=self.mandible is not None)
             except SolverError:
                 step *= 0.5
                 if step < 0.5 ** self.MAX_LOAD_HALVINGS:

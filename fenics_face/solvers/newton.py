@@ -283,11 +283,13 @@ class TangentDescent:
         self._fact = None
         self._kept = False       # _fact holds a factorization made in this solve, of an unshifted tangent
         self._work = None        # PETSc vectors for products with the tangent
+        self._shift = None       # the last shift of this solve that gave a descent direction
         self.factorizations = self.cg_iterations = 0
 
     def start(self) -> None:
-        """Forget what an earlier solve factored and reset the counts."""
+        """Forget what an earlier solve factored (and shifted) and reset the counts."""
         self._kept = False
+        self._shift = None
         self.factorizations = self.cg_iterations = 0
 
     def __call__(self, problem: EnergyProblem, u: np.ndarray, g: np.ndarray, r_norm: float,
@@ -338,20 +340,25 @@ class TangentDescent:
         return du
 
     def _shifted(self, problem, K, g) -> np.ndarray:
-        """A descent direction from K + s I, s raised tenfold from 1e-3 of the mean |diagonal|
-        until it is one (or -g / max |diagonal| if none is)."""
+        """A descent direction from K + s I, s raised about tenfold until it is one (or -g /
+        max |diagonal| if none is). The first s is 1e-3 of the mean |diagonal|, or, after a
+        shifted direction earlier in the solve, a tenth of the last increment that gave it: the
+        tangents of consecutive iterates are alike, so the search for s starts next to the
+        last one instead of three or four refactorizations below it (Nocedal and Wright,
+        Numerical Optimization, Algorithm 3.3, with the shift remembered)."""
         comm = problem.comm
         diag = np.abs(K.getDiagonal().getArray())
         total = float(diag.sum()) if comm.size == 1 else comm.allreduce(float(diag.sum()), op=MPI.SUM)
         count = len(diag) if comm.size == 1 else comm.allreduce(len(diag), op=MPI.SUM)
-        shift = 1e-3 * total / max(count, 1)
+        shift = 1e-3 * total / max(count, 1) if self._shift is None else 0.1 * self._shift
         self._kept = False      # a shifted tangent's factorization preconditions nothing
         for _ in range(12):
-            K.shift(shift)
+            K.shift(shift)      # (added to the shifts before: s, 11 s, 111 s, ...)
             self._fact.refactor()
             self.factorizations += 1
             du = -self._fact.solve(g)
             if _all(comm, np.all(np.isfinite(du))) and dot(comm, g, du) < 0.0:
+                self._shift = shift
                 return du
             shift *= 10.0
         largest = float(diag.max(initial=0.0))

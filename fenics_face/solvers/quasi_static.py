@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import InputError, SolverError
 from ..fem.constraints import Constraints
 from .contact_term import ONE_RANK, ContactTerm
+from .linear_solver import Factorization
 from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
 
 
@@ -191,7 +192,7 @@ class QuasiStaticSolver:
     def solve(self, forces: np.ndarray | None = None, *, u0: np.ndarray | None = None,
               prescribed: np.ndarray | None = None, rtol: float = 1e-10, atol: float = 0.0,
               max_iterations: int = 50, stall_window: int | None = None,
-              any_equilibrium: bool = False) -> NewtonResult:
+              any_equilibrium: bool = False, linear_start: bool = False) -> NewtonResult:
         """Equilibrium for dof-array forces (N) and the displacements (m) of the constrained
         nodes, read from the dof array ``prescribed`` (default zero; its other entries are
         not used: P2 edge nodes held between clamped nodes follow their ends).
@@ -203,6 +204,9 @@ class QuasiStaticSolver:
         not halved over that many iterations (Newton.run). ``any_equilibrium``: Newton on the
         residual norm (newton.ResidualSearch), which also converges to an equilibrium that
         is a saddle of the energy, instead of on the energy, which finds minima only.
+        ``linear_start``: the jump of the held values is spread over the free dofs by the
+        tangent at u0 (``linear_start``), for a u0 that is the equilibrium of the load before;
+        Newton starts there if its residual is below the plain start's.
         """
         n, comm = self.model.num_dofs, self.model.comm
         f = np.zeros(n) if forces is None else dof_array(comm, forces, n, "forces").copy()
@@ -213,11 +217,71 @@ class QuasiStaticSolver:
         problem = Equilibrium(self, f)
         if problem.contact is not None:
             check_contact_start(problem.contact.contact, u, start)
+        if linear_start:
+            predicted = self.linear_start(u, start)
+            if predicted is not start and (norm(self.model.comm, problem.gradient(predicted).g)
+                                           < norm(self.model.comm, problem.gradient(start).g)):
+                start = predicted
         result = self._newton_for(any_equilibrium).run(problem, start, rtol=rtol, atol=atol,
                                                        max_iterations=max_iterations, stall_window=stall_window)
         result.raise_on_failure()
         problem.freeze_contact(result.u)
         return result
+
+    def linear_start(self, u: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """The start of a solve from the equilibrium u whose held values jump to those of
+        ``start`` (``Constraints.start``): the free dofs take the tangent's linear response
+        to the jump d (zero off the held dofs), du_f = -K_ff(u)^-1 K_fc(u) d_c, the first-order
+        prediction of the next equilibrium of a load path (the jaw turning a step: its
+        mandible nodes move, and the flesh between them and the free nodes follows at once
+        instead of being torn at the first Newton iterate). ``start`` itself when there is no
+        jump or when the prediction inverts a tet. With a contact the prediction is taken
+        from ``start`` (whose path from u the caller has checked) towards the predicted
+        state, all the way if the path crosses no surface, else half of the collision-free
+        part of it.
+
+        Parameters
+        ----------
+        u : numpy.ndarray
+            The equilibrium the solve starts from (dof array, m).
+        start : numpy.ndarray
+            The plain start, the held dofs at their new values (dof array, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            The start (dof array, m).
+        """
+        comm, held = self.model.comm, self.constrained_dofs
+        jump = np.zeros_like(u)
+        jump[held] = start[held] - u[held]
+        if norm(comm, jump) == 0.0:
+            return start
+        self.model.set_displacement(u)
+        full = self.model.assemble_tangent()
+        d, Kd = full.createVecs()
+        d.getArray()[:] = jump
+        full.mult(d, Kd)
+        rhs = -Kd.getArray().copy()
+        if self._contact_term is not None:
+            rhs -= self._contact_term.hessian(u) @ jump
+        rhs[held] = 0.0
+        factorization = Factorization(self.assemble_tangent(), copy=True)
+        try:
+            response = factorization.solve(rhs)
+        finally:
+            factorization.destroy()
+        response[held] = 0.0
+        predicted = u + jump + response
+        if self._contact_term is not None:
+            alpha = self._contact_term.max_step(start, predicted - start)
+            # where the path meets a surface, half of the free part: a pair stopped by the
+            # collision-free step is at a tenth of its gap, where the barrier's forces are huge
+            predicted = start + (1.0 if alpha >= 1.0 else 0.5 * alpha) * (predicted - start)
+        self.model.set_displacement(predicted)
+        if not np.isfinite(self.model.energy()):      # (the same on every rank)
+            return start
+        return predicted
 
 
 def check_contact_start(contact, u: np.ndarray, start: np.ndarray) -> None:

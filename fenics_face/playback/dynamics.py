@@ -76,6 +76,18 @@ Substeps (``advance``): a frame is split so that neither the prescribed nodes no
 sphere move more than ``max_step_displacement_m`` (default 1/4 of the mean tet edge) per
 substep; a substep whose Newton solve fails, or whose free nodes move more than that, is
 rejected and halved; after easy steps the step doubles again (never beyond the frame).
+Newton's cap per substep is 30 iterations: with skin contact the solve wanders while pairs
+come into and out of the barrier's range (residuals of 1e-2 to 1e-1 N rising and falling
+for 5-15 iterations) before it converges quadratically, and a halved substep wanders as
+long (on the lips scene, substeps of 6.9, 3.5 and 1.7 ms all reached a cap of 15), so a
+rejection at a lower cap costs its iterations and buys nothing.
+
+The start of a substep (``collision_free_start``): the held nodes at their new values and
+the free ones at the inertial prediction y0 (u + h v); when the held nodes are far from
+their own inertial prediction (the jaw starts, stops or turns; every static substep), also
+the linear response of the free nodes to the held nodes' move (``predicted_start``: one
+Newton step from the last state with the held jump linear), whichever of the two has the
+lower step potential, so that the tets of the jaw band are not distorted at the start.
 Units: SI throughout (m, s, kg, N, J).
 """
 from __future__ import annotations
@@ -100,6 +112,7 @@ from ..fem.skin_sampling import SamplingOperator
 from ..fem.symmetric_matrix import add_upper_triangle
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
 from ..solvers.contact_term import ContactTerm
+from ..solvers.linear_solver import Factorization
 from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
@@ -108,6 +121,11 @@ PENETRATION_TOLERANCE_M = 0.5e-3
 CONTACT_BUILDS = 0
 
 SCHEMES = ("backward_euler", "midpoint", "static")
+#: The linear-response start (``FleshDynamics.predicted_start``) is tried when the held nodes
+#: are more than this fraction of the substep's move limit from their inertial prediction
+#: (a jaw that starts, stops or turns); below it the inertial start distorts the jaw band by
+#: less than a tenth of what a substep may move, and the response's factorization is not spent.
+PREDICTOR_JUMP = 0.1
 
 
 @dataclass
@@ -129,7 +147,7 @@ class DynamicsSettings:
     newton_rtol : float
         Newton's relative tolerance per step.
     max_newton_iterations : int
-        Newton's iteration cap per step.
+        Newton's iteration cap per step (module docstring, "Substeps").
     max_substeps_per_frame : int
         A step shorter than the frame over this is a failure.
     """
@@ -140,7 +158,7 @@ class DynamicsSettings:
     gravity_m_s2: tuple | None = None       # None: no gravity (see module docstring)
     max_step_displacement_m: float | None = None   # None: 1/4 of the mean tet edge
     newton_rtol: float = 1e-9
-    max_newton_iterations: int = 15
+    max_newton_iterations: int = 30
     max_substeps_per_frame: int = 4096
 
     def validate(self, source: str = "dynamics settings") -> None:
@@ -711,7 +729,7 @@ class FleshDynamics:
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
         problem = StepPotential(self, constraints, quads, lin)
-        start = self.collision_free_start(constraints, u, y0, target, tstar)
+        start = self.collision_free_start(problem, u, y0, target, tstar)
         result = self.newton.run(problem, start, rtol=self.s.newton_rtol, atol=1e-14,
                                  max_iterations=max_iterations or self.s.max_newton_iterations)
         self.factorizations += result.factorizations
@@ -774,21 +792,79 @@ class FleshDynamics:
         for index, (R, tr) in self.obstacle_poses(t).items():
             self.surface_contact.set_obstacle_pose(index, R, tr)
 
-    def collision_free_start(self, constraints: Constraints, u: np.ndarray, y0: np.ndarray, target: np.ndarray,
-                             t_new: float) -> np.ndarray:
-        """A step's start, the held dofs at ``target``, reachable from ``u`` without a crossing.
+    def predicted_start(self, problem: "StepPotential", u: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """The linear response of the free dofs to the held dofs' move from ``u`` to ``target``.
 
-        Without surface contact: ``constraints.start(y0, target)``. With it, the moving
-        obstacles are left at their poses at ``t_new``, and the straight path of every
-        collision-mesh vertex, from the skin at ``u`` and the obstacles at the current time's
-        poses to the skin at the start and the obstacles at ``t_new``'s, is checked by
-        additive CCD: first the start from ``y0`` (the inertial prediction), then the one
-        from ``u`` (the free dofs left where they are).
+        One Newton step of the step potential from the last state u (a valid state: no
+        crossing, no distorted tet), with the jump d of the held dofs taken as linear:
+        y = s + delta, s = ``constraints.start(u, target)``, K_ff delta_f = -(g_f(u) + (K d)_f),
+        d = s - u, K the step tangent at u (flesh, inertia, damping and contact; the
+        obstacles at their poses at the current time, as u is). Its free nodes move with
+        the jaw and take up the inertial imbalance, so the tets of the jaw band are not
+        distorted at the start (the start ``constraints.start(y0, target)`` moves the held
+        nodes alone).
 
         Parameters
         ----------
-        constraints : Constraints
-            The step's held dofs.
+        problem : StepPotential
+            The step's potential.
+        u : numpy.ndarray
+            The last state (m).
+        target : numpy.ndarray
+            The held dofs' new values (m; other entries not used).
+
+        Returns
+        -------
+        numpy.ndarray or None
+            The predicted start (m), or None when the held dofs do not move, the tangent
+            cannot be factored or the response is not finite.
+        """
+        constraints = problem.constraints
+        s = constraints.start(u, target)
+        d = s - u
+        if not np.any(d):
+            return None
+        g = problem.gradient(u).g
+        K = problem.tangent(u)
+        Kd = self.model.tangent_scipy() @ self.model.global_dofs(d)
+        for A, _ in problem.quads:
+            Kd += self.apply(A, d)
+        for contact in (self.contact, self.surface_contact):
+            H = None if contact is None else contact.hessian(u)
+            if H is not None:
+                Kd += H @ self.model.global_dofs(d)
+        rhs = g + Kd
+        rhs[~problem.free] = 0.0
+        try:
+            fact = Factorization(K, copy=False)
+        except PETSc.Error:
+            return None
+        try:
+            delta = -fact.solve(rhs)
+        finally:
+            fact.destroy()
+        self.factorizations += 1
+        delta[~problem.free] = 0.0
+        y = s + delta
+        return y if np.all(np.isfinite(y)) else None
+
+    def collision_free_start(self, problem: "StepPotential", u: np.ndarray, y0: np.ndarray, target: np.ndarray,
+                             t_new: float) -> np.ndarray:
+        """A step's start, the held dofs at ``target``, reachable from ``u`` without a crossing.
+
+        The candidates: the linear response of the held dofs' move (``predicted_start``) and
+        the inertial prediction ``constraints.start(y0, target)``, the one of lower step
+        potential first; then ``constraints.start(u, target)`` (the free dofs left where they
+        are). Without surface contact the first is taken. With it, the moving obstacles are
+        left at their poses at ``t_new``, and the first candidate is taken whose straight
+        path of every collision-mesh vertex, from the skin at ``u`` and the obstacles at the
+        current time's poses to the skin at the start and the obstacles at ``t_new``'s, is
+        free (additive CCD).
+
+        Parameters
+        ----------
+        problem : StepPotential
+            The step's potential (its constraints hold the held dofs).
         u : numpy.ndarray
             The last state (m), intersection-free.
         y0 : numpy.ndarray
@@ -806,18 +882,32 @@ class FleshDynamics:
         Raises
         ------
         SolverError
-            Neither is: the held nodes or the obstacles would pass through the skin (the
+            None is: the held nodes or the obstacles would pass through the skin (the
             caller halves the substep).
         """
-        if self.surface_contact is None:
-            return constraints.start(y0, target)
+        constraints = problem.constraints
+        c = self.surface_contact
+        if c is not None:
+            self.pose_obstacles(self.t)
+        candidates = [constraints.start(y0, target)]
+        cdofs = constraints.vertex_dofs
+        jump = float(np.linalg.norm((target[cdofs] - y0[cdofs]).reshape(-1, 3), axis=1).max(initial=0.0))
+        predicted = self.predicted_start(problem, u, target) if jump > PREDICTOR_JUMP * self.max_step_m else None
+        if predicted is not None:
+            if c is not None:
+                self.pose_obstacles(t_new)
+            energies = [problem.potential(y) if c is None or not c.has_intersections(y) else math.inf
+                        for y in (predicted, candidates[0])]
+            if math.isfinite(energies[0]) and not energies[0] > energies[1]:
+                candidates.insert(0, predicted)
+        if c is None:
+            return candidates[0]
         import ipctk
 
-        c = self.surface_contact
         self.pose_obstacles(self.t)
         V0 = c.vertices(u)
         self.pose_obstacles(t_new)
-        for candidate in (constraints.start(y0, target), constraints.start(u, target)):
+        for candidate in candidates + [constraints.start(u, target)]:
             alpha = ipctk.compute_collision_free_stepsize(c.mesh, V0, c.vertices(candidate),
                                                           narrow_phase_ccd=ipctk.AdditiveCCD())
             if alpha >= 1.0:

@@ -12,7 +12,11 @@ References used:
   closes past the lips' gap; the mandible nodes follow the blended pose exactly, the lower
   teeth with them; no frame has an intersection or a skin vertex in the teeth, and no frame
   needs more than 8 substeps; without contact the same closing drives the lower lip
-  through the upper one (so the test can fail).
+  through the upper one (so the test can fail);
+* the substep rule (``FleshDynamics.advance``): a frame needs ceil(m / s) substeps, m the
+  mandible's largest move over the frame and s = 1/4 of the mean tet edge; every frame of the
+  synthetic mouth takes exactly that many, none rejected (the substep that closes the jaw past
+  the gap was rejected once, at Newton's former cap of 15 iterations from the plain start).
 """
 from __future__ import annotations
 
@@ -148,6 +152,18 @@ def test_jaw_opens_and_closes_without_intersection(mouth, played):
     u_end = res.displacements[-1]
     assert CLOSE_RISE_M > GAP_M and 0 < contact.minimum_distance(u_end) < contact.dhat_m
     assert not contact.has_intersections(u_end)
+
+
+def test_every_frame_takes_the_substeps_of_the_move_rule(mouth, played):
+    model, sampler, tris, fixed, mandible, contact, poses = mouth
+    res, _ = played
+    edges = model.points[model.tets[:, 1:]] - model.points[model.tets[:, :1]]
+    limit = 0.25 * float(np.mean(np.linalg.norm(edges, axis=-1)))
+    x = [model.to_nodal(u)[mandible] for u in res.displacements]
+    for k in range(1, len(x)):
+        needed = max(1, math.ceil(float(np.linalg.norm(x[k] - x[k - 1], axis=1).max()) / limit))
+        row = res.frames[k]
+        assert row["rejected_substeps"] == 0 and row["substeps"] == needed, (k + 1, row["substeps"], needed)
 
 
 def test_without_contact_the_lips_pass_through(mouth):

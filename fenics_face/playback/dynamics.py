@@ -79,8 +79,8 @@ rejected and halved; after easy steps the step doubles again (never beyond the f
 Newton's cap per substep is 30 iterations: with skin contact the solve wanders while pairs
 come into and out of the barrier's range (residuals of 1e-2 to 1e-1 N rising and falling
 for 5-15 iterations) before it converges quadratically, and a halved substep wanders as
-long (on the lips scene, substeps of 6.9, 3.5 and 1.7 ms all reached a cap of 15), so a
-rejection at a lower cap costs its iterations and buys nothing.
+long (docs/results.md, the lips scene's substeps), so a rejection at a lower cap costs its
+iterations and buys nothing.
 
 The start of a substep (``collision_free_start``): the held nodes at their new values and
 the free ones at the inertial prediction y0 (u + h v); when the held nodes are far from

@@ -299,7 +299,8 @@ class FaceProblem:
     # ------------------------------------------------------------------ basics
     def solve_target(self, target: TargetState, forces: np.ndarray | None,
                      predictor: np.ndarray | None = None, *, robust: bool = False,
-                     held: np.ndarray | None = None, jaw: JawState | None = None) -> NewtonResult:
+                     held: np.ndarray | None = None, jaw: JawState | None = None,
+                     base: np.ndarray | None = None) -> NewtonResult:
         """Equilibrium for ``forces`` (dof array, N), warm-started from the target's last u.
 
         ``held``: a dof array (m) of the displacements at which the target's control nodes
@@ -319,7 +320,8 @@ class FaceProblem:
         ``robust``; such a trial solve gives up as soon as it stalls (``trial_stall_window``).
         From rest (no last u), or with ``robust``, where large point forces or a
         changed material can take Newton out of its basin, the load is applied in
-        increments from rest instead (adaptive: an increment that fails is halved, down
+        increments from rest (or from ``base``, the target's equilibrium with its jaw posed
+        and no load: then the loads alone are stepped, the jaw held at its pose) instead (adaptive: an increment that fails is halved, down
         to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
         equilibrium): an equilibrium reached along a load path. Near collapse the problem
         can have several, and the load path may find another than a warm start would;
@@ -352,7 +354,7 @@ class FaceProblem:
             except SolverError:
                 if target.u is not None and not robust:
                     raise
-                result = self._solve_by_load_steps(solver, forces, held, jaw)
+                result = self._solve_by_load_steps(solver, forces, held, jaw, base)
         self.newton_iterations += result.iterations
         return result
 
@@ -383,20 +385,23 @@ class FaceProblem:
     LOAD_STEP_ITERATIONS = 100
 
     def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
-                             held: np.ndarray | None, jaw: JawState | None = None) -> NewtonResult:
+                             held: np.ndarray | None, jaw: JawState | None = None,
+                             base: np.ndarray | None = None) -> NewtonResult:
         """The load (forces, held displacements and the jaw pose together) in increments from
         rest: at fraction s the jaw (and the lower teeth) at (s r, s t). With a jaw each
         increment starts from the last equilibrium's linear response to the mandible's step
         (``QuasiStaticSolver.linear_start``); the loads of a scene without one are stepped
-        from the last equilibrium itself."""
-        done, step, u = 0.0, 0.5, None
+        from the last equilibrium itself. From ``base`` (the jaw-only equilibrium of ``jaw``)
+        the jaw stays at its pose and the loads are stepped from there."""
+        done, step, u = 0.0, 0.5, base
         iterations = 0
         while True:
             trial = min(1.0, done + step)
-            self.pose_contact(jaw, trial)
+            posed = 1.0 if base is not None else trial
+            self.pose_contact(jaw, posed)
             try:
                 result = solver.solve(None if forces is None else trial * forces, u0=u,
-                                      prescribed=self._prescribed(None if held is None else trial * held, jaw, trial),
+                                      prescribed=self._prescribed(None if held is None else trial * held, jaw, posed),
                                       rtol=self.newton_rtol, max_iterations=self.LOAD_STEP_ITERATIONS,
                                       stall_window=2 * self.trial_stall_window, linear_start=self.mandible is not None)
             except SolverError:

@@ -608,8 +608,12 @@ class Optimizer:
             if t.jaw is not None:       # the linear fit's prediction from the jaw-only equilibrium
                 u_linear = u_linear + self._jaw_start(t).u
             # the nonlinear equilibrium of the linear fit starts the fit; where it would
-            # crush or tear a tet past the tet barrier, the forces are scaled down until not
-            result = p.solve_target(t, t.forces, robust=True)
+            # crush or tear a tet past the tet barrier, the forces are scaled down until not.
+            # A jaw target's forces act on its jaw-only equilibrium (solved from there, and
+            # stepped from there if need be, not from rest with the jaw again)
+            base = None if t.jaw is None else self._jaw_start(t).u
+            t.u = base
+            result = p.solve_target(t, t.forces, robust=True, base=base)
             scaled = 0
             while p.rejects(t, result):
                 scaled += 1
@@ -618,7 +622,7 @@ class Optimizer:
                                                               f"fit's forces crush or tear a tet past the tet barrier")
                 z_of[t.name] = 0.7 * z_of[t.name]
                 t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
-                result = p.solve_target(t, t.forces, robust=True)
+                result = p.solve_target(t, t.forces, robust=True, base=base)
             if scaled:
                 self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to keep every tet above the barrier")
             t.u, t.result = result.u, result

@@ -167,3 +167,36 @@ def test_ict_neutral_lips_intersect():
     # the crossing is between the lips: near the mouth (|x| < 2.5 cm, around y = -3.5 cm)
     ends = X[np.unique(contact.mesh.edges[pairs[:, 0]])]
     assert np.abs(ends[:, 0]).max() < 0.026 and np.all(np.abs(ends[:, 1] + 0.035) < 0.01)
+
+
+def test_short_steps_skip_the_ccd_with_the_same_answer():
+    """The proximity bound (``collision_free_fraction``): a step too short to close any pair
+    to a tenth of its gap is free without the CCD, and where it could the CCD decides; both
+    agree with ipctk's additive CCD of the same path."""
+    import ipctk
+
+    contact, n = free_sheets(gap=2 * DHAT)
+    u = np.zeros(contact.num_dofs)
+    V0 = contact.vertices(u)
+    rng = np.random.default_rng(5)
+    for scale in (1e-2 * DHAT, 0.3 * DHAT, 0.8 * DHAT, 3 * DHAT):
+        du = np.zeros((2 * n, 3))
+        du[n:] = scale * rng.uniform(-1, 1, (n, 3))
+        du[n:, 2] -= scale                      # the upper sheet towards the lower one
+        V1 = contact.vertices(u + du.ravel())
+        reference = ipctk.compute_collision_free_stepsize(contact.mesh, V0, V1, narrow_phase_ccd=ipctk.AdditiveCCD())
+        assert contact.collision_free_fraction(V0, V1) == reference
+    assert contact.collision_free_fraction(V0, V0) == 1.0
+
+
+def test_a_long_free_step_is_capped_at_the_trust_length():
+    """A step along the sheets crosses nothing but moves every vertex 10 max_move_m: the
+    step is cut to max_move_m of motion (a tenth), and a step below the cap is whole."""
+    contact, n = free_sheets(gap=2 * DHAT)
+    u = np.zeros(contact.num_dofs)
+    assert contact.max_move_m == pytest.approx(2 * contact.mean_edge_m)
+    du = np.zeros((2 * n, 3))
+    du[n:, 0] = 10 * contact.max_move_m
+    assert contact.collision_free_step(u, du.ravel()) == pytest.approx(0.1, rel=1e-12)
+    du[n:, 0] = 0.5 * contact.max_move_m
+    assert contact.collision_free_step(u, du.ravel()) == 1.0

@@ -59,6 +59,7 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+from mpi4py import MPI
 from scipy.sparse.linalg import LinearOperator
 
 from ..errors import InputError, SolverError
@@ -209,9 +210,16 @@ class Optimizer:
         return D0, b, adjoint
 
     def _jaw_start(self, target: TargetState):
-        """The target's equilibrium with its jaw posed and no load (solved once per search)."""
+        """The target's equilibrium with its jaw posed and no load (solved once per search).
+
+        Raises
+        ------
+        InputError
+            When that equilibrium is past the tet barrier (``refuse_torn_jaw``)."""
         if self._jaw_starts.get(target.name) is None:
-            self._jaw_starts[target.name] = self.p.solve_target(target, None, robust=True)
+            result = self.p.solve_target(target, None, robust=True)
+            refuse_torn_jaw(self.p, target, result.u)
+            self._jaw_starts[target.name] = result
         return self._jaw_starts[target.name]
 
     def _candidate_loads(self):
@@ -763,3 +771,34 @@ class Optimizer:
             reactions = p.site_reactions(t, o.u, p.loads.loads(o.control_nodes, o.forces))
             checks["largest_site_reaction_n"] = float(np.linalg.norm(reactions.reshape(-1, 3), axis=1).max())
         return checks
+
+
+def refuse_torn_jaw(p, target: TargetState, u: np.ndarray) -> None:
+    """Raise when the jaw alone (the target's pose, no control load: state u, m) crushes or
+    tears a tet past the tet barrier: every start of the force fit is then a scaled copy of
+    a state that is not admissible (scaling the forces down approaches u itself), so the
+    fit could not begin; the message says how far past the barrier and where, for the
+    scene's author (a smaller pose, more free flesh around the jaw, or the target left out).
+
+    Raises
+    ------
+    InputError
+        Naming the target, its jaw angle, the tets past the floor or limit, the extreme J
+        and stretch invariant and the worst tet's centre (cm).
+    """
+    barrier = p.barrier
+    if barrier is None or barrier.admissible(u):
+        return
+    comm = p.model.comm
+    J, stretch = barrier.measures(u)
+    bad = int(p.model.sum_over_ranks(float(np.count_nonzero((J <= barrier.j_floor) | (stretch >= barrier.i_limit)))))
+    worst = int(np.argmax(stretch))
+    centre = 100.0 * p.model.points[p.model.tets[worst]].mean(axis=0)
+    j_min, s_max = comm.allreduce(float(J.min()), op=MPI.MIN), comm.allreduce(float(stretch.max()), op=MPI.MAX)
+    angle = target.jaw.summary()["rotation_deg"]
+    raise InputError(f"target {target.name}",
+                     f"its jaw pose alone ({angle:.1f} deg, no control load) takes {bad} tets past the tet barrier "
+                     f"(smallest J {j_min:.3f}, floor {barrier.j_floor:g}; largest stretch invariant {s_max:.2f}, "
+                     f"limit {barrier.i_limit:.2f}, the worst tet at x y z = {centre[0]:.1f} {centre[1]:.1f} "
+                     f"{centre[2]:.1f} cm): no start of the force fit is admissible; pose the jaw less far, free "
+                     f"more flesh around it ([jaw] gap_m) or leave the target out")

@@ -539,12 +539,8 @@ class FaceProblem:
 
     def full_tangent(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
         """The tangent (N/m) at u with no constraints, the contact's Hessian included (this
-        rank's dof rows, a column per global dof)."""
-        self.model.set_displacement(u)
-        K = self.model.tangent_scipy()
-        if self.contact is not None:
-            K = (K + self.contact.hessian(u)).tocsr()
-        return K
+        rank's dof rows, a column per global dof): ``QuasiStaticSolver.full_tangent``."""
+        return self.solver.full_tangent(u)
 
     def jaw_response(self, target: TargetState, result: NewtonResult, solver: QuasiStaticSolver | None = None,
                      with_direct: bool = False):

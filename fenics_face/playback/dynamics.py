@@ -85,7 +85,7 @@ iterations and buys nothing.
 The start of a substep (``collision_free_start``): the held nodes at their new values and
 the free ones at the inertial prediction y0 (u + h v); when the held nodes are far from
 their own inertial prediction (the jaw starts, stops or turns; every static substep), also
-the linear response of the free nodes to the held nodes' move (``predicted_start``: one
+the linear response of the free nodes to the held nodes' move (``solvers.linear_start``: one
 Newton step from the last state with the held jump linear), whichever of the two has the
 lower step potential, so that the tets of the jaw band are not distorted at the start.
 Units: SI throughout (m, s, kg, N, J).
@@ -112,7 +112,7 @@ from ..fem.skin_sampling import SamplingOperator
 from ..fem.symmetric_matrix import add_upper_triangle
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
 from ..solvers.contact_term import ContactTerm
-from ..solvers.linear_solver import Factorization
+from ..solvers.linear_start import linear_start
 from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
 
 #: The penetration bar (m) the default penalty stiffness is designed for.
@@ -121,7 +121,7 @@ PENETRATION_TOLERANCE_M = 0.5e-3
 CONTACT_BUILDS = 0
 
 SCHEMES = ("backward_euler", "midpoint", "static")
-#: The linear-response start (``FleshDynamics.predicted_start``) is tried when the held nodes
+#: The linear-response start (``solvers.linear_start``) is tried when the held nodes
 #: are more than this fraction of the substep's move limit from their inertial prediction
 #: (a jaw that starts, stops or turns); below it the inertial start distorts the jaw band by
 #: less than a tenth of what a substep may move, and the response's factorization is not spent.
@@ -792,68 +792,16 @@ class FleshDynamics:
         for index, (R, tr) in self.obstacle_poses(t).items():
             self.surface_contact.set_obstacle_pose(index, R, tr)
 
-    def predicted_start(self, problem: "StepPotential", u: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-        """The linear response of the free dofs to the held dofs' move from ``u`` to ``target``.
-
-        One Newton step of the step potential from the last state u (a valid state: no
-        crossing, no distorted tet), with the jump d of the held dofs taken as linear:
-        y = s + delta, s = ``constraints.start(u, target)``, K_ff delta_f = -(g_f(u) + (K d)_f),
-        d = s - u, K the step tangent at u (flesh, inertia, damping and contact; the
-        obstacles at their poses at the current time, as u is). Its free nodes move with
-        the jaw and take up the inertial imbalance, so the tets of the jaw band are not
-        distorted at the start (the start ``constraints.start(y0, target)`` moves the held
-        nodes alone).
-
-        Parameters
-        ----------
-        problem : StepPotential
-            The step's potential.
-        u : numpy.ndarray
-            The last state (m).
-        target : numpy.ndarray
-            The held dofs' new values (m; other entries not used).
-
-        Returns
-        -------
-        numpy.ndarray or None
-            The predicted start (m), or None when the held dofs do not move, the tangent
-            cannot be factored or the response is not finite.
-        """
-        constraints = problem.constraints
-        s = constraints.start(u, target)
-        d = s - u
-        if not np.any(d):
-            return None
-        g = problem.gradient(u).g
-        K = problem.tangent(u)
-        Kd = self.model.tangent_scipy() @ self.model.global_dofs(d)
-        for A, _ in problem.quads:
-            Kd += self.apply(A, d)
-        for contact in (self.contact, self.surface_contact):
-            H = None if contact is None else contact.hessian(u)
-            if H is not None:
-                Kd += H @ self.model.global_dofs(d)
-        rhs = g + Kd
-        rhs[~problem.free] = 0.0
-        try:
-            fact = Factorization(K, copy=False)
-        except PETSc.Error:
-            return None
-        try:
-            delta = -fact.solve(rhs)
-        finally:
-            fact.destroy()
-        self.factorizations += 1
-        delta[~problem.free] = 0.0
-        y = s + delta
-        return y if np.all(np.isfinite(y)) else None
-
     def collision_free_start(self, problem: "StepPotential", u: np.ndarray, y0: np.ndarray, target: np.ndarray,
                              t_new: float) -> np.ndarray:
         """A step's start, the held dofs at ``target``, reachable from ``u`` without a crossing.
 
-        The candidates: the linear response of the held dofs' move (``predicted_start``) and
-        the inertial prediction ``constraints.start(y0, target)``, the one of lower step
+        The candidates: the linear response of the free dofs to the held dofs' move from u
+        (``solvers.linear_start``: one Newton step of the step potential from the last
+        state, the obstacles at the current time's poses as u is, with the held dofs' jump
+        taken as linear; its free nodes move with the jaw and take up the inertial
+        imbalance, so the tets of the jaw band are not distorted at the start) and the
+        inertial prediction ``constraints.start(y0, target)``, the one of lower step
         potential first; then ``constraints.start(u, target)`` (the free dofs left where they
         are). Without surface contact the first is taken. With it, the moving obstacles are
         left at their poses at ``t_new``, and the first candidate is taken whose straight
@@ -892,8 +840,11 @@ class FleshDynamics:
         candidates = [constraints.start(y0, target)]
         cdofs = constraints.vertex_dofs
         jump = float(np.linalg.norm((target[cdofs] - y0[cdofs]).reshape(-1, 3), axis=1).max(initial=0.0))
-        predicted = self.predicted_start(problem, u, target) if jump > PREDICTOR_JUMP * self.max_step_m else None
+        predicted = None
+        if jump > PREDICTOR_JUMP * self.max_step_m:
+            predicted = linear_start(problem, u, constraints.start(u, target))
         if predicted is not None:
+            self.factorizations += 1
             if c is not None:
                 self.pose_obstacles(t_new)
             energies = [problem.potential(y) if c is None or not c.has_intersections(y) else math.inf
@@ -1094,6 +1045,34 @@ class StepPotential:
         scale = max(norm(self.comm, f_int), norm(self.comm, g - f_int))
         g[~self.free] = 0.0
         return Gradient(g, scale)
+
+    def tangent_product(self, y: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """K(y) d: the step tangent at y without constraints (flesh, the quadratic terms'
+        matrices, the sphere's and the surface contact's Hessians, the held rows and
+        columns included) times a dof array, for ``solvers.linear_start``.
+
+        Parameters
+        ----------
+        y : numpy.ndarray
+            The step's unknown, a displacement dof array (m).
+        d : numpy.ndarray
+            A dof array (m).
+
+        Returns
+        -------
+        numpy.ndarray
+            A dof array (N).
+        """
+        self.model.set_displacement(y)
+        Kd = self.model.tangent_scipy() @ self.model.global_dofs(d)
+        for A, _ in self.quads:
+            Kd += self._dynamics.apply(A, d)
+        surface = None if self.contact_term is None else self.contact_term.contact
+        for contact in (self.contact, surface):
+            H = None if contact is None else contact.hessian(y)
+            if H is not None:
+                Kd += H @ self.model.global_dofs(d)
+        return Kd
 
     def tangent(self, y: np.ndarray) -> PETSc.Mat:
         """The step tangent at y.

@@ -23,11 +23,12 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import scipy.sparse
 
 from ..errors import InputError, SolverError
 from ..fem.constraints import Constraints
 from .contact_term import ONE_RANK, ContactTerm
-from .linear_solver import Factorization
+from .linear_start import linear_start as linear_response
 from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
 
 
@@ -78,6 +79,11 @@ class Equilibrium:
         frozen = self._frozen_hessian
         H = frozen[1] if frozen is not None and np.array_equal(frozen[0], u) else None
         return self.contact.tangent(u, self.constraints.assemble_tangent, H)
+
+    def tangent_product(self, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """K(u) d (N): the tangent without constraints (``QuasiStaticSolver.full_tangent``)
+        times the dof array d (m), for ``solvers.linear_start``."""
+        return self._solver.full_tangent(u) @ self.model.global_dofs(d)
 
     def freeze_contact(self, u: np.ndarray) -> None:
         """Keep the contact Hessian at u for later tangents at u (the result's
@@ -218,30 +224,50 @@ class QuasiStaticSolver:
         if problem.contact is not None:
             check_contact_start(problem.contact.contact, u, start)
         if linear_start:
-            predicted = self.linear_start(u, start)
-            if predicted is not start and (norm(self.model.comm, problem.gradient(predicted).g)
-                                           < norm(self.model.comm, problem.gradient(start).g)):
-                start = predicted
+            start = self.linear_start(problem, u, start)
         result = self._newton_for(any_equilibrium).run(problem, start, rtol=rtol, atol=atol,
                                                        max_iterations=max_iterations, stall_window=stall_window)
         result.raise_on_failure()
         problem.freeze_contact(result.u)
         return result
 
-    def linear_start(self, u: np.ndarray, start: np.ndarray) -> np.ndarray:
-        """The start of a solve from the equilibrium u whose held values jump to those of
-        ``start`` (``Constraints.start``): the free dofs take the tangent's linear response
-        to the jump d (zero off the held dofs), du_f = -K_ff(u)^-1 K_fc(u) d_c, the first-order
-        prediction of the next equilibrium of a load path (the jaw turning a step: its
-        mandible nodes move, and the flesh between them and the free nodes follows at once
-        instead of being torn at the first Newton iterate). ``start`` itself when there is no
-        jump or when the prediction inverts a tet. With a contact the prediction is taken
-        from ``start`` (whose path from u the caller has checked) towards the predicted
-        state, all the way if the path crosses no surface, else half of the collision-free
-        part of it.
+    def full_tangent(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
+        """The tangent (N/m) of the potential at u without constraints, the contact's
+        Hessian included: this rank's dof rows, a column per global dof (the products of
+        ``Equilibrium.tangent_product``, the sensitivities of ``optimize.forward_maps``).
 
         Parameters
         ----------
+        u : numpy.ndarray
+            The displacement (dof array, m).
+
+        Returns
+        -------
+        scipy.sparse.csr_matrix
+        """
+        self.model.set_displacement(u)
+        K = self.model.tangent_scipy()
+        H = None if self.contact is None else self.contact.hessian(u)
+        if H is not None:
+            K = (K + H).tocsr()
+        return K
+
+    def linear_start(self, problem: Equilibrium, u: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """The start of a solve from the equilibrium u whose held values jump to those of
+        ``start`` (``Constraints.start``): the free dofs take the tangent's linear response
+        to the jump (``solvers.linear_start``), the first-order prediction of the next
+        equilibrium of a load path (the jaw turning a step: its mandible nodes move, and
+        the flesh between them and the free nodes follows at once instead of being torn at
+        the first Newton iterate). With a contact the prediction is taken from ``start``
+        (whose path from u the caller has checked) towards the predicted state, all the
+        way if the path crosses no surface, else half of the collision-free part of it.
+        Kept if it inverts no tet and its residual is below the plain start's, which Newton
+        would start from otherwise.
+
+        Parameters
+        ----------
+        problem : Equilibrium
+            The solve's problem.
         u : numpy.ndarray
             The equilibrium the solve starts from (dof array, m).
         start : numpy.ndarray
@@ -250,29 +276,11 @@ class QuasiStaticSolver:
         Returns
         -------
         numpy.ndarray
-            The start (dof array, m).
+            The start (dof array, m): ``start`` itself when the prediction is not kept.
         """
-        comm, held = self.model.comm, self.constrained_dofs
-        jump = np.zeros_like(u)
-        jump[held] = start[held] - u[held]
-        if norm(comm, jump) == 0.0:
+        predicted = linear_response(problem, u, start)
+        if predicted is None:
             return start
-        self.model.set_displacement(u)
-        full = self.model.assemble_tangent()
-        d, Kd = full.createVecs()
-        d.getArray()[:] = jump
-        full.mult(d, Kd)
-        rhs = -Kd.getArray().copy()
-        if self._contact_term is not None:
-            rhs -= self._contact_term.hessian(u) @ jump
-        rhs[held] = 0.0
-        factorization = Factorization(self.assemble_tangent(), copy=True)
-        try:
-            response = factorization.solve(rhs)
-        finally:
-            factorization.destroy()
-        response[held] = 0.0
-        predicted = u + jump + response
         if self._contact_term is not None:
             alpha = self._contact_term.max_step(start, predicted - start)
             # where the path meets a surface, half of the free part: a pair stopped by the
@@ -281,7 +289,10 @@ class QuasiStaticSolver:
         self.model.set_displacement(predicted)
         if not np.isfinite(self.model.energy()):      # (the same on every rank)
             return start
-        return predicted
+        comm = self.model.comm
+        if norm(comm, problem.gradient(predicted).g) < norm(comm, problem.gradient(start).g):
+            return predicted
+        return start
 
 
 def check_contact_start(contact, u: np.ndarray, start: np.ndarray) -> None:

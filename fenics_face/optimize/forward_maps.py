@@ -320,10 +320,11 @@ class FaceProblem:
         ``robust``; such a trial solve gives up as soon as it stalls (``trial_stall_window``).
         From rest (no last u), or with ``robust``, where large point forces or a
         changed material can take Newton out of its basin, the load is applied in
-        increments from rest (or from ``base``, the target's equilibrium with its jaw posed
-        and no load: then the loads alone are stepped, the jaw held at its pose) instead (adaptive: an increment that fails is halved, down
-        to 1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last
-        equilibrium): an equilibrium reached along a load path. Near collapse the problem
+        increments instead (adaptive: an increment that fails is halved, down to
+        1/2^MAX_LOAD_HALVINGS of the load, each warm-started from the last equilibrium),
+        from rest, or from ``base`` (the target's equilibrium with its jaw posed and no
+        load: the loads alone are then stepped, the jaw held at its pose): an equilibrium
+        reached along a load path. Near collapse the problem
         can have several, and the load path may find another than a warm start would;
         that is why the optimizer keeps the states LM accepted instead of re-solving them.
         """

@@ -108,10 +108,10 @@ def test_a_failed_solve_mid_run_keeps_the_previous_iteration(scene):
     optimizer = Optimizer(problem, candidates, log=lines.append)
     real_solve = problem.solve_target
 
-    def failing(target, forces, predictor=None, *, robust=False):
+    def failing(target, forces, predictor=None, **options):
         if any(line.startswith("outer iteration 1/") for line in lines):
             raise MaxIterationsReached("simulated failure", [1.0])
-        return real_solve(target, forces, predictor, robust=robust)
+        return real_solve(target, forces, predictor, **options)
 
     problem.solve_target = failing
     result = optimizer.run()

@@ -162,3 +162,25 @@ def test_force_map_with_the_barrier_taylor_order_two(scene):   # noqa: F811
     floor = solver_floor(problem, target.result, target.forces)
     v = np.abs(z0).mean() * rng.standard_normal(z0.size)
     assert_taylor_order_two(residual, z0, r0, v, J @ v, floor)
+
+
+def test_a_jaw_pose_that_alone_tears_is_refused_with_its_figures(model):
+    """``optimizer.refuse_torn_jaw``: a jaw-only state past the tear limit is an InputError
+    naming the target, its jaw angle, the count of tets past the barrier and the worst tet's
+    place (cm); an admissible one passes."""
+    from types import SimpleNamespace
+
+    from fenics_face.optimize.jaw_pose import JawState
+    from fenics_face.optimize.optimizer import refuse_torn_jaw
+
+    barrier = TetBarrier(model, weight=1.0, j_active=0.9, j_floor=0.6, stretch_active=1.05, stretch_limit=1.3)
+    problem = SimpleNamespace(barrier=barrier, model=model)
+    target = SimpleNamespace(name="jawOpen", jaw=JawState(np.array([np.radians(18.0), 0.0, 0.0]), np.zeros(3)))
+    refuse_torn_jaw(problem, target, np.zeros(model.num_dofs))
+    torn = shear(model, 0.002)
+    count = int(np.count_nonzero(isochoric_stretch(model.points, model.tets, model.to_nodal(torn)) >= barrier.i_limit))
+    with pytest.raises(InputError) as info:
+        refuse_torn_jaw(problem, target, torn)
+    message = str(info.value)
+    assert "target jawOpen" in message and "18.0 deg" in message and f"takes {count} tets" in message
+    assert " cm)" in message and count > 0

@@ -24,9 +24,11 @@ import os
 
 import numpy as np
 import scipy.sparse
+from mpi4py import MPI
 
 from ..errors import InputError, SolverError
 from ..fem.constraints import Constraints
+from ..fem.tet_geometry import volume_ratios
 from .contact_term import ONE_RANK, ContactTerm
 from .linear_start import linear_start as linear_response
 from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
@@ -261,8 +263,9 @@ class QuasiStaticSolver:
         the first Newton iterate). With a contact the prediction is taken from ``start``
         (whose path from u the caller has checked) towards the predicted state, all the
         way if the path crosses no surface, else half of the collision-free part of it.
-        Kept if it inverts no tet and its residual is below the plain start's, which Newton
-        would start from otherwise.
+        Kept if it inverts no tet (J > 0 in every tet; the energy's inversion extension
+        would not tell) and its residual is below the plain start's, which Newton would
+        start from otherwise.
 
         Parameters
         ----------
@@ -286,10 +289,14 @@ class QuasiStaticSolver:
             # where the path meets a surface, half of the free part: a pair stopped by the
             # collision-free step is at a tenth of its gap, where the barrier's forces are huge
             predicted = start + (1.0 if alpha >= 1.0 else 0.5 * alpha) * (predicted - start)
+        comm = self.model.comm
+        nodal = self.model.to_nodal(predicted)
+        smallest = float(volume_ratios(self.model.points, self.model.tets, nodal).min(initial=np.inf))
+        if comm.allreduce(smallest, op=MPI.MIN) <= 0.0:
+            return start       # an inverted tet (the energy's inversion extension keeps it finite)
         self.model.set_displacement(predicted)
         if not np.isfinite(self.model.energy()):      # (the same on every rank)
             return start
-        comm = self.model.comm
         if norm(comm, problem.gradient(predicted).g) < norm(comm, problem.gradient(start).g):
             return predicted
         return start

@@ -8,6 +8,8 @@ Schema::
     plane_normal = [0.0, -0.6, 0.8]    # towards the mandible (any length)
     gap_m = 0.01                       # skull-side nodes closer than gap_m / 2 to the plane are
                                        # neither: free flesh between the bones (default 0)
+    bone_reach_m = 0.03                # mandible-side nodes farther than this from the rest lower
+                                       # teeth are not bone either: free (default: no limit)
     pose = "teeth"                     # "teeth": each target's pose is the rigid fit of its sculpted
                                        # lower teeth ([teeth]); "fitted": an unknown of the force fit
 
@@ -23,12 +25,18 @@ held fixed) and, between them, a band of free nodes: where the offset skull surf
 mouth (the teeth rows, the cheeks' flesh over the gap between the jaws) there is no bone, and
 holding nodes a few millimetres apart on both bones would shear the tets between them by the
 jaw's whole motion there (a 7.5 degree closing moves the front of the mandible by 1 cm).
+With ``bone_reach_m`` the mandible is also bounded: a skull-side node on its side farther than
+that from every rest lower-teeth vertex (the floor of the mouth, the neck under the chin: soft
+tissue that the rigid jaw does not carry) is free as well. Held with the jaw, those nodes
+drag the skin under the chin by the jaw's whole motion, where the sculpt moves it a quarter
+of that (docs/results.md, the lips scene's fit).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.spatial
 
 from ..errors import InputError
 from ..typed_values import is_number, typed
@@ -38,7 +46,8 @@ __all__ = ["Jaw", "JawPose", "JAW_KEYS", "MANDIBLE_RULES", "POSE_SOURCES", "load
            "select_mandible"]
 
 #: [jaw] keys -> kind ("vector" is three finite numbers)
-JAW_KEYS = {"mandible": "str", "plane_point_m": "vector", "plane_normal": "vector", "pose": "str", "gap_m": "float"}
+JAW_KEYS = {"mandible": "str", "plane_point_m": "vector", "plane_normal": "vector", "pose": "str", "gap_m": "float",
+            "bone_reach_m": "float"}
 MANDIBLE_RULES = ("plane",)
 #: where each target's jaw pose comes from
 POSE_SOURCES = ("teeth", "fitted")
@@ -53,6 +62,7 @@ class Jaw:
     plane_normal: np.ndarray       # (3,) unit, towards the mandible
     pose: str = "teeth"            # "teeth" | "fitted"
     gap_m: float = 0.0             # m: the band of free skull-side nodes about the plane (module docstring)
+    bone_reach_m: float | None = None   # m: mandible nodes at most this far from the rest lower teeth
 
 
 @dataclass(frozen=True)
@@ -121,7 +131,12 @@ def load_jaw(raw: dict | None, where, *, has_teeth: bool) -> Jaw | None:
     gap = raw.get("gap_m", 0.0)
     if not (is_number(gap) and gap >= 0):
         raise InputError(where("gap_m"), f"must be a length >= 0 in m, got {gap!r}")
-    return Jaw(mandible, point, normal / length, pose, float(gap))
+    reach = raw.get("bone_reach_m")
+    if reach is not None and not (is_number(reach) and reach > 0):
+        raise InputError(where("bone_reach_m"), f"must be a length > 0 in m, got {reach!r}")
+    if reach is not None and not has_teeth:
+        raise InputError(where("bone_reach_m"), "is measured from the lower teeth: it needs a [teeth] section")
+    return Jaw(mandible, point, normal / length, pose, float(gap), None if reach is None else float(reach))
 
 
 def jaw_poses(jaw: Jaw | None, teeth, target_names, where) -> dict | None:
@@ -199,7 +214,15 @@ def select_mandible(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, where:
     return mandible
 
 
-def jaw_band(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray) -> np.ndarray:
-    """The skull-side nodes within ``gap_m / 2`` of [jaw]'s plane: free, neither bone (bool (N,))."""
-    distance = (np.asarray(points, dtype=np.float64) - jaw.plane_point_m) @ jaw.plane_normal
-    return np.asarray(skull_side, dtype=bool) & (np.abs(distance) <= 0.5 * jaw.gap_m) & (jaw.gap_m > 0)
+def jaw_band(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, lower_teeth: np.ndarray | None = None) -> np.ndarray:
+    """The skull-side nodes that are neither bone, free (bool (N,)): those within ``gap_m / 2``
+    of [jaw]'s plane, and with ``bone_reach_m`` those on the mandible's side farther than it
+    from every vertex of ``lower_teeth`` (the rest lower teeth, m)."""
+    points = np.asarray(points, dtype=np.float64)
+    skull_side = np.asarray(skull_side, dtype=bool)
+    distance = (points - jaw.plane_point_m) @ jaw.plane_normal
+    free = skull_side & (np.abs(distance) <= 0.5 * jaw.gap_m) & (jaw.gap_m > 0)
+    if jaw.bone_reach_m is not None and lower_teeth is not None:
+        far = scipy.spatial.cKDTree(np.asarray(lower_teeth, dtype=np.float64)).query(points)[0] > jaw.bone_reach_m
+        free |= skull_side & (distance > 0.5 * jaw.gap_m) & far
+    return free

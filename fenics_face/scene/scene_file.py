@@ -776,7 +776,9 @@ def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
                              control_distance=scene.control_distance, skin_vertices=scene.skin_vertices)
     if scene.jaw is not None:       # the skull side split: cranium (fixed) and mandible
         classes["mandible"] = select_mandible(scene.jaw, mesh.points, classes["fixed"], scene.where("jaw", "mandible"))
-        band = jaw_band(scene.jaw, mesh.points, classes["fixed"])          # free: no bone between the jaws
+        band = jaw_band(scene.jaw, mesh.points, classes["fixed"],        # free: no bone between the jaws,
+                        None if scene.teeth is None else scene.teeth.lower_vertices)   # nor beyond its reach
+        classes["mandible"] = classes["mandible"] & ~band
         classes["fixed"] = classes["fixed"] & ~classes["mandible"] & ~band
         classes["free"] = classes["free"] | band
     moving = moving_vertices(scene.skin_vertices, scene.targets, scene.moving_threshold)

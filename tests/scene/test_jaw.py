@@ -99,6 +99,25 @@ def test_a_gap_frees_the_skull_side_nodes_between_the_jaws(tmp_path):
     assert total == len(pts)
 
 
+def test_a_bone_reach_frees_the_mandible_side_far_from_the_lower_teeth(tmp_path):
+    """[jaw] bone_reach_m: a mandible-side skull node farther than it from every rest lower
+    teeth vertex is free (not bone); the nearer ones stay the mandible, the cranium is as
+    without it."""
+    import scipy.spatial
+
+    plain = build_scene_mesh(load_scene(make_mouth_scene(tmp_path / "plain")))
+    scene = load_scene(make_mouth_scene(tmp_path / "reach", edits=[("pose = \"teeth\"",
+                                                                    "pose = \"teeth\"\nbone_reach_m = 0.03")]))
+    assert scene.jaw.bone_reach_m == 0.03
+    sm = build_scene_mesh(scene)
+    near = scipy.spatial.cKDTree(scene.teeth.lower_vertices).query(sm.mesh.points)[0] <= 0.03
+    was = plain.node_classes["mandible"]
+    assert (was & near).any() and (was & ~near).any()           # the reach splits the mandible
+    assert np.array_equal(sm.node_classes["mandible"], was & near)
+    assert np.array_equal(sm.node_classes["fixed"], plain.node_classes["fixed"])
+    assert sm.node_classes["free"][was & ~near].all()
+
+
 def test_mesh_command_prints_and_writes_the_mandible(tmp_path, capsys):
     from fenics_face.cli import main
 
@@ -128,6 +147,7 @@ BAD = [
     ([("pose = \"teeth\"", "pose = \"guessed\"")], {}, "[jaw] pose", "unknown pose"),
     ([("pose = \"teeth\"", "pose = \"teeth\"\nhinge = 1")], {}, "[jaw] hinge", "unknown key"),
     ([("pose = \"teeth\"", "pose = \"teeth\"\ngap_m = -0.01")], {}, "[jaw] gap_m", "length >= 0"),
+    ([("pose = \"teeth\"", "pose = \"teeth\"\nbone_reach_m = 0")], {}, "[jaw] bone_reach_m", "length > 0"),
     ([("[teeth]\nfile = \"mouth.npz\"\nrigid_tolerance_m = 0.0005\n", ""), ("teeth = true\n", "")], {},
      "[jaw] pose", "needs a [teeth]"),
     ([("Open = [\"jawOpen\"]", "Open = [\"jawOpen\", \"missing\"]")], {}, "[targets] Open", "no array 'missing'"),

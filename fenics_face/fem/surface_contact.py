@@ -70,10 +70,10 @@ DEFAULT_DHAT_M = 2e-4
 DEFAULT_KAPPA_SCALE = 1.0
 #: Hessian projections: none, or each pair's local Hessian made PSD by clamping or by taking
 #: the absolute value of its negative eigenvalues (ipctk.PSDProjectionMethod).
-#: The additive CCD's conservative rescaling: it stops a pair at (1 - this) of its distance.
-CCD_RESCALING = 0.9
 PROJECTIONS = {"none": ipctk.PSDProjectionMethod.NONE, "clamp": ipctk.PSDProjectionMethod.CLAMP,
                "abs": ipctk.PSDProjectionMethod.ABS}
+#: The additive CCD's conservative rescaling: it stops a pair at (1 - this) of its distance.
+CCD_RESCALING = 0.9
 
 
 def barrier_stiffness(youngs_modulus_pa: float, scale: float = DEFAULT_KAPPA_SCALE) -> float:
@@ -318,8 +318,8 @@ class SurfaceContact:
         that moves a skin vertex further than a few edge lengths (far from a solution, when
         the tangent is nearly singular, directions of metres were seen) is not trusted
         beyond that anyway, and the CCD's cost grows with the length of the path it sweeps
-        (on the lips scene a 14 mm path cost 90 times a 5 mm one). The collision-free
-        fraction of the capped path is ``collision_free_fraction``'s.
+        (docs/results.md, the lips scene's solves). The collision-free fraction of the
+        capped path is ``collision_free_fraction``'s.
         """
         V0, V1 = self.vertices(u), self.vertices(np.asarray(u) + np.asarray(du))
         move = float(np.sqrt(np.max(np.sum((V1 - V0) ** 2, axis=1), initial=0.0)))

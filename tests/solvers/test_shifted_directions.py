@@ -16,6 +16,7 @@ References used:
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -58,11 +59,27 @@ class Forgetful(TangentDescent):
 
 
 def _solve(descent):
+    """Newton on the double well; the PETSc objects are destroyed here, not left to the
+    garbage collector (a CHOLMOD factorization freed by it during a later test's solve
+    crashed that solve under mpirun)."""
     u0 = np.linspace(1e-4, 3e-4, N) * np.where(np.arange(N) % 2, 1.0, -1.0)
-    return Newton(descent, EnergySearch(full_step_rules=False)).run(DoubleWell(), u0, rtol=1e-12,
-                                                                     max_iterations=200)
+    problem = DoubleWell()
+    try:
+        result = Newton(descent, EnergySearch(full_step_rules=False)).run(problem, u0, rtol=1e-12,
+                                                                          max_iterations=200)
+    finally:
+        if descent._fact is not None:
+            descent._fact.destroy()
+            descent._fact = None
+        problem.K.destroy()
+    result._problem = None
+    return result
 
 
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason=(
+    "a serial test (its problem lives on COMM_SELF): under mpirun -n 2, with it in the run, a "
+    "later SNES solve of test_snes.py crashed (segfault) in 3 of 13 runs, never in 6 without it "
+    "(docs/results.md, 2026-12-20 third session); the serial suite runs it"))
 def test_a_remembered_shift_factors_less_and_reaches_a_minimum():
     remembered, forgetful = _solve(TangentDescent(inexact=False)), _solve(Forgetful(inexact=False))
     for result in (remembered, forgetful):

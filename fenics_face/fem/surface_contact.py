@@ -351,7 +351,9 @@ class SurfaceContact:
         move = float(np.sqrt(np.max(np.sum((V1 - V0) ** 2, axis=1), initial=0.0)))
         if move == 0.0:
             return 1.0
-        reach = 2.0 * move / CCD_RESCALING
+        # (floored at a hundredth of an edge: a far smaller query radius drives ipctk's hash
+        # grid to cells it cannot allocate; a larger radius only finds more pairs)
+        reach = max(2.0 * move / CCD_RESCALING, 0.01 * self.mean_edge_m)
         if reach < self.mean_edge_m:
             near = ipctk.NormalCollisions()
             near.build(self.mesh, V0, reach)

@@ -59,9 +59,8 @@ class Forgetful(TangentDescent):
 
 
 def _solve(descent):
-    """Newton on the double well; the PETSc objects are destroyed here, not left to the
-    garbage collector (a CHOLMOD factorization freed by it during a later test's solve
-    crashed that solve under mpirun)."""
+    """Newton on the double well; its PETSc objects destroyed here, not left to the garbage
+    collector."""
     u0 = np.linspace(1e-4, 3e-4, N) * np.where(np.arange(N) % 2, 1.0, -1.0)
     problem = DoubleWell()
     try:
@@ -77,9 +76,8 @@ def _solve(descent):
 
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason=(
-    "a serial test (its problem lives on COMM_SELF): under mpirun -n 2, with it in the run, a "
-    "later SNES solve of test_snes.py crashed (segfault) in 3 of 13 runs, never in 6 without it "
-    "(docs/results.md, 2026-12-20 third session); the serial suite runs it"))
+    "a serial test (COMM_SELF); under mpirun -n 2 the runs with it were the ones that crashed or hung "
+    "in a later test (docs/results.md, 2026-12-20 third session); the serial suite runs it"))
 def test_a_remembered_shift_factors_less_and_reaches_a_minimum():
     remembered, forgetful = _solve(TangentDescent(inexact=False)), _solve(Forgetful(inexact=False))
     for result in (remembered, forgetful):

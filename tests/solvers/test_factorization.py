@@ -155,7 +155,9 @@ def _resident_mb() -> float:
         return int(f.read().split()[1]) * 4096 / 1e6
 
 
-@pytest.mark.skipif(not cholmod_available(), reason="needs CHOLMOD")
+@pytest.mark.skipif(not cholmod_available(), reason=(
+    "this PETSc has no CHOLMOD (SuiteSparse): the failed-factor leak it checks is CHOLMOD's own "
+    "(Debian's PETSc has it, so CI runs it)"))
 def test_failed_cholesky_attempts_do_not_keep_memory():
     """Each refactorization of an indefinite matrix tries CHOLMOD first, fails and falls back
     to LDL^T; the failed factor must be freed. Without the PC reset, 200 tries at 20,000 dofs

@@ -12,7 +12,7 @@
                                                          playback_strip.png, playback.json
     fenics-face check RESULT_DIR                         the health report of a result: min J, inverted
                                                          and crushed tets, forces, materials
-    fenics-face bench forward|stability|lm|scale ...     benchmarks that print their figures
+    fenics-face bench forward|stability|lm|scale|rig ... benchmarks that print their figures
 
 ``--help`` on each subcommand lists its options. Errors a user can cause (bad files, bad
 settings, a result from another scene, a solve that cannot converge: ``FenicsFaceError``,
@@ -42,6 +42,7 @@ BENCHMARKS = {
     "stability": "stiff and extreme cases (writes DIR/stability.csv)",
     "lm": "the Levenberg-Marquardt solvers (fenics_face.bench.lm)",
     "scale": "run time against mesh size (fenics_face.bench.scale)",
+    "rig": "fit time and peak memory against targets and ranks (fenics_face.bench.rig)",
 }
 
 
@@ -196,12 +197,14 @@ def cmd_optimize(args) -> int:
     from .io.report import table1
     from .optimize.target_groups import TargetGroups
     from .pipeline import formulation_from_scene, optimize_face, setup_face, write_outputs
-    from .scene.scene_file import load_scene
+    from .scene.scene_file import load_scene, with_targets
 
     say = _rank_zero_print()
     out = Path(args.out)
     _check_out_dir(out)
     scene = load_scene(args.scene)
+    if args.targets:
+        scene = with_targets(scene, args.targets)
     say(f"scene {scene.name}: {len(scene.skin_vertices)} skin vertices, targets {', '.join(scene.targets)}")
     overrides = dict(presets.QUICK_SETTINGS) if args.quick else {}
     if args.outer_iterations is not None:
@@ -342,6 +345,8 @@ def _add_optimize(sub) -> None:
     _add_mesh_size_options(p)
     p.add_argument("--outer-iterations", type=_non_negative_int, metavar="N",
                    help="outer force/material iterations instead of the scene's [optimization] outer_iterations")
+    p.add_argument("--targets", nargs="+", metavar="NAME",
+                   help="fit only these of the scene's targets (as if its [targets] listed only them)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from DIR/checkpoint.npz (written after the control-node "
                         "search and after each outer iteration); same scene and options required")

@@ -236,7 +236,16 @@ def optimize_face(setup: FaceSetup, *, log=print, checkpoint: Path | None = None
         log = _group_log(log, groups)
     result = Optimizer(setup.problem, setup.control_candidates, log=log, checkpoint=checkpoint, resume=resume,
                        groups=groups).run()
-    return _gathered(setup, result) if groups.is_grouped else result
+    result = _gathered(setup, result) if groups.is_grouped else result
+    return dataclasses.replace(result, peak_memory_mb=_peak_memory_mb(groups))
+
+
+def _peak_memory_mb(groups: TargetGroups) -> tuple:
+    """Every rank's peak resident memory so far (MB), group by group (collective)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0      # Linux: kB
+    return tuple(round(mb, 1) for part in groups.gather(groups.comm.allgather(own)) for mb in part)
 
 
 def _group_log(log, groups: TargetGroups):

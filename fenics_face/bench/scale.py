@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import gc
 import io
 import math
@@ -76,18 +75,10 @@ def skin_tolerance_for(scene, mesh_size_m: float) -> float:
 
 
 def single_target_scene(scene, target: str | None):
-    """``scene`` with only ``target`` (None: unchanged); per-target settings of other targets dropped."""
-    from ..errors import InputError
+    """``scene`` with only ``target`` (None: unchanged; ``scene_file.with_targets``)."""
+    from ..scene.scene_file import with_targets
 
-    if target is None:
-        return scene
-    if target not in scene.targets:
-        raise InputError("--target", f"{target!r} is not a target of {scene.source} "
-                                     f"(targets: {', '.join(scene.targets)})")
-    caps = {k: v for k, v in scene.formulation.search.max_control_nodes_by_target if k == target}
-    formulation = dataclasses.replace(scene.formulation, search=dataclasses.replace(
-        scene.formulation.search, max_control_nodes_by_target=tuple(caps.items())))
-    return dataclasses.replace(scene, targets={target: scene.targets[target]}, formulation=formulation)
+    return scene if target is None else with_targets(scene, [target], "--target")
 
 
 def _peak_rss_mb() -> float:

@@ -37,7 +37,7 @@ def summary_dict(counts: dict, result: OptimizationResult, health: dict | None =
     counts : dict
         surface_vertices, nodes, tets, optimized_tets and size_cm of the mesh.
     result : OptimizationResult
-        The fit (its targets, wall_seconds and status).
+        The fit (its targets, wall_seconds, status and each rank's peak memory, MB).
     health : dict, optional
         A health report (``fenics_face.io.health.health_report``): its figures join each
         target (min_J, inverted_tets, tets_below_J_0_3, largest_control_force_n,
@@ -57,6 +57,9 @@ def summary_dict(counts: dict, result: OptimizationResult, health: dict | None =
         "wall_seconds": round(result.wall_seconds, 3),
         "status": result.status,
     }
+    if result.peak_memory_mb:
+        summary["peak_memory_mb"] = {"per_rank": list(result.peak_memory_mb),
+                                     "total": round(sum(result.peak_memory_mb), 1)}
     for entry, o in zip(summary["targets"], result.targets.values()):
         if getattr(o, "jaw", None) is not None:      # a scene with a jaw
             entry["jaw_pose"] = o.jaw.summary()
@@ -92,6 +95,9 @@ def table1(summary: dict) -> str:
         lines.append(f"{left}  {t['name']:<8} {t['control_nodes']:>5}  "
                      f"{t['max_error_cm']:.2f}/{t['mean_error_cm']:.3f}")
     lines.append(f"wall time: {summary['wall_seconds']:.1f} s")
+    if "peak_memory_mb" in summary:
+        per_rank = ", ".join(f"{mb:.0f}" for mb in summary["peak_memory_mb"]["per_rank"])
+        lines.append(f"peak memory: {summary['peak_memory_mb']['total']:.0f} MB ({per_rank} MB per rank)")
     return "\n".join(lines)
 
 

@@ -103,6 +103,7 @@ class OptimizationResult:
     wall_seconds: float = 0.0
     status: str = ""
     control: dict = field(default_factory=dict)   # how the sites act: control_mode, control_load, control_radius_m
+    peak_memory_mb: tuple = ()                    # each rank's peak resident memory (MB) at the fit's end
 
 
 class Optimizer:
@@ -594,6 +595,16 @@ class Optimizer:
             t.forces, t.u, t.result, t.jaw = ts[t.name]
         return z_of
 
+    def _start_equilibrium(self, t, base):
+        """The equilibrium of target t's start forces (from ``base``, its jaw-only state, or rest),
+        or the SolverError of a load that Newton cannot bring to equilibrium (the start is then
+        scaled down as one past the tet barrier is)."""
+        t.u = base
+        try:
+            return self.p.solve_target(t, t.forces, robust=True, base=base)
+        except SolverError as exc:
+            return exc
+
     def _control_search(self, z_of: dict | None = None) -> dict:
         """Each target's control sites and start, but those already in ``z_of`` (a resumed
         search); a checkpoint is written after each target but the last (outer_done -1)."""
@@ -620,19 +631,21 @@ class Optimizer:
             # A jaw target's forces act on its jaw-only equilibrium (solved from there, and
             # stepped from there if need be, not from rest with the jaw again)
             base = None if t.jaw is None else self._jaw_start(t).u
-            t.u = base
-            result = p.solve_target(t, t.forces, robust=True, base=base)
-            scaled = 0
-            while p.rejects(t, result):
+            result = self._start_equilibrium(t, base)
+            scaled, why = 0, set()
+            while isinstance(result, SolverError) or p.rejects(t, result):
+                why.add("reach their equilibrium" if isinstance(result, SolverError) else "keep every tet above "
+                                                                                            "the barrier")
                 scaled += 1
                 if scaled > 20:
-                    raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear "
-                                                              f"fit's forces crush or tear a tet past the tet barrier")
+                    raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear fit's "
+                                                              f"forces crush or tear a tet past the tet barrier or "
+                                                              f"have no equilibrium Newton reaches ({result})")
                 z_of[t.name] = 0.7 * z_of[t.name]
                 t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
-                result = p.solve_target(t, t.forces, robust=True, base=base)
+                result = self._start_equilibrium(t, base)
             if scaled:
-                self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to keep every tet above the barrier")
+                self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to {' and '.join(sorted(why))}")
             t.u, t.result = result.u, result
             if self.s.control.control_mode == "displacement":
                 # hold the control nodes where the fitted forces put them (kernel loads: and

@@ -180,6 +180,11 @@ class ScenePlayback:
     def target_names(self) -> list[str]:
         return list(self.result["targets"])
 
+    @property
+    def base(self) -> str | None:
+        """The target all weights 0 play (the scene's [playback] base), or None: the rest."""
+        return self.scene.playback.base if self.scene.playback is not None else None
+
     def describe(self) -> str:
         text = (f"scene {self.scene.name}, result {self.result_path} (targets {', '.join(self.target_names)}): "
                 f"{self.num_frames} frames at {self.fps:g} fps, {self.mode}")
@@ -187,6 +192,8 @@ class ScenePlayback:
             text += ", each target 0 -> 1 -> 0 in turn"
         elif self.source != "weights":
             text += f", weights from {self.source}"
+        if self.base is not None:
+            text += f", all weights 0 playing {self.base}"
         if self.sphere is not None:
             text += f", sphere of radius {self.sphere.radius_m * 100:g} cm"
         if getattr(self.scene, "jaw", None) is not None:
@@ -224,7 +231,8 @@ class ScenePlayback:
                     settings=DynamicsSettings(density_kg_m3=self.scene.density), out_dir=out_dir,
                     progress=progress, source=self.source, mandible_nodes=mandible,
                     jaw_poses=self.jaw_poses if mandible is not None else None,
-                    contact=getattr(setup.solver, "contact", None), detail=self.detail)
+                    contact=getattr(setup.solver, "contact", None), detail=self.detail,
+                    base=self.base)
 
 
 def prepare_playback(scene, result, *, weights=None, fps: float | None = None, mode: str | None = None,
@@ -266,15 +274,19 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     """
     from ..io.result_files import check_result_degree, load_result
     from ..presets import mesh_overrides
+    from ..scene.scene_file import with_targets
     from .detail_frames import check_detail
     from .performance import read_weights_file
-    from .player import MODES, ramps_in_turn, weight_matrix
+    from .player import MODES, ramps_in_turn, relative_to_base, weight_matrix
 
-    pb = scene.playback
     result_path = result_file(result)
     res = load_result(result_path)
     check_result_degree(result_path, res, scene.degree, f"{scene.source}: [flesh] degree")
     names = list(res["targets"])
+    if set(names) < set(scene.targets):       # a fit of some of the scene's targets (optimize --targets)
+        scene = with_targets(scene, names, f"{result_path}: targets")
+    pb = scene.playback
+    base = pb.base if pb is not None else None
     fps = float(fps if fps is not None else (pb.fps if pb and pb.fps is not None else DEFAULT_FPS))
     if not (math.isfinite(fps) and fps > 0):
         raise InputError("fps", f"{fps!r} must be > 0")
@@ -291,7 +303,8 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
         source, tracks = f"{scene.source}: [playback] weights", dict(pb.weights)
     else:
         ramp = QUICK_RAMP_FRAMES if quick else max(1, round(0.5 * fps))
-        source, tracks, default_tracks = "default weights", ramps_in_turn(names, ramp), True
+        played = [name for name in names if name != base]
+        source, tracks, default_tracks = "default weights", ramps_in_turn(played, ramp), True
     sphere = sphere_from_scene(scene) if use_collider else None
     from_file = weights is not None and not isinstance(weights, dict)
     if frames is None and pb is not None and pb.frames is not None and not from_file:
@@ -299,7 +312,9 @@ def prepare_playback(scene, result, *, weights=None, fps: float | None = None, m
     if frames is None:
         n_weights, _ = weight_matrix(tracks, names, None, source)
         frames = max(n_weights, scene.collider.last_frame if sphere is not None else 1)
-    num_frames, _ = weight_matrix(tracks, names, int(frames), source)    # every track checked
+    num_frames, W = weight_matrix(tracks, names, int(frames), source)    # every track checked
+    if base is not None:
+        relative_to_base(W, names, base, source)
     # without options, rebuild the mesh the result was optimized on (result.npz records it)
     recorded = {key: float(res[f"{key}_m"]) for key in ("mesh_size", "skin_tolerance") if f"{key}_m" in res}
     kw = mesh_overrides(scene, quick=quick, mesh_size_m=mesh_size_m, skin_tolerance_m=skin_tolerance_m,

@@ -192,6 +192,47 @@ def weight_matrix(weights_by_target: dict, target_names, num_frames: int | None 
     return num_frames, W
 
 
+def relative_to_base(W: np.ndarray, target_names, base: str, source: str = "weights") -> np.ndarray:
+    """The weights with the ``base`` target's column set to one minus the others' sum.
+
+    With a base target (the scene's ``[playback] base``, e.g. the neutral of a rest pose that
+    is not the neutral) a frame plays ``base + sum_i w_i (target_i - base)``: every part of
+    playback is linear in the weights, so this is the plain blend with w_base = 1 - sum_i w_i.
+    All weights 0 play the base, a single target at weight 1 plays that target.
+
+    Parameters
+    ----------
+    W : (F, T) numpy.ndarray
+        ``weight_matrix``'s weights; the base's column must be 0 (it takes no track).
+    target_names : sequence of str
+        The T targets, in W's column order.
+    base : str
+        The base target's name.
+    source : str
+        Where the tracks came from, for the messages.
+
+    Returns
+    -------
+    (F, T) numpy.ndarray
+        A copy of W; the base's weight may be negative where the others sum past 1.
+
+    Raises
+    ------
+    InputError
+        A base that names no target, or a track given for the base.
+    """
+    names = list(target_names)
+    if base not in names:
+        raise InputError(source, f"the playback base {base!r} names no target of the result ({', '.join(names)})")
+    i = names.index(base)
+    if np.any(W[:, i] != 0.0):
+        raise InputError(f"{source}: track {base!r}", "the playback base takes no track: it plays where the "
+                                                      "other targets' weights are 0")
+    out = np.array(W, dtype=float)
+    out[:, i] = 1.0 - (out.sum(axis=1) - out[:, i])
+    return out
+
+
 def ramps_in_turn(target_names, ramp_frames: int = 12) -> dict[str, list[tuple[float, float]]]:
     """Default keyframe tracks: the targets one after the other, each ramping 0 -> 1 over
     ``ramp_frames`` frames and back to 0 over as many (frame 1 is the rest pose); the whole
@@ -370,7 +411,7 @@ class Player:
                  num_frames: int | None = None, settings: DynamicsSettings | None = None,
                  source: str = "weights", release_control_in_contact: bool = True,
                  mandible_nodes=None, jaw_poses=None, contact=None, jaw_obstacle: int | None = 1,
-                 detail: str = "none", sculpts: dict | None = None):
+                 detail: str = "none", sculpts: dict | None = None, base: str | None = None):
         _check_playback(model, result, mode, fps)
         self.detail = check_detail(detail)
         _set_result_material(model, result)
@@ -382,6 +423,8 @@ class Player:
             source = str(weights_by_target)
             weights_by_target = load_weights_csv(weights_by_target)
         self.num_frames, self.W = weight_matrix(weights_by_target, self.names, num_frames, source)
+        if base is not None:
+            self.W = relative_to_base(self.W, self.names, base, source)
         self.fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
         self.n = model.num_dofs
         self._set_jaw(mandible_nodes, jaw_poses, contact, jaw_obstacle, source)
@@ -674,7 +717,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
          settings: DynamicsSettings | None = None, out_dir=None, progress=None,
          source: str = "weights", release_control_in_contact: bool = True, mandible_nodes=None,
          jaw_poses=None, contact=None, jaw_obstacle: int | None = 1, detail: str = "none",
-         sculpts: dict | None = None, sheet_frames=None) -> PlaybackResult:
+         sculpts: dict | None = None, sheet_frames=None, base: str | None = None) -> PlaybackResult:
     """Play weight tracks through the optimized face; optionally export to ``out_dir``.
 
     Parameters
@@ -725,6 +768,8 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
         Target -> sculpt (n_skin, 3) m, for a result without them (the mix and the residuals).
     sheet_frames : sequence of int, optional
         The contact sheet's frames, from 1 (default: ``export.default_sheet_frames``).
+    base : str, optional
+        The target all weights 0 play (``relative_to_base``); default: the rest.
 
     Returns
     -------
@@ -741,7 +786,7 @@ def play(model, sampler, skin_triangles, result, weights_by_target, *, fixed_nod
                     mode=mode, sphere=sphere, num_frames=num_frames, settings=settings, source=source,
                     release_control_in_contact=release_control_in_contact, mandible_nodes=mandible_nodes,
                     jaw_poses=jaw_poses, contact=contact, jaw_obstacle=jaw_obstacle, detail=detail,
-                    sculpts=sculpts)
+                    sculpts=sculpts, base=base)
     if sheet_frames is not None:
         sheet_indices(sheet_frames, player.num_frames)       # checked before the playback
     player.run(progress)

@@ -54,6 +54,8 @@ paths are relative to the TOML file's folder; all lengths SI)::
     # frames = 36                 # default: the last keyframe of the weights and the path
     # detail = "residual"         # the sculpt's detail on the simulated skin (default "none";
                                   # fenics_face.playback.detail_frames)
+    # base = "neutral"            # the target all weights 0 play (a rest pose that is not the
+                                  # neutral): base + sum w_i (target_i - base); default: the rest
     [playback.weights]            # target -> [frame, weight] keyframes (weights in [0, 1])
     Smile = [[1, 0.0], [12, 1.0]]
     [playback.shapes]             # optional: a performance (--weights) drives a target by the
@@ -76,7 +78,7 @@ from __future__ import annotations
 import math
 import time
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -128,7 +130,7 @@ SKIN_KEYS = {"file": "str", "obj": "str", "units": "str"}
 #: [collider] and [playback] keys -> type ("keyframes"/"weights" are checked by their own helpers)
 COLLIDER_KEYS = {"shape": "str", "radius_m": "float", "path": "keyframes", "stiffness_n_m3": "float"}
 PLAYBACK_KEYS = {"fps": "float", "mode": "str", "frames": "int", "weights": "weights", "shapes": "shapes",
-                 "detail": "str"}
+                 "detail": "str", "base": "str"}
 COLLIDER_SHAPES = ("sphere",)
 #: [playback] mode (fenics_face.playback.player plays them)
 PLAYBACK_MODES = ("quasi_static", "dynamic", "dynamic_midpoint")
@@ -160,6 +162,7 @@ class PlaybackSpec:
     weights: dict | None = None      # target -> [(frame, weight), ...]; None: not given
     shapes: dict | None = None       # target -> (shape, ...): a performance drives it by their mean
     detail: str | None = None        # one of PLAYBACK_DETAILS; None: not given (the command line's)
+    base: str | None = None          # the target all weights 0 play; None: the rest
 
     @property
     def last_frame(self) -> int | None:
@@ -453,7 +456,15 @@ def _load_playback(path, doc, targets) -> PlaybackSpec | None:
         if detail not in PLAYBACK_DETAILS:
             raise InputError(_where(path, "playback", "detail"),
                              f"unknown detail {detail!r} (known: {', '.join(PLAYBACK_DETAILS)})")
-    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights, shapes=shapes, detail=detail)
+    base = None
+    if "base" in raw:
+        base = _typed(path, "playback", "base", raw["base"], "str")
+        if base not in targets:
+            raise InputError(_where(path, "playback", "base"), f"names no target (targets: {', '.join(targets)})")
+        if weights and base in weights:
+            raise InputError(_where(path, "playback", f"weights.{base}"),
+                             "the base takes no track: it plays where the other targets' weights are 0")
+    return PlaybackSpec(fps=fps, mode=mode, frames=frames, weights=weights, shapes=shapes, detail=detail, base=base)
 
 
 def _playback_shapes(path, table, targets) -> dict[str, tuple[str, ...]]:
@@ -500,6 +511,56 @@ def read_surface(path: Path, scale: float, where: str) -> tuple:
     if tris.min() < 0 or tris.max() >= len(v):
         raise InputError(f"{path}: triangles", f"indices must lie in [0, {len(v) - 1}]")
     return v, tris
+
+
+def with_targets(scene: Scene, names, where: str = "--targets") -> Scene:
+    """``scene`` with only the targets ``names`` (in the scene's order), and every per-target
+    setting (control-site caps, jaw poses, sculpted teeth, playback tracks and base) of the
+    others dropped: the scene as if its file listed only those targets.
+
+    Parameters
+    ----------
+    scene : Scene
+        A loaded scene.
+    names : iterable of str
+        Some of its targets (at least one).
+    where : str
+        What named them, for the message.
+
+    Returns
+    -------
+    Scene
+        A new scene (``scene`` itself is unchanged).
+
+    Raises
+    ------
+    InputError
+        No name, or a name that is not a target of the scene.
+    """
+    wanted = list(dict.fromkeys(names))
+    if not wanted:
+        raise InputError(where, "names no target (need at least one)")
+    unknown = [name for name in wanted if name not in scene.targets]
+    if unknown:
+        raise InputError(where, f"{', '.join(map(repr, unknown))}: not a target of {scene.source} "
+                                f"(targets: {', '.join(scene.targets)})")
+    kept = [name for name in scene.targets if name in wanted]
+
+    def only(mapping):
+        return None if mapping is None else {k: v for k, v in mapping.items() if k in kept}
+
+    search = scene.formulation.search
+    caps = tuple((k, v) for k, v in search.max_control_nodes_by_target if k in kept)
+    formulation = replace(scene.formulation, search=replace(search, max_control_nodes_by_target=caps))
+    teeth = scene.teeth
+    if teeth is not None:
+        teeth = replace(teeth, lower_by_target=only(teeth.lower_by_target))
+    playback = scene.playback
+    if playback is not None:
+        playback = replace(playback, weights=only(playback.weights), shapes=only(playback.shapes),
+                           base=playback.base if playback.base in kept else None)
+    return replace(scene, targets={name: scene.targets[name] for name in kept}, formulation=formulation,
+                   teeth=teeth, jaw_poses=only(scene.jaw_poses), playback=playback)
 
 
 def load_scene(path, *, stored_meshes: bool = True) -> Scene:

@@ -52,8 +52,9 @@ class Contact(Protocol):
     def gradient(self, u: np.ndarray) -> np.ndarray:
         """Its gradient (N), a dof array."""
 
-    def hessian(self, u: np.ndarray) -> scipy.sparse.spmatrix | None:
-        """Its exact Hessian (N/m) on the dofs, or None when nothing is in contact."""
+    def hessian(self, u: np.ndarray, projection: str = "none") -> scipy.sparse.spmatrix | None:
+        """Its exact Hessian (N/m) on the dofs (``projection`` "clamp": each pair's part made
+        positive semi-definite, for Newton directions only), or None when nothing is in contact."""
 
     def collision_free_step(self, u: np.ndarray, du: np.ndarray) -> float:
         """A step in [0, 1] whose straight path from u crosses no surface."""
@@ -120,11 +121,12 @@ class ContactTerm:
         """The contact's gradient at u (N), a dof array (held dofs included: reactions)."""
         return np.asarray(self.contact.gradient(u), dtype=np.float64)
 
-    def hessian(self, u: np.ndarray) -> scipy.sparse.csr_matrix:
-        """The exact contact Hessian at u (N/m), zero in the held rows and columns."""
+    def hessian(self, u: np.ndarray, projection: str = "none") -> scipy.sparse.csr_matrix:
+        """The contact Hessian at u (N/m), zero in the held rows and columns: exact, or with
+        ``projection`` ("clamp") each pair's part made positive semi-definite (``Contact``)."""
         t0 = time.perf_counter()
         n = len(self._free)
-        H = self.contact.hessian(u)
+        H = self.contact.hessian(u) if projection == "none" else self.contact.hessian(u, projection)
         H = scipy.sparse.csr_matrix((n, n)) if H is None else scipy.sparse.csr_matrix(H, copy=True)
         rows = np.repeat(np.arange(n), np.diff(H.indptr))
         H.data[~(self._free[rows] & self._free[H.indices])] = 0.0
@@ -161,7 +163,7 @@ class ContactTerm:
         return self._matrix
 
     def tangent(self, u: np.ndarray, assemble: Callable[[PETSc.Mat], PETSc.Mat],
-                hessian: scipy.sparse.csr_matrix | None = None) -> PETSc.Mat:
+                hessian: scipy.sparse.csr_matrix | None = None, projection: str = "none") -> PETSc.Mat:
         """The problem's tangent at u plus the contact Hessian, in this term's matrix.
 
         Parameters
@@ -175,6 +177,8 @@ class ContactTerm:
             ``constraints.assemble_tangent``; whatever it adds must lie in the tet graph.
         hessian : scipy.sparse.csr_matrix, optional
             The contact Hessian at u from ``hessian(u)``, if already evaluated.
+        projection : str
+            "none" (the exact Hessian) or "clamp" (``hessian``).
 
         Returns
         -------
@@ -182,7 +186,7 @@ class ContactTerm:
             The tangent (N/m), held rows and columns identity; a new matrix when the
             pattern grew.
         """
-        H = self.hessian(u) if hessian is None else hessian
+        H = self.hessian(u, projection) if hessian is None else hessian
         A = assemble(self.matrix(H))
         if H.nnz:
             add_upper_triangle(A, H, checked=False)

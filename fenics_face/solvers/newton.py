@@ -102,6 +102,10 @@ class EnergyProblem(Protocol):
     free: np.ndarray
     #: Optional (absent or None: no cap): ``max_step(u, du) -> float`` in [0, 1], the
     #: longest step along du from u the problem admits (contact's collision-free step).
+    #: Optional (absent or None: none): ``projected_tangent(u) -> PETSc.Mat``, the tangent with a
+    #: contact's Hessian made positive semi-definite, and ``projected_tangent.differs(u)``:
+    #: whether it can differ from ``tangent(u)`` (a pair in contact); Newton's directions
+    #: then come from either (``Newton.EXACT_NEAR``).
 
     def potential(self, u: np.ndarray) -> float:
         """The energy Phi(u) (J), NaN or inf where it is not defined (an inverted tet)."""
@@ -293,8 +297,9 @@ class TangentDescent:
         self.factorizations = self.cg_iterations = 0
 
     def __call__(self, problem: EnergyProblem, u: np.ndarray, g: np.ndarray, r_norm: float,
-                 r_previous: float | None, target: float, in_stride: bool) -> np.ndarray:
-        """The direction at u.
+                 r_previous: float | None, target: float, in_stride: bool,
+                 projected: bool = False) -> np.ndarray:
+        """The direction at u (``projected``: from the problem's ``projected_tangent``).
 
         Parameters
         ----------
@@ -313,7 +318,7 @@ class TangentDescent:
             du (m), zero on the held dofs; a descent direction unless ``indefinite``.
         """
         comm = problem.comm
-        K = problem.tangent(u)
+        K = problem.projected_tangent(u) if projected else problem.tangent(u)
         if self._fact is not None and self._fact.A is not K:    # a new matrix: a new factorization
             self._fact.destroy()
             self._fact, self._kept, self._work = None, False, None
@@ -581,6 +586,15 @@ class Newton:
                     u, rtol, atol, max_iterations, stall_window)
             return self._run(problem, u, rtol, atol, max_iterations, stall_window)
 
+    #: With a problem's ``projected_tangent`` (a contact: its barrier's exact Hessian is
+    #: indefinite where skin slides along a surface, and where that makes the tangent nearly
+    #: singular exact directions grow far past the collision-free step), the directions
+    #: come from the projected tangent while the residual is above EXACT_NEAR times the
+    #: tolerance and from the exact one below it (quadratic convergence at the end), and a
+    #: step shorter than SHORT_STEP of its direction is taken again along the other one.
+    EXACT_NEAR = 1.0e3
+    SHORT_STEP = 0.1
+
     def _run(self, problem, u, rtol, atol, max_iterations, stall_window) -> NewtonResult:
         t0 = time.perf_counter()
         comm = problem.comm
@@ -610,8 +624,15 @@ class Newton:
                            f"iterations")
                 break
             in_stride = full_step and r_norm < history[-2]
-            du = self.descent(problem, u, grad.g, r_norm, history[-2] if it else None, target, in_stride)
+            r_previous = history[-2] if it else None
+            projection = getattr(problem, "projected_tangent", None)
+            both = projection is not None and projection.differs(u)
+            projected = both and r_norm > self.EXACT_NEAR * target
+            du = self.descent(problem, u, grad.g, r_norm, r_previous, target, in_stride, projected=projected)
             step = self.search(problem, u, du, grad.g, r_norm, phi, in_stride)
+            if both and _short(comm, step, u, du, self.SHORT_STEP):       # the other direction
+                du = self.descent(problem, u, grad.g, r_norm, r_previous, target, False, projected=not projected)
+                step = self.search(problem, u, du, grad.g, r_norm, phi, False) or step
             if step is None:
                 status = "line_search_failed"
                 message = (f"no step along the Newton direction lowered the {self.search.MERIT} "
@@ -620,6 +641,13 @@ class Newton:
             u, phi, grad, full_step = step.u, step.potential, step.gradient, step.full
         return NewtonResult(u, status, message, len(history) - 1, history, time.perf_counter() - t0,
                             self.descent.factorizations, self.descent.cg_iterations, problem)
+
+
+def _short(comm, step, u: np.ndarray, du: np.ndarray, fraction: float) -> bool:
+    """True when ``step`` is None or went less than ``fraction`` of the direction du from u."""
+    if step is None:
+        return True
+    return norm(comm, step.u - u) < fraction * norm(comm, du)
 
 
 class _SnesSolve:

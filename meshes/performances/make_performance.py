@@ -1,9 +1,18 @@
-"""Write smile_frown_livelink.csv: a 3 s performance in Live Link Face's CSV layout (60 fps).
+"""Write the shipped performances in Live Link Face's CSV layout (60 fps).
 
-A smile (MouthSmileLeft/Right) rises over 0.25-0.75 s, holds and falls by 1.35 s; a frown
-(MouthFrownLeft/Right) rises over 1.5-2.0 s, holds and falls by 2.7 s; the face rests to
-3 s. Around them: two blinks, a little jaw and cheek motion with the smile, the brows
-with the frown, and a slow head sway (radians). Every blendshape value lies in [0, 1].
+smile_frown_livelink.csv (3 s, for meshes/ict_mouth.toml): a smile (MouthSmileLeft/Right)
+rises over 0.25-0.75 s, holds and falls by 1.35 s; a frown (MouthFrownLeft/Right) rises over
+1.5-2.0 s, holds and falls by 2.7 s; the face rests to 3 s. Around them: two blinks, a
+little jaw and cheek motion with the smile, the brows with the frown, and a slow head sway
+(radians).
+
+mouth_rig_livelink.csv (4 s, for meshes/ict_rig.toml): the mouth through the rig's shapes in
+overlapping phrases: a lopsided smile (0.2-1.0 s), a funnel with the upper lip shrugged
+(0.8-1.6 s), the jaw and mouth to the left (1.4-2.3 s), the lips parted by the upper-lip
+raisers and lower-lip depressors (2.1-3.0 s), a frown with the lower lip shrugged and rolled
+in (2.8-3.7 s), rest to 4 s; blinks, brows and a head sway that the rig does not have.
+
+Every blendshape value lies in [0, 1].
 Deterministic (no random numbers): run ``.venv/bin/python meshes/performances/make_performance.py``.
 """
 from __future__ import annotations
@@ -56,6 +65,45 @@ def pose(t: float) -> dict[str, float]:
     return w | rot
 
 
+def phrase(t: float, start: float, end: float) -> float:
+    """A phrase that rises over its first 40 %, holds and falls over its last 40 % (s)."""
+    span = 0.4 * (end - start)
+    return pulse(t, (start, start + span), (end - span, end))
+
+
+def rig_pose(t: float) -> dict[str, float]:
+    """mouth_rig_livelink.csv's weights (and head/eye rotations, rad) at time t (s)."""
+    smile = phrase(t, 0.2, 1.0)
+    funnel = phrase(t, 0.8, 1.6)
+    left = phrase(t, 1.4, 2.3)
+    part = phrase(t, 2.1, 3.0)
+    frown = phrase(t, 2.8, 3.7)
+    blink = max(pulse(t, (0.05, 0.10), (0.10, 0.17)), pulse(t, (2.45, 2.50), (2.50, 2.57)))
+    w = dict.fromkeys(ARKIT, 0.0)
+    w["MouthSmileLeft"], w["MouthSmileRight"] = smile, 0.85 * smile
+    w["CheekSquintLeft"], w["CheekSquintRight"] = 0.5 * smile, 0.4 * smile
+    w["MouthFunnel"] = 0.8 * funnel
+    w["MouthShrugUpper"] = 0.3 * funnel
+    w["JawLeft"] = 0.7 * left
+    w["MouthLeft"] = 0.5 * left
+    w["MouthUpperUpLeft"], w["MouthUpperUpRight"] = 0.6 * part, 0.7 * part
+    w["MouthLowerDownLeft"], w["MouthLowerDownRight"] = 0.6 * part, 0.5 * part
+    w["MouthFrownLeft"], w["MouthFrownRight"] = 0.8 * frown, 0.75 * frown
+    w["MouthShrugLower"] = 0.6 * frown
+    w["MouthRollLower"] = 0.4 * frown
+    w["BrowInnerUp"] = 0.4 * funnel
+    w["BrowDownLeft"] = w["BrowDownRight"] = 0.4 * frown
+    w["EyeBlinkLeft"] = w["EyeBlinkRight"] = blink
+    rot = dict.fromkeys(HEAD_EYE, 0.0)
+    rot["HeadYaw"] = 0.04 * math.sin(2.0 * math.pi * t / 4.0)
+    rot["HeadRoll"] = 0.02 * math.sin(math.pi * t / 4.0)
+    return w | rot
+
+
+#: file name -> (seconds, the pose at t)
+PERFORMANCES = {"smile_frown_livelink.csv": (SECONDS, pose), "mouth_rig_livelink.csv": (4.0, rig_pose)}
+
+
 def timecode(k: int) -> str:
     """The timecode of row k: START + k frames, with Live Link Face's sub-frame field .000."""
     h, m, s = START
@@ -67,13 +115,14 @@ def timecode(k: int) -> str:
 
 
 def main() -> None:
-    """Write the CSV beside this script."""
-    lines = [",".join(("Timecode", "BlendShapeCount", *ARKIT, *HEAD_EYE))]
-    for k in range(int(round(SECONDS * CAPTURE_FPS)) + 1):
-        values = pose(k / CAPTURE_FPS)
-        cells = [f"{values[n]:.6f}" for n in (*ARKIT, *HEAD_EYE)]
-        lines.append(",".join((timecode(k), str(len(ARKIT) + len(HEAD_EYE)), *cells)))
-    (HERE / "smile_frown_livelink.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    """Write the CSVs beside this script."""
+    for name, (seconds, at) in PERFORMANCES.items():
+        lines = [",".join(("Timecode", "BlendShapeCount", *ARKIT, *HEAD_EYE))]
+        for k in range(int(round(seconds * CAPTURE_FPS)) + 1):
+            values = at(k / CAPTURE_FPS)
+            cells = [f"{values[n]:.6f}" for n in (*ARKIT, *HEAD_EYE)]
+            lines.append(",".join((timecode(k), str(len(ARKIT) + len(HEAD_EYE)), *cells)))
+        (HERE / name).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -106,6 +106,16 @@ def test_optimize_writes_the_reports(optimized):
     assert rows[0].startswith("wall_seconds,stage,target") and len(rows) > 1
     assert set(np.load(out / "result.npz").files) >= {"points", "tets", "mu", "lam", "fingerprint"}
     assert "#CN" in stdout and "Bump" in stdout            # the Table 1 row was printed
+    memory = summary["peak_memory_mb"]                     # each rank's peak (MB), printed too
+    assert memory["total"] == pytest.approx(sum(memory["per_rank"]), abs=0.2) and min(memory["per_rank"]) > 50
+    assert "peak memory:" in stdout and " MB " in stdout
+
+
+def test_optimize_targets_that_the_scene_lacks(tmp_path, capsys):
+    scene = make_scene(tmp_path / "scene")
+    out = tmp_path / "out"
+    user_error(capsys, ["optimize", scene, "--out", out, "--targets", "Bump", "Smirk"], out, "--targets",
+               "'Smirk': not a target of", "(targets: Bump")
 
 
 def test_play_default_tracks(optimized, tmp_path, capsys):

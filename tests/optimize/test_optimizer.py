@@ -124,6 +124,33 @@ def test_a_failed_solve_mid_run_keeps_the_previous_iteration(scene):
     assert out.mean_error_cm < 0.1 * initial["mean_error_cm"]
 
 
+def test_a_start_newton_cannot_reach_is_scaled_down(scene):
+    """The linear fit's forces start the nonlinear fit; when Newton cannot bring them to an
+    equilibrium (simulated: the first two start solves stall) they are scaled down by 0.7 per
+    failure, as a start past the tet barrier is, and the fit goes on from the reachable one."""
+    from fenics_face.errors import NewtonStalled
+
+    problem, candidates = make_problem(scene, formulation=small_fit(force_threshold_n=0.01, outer_iterations=1))
+    lines, starts = [], []
+    optimizer = Optimizer(problem, candidates, log=lines.append)
+    real_solve = problem.solve_target
+
+    def stalling(target, forces, predictor=None, **options):
+        if options.get("robust") and not any(line.startswith("outer iteration") for line in lines):
+            starts.append(np.abs(forces).max())
+            if len(starts) <= 2:
+                raise NewtonStalled("simulated stall", [1.0])
+        return real_solve(target, forces, predictor, **options)
+
+    problem.solve_target = stalling
+    result = optimizer.run()
+    assert "  T: start forces scaled by 0.7^2 to reach their equilibrium" in lines
+    assert starts[1:3] == pytest.approx([0.7 * starts[0], 0.49 * starts[0]], rel=1e-12)
+    assert not result.status.startswith("solver_failed") and np.all(np.isfinite(result.targets["T"].errors_cm))
+    initial = next(r for r in result.progress if r["stage"] == "initial")
+    assert result.targets["T"].mean_error_cm < 0.5 * initial["mean_error_cm"]
+
+
 def test_unreachable_target_still_gives_a_finite_best_result(scene):
     """A target far outside what the flesh can do (the skin lifted 5 cm off a 1.5 cm slab):
     the run ends with a status instead of a traceback, every accepted step lowers the
@@ -216,7 +243,8 @@ def test_two_runs_on_one_setup_give_the_same_summary(tmp_path, preset):
     for run in ("first", "second"):
         result = optimize_face(setup, log=lambda s: None)
         summary = write_outputs(tmp_path / run, setup, result)
-        summaries.append(json.loads(json.dumps({k: v for k, v in summary.items() if k != "wall_seconds"})))
+        results = {k: v for k, v in summary.items() if k not in ("wall_seconds", "peak_memory_mb")}
+        summaries.append(json.loads(json.dumps(results)))
     assert summaries[0]["targets"][0]["mean_error_cm"] > 0
     # the fit moved the materials (a second run from them would end elsewhere)
     assert np.abs(result.material.mu / setup.problem.initial_material.mu - 1.0).max() > 0.1

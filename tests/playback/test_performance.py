@@ -128,6 +128,25 @@ def test_shipped_performance_parses_with_weights_in_range():
     assert "HeadYaw" in header
 
 
+def test_the_rig_performance_drives_every_rig_target_but_the_base():
+    from fenics_face.playback.play_scene import target_compositions
+    from fenics_face.playback.player import relative_to_base
+    from fenics_face.scene.scene_file import load_scene
+
+    scene = load_scene(ROOT / "meshes" / "ict_rig.toml")
+    names = list(scene.targets)
+    path = ROOT / "meshes" / "performances" / "mouth_rig_livelink.csv"
+    tracks, seen = _collect(path, names, fps=24.0, compositions=target_compositions(scene))
+    # the rig has no eyes, brows, cheeks, nose or jawOpen: one warning lists them
+    assert len(seen) == 1 and "JawOpen" in seen[0] and "BrowInnerUp" in seen[0] and "MouthFunnel" not in seen[0]
+    assert set(tracks) == set(names) - {scene.playback.base}
+    n, W = weight_matrix(tracks, names, None, str(path))
+    assert n == 97                                        # 4 s at 24 fps
+    assert W.min() >= 0.0 and W.max() <= 1.0 and (W.max(axis=0) > 0.25).sum() == len(names) - 1
+    W = relative_to_base(W, names, scene.playback.base)
+    assert W[0, names.index("neutral")] == 1.0            # the face starts at the neutral
+
+
 # ---------------------------------------------------------------------------- plain CSVs
 def test_time_s_format(tmp_path):
     csv = _write(tmp_path, "time_s,Smile,mouthFrown_L\n0,0,1\n0.5,1,0\n")

@@ -255,3 +255,25 @@ def test_inexact_newton_steps_as_plain_newton_does(setup):
     bound = 2.0 * 2.0 * dyn.s.newton_rtol * scale * h * h / lam_min_M
     assert np.linalg.norm(u_in - u_pl) <= bound
     assert bound < 1e-4 * np.abs(u_pl).max()                # not vacuous: ~0.1 um on ~2 mm
+
+
+def test_a_base_target_plays_where_the_weights_are_zero(setup):
+    scene, opt, model, sampler = setup
+    res = _play(setup, {}, mode="quasi_static", num_frames=2, base="T")
+    # every frame is the base at weight 1: the fitted state, to the Newton tolerance above
+    assert np.abs(res.displacements - opt.targets["T"].u).max() < 1e-9
+    with pytest.raises(InputError, match="base takes no track"):
+        _play(setup, {"T": [0.5]}, mode="quasi_static", base="T")
+    with pytest.raises(InputError, match="names no target"):
+        _play(setup, {"T": [0.5]}, mode="quasi_static", base="Nope")
+
+
+def test_weights_relative_to_a_base():
+    from fenics_face.playback.player import relative_to_base
+
+    W = np.array([[0.0, 0.0, 0.0], [0.0, 0.25, 0.5], [0.0, 1.0, 0.0], [0.0, 1.0, 0.75]])
+    got = relative_to_base(W, ["neutral", "a", "b"], "neutral")
+    # neutral + sum w_i (target_i - neutral): the base's weight is 1 - the others' sum
+    np.testing.assert_array_equal(got[:, 0], [1.0, 0.25, 0.0, -0.75])
+    np.testing.assert_array_equal(got[:, 1:], W[:, 1:])
+    assert W[0, 0] == 0.0                     # a copy

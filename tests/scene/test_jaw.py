@@ -34,6 +34,17 @@ def test_list_targets_are_sums_of_source_shapes(tmp_path):
     np.testing.assert_array_equal(lower["Bump"], a["lower_teeth_bump"])
 
 
+def test_a_subset_of_the_targets_keeps_their_poses_and_teeth(tmp_path):
+    from fenics_face.scene.scene_file import with_targets
+
+    scene = load_scene(make_mouth_scene(tmp_path))
+    some = with_targets(scene, ["OpenBump", "Bump"])
+    assert list(some.targets) == ["Bump", "OpenBump"]
+    assert set(some.jaw_poses) == set(some.teeth.lower_by_target) == {"Bump", "OpenBump"}
+    assert some.jaw_poses["OpenBump"] is scene.jaw_poses["OpenBump"]
+    assert set(scene.jaw_poses) == set(scene.targets)               # the scene itself is unchanged
+
+
 def test_poses_recover_the_known_rotation(tmp_path):
     scene = load_scene(make_mouth_scene(tmp_path, edits=[("OpenBump = [\"jawOpen\", \"bump\"]",
                                                           "OpenBump = [\"jawOpen\", \"bump\"]\nLeft = [\"jawLeft\"]")]))

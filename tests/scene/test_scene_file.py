@@ -439,6 +439,24 @@ def test_collider_and_playback_sections(shell_dir):
     assert s.collider.stiffness_n_m3 == 1e9
 
 
+def test_playback_base_and_a_subset_of_the_targets(shell_dir):
+    from fenics_face.scene.scene_file import with_targets
+
+    with_sections(shell_dir, old='mode = "quasi_static"', new='mode = "quasi_static"\nbase = "Flat"')
+    s = load_scene(edit(shell_dir, 'Bump = "bump"\n', 'Bump = "bump"\nFlat = "vertices"\n'))
+    assert s.playback.base == "Flat" and list(s.targets) == ["Bump", "Flat"]
+    bump = with_targets(s, ["Bump"])
+    # as if the file listed Bump alone: Flat's base and settings go with it
+    assert list(bump.targets) == ["Bump"] and bump.playback.base is None
+    assert bump.playback.weights == s.playback.weights and bump.source == s.source
+    flat = with_targets(s, ["Flat", "Flat"])
+    assert list(flat.targets) == ["Flat"] and flat.playback.weights == {} and flat.playback.base == "Flat"
+    assert list(with_targets(s, ["Flat", "Bump"]).targets) == ["Bump", "Flat"]      # the scene's order
+    for names, problem in ((["Smirk"], "'Smirk': not a target"), ([], "names no target")):
+        with pytest.raises(InputError, match=problem):
+            with_targets(s, names)
+
+
 def test_no_collider_section_builds_no_contact(shell_dir):
     from fenics_face.playback.play_scene import sphere_from_scene
 
@@ -474,6 +492,9 @@ def test_no_collider_section_builds_no_contact(shell_dir):
     ("[4, 1.0]", "[1, 1.0]", "[playback] weights.Bump", "must increase strictly"),
     ("Bump = [[", "Smirk = [[", "[playback] weights.Smirk", "names no target"),
     ("Bump = [[1, 0.0], [4, 1.0]]", "Bump = 1.0", "[playback] weights.Bump", "non-empty list"),
+    ('mode = "quasi_static"', 'mode = "quasi_static"\nbase = "Smirk"', "[playback] base", "names no target"),
+    ('mode = "quasi_static"', 'mode = "quasi_static"\nbase = "Bump"', "[playback] weights.Bump",
+     "the base takes no track"),
 ])
 def test_bad_collider_and_playback(shell_dir, old, new, where, problem):
     assert old in COLLIDER, old

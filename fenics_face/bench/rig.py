@@ -1,7 +1,7 @@
 """Rig benchmark: the fit's wall time and peak memory against the number of targets and ranks.
 
     fenics-face bench rig [--scene meshes/ict_rig.toml] [--counts 2 8 15] [--ranks 2]
-                          [--serial-count N] [--out DIR] [--mpirun CMD]
+                          [--serial-count N] [--outer-iterations N] [--out DIR] [--mpirun CMD]
 
 For each count c, the scene's first c targets (scene order; ``optimize --targets``) are fitted
 by ``mpirun -n RANKS fenics-face optimize`` in a fresh process (one target group per rank), and
@@ -62,19 +62,26 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--serial-count", type=int, default=None, metavar="N",
                    help="also fit the first N targets on one rank: speed-up and rank comparison")
     p.add_argument("--out", default="bench_rig", help="output folder (one folder per run, rig_bench.csv)")
+    p.add_argument("--outer-iterations", type=int, default=None, metavar="N",
+                   help="outer iterations of each fit instead of the scene's (the cost per iteration scales)")
     p.add_argument("--mpirun", default="mpirun --oversubscribe --allow-run-as-root",
                    help="the MPI launcher and its options (default: Open MPI's, as setup.sh runs the tests)")
     return p
 
 
-def optimize_command(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str) -> list[str]:
+def optimize_command(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str,
+                     outer_iterations: int | None = None) -> list[str]:
     """The command that fits ``names`` of ``scene`` into ``out`` on ``ranks`` ranks."""
     cmd = [sys.executable, "-c", "import sys; from fenics_face.cli import main; sys.exit(main())",
-           "optimize", str(scene), "--out", str(out), "--targets", *names]
+           "optimize", str(scene), "--out", str(out)]
+    if outer_iterations is not None:
+        cmd += ["--outer-iterations", str(outer_iterations)]
+    cmd += ["--targets", *names]
     return cmd if ranks == 1 else [*shlex.split(mpirun), "-n", str(ranks), *cmd]
 
 
-def run_one(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str) -> tuple[RigRow, dict | None]:
+def run_one(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str,
+            outer_iterations: int | None = None) -> tuple[RigRow, dict | None]:
     """Fit ``names`` on ``ranks`` ranks in a new process; the row and the summary (None: it failed)."""
     row = RigRow(targets=len(names), ranks=ranks)
     env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"),
@@ -82,8 +89,8 @@ def run_one(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str) -
     t0 = time.perf_counter()
     log = out.with_suffix(".log")
     with open(log, "w", encoding="utf-8") as fh:
-        done = subprocess.run(optimize_command(scene, names, out, ranks, mpirun), stdout=fh, stderr=subprocess.STDOUT,
-                              env=env, cwd=REPO, check=False)
+        done = subprocess.run(optimize_command(scene, names, out, ranks, mpirun, outer_iterations), stdout=fh,
+                              stderr=subprocess.STDOUT, env=env, cwd=REPO, check=False)
     row.process_seconds = time.perf_counter() - t0
     summary_path = out / "summary.json"
     if done.returncode != 0 or not summary_path.is_file():
@@ -172,7 +179,8 @@ def main(argv=None, prog: str | None = None) -> int:
     if args.serial_count is not None:
         plan.append((args.serial_count, 1))
     for count, ranks in plan:
-        row, summary = run_one(scene_path, names[:count], out / f"t{count}_n{ranks}", ranks, args.mpirun)
+        row, summary = run_one(scene_path, names[:count], out / f"t{count}_n{ranks}", ranks, args.mpirun,
+                               args.outer_iterations)
         rows.append(row)
         summaries[(count, ranks)] = summary
         print(format_row(row), flush=True)

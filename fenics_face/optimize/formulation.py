@@ -212,13 +212,18 @@ class Safeguards:
     tets per step; ``material_step_limit``: any material parameter changes by at most this
     per step; ``min_volume_ratio``: a trial equilibrium whose smallest tet J falls below it
     (and below the accepted state's) is rejected; ``stable_only``: trial equilibria (any,
-    by Newton on the residual) are kept only when stable with their sites held.
+    by Newton on the residual) are kept only when stable with their sites held;
+    ``trial_load_steps``: a trial whose solve fails (it stalls, or cannot start: a contact
+    scene's held sites jumping through a surface) is solved again from the last accepted
+    state, its change of loads and held displacements applied in increments, before LM
+    rejects it (``FaceProblem.solve_target``).
     """
 
     control_step_limit: float | None = None
     material_step_limit: float | None = 1.0
     min_volume_ratio: float | None = None
     stable_only: bool = True
+    trial_load_steps: bool = False
 
     def __post_init__(self):
         _optional("control_step_limit", self.control_step_limit, lambda v: v > 0,
@@ -227,6 +232,7 @@ class Safeguards:
                   "must be > 0 (in material parameters)")
         _optional("min_volume_ratio", self.min_volume_ratio, lambda v: v < 1, "must be < 1 (a tet volume ratio J)")
         _flag("stable_only", self.stable_only)
+        _flag("trial_load_steps", self.trial_load_steps)
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,14 @@ MATERIALS = "materials"    # key of the material map's last evaluation (targets 
 JAW_OBSTACLE = 1           # the contact's obstacle posed with the jaw: the lower teeth (0: the upper)
 
 
+def _between(start: np.ndarray | None, end: np.ndarray | None, fraction: float) -> np.ndarray | None:
+    """start + fraction (end - start), from zero without a start (the end itself at 1); None
+    without an end."""
+    if end is None or fraction == 1.0:
+        return end
+    return fraction * end if start is None else start + fraction * (end - start)
+
+
 @dataclass
 class TargetState:
     """One sculpted target and the simulation that tries to reach it."""
@@ -215,6 +223,7 @@ class FaceProblem:
         # Trial equilibria by Newton on the residual (any equilibrium next to the predictor),
         # kept only when stable with their control sites held (rejects); off: the paper's fit.
         self.stable_only = bool(formulation.safeguards.stable_only)
+        self.trial_load_steps = bool(formulation.safeguards.trial_load_steps)
         # held kernel sites (control_mode = "displacement" with kernel loads): the weight of
         # their reactions, the point forces that hold the sites beyond their kernel loads
         self.reaction_weight = float(control.reaction_weight)
@@ -353,9 +362,14 @@ class FaceProblem:
                                       max_iterations=self.newton_max_iterations, stall_window=stall,
                                       any_equilibrium=any_equilibrium, linear_start=self.mandible is not None)
             except SolverError:
-                if target.u is not None and not robust:
+                if target.u is None or robust:
+                    result = self._solve_by_load_steps(solver, forces, held, jaw, base)
+                elif self.trial_load_steps:     # from the accepted state, its load changed in steps
+                    result = self._solve_by_load_steps(solver, forces, held, jaw, target.u,
+                                                       self._accepted_load(target, forces, held),
+                                                       self.TRIAL_LOAD_HALVINGS)
+                else:
                     raise
-                result = self._solve_by_load_steps(solver, forces, held, jaw, base)
         self.newton_iterations += result.iterations
         return result
 
@@ -385,15 +399,33 @@ class FaceProblem:
     #: where one stopped at ``newton_max_iterations`` would be halved and solved again.
     LOAD_STEP_ITERATIONS = 100
 
+    #: a trial's load steps from the accepted state (``trial_load_steps``) halve at most this often
+    TRIAL_LOAD_HALVINGS = 3
+
+    def _accepted_load(self, target: TargetState, forces: np.ndarray | None,
+                       held: np.ndarray | None) -> tuple:
+        """(forces, held) of the target's accepted state, where a trial's are given: its
+        forces (dof array, N) and its held sites' displacements (dof array, m, on their dofs)."""
+        held0 = None
+        if held is not None:
+            held0 = np.zeros_like(held)
+            dofs = self.model.node_dofs(target.control_nodes)
+            held0[dofs] = target.u[dofs]
+        return (None if forces is None else target.forces), held0
+
     def _solve_by_load_steps(self, solver: QuasiStaticSolver, forces: np.ndarray | None,
                              held: np.ndarray | None, jaw: JawState | None = None,
-                             base: np.ndarray | None = None) -> NewtonResult:
+                             base: np.ndarray | None = None, start: tuple | None = None,
+                             halvings: int | None = None) -> NewtonResult:
         """The load (forces, held displacements and the jaw pose together) in increments from
         rest: at fraction s the jaw (and the lower teeth) at (s r, s t). With a jaw each
         increment starts from the last equilibrium's linear response to the mandible's step
         (``QuasiStaticSolver.linear_start``); the loads of a scene without one are stepped
         from the last equilibrium itself. From ``base`` (the jaw-only equilibrium of ``jaw``)
-        the jaw stays at its pose and the loads are stepped from there."""
+        the jaw stays at its pose and the loads are stepped from there; with ``start`` (the
+        forces and held displacements of ``base``) from those to the solve's, not from zero."""
+        forces0, held0 = (None, None) if start is None else start
+        halvings = self.MAX_LOAD_HALVINGS if halvings is None else halvings
         done, step, u = 0.0, 0.5, base
         iterations = 0
         while True:
@@ -401,13 +433,13 @@ class FaceProblem:
             posed = 1.0 if base is not None else trial
             self.pose_contact(jaw, posed)
             try:
-                result = solver.solve(None if forces is None else trial * forces, u0=u,
-                                      prescribed=self._prescribed(None if held is None else trial * held, jaw, posed),
+                result = solver.solve(_between(forces0, forces, trial), u0=u,
+                                      prescribed=self._prescribed(_between(held0, held, trial), jaw, posed),
                                       rtol=self.newton_rtol, max_iterations=self.LOAD_STEP_ITERATIONS,
                                       stall_window=2 * self.trial_stall_window, linear_start=self.mandible is not None)
             except SolverError:
                 step *= 0.5
-                if step < 0.5 ** self.MAX_LOAD_HALVINGS:
+                if step < 0.5 ** halvings:
                     raise
                 continue
             iterations += result.iterations

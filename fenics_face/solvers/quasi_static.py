@@ -41,8 +41,9 @@ class ProjectedTangent:
     the skin slides along a surface; at the lips scene's mouth corners its negative part
     cancelled the flesh's stiffness along one direction (13.1 against -12.4 N/m for a unit
     vector over about 50 nodes), so that exact directions grew to metres at a residual of a
-    few mN and the solve stalled. The equilibrium is the same (the residual is exact);
-    ``Equilibrium.tangent``, the result's factorization and the adjoint keep the exact Hessian."""
+    few mN and the solve stalled. The equilibrium is one of the same residual (exact);
+    ``Equilibrium.tangent``, the result's factorization and the adjoint keep the exact Hessian.
+    The last directions are exact ones, for Newton's quadratic convergence at the end."""
 
     def __init__(self, problem: "Equilibrium"):
         self._problem = problem

@@ -16,12 +16,14 @@ residual mapped through residual_scale * D K^-1; ~1e-13 .. 1e-11).
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.sparse.linalg import LinearOperator
 
 import fenics_face.solvers.linear_solver as linear_solver
-from box_face_problem import held_floor, max_strain, pushed_start, smooth_log_material, solver_floor
+from box_face_problem import held_floor, load_targets, max_strain, pushed_start, smooth_log_material, solver_floor
 from fenics_face.errors import SolverError
 from fenics_face.optimize.forward_maps import FaceProblem, _Trials
 from taylor import assert_adjoint, assert_taylor_order_two
@@ -442,3 +444,40 @@ def test_trials_start_robustly_then_reject_failures_with_nan():
     assert rejected.shape == (4,) and np.all(np.isnan(rejected))
     assert problem._last_evaluation["T"] == ("result 3", "forces")
     assert trials.adopt("target") == "result 3" and problem.accepted == ["target"]
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_a_failed_trial_is_stepped_from_the_accepted_load(scene, on):
+    """trial_load_steps: a trial whose warm solve fails (simulated: the first solve stalls) is
+    solved again from the accepted state, its change of forces applied in increments (the
+    first at half of it); off, the failure goes to LM as before. The stepped equilibrium is
+    the trial load's, as a solve from rest finds it (the box's equilibrium is unique here:
+    both within rtol 1e-10 of ~0.2 N, far below 1e-12 m apart)."""
+    from fenics_face.errors import NewtonStalled
+
+    problem, top = scene
+    load_targets(problem, top)
+    problem.trial_load_steps = on
+    target = problem.targets["raise"]
+    accepted = problem.solve_target(target, target.forces, robust=True)
+    target.u = accepted.u
+    trial_forces = 2.5 * target.forces
+    calls, real = [], problem.solver.solve
+
+    def stalling_once(forces, **kw):
+        calls.append(np.array(forces, copy=True))
+        if len(calls) == 1:
+            raise NewtonStalled("simulated stall", [1.0])
+        return real(forces, **kw)
+
+    problem.solver.solve = stalling_once
+    if not on:
+        with pytest.raises(SolverError, match="simulated stall"):
+            problem.solve_target(target, trial_forces)
+        return
+    result = problem.solve_target(target, trial_forces)
+    np.testing.assert_array_equal(calls[1], target.forces + 0.5 * (trial_forces - target.forces))
+    np.testing.assert_array_equal(calls[-1], trial_forces)
+    problem.solver.solve = real
+    direct = problem.solve_target(dataclasses.replace(target, u=None), trial_forces, robust=True)
+    np.testing.assert_allclose(result.u, direct.u, rtol=0, atol=1e-12)

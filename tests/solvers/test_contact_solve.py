@@ -129,6 +129,47 @@ def test_taylor_of_the_solves_potential_gradient_and_tangent(pressed):
     assert_taylor_order_two(lambda w: problem.gradient(w).g, u, g, v, Kv, floor=1e-13 * gradient_size)
 
 
+def test_the_projected_tangent_adds_a_positive_semidefinite_contact_part(pressed):
+    """Newton's other matrix (quasi_static.ProjectedTangent): the flesh tangent plus the
+    contact Hessian with each pair's part clamped to positive semi-definite (ipctk). Its
+    difference from the exact tangent is that of the two Hessians, and the clamped one has
+    no negative eigenvalue (to the round-off of its largest, 1e-12 relative)."""
+    model, contact, solver, result, *_ = pressed
+    problem = Equilibrium(solver, np.zeros(model.num_dofs))
+    u = result.u
+    assert problem.projected_tangent.differs(u) and not problem.projected_tangent.differs(np.zeros(model.num_dofs))
+    rng = np.random.default_rng(7)
+    v = rng.standard_normal(model.num_dofs) * problem.free
+    exact, clamped = problem.contact.hessian(u), problem.contact.hessian(u, "clamp")
+    Kv = _mult(problem.tangent(u), v)
+    Pv = _mult(problem.projected_tangent(u), v)
+    np.testing.assert_allclose(Pv - Kv, clamped @ v - exact @ v, rtol=0, atol=1e-9 * np.abs(Kv).max())
+    active = np.flatnonzero(np.abs(clamped).sum(axis=1).A1 > 0)
+    eig = np.linalg.eigvalsh(clamped.toarray()[np.ix_(active, active)])
+    assert eig.min() > -1e-12 * eig.max()
+    assert np.linalg.eigvalsh(exact.toarray()[np.ix_(active, active)]).min() < -1e-6 * eig.max()   # not so
+
+
+def test_projected_directions_alone_reach_the_same_minimum(pressed, monkeypatch):
+    """Projected directions to the end (Newton.EXACT_NEAR = 0) solve the push to the
+    default's equilibrium, a minimum (no negative pivot of the exact tangent): the residual is
+    exact either way, only the path differs. Both are within rtol 1e-12 of the ~1 N
+    reactions, so the states agree far below 1e-12 m. (Exact directions alone reach a
+    minimum of the same energy, to 12 digits, 82 um away: the blocks are symmetric.)"""
+    from fenics_face.solvers.newton import Newton
+
+    _, _, _, result, bottom, top, _ = pressed
+    assert result.factorization().negative_pivots() == 0
+    monkeypatch.setattr(Newton, "EXACT_NEAR", 0.0)
+    fresh, contact, *_ = two_blocks()
+    solver = QuasiStaticSolver(fresh, np.concatenate([bottom, top]), contact=contact)
+    prescribed = np.zeros(fresh.num_dofs)
+    prescribed[fresh.node_dofs(top)[2::3]] = -PUSH_M
+    other = solver.solve(prescribed=prescribed, rtol=RTOL, max_iterations=200)
+    assert other.converged and other.factorization().negative_pivots() == 0
+    np.testing.assert_allclose(other.u, result.u, rtol=0, atol=1e-12)
+
+
 def test_the_returned_factorization_has_the_contact_hessian(pressed):
     """result.factorization() (the adjoint's) solves with K_flesh + B^T H B on the free
     dofs, even after the contact changed (its Hessian at u is kept with the result)."""

@@ -160,14 +160,18 @@ def main(argv=None) -> int:
         setup, result, groups = fit(scene, formulation, out, args.resume, log)
         if groups.index == 0:                  # the first group writes every target's results
             report(setup, result, out, log)
-        if MPI.COMM_WORLD.size > 1:
-            log(f"playback (one rank): fenics-face play {SCENE} --result {out} --out {out / 'playback'} "
-                f"--weights {PERFORMANCE} --detail residual")
-        else:
-            play(out, args.quick, log)
     except FenicsFaceError as exc:
         print(f"demos/rig.py: error: {exc}", file=sys.stderr)
         return 2
+    if MPI.COMM_WORLD.size > 1:
+        log(f"playback (one rank): fenics-face play {SCENE} --result {out} --out {out / 'playback'} "
+            f"--weights {PERFORMANCE} --detail residual")
+    else:
+        try:
+            play(out, args.quick, log)
+        except FenicsFaceError as exc:     # the fit's results stay in OUT (README: known limitations)
+            print(f"demos/rig.py: playback stopped: {exc}; the fit's results are in {out}", file=sys.stderr)
+            return 1
     log(f"done in {time.perf_counter() - t0:.0f} s; results in {out}")
     return 0
 

@@ -267,6 +267,19 @@ def targets_from_result(result) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def fitted_displacement(model, result, name: str) -> np.ndarray:
+    """Target ``name``'s fitted equilibrium (dof array, m) from ``load_result``'s dict (its
+    vertex displacements; P2 edge nodes interpolated) or an ``OptimizationResult``."""
+    targets = result["targets"] if isinstance(result, dict) else result.targets
+    t = targets[name]
+    if not isinstance(t, dict):
+        return np.array(t.u, copy=True)
+    if "vertex_displacements_m" not in t:
+        raise InputError(f"result: target {name!r}", "has no fitted displacement for the playback base "
+                                                     "(optimize again)")
+    return model.to_dofs(np.asarray(t["vertex_displacements_m"], dtype=np.float64), interpolate=True)
+
+
 def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
     """For a result whose control sites are kernel loads (``control_load = "kernel"``): per
     target the load dof array (N) its sites apply at weight 1 on the nodes other than the
@@ -423,8 +436,11 @@ class Player:
             source = str(weights_by_target)
             weights_by_target = load_weights_csv(weights_by_target)
         self.num_frames, self.W = weight_matrix(weights_by_target, self.names, num_frames, source)
+        # the weights before frame 1 (the approach ramps from them): the rest, or the base's fit
+        self.start_weights = np.zeros(len(self.names))
         if base is not None:
             self.W = relative_to_base(self.W, self.names, base, source)
+            self.start_weights[self.names.index(base)] = 1.0
         self.fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
         self.n = model.num_dofs
         self._set_jaw(mandible_nodes, jaw_poses, contact, jaw_obstacle, source)
@@ -454,7 +470,8 @@ class Player:
         self.solvers = {}                       # quasi-static solvers by the set of active targets
         self.frames, self.U = [], np.zeros((self.num_frames, self.n))
         self.centres = np.zeros((self.num_frames, 3)) if sphere is not None else None
-        self.u = np.zeros(self.n)               # the displacement of the last frame played (m)
+        # the displacement of the last frame played (m); before frame 1 the base's fitted state
+        self.u = np.zeros(self.n) if base is None else fitted_displacement(model, result, base)
         self.h_hint = None                      # the last substep length (s), where the next frame starts
         self.worst_sub = 0.0                    # the deepest penetration (m) over every substep
         self.released = np.zeros(0, dtype=np.int64)
@@ -518,11 +535,13 @@ class Player:
 
     def weights_at(self, t: float) -> np.ndarray:
         """The target weights at time ``t`` (s), linear between frames, held after the last;
-        before frame 1 (t < 0) ramped from 0 at t = -1 / fps (the first frame's approach)."""
+        before frame 1 (t < 0) ramped from ``start_weights`` at t = -1 / fps (the first frame's
+        approach: from the rest, or from the base target's fitted state)."""
         F, W = self.num_frames, self.W
         x = t * self.fps  # 0-based fractional frame
         if x < 0:
-            return max(0.0, 1.0 + x) * W[0]
+            a = max(0.0, 1.0 + x)
+            return (1.0 - a) * self.start_weights + a * W[0]
         k = min(int(math.floor(x)), F - 1)
         if k >= F - 1:
             return W[F - 1]
@@ -623,6 +642,7 @@ class Player:
         a static solve with a generous Newton cap, ending at t = 0 (the sphere at frame 1)."""
         dyn = self.dyn
         dyn.t = -1.0 / self.fps
+        dyn.u = self.u.copy()               # the rest, or the base's fitted state
         if self.contact is not None:      # from rest in static substeps that keep out of crossings
             dyn.pose_obstacles(dyn.t)
             adv = dyn.advance(0.0, self.path, cn, scheme="static")

@@ -191,3 +191,37 @@ class ContactTerm:
         if H.nnz:
             add_upper_triangle(A, H, checked=False)
         return A
+
+
+class ProjectedTangent:
+    """A contact problem's tangent with the contact's Hessian projected pair by pair to
+    positive semi-definite (IPC's Newton matrix): ``newton.EnergyProblem``'s optional
+    ``projected_tangent``, the matrix of Newton's directions away from the solution
+    (``newton.Newton.EXACT_NEAR``), for the quasi-static solve and the dynamics step alike.
+
+    The barrier's exact Hessian is indefinite where the skin slides along a surface; at the
+    lips scene's mouth corners its negative part cancelled the flesh's stiffness along one
+    direction (13.1 against -12.4 N/m for a unit vector over about 50 nodes), so that exact
+    directions grew to metres at a residual of a few mN and the solve stalled. The
+    equilibrium is one of the same, exact, residual; the problem's ``tangent``, a result's
+    factorization and the adjoint keep the exact Hessian.
+
+    Parameters
+    ----------
+    tangent : callable
+        ``tangent(u, projection)``: the problem's tangent at u with the contact Hessian
+        projected as ``projection`` says ("clamp").
+    term : ContactTerm
+        The problem's contact term (whether a pair is in range).
+    """
+
+    def __init__(self, tangent: Callable, term: ContactTerm):
+        self._tangent, self._term = tangent, term
+
+    def __call__(self, u: np.ndarray) -> PETSc.Mat:
+        return self._tangent(u, "clamp")
+
+    def differs(self, u: np.ndarray) -> bool:
+        """False when no pair is in range at u (the projection is then the exact tangent)."""
+        active = getattr(self._term.contact, "num_active", None)
+        return True if active is None else active(u) > 0

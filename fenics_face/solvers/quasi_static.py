@@ -29,34 +29,9 @@ from mpi4py import MPI
 from ..errors import InputError, SolverError
 from ..fem.constraints import Constraints
 from ..fem.tet_geometry import volume_ratios
-from .contact_term import ONE_RANK, ContactTerm
+from .contact_term import ONE_RANK, ContactTerm, ProjectedTangent
 from .linear_start import linear_start as linear_response
 from .newton import NONLINEAR, EnergySearch, Gradient, Newton, NewtonResult, ResidualSearch, TangentDescent, dot, norm
-
-
-class ProjectedTangent:
-    """An Equilibrium's tangent at u with the contact's Hessian projected pair by pair to
-    positive semi-definite (IPC's Newton matrix), for Newton's directions away from the
-    solution (``newton.Newton.EXACT_NEAR``). The barrier's exact Hessian is indefinite where
-    the skin slides along a surface; at the lips scene's mouth corners its negative part
-    cancelled the flesh's stiffness along one direction (13.1 against -12.4 N/m for a unit
-    vector over about 50 nodes), so that exact directions grew to metres at a residual of a
-    few mN and the solve stalled. The equilibrium is one of the same residual (exact);
-    ``Equilibrium.tangent``, the result's factorization and the adjoint keep the exact Hessian.
-    The last directions are exact ones, for Newton's quadratic convergence at the end."""
-
-    def __init__(self, problem: "Equilibrium"):
-        self._problem = problem
-
-    def __call__(self, u: np.ndarray):
-        p = self._problem
-        p.model.set_displacement(u)
-        return p.contact.tangent(u, p.constraints.assemble_tangent, projection="clamp")
-
-    def differs(self, u: np.ndarray) -> bool:
-        """False when no pair is in contact at u (the projection is then the exact tangent)."""
-        active = getattr(self._problem.contact.contact, "num_active", None)
-        return True if active is None else active(u) > 0
 
 
 class Equilibrium:
@@ -75,8 +50,8 @@ class Equilibrium:
         self.contact: ContactTerm | None = solver.contact_term
         #: newton.max_step: the collision-free step with a contact, else no cap.
         self.max_step = None if self.contact is None else self.contact.max_step
-        #: newton's projected_tangent: with a contact only (``ProjectedTangent``).
-        self.projected_tangent = None if self.contact is None else ProjectedTangent(self)
+        #: newton's projected_tangent: with a contact only (``contact_term.ProjectedTangent``).
+        self.projected_tangent = None if self.contact is None else ProjectedTangent(self.tangent, self.contact)
         self._frozen_hessian: tuple[np.ndarray, object] | None = None
 
     def potential(self, u: np.ndarray) -> float:
@@ -101,10 +76,14 @@ class Equilibrium:
         g[self.constraints.dofs] = 0.0
         return Gradient(g, max(self.force_norm, norm(self.comm, internal), norm(self.comm, contact)))
 
-    def tangent(self, u: np.ndarray):
+    def tangent(self, u: np.ndarray, projection: str = "none"):
+        """The tangent at u, held rows and columns identity; with a contact its Hessian,
+        exact or ``projection``-ed (``contact_term.ProjectedTangent``)."""
         self.model.set_displacement(u)
         if self.contact is None:
             return self._solver.assemble_tangent()
+        if projection != "none":
+            return self.contact.tangent(u, self.constraints.assemble_tangent, projection=projection)
         frozen = self._frozen_hessian
         H = frozen[1] if frozen is not None and np.array_equal(frozen[0], u) else None
         return self.contact.tangent(u, self.constraints.assemble_tangent, H)

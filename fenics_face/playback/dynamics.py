@@ -111,7 +111,7 @@ from ..fem.model import FleshModel
 from ..fem.skin_sampling import SamplingOperator
 from ..fem.symmetric_matrix import add_upper_triangle
 from ..forms.inertia import DENSITY_KG_M3, gravity_load, mass_form, mass_measure
-from ..solvers.contact_term import ContactTerm, ProjectedTangent
+from ..solvers.contact_term import ContactTerm
 from ..solvers.linear_start import linear_start
 from ..solvers.newton import EnergySearch, Gradient, Newton, NewtonResult, TangentDescent, dot, norm
 
@@ -994,9 +994,6 @@ class StepPotential:
         self.contact_term = dynamics.contact_term(constraints)
         #: newton.max_step: the collision-free step with surface contact, else no cap
         self.max_step = None if self.contact_term is None else self.contact_term.max_step
-        #: newton's projected_tangent: with surface contact only (``contact_term.ProjectedTangent``)
-        self.projected_tangent = None if self.contact_term is None else ProjectedTangent(self.tangent,
-                                                                                          self.contact_term)
         self._dynamics = dynamics
 
     def potential(self, y: np.ndarray) -> float:
@@ -1077,9 +1074,8 @@ class StepPotential:
                 Kd += H @ self.model.global_dofs(d)
         return Kd
 
-    def tangent(self, y: np.ndarray, projection: str = "none") -> PETSc.Mat:
-        """The step tangent at y (``projection``: the surface contact's Hessian exact, "none",
-        or projected, "clamp": ``contact_term.ProjectedTangent``).
+    def tangent(self, y: np.ndarray) -> PETSc.Mat:
+        """The step tangent at y.
 
         The flesh tangent and the surface contact's exact Hessian (``ContactTerm.tangent``,
         in its matrix; without surface contact the set's ``step_tangent_matrix``), plus the
@@ -1098,7 +1094,7 @@ class StepPotential:
         """
         self.model.set_displacement(y)
         if self.contact_term is not None:
-            T = self.contact_term.tangent(y, self.constraints.assemble_tangent, projection=projection)
+            T = self.contact_term.tangent(y, self.constraints.assemble_tangent)
         else:
             T = self.constraints.assemble_tangent(self._dynamics.step_tangent_matrix(self.constraints))
         extra = None

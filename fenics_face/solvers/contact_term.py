@@ -197,7 +197,8 @@ class ProjectedTangent:
     """A contact problem's tangent with the contact's Hessian projected pair by pair to
     positive semi-definite (IPC's Newton matrix): ``newton.EnergyProblem``'s optional
     ``projected_tangent``, the matrix of Newton's directions away from the solution
-    (``newton.Newton.EXACT_NEAR``), for the quasi-static solve and the dynamics step alike.
+    (``newton.Newton.EXACT_NEAR``) in the quasi-static solve. The dynamics step keeps the
+    exact one: with it projected the shipped lips playback's frame 7 took 16 substeps, not 3.
 
     The barrier's exact Hessian is indefinite where the skin slides along a surface; at the
     lips scene's mouth corners its negative part cancelled the flesh's stiffness along one

@@ -62,9 +62,11 @@ mpi_tests() {
   fi
   echo "setup: mpirun $opts pytest $MPI_TESTS"
   # one thread per rank; Docker's restricted ptrace breaks Open MPI's shared-memory single
-  # copy; a rank left waiting in a collective ends at the timeout instead of hanging CI
+  # copy; a test that fails on one rank ends the run, and one left waiting in a collective
+  # prints its stack and ends it after tests/conftest.py's MPI_TEST_TIMEOUT_S (the timeout
+  # is the last guard)
   OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 OMPI_MCA_btl_vader_single_copy_mechanism=none \
-    timeout 900 "$mpirun" $opts .venv/bin/python -m pytest -q -p no:cacheprovider --color=no $MPI_TESTS
+    timeout 600 "$mpirun" $opts .venv/bin/python -m pytest -q -p no:cacheprovider --color=no $MPI_TESTS
 }
 
 # The same figures on every x86-64 CPU with AVX2: OpenBLAS picks its kernels by the CPU

@@ -6,10 +6,39 @@ pyproject.toml puts tests/ on pytest's ``pythonpath``; nothing imports this file
 """
 from __future__ import annotations
 
+import faulthandler
+import sys
+
 import numpy as np
 import pytest
+from mpi4py import MPI
 
 from box_meshes import box_boundary_nodes, make_box_mesh
+
+#: Under mpirun, the longest a test may take (s) before every thread's stack is printed and
+#: the rank exits (mpirun then ends the others): the slowest MPI test takes about 10 s, and a
+#: rank waiting in a collective that another rank skipped would otherwise wait for ever.
+MPI_TEST_TIMEOUT_S = 180.0
+
+
+@pytest.fixture(autouse=True)
+def _a_hung_rank_ends(request):
+    """Under mpirun: a test past MPI_TEST_TIMEOUT_S prints its stacks and ends the run."""
+    if MPI.COMM_WORLD.size == 1:
+        yield
+        return
+    faulthandler.dump_traceback_later(MPI_TEST_TIMEOUT_S, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
+def pytest_runtest_logreport(report):
+    """Under mpirun, a failure on one rank ends the run at once, its traceback printed first:
+    the other ranks would wait in the test's next collective."""
+    if report.failed and MPI.COMM_WORLD.size > 1:
+        sys.stderr.write(f"\n[rank {MPI.COMM_WORLD.rank}] {report.nodeid} failed:\n{report.longreprtext}\n")
+        sys.stderr.flush()
+        MPI.COMM_WORLD.Abort(1)
 
 
 @pytest.fixture(scope="session")

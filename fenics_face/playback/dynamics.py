@@ -267,6 +267,15 @@ class Sphere:
         return np.array([np.interp(f, frames, xyz[:, k]) for k in range(3)])
 
 
+def largest_node_move(comm: MPI.Comm, a: np.ndarray, b: np.ndarray, dofs: np.ndarray) -> float:
+    """The largest length (m) of b - a over the nodes of ``dofs`` (this rank's, whole nodes of
+    3 dofs, node-major), over every rank of ``comm`` (collective: the substep and start
+    decisions taken from it are the same on every rank, whichever rank owns the nodes).
+    0 where no rank has a node."""
+    local = float(np.linalg.norm((b[dofs] - a[dofs]).reshape(-1, 3), axis=1).max(initial=0.0))
+    return local if comm.size == 1 else comm.allreduce(local, op=MPI.MAX)
+
+
 def lumped_vertex_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """1/3 of the area of the triangles around each vertex; isolated vertices get the mean.
 
@@ -839,7 +848,7 @@ class FleshDynamics:
             self.pose_obstacles(self.t)
         candidates = [constraints.start(y0, target)]
         cdofs = constraints.vertex_dofs
-        jump = float(np.linalg.norm((target[cdofs] - y0[cdofs]).reshape(-1, 3), axis=1).max(initial=0.0))
+        jump = largest_node_move(problem.comm, y0, target, cdofs)
         predicted = None
         if jump > PREDICTOR_JUMP * self.max_step_m:
             predicted = linear_start(problem, u, constraints.start(u, target))
@@ -880,9 +889,8 @@ class FleshDynamics:
         -------
         float
         """
-        free = self.constraints(constrained_nodes).free.reshape(-1, 3)[:, 0]
-        largest = float(np.linalg.norm((self.u - u_before).reshape(-1, 3), axis=1)[free].max(initial=0.0))
-        return largest if self.model.comm.size == 1 else self.model.comm.allreduce(largest, op=MPI.MAX)
+        free_nodes = self.constraints(constrained_nodes).free.reshape(-1, 3)[:, 0]
+        return largest_node_move(self.model.comm, u_before, self.u, np.flatnonzero(np.repeat(free_nodes, 3)))
 
     # ------------------------------------------------------------------ adaptive substeps
     def advance(self, t_end: float, prescribed_at: Callable[[float], np.ndarray], constrained_nodes: np.ndarray, *,
@@ -921,9 +929,7 @@ class FleshDynamics:
             raise InputError("dynamics", f"t_end = {t_end} s is not after t = {t0} s")
         cdofs = self.model.node_dofs(np.unique(np.asarray(constrained_nodes, dtype=np.int64)))
         p0, p1 = prescribed_at(t0), prescribed_at(t_end)
-        move = float(np.max(np.linalg.norm((p1[cdofs] - p0[cdofs]).reshape(-1, 3), axis=1), initial=0.0))
-        if self.model.comm.size > 1:
-            move = self.model.comm.allreduce(move, op=MPI.MAX)
+        move = largest_node_move(self.model.comm, p0, p1, cdofs)
         if self.contact is not None:
             move = max(move, float(np.linalg.norm(self.sphere.centre_at(t_end, self.fps)
                                                   - self.sphere.centre_at(t0, self.fps))))

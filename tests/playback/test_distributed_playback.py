@@ -21,7 +21,7 @@ from mpi4py import MPI
 from box_meshes import grid_surface, shuffled_box_mesh
 from fenics_face.fem.model import FleshModel, Material
 from fenics_face.fem.skin_sampling import build_sampling_operator
-from fenics_face.playback.dynamics import Sphere
+from fenics_face.playback.dynamics import Sphere, largest_node_move
 from fenics_face.playback.player import play
 
 COMM = MPI.COMM_WORLD
@@ -66,6 +66,17 @@ def test_quasi_static_playback_agrees(scene):
     moved = serial.skin_positions - serial.rest_skin
     assert np.abs(moved).max() > 5e-4
     assert _rel(dist.skin_positions - dist.rest_skin, moved) <= TOLERANCE
+
+
+def test_the_largest_held_move_is_every_ranks():
+    """The held nodes' largest move decides the substeps and the start (a linear solve,
+    collective): held nodes on the first rank only, and every rank gets their move. (Taken
+    per rank, a partition that gave one rank no moving node hung the dynamic playback.)"""
+    a = np.zeros(6)
+    b = np.array([0.0, 3e-3, 4e-3, 1e-3, 0.0, 0.0]) if COMM.rank == 0 else np.zeros(6)
+    dofs = np.arange(6) if COMM.rank == 0 else np.arange(0)
+    assert largest_node_move(COMM, a, b, dofs) == pytest.approx(5e-3, rel=1e-15)
+    assert largest_node_move(COMM, a, a, np.arange(0)) == 0.0
 
 
 def test_dynamic_playback_with_a_sphere_agrees(scene):

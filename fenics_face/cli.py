@@ -212,8 +212,7 @@ def cmd_optimize(args) -> int:
     formulation = formulation_from_scene(scene, **overrides)     # checked before the (slow) meshing
     groups = TargetGroups.split(MPI.COMM_WORLD, list(scene.targets), args.target_groups)
     if groups.is_grouped:
-        say(f"{groups.count} target groups of {MPI.COMM_WORLD.size // groups.count}"
-            f"{'+' if MPI.COMM_WORLD.size % groups.count else ''} rank(s)")
+        say(f"{groups.count} target groups of {MPI.COMM_WORLD.size // groups.count} rank(s)")
     setup = setup_face(scene, formulation, **_mesh_overrides(args, scene), log=say, groups=groups)
     # each group's first rank reports its own targets' progress
     group_say = print if groups.is_grouped and groups.comm.rank == 0 else say
@@ -352,8 +351,9 @@ def _add_optimize(sub) -> None:
                         "search and after each outer iteration); same scene and options required")
     p.add_argument("--target-groups", type=_positive_int, metavar="G",
                    help="under mpirun: split the ranks into G groups, each fitting its share of the targets "
-                        "(the shared material step sums over them); default: one group per rank, at most "
-                        "one per target; 1: every target on the model distributed over all ranks")
+                        "(the shared material step sums over them); G divides the ranks; default: as many "
+                        "groups as divide the ranks, at most one per target; 1: every target on the model "
+                        "distributed over all ranks")
     p.set_defaults(func=cmd_optimize)
 
 
@@ -457,6 +457,11 @@ def main(argv=None) -> int:
         traceback.print_exc(file=sys.stderr)
         print(f"fenics-face: internal error ({type(exc).__name__}); this is a bug, not bad input",
               file=sys.stderr)
+        from mpi4py import MPI
+
+        if MPI.COMM_WORLD.size > 1:               # it may be this rank's alone: end the others too
+            sys.stderr.flush()
+            MPI.COMM_WORLD.Abort(1)
         return 1
 
 

@@ -59,7 +59,6 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 import scipy.sparse
-from mpi4py import MPI
 from scipy.sparse.linalg import LinearOperator
 
 from ..errors import InputError, SolverError
@@ -802,12 +801,11 @@ def refuse_torn_jaw(p, target: TargetState, u: np.ndarray) -> None:
     barrier = p.barrier
     if barrier is None or barrier.admissible(u):
         return
-    comm = p.model.comm
-    J, stretch = barrier.measures(u)
-    bad = int(p.model.sum_over_ranks(float(np.count_nonzero((J <= barrier.j_floor) | (stretch >= barrier.i_limit)))))
+    J, stretch = barrier.measures(u)           # every tet's, on every rank
+    bad = int(np.count_nonzero((J <= barrier.j_floor) | (stretch >= barrier.i_limit)))
     worst = int(np.argmax(stretch))
     centre = 100.0 * p.model.points[p.model.tets[worst]].mean(axis=0)
-    j_min, s_max = comm.allreduce(float(J.min()), op=MPI.MIN), comm.allreduce(float(stretch.max()), op=MPI.MAX)
+    j_min, s_max = float(J.min()), float(stretch.max())
     angle = target.jaw.summary()["rotation_deg"]
     raise InputError(f"target {target.name}",
                      f"its jaw pose alone ({angle:.1f} deg, no control load) takes {bad} tets past the tet barrier "

@@ -55,8 +55,11 @@ class TargetGroups:
         names : list of str
             The targets, in scene order.
         count : int, optional
-            The number of groups; default min(ranks, targets). Each has world.size // count
-            ranks or one more.
+            The number of groups; default the largest that divides the ranks and is at most
+            the targets. Every group has world.size // count ranks: the exchanges pair
+            each rank with its counterparts in the other groups, so the groups must be
+            equal (with one more rank in some, that rank would have no counterpart and
+            its group's ranks would see different sums).
 
         Returns
         -------
@@ -65,13 +68,20 @@ class TargetGroups:
         Raises
         ------
         InputError
-            ``count`` below 1 or above the number of ranks or of targets.
+            ``count`` below 1, above the number of ranks or of targets, or not dividing the
+            ranks.
         """
         names = tuple(names)
-        count = min(world.size, len(names)) if count is None else int(count)
-        if not 1 <= count <= min(world.size, max(len(names), 1)):
+        most = min(world.size, max(len(names), 1))
+        if count is None:
+            count = max(c for c in range(1, most + 1) if world.size % c == 0)
+        count = int(count)
+        if not 1 <= count <= most:
             raise InputError("--target-groups", f"must be between 1 and {min(world.size, len(names))} "
                                                 f"(the ranks: {world.size}, the targets: {len(names)}), got {count}")
+        if world.size % count:
+            raise InputError("--target-groups", f"{count} groups do not divide the {world.size} ranks equally; "
+                                                f"take a divisor of {world.size}")
         index = world.rank * count // world.size
         comm = world.Split(color=index, key=world.rank) if count > 1 else world
         across = world.Split(color=comm.rank, key=index) if count > 1 else MPI.COMM_SELF
@@ -113,17 +123,24 @@ class TargetGroups:
         return np.logical_or.reduce(self.gather(np.asarray(mask, dtype=bool)))
 
     def collective(self, function, *args):
-        """``function(*args)`` on every group; a SolverError or InputError one group raises is
-        raised by every group (so no group waits for the others in an exchange)."""
+        """``function(*args)`` on every group; an error one group raises is raised by every
+        group (so no group waits for the others in an exchange): a SolverError or InputError
+        as itself, any other exception (a bug, a PETSc or memory error) on its own group as
+        it was and on the others as a SolverError naming it."""
         if self.count == 1:
             return function(*args)
-        value, failure = None, None
+        value, failure, unexpected = None, None, None
         try:
             value = function(*args)
         except (SolverError, InputError) as exc:
             failure = (type(exc).__name__, exc.source if isinstance(exc, InputError) else None,
                        exc.problem if isinstance(exc, InputError) else str(exc))
+        except Exception as exc:       # noqa: BLE001 -- re-raised below, after the others heard of it
+            unexpected = exc
+            failure = ("Exception", None, f"{type(exc).__name__}: {exc}")
         failures = [(g, f) for g, f in enumerate(self.gather(failure)) if f is not None]
+        if unexpected is not None:
+            raise unexpected
         if failures:
             g, (kind, source, problem) = failures[0]
             if kind == "InputError" or source is not None:
@@ -162,7 +179,7 @@ class TargetGroups:
             return self.concatenate(self.collective(residual, local(x)))
 
         def stacked_jacobian(x):
-            J = jacobian(local(x))
+            J = self.collective(jacobian, local(x))
             rows = self.gather(J.shape[0])
             first = int(sum(rows[:self.index]))
             n = len(x)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from fenics_face.errors import InputError
+from fenics_face.errors import InputError, SolverError
 from fenics_face.optimize.target_groups import TargetGroups
 from fenics_face.pipeline import optimize_face, setup_face
 from fenics_face.scene.analytic_scene import analytic_target, shell_patch
@@ -71,6 +71,39 @@ def test_split_gives_each_group_a_contiguous_share():
 def test_too_many_groups_is_an_input_error():
     with pytest.raises(InputError, match="--target-groups"):
         TargetGroups.split(COMM, ["a"], count=COMM.size + 1)
+
+
+class _World:
+    """A stand-in for a communicator of ``size`` ranks (what split reads before it splits)."""
+    rank = 0
+
+    def __init__(self, size):
+        self.size = size
+
+
+def test_groups_divide_the_ranks():
+    """Unequal groups would leave a rank without counterparts: refused when asked for, and
+    the default takes the largest divisor of the ranks up to the targets."""
+    with pytest.raises(InputError, match="do not divide the 3 ranks"):
+        TargetGroups.split(_World(3), ["a", "b"], count=2)
+    assert TargetGroups.split(_World(3), ["a", "b"]).count == 1
+    assert TargetGroups.split(_World(1), ["a", "b"]).count == 1
+
+
+def test_an_unexpected_error_in_one_group_is_raised_in_every_group():
+    """A group's bug or PETSc error (not a SolverError) reaches the others as a SolverError
+    naming it, so no group waits in the next exchange; the group itself sees its own."""
+    groups = TargetGroups.split(COMM, ["a", "b"])
+
+    def fails_in_the_first_group():
+        if groups.index == 0:
+            raise ValueError("a bad shape")
+        return 1.0
+
+    with pytest.raises(ValueError, match="a bad shape") if groups.index == 0 else \
+            pytest.raises(SolverError, match=r"\(target group 0\) ValueError: a bad shape"):
+        groups.collective(fails_in_the_first_group)
+    assert groups.sum(1.0) == groups.count       # the groups still exchange in step
 
 
 def test_grouped_fit_equals_the_one_rank_fit(scene):

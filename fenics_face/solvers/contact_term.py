@@ -14,13 +14,16 @@ The contact is any object with
 as ``fem.surface_contact.SurfaceContact`` has (the IPC barrier of the embedded skin).
 
 The Hessian couples dofs that no tet joins (a vertex of the upper lip against a face of the
-lower one), so the tangent matrix's pattern is the tet graph united with every contact
-coupling seen so far: when a Hessian brings a new block coupling, the matrix is made again
-from the union (``ContactTerm.matrix``), and the factorization of the new matrix analyses
-its pattern anew (``newton.TangentDescent`` makes a new ``Factorization`` for a new matrix);
-couplings are never dropped, so once the active pairs have been seen the pattern, and
-CHOLMOD's symbolic analysis, stay. The rows and columns of the held dofs are left out of
-the Hessian (they are identity in the tangent).
+lower one), so the tangent matrix's pattern is the tet graph united with the couplings of
+the Hessian at hand, and of it alone (``ContactTerm.matrix``): when the active pairs change,
+the matrix is made again (a few ms) and the factorization of the new matrix analyses its
+pattern anew (``newton.TangentDescent`` makes a new ``Factorization`` for a new matrix).
+The pattern orders the factorization, and so its round-off: a pattern that kept every
+coupling seen before (as this term's first version did) made a solve's result depend on the
+solves before it, of other targets too. In the ICT rig, jawLeft's jaw-only state had
+smallest J 0.659 on its own and -0.052 after five other targets' control searches (docs/
+contact.md). The rows and columns of the held dofs are left out of the Hessian (they are
+identity in the tangent).
 
 One rank only: SurfaceContact's embedding has a column per dof of one rank.
 """
@@ -36,7 +39,7 @@ from petsc4py import PETSc
 
 from ..errors import InputError
 from ..fem.constraints import Constraints
-from ..fem.symmetric_matrix import add_upper_triangle, block_pattern, pattern_covers, union_pattern
+from ..fem.symmetric_matrix import add_upper_triangle, block_pattern, union_pattern
 
 #: The message of a contact solve under mpirun.
 ONE_RANK = ("contact runs on one rank only (the skin's embedding has a column per dof of one rank); "
@@ -66,22 +69,27 @@ class ContactStats:
 
     Attributes
     ----------
-    pattern_growths
-        Times the tangent matrix was made again for new contact couplings.
+    pattern_builds
+        Times the tangent matrix was made for a new pattern (the active pairs changed).
     pattern_seconds
-        Wall time (s) of those rebuilds (the new factorization's analysis is the descent's).
+        Wall time (s) of those builds (the new factorization's analysis is the descent's).
     hessians, hessian_seconds
         Contact Hessians evaluated (B^T H B, restricted to the free dofs) and their time (s).
     steps, step_seconds
         Collision-free steps (CCD) computed and their time (s).
     """
 
-    pattern_growths: int = 0
+    pattern_builds: int = 0
     pattern_seconds: float = 0.0
     hessians: int = 0
     hessian_seconds: float = 0.0
     steps: int = 0
     step_seconds: float = 0.0
+
+
+def same_pattern(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
+    """Whether two sorted block patterns (``union_pattern``'s) hold the same entries."""
+    return a.shape == b.shape and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
 
 
 class ContactTerm:
@@ -108,7 +116,8 @@ class ContactTerm:
         self.constraints = constraints
         self._free = constraints.free
         self._num_blocks = constraints.model.num_dofs // 3
-        self._pattern = constraints.model.block_graph     # tet graph, then every contact coupling seen
+        self._tet_graph = constraints.model.block_graph
+        self._pattern = self._tet_graph                  # the tet graph and the last Hessian's couplings
         self._matrix: PETSc.Mat | None = None
         self._covered: tuple[np.ndarray, np.ndarray] | None = None   # (indptr, indices) of a Hessian inside it
         self.stats = ContactStats()
@@ -145,19 +154,19 @@ class ContactTerm:
         return min(1.0, max(0.0, alpha)) if np.isfinite(alpha) else 0.0
 
     def matrix(self, H: scipy.sparse.csr_matrix) -> PETSc.Mat:
-        """The constrained tangent matrix whose pattern holds the tet graph and ``H``'s
-        couplings: the one made before if it does, else a new one of the union of every
-        coupling seen (module docstring)."""
+        """The constrained tangent matrix whose pattern is the tet graph and ``H``'s
+        couplings, nothing else: the last one made if its pattern is that, else a new one
+        (module docstring: the pattern depends on the state alone, not on earlier solves)."""
         covered = self._covered
         if (self._matrix is not None and covered is not None and np.array_equal(covered[0], H.indptr)
                 and np.array_equal(covered[1], H.indices)):
-            return self._matrix          # the same pattern as a Hessian already inside
-        wanted = block_pattern(H, 3, self._num_blocks)
-        if self._matrix is None or not pattern_covers(self._pattern, wanted):
+            return self._matrix          # the same Hessian pattern as the last
+        pattern = union_pattern(self._tet_graph, block_pattern(H, 3, self._num_blocks))
+        if self._matrix is None or not same_pattern(pattern, self._pattern):
             t0 = time.perf_counter()
-            self._pattern = union_pattern(self._pattern, wanted)
-            self._matrix = self.constraints.tangent_matrix(self._pattern)
-            self.stats.pattern_growths += 1
+            self._pattern = pattern
+            self._matrix = self.constraints.tangent_matrix(pattern)
+            self.stats.pattern_builds += 1
             self.stats.pattern_seconds += time.perf_counter() - t0
         self._covered = (H.indptr.copy(), H.indices.copy())
         return self._matrix

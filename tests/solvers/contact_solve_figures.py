@@ -55,7 +55,7 @@ def main() -> None:
     s = solver.contact_term.stats
     print(f"total: {totals[0]} iterations, {totals[1]} factorizations, {totals[2]} CG "
           f"in {time.perf_counter() - t0:.2f} s")
-    print(f"pattern growths {s.pattern_growths} ({1e3 * s.pattern_seconds / max(s.pattern_growths, 1):.1f} ms each "
+    print(f"pattern builds {s.pattern_builds} ({1e3 * s.pattern_seconds / max(s.pattern_builds, 1):.1f} ms each "
           f"to remake the matrix); CCD {s.steps} calls, {s.step_seconds:.2f} s; contact Hessians {s.hessians}, "
           f"{s.hessian_seconds:.2f} s")
     K = solver.assemble_tangent()

@@ -87,7 +87,29 @@ def test_pressed_blocks_converge_without_passing_through(pressed):
     assert push > 0.05 and abs(push - hold) < 1e-8 * push, (push, hold)
     # the contact couplings left the tet graph: the matrix was made again for them
     stats = solver.contact_term.stats
-    assert stats.pattern_growths >= 1 and stats.steps >= result.iterations
+    assert stats.pattern_builds >= 1 and stats.steps >= result.iterations
+
+
+def _press(model, solver, top, lateral_m=0.0):
+    prescribed = np.zeros(model.num_dofs)
+    prescribed[model.node_dofs(top)[2::3]] = -PUSH_M
+    prescribed[model.node_dofs(top)[0::3]] = lateral_m
+    return solver.solve(prescribed=prescribed, rtol=RTOL).u.copy()
+
+
+def test_a_solve_does_not_depend_on_the_solves_before_it():
+    """The tangent's pattern is the tet graph and the present Hessian's couplings, not every
+    coupling seen (ContactTerm.matrix): a press solved after a press shifted sideways (other
+    pairs in contact, other couplings) is, bit for bit, the press solved first. (With the
+    couplings kept, the factorization's ordering, hence its round-off, changed with the
+    solves before; in the ICT rig that turned one target's state from sound to inverted.)"""
+    model, contact, bottom, top, _ = two_blocks()
+    held = np.concatenate([bottom, top])
+    first = _press(model, QuasiStaticSolver(model, held, contact=contact), top)
+    solver = QuasiStaticSolver(model, held, contact=contact)
+    shifted = _press(model, solver, top, lateral_m=0.5e-3)
+    assert np.abs(shifted - first).max() > 1e-4           # another contact state
+    np.testing.assert_array_equal(_press(model, solver, top), first)
 
 
 def test_without_the_step_cap_the_blocks_pass_through(pressed):

@@ -293,6 +293,34 @@ class SurfaceContact:
         skin, or skin through an obstacle)."""
         return bool(ipctk.has_intersections(self.mesh, self.vertices(u)))
 
+    def approaching_skin_vertices(self, V0: np.ndarray, V1: np.ndarray, gap_m: float) -> np.ndarray:
+        """The skin vertices of the pairs that the straight motion from V0 to V1 (all
+        collision-mesh vertices, as ``vertices`` gives them, m) presses together: a pair
+        outside ``gap_m`` whose path comes within it (through it too), or one inside it that
+        the motion brings closer (skin against skin or against an obstacle); sorted ids.
+
+        A pair within the gap that the motion takes apart or slides at the same distance is
+        not one (``playback.player``'s release of the control sites under skin contact)."""
+        V0, V1 = np.asfortranarray(V0, dtype=np.float64), np.asfortranarray(V1, dtype=np.float64)
+        reach = gap_m + float(np.linalg.norm(V1 - V0, axis=1).max(initial=0.0))
+        pairs = ipctk.NormalCollisions()
+        pairs.build(self.mesh, V0, reach)
+        E, F = self.mesh.edges, self.mesh.faces
+        found = []
+        for i in range(len(pairs)):
+            pair = pairs[i]
+            ids = np.asarray(pair.vertex_ids(E, F))
+            ids = ids[ids >= 0]
+            x0, x1 = V0[ids].reshape(-1), V1[ids].reshape(-1)
+            d0 = pair.compute_distance(x0)             # squared distances (ipctk's), m^2
+            if d0 < gap_m ** 2:                        # within the gap: pressed if it closes
+                pressed = pair.compute_distance(x1) < d0
+            else:                                      # outside it: pressed if the path enters it
+                pressed = pair.ccd(x0, x1, min_distance=gap_m, narrow_phase_ccd=ipctk.AdditiveCCD())[0]
+            if pressed:
+                found.append(ids[ids < self.num_skin])
+        return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
+
     def intersecting_pairs(self, u: np.ndarray) -> np.ndarray:
         """(k, 2) int array of (edge, face) pairs of the collision mesh that cross at u (edges
         and faces as in ``self.mesh``); empty when there is no intersection."""

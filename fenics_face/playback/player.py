@@ -3,8 +3,16 @@ r"""Playback of an optimization result: weight tracks in, a simulated face anima
 The paper (section 4): "when a target i is activated with weight w_i in [0, 1], we apply
 the results of the force optimization as displacements of the control nodes scaled by
 w_i". Per frame the control nodes of the *active* targets (w_i > 0 at either end of the
-frame interval) are prescribed at sum_i w_i d_i (a node that is control for several
-targets sums them), the fixed (skull) nodes stay at rest, every other node is free and
+frame interval) are prescribed at sum_i w_i u_i, with u_i target i's fitted equilibrium
+(``held_field``): its optimized displacement d_i on its own control nodes, as the paper
+has it, and on another target's control node the displacement target i's fit gave that
+node. The paper's sum of w_i d_i over the targets a node is control for leaves out the
+other targets' motion of it, which is not small when the targets' sites differ: blending
+from the rig's neutral (whose fit moves the lips up to 1.4 cm), a site of mouthSmile_L
+that the neutral fit moves would be prescribed at 0.05 d at weight 0.05, centimetres from
+where the flesh is, and the playback stopped at the first frame that moved. With one
+target active both are w_i d_i. A result without the fitted states plays the paper's rule.
+The fixed (skull) nodes stay at rest, every other node is free and
 either solves equilibrium (``mode="quasi_static"``: QuasiStaticSolver with the constrained
 set fixed + active control nodes, warm-started from the previous frame) or follows the
 implicit dynamics of ``fenics_face.playback.dynamics`` (``mode="dynamic"``: backward Euler, or
@@ -37,8 +45,17 @@ when it let go (the node's internal-force reaction, held constant), so the node 
 it was -- the face keeps its expression -- until the sphere pushes it. When the sphere has
 gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRAMES`` frames
 (its offset from the path decays linearly), so its motion stays continuous. Per frame,
-``released_control_nodes`` counts them. The skull nodes are never released. Without a
-sphere nothing changes.
+``released_control_nodes`` counts them. The skull and mandible nodes are never released.
+
+Control nodes pressed into skin contact: the same holds where the skin meets itself or the
+teeth (with ``contact``). Blending several targets, the control nodes of one can carry its lip
+into the other lip or the teeth, where the skin cannot yield either, and no substep is
+collision-free: the rig's playback stopped so, with the time step below 1e-5 s. So a control
+node is also released for the frames in which the control nodes' paths over the frame (and
+the teeth's) press a skin vertex of one of its tets against another surface into the
+barrier's range dhat (a pair outside it whose path enters it, or one inside it that the
+paths bring closer; ``SurfaceContact.approaching_skin_vertices``), and blended back as
+above when they no longer do. Without a sphere or a contact nothing changes.
 
 The jaw (issue 21; only when playback is given ``mandible_nodes``): each target has a jaw
 pose (R_i, t_i), blended with the weights of the moment (``fenics_face.playback.jaw_blend``:
@@ -280,6 +297,18 @@ def fitted_displacement(model, result, name: str) -> np.ndarray:
     return model.to_dofs(np.asarray(t["vertex_displacements_m"], dtype=np.float64), interpolate=True)
 
 
+def held_field(model, result, name: str, dofs: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """What target ``name`` at weight 1 holds a held node at (dof array, m): its fitted
+    equilibrium (``fitted_displacement``), exactly its control displacements ``d`` on its
+    own control dofs ``dofs``; for a result without the fitted states, ``d`` there and 0
+    elsewhere (the paper's rule). Module docstring: why the fitted state."""
+    t = (result["targets"] if isinstance(result, dict) else result.targets)[name]
+    fitted = "vertex_displacements_m" in t if isinstance(t, dict) else getattr(t, "u", None) is not None
+    field = fitted_displacement(model, result, name) if fitted else np.zeros(model.num_dofs)
+    field[dofs] = d
+    return field
+
+
 def driving_loads(model, result, fixed_nodes) -> dict[str, np.ndarray] | None:
     """For a result whose control sites are kernel loads (``control_load = "kernel"``): per
     target the load dof array (N) its sites apply at weight 1 on the nodes other than the
@@ -402,7 +431,7 @@ class Player:
     Construction checks the inputs, sets the model's material from the result and builds
     the dynamics (none for quasi-static playback without a sphere). ``run`` plays every
     frame: ``frame(k)`` holds the active control nodes at their weighted displacements
-    (``prescribed``), releases those under the sphere (``release_near_sphere``, module
+    (``prescribed``), releases those under the sphere or pressed into skin contact (``release_in_contact``, module
     docstring) and solves the frame (one quasi-static solve, the static first frame, or
     ``FleshDynamics.advance`` over its substeps). ``outcome`` gathers the PlaybackResult.
 
@@ -444,21 +473,26 @@ class Player:
         self.fixed = np.unique(np.asarray(fixed_nodes, dtype=np.int64))
         self.n = model.num_dofs
         self._set_jaw(mandible_nodes, jaw_poses, contact, jaw_obstacle, source)
-        # the control nodes are held at w_i times their displacements; kernel sites add their
-        # loads on the flesh around them (module docstring)
+        # the control nodes are held at the weighted sum of the targets' fitted states; kernel
+        # sites add their loads on the flesh around them (module docstring)
         self.loads = driving_loads(model, result, self.held)
         self.disp_dofs = []
         for name in self.names:
             nodes, d = targets[name]
             dofs, positions = model.node_dof_positions(nodes)
             self.disp_dofs.append((nodes, dofs, d.reshape(-1)[positions]))
-        # control nodes under the sphere (module docstring): skin vertex -> the nodes of its tet
-        self.release = sphere is not None and release_control_in_contact and sampler is not None
+        self.held_fields = [held_field(model, result, name, dofs, d)
+                            for name, (_, dofs, d) in zip(self.names, self.disp_dofs)]
+        # control nodes under the sphere or pressed into skin contact (module docstring):
+        # skin vertex -> the nodes of its tet
+        self.release = (sphere is not None or contact is not None) and release_control_in_contact \
+            and sampler is not None
         if self.release:
             self.vertex_nodes = model.tets[sampler.tets]       # (n_skin, 4) the nodes of each vertex's tet
             control_all = np.unique(np.concatenate([nodes for nodes, _, _ in self.disp_dofs]
                                                    + [np.zeros(0, np.int64)]))
-            self.control_all = np.setdiff1d(control_all, self.fixed)
+            self.control_all = np.setdiff1d(control_all, self.held)
+            self.control_dofs = model.node_dofs(self.control_all)
         self.blend = {}     # re-engaging node -> (offset (3,) m from its path, time s the blend began)
         self.blend_time = RELEASE_BLEND_FRAMES / fps
         s = _scheme_settings(settings, mode)
@@ -512,11 +546,12 @@ class Player:
 
     # ------------------------------------------------------------------ what the weights ask for
     def prescribed(self, w: np.ndarray) -> np.ndarray:
-        """The dof displacements (m) of the control nodes at target weights ``w``."""
+        """The dof displacements (m) of the held nodes at target weights ``w``: sum_i w_i
+        times target i's ``held_field`` (module docstring), the mandible at the blended pose."""
         p = np.zeros(self.n)
-        for wi, (_, dofs, d) in zip(w, self.disp_dofs):
+        for wi, per_weight in zip(w, self.held_fields):
             if wi != 0.0:
-                np.add.at(p, dofs, wi * d)
+                p += wi * per_weight
         if self.jaw is not None:          # the mandible at the blended pose (a control node there follows it)
             R, t = self.jaw.pose(w)
             p[self.mandible_dofs] = rigid_displacement(self.mandible_rest, R, t).reshape(-1)[self.mandible_positions]
@@ -575,14 +610,36 @@ class Player:
         nodes = self.vertex_nodes[near].ravel()
         return np.intersect1d(nodes, self.control_all)
 
-    def release_near_sphere(self, k: int, t: float, cn: np.ndarray, row: dict) -> np.ndarray:
-        """Frame ``k`` at ``t`` (s): release the control nodes near the sphere (held by their
-        reaction force), blend back those it has left; the held nodes ``cn`` without them."""
+    # ------------------------------------------------------------------ skin contact
+    def pressed_into_contact(self, u_now: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        """Control nodes of the tets whose skin vertices the control nodes' paths (and the
+        teeth's) from t0 to t1 press against another surface, the skin or an obstacle, into
+        the contact's barrier distance dhat (``SurfaceContact.approaching_skin_vertices``)."""
+        c, dyn = self.contact, self.dyn
+        move = np.zeros(self.n)
+        move[self.control_dofs] = (self.path(t1) - self.path(t0))[self.control_dofs]
+        dyn.pose_obstacles(t0)
+        V0 = c.vertices(u_now)
+        dyn.pose_obstacles(t1)
+        V1 = c.vertices(u_now + move)
+        dyn.pose_obstacles(t0)
+        pressed = c.approaching_skin_vertices(V0, V1, c.dhat_m)
+        return np.intersect1d(self.vertex_nodes[pressed].ravel(), self.control_all)
+
+    def release_in_contact(self, k: int, t: float, cn: np.ndarray, row: dict) -> np.ndarray:
+        """Frame ``k`` at ``t`` (s): release the control nodes near the sphere or pressed into
+        skin contact over the frame (held by their reaction force), blend back those no
+        longer so; the held nodes ``cn`` without them."""
         model = self.model
         t_prev = (k - 1) / self.fps if k else t
-        now = np.intersect1d(self.near_sphere(self.u, t_prev, t), cn)
+        now = np.zeros(0, dtype=np.int64)
+        if self.sphere is not None:
+            now = self.near_sphere(self.u, t_prev, t)
+        if self.contact is not None and k:
+            now = np.union1d(now, self.pressed_into_contact(self.u, t_prev, t))
+        now = np.intersect1d(now, cn)
         p_prev = self.prescribed(self.weights_at(t_prev)) + self.blend_offsets(t_prev)
-        for node in np.setdiff1d(self.released, now):          # the sphere has gone: blend back
+        for node in np.setdiff1d(self.released, now):          # no longer near or pressed: blend back
             dofs = model.node_dofs([node])
             self.blend[int(node)] = ((self.u - p_prev)[dofs], t_prev)
             self.hold[dofs] = 0.0
@@ -590,6 +647,8 @@ class Player:
         if len(new_release):                                   # hold them with their reaction force
             model.set_displacement(self.u)
             f_int = model.internal_force()
+            if self.contact is not None:                       # the contact's push on them too
+                f_int = f_int + self.contact.gradient(self.u)
             dofs = model.node_dofs(new_release)
             self.hold[dofs] = f_int[dofs]
         for node in now:
@@ -613,7 +672,7 @@ class Player:
         t0 = time.perf_counter()
         row = {"frame": k + 1, "time_s": t, "weights": {nm: float(x) for nm, x in zip(self.names, w_now)}}
         if self.release:
-            cn = self.release_near_sphere(k, t, cn, row)
+            cn = self.release_in_contact(k, t, cn, row)
         if self.loads is not None and self.dyn is not None:
             # the kernel loads, held over the frame's substeps, with the released nodes' reactions
             self.dyn.external_force = self.driving(w_now) + (self.hold if self.release and len(self.released)

@@ -200,3 +200,29 @@ def test_a_long_free_step_is_capped_at_the_trust_length():
     assert contact.collision_free_step(u, du.ravel()) == pytest.approx(0.1, rel=1e-12)
     du[n:, 0] = 0.5 * contact.max_move_m
     assert contact.collision_free_step(u, du.ravel()) == 1.0
+
+
+def test_the_pairs_a_motion_presses_together():
+    """approaching_skin_vertices (the playback's release of pressed control sites): the two
+    blocks 1 mm apart; the upper one moved down 0.5 mm comes within a 0.5 mm gap (its bottom
+    and the lower block's top are found), 0.4 mm does not, 2 mm through the lower one does,
+    and up or, from inside the gap, apart does not."""
+    from contact_blocks import two_blocks
+
+    model, contact, *_ = two_blocks()
+    V0 = contact.vertices(np.zeros(model.num_dofs))
+    n = contact.num_skin
+    upper = V0[:n, 2] >= 0.006 - 1e-12
+
+    def pressed(start, dz):
+        V1 = start.copy()
+        V1[:n][upper, 2] += dz
+        return contact.approaching_skin_vertices(start, V1, 0.5e-3)
+
+    found = pressed(V0, -0.5e-3)
+    assert set(np.round(V0[found, 2], 6)) == {0.005, 0.006}
+    assert len(pressed(V0, -0.4e-3)) == 0 and len(pressed(V0, 1e-3)) == 0
+    assert len(pressed(V0, -2e-3)) >= len(found) // 2
+    inside = V0.copy()
+    inside[:n][upper, 2] -= 0.9e-3                       # 0.1 mm apart
+    assert len(pressed(inside, 0.05e-3)) == 0 and len(pressed(inside, -0.05e-3)) > 0

@@ -247,3 +247,36 @@ def test_quasi_static_playback_with_contact_keeps_the_lips_apart(mouth):
 def test_obstacle_names_make_valid_prim_names(name, label):
     from fenics_face.playback.export import prim_name
     assert prim_name(name, "Obstacle0") == label
+
+
+def _press_up(mouth, **options):
+    """A target whose control nodes on the lower lip's top (away from its edges) rise 0.5 mm
+    past the gap, into the upper lip, whose control nodes above them stay where they are;
+    played 0 -> 1 over 5 frames with no jaw pose."""
+    model, sampler, tris, fixed, mandible, contact, _ = mouth
+    pts = model.points
+    inner = (pts[:, 0] > 0.004) & (pts[:, 0] < 0.016) & (pts[:, 1] > 0.002) & (pts[:, 1] < 0.008)
+    top = np.flatnonzero((np.abs(pts[:, 2] - 0.005) < 1e-12) & inner)
+    above = np.flatnonzero((np.abs(pts[:, 2] - 0.005 - GAP_M) < 1e-12) & inner)
+    d = np.vstack([np.tile([0.0, 0.0, GAP_M + 5e-4], (len(top), 1)), np.zeros((len(above), 3))])
+    result = {"targets": {"Press": {"control_nodes": np.concatenate([top, above]), "control_displacements_m": d}}}
+    tracks = {"Press": [(1, 0.0), (6, 1.0)]}
+    return top, play(model, sampler, tris, result, tracks, fixed_nodes=fixed, fps=FPS, mode="dynamic",
+                     contact=contact, **options)
+
+
+def test_control_nodes_pressed_into_the_other_lip_are_released(mouth):
+    """Held nodes cannot yield to contact: sites that carry the lower lip into the upper one
+    where its sites hold it leave no collision-free substep (the playback stops), unless it is released while
+    its path presses the skin into the barrier's range, as it is by default (player module
+    docstring): then every frame plays, the lips stay apart and the sites stop short."""
+    model, *_ , contact, _ = mouth
+    from fenics_face.errors import MaxIterationsReached
+
+    with pytest.raises(MaxIterationsReached, match="time step fell below"):
+        _press_up(mouth, release_control_in_contact=False)
+    top, res = _press_up(mouth)
+    assert len(res.frames) == 6 and max(row["released_control_nodes"] for row in res.frames) > 0
+    for row in res.frames:
+        assert row["skin_self_intersections"] == 0 and row["lip_penetration_mm"] == 0.0 and row["substeps"] <= 8
+    assert model.to_nodal(res.displacements[-1])[top, 2].max() < GAP_M        # short of the upper lip

@@ -360,8 +360,9 @@ def _add_optimize(sub) -> None:
 def _add_play(sub) -> None:
     p = sub.add_parser("play", help="play weight tracks through an optimized face and export the animation",
                        description="Rebuild the scene's mesh, check that the result was made on it, play the "
-                                   "weight tracks (control nodes prescribed at sum_i w_i d_i; with the "
-                                   "scene's [collider], a rigid sphere pressing on the skin) and write DIR/"
+                                   "weight tracks (control nodes held at sum_i w_i u_i, the weighted sum of the "
+                                   "targets' fitted states; with the scene's [collider], a rigid sphere "
+                                   "pressing on the skin) and write DIR/"
                                    "playback.xdmf/.h5, frames/frame_NNNN.obj, playback.usda (cm), "
                                    "playback_strip.png, contact_sheet.png and playback.json.")
     p.add_argument("scene", help="scene TOML file the result was optimized on")

@@ -7,11 +7,11 @@ frame interval) are prescribed at sum_i w_i u_i, with u_i target i's fitted equi
 (``held_field``): its optimized displacement d_i on its own control nodes, as the paper
 has it, and on another target's control node the displacement target i's fit gave that
 node. The paper's sum of w_i d_i over the targets a node is control for leaves out the
-other targets' motion of it, which is not small when the targets' sites differ: blending
-from the rig's neutral (whose fit moves the lips up to 1.4 cm), a site of mouthSmile_L
-that the neutral fit moves would be prescribed at 0.05 d at weight 0.05, centimetres from
-where the flesh is, and the playback stopped at the first frame that moved. With one
-target active both are w_i d_i. A result without the fitted states plays the paper's rule.
+other targets' motion of it, which is not small when the targets' sites differ: in the
+rig's quick fit 60 of mouthSmile_L's 130 sites are not the neutral's, and the neutral's fit
+moves them by up to 1.2 cm (4.6 mm on average); blending from the neutral, they were
+prescribed at 0.05 d at weight 0.05, that far from where the flesh was, and the playback
+stopped at the first frame that moved. With one target active both are w_i d_i. A result without the fitted states plays the paper's rule.
 The fixed (skull) nodes stay at rest, every other node is free and
 either solves equilibrium (``mode="quasi_static"``: QuasiStaticSolver with the constrained
 set fixed + active control nodes, warm-started from the previous frame) or follows the

@@ -11,8 +11,9 @@ other targets' motion of it, which is not small when the targets' sites differ: 
 rig's quick fit 60 of mouthSmile_L's 130 sites are not the neutral's, and the neutral's fit
 moves them by up to 1.2 cm (4.6 mm on average); blending from the neutral, they were
 prescribed at 0.05 d at weight 0.05, that far from where the flesh was, and the playback
-stopped at the first frame that moved. With one target active both are w_i d_i. A result without the fitted states plays the paper's rule.
-The fixed (skull) nodes stay at rest, every other node is free and
+stopped at the first frame that moved. With one target active both are w_i d_i; a result
+without the fitted states plays the paper's rule. The fixed (skull) nodes stay at rest,
+every other node is free and
 either solves equilibrium (``mode="quasi_static"``: QuasiStaticSolver with the constrained
 set fixed + active control nodes, warm-started from the previous frame) or follows the
 implicit dynamics of ``fenics_face.playback.dynamics`` (``mode="dynamic"``: backward Euler, or
@@ -431,8 +432,8 @@ class Player:
     Construction checks the inputs, sets the model's material from the result and builds
     the dynamics (none for quasi-static playback without a sphere). ``run`` plays every
     frame: ``frame(k)`` holds the active control nodes at their weighted displacements
-    (``prescribed``), releases those under the sphere or pressed into skin contact (``release_in_contact``, module
-    docstring) and solves the frame (one quasi-static solve, the static first frame, or
+    (``prescribed``), releases those under the sphere or pressed into skin contact
+    (``release_in_contact``, module docstring) and solves the frame (one quasi-static solve, the static first frame, or
     ``FleshDynamics.advance`` over its substeps). ``outcome`` gathers the PlaybackResult.
 
     Parameters

@@ -180,7 +180,13 @@ class SurfaceContact:
         #: The longest move (m) of a vertex in one ``collision_free_step``: twice the mean edge.
         self.max_move_m = 2.0 * self.mean_edge_m
         self.potential = ipctk.BarrierPotential(self.dhat_m, self.kappa_pa, use_physical_barrier=True)
+        #: How far (m) a vertex may move from where the broad phase last ran before it runs
+        #: again (``_pairs_within``): dhat.
+        self.broad_phase_margin_m = self.dhat_m
         self._cache = (None, None)          # (collision-mesh vertices, their NormalCollisions)
+        self._broad = (None, None)          # (the vertices the broad phase ran at, its ipctk.Candidates)
+        #: Broad phases run for the active set (``_pairs_within``), over this contact's life.
+        self.broad_phase_runs = 0
 
     def _collision_mesh(self) -> ipctk.CollisionMesh:
         """The skin and the obstacles as one ipctk mesh (skin vertices first), with
@@ -210,7 +216,15 @@ class SurfaceContact:
             raise InputError(f"contact obstacle {self.obstacles[index].name!r}",
                              "pose must be a rotation matrix (3, 3) and a translation (3,)")
         self.obstacles[index].rotation, self.obstacles[index].translation = R, t
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget the last broad phase and active set: the next query runs the broad phase
+        where it is asked. A solve calls it first (``quasi_static.Equilibrium``), so its
+        contact sums depend on its own iterates only, not on the solves before it
+        (``_pairs_within``: the broad phase's point orders the pairs, and so the round-off)."""
         self._cache = (None, None)
+        self._broad = (None, None)
 
     def vertices(self, u: np.ndarray) -> np.ndarray:
         """All collision-mesh vertices (skin at u, then the obstacles at their poses), m."""
@@ -222,11 +236,38 @@ class SurfaceContact:
         cached_V, cached = self._cache
         if cached_V is not None and np.array_equal(cached_V, V):
             return cached
-        collisions = ipctk.NormalCollisions()
-        collisions.use_area_weighting = True
-        collisions.build(self.mesh, V, self.dhat_m)
+        collisions = self._pairs_within(V, self.dhat_m, refresh=True)
         self._cache = (V.copy(), collisions)
         return collisions
+
+    def _pairs_within(self, V: np.ndarray, distance: float, *, refresh: bool = False) -> ipctk.NormalCollisions:
+        """The primitive pairs closer than ``distance`` (m) at vertices V, area-weighted.
+
+        The broad phase (ipctk's candidates, most of the cost: about 15 ms on the ICT mouth
+        against 1-3 ms for the distances of its candidates) is kept and reused: run at
+        vertices W with boxes inflated by dhat / 2 + margin, it holds every pair closer
+        than dhat + 2 margin at W, so for V with no vertex farther than m from W every pair
+        closer than ``distance`` at V when ``distance`` + 2 m <= dhat + 2 margin (a pair's
+        distance falls by at most 2 m). The set of pairs is the same as a fresh broad
+        phase's; their order (and so the sums' last bits) is the candidates'. ``refresh``:
+        run the broad phase again at V when the kept one does not cover V (else a one-off
+        broad phase for this query).
+        """
+        V = np.asfortranarray(V, dtype=np.float64)
+        pairs = ipctk.NormalCollisions()
+        pairs.use_area_weighting = True
+        W, candidates = self._broad
+        move = np.inf if W is None else float(np.sqrt(np.max(np.sum((V - W) ** 2, axis=1), initial=0.0)))
+        if distance + 2.0 * move > self.dhat_m + 2.0 * self.broad_phase_margin_m:
+            if not refresh:
+                pairs.build(self.mesh, V, distance)
+                return pairs
+            candidates = ipctk.Candidates()
+            candidates.build(self.mesh, V, 0.5 * self.dhat_m + self.broad_phase_margin_m)
+            self._broad = (V.copy(), candidates)
+            self.broad_phase_runs += 1
+        pairs.build(candidates, self.mesh, V, distance)
+        return pairs
 
     # ----- energy and derivatives -----
     def energy(self, u: np.ndarray) -> float:
@@ -382,10 +423,7 @@ class SurfaceContact:
         # (floored at a hundredth of an edge: a far smaller query radius drives ipctk's hash
         # grid to cells it cannot allocate; a larger radius only finds more pairs)
         reach = max(2.0 * move / CCD_RESCALING, 0.01 * self.mean_edge_m)
-        if reach < self.mean_edge_m:
-            near = ipctk.NormalCollisions()
-            near.build(self.mesh, V0, reach)
-            if len(near) == 0:
-                return 1.0
+        if reach < self.mean_edge_m and len(self._pairs_within(V0, reach)) == 0:
+            return 1.0
         return float(ipctk.compute_collision_free_stepsize(
             self.mesh, V0, V1, narrow_phase_ccd=ipctk.AdditiveCCD(conservative_rescaling=CCD_RESCALING)))

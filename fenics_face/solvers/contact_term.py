@@ -10,6 +10,8 @@ The contact is any object with
 * ``hessian(u) -> scipy.sparse`` (N/m, n_dofs x n_dofs; None for no pair),
 * ``collision_free_step(u, du) -> float`` in [0, 1]: the straight path from u to
   u + alpha du crosses no surface,
+* optionally ``restart()``: a solve starts, forget what was kept for the solves before
+  (``SurfaceContact`` keeps its broad phase while the vertices stay near it),
 
 as ``fem.surface_contact.SurfaceContact`` has (the IPC barrier of the embedded skin).
 
@@ -121,6 +123,13 @@ class ContactTerm:
         self._matrix: PETSc.Mat | None = None
         self._covered: tuple[np.ndarray, np.ndarray] | None = None   # (indptr, indices) of a Hessian inside it
         self.stats = ContactStats()
+
+    def restart(self) -> None:
+        """A new solve starts: the contact forgets what it kept of the solves before (its
+        ``restart``, when it has one: ``SurfaceContact.restart``)."""
+        restart = getattr(self.contact, "restart", None)
+        if restart is not None:
+            restart()
 
     def energy(self, u: np.ndarray) -> float:
         """The contact energy at u (J)."""

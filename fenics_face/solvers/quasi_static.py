@@ -48,6 +48,8 @@ class Equilibrium:
         self._solver = solver
         #: The solver's contact term when it has a contact (else None), kept for this solve.
         self.contact: ContactTerm | None = solver.contact_term
+        if self.contact is not None:
+            self.contact.restart()      # (this solve's contact sums: its own iterates' alone)
         #: newton.max_step: the collision-free step with a contact, else no cap.
         self.max_step = None if self.contact is None else self.contact.max_step
         #: newton's projected_tangent: with a contact only (``contact_term.ProjectedTangent``).

@@ -202,6 +202,39 @@ def test_a_long_free_step_is_capped_at_the_trust_length():
     assert contact.collision_free_step(u, du.ravel()) == 1.0
 
 
+def test_the_kept_broad_phase_finds_every_pair_a_fresh_one_finds():
+    """The broad phase is run again only when a vertex has moved more than the margin (dhat)
+    from where it last ran (``SurfaceContact._pairs_within``). The upper sheet, 1.5 dhat
+    above the lower (no pair active), is pressed down by 0.3, 0.6, 0.9 dhat (the first broad
+    phase's candidates serve), 1.2 dhat (past the margin: a new broad phase), then moved
+    back up 0.25 dhat and sideways (the new one serves). At every state the active pairs,
+    the energy and the gradient equal a fresh contact's to round-off. A broad phase inflated
+    by dhat / 2 alone, as a fresh build's is, would miss the pairs at 0.6 and 0.9 dhat: no
+    pair was closer than 1.5 dhat where it ran."""
+    contact, n = free_sheets(gap=1.5 * DHAT)
+    u = np.zeros(contact.num_dofs)
+    assert contact.num_active(u) == 0
+    runs = contact.broad_phase_runs
+    upper = np.zeros((2 * n, 3))
+    upper[n:] = 1.0
+    states, expected_runs = [], []
+    for k in (1, 2, 3, 4):
+        states.append(u + (upper * [0.0, 0.0, -0.3 * k * DHAT]).ravel())
+        expected_runs.append(runs + (k == 4))
+    states.append(states[-1] + (upper * [0.05 * DHAT, 0.0, 0.25 * DHAT]).ravel())
+    expected_runs.append(runs + 1)
+    active = []
+    for v, want in zip(states, expected_runs):
+        fresh, _ = free_sheets(gap=1.5 * DHAT)
+        active.append(contact.num_active(v))
+        assert active[-1] == fresh.num_active(v)
+        assert contact.energy(v) == pytest.approx(fresh.energy(v), rel=1e-12, abs=0.0)
+        g, g_fresh = contact.gradient(v), fresh.gradient(v)
+        assert np.abs(g - g_fresh).max() <= 1e-12 * np.abs(g_fresh).max(initial=0.0)
+        assert contact.broad_phase_runs == want
+    assert active[0] == 0 and active[1] > 20 and active[2] > 20    # gaps 1.2, 0.9, 0.6 dhat
+
+
 def test_the_pairs_a_motion_presses_together():
     """approaching_skin_vertices (the playback's release of pressed control sites): the two
     blocks 1 mm apart; the upper one moved down 0.5 mm comes within a 0.5 mm gap (its bottom

@@ -246,10 +246,11 @@ class SurfaceContact:
         The broad phase (ipctk's candidates, most of the cost: about 15 ms on the ICT mouth
         against 1-3 ms for the distances of its candidates) is kept and reused: run at
         vertices W with boxes inflated by dhat / 2 + margin, it holds every pair closer
-        than dhat + 2 margin at W, so for V with no vertex farther than m from W every pair
-        closer than ``distance`` at V when ``distance`` + 2 m <= dhat + 2 margin (a pair's
-        distance falls by at most 2 m). The set of pairs is the same as a fresh broad
-        phase's; their order (and so the sums' last bits) is the candidates'. ``refresh``:
+        than dhat + 2 margin at W. When no vertex of V is farther than m from W, a pair's
+        distance at V is at least its distance at W less 2 m, so with ``distance`` + 2 m <=
+        dhat + 2 margin the kept candidates hold every pair closer than ``distance`` at V.
+        The set of pairs is the same as a fresh broad phase's; their order (and so the
+        sums' last bits) is the candidates'. ``refresh``:
         run the broad phase again at V when the kept one does not cover V (else a one-off
         broad phase for this query).
         """

@@ -223,14 +223,17 @@ def test_the_kept_broad_phase_finds_every_pair_a_fresh_one_finds():
         expected_runs.append(runs + (k == 4))
     states.append(states[-1] + (upper * [0.05 * DHAT, 0.0, 0.25 * DHAT]).ravel())
     expected_runs.append(runs + 1)
+    # the same pairs' terms summed in another order: a few hundred terms of relative
+    # round-off 2.2e-16 each, far below this
+    round_off = 1e-12
     active = []
     for v, want in zip(states, expected_runs):
         fresh, _ = free_sheets(gap=1.5 * DHAT)
         active.append(contact.num_active(v))
         assert active[-1] == fresh.num_active(v)
-        assert contact.energy(v) == pytest.approx(fresh.energy(v), rel=1e-12, abs=0.0)
+        assert contact.energy(v) == pytest.approx(fresh.energy(v), rel=round_off, abs=0.0)
         g, g_fresh = contact.gradient(v), fresh.gradient(v)
-        assert np.abs(g - g_fresh).max() <= 1e-12 * np.abs(g_fresh).max(initial=0.0)
+        assert np.abs(g - g_fresh).max() <= round_off * np.abs(g_fresh).max(initial=0.0)
         assert contact.broad_phase_runs == want
     assert active[0] == 0 and active[1] > 20 and active[2] > 20    # gaps 1.2, 0.9, 0.6 dhat
 

@@ -85,6 +85,12 @@ def union_pattern(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> sci
     return union
 
 
+def same_pattern(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
+    """Whether two sorted block patterns (``block_pattern``'s, ``union_pattern``'s) hold the
+    same entries."""
+    return a.shape == b.shape and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+
+
 def pattern_covers(pattern: scipy.sparse.csr_matrix, wanted: scipy.sparse.csr_matrix) -> bool:
     """Whether every entry of the block pattern ``wanted`` is in ``pattern`` (same shape)."""
     if wanted.nnz == 0:

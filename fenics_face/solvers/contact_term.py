@@ -41,7 +41,7 @@ from petsc4py import PETSc
 
 from ..errors import InputError
 from ..fem.constraints import Constraints
-from ..fem.symmetric_matrix import add_upper_triangle, block_pattern, union_pattern
+from ..fem.symmetric_matrix import add_upper_triangle, block_pattern, same_pattern, union_pattern
 
 #: The message of a contact solve under mpirun.
 ONE_RANK = ("contact runs on one rank only (the skin's embedding has a column per dof of one rank); "
@@ -87,11 +87,6 @@ class ContactStats:
     hessian_seconds: float = 0.0
     steps: int = 0
     step_seconds: float = 0.0
-
-
-def same_pattern(a: scipy.sparse.csr_matrix, b: scipy.sparse.csr_matrix) -> bool:
-    """Whether two sorted block patterns (``union_pattern``'s) hold the same entries."""
-    return a.shape == b.shape and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
 
 
 class ContactTerm:

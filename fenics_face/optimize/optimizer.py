@@ -63,11 +63,13 @@ from scipy.sparse.linalg import LinearOperator
 
 from ..errors import InputError, SolverError
 from ..fem.model import Material
+from ..fem.tet_geometry import largest_stretches
 from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import levenberg_marquardt
 from . import checkpoint as checkpoint_io
 from .forward_maps import FaceProblem, TargetState
 from .jaw_pose import JawState
+from .jaw_relief import Relief, offending, relieve
 from .observations import vertex_errors_cm
 from .target_groups import TargetGroups
 from .tet_laplacian import material_smoothness
@@ -210,16 +212,30 @@ class Optimizer:
         return D0, b, adjoint
 
     def _jaw_start(self, target: TargetState):
-        """The target's equilibrium with its jaw posed and no load (solved once per search).
+        """The target's equilibrium with its jaw posed and no load (solved once per search), as
+        a Relief: when that equilibrium has a tet past a barrier's limit (or torn past the
+        stretch limit), the loads at relief sites that bring it back (``jaw_relief``).
 
         Raises
         ------
         InputError
-            When that equilibrium is past the tet barrier (``refuse_torn_jaw``)."""
+            When no relief is found and the equilibrium is past the tet barrier
+            (``refuse_torn_jaw``)."""
         if self._jaw_starts.get(target.name) is None:
             result = self.p.solve_target(target, None, robust=True)
-            refuse_torn_jaw(self.p, target, result.u)
-            self._jaw_starts[target.name] = result
+            start = Relief(result, np.zeros(0, dtype=np.int64), np.zeros(0))
+            # relief sites are point loads: the sites of the fit are held, or point forces
+            relievable = self.s.control.control_mode == "displacement" or self.p.loads.is_point
+            if self.p.barrier is not None and offending(self.p.barrier, result.u, limits=True):
+                relief = relieve(self.p, target, result, self.candidates) if relievable else None
+                if relief is None:
+                    refuse_torn_jaw(self.p, target, result.u, self.candidates)    # raises unless admissible
+                else:
+                    start = relief
+                    largest = self.p.force_scale * np.linalg.norm(relief.z.reshape(-1, 3), axis=1).max()
+                    self.log(f"  {target.name}: its jaw pose alone tears or crushes tets past the barriers; "
+                             f"{len(relief.sites)} relief sites (largest load {largest:.3g} N) keep them inside")
+            self._jaw_starts[target.name] = start
         return self._jaw_starts[target.name]
 
     def _candidate_loads(self):
@@ -617,14 +633,23 @@ class Optimizer:
         for t in todo:
             u_start = rest.u if t.jaw is None else self._jaw_start(t).u
             self._record("initial", t, u_start, 0.5 * float(np.sum(p.scaled_residual(t, u_start) ** 2)))
-            t.control_nodes, z_of[t.name] = self.find_control_nodes(t, rest_fact)
+            t.control_nodes, z_search = self.find_control_nodes(t, rest_fact)
             # the linear fit, restricted to the control nodes, starts the nonlinear one
-            t.forces = np.zeros(p.model.num_dofs)
-            t.u = None
-            t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
-            u_linear = rest_fact.solve(t.forces)
+            u_linear = rest_fact.solve(p.loads.loads(t.control_nodes, p.force_scale * z_search))
+            z_relief, relief_forces = np.zeros_like(z_search), np.zeros(p.model.num_dofs)
             if t.jaw is not None:       # the linear fit's prediction from the jaw-only equilibrium
                 u_linear = u_linear + self._jaw_start(t).u
+                # a relieved jaw start: its sites join the target's, their point loads kept in
+                # the start (held sites then hold them where those loads put them)
+                relief = self._jaw_start(t)
+                t.control_nodes, z_search, z_relief = self._with_relief(t, z_search, relief)
+                relief_forces = relief.forces(p)
+            # the site loads: a held site's point load becomes its reaction once it is held;
+            # with point forces as the unknowns, the relief's are theirs
+            held_sites = self.s.control.control_mode == "displacement"
+            z_of[t.name] = z_search if held_sites else z_search + z_relief
+            t.u = None
+            t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_search) + relief_forces
             # the nonlinear equilibrium of the linear fit starts the fit; where it would
             # crush or tear a tet past the tet barrier, the forces are scaled down until not.
             # A jaw target's forces act on its jaw-only equilibrium (solved from there, and
@@ -640,8 +665,9 @@ class Optimizer:
                     raise InputError("optimization settings", f"target {t.name}: even 0.7^20 of the linear fit's "
                                                               f"forces crush or tear a tet past the tet barrier or "
                                                               f"have no equilibrium Newton reaches ({result})")
-                z_of[t.name] = 0.7 * z_of[t.name]
-                t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_of[t.name])
+                z_search = 0.7 * z_search
+                z_of[t.name] = z_search if held_sites else z_search + z_relief
+                t.forces = p.loads.loads(t.control_nodes, p.force_scale * z_search) + relief_forces
                 result = self._start_equilibrium(t, base)
             if scaled:
                 self.log(f"  {t.name}: start forces scaled by 0.7^{scaled} to {' and '.join(sorted(why))}")
@@ -659,6 +685,27 @@ class Optimizer:
                 self._save(-1, z_of, math.inf)          # a resumed run redoes no searched target
             self.log(f"  {t.name}: {len(t.control_nodes)} control nodes")
         return z_of
+
+    def _with_relief(self, t: TargetState, z_search: np.ndarray, start: Relief) -> tuple:
+        """(control nodes, search loads, relief point loads) of jaw target t: its searched sites
+        and the relief sites of its jaw start together, each site's loads on the union (zero
+        elsewhere); within the control budget the searched sites with the smallest loads give way."""
+        if len(start.sites) == 0:
+            return t.control_nodes, z_search, np.zeros_like(z_search)
+        searched, forces = t.control_nodes, z_search.reshape(-1, 3)
+        budget = self.control_budget(t.name)
+        shared = np.isin(searched, start.sites)
+        others = np.flatnonzero(~shared)
+        if budget is not None and len(start.sites) + len(others) > budget:
+            keep = others[np.argsort(-np.linalg.norm(forces[others], axis=1), kind="stable")]
+            others = keep[:max(budget - len(start.sites), 0)]
+        kept = np.sort(np.concatenate([np.flatnonzero(shared), others]))
+        nodes = np.union1d(searched[kept], start.sites)
+        search = np.zeros((len(nodes), 3))
+        relief = np.zeros((len(nodes), 3))
+        search[np.searchsorted(nodes, searched[kept])] = forces[kept]
+        relief[np.searchsorted(nodes, start.sites)] = start.z.reshape(-1, 3)
+        return nodes, search.reshape(-1), relief.reshape(-1)
 
     @single_threaded_blas()       # one BLAS thread, unless the environment sets them
     def run(self) -> OptimizationResult:
@@ -785,31 +832,37 @@ class Optimizer:
         return checks
 
 
-def refuse_torn_jaw(p, target: TargetState, u: np.ndarray) -> None:
+def refuse_torn_jaw(p, target: TargetState, u: np.ndarray, candidates: np.ndarray) -> None:
     """Raise when the jaw alone (the target's pose, no control load: state u, m) crushes or
-    tears a tet past the tet barrier: every start of the force fit is then a scaled copy of
-    a state that is not admissible (scaling the forces down approaches u itself), so the
-    fit could not begin; the message says how far past the barrier and where, for the
-    scene's author (a smaller pose, more free flesh around the jaw, or the target left out).
+    tears a tet past the tet barrier and no relief (``jaw_relief``) brings it back: the
+    fit could not begin from an admissible state; the message says how far past the
+    barrier and where, and how many of those tets have held corners only (no load at the
+    control candidates ``candidates``, input nodes, moves them), for the scene's author (a
+    smaller pose, more free flesh around the jaw, or the target left out).
 
     Raises
     ------
     InputError
-        Naming the target, its jaw angle, the tets past the floor or limit, the extreme J
-        and stretch invariant and the worst tet's centre (cm).
+        Naming the target, its jaw angle, the tets past the floor or limits, the smallest J,
+        the largest principal stretch and the worst tet's centre (cm).
     """
     barrier = p.barrier
     if barrier is None or barrier.admissible(u):
         return
     J, stretch = barrier.measures(u)           # every tet's, on every rank
-    bad = int(np.count_nonzero((J <= barrier.j_floor) | (stretch >= barrier.i_limit)))
-    worst = int(np.argmax(stretch))
-    centre = 100.0 * p.model.points[p.model.tets[worst]].mean(axis=0)
-    j_min, s_max = float(J.min()), float(stretch.max())
+    m = p.model
+    principal = largest_stretches(m.points, m.tets, m.to_nodal(u))
+    past = (J <= barrier.j_floor) | (stretch >= barrier.i_limit) | (principal >= barrier.stretch_limit)
+    bad = int(np.count_nonzero(past))
+    held = int(np.count_nonzero(past & ~np.isin(m.tets, candidates).any(axis=1)))
+    worst = int(np.argmax(principal))
+    centre = 100.0 * m.points[m.tets[worst]].mean(axis=0)
+    j_min, s_max = float(J.min()), float(principal.max())
     angle = target.jaw.summary()["rotation_deg"]
     raise InputError(f"target {target.name}",
                      f"its jaw pose alone ({angle:.1f} deg, no control load) takes {bad} tets past the tet barrier "
-                     f"(smallest J {j_min:.3f}, floor {barrier.j_floor:g}; largest stretch invariant {s_max:.2f}, "
-                     f"limit {barrier.i_limit:.2f}, the worst tet at x y z = {centre[0]:.1f} {centre[1]:.1f} "
-                     f"{centre[2]:.1f} cm): no start of the force fit is admissible; pose the jaw less far, free "
-                     f"more flesh around it ([jaw] gap_m) or leave the target out")
+                     f"(smallest J {j_min:.3f}, floor {barrier.j_floor:g}; largest stretch {s_max:.2f}, "
+                     f"limit {barrier.stretch_limit:g}, the worst tet at x y z = {centre[0]:.1f} {centre[1]:.1f} "
+                     f"{centre[2]:.1f} cm), {held} of them between held nodes only, and no load at the control "
+                     f"candidates brings them back: no start of the force fit is admissible; pose the jaw less far, "
+                     f"free more flesh around it ([jaw] gap_m) or leave the target out")

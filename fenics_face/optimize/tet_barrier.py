@@ -7,8 +7,10 @@ value of a volume-keeping stretch ``stretch_active``, unbounded at that of ``str
 over the tet: the form int r q dx (q a DG0 test function) divided by the tet volume, and
 its ``ufl.derivative`` in u, so any displacement degree is exact. A state in which some tet
 reaches the floor or the limit at its corner-based measures (``tet_geometry``, exact for
-P1) is not admissible: ``admissible`` says so, and the forward maps reject such trial
-points.
+P1), or a largest principal stretch at ``stretch_limit`` (the health report's torn tet: a tet
+that swells, as at the tip of the slit between the lips when the jaw opens, passes it in
+one direction with I1_bar below its limit), is not admissible: ``admissible`` says so, and
+the forward maps reject such trial points.
 
 The rows a least-squares run sees are fixed for that run (``select``): the tets whose J is
 below ``watch_j``, or whose stretch is above ``watch_stretch``, in one of the given
@@ -28,7 +30,7 @@ from ..errors import InputError
 from ..fem import compat
 from ..fem.form_compiler import compile_form
 from ..fem.model import FleshModel
-from ..fem.tet_geometry import isochoric_stretch, stretch_invariant, volume_ratios
+from ..fem.tet_geometry import isochoric_stretch, largest_stretches, stretch_invariant, volume_ratios
 from ..forms.control import crush_barrier, tear_barrier
 from ..typed_values import is_number
 
@@ -75,6 +77,7 @@ class TetBarrier:
         self.model = model
         self.weight = float(weight)
         self.j_active, self.j_floor = float(j_active), float(j_floor)
+        self.stretch_active, self.stretch_limit = float(stretch_active), float(stretch_limit)
         self.i_active, self.i_limit = stretch_invariant(stretch_active), stretch_invariant(stretch_limit)
         self.watch_j = max(float(watch_j), self.j_active)
         self.watch_i = min(stretch_invariant(watch_stretch), self.i_active)
@@ -106,7 +109,11 @@ class TetBarrier:
         return volume_ratios(m.points, m.tets, nodal), isochoric_stretch(m.points, m.tets, nodal)
 
     def admissible(self, u: np.ndarray) -> bool:
-        """Whether every tet keeps J above the floor and its stretch below the limit.
+        """Whether every tet keeps J above the floor, its isochoric stretch below the limit's
+        and its largest principal stretch below the limit itself (a tet that grows in volume,
+        as at a crack tip, can pass the stretch limit in one direction with I1_bar below its
+        limit: the tear residual does not see it, this check does; io.health calls such a
+        tet torn).
 
         Parameters
         ----------
@@ -118,7 +125,10 @@ class TetBarrier:
         bool
         """
         J, stretch = self.measures(u)
-        return bool(J.min() > self.j_floor and stretch.max() < self.i_limit)
+        if not (J.min() > self.j_floor and stretch.max() < self.i_limit):
+            return False
+        m = self.model
+        return bool(largest_stretches(m.points, m.tets, m.to_nodal(u)).max() < self.stretch_limit)
 
     def select(self, states: Iterable[np.ndarray | None], combine=None) -> None:
         """Give rows to the tets near either barrier in one of the states.

@@ -176,11 +176,30 @@ def test_a_jaw_pose_that_alone_tears_is_refused_with_its_figures(model):
     barrier = TetBarrier(model, weight=1.0, j_active=0.9, j_floor=0.6, stretch_active=1.05, stretch_limit=1.3)
     problem = SimpleNamespace(barrier=barrier, model=model)
     target = SimpleNamespace(name="jawOpen", jaw=JawState(np.array([np.radians(18.0), 0.0, 0.0]), np.zeros(3)))
-    refuse_torn_jaw(problem, target, np.zeros(model.num_dofs))
+    everywhere = np.arange(len(model.points))       # every node a candidate: none held
+    refuse_torn_jaw(problem, target, np.zeros(model.num_dofs), everywhere)
     torn = shear(model, 0.002)
-    count = int(np.count_nonzero(isochoric_stretch(model.points, model.tets, model.to_nodal(torn)) >= barrier.i_limit))
+    nodal = model.to_nodal(torn)
+    past = (isochoric_stretch(model.points, model.tets, nodal) >= barrier.i_limit) \
+        | (largest_stretches(model.points, model.tets, nodal) >= barrier.stretch_limit)
+    count = int(np.count_nonzero(past))
     with pytest.raises(InputError) as info:
-        refuse_torn_jaw(problem, target, torn)
+        refuse_torn_jaw(problem, target, torn, everywhere)
     message = str(info.value)
     assert "target jawOpen" in message and "18.0 deg" in message and f"takes {count} tets" in message
-    assert " cm)" in message and count > 0
+    assert " cm), 0 of them between held nodes only" in message and count > 0
+    with pytest.raises(InputError) as info:                  # no candidate: every one held
+        refuse_torn_jaw(problem, target, torn, np.zeros(0, dtype=np.int64))
+    assert f"{count} of them between held nodes only" in str(info.value)
+
+
+def test_a_tet_stretched_past_the_limit_while_growing_is_not_admissible(model):
+    """A stretch of 3.1 along x with the other directions kept (J = 3.1) has I1_bar 5.5,
+    far below the tear limit's 9.67: only the largest-stretch check sees it torn (2.9 is not)."""
+    barrier = TetBarrier(model, weight=1.0, j_active=0.5, j_floor=0.3, stretch_active=2.0, stretch_limit=3.0)
+    for factor, ok in ((2.9, True), (3.1, False)):
+        nodal = model.points * np.array([factor - 1.0, 0.0, 0.0])
+        u = model.to_dofs(nodal)
+        J, stretch = barrier.measures(u)
+        assert J.min() > barrier.j_active and stretch.max() < 0.6 * barrier.i_limit   # far from both limits
+        assert barrier.admissible(u) is ok

@@ -1,0 +1,144 @@
+"""Relief sites of a torn jaw start (fenics_face.optimize.jaw_relief, Optimizer._jaw_start).
+
+Scene: the default 2 x 2 x 1 cm box, bottom clamped (the cranium); the "mandible" is the
+side face x = 0 above the bottom, lifted by the jaw pose (a translation up, no rotation).
+The tets of the first column, between the clamped bottom and the lifted mandible, stretch
+like the flesh at a mouth corner when the jaw opens: at a lift of 8.5 mm their largest
+principal stretch passes 3 (torn), and past 9.5 mm a tet with held corners only (the
+clamped bottom and the mandible) is torn past the barrier, which no load can change.
+
+- 8.5 mm: relief sites at the candidate corners of the torn tets bring every tet inside the
+  limits, and the relieved state is the equilibrium of the relief loads;
+- 12 mm: refused, naming the target and the barrier;
+- 4 mm: nothing torn, no relief;
+- the control search adds the relief sites to the searched ones, their loads kept, and the
+  fit starts from an admissible state;
+- the measures' corner gradients (largest stretch, I1_bar, J): Taylor remainders of order 2.
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from box_face_problem import NORMAL_WEIGHT_M, TOP_Z
+from box_meshes import grid_surface
+from fenics_face.errors import InputError
+from fenics_face.fem.model import FleshModel, Material
+from fenics_face.fem.skin_sampling import build_sampling_operator
+from fenics_face.fem.tet_geometry import deformation_gradients, largest_stretches, volume_ratios
+from fenics_face.optimize.formulation import SOUND
+from fenics_face.optimize.forward_maps import FaceProblem
+from fenics_face.optimize.jaw_relief import goals, measure_gradient, offending
+from fenics_face.optimize.observations import SkinObservation
+from fenics_face.optimize.optimizer import Optimizer
+from fenics_face.solvers.quasi_static import QuasiStaticSolver
+from taylor import TAYLOR_EPS, orders_of
+
+
+def lifted_jaw(box_mesh, lift_m: float, formulation=SOUND):
+    """(problem, optimizer, target, candidates) of the box with the mandible lifted ``lift_m``."""
+    points, tets = (np.array(a) for a in box_mesh)
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    bottom = np.flatnonzero(points[:, 2] < 1e-9)
+    mandible = np.flatnonzero((points[:, 0] < 1e-9) & (points[:, 2] > 1e-9))
+    solver = QuasiStaticSolver(model, np.concatenate([bottom, mandible]))
+    skin, tris = grid_surface(5, 5, TOP_Z - 1e-4)
+    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
+    pose = SimpleNamespace(rotation=np.eye(3), translation=np.array([0.0, 0.0, lift_m]), teeth_residual_m=0.0)
+    lifted = skin + np.array([0.0, 0.0, 0.3 * lift_m]) * (skin[:, :1] < 0.006)
+    problem = FaceProblem(model, solver, obs, {"lift": lifted}, optimized_tets=np.ones(len(tets), bool),
+                          formulation=formulation, mandible_nodes=mandible, jaw_poses={"lift": pose})
+    candidates = np.setdiff1d(np.arange(len(points)), np.concatenate([bottom, mandible]))
+    opt = Optimizer(problem, candidates, log=lambda line: None)
+    return problem, opt, problem.targets["lift"], candidates
+
+
+def stretch_and_j(problem, u):
+    m = problem.model
+    nodal = m.to_nodal(u)
+    return largest_stretches(m.points, m.tets, nodal).max(), volume_ratios(m.points, m.tets, nodal).min()
+
+
+def test_a_torn_jaw_start_is_relieved_by_loads_at_candidates(box_mesh):
+    problem, opt, t, candidates = lifted_jaw(box_mesh, 0.0085)
+    plain = problem.solve_target(t, None, robust=True)
+    s_plain, _ = stretch_and_j(problem, plain.u)
+    assert s_plain > problem.barrier.stretch_limit            # the jaw alone tears the first column
+    assert not problem.barrier.admissible(plain.u)
+    start = opt._jaw_start(t)
+    assert len(start.sites) > 0 and np.all(np.isin(start.sites, candidates))
+    s, j = stretch_and_j(problem, start.u)
+    assert s < problem.barrier.stretch_limit and j > problem.barrier.j_floor
+    assert problem.barrier.admissible(start.u) and not offending(problem.barrier, start.u, limits=True)
+    # the relieved state is the equilibrium of the relief's point loads with the jaw posed:
+    # a solve from it stays there (Newton's tolerance), and without them it is torn again
+    forces = start.forces(problem)
+    assert np.count_nonzero(np.abs(forces) > 0) <= 3 * len(start.sites)
+    t.u = start.u
+    again = problem.solve_target(t, forces)
+    np.testing.assert_allclose(again.u, start.u, rtol=0, atol=1e-9 * np.abs(start.u).max())
+    t.u = start.u
+    unloaded = problem.solve_target(t, None)
+    assert stretch_and_j(problem, unloaded.u)[0] > problem.barrier.stretch_limit
+
+
+def test_a_jaw_tearing_tets_between_held_nodes_is_refused(box_mesh):
+    problem, opt, t, _ = lifted_jaw(box_mesh, 0.012)
+    with pytest.raises(InputError) as err:
+        opt._jaw_start(t)
+    text = str(err.value)
+    assert "target lift" in text and "past the tet barrier" in text and "held nodes" in text
+
+
+def test_an_admissible_jaw_start_has_no_relief(box_mesh):
+    problem, opt, t, _ = lifted_jaw(box_mesh, 0.004)
+    start = opt._jaw_start(t)
+    assert len(start.sites) == 0 and len(start.z) == 0
+    t.u = None
+    plain = problem.solve_target(t, None, robust=True)
+    np.testing.assert_array_equal(start.u, plain.u)
+
+
+def test_the_search_keeps_the_relief_sites_and_starts_admissible(box_mesh):
+    problem, opt, t, _ = lifted_jaw(box_mesh, 0.0085, SOUND.replace("test", outer_iterations=1))
+    relief = opt._jaw_start(t)
+    z_of = opt._control_search()
+    assert np.all(np.isin(relief.sites, t.control_nodes))
+    budget = opt.control_budget("lift")
+    assert budget is None or len(t.control_nodes) <= budget
+    # the start's loads: the relief's on its sites plus the search's, scaled or not
+    assert problem.barrier.admissible(t.u) and not problem.rejects(t, t.result)
+    assert len(z_of["lift"]) >= 3 * len(t.control_nodes)
+
+
+@pytest.mark.parametrize("measure", ["s", "i", "j"])
+def test_measure_gradients_have_taylor_order_two(measure):
+    rng = np.random.default_rng(7)
+    X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float) * 0.004
+    y0 = X + 0.002 * rng.standard_normal((4, 3))
+    rest_inverse = np.linalg.inv((X[1:] - X[0]).T)
+
+    def value(y):
+        F = deformation_gradients(X, np.arange(4)[None], y - X)[0]
+        if measure == "s":
+            return np.linalg.svd(F, compute_uv=False)[0]
+        if measure == "i":
+            return np.sum(F * F) / np.cbrt(np.linalg.det(F) ** 2)
+        return np.linalg.det(F)
+
+    F0 = deformation_gradients(X, np.arange(4)[None], y0 - X)[0]
+    assert np.linalg.det(F0) > 0.2
+    g = measure_gradient(F0, rest_inverse, measure)
+    v = 0.002 * rng.standard_normal((4, 3))
+    rem = np.array([abs(value(y0 + e * v) - value(y0) - e * np.sum(g * v)) for e in TAYLOR_EPS])
+    assert rem[-1] > 1e3 * np.finfo(float).eps * abs(value(y0))    # above round-off
+    assert orders_of(rem).min() >= 1.9, rem
+
+
+def test_goals_lie_inside_the_limits(box_mesh):
+    problem, *_ = lifted_jaw(box_mesh, 0.004)
+    b = problem.barrier
+    s, i, j = goals(b)
+    assert b.stretch_active < s < b.stretch_limit and b.i_active < i < b.i_limit and b.j_floor < j < b.j_active

@@ -42,6 +42,33 @@ def box_face_problem(box_mesh, skin_z: float):
     return problem, top
 
 
+def box_jaw_problem(box_mesh, poses: dict, *, targets=None, formulation=PAPER, fit_jaw_pose: bool = False):
+    """(problem, top nodes sorted by y then x, mandible nodes) on the box with a jaw: the
+    bottom clamped (the cranium), the side face x = 0 above it the mandible, posed per
+    target by ``poses`` (name -> pose with rotation, translation, teeth_residual_m).
+    ``targets``: skin grid (m) -> {name: target positions}; default "raise" (a 1 mm bump)
+    and "shear" (a uniform shift)."""
+    points, tets = (np.array(a) for a in box_mesh)
+    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
+    bottom = np.flatnonzero(points[:, 2] < 1e-9)
+    mandible = np.flatnonzero((points[:, 0] < 1e-9) & (points[:, 2] > 1e-9))
+    solver = QuasiStaticSolver(model, np.concatenate([bottom, mandible]))
+    skin, tris = grid_surface(5, 5, TOP_Z - 1e-4)
+    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
+    if targets is None:
+        bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
+        made = {"raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),
+                "shear": skin + np.array([5e-4, -2e-4, -3e-4])}
+    else:
+        made = targets(skin)
+    centroids = points[tets].mean(axis=1)
+    problem = FaceProblem(model, solver, obs, made, optimized_tets=centroids[:, 2] > 0.003, formulation=formulation,
+                          mandible_nodes=mandible, jaw_poses=poses, fit_jaw_pose=fit_jaw_pose)
+    top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
+    top = top[np.lexsort(points[top, :2].T)]
+    return problem, top, mandible
+
+
 def max_strain(model, u):
     """Largest |grad u| entry over the tets (P1: constant per tet)."""
     X = model.points[model.tets]

@@ -15,15 +15,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from box_face_problem import NORMAL_WEIGHT_M, TOP_Z, load_targets, smooth_log_material, solver_floor
-from box_meshes import grid_surface
+from box_face_problem import box_jaw_problem, load_targets, smooth_log_material, solver_floor
 from fenics_face.errors import InputError
-from fenics_face.fem.model import FleshModel, Material
-from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.optimize.formulation import PAPER
 from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.jaw_pose import JawState, left_jacobian, rigid_derivative, rotation_matrix, rotation_vector
-from fenics_face.optimize.observations import SkinObservation
 from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from taylor import TAYLOR_EPS, assert_taylor_order_two
 
@@ -32,24 +28,10 @@ POSE = SimpleNamespace(rotation=rotation_matrix([0.01, -0.03, 0.005]), translati
 
 
 def jaw_problem(box_mesh, *, fit_jaw_pose=False, poses=None):
-    """(problem, top nodes sorted by y then x, mandible nodes) on the box with a jaw."""
-    points, tets = (np.array(a) for a in box_mesh)
-    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
-    bottom = np.flatnonzero(points[:, 2] < 1e-9)
-    mandible = np.flatnonzero((points[:, 0] < 1e-9) & (points[:, 2] > 1e-9))
-    solver = QuasiStaticSolver(model, np.concatenate([bottom, mandible]))
-    skin, tris = grid_surface(5, 5, TOP_Z - 1e-4)
-    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
-    bump = 1e-3 * np.sin(np.pi * skin[:, 0] / 0.02) * np.sin(np.pi * skin[:, 1] / 0.02)
-    targets = {"raise": skin + np.column_stack([0 * bump, 0 * bump, bump]),
-               "shear": skin + np.array([5e-4, -2e-4, -3e-4])}
-    centroids = points[tets].mean(axis=1)
+    """(problem, top nodes sorted by y then x, mandible nodes) on the box with a jaw, both
+    targets at POSE unless ``poses`` says otherwise (box_face_problem.box_jaw_problem)."""
     poses = {"raise": POSE, "shear": POSE} if poses is None else poses
-    problem = FaceProblem(model, solver, obs, targets, optimized_tets=centroids[:, 2] > 0.003, formulation=PAPER,
-                          mandible_nodes=mandible, jaw_poses=poses, fit_jaw_pose=fit_jaw_pose)
-    top = np.flatnonzero(points[:, 2] > TOP_Z - 1e-9)
-    top = top[np.lexsort(points[top, :2].T)]
-    return problem, top, mandible
+    return box_jaw_problem(box_mesh, poses, fit_jaw_pose=fit_jaw_pose)
 
 
 # ----------------------------------------------------------------------------- rotations

@@ -22,34 +22,25 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from box_face_problem import NORMAL_WEIGHT_M, TOP_Z
-from box_meshes import grid_surface
+from box_face_problem import box_jaw_problem
 from fenics_face.errors import InputError
-from fenics_face.fem.model import FleshModel, Material
-from fenics_face.fem.skin_sampling import build_sampling_operator
 from fenics_face.fem.tet_geometry import deformation_gradients, largest_stretches, volume_ratios
 from fenics_face.optimize.formulation import SOUND
-from fenics_face.optimize.forward_maps import FaceProblem
 from fenics_face.optimize.jaw_relief import goals, measure_gradient, offending
-from fenics_face.optimize.observations import SkinObservation
 from fenics_face.optimize.optimizer import Optimizer
-from fenics_face.solvers.quasi_static import QuasiStaticSolver
 from taylor import TAYLOR_EPS, orders_of
 
 
 def lifted_jaw(box_mesh, lift_m: float, formulation=SOUND):
     """(problem, optimizer, target, candidates) of the box with the mandible lifted ``lift_m``."""
-    points, tets = (np.array(a) for a in box_mesh)
-    model = FleshModel(points, tets, Material.uniform(len(tets), 6.0e4, 0.4))
-    bottom = np.flatnonzero(points[:, 2] < 1e-9)
-    mandible = np.flatnonzero((points[:, 0] < 1e-9) & (points[:, 2] > 1e-9))
-    solver = QuasiStaticSolver(model, np.concatenate([bottom, mandible]))
-    skin, tris = grid_surface(5, 5, TOP_Z - 1e-4)
-    obs = SkinObservation(build_sampling_operator(model, skin), tris, NORMAL_WEIGHT_M)
     pose = SimpleNamespace(rotation=np.eye(3), translation=np.array([0.0, 0.0, lift_m]), teeth_residual_m=0.0)
-    lifted = skin + np.array([0.0, 0.0, 0.3 * lift_m]) * (skin[:, :1] < 0.006)
-    problem = FaceProblem(model, solver, obs, {"lift": lifted}, optimized_tets=np.ones(len(tets), bool),
-                          formulation=formulation, mandible_nodes=mandible, jaw_poses={"lift": pose})
+
+    def lifted(skin):
+        return {"lift": skin + np.array([0.0, 0.0, 0.3 * lift_m]) * (skin[:, :1] < 0.006)}
+
+    problem, _, mandible = box_jaw_problem(box_mesh, {"lift": pose}, targets=lifted, formulation=formulation)
+    points = problem.model.points
+    bottom = np.flatnonzero(points[:, 2] < 1e-9)
     candidates = np.setdiff1d(np.arange(len(points)), np.concatenate([bottom, mandible]))
     opt = Optimizer(problem, candidates, log=lambda line: None)
     return problem, opt, problem.targets["lift"], candidates

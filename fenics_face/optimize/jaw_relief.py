@@ -41,7 +41,8 @@ MAX_HALVINGS = 5
 @dataclass
 class Relief:
     """A relieved jaw-only state: its equilibrium, the relief sites (input nodes) and their
-    loads, scaled like the fit's (``forces = loads(sites, force_scale * z)``)."""
+    point loads, scaled like the fit's (``forces``: point_loads(problem).loads(sites,
+    force_scale * z))."""
 
     result: object                 # NewtonResult
     sites: np.ndarray

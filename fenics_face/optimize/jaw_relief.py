@@ -25,7 +25,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SolverError
-from ..fem.tet_geometry import deformation_gradients, stretch_invariant
+from ..fem import portable_math
+from ..fem.tet_geometry import (
+    deformation_gradients,
+    isochoric_stretch,
+    largest_stretches,
+    stretch_invariant,
+    volume_ratios,
+)
 from .control_loads import ControlLoads
 
 #: how far back from each barrier's limit the relieved state's measures are put: a fraction
@@ -80,14 +87,13 @@ def offending(barrier, u: np.ndarray, limits: bool = False) -> list[tuple[int, s
     ``limits``: past the limits themselves instead (the barriers' floor and limit, the
     largest stretch past the stretch limit: a torn tet)."""
     m = barrier.model
-    F = deformation_gradients(m.points, m.tets, m.to_nodal(u))
-    J = np.linalg.det(F)
-    sv = np.linalg.svd(F, compute_uv=False)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        inv = np.einsum("tij,tij->t", F, F) / np.cbrt(J * J)
+    nodal = m.to_nodal(u)
+    J = volume_ratios(m.points, m.tets, nodal)
+    inv = isochoric_stretch(m.points, m.tets, nodal)       # inf where J <= 0: the J rows see those
+    largest = largest_stretches(m.points, m.tets, nodal)
     s_goal, i_goal, j_goal = (barrier.stretch_limit, barrier.i_limit, barrier.j_floor) if limits else goals(barrier)
     tol = 0.0 if limits else GOAL_TOLERANCE
-    out = [(int(k), "s", s_goal - sv[k, 0]) for k in np.flatnonzero(sv[:, 0] > s_goal + tol)]
+    out = [(int(k), "s", s_goal - largest[k]) for k in np.flatnonzero(largest > s_goal + tol)]
     out += [(int(k), "i", i_goal - inv[k]) for k in np.flatnonzero((J > 0) & (inv > i_goal + tol))]
     out += [(int(k), "j", j_goal - J[k]) for k in np.flatnonzero(J < j_goal - tol)]
     return out
@@ -101,7 +107,7 @@ def measure_gradient(F: np.ndarray, rest_inverse: np.ndarray, measure: str) -> n
         U, _, Vt = np.linalg.svd(F)
         dF = np.outer(U[:, 0], Vt[0])
     elif measure == "i":
-        c = np.cbrt(J * J)
+        c = float(portable_math.cbrt(J)) ** 2
         dF = (2.0 * F - (2.0 / 3.0) * np.sum(F * F) * np.linalg.inv(F).T) / c
     else:
         dF = J * np.linalg.inv(F).T

@@ -104,8 +104,10 @@ class TetBarrier:
         J, I1_bar : numpy.ndarray
             Shape (T,) each.
         """
+        return self._measures_of(self.model.to_nodal(u))
+
+    def _measures_of(self, nodal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m = self.model
-        nodal = m.to_nodal(u)
         return volume_ratios(m.points, m.tets, nodal), isochoric_stretch(m.points, m.tets, nodal)
 
     def admissible(self, u: np.ndarray) -> bool:
@@ -124,11 +126,12 @@ class TetBarrier:
         -------
         bool
         """
-        J, stretch = self.measures(u)
+        m = self.model
+        nodal = m.to_nodal(u)
+        J, stretch = self._measures_of(nodal)
         if not (J.min() > self.j_floor and stretch.max() < self.i_limit):
             return False
-        m = self.model
-        return bool(largest_stretches(m.points, m.tets, m.to_nodal(u)).max() < self.stretch_limit)
+        return bool(largest_stretches(m.points, m.tets, nodal).max() < self.stretch_limit)
 
     def select(self, states: Iterable[np.ndarray | None], combine=None) -> None:
         """Give rows to the tets near either barrier in one of the states.

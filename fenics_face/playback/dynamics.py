@@ -74,8 +74,16 @@ rank only (an InputError otherwise).
 
 Substeps (``advance``): a frame is split so that neither the prescribed nodes nor the
 sphere move more than ``max_step_displacement_m`` (default 1/4 of the mean tet edge) per
-substep; a substep whose Newton solve fails, or whose free nodes move more than that, is
-rejected and halved; after easy steps the step doubles again (never beyond the frame).
+substep, the rest of the frame always in equal substeps no longer than the step (a step that
+left a sliver of 1e-6 s at the frame's end failed its Newton solve: the inertia M/h^2 swamps
+it); a substep whose Newton solve fails, or whose free nodes move more than that, is
+rejected and halved; after easy steps (at most ``EASY_NEWTON_ITERATIONS`` Newton iterations,
+the free nodes within half the move limit) the step doubles again (never beyond the frame),
+and a step below the move rule's (after a halving here or in the last frame, whose last step
+is the next frame's first) doubles back toward it after any substep of at most half Newton's
+cap within half the move limit: the cause of a refusal (a start the CCD refused as the jaw
+turns, a solve that wandered) is local in time, and a frame that stayed at the halved step
+took 9 substeps where the move rule asks for 4 (docs/results.md, eighth session).
 Newton's cap per substep is 30 iterations: with skin contact the solve wanders while pairs
 come into and out of the barrier's range (residuals of 1e-2 to 1e-1 N rising and falling
 for 5-15 iterations) before it converges quadratically, and a halved substep wanders as
@@ -126,6 +134,9 @@ SCHEMES = ("backward_euler", "midpoint", "static")
 #: (a jaw that starts, stops or turns); below it the inertial start distorts the jaw band by
 #: less than a tenth of what a substep may move, and the response's factorization is not spent.
 PREDICTOR_JUMP = 0.1
+#: A substep is easy, and the next one doubles, when its Newton solve took at most this many
+#: iterations and its free nodes moved less than half the move limit.
+EASY_NEWTON_ITERATIONS = 4
 
 
 @dataclass
@@ -934,14 +945,15 @@ class FleshDynamics:
             move = max(move, float(np.linalg.norm(self.sphere.centre_at(t_end, self.fps)
                                                   - self.sphere.centre_at(t0, self.fps))))
         n0 = max(1, math.ceil(move / self.max_step_m))
-        h = span / n0
+        h = h_rule = span / n0
         if h_hint is not None:
             h = min(h, max(h_hint, span / self.s.max_substeps_per_frame))
         h_min = span / self.s.max_substeps_per_frame
         substeps = rejected = newton = 0
         worst_pen = 0.0
         while self.t < t_end - 1e-12 * span:
-            h = min(h, t_end - self.t)
+            remaining = t_end - self.t
+            h = remaining / max(1, math.ceil(remaining / h - 1e-3))   # equal steps to t_end: no sliver of a step
             saved = (self.u.copy(), self.v.copy(), self.t)
             try:
                 info = self.step(h, prescribed_at(self.t + h), constrained_nodes, scheme)
@@ -964,8 +976,11 @@ class FleshDynamics:
                 continue
             substeps += 1
             worst_pen = max(worst_pen, self.skin_penetration())
-            if info.iterations <= 4 and increment < 0.5 * self.max_step_m:
-                h = min(2.0 * h, span)
+            if increment < 0.5 * self.max_step_m:
+                if info.iterations <= EASY_NEWTON_ITERATIONS:
+                    h = min(2.0 * h, span)
+                elif h < h_rule and info.iterations <= self.s.max_newton_iterations // 2:
+                    h = min(2.0 * h, h_rule)     # back toward the move rule's step after a halving
         self.t = t_end
         return AdvanceInfo(substeps, rejected, newton, worst_pen, h)
 

@@ -557,6 +557,20 @@ class FaceProblem:
                 clamped_nodes=self.solver.constrained_nodes, **contact)
         return self._held_solvers[key]
 
+    def held_jump_fraction(self, target: TargetState, held: np.ndarray) -> float:
+        """The fraction in [0, 1] of the jump of the target's held control nodes, from its state
+        ``target.u`` to the displacements ``held`` (dof array, m), that a contact solve can
+        start from: the straight path of the skin and the teeth crosses no surface and moves
+        no skin vertex further than the contact's ``max_move_m`` (the check every trial solve
+        makes, ``quasi_static.check_contact_start``); 1 without a contact or a state.
+        Collective on the model's ranks."""
+        if self.contact is None or target.u is None:
+            return 1.0
+        solver = self.held_solver(target.control_nodes)
+        self.pose_contact(target.jaw)
+        start = solver.constraints.start(target.u, self._prescribed(held, target.jaw))
+        return float(self.contact.collision_free_step(target.u, start - target.u))
+
     def held_displacements(self, target: TargetState) -> np.ndarray:
         """Dof array (m): the target's current u on its control nodes, zero elsewhere."""
         dofs = self.control_dofs(target.control_nodes)

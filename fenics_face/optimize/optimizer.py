@@ -74,6 +74,12 @@ from .observations import vertex_errors_cm
 from .target_groups import TargetGroups
 from .tet_laplacian import material_smoothness
 
+#: The part of the collision-free fraction of a held-site jump that LM's step is cut to
+#: (``Optimizer._contact_step_scale``): the fraction's own end is where a pair has closed to a
+#: tenth of its gap or a skin vertex moved exactly the contact's cap, which a trial's start
+#: must not reach.
+HELD_JUMP_SAFETY = 0.9
+
 
 @dataclass
 class TargetOutcome:
@@ -378,8 +384,7 @@ class Optimizer:
         if target.held:
             residual, jacobian, _ = self.p.displacement_map(target, target.control_nodes, gamma_f)
             regularization = None
-            if self.s.safeguards.control_step_limit is not None:
-                step_filter = self._control_step_filter(target)
+            step_filter = self._control_step_filter(target)
         else:
             residual, jacobian, _ = self.p.force_map(target, target.control_nodes)
             regularization = math.sqrt(gamma_f) if gamma_f > 0 else None
@@ -401,12 +406,17 @@ class Optimizer:
         """A trust region for held displacements z = d / length_scale: the step is scaled
         down so that no control node moves by more than ``control_step_limit`` times the
         shortest rest edge of its tets (a longer move can invert the tets next to it, where
-        the trial solve stalls)."""
-        limit = self.s.safeguards.control_step_limit * self.p.node_lengths(target.control_nodes) / self.p.length_scale
+        the trial solve stalls), and with a contact so that the sites' jump can start a
+        trial solve (``_contact_step_scale``)."""
+        limit = None if self.s.safeguards.control_step_limit is None else \
+            self.s.safeguards.control_step_limit * self.p.node_lengths(target.control_nodes) / self.p.length_scale
 
         def step_filter(x, step):
-            ratio = float(np.max(np.linalg.norm(step.reshape(-1, 3), axis=1) / limit))
-            return step if ratio <= 1.0 else step / ratio
+            if limit is not None:
+                ratio = float(np.max(np.linalg.norm(step.reshape(-1, 3), axis=1) / limit))
+                step = step if ratio <= 1.0 else step / ratio
+            scale = self._contact_step_scale(target, x, step)
+            return step if scale >= 1.0 else scale * step
 
         return step_filter
 
@@ -463,10 +473,18 @@ class Optimizer:
         regularization = scipy.sparse.block_diag(
             [scipy.sparse.diags(math.sqrt(gamma_f) * force_rows), math.sqrt(gamma_m) * L], format="csr")
         material_filter = p.materials.step_filter(self.s.safeguards.material_step_limit)
+        blocks = np.cumsum([0] + [len(z) for z in all_z])     # every target's unknowns in x
+        bounds = first + np.cumsum([0] + sizes)                 # this group's
+        mine = [(t, int(bounds[i]), int(bounds[i + 1])) for i, t in enumerate(targets)]
 
         def step_filter(x, step):
             out = step.copy()
             out[num_forces:] = material_filter(x[num_forces:], step[num_forces:])
+            # a held target's sites: no trial start through a surface (_contact_step_scale)
+            scales = self.groups.gather([self._contact_step_scale(t, x[a:b], out[a:b]) for t, a, b in mine])
+            for k, scale in enumerate(s for part in scales for s in part):
+                if scale < 1.0:
+                    out[blocks[k]:blocks[k + 1]] *= scale
             return out
 
         stage = f"joint[{outer}]"
@@ -492,6 +510,29 @@ class Optimizer:
         """True when the target's jaw pose is an unknown of its fit (the last six of its z): free
         sites (force_map, or the joint fit) or held kernel sites (the joint fit)."""
         return target.jaw is not None and target.jaw.fitted and (not target.held or self.p.holds_kernel_sites(target))
+
+    def _held_of(self, target: TargetState, z: np.ndarray) -> np.ndarray:
+        """The held displacements (dof array, m) of a held target's unknowns z: all of its site
+        unknowns with point sites (d / length_scale), their second half with kernel sites
+        ([loads; d / length_scale])."""
+        p = self.p
+        z = self._site_unknowns(target, z)
+        held = np.zeros(p.model.num_dofs)
+        dofs, positions = p.model.node_dof_positions(target.control_nodes)
+        held[dofs] = p.length_scale * z[len(z) // 2 if p.holds_kernel_sites(target) else 0:][positions]
+        return held
+
+    def _contact_step_scale(self, target: TargetState, z: np.ndarray, step: np.ndarray) -> float:
+        """The factor in (0, 1] that LM's step of a held target's unknowns (z to z + step) is
+        scaled by so that its trial solve can start: where the jump of the held sites would
+        carry the skin through a surface or move a skin vertex beyond the contact's
+        ``max_move_m`` (``FaceProblem.held_jump_fraction``), HELD_JUMP_SAFETY of the fraction
+        that does neither (a trial solve refuses that start, and LM would only raise its
+        damping; docs/physics.md). 1 for a free target or without a contact."""
+        if not target.held or self.p.contact is None:
+            return 1.0
+        alpha = self.p.held_jump_fraction(target, self._held_of(target, np.asarray(z) + np.asarray(step)))
+        return 1.0 if alpha >= 1.0 else HELD_JUMP_SAFETY * alpha
 
     def _site_unknowns(self, target: TargetState, z: np.ndarray) -> np.ndarray:
         """The target's z without a fitted jaw pose's six."""
@@ -799,11 +840,8 @@ class Optimizer:
         for t in p.targets.values():
             if t.u is None:    # resumed after the search only: no equilibrium yet
                 if t.held:
-                    held = np.zeros(p.model.num_dofs)
-                    dofs, positions = p.model.node_dof_positions(t.control_nodes)
                     kernel = p.holds_kernel_sites(t)
-                    z = self._site_unknowns(t, z_of[t.name])
-                    held[dofs] = p.length_scale * z[len(z) // 2 if kernel else 0:][positions]
+                    held = self._held_of(t, z_of[t.name])
                     t.u = p.solve_target(t, t.forces if kernel else None, robust=True, held=held).u
                     if not kernel:
                         t.forces = p.reaction_forces(t.u, p.control_dofs(t.control_nodes))

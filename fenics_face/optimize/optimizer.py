@@ -482,7 +482,7 @@ class Optimizer:
             out[num_forces:] = material_filter(x[num_forces:], step[num_forces:])
             # a held target's sites: no trial start through a surface (_contact_step_scale)
             scales = self.groups.gather([self._contact_step_scale(t, x[a:b], out[a:b]) for t, a, b in mine])
-            for k, scale in enumerate(s for part in scales for s in part):
+            for k, scale in enumerate(c for part in scales for c in part):
                 if scale < 1.0:
                     out[blocks[k]:blocks[k + 1]] *= scale
             return out
@@ -528,7 +528,7 @@ class Optimizer:
         carry the skin through a surface or move a skin vertex beyond the contact's
         ``max_move_m`` (``FaceProblem.held_jump_fraction``), HELD_JUMP_SAFETY of the fraction
         that does neither (a trial solve refuses that start, and LM would only raise its
-        damping; docs/physics.md). 1 for a free target or without a contact."""
+        damping; docs/contact.md). 1 for a free target or without a contact."""
         if not target.held or self.p.contact is None:
             return 1.0
         alpha = self.p.held_jump_fraction(target, self._held_of(target, np.asarray(z) + np.asarray(step)))

@@ -74,9 +74,9 @@ rank only (an InputError otherwise).
 
 Substeps (``advance``): a frame is split so that neither the prescribed nodes nor the
 sphere move more than ``max_step_displacement_m`` (default 1/4 of the mean tet edge) per
-substep, the rest of the frame always in equal substeps no longer than the step (a step that
-left a sliver of 1e-6 s at the frame's end failed its Newton solve: the inertia M/h^2 swamps
-it); a substep whose Newton solve fails, or whose free nodes move more than that, is
+substep, the rest of the frame always in equal substeps at most 0.1 % longer than the step
+(one that left a sliver of 1e-6 s at the frame's end failed its Newton solve: the inertia
+M/h^2 swamps it); a substep whose Newton solve fails, or whose free nodes move more than that, is
 rejected and halved; after easy steps (at most ``EASY_NEWTON_ITERATIONS`` Newton iterations,
 the free nodes within half the move limit) the step doubles again (never beyond the frame),
 and a step below the move rule's (after a halving here or in the last frame, whose last step

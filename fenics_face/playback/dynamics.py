@@ -77,13 +77,16 @@ sphere move more than ``max_step_displacement_m`` (default 1/4 of the mean tet e
 substep, the rest of the frame always in equal substeps at most 0.1 % longer than the step
 (one that left a sliver of 1e-6 s at the frame's end failed its Newton solve: the inertia
 M/h^2 swamps it); a substep whose Newton solve fails, or whose free nodes move more than that, is
-rejected and halved; after easy steps (at most ``EASY_NEWTON_ITERATIONS`` Newton iterations,
-the free nodes within half the move limit) the step doubles again (never beyond the frame),
-and a step below the move rule's (after a halving here or in the last frame, whose last step
-is the next frame's first) doubles back toward it after any substep of at most half Newton's
-cap within half the move limit: the cause of a refusal (a start the CCD refused as the jaw
-turns, a solve that wandered) is local in time, and a frame that stayed at the halved step
-took 9 substeps where the move rule asks for 4 (docs/results.md, eighth session).
+rejected and halved; after easy steps (at most ``EASY_NEWTON_ITERATIONS`` Newton iterations)
+the step doubles again (never beyond the frame), and a step below the move rule's (after a
+halving here or in the last frame, whose last step is the next frame's first) doubles back
+toward it after any substep of at most half Newton's cap, each when the substep's free-node
+move, scaled to the longer step, stays within the move limit: the cause of a refusal (a
+start the CCD refused as the jaw turns, a solve that wandered) is local in time, and a
+frame that stayed at the halved step took 9 substeps where the move rule asks for 4
+(docs/results.md, eighth session); with the move required within half the limit instead
+of scaled, a step of 3/4 of the rule's moving 0.83 mm of a 1.42 mm limit never grew back,
+and 15 frames took 4 substeps where the rule asks for 3 (ninth session).
 Newton's cap per substep is 30 iterations: with skin contact the solve wanders while pairs
 come into and out of the barrier's range (residuals of 1e-2 to 1e-1 N rising and falling
 for 5-15 iterations) before it converges quadratically, and a halved substep wanders as
@@ -134,8 +137,8 @@ SCHEMES = ("backward_euler", "midpoint", "static")
 #: (a jaw that starts, stops or turns); below it the inertial start distorts the jaw band by
 #: less than a tenth of what a substep may move, and the response's factorization is not spent.
 PREDICTOR_JUMP = 0.1
-#: A substep is easy, and the next one doubles, when its Newton solve took at most this many
-#: iterations and its free nodes moved less than half the move limit.
+#: A substep is easy, and the next one doubles (if its free nodes' move, doubled, keeps within
+#: the move limit), when its Newton solve took at most this many iterations.
 EASY_NEWTON_ITERATIONS = 4
 
 
@@ -545,9 +548,11 @@ class FleshDynamics:
         self.u = np.zeros(n)
         self.v = np.zeros(n)
         self.t = 0.0
-        #: an extra external nodal load (dof array, N) on the free nodes, or None; playback
-        #: holds released control nodes with it (fenics_face.playback.player)
-        self.external_force: np.ndarray | None = None
+        #: an extra external nodal load on the free nodes (N): a dof array, a function of the
+        #: time (s) giving one, evaluated at each step's t* (``external_force_at``), or None;
+        #: playback drives the kernel sites and holds released control nodes with it
+        #: (fenics_face.playback.player)
+        self.external_force: np.ndarray | Callable[[float], np.ndarray] | None = None
         #: the skin's barrier contact (module docstring), or None
         self.surface_contact = contact
         #: t (s) -> {obstacle index: (R (3, 3), t (3,) m)}: the moving obstacles' poses, or None
@@ -744,8 +749,9 @@ class FleshDynamics:
         constraints = self.constraints(constrained_nodes)
         cdofs = constraints.vertex_dofs
         u, v = self.u, self.v
-        lin = -self.gravity_force if self.external_force is None else -(self.gravity_force + self.external_force)
         tstar, y0, quads, target = self._scheme_terms(scheme, h, prescribed, cdofs)
+        f_ext = self.external_force_at(tstar)
+        lin = -self.gravity_force if f_ext is None else -(self.gravity_force + f_ext)
         if self.contact is not None:
             self.contact.centre = self.sphere.centre_at(tstar, self.fps)
         problem = StepPotential(self, constraints, quads, lin)
@@ -771,6 +777,11 @@ class FleshDynamics:
         self.u, self.v, self.t = u_new, v_new, self.t + h
         self.pose_obstacles(self.t)
         return result
+
+    def external_force_at(self, t: float) -> np.ndarray | None:
+        """The extra external load (dof array, N) at time ``t`` (s), or None (``external_force``)."""
+        f = self.external_force
+        return f(t) if callable(f) else f
 
     def _scheme_terms(self, scheme: str, h: float, prescribed: np.ndarray, cdofs: np.ndarray):
         """The step's (t*, start y0, quadratic terms, held values at t*) of ``scheme`` (``step``)."""
@@ -976,11 +987,12 @@ class FleshDynamics:
                 continue
             substeps += 1
             worst_pen = max(worst_pen, self.skin_penetration())
-            if increment < 0.5 * self.max_step_m:
-                if info.iterations <= EASY_NEWTON_ITERATIONS:
-                    h = min(2.0 * h, span)
-                elif h < h_rule and info.iterations <= self.s.max_newton_iterations // 2:
-                    h = min(2.0 * h, h_rule)     # back toward the move rule's step after a halving
+            # a longer step when this one's move, scaled to it, keeps within the limit: doubled
+            # after an easy solve, back toward the move rule's step after a halving
+            longer = min(2.0 * h, span) if info.iterations <= EASY_NEWTON_ITERATIONS else \
+                min(2.0 * h, h_rule) if info.iterations <= self.s.max_newton_iterations // 2 else h
+            if longer > h and increment * longer / h < self.max_step_m:
+                h = longer
         self.t = t_end
         return AdvanceInfo(substeps, rejected, newton, worst_pen, h)
 

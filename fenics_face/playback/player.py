@@ -22,8 +22,12 @@ implicit dynamics of ``fenics_face.playback.dynamics`` (``mode="dynamic"``: back
 Kernel control (``control_load = "kernel"`` in the optimization): each site is a mesh node
 with a body-force load spread around it. A target at weight w_i holds the site nodes at w_i
 times their optimized displacements, as above, and applies w_i times the part of their
-loads that acts on the other nodes (``driving_loads``), held over each frame's substeps; at
-weight 1 that is the optimized equilibrium exactly. Holding the sites matters: loaded from
+loads that acts on the other nodes (``driving_loads``), at the weights of each substep's time
+(interpolated between the frames, as the held nodes' path is); at weight 1 that is the
+optimized equilibrium exactly. Held constant over a frame's substeps instead, the loads
+jumped at every frame's start while the sites moved smoothly: on the lips scene the first
+substep of each frame in which the lips close moved the flesh 2.4-2.9 mm where the others
+moved 1.0 mm, and was refused (docs/results.md, ninth session). Holding the sites matters: loaded from
 rest by the loads alone, a fitted smile can snap to another equilibrium of the same loads
 (measured on the ICT Smile: a collapsed mouth corner, 2 cm away on the skin), while the
 held sites keep the flesh on the fitted branch.
@@ -42,8 +46,9 @@ By default (``release_control_in_contact``) a control node is therefore *release
 frames in which a skin vertex of one of its tets comes within ``CONTACT_RELEASE_MARGIN_M`` of
 the sphere's surface (checked at the start of each frame, against the sphere's path over the
 frame): its displacement constraint is replaced by the force that constraint was exerting
-when it let go (the node's internal-force reaction, held constant), so the node stays where
-it was -- the face keeps its expression -- until the sphere pushes it. When the sphere has
+when it let go (the node's internal-force reaction, with the contact's push, less the
+kernel loads the node gets anyway; held constant), so the node stays where it was -- the face
+keeps its expression -- until the sphere pushes it. When the sphere has
 gone, the node is blended back onto its prescribed path over ``RELEASE_BLEND_FRAMES`` frames
 (its offset from the path decays linearly), so its motion stays continuous. Per frame,
 ``released_control_nodes`` counts them. The skull and mandible nodes are never released.
@@ -647,11 +652,13 @@ class Player:
         new_release = np.setdiff1d(now, self.released)
         if len(new_release):                                   # hold them with their reaction force
             model.set_displacement(self.u)
-            f_int = model.internal_force()
+            reaction = model.internal_force()
             if self.contact is not None:                       # the contact's push on them too
-                f_int = f_int + self.contact.gradient(self.u)
+                reaction = reaction + self.contact.gradient(self.u)
+            if self.loads is not None:                         # less the kernel loads they already get
+                reaction = reaction - self.driving(self.weights_at(t_prev))
             dofs = model.node_dofs(new_release)
-            self.hold[dofs] = f_int[dofs]
+            self.hold[dofs] = reaction[dofs]
         for node in now:
             self.blend.pop(int(node), None)
         for node in [nd for nd, (_, tb) in self.blend.items() if t_prev - tb >= self.blend_time]:
@@ -675,9 +682,10 @@ class Player:
         if self.release:
             cn = self.release_in_contact(k, t, cn, row)
         if self.loads is not None and self.dyn is not None:
-            # the kernel loads, held over the frame's substeps, with the released nodes' reactions
-            self.dyn.external_force = self.driving(w_now) + (self.hold if self.release and len(self.released)
-                                                             else 0.0)
+            # the kernel loads at the weights of each substep's time, as the held nodes' path,
+            # with the released nodes' reactions
+            hold = self.hold.copy() if self.release and len(self.released) else 0.0
+            self.dyn.external_force = lambda tt: self.driving(self.weights_at(tt)) + hold
         if self.mode == "quasi_static" and self.sphere is None and self.contact is None:
             self._solve_quasi_static(active, cn, w_now, row)
         elif k == 0:

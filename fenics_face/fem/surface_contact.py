@@ -350,15 +350,21 @@ class SurfaceContact:
         E, F = self.mesh.edges, self.mesh.faces
         found = []
         for i in range(len(pairs)):
+            # pairs[i] refers into pairs: it must go before pairs does. Left to the frame's
+            # teardown (which frees pairs first), ipctk 1.6.1 crashed (SIGSEGV) in about half
+            # the runs of the rig's performance at one frame (docs/results.md, ninth session).
             pair = pairs[i]
-            ids = np.asarray(pair.vertex_ids(E, F))
-            ids = ids[ids >= 0]
-            x0, x1 = V0[ids].reshape(-1), V1[ids].reshape(-1)
-            d0 = pair.compute_distance(x0)             # squared distances (ipctk's), m^2
-            if d0 < gap_m ** 2:                        # within the gap: pressed if it closes
-                pressed = pair.compute_distance(x1) < d0
-            else:                                      # outside it: pressed if the path enters it
-                pressed = pair.ccd(x0, x1, min_distance=gap_m, narrow_phase_ccd=ipctk.AdditiveCCD())[0]
+            try:
+                ids = np.asarray(pair.vertex_ids(E, F))
+                ids = ids[ids >= 0]
+                x0, x1 = V0[ids].reshape(-1), V1[ids].reshape(-1)
+                d0 = pair.compute_distance(x0)             # squared distances (ipctk's), m^2
+                if d0 < gap_m ** 2:                        # within the gap: pressed if it closes
+                    pressed = pair.compute_distance(x1) < d0
+                else:                                      # outside it: pressed if the path enters it
+                    pressed = pair.ccd(x0, x1, min_distance=gap_m, narrow_phase_ccd=ipctk.AdditiveCCD())[0]
+            finally:
+                del pair
             if pressed:
                 found.append(ids[ids < self.num_skin])
         return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)

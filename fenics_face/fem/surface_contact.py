@@ -350,9 +350,9 @@ class SurfaceContact:
         E, F = self.mesh.edges, self.mesh.faces
         found = []
         for i in range(len(pairs)):
-            # pairs[i] refers into pairs: it must go before pairs does. Left to the frame's
-            # teardown (which frees pairs first), ipctk 1.6.1 crashed (SIGSEGV) in about half
-            # the runs of the rig's performance at one frame (docs/results.md, ninth session).
+            # pairs[i] refers into pairs: it goes before pairs does. Left to the frame's
+            # teardown, ipctk 1.6.1 crashed (SIGSEGV) at the return in 6 of 9 runs of the
+            # rig's performance, at one frame (docs/results.md, ninth session).
             pair = pairs[i]
             try:
                 ids = np.asarray(pair.vertex_ids(E, F))

@@ -27,10 +27,10 @@ loads that acts on the other nodes (``driving_loads``), at the weights of each s
 optimized equilibrium exactly. Held constant over a frame's substeps instead, the loads
 jumped at every frame's start while the sites moved smoothly: on the lips scene the first
 substep of each frame in which the lips close moved the flesh 2.4-2.9 mm where the others
-moved 1.0 mm, and was refused (docs/results.md, ninth session). Holding the sites matters: loaded from
-rest by the loads alone, a fitted smile can snap to another equilibrium of the same loads
-(measured on the ICT Smile: a collapsed mouth corner, 2 cm away on the skin), while the
-held sites keep the flesh on the fitted branch.
+moved 1.0 mm, and was refused (docs/results.md, ninth session). Holding the sites matters:
+loaded from rest by the loads alone, a fitted smile can snap to another equilibrium of the
+same loads (measured on the ICT Smile: a collapsed mouth corner, 2 cm away on the skin),
+while the held sites keep the flesh on the fitted branch.
 
 Frames are numbered from 1 (as in animation packages): frame f is at t = (f - 1) / fps.
 Weight tracks per target: a per-frame sequence (one weight per frame) or keyframes

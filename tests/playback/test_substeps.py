@@ -55,15 +55,13 @@ def test_a_hint_a_hair_short_of_the_rule_gives_no_sliver(driven_box):
 def test_a_halved_step_grows_back_to_the_move_rule(driven_box):
     """A hint of 1/16 frame (the last frame's halved step): its substeps converge well within
     half of Newton's cap and their moves, doubled, keep within the limit, so the step doubles
-    back to the move rule's quarter frame: 1/16, 1/8, then 4 equal steps of the remaining 13/16 (6 substeps,
-    where staying at the hint takes 16)."""
+    back to the move rule's quarter frame: 1/16, 1/8, then 4 equal steps of the remaining
+    13/16 (6 substeps, where staying at the hint takes 16)."""
     dyn, prescribed_at, held, top_x = driven_box
     info = dyn.advance(SPAN_S, prescribed_at, held, h_hint=SPAN_S / 16)
     assert info.rejected == 0
     assert info.substeps == 6
     assert info.last_step_s == pytest.approx(SPAN_S / RULE_SUBSTEPS, rel=1e-12)   # the next frame's hint
-
-
 
 
 def test_a_step_grows_when_its_move_scaled_to_the_longer_step_keeps_within_the_limit(driven_box):

@@ -86,7 +86,7 @@ start the CCD refused as the jaw turns, a solve that wandered) is local in time,
 frame that stayed at the halved step took 9 substeps where the move rule asks for 4
 (docs/results.md, eighth session); with the move required within half the limit instead
 of scaled, a step of 3/4 of the rule's moving 0.83 mm of a 1.42 mm limit never grew back,
-and 15 frames took 4 substeps where the rule asks for 3 (ninth session).
+and 12 frames took 4 substeps where the rule asks for 3 (ninth session).
 Newton's cap per substep is 30 iterations: with skin contact the solve wanders while pairs
 come into and out of the barrier's range (residuals of 1e-2 to 1e-1 N rising and falling
 for 5-15 iterations) before it converges quadratically, and a halved substep wanders as

@@ -79,10 +79,12 @@ def read_rig(quick: bool):
 # %% [markdown]
 # ## The fit, in target groups
 #
-# `TargetGroups.split` puts each rank in a group with its share of the targets (one group
-# per rank, at most one per target). Each group fits its targets' control sites and loads on
-# its own copy of the model; the shared material step sums every target's residual and
-# Jacobian across the groups, so one rank and K ranks fit the same rig. The checkpoint
+# `TargetGroups.of_scene` puts each rank in a group with its share of the targets (one group
+# per rank, at most one per target), the shares balanced by each target's estimated cost
+# (the square of its sculpt's largest skin move: a jaw opening costs several smiles). Each
+# group fits its targets' control sites and loads on its own copy of the model; the shared
+# material step sums every target's residual and Jacobian across the groups, so one rank
+# and K ranks fit the same rig. The checkpoint
 # (after the control search and each outer iteration, one file per group) lets `--resume`
 # continue without redoing a finished target's work.
 
@@ -90,7 +92,7 @@ def read_rig(quick: bool):
 # %%
 def fit(scene, formulation, out: Path, resume: bool, log):
     world = MPI.COMM_WORLD
-    groups = TargetGroups.split(world, list(scene.targets))
+    groups = TargetGroups.of_scene(world, scene)
     log(f"{len(scene.targets)} targets on {world.size} rank(s) in {groups.count} group(s)")
     setup = setup_face(scene, formulation, log=log, groups=groups)
     say = print if groups.comm.rank == 0 else (lambda *a, **k: None)     # each group reports its own targets

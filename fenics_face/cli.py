@@ -210,7 +210,7 @@ def cmd_optimize(args) -> int:
     if args.outer_iterations is not None:
         overrides["outer_iterations"] = args.outer_iterations
     formulation = formulation_from_scene(scene, **overrides)     # checked before the (slow) meshing
-    groups = TargetGroups.split(MPI.COMM_WORLD, list(scene.targets), args.target_groups)
+    groups = TargetGroups.of_scene(MPI.COMM_WORLD, scene, args.target_groups)
     if groups.is_grouped:
         say(f"{groups.count} target groups of {MPI.COMM_WORLD.size // groups.count} rank(s)")
     setup = setup_face(scene, formulation, **_mesh_overrides(args, scene), log=say, groups=groups)

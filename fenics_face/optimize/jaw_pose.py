@@ -145,6 +145,12 @@ class MandibleMotion:
         R = rotation_matrix(fraction * jaw.rotation_vector)
         return self._dofs(self.rest @ R.T + fraction * jaw.translation - self.rest)
 
+    def largest_move(self, a: JawState, b: JawState) -> float:
+        """The largest distance (m) between a mandible node at pose ``a`` and at pose ``b``."""
+        moved_a = self.rest @ a.rotation.T + a.translation
+        moved_b = self.rest @ b.rotation.T + b.translation
+        return float(np.linalg.norm(moved_a - moved_b, axis=1).max())
+
     def derivative(self, jaw: JawState) -> np.ndarray:
         """(num_dofs, 6): d prescribed / d z, z = [r; t] / scales (per unit of the unknowns)."""
         return np.column_stack([self._dofs(c) for c in rigid_derivative(self.rest, jaw)]) * self.scales

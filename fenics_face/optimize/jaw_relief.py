@@ -115,11 +115,14 @@ def measure_gradient(F: np.ndarray, rest_inverse: np.ndarray, measure: str) -> n
     return np.vstack([-H.sum(axis=1), H.T])
 
 
-def relieve(problem, target, result, candidates: np.ndarray) -> Relief | None:
+def relieve(problem, target, result, candidates: np.ndarray, start: Relief | None = None) -> Relief | None:
     """The relief of the jaw-only equilibrium ``result`` of ``target`` (module docstring):
     every tet with a candidate corner inside the goals. None when a tet past a limit has no
     candidate corner (held nodes only: no load can move it), or no load at the candidates
-    brings the state inside the goals in MAX_ROUNDS rounds. Collective over the model's ranks."""
+    brings the state inside the goals in MAX_ROUNDS rounds. ``start``: the relief of another
+    target's jaw pose, whose sites and loads are taken, with no round of its own, when their
+    equilibrium is less far past the goals than ``result`` (a target with the same pose).
+    Collective over the model's ranks."""
     p, barrier = problem, problem.barrier
     m = p.model
     u = result.u
@@ -133,7 +136,17 @@ def relieve(problem, target, result, candidates: np.ndarray) -> Relief | None:
     loads = point_loads(p)
     sites = np.zeros(0, dtype=np.int64)
     z = np.zeros(0)
-    for _ in range(MAX_ROUNDS):
+    if start is not None and len(start.sites):
+        target.u = start.u             # Newton from the other pose's relieved state
+        try:
+            trial = p.solve_target(target, loads.loads(start.sites, p.force_scale * start.z.reshape(-1, 3)),
+                                   robust=True, base=u)
+        except SolverError:
+            trial = None
+        if trial is not None and violation(relievable(trial.u)) < violation(relievable(u)):
+            sites, z, result, u = start.sites.copy(), start.z.copy(), trial, trial.u
+    # the other pose's relief ended where its rounds got no closer to the goals: so would ours
+    for _ in range(MAX_ROUNDS if len(sites) == 0 else 0):
         bad = relievable(u)
         if not bad:
             break

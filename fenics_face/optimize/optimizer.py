@@ -79,6 +79,10 @@ from .tet_laplacian import material_smoothness
 #: tenth of its gap or a skin vertex moved exactly the contact's cap, which a trial's start
 #: must not reach.
 HELD_JUMP_SAFETY = 0.9
+#: Two jaw poses that move no mandible node farther apart than this (m) are the same pose to a
+#: sculpt's round-off (ICT's poses of one jaw shape differ by less than 1e-7 m): the jaw start
+#: of the second is solved from the first's equilibrium (``Optimizer._jaw_start``).
+SAME_JAW_POSE_M = 1e-5
 
 
 @dataclass
@@ -168,7 +172,8 @@ class Optimizer:
         self._t0 = time.perf_counter()
         self._norms = None
         self._loads = None   # the candidates' load operator (_candidate_loads)
-        self._jaw_starts: dict = {}   # jaw targets' equilibria with no load (_jaw_start)
+        self._jaw_starts: dict = {}   # jaw targets' equilibria with no load (_jaw_start), relieved
+        self._jaw_equilibria: dict = {}     # and as solved (before a relief)
         # the damping the last material LM ended with: the next one starts there (the
         # free estimate of a first damping is far too small for this operator: its first
         # steps of norm ~100 in log mu, log lambda all fail)
@@ -228,12 +233,20 @@ class Optimizer:
             When no relief is found and the equilibrium is past the tet barrier
             (``refuse_torn_jaw``)."""
         if self._jaw_starts.get(target.name) is None:
+            # a pose another target of this group already has (a rig's correctives share
+            # their jaw shape's pose, its non-jaw shapes the neutral's, to the sculpt's
+            # round-off): Newton starts from that one's equilibrium, and its relief first
+            near = self._same_jaw_pose(target)
+            before, target.u = target.u, None if near is None else self._jaw_equilibria[near]
             result = self.p.solve_target(target, None, robust=True)
+            target.u = before
+            self._jaw_equilibria[target.name] = result.u
             start = Relief(result, np.zeros(0, dtype=np.int64), np.zeros(0))
             # relief sites are point loads: the sites of the fit are held, or point forces
             relievable = self.s.control.control_mode == "displacement" or self.p.loads.is_point
             if self.p.barrier is not None and offending(self.p.barrier, result.u, limits=True):
-                relief = relieve(self.p, target, result, self.candidates) if relievable else None
+                relief = relieve(self.p, target, result, self.candidates,
+                                 start=None if near is None else self._jaw_starts[near]) if relievable else None
                 if relief is None:
                     refuse_torn_jaw(self.p, target, result.u, self.candidates)    # raises unless admissible
                 else:
@@ -243,6 +256,14 @@ class Optimizer:
                              f"{len(relief.sites)} relief sites (largest load {largest:.3g} N) keep them inside")
             self._jaw_starts[target.name] = start
         return self._jaw_starts[target.name]
+
+    def _same_jaw_pose(self, target: TargetState) -> str | None:
+        """The target whose jaw start is solved and whose pose moves no mandible node farther
+        than SAME_JAW_POSE_M from this target's (the nearest such), or None."""
+        moves = {name: self.p.mandible.largest_move(self.p.targets[name].jaw, target.jaw)
+                 for name in self._jaw_equilibria}
+        near = [name for name in moves if moves[name] <= SAME_JAW_POSE_M]
+        return min(near, key=lambda name: moves[name]) if near else None
 
     def _candidate_loads(self):
         """The load operator of every candidate site (dofs x 3 candidates), made once."""
@@ -457,7 +478,7 @@ class Optimizer:
         p.watch_barrier([t.u for t in targets], self.groups.any)
         sizes = [len(z_of[t.name]) for t in targets]
         num_local = int(sum(sizes))
-        # every group's site unknowns, in scene order, then the shared materials
+        # every group's site unknowns, in group order, then the shared materials
         everyone = self.groups.gather([(z_of[t.name], self._force_rows(t, len(z_of[t.name]))) for t in targets])
         first = int(sum(len(z) for part in everyone[:self.groups.index] for z, _ in part))
         all_z = [z for part in everyone for z, _ in part]
@@ -755,7 +776,7 @@ class Optimizer:
         # a run starts from the problem's initial material and fresh targets, never from an
         # earlier run's state (its cached rest-state operators are the same every time)
         p.reset()
-        self.progress, self._material_damping, self._jaw_starts = [], None, {}
+        self.progress, self._material_damping, self._jaw_starts, self._jaw_equilibria = [], None, {}, {}
         cp, searching = self._load_checkpoint()
         if searching:
             searched = self.groups.collective(lambda: None if cp is None else self._restore(cp))

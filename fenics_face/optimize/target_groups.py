@@ -1,16 +1,21 @@
 """The targets of a fit split over groups of ranks: each group fits its share, the shared
 material step sees them all.
 
-``mpirun -n K`` splits the ranks into G groups (``MPI.Comm.Split``): group g holds a
-contiguous block of the targets, in scene order, and its own copy of the flesh model on
-its ranks (one rank per group: a serial model; several: the model distributed over them,
-docs/mpi.md). A target's control search, its force fits and its equilibria are its group's
+``mpirun -n K`` splits the ranks into G groups (``MPI.Comm.Split``): group g holds its
+share of the targets and its own copy of the flesh model on its ranks (one rank per group:
+a serial model; several: the model distributed over them, docs/mpi.md). Every exchange
+waits for the slowest group, so the shares are balanced by an estimate of each target's
+cost (``estimated_costs``: the square of its sculpt's largest skin move; a jaw opening that
+moves the skin 3 cm costs several times a shape that moves it 1 cm): the largest first,
+each to the group with the least so far; without estimates, blocks of equal count in scene
+order. A target's control search, its force fits and its equilibria are its group's
 alone. The materials are one flesh: the material (and joint) least-squares problem stacks
 every target's rows, so its residual is gathered from the groups and its transposed
 products summed over them. Every group then runs the same Levenberg-Marquardt on the same
-numbers: the sums are taken in group order on every rank (an allgather, then a fixed-order
-sum, not an MPI reduction whose order may differ by rank), so all groups take identical
-steps and the result does not depend on how the targets were split, to round-off.
+numbers: the stacked unknowns and rows are in group order (each group's targets in scene
+order) and the sums are taken in group order on every rank (an allgather, then a
+fixed-order sum, not an MPI reduction whose order may differ by rank), so all groups take
+identical steps and the result does not depend on how the targets were split, to round-off.
 
 Ranks with the same place in their group form the ``across`` communicator: that is where
 the groups exchange. With G = 1 (one rank, or ``--target-groups 1``) every function here is
@@ -25,6 +30,32 @@ from mpi4py import MPI
 from scipy.sparse.linalg import LinearOperator
 
 from ..errors import InputError, SolverError
+
+
+def estimated_costs(rest: np.ndarray, targets: dict) -> dict:
+    """name -> the estimated cost of fitting the target (m^2): the square of the largest
+    distance its sculpt moves a skin vertex from ``rest``. A larger move takes more load
+    steps, more contact and a stiffer fit: in the lips scene's control search the two jaw
+    openings (2.6 and 2.9 cm) took 229 and 333 s, the other six (0.9 to 2.2 cm) 14 to 50 s."""
+    rest = np.asarray(rest, dtype=float)
+    return {name: float(np.max(np.sum((np.asarray(y, dtype=float) - rest) ** 2, axis=1)))
+            for name, y in targets.items()}
+
+
+def shares(names, count: int, costs: dict | None = None) -> list[tuple]:
+    """The targets of each of ``count`` groups, each share in scene order. With ``costs``
+    (name -> estimate): the costliest first, each to the group whose share costs least so
+    far (the first of equals); without: blocks of equal count in scene order."""
+    names = tuple(names)
+    if costs is None:
+        bounds = [len(names) * g // count for g in range(count + 1)]
+        return [names[bounds[g]:bounds[g + 1]] for g in range(count)]
+    totals, members = [0.0] * count, [[] for _ in range(count)]
+    for i in sorted(range(len(names)), key=lambda i: (-float(costs[names[i]]), i)):
+        g = min(range(count), key=lambda g: (totals[g], g))
+        totals[g] += float(costs[names[i]])
+        members[g].append(i)
+    return [tuple(names[i] for i in sorted(m)) for m in members]
 
 
 @dataclass
@@ -45,7 +76,8 @@ class TargetGroups:
     mine: tuple
 
     @classmethod
-    def split(cls, world: MPI.Comm, names: list[str], count: int | None = None) -> "TargetGroups":
+    def split(cls, world: MPI.Comm, names: list[str], count: int | None = None,
+              costs: dict | None = None) -> "TargetGroups":
         """Split ``world`` into ``count`` groups over the targets ``names`` (collective).
 
         Parameters
@@ -54,6 +86,9 @@ class TargetGroups:
             All the ranks of the run.
         names : list of str
             The targets, in scene order.
+        costs : dict, optional
+            name -> the target's estimated cost (``estimated_costs``): the shares are
+            balanced by it (``shares``). Default: blocks of equal count in scene order.
         count : int, optional
             The number of groups; default the largest that divides the ranks and is at most
             the targets. Every group has world.size // count ranks: the exchanges pair
@@ -85,8 +120,13 @@ class TargetGroups:
         index = world.rank * count // world.size
         comm = world.Split(color=index, key=world.rank) if count > 1 else world
         across = world.Split(color=comm.rank, key=index) if count > 1 else MPI.COMM_SELF
-        bounds = [len(names) * g // count for g in range(count + 1)]
-        return cls(comm, across, index, count, names, names[bounds[index]:bounds[index + 1]])
+        return cls(comm, across, index, count, names, shares(names, count, costs)[index])
+
+    @classmethod
+    def of_scene(cls, world: MPI.Comm, scene, count: int | None = None) -> "TargetGroups":
+        """``split`` over a scene's targets (its ``targets``: name -> sculpted skin, m), the
+        shares balanced by ``estimated_costs`` from its rest skin (``skin_vertices``)."""
+        return cls.split(world, list(scene.targets), count, estimated_costs(scene.skin_vertices, scene.targets))
 
     @classmethod
     def single(cls, comm: MPI.Comm, names: list[str]) -> "TargetGroups":
@@ -152,7 +192,7 @@ class TargetGroups:
         """The groups' least-squares maps as one: rows stacked in group order.
 
         Each group's map takes x_local = [its targets' site unknowns; p]; the stacked map takes
-        x = [every target's site unknowns, in scene order; p], this group's at ``force_slice``.
+        x = [every target's site unknowns, in group order; p], this group's at ``force_slice``.
 
         Parameters
         ----------

@@ -13,6 +13,9 @@ clamped bottom and the mandible) is torn past the barrier, which no load can cha
 - 4 mm: nothing torn, no relief;
 - the control search adds the relief sites to the searched ones, their loads kept, and the
   fit starts from an admissible state;
+- a second target with the same pose (to 1e-9 m) starts from the first's jaw start and its
+  relief: the same state and sites as solved alone, in a few Newton iterations; a target
+  1 mm apart solves its own;
 - the measures' corner gradients (largest stretch, I1_bar, J): Taylor remainders of order 2.
 """
 from __future__ import annotations
@@ -26,19 +29,22 @@ from box_face_problem import box_jaw_problem
 from fenics_face.errors import InputError
 from fenics_face.fem.tet_geometry import deformation_gradients, largest_stretches, volume_ratios
 from fenics_face.optimize.formulation import SOUND
-from fenics_face.optimize.jaw_relief import goals, measure_gradient, offending
+from fenics_face.optimize.jaw_relief import GOAL_TOLERANCE, goals, measure_gradient, offending
 from fenics_face.optimize.optimizer import Optimizer
 from taylor import TAYLOR_EPS, orders_of
 
 
-def lifted_jaw(box_mesh, lift_m: float, formulation=SOUND):
-    """(problem, optimizer, target, candidates) of the box with the mandible lifted ``lift_m``."""
-    pose = SimpleNamespace(rotation=np.eye(3), translation=np.array([0.0, 0.0, lift_m]), teeth_residual_m=0.0)
+def lifted_jaw(box_mesh, lift_m: float, formulation=SOUND, *, more: dict | None = None):
+    """(problem, optimizer, target, candidates) of the box with the mandible lifted ``lift_m``
+    (target "lift"); ``more``: name -> lift (m) of further targets."""
+    lifts = {"lift": lift_m, **(more or {})}
+    poses = {name: SimpleNamespace(rotation=np.eye(3), translation=np.array([0.0, 0.0, h]), teeth_residual_m=0.0)
+             for name, h in lifts.items()}
 
     def lifted(skin):
-        return {"lift": skin + np.array([0.0, 0.0, 0.3 * lift_m]) * (skin[:, :1] < 0.006)}
+        return {name: skin + np.array([0.0, 0.0, 0.3 * h]) * (skin[:, :1] < 0.006) for name, h in lifts.items()}
 
-    problem, _, mandible = box_jaw_problem(box_mesh, {"lift": pose}, targets=lifted, formulation=formulation)
+    problem, _, mandible = box_jaw_problem(box_mesh, poses, targets=lifted, formulation=formulation)
     points = problem.model.points
     bottom = np.flatnonzero(points[:, 2] < 1e-9)
     candidates = np.setdiff1d(np.arange(len(points)), np.concatenate([bottom, mandible]))
@@ -102,6 +108,33 @@ def test_the_search_keeps_the_relief_sites_and_starts_admissible(box_mesh):
     # the start's loads: the relief's on its sites plus the search's, scaled or not
     assert problem.barrier.admissible(t.u) and not problem.rejects(t, t.result)
     assert len(z_of["lift"]) >= 3 * len(t.control_nodes)
+
+
+def test_a_target_with_the_same_pose_starts_from_the_first_ones(box_mesh):
+    lift = 0.0085
+    problem, opt, first, _ = lifted_jaw(box_mesh, lift, more={"same": lift + 1e-9, "apart": lift - 1e-3})
+    alone = opt._jaw_start(problem.targets["same"])     # solved first: from rest, its own relief
+    cost_alone = problem.newton_iterations
+    assert len(alone.sites) > 0
+
+    problem, opt, first, _ = lifted_jaw(box_mesh, lift, more={"same": lift + 1e-9, "apart": lift - 1e-3})
+    opt._jaw_start(first)
+    before = problem.newton_iterations
+    shared = opt._jaw_start(problem.targets["same"])
+    assert problem.newton_iterations - before <= 4 < cost_alone
+    np.testing.assert_array_equal(shared.sites, alone.sites)
+    # as close to the goals as the target's own relief gets; the relief stops where a round
+    # gets no closer, at the goals to GOAL_TOLERANCE (relative), and a 1e-9 m change of the
+    # pose moves that end by about 1e-6 of the displacement: the states agree to ten times that
+    def farthest(u):        # the largest gap past a goal (the measures' own unit)
+        return max(abs(gap) for _, _, gap in offending(problem.barrier, u))
+
+    assert farthest(shared.u) <= farthest(alone.u) + GOAL_TOLERANCE
+    np.testing.assert_allclose(shared.u, alone.u, rtol=0, atol=10 * 1e-6 * np.abs(alone.u).max())
+    assert problem.barrier.admissible(shared.u)
+    # 1 mm apart is another pose: solved from rest, not from the first's equilibrium
+    assert opt._same_jaw_pose(problem.targets["apart"]) is None
+    assert opt._same_jaw_pose(problem.targets["same"]) in ("lift", "same")
 
 
 @pytest.mark.parametrize("measure", ["s", "i", "j"])

@@ -16,7 +16,7 @@ import pytest
 from mpi4py import MPI
 
 from fenics_face.errors import InputError, SolverError
-from fenics_face.optimize.target_groups import TargetGroups
+from fenics_face.optimize.target_groups import TargetGroups, estimated_costs, shares
 from fenics_face.pipeline import optimize_face, setup_face
 from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.scene.scene_file import load_scene
@@ -68,6 +68,28 @@ def test_split_gives_each_group_a_contiguous_share():
     assert max(map(len, shares)) - min(map(len, shares)) <= 1
 
 
+def test_shares_balance_the_estimated_costs():
+    """The costliest first, each to the cheapest share so far: the two jaw openings of a
+    scene listed side by side go to different groups; each share keeps scene order."""
+    names = ["neutral", "jawOpen", "jawOpen_mouthClose", "jawLeft", "funnel", "roll"]
+    costs = {"neutral": 1.6, "jawOpen": 8.6, "jawOpen_mouthClose": 6.5, "jawLeft": 2.5, "funnel": 2.4, "roll": 4.7}
+    first, second = shares(names, 2, costs)
+    assert first == ("jawOpen", "jawLeft", "funnel") and second == ("neutral", "jawOpen_mouthClose", "roll")
+    totals = [sum(costs[n] for n in share) for share in (first, second)]
+    assert abs(totals[0] - totals[1]) <= min(costs.values())
+    # without estimates, or with equal ones and as many targets as groups, scene order
+    assert shares(names, 2) == [tuple(names[:3]), tuple(names[3:])]
+    assert shares(names[:2], 2, {"neutral": 1.0, "jawOpen": 1.0}) == [("neutral",), ("jawOpen",)]
+    assert [len(s) for s in shares(names, 3, dict.fromkeys(names, 1.0))] == [2, 2, 2]
+
+
+def test_estimated_costs_are_the_squared_largest_skin_move():
+    rest = np.zeros((3, 3))
+    moved = {"a": np.array([[0.0, 0.0, 0.01], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+             "b": np.array([[0.0, 0.03, 0.04], [0.01, 0.0, 0.0], [0.0, 0.0, 0.0]])}
+    assert estimated_costs(rest, moved) == pytest.approx({"a": 1e-4, "b": 2.5e-3}, rel=1e-15)
+
+
 def test_too_many_groups_is_an_input_error():
     with pytest.raises(InputError, match="--target-groups"):
         TargetGroups.split(COMM, ["a"], count=COMM.size + 1)
@@ -107,9 +129,12 @@ def test_an_unexpected_error_in_one_group_is_raised_in_every_group():
 
 
 def test_grouped_fit_equals_the_one_rank_fit(scene):
+    """Under mpirun the costlier Dent is the first group's: the stacked problem is then in
+    group order (Dent, Bump), not the one-rank fit's scene order."""
     quiet = lambda *args, **kwargs: None       # noqa: E731
     reference = optimize_face(setup_face(scene, log=quiet, comm=MPI.COMM_SELF), log=quiet)
-    groups = TargetGroups.split(COMM, list(scene.targets))
+    groups = TargetGroups.split(COMM, list(scene.targets), costs={"Bump": 1.0, "Dent": 2.0})
+    assert groups.count == 1 or groups.gather(groups.mine)[0] == ("Dent",)
     grouped = optimize_face(setup_face(scene, log=quiet, groups=groups), log=quiet)
     assert list(grouped.targets) == ["Bump", "Dent"]
     for name, ref in reference.targets.items():
@@ -134,7 +159,7 @@ def test_grouped_resume_after_a_kill_reaches_the_uninterrupted_result(scene, tmp
     was never stopped, and no control search is redone."""
     folder = Path(COMM.bcast(str(tmp_path_factory.mktemp("resume")) if COMM.rank == 0 else None))
     quiet = lambda *args, **kwargs: None       # noqa: E731
-    groups = TargetGroups.split(COMM, list(scene.targets))
+    groups = TargetGroups.of_scene(COMM, scene)
     setup = setup_face(scene, log=quiet, groups=groups)
     whole = optimize_face(setup, log=quiet)
 

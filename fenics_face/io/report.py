@@ -60,6 +60,9 @@ def summary_dict(counts: dict, result: OptimizationResult, health: dict | None =
     if result.peak_memory_mb:
         summary["peak_memory_mb"] = {"per_rank": list(result.peak_memory_mb),
                                      "total": round(sum(result.peak_memory_mb), 1)}
+    if getattr(result, "target_groups", ()):
+        summary["target_groups"] = {"targets": [list(share) for share in result.target_groups],
+                                    "waited_seconds_per_rank": list(result.waited_seconds)}
     for entry, o in zip(summary["targets"], result.targets.values()):
         if getattr(o, "jaw", None) is not None:      # a scene with a jaw
             entry["jaw_pose"] = o.jaw.summary()
@@ -98,6 +101,10 @@ def table1(summary: dict) -> str:
     if "peak_memory_mb" in summary:
         per_rank = ", ".join(f"{mb:.0f}" for mb in summary["peak_memory_mb"]["per_rank"])
         lines.append(f"peak memory: {summary['peak_memory_mb']['total']:.0f} MB ({per_rank} MB per rank)")
+    if "target_groups" in summary:
+        shares = "; ".join(", ".join(share) for share in summary["target_groups"]["targets"])
+        waits = ", ".join(f"{s:.0f}" for s in summary["target_groups"]["waited_seconds_per_rank"])
+        lines.append(f"target groups: {shares}; waiting for each other: {waits} s per rank")
     return "\n".join(lines)
 
 

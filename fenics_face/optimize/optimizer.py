@@ -115,6 +115,8 @@ class OptimizationResult:
     status: str = ""
     control: dict = field(default_factory=dict)   # how the sites act: control_mode, control_load, control_radius_m
     peak_memory_mb: tuple = ()                    # each rank's peak resident memory (MB) at the fit's end
+    target_groups: tuple = ()                     # under mpirun: each group's targets
+    waited_seconds: tuple = ()                    # and each rank's time in the groups' exchanges (s)
 
 
 class Optimizer:

@@ -23,6 +23,7 @@ the identity and the fit is exactly the ungrouped one.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,8 @@ class TargetGroups:
     Attributes: ``comm``, this group's ranks (the model's communicator); ``across``, this
     rank and its counterparts in the other groups; ``index`` and ``count``, this group's
     place and the number of groups; ``names``, every target in scene order; ``mine``, this
-    group's targets.
+    group's targets; ``waited_seconds``, this rank's time in the exchanges (``gather``: mostly
+    waiting for the slowest group).
     """
 
     comm: MPI.Comm
@@ -74,6 +76,7 @@ class TargetGroups:
     count: int
     names: tuple
     mine: tuple
+    waited_seconds: float = 0.0
 
     @classmethod
     def split(cls, world: MPI.Comm, names: list[str], count: int | None = None,
@@ -140,7 +143,13 @@ class TargetGroups:
 
     def gather(self, value) -> list:
         """``value`` of every group, in group order (every rank gets the list)."""
-        return [value] if self.count == 1 else self.across.allgather(value)
+        if self.count == 1:
+            return [value]
+        start = time.perf_counter()
+        try:
+            return self.across.allgather(value)
+        finally:
+            self.waited_seconds += time.perf_counter() - start
 
     def concatenate(self, array: np.ndarray) -> np.ndarray:
         """The groups' arrays one after the other (group order)."""

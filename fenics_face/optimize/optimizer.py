@@ -260,12 +260,27 @@ class Optimizer:
         return self._jaw_starts[target.name]
 
     def _same_jaw_pose(self, target: TargetState) -> str | None:
-        """The target whose jaw start is solved and whose pose moves no mandible node farther
-        than SAME_JAW_POSE_M from this target's (the nearest such), or None."""
-        moves = {name: self.p.mandible.largest_move(self.p.targets[name].jaw, target.jaw)
-                 for name in self._jaw_equilibria}
-        near = [name for name in moves if moves[name] <= SAME_JAW_POSE_M]
-        return min(near, key=lambda name: moves[name]) if near else None
+        """The target before this one in the group whose pose moves no mandible node farther
+        than SAME_JAW_POSE_M from this one's (the nearest, the first of equals), its jaw start
+        solved (the search solves them in this order; a run resumed during the search solves
+        a searched one's again, as the unstopped run had it), or None. Poses from the teeth
+        only: a fitted pose starts where the scene puts it, and a resumed run has moved the
+        searched targets' on."""
+        if target.jaw.fitted:
+            return None
+        earlier = []
+        for name, other in self.p.targets.items():
+            if name == target.name:
+                break
+            if other.jaw is not None and not other.jaw.fitted:
+                move = self.p.mandible.largest_move(other.jaw, target.jaw)
+                if move <= SAME_JAW_POSE_M:
+                    earlier.append((move, len(earlier), name))
+        if not earlier:
+            return None
+        near = min(earlier)[2]
+        self._jaw_start(self.p.targets[near])
+        return near
 
     def _candidate_loads(self):
         """The load operator of every candidate site (dofs x 3 candidates), made once."""

@@ -35,9 +35,8 @@ from ..errors import InputError, SolverError
 
 def estimated_costs(rest: np.ndarray, targets: dict) -> dict:
     """name -> the estimated cost of fitting the target (m^2): the square of the largest
-    distance its sculpt moves a skin vertex from ``rest``. A larger move takes more load
-    steps, more contact and a stiffer fit: in the lips scene's control search the two jaw
-    openings (2.6 and 2.9 cm) took 229 and 333 s, the other six (0.9 to 2.2 cm) 14 to 50 s."""
+    distance its sculpt moves a skin vertex from ``rest`` (a larger move takes more load
+    steps and a stiffer fit). What contact costs it does not see (docs/mpi.md)."""
     rest = np.asarray(rest, dtype=float)
     return {name: float(np.max(np.sum((np.asarray(y, dtype=float) - rest) ** 2, axis=1)))
             for name, y in targets.items()}
@@ -89,15 +88,15 @@ class TargetGroups:
             All the ranks of the run.
         names : list of str
             The targets, in scene order.
-        costs : dict, optional
-            name -> the target's estimated cost (``estimated_costs``): the shares are
-            balanced by it (``shares``). Default: blocks of equal count in scene order.
         count : int, optional
             The number of groups; default the largest that divides the ranks and is at most
             the targets. Every group has world.size // count ranks: the exchanges pair
             each rank with its counterparts in the other groups, so the groups must be
             equal (with one more rank in some, that rank would have no counterpart and
             its group's ranks would see different sums).
+        costs : dict, optional
+            name -> the target's estimated cost (``estimated_costs``): the shares are
+            balanced by it (``shares``). Default: blocks of equal count in scene order.
 
         Returns
         -------

@@ -112,29 +112,36 @@ def test_the_search_keeps_the_relief_sites_and_starts_admissible(box_mesh):
 
 def test_a_target_with_the_same_pose_starts_from_the_first_ones(box_mesh):
     lift = 0.0085
-    problem, opt, first, _ = lifted_jaw(box_mesh, lift, more={"same": lift + 1e-9, "apart": lift - 1e-3})
-    alone = opt._jaw_start(problem.targets["same"])     # solved first: from rest, its own relief
+    problem, opt, alone_target, _ = lifted_jaw(box_mesh, lift + 1e-9)
+    alone = opt._jaw_start(alone_target)           # the pose alone: from rest, its own relief
     cost_alone = problem.newton_iterations
     assert len(alone.sites) > 0
 
-    problem, opt, first, _ = lifted_jaw(box_mesh, lift, more={"same": lift + 1e-9, "apart": lift - 1e-3})
+    more = {"same": lift + 1e-9, "apart": lift - 1e-3}
+    problem, opt, first, _ = lifted_jaw(box_mesh, lift, more=more)
     opt._jaw_start(first)
     before = problem.newton_iterations
     shared = opt._jaw_start(problem.targets["same"])
     assert problem.newton_iterations - before <= 4 < cost_alone
     np.testing.assert_array_equal(shared.sites, alone.sites)
-    # as close to the goals as the target's own relief gets; the relief stops where a round
-    # gets no closer, at the goals to GOAL_TOLERANCE (relative), and a 1e-9 m change of the
-    # pose moves that end by about 1e-6 of the displacement: the states agree to ten times that
+
     def farthest(u):        # the largest gap past a goal (the measures' own unit)
         return max(abs(gap) for _, _, gap in offending(problem.barrier, u))
 
+    # as close to the goals as the pose's own relief gets; the relief stops where a round
+    # gets no closer, at the goals to GOAL_TOLERANCE (relative), and a 1e-9 m change of the
+    # pose moves that end by about 1e-6 of the displacement: the states agree to ten times that
     assert farthest(shared.u) <= farthest(alone.u) + GOAL_TOLERANCE
     np.testing.assert_allclose(shared.u, alone.u, rtol=0, atol=10 * 1e-6 * np.abs(alone.u).max())
     assert problem.barrier.admissible(shared.u)
     # 1 mm apart is another pose: solved from rest, not from the first's equilibrium
     assert opt._same_jaw_pose(problem.targets["apart"]) is None
-    assert opt._same_jaw_pose(problem.targets["same"]) in ("lift", "same")
+    # a run resumed after the first target's search solves the first's jaw start again
+    # first, as the unstopped run did: the same state, bit for bit
+    problem, opt, _, _ = lifted_jaw(box_mesh, lift, more=more)
+    resumed = opt._jaw_start(problem.targets["same"])
+    np.testing.assert_array_equal(resumed.u, shared.u)
+    np.testing.assert_array_equal(resumed.z, shared.z)
 
 
 @pytest.mark.parametrize("measure", ["s", "i", "j"])

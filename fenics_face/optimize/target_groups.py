@@ -15,7 +15,8 @@ products summed over them. Every group then runs the same Levenberg-Marquardt on
 numbers: the stacked unknowns and rows are in group order (each group's targets in scene
 order) and the sums are taken in group order on every rank (an allgather, then a
 fixed-order sum, not an MPI reduction whose order may differ by rank), so all groups take
-identical steps and the result does not depend on how the targets were split, to round-off.
+identical steps and the arithmetic does not depend on how the targets were split, to
+round-off (which a fit's path may amplify: docs/mpi.md).
 
 Ranks with the same place in their group form the ``across`` communicator: that is where
 the groups exchange. With G = 1 (one rank, or ``--target-groups 1``) every function here is

@@ -235,29 +235,36 @@ class Optimizer:
             When no relief is found and the equilibrium is past the tet barrier
             (``refuse_torn_jaw``)."""
         if self._jaw_starts.get(target.name) is None:
-            # a pose another target of this group already has (a rig's correctives share
-            # their jaw shape's pose, its non-jaw shapes the neutral's, to the sculpt's
-            # round-off): Newton starts from that one's equilibrium, and its relief first
-            near = self._same_jaw_pose(target)
-            before, target.u = target.u, None if near is None else self._jaw_equilibria[near]
-            result = self.p.solve_target(target, None, robust=True)
-            target.u = before
-            self._jaw_equilibria[target.name] = result.u
-            start = Relief(result, np.zeros(0, dtype=np.int64), np.zeros(0))
-            # relief sites are point loads: the sites of the fit are held, or point forces
-            relievable = self.s.control.control_mode == "displacement" or self.p.loads.is_point
-            if self.p.barrier is not None and offending(self.p.barrier, result.u, limits=True):
-                relief = relieve(self.p, target, result, self.candidates,
-                                 start=None if near is None else self._jaw_starts[near]) if relievable else None
-                if relief is None:
-                    refuse_torn_jaw(self.p, target, result.u, self.candidates)    # raises unless admissible
-                else:
-                    start = relief
-                    largest = self.p.force_scale * np.linalg.norm(relief.z.reshape(-1, 3), axis=1).max()
-                    self.log(f"  {target.name}: its jaw pose alone tears or crushes tets past the barriers; "
-                             f"{len(relief.sites)} relief sites (largest load {largest:.3g} N) keep them inside")
-            self._jaw_starts[target.name] = start
+            before = target.u        # (a resumed search's searched target keeps its state)
+            try:
+                self._jaw_starts[target.name] = self._solve_jaw_start(target)
+            finally:
+                target.u = before
         return self._jaw_starts[target.name]
+
+    def _solve_jaw_start(self, target: TargetState) -> Relief:
+        """``_jaw_start``'s solve (it restores ``target.u`` afterwards)."""
+        # a pose another target of this group already has (a rig's correctives share
+        # their jaw shape's pose, its non-jaw shapes the neutral's, to the sculpt's
+        # round-off): Newton starts from that one's equilibrium, and its relief first
+        near = self._same_jaw_pose(target)
+        target.u = None if near is None else self._jaw_equilibria[near]
+        result = self.p.solve_target(target, None, robust=True)
+        self._jaw_equilibria[target.name] = result.u
+        start = Relief(result, np.zeros(0, dtype=np.int64), np.zeros(0))
+        # relief sites are point loads: the sites of the fit are held, or point forces
+        relievable = self.s.control.control_mode == "displacement" or self.p.loads.is_point
+        if self.p.barrier is not None and offending(self.p.barrier, result.u, limits=True):
+            relief = relieve(self.p, target, result, self.candidates,
+                             start=None if near is None else self._jaw_starts[near]) if relievable else None
+            if relief is None:
+                refuse_torn_jaw(self.p, target, result.u, self.candidates)    # raises unless admissible
+            else:
+                start = relief
+                largest = self.p.force_scale * np.linalg.norm(relief.z.reshape(-1, 3), axis=1).max()
+                self.log(f"  {target.name}: its jaw pose alone tears or crushes tets past the barriers; "
+                         f"{len(relief.sites)} relief sites (largest load {largest:.3g} N) keep them inside")
+        return start
 
     def _same_jaw_pose(self, target: TargetState) -> str | None:
         """The target before this one in the group whose pose moves no mandible node farther

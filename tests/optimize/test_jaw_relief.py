@@ -138,10 +138,13 @@ def test_a_target_with_the_same_pose_starts_from_the_first_ones(box_mesh):
     assert opt._same_jaw_pose(problem.targets["apart"]) is None
     # a run resumed after the first target's search solves the first's jaw start again
     # first, as the unstopped run did: the same state, bit for bit
-    problem, opt, _, _ = lifted_jaw(box_mesh, lift, more=more)
+    # (and the searched target keeps the state it was restored with)
+    problem, opt, searched, _ = lifted_jaw(box_mesh, lift, more=more)
+    searched.u = restored = np.full(problem.model.num_dofs, 1e-4)
     resumed = opt._jaw_start(problem.targets["same"])
     np.testing.assert_array_equal(resumed.u, shared.u)
     np.testing.assert_array_equal(resumed.z, shared.z)
+    assert searched.u is restored
 
 
 @pytest.mark.parametrize("measure", ["s", "i", "j"])

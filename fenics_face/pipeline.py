@@ -236,13 +236,13 @@ def optimize_face(setup: FaceSetup, *, log=print, checkpoint: Path | None = None
         log = _group_log(log, groups)
     result = Optimizer(setup.problem, setup.control_candidates, log=log, checkpoint=checkpoint, resume=resume,
                        groups=groups).run()
-    if not groups.is_grouped:
-        return dataclasses.replace(result, peak_memory_mb=_peak_memory_mb(groups))
-    result = _gathered(setup, result)
-    waited = groups.gather(groups.comm.allgather(round(groups.waited_seconds, 1)))
-    return dataclasses.replace(result, peak_memory_mb=_peak_memory_mb(groups),
-                               target_groups=tuple(groups.gather(groups.mine)),
-                               waited_seconds=tuple(s for part in waited for s in part))
+    split = {}
+    if groups.is_grouped:
+        result = _gathered(setup, result)
+        waited = groups.gather(groups.comm.allgather(round(groups.waited_seconds, 1)))
+        split = dict(target_groups=tuple(groups.gather(groups.mine)),
+                     waited_seconds=tuple(s for part in waited for s in part))
+    return dataclasses.replace(result, peak_memory_mb=_peak_memory_mb(groups), **split)
 
 
 def _peak_memory_mb(groups: TargetGroups) -> tuple:

@@ -60,7 +60,7 @@ def summary_dict(counts: dict, result: OptimizationResult, health: dict | None =
     if result.peak_memory_mb:
         summary["peak_memory_mb"] = {"per_rank": list(result.peak_memory_mb),
                                      "total": round(sum(result.peak_memory_mb), 1)}
-    if getattr(result, "target_groups", ()):
+    if result.target_groups:
         summary["target_groups"] = {"targets": [list(share) for share in result.target_groups],
                                     "waited_seconds_per_rank": list(result.waited_seconds)}
     for entry, o in zip(summary["targets"], result.targets.values()):

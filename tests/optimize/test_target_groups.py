@@ -148,16 +148,15 @@ def test_grouped_fit_equals_the_one_rank_fit(scene):
     assert _rel(grouped.material.lam, reference.material.lam) <= 1e-6
     stages = {row["stage"] for row in grouped.progress}
     assert {row["target"] for row in grouped.progress} == {"Bump", "Dent"} and "control_search" in stages
-    if groups.is_grouped:      # the report says how the targets were split and how long each rank waited
+    # the report says how the targets were split and how long each rank waited
+    summary = summary_dict(dict(surface_vertices=1, nodes=1, tets=1, optimized_tets=1, size_cm=1.0), grouped)
+    if groups.is_grouped:
         assert grouped.target_groups == (("Dent",), ("Bump",))
         assert len(grouped.waited_seconds) == COMM.size and min(grouped.waited_seconds) >= 0.0
-        counts = dict(surface_vertices=1, nodes=1, tets=1, optimized_tets=1, size_cm=1.0)
-        summary = summary_dict(counts, grouped)
         assert summary["target_groups"]["targets"] == [["Dent"], ["Bump"]]
         assert "target groups: Dent; Bump; waiting for each other:" in table1(summary)
     else:
-        assert "target_groups" not in summary_dict(dict(surface_vertices=1, nodes=1, tets=1, optimized_tets=1,
-                                                        size_cm=1.0), grouped)
+        assert "target_groups" not in summary
 
 
 class Interrupt(KeyboardInterrupt):

@@ -5,8 +5,8 @@ outer iteration: everything the next outer iteration starts from (per target the
 nodes, the scaled forces z, the forces in N and the last equilibrium u in m, as whole
 fields in an order of their own (``FleshModel.gather_dofs``), so that a run may be resumed
 on another number of ranks; the per-tet mu and lambda in Pa; the previous total cost, the
-progress log, the elapsed wall time and the material LM's damping, which the next material
-stage starts from).
+progress log, the elapsed wall time, the material LM's damping, which the next material
+stage starts from, and how many outer iterations in a row gained too little: ``patience``).
 Resuming from it repeats exactly what the uninterrupted run would have done next.
 
 The file is written atomically (``checkpoint.npz``), and carries a fingerprint of the
@@ -42,6 +42,7 @@ class Checkpoint:
     targets: dict                     # name -> dict(control_nodes, z, forces, u)
     progress: list
     material_damping: float = float("nan")   # the material LM's last damping (NaN: none yet)
+    slow_iterations: int = 0          # the last outer iterations in a row that gained too little (patience)
 
 
 def fingerprint(model, targets: dict, formulation) -> str:
@@ -83,7 +84,7 @@ def save(path: Path, key: str, cp: Checkpoint, points: np.ndarray, tets: np.ndar
         "status": np.array(cp.status), "previous_cost": np.array(cp.previous_cost),
         "elapsed_seconds": np.array(cp.elapsed_seconds), "mu": cp.mu, "lam": cp.lam,
         "target_names": np.array(list(cp.targets)), "progress": np.array(json.dumps(cp.progress)),
-        "material_damping": np.array(cp.material_damping),
+        "material_damping": np.array(cp.material_damping), "slow_iterations": np.array(cp.slow_iterations),
         "points": np.asarray(points, dtype=np.float64), "tets": np.asarray(tets, dtype=np.int64),
     }
     for i, t in enumerate(cp.targets.values()):
@@ -118,4 +119,5 @@ def load(path: Path, key: str, points: np.ndarray, tets: np.ndarray) -> Checkpoi
     return Checkpoint(int(data["outer_done"]), bool(data["finished"]), str(data["status"]),
                       float(data["previous_cost"]), float(data["elapsed_seconds"]),
                       data["mu"], data["lam"], targets, json.loads(str(data["progress"])),
-                      float(data["material_damping"]) if "material_damping" in data else float("nan"))
+                      float(data["material_damping"]) if "material_damping" in data else float("nan"),
+                      int(data["slow_iterations"]) if "slow_iterations" in data else 0)

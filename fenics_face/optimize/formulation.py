@@ -239,14 +239,17 @@ class Safeguards:
 class FitSchedule:
     """Step 2: the Levenberg-Marquardt fits, outer iteration by outer iteration.
 
-    Per outer iteration k (at most ``outer_iterations``; stop when one gains less than
-    ``min_relative_progress``) with gamma_f,k = ``gamma_f`` ``gamma_decay``^k (force
+    Per outer iteration k (at most ``outer_iterations``; stop when ``patience`` of them in a
+    row each gain less than ``min_relative_progress``) with gamma_f,k = ``gamma_f`` ``gamma_decay``^k (force
     regularization, scaled units) and likewise ``gamma_m`` (material smoothness): with
     ``joint_fit`` one LM over every target's site unknowns and the materials
     (``material_iterations`` iterations), else the paper's alternation: a force LM per
     target (``force_iterations``), then a material LM over all (``material_iterations``).
     ``balance_targets``: each target's fit rows weighted so that all start at the broadest
     one's fit cost (FaceProblem.balance_targets); False: the paper's plain sum.
+    ``patience`` above 1 keeps going across a plateau: with gamma_f still restraining the
+    forces an outer iteration can gain little, and the next ones, at a tenth of it, much
+    (docs/physics.md).
     """
 
     gamma_f: float = 1e-3
@@ -256,6 +259,7 @@ class FitSchedule:
     force_iterations: int = 8
     material_iterations: int = 10
     min_relative_progress: float = 1e-3
+    patience: int = 1
     joint_fit: bool = True
     balance_targets: bool = False
 
@@ -268,6 +272,7 @@ class FitSchedule:
         _number("material_iterations", self.material_iterations, self.material_iterations >= 1, "must be >= 1")
         _number("min_relative_progress", self.min_relative_progress, self.min_relative_progress >= 0,
                 "must be >= 0")
+        _integer("patience", self.patience, 1)
         _flag("joint_fit", self.joint_fit)
         _flag("balance_targets", self.balance_targets)
 

@@ -31,9 +31,9 @@ starts from the problem's initial material and fresh target states.
        p = log of (mu, lambda) relative to the start, E = 60 kPa, nu = 0.4, on the
        optimized tets.
    x(.) is the full nonlinear equilibrium (not one step); the state kept is always the
-   equilibrium LM accepted. Stops after ``outer_iterations`` or when an outer iteration
-   improves the total cost by less than ``min_relative_progress`` (an iteration that made
-   it worse is undone). An equilibrium solve that fails beyond recovery stops the run
+   equilibrium LM accepted. Stops after ``outer_iterations`` or when ``patience`` outer
+   iterations in a row each improve the total cost by less than ``min_relative_progress``
+   (the last of them undone when it made it worse). An equilibrium solve that fails beyond recovery stops the run
    with the previous iteration's state and a ``solver_failed`` status.
 
 LM trial points (the formulation's safeguards): ``control_step_limit`` scales a held-
@@ -180,6 +180,7 @@ class Optimizer:
         # free estimate of a first damping is far too small for this operator: its first
         # steps of norm ~100 in log mu, log lambda all fail)
         self._material_damping: float | None = None
+        self._slow = 0     # outer iterations in a row that gained less than min_relative_progress
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         if self.checkpoint is not None and self.groups.is_grouped:     # one file per group
             c = self.checkpoint
@@ -655,7 +656,7 @@ class Optimizer:
             return
         checkpoint_io.save(self.checkpoint, self._key, checkpoint_io.Checkpoint(
             outer_done, finished, status, previous, time.perf_counter() - self._t0, m.mu, m.lam, targets,
-            self.progress, math.nan if self._material_damping is None else self._material_damping),
+            self.progress, math.nan if self._material_damping is None else self._material_damping, self._slow),
             self.p.model.points, self.p.model.tets)
 
     def _restore(self, cp: "checkpoint_io.Checkpoint") -> dict:
@@ -676,6 +677,7 @@ class Optimizer:
                 t.jaw = JawState(pose[:3], pose[3:], True, t.jaw.teeth_residual_m)
         self.progress = list(cp.progress)
         self._material_damping = None if math.isnan(cp.material_damping) else cp.material_damping
+        self._slow = cp.slow_iterations
         self._t0 = time.perf_counter() - cp.elapsed_seconds
         done = f"the control search of {len(cp.targets)} of {len(p.targets)} target(s) done" if searching \
             else f"{cp.outer_done} outer iteration(s) done"
@@ -806,6 +808,7 @@ class Optimizer:
             searched = self.groups.collective(lambda: None if cp is None else self._restore(cp))
             z_of = self.groups.collective(self._control_search, searched)
             first, previous, status, finished = 0, math.inf, "max_outer_iterations", False
+            self._slow = 0
             self._save(0, z_of, previous)
         else:
             z_of = self._restore(cp)
@@ -832,7 +835,10 @@ class Optimizer:
                     break
                 cost = self.total_cost(gamma_f, z_of)
                 self.log(f"outer iteration {k + 1}/{s.fit.outer_iterations}: total cost {cost:.5g}")
-                stop = previous - cost < s.fit.min_relative_progress * previous
+                # slow: gained less than min_relative_progress; stop after `patience` in a row
+                slow = previous - cost < s.fit.min_relative_progress * previous
+                self._slow = self._slow + 1 if slow else 0
+                stop = self._slow >= s.fit.patience
                 if stop:
                     status = "no_progress"
                     if cost > self.total_cost_of(kept, gamma_f):
@@ -841,7 +847,7 @@ class Optimizer:
                         z_of = self._restore_snapshot(kept)
                         self.log(f"  outer iteration {k + 1} did not lower the cost; keeping the previous state")
                 else:
-                    previous = cost
+                    previous = min(previous, cost)
                 self._save(k + 1, z_of, previous, status if stop else "", finished=stop)
                 if stop:
                     break

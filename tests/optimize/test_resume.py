@@ -108,3 +108,36 @@ def test_checkpoint_mesh_is_compared_within_round_off(scene, tmp_path, shift_m, 
     else:
         with pytest.raises(InputError, match="another mesh"):
             run(moved, checkpoint=cp, resume=True)
+
+
+def outer_lines(lines):
+    return [line.split()[2] for line in lines if line.startswith("outer iteration ")]
+
+
+@pytest.mark.parametrize("patience", [1, 2])
+def test_patience_outer_iterations_in_a_row_gain_too_little_before_the_fit_stops(scene, patience):
+    """With every outer iteration but the first (it has no cost before it) counted slow (a
+    relative gain below 0.99 is too little), the fit stops after ``patience`` of them, not
+    at the first."""
+    problem, candidates = make_problem(scene, formulation=small_fit(**dict(
+        SETTINGS, outer_iterations=4, min_relative_progress=0.99, patience=patience)))
+    lines = []
+    result = Optimizer(problem, candidates, log=lines.append).run()
+    assert outer_lines(lines) == [f"{k}/4:" for k in range(1, patience + 2)]
+    assert result.status == "no_progress"
+
+
+def test_a_resumed_run_keeps_its_count_of_slow_outer_iterations(scene, tmp_path):
+    """Interrupted at its third slow outer iteration (the fourth; patience 3), a resumed run
+    redoes that one and stops there, as the uninterrupted run does (not after the fifth):
+    the checkpoint holds the count."""
+    formulation = small_fit(**dict(SETTINGS, outer_iterations=5, min_relative_progress=0.99, patience=3))
+    cp = tmp_path / "checkpoint.npz"
+    problem, candidates = make_problem(scene, formulation=formulation)
+    with pytest.raises(Interrupt):
+        Optimizer(problem, candidates, log=interrupt_after(4), checkpoint=cp).run()
+    lines = []
+    problem, candidates = make_problem(scene, formulation=formulation)
+    result = Optimizer(problem, candidates, log=lines.append, checkpoint=cp, resume=True).run()
+    assert outer_lines(lines) == ["4/5:"]
+    assert result.status == "no_progress"

@@ -91,7 +91,7 @@ SHIPPED_BEFORE = dict(
     material_step_limit=1.0, barrier_weight=1.0, stable_only=True, max_control_nodes_by_target=(("Frown", 53),),
     # and the defaults they left alone
     control_search="greedy", search_normalized=True, sparsity=0.02, sparsity_rounds=6, force_iterations=8,
-    optimize_materials=True, balance_targets=False, min_relative_progress=1e-3, barrier_j_active=0.5,
+    optimize_materials=True, balance_targets=False, min_relative_progress=1e-3, patience=1, barrier_j_active=0.5,
     barrier_j_floor=0.3, barrier_stretch_active=2.0, barrier_stretch_limit=3.0, control_step_limit=None,
     min_volume_ratio=None, trial_load_steps=False)
 

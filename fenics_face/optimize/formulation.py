@@ -240,8 +240,9 @@ class FitSchedule:
     """Step 2: the Levenberg-Marquardt fits, outer iteration by outer iteration.
 
     Per outer iteration k (at most ``outer_iterations``; stop when ``patience`` of them in a
-    row each gain less than ``min_relative_progress``) with gamma_f,k = ``gamma_f`` ``gamma_decay``^k (force
-    regularization, scaled units) and likewise ``gamma_m`` (material smoothness): with
+    row each gain less than ``min_relative_progress``) with gamma_f,k = ``gamma_f``
+    ``gamma_decay``^k (force regularization, scaled units) and likewise ``gamma_m``
+    (material smoothness): with
     ``joint_fit`` one LM over every target's site unknowns and the materials
     (``material_iterations`` iterations), else the paper's alternation: a force LM per
     target (``force_iterations``), then a material LM over all (``material_iterations``).

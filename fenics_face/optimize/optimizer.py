@@ -33,8 +33,8 @@ starts from the problem's initial material and fresh target states.
    x(.) is the full nonlinear equilibrium (not one step); the state kept is always the
    equilibrium LM accepted. Stops after ``outer_iterations`` or when ``patience`` outer
    iterations in a row each improve the total cost by less than ``min_relative_progress``
-   (the last of them undone when it made it worse). An equilibrium solve that fails beyond recovery stops the run
-   with the previous iteration's state and a ``solver_failed`` status.
+   (the last of them undone when it made it worse). An equilibrium solve that fails beyond
+   recovery stops the run with the previous iteration's state and a ``solver_failed`` status.
 
 LM trial points (the formulation's safeguards): ``control_step_limit`` scales a held-
 displacement step so that no control node moves by more than that fraction of the

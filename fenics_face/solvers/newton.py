@@ -665,7 +665,9 @@ class _SnesSolve:
     convergence tolerance). No shift of an indefinite tangent: a direction that is not a
     descent one can end the solve ("line_search_failed").
 
-    The solve runs in legs, each a SNES on the same vectors, matrices and KSP: the energy's
+    The solve runs in legs, each a SNES on the same vectors, matrices and preconditioner (the
+    factorization is carried to the next leg's KSP; a KSP is never moved to another SNES:
+    its Eisenstat-Walker hooks point at the SNES that made it): the energy's
     change along a Newton step, about ||g||^2 / (2 lambda_min), is lost in the round-off of
     its assembly once the residual is below ROUND_OFF_RESIDUAL of its scale, where bt on
     the energy would fail, so a leg on the energy ends there and the next backtracks on
@@ -685,6 +687,8 @@ class _SnesSolve:
         self.status, self.message = "max_iterations", ""
         self.leg_done = False
         self._assembled_at: np.ndarray | None = None
+        # the last CG direction's (converged reason, iterations), carried over a new leg
+        self._last_direction: tuple[int, int] | None = None
 
     def function(self, snes, x, f) -> None:
         grad = self.problem.gradient(x.getArray(readonly=True).copy())
@@ -703,8 +707,10 @@ class _SnesSolve:
         self._assembled_at = None           # (run() assembled K at the start)
         ksp = snes.getKSP()
         h = self.history
-        lagged = (self.descent.inexact and self.factorizations > 0 and ksp.getConvergedReason() > 0
-                  and ksp.getIterationNumber() <= self.descent.max_cg_iterations
+        last = self._last_direction or (ksp.getConvergedReason(), ksp.getIterationNumber())
+        self._last_direction = None
+        lagged = (self.descent.inexact and self.factorizations > 0 and last[0] > 0
+                  and last[1] <= self.descent.max_cg_iterations
                   and len(h) >= 2 and h[-1] < h[-2])
         if self.descent.inexact:
             ksp.setTolerances(atol=0.5 * self.target)
@@ -743,13 +749,12 @@ class _SnesSolve:
             return reason.CONVERGED_ITS
         return reason.ITERATING
 
-    def _snes(self, K: PETSc.Mat, P: PETSc.Mat, f: PETSc.Vec, ksp: PETSc.KSP | None) -> PETSc.SNES:
-        """A SNES for the next leg (on the energy while ``energy_merit``), on ``ksp`` if given."""
+    def _snes(self, K: PETSc.Mat, P: PETSc.Mat, f: PETSc.Vec, pc: PETSc.PC | None) -> PETSc.SNES:
+        """A SNES for the next leg (on the energy while ``energy_merit``), its KSP on the last
+        leg's preconditioner ``pc`` (and its factorization) if given."""
         snes = PETSc.SNES().create(self.problem.comm)
         snes.setOptionsPrefix(self.PREFIX)
         snes.setType("newtonls")
-        if ksp is not None:
-            snes.setKSP(ksp)
         snes.setFunction(self.function, f)
         snes.setJacobian(self.jacobian, K, P)
         if self.energy_merit:
@@ -764,19 +769,21 @@ class _SnesSolve:
             snes.setUseEW(True)
             snes.setParamsEW(version=2, rtol_0=self.descent.eta_max, rtol_max=self.descent.eta_max,
                              gamma=1.0, alpha=2.0, threshold=0.999)
-        if ksp is None:
-            self._configure_ksp(snes.getKSP())
+        self._configure_ksp(snes.getKSP(), pc)
         snes.setFromOptions()
         return snes
 
-    def _configure_ksp(self, ksp: PETSc.KSP) -> None:
+    def _configure_ksp(self, ksp: PETSc.KSP, pc: PETSc.PC | None) -> None:
         if self.descent.inexact:
             ksp.setType("cg")
             ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
             ksp.setTolerances(rtol=self.descent.eta_max, max_it=self.descent.max_cg_iterations)
         else:
             ksp.setType("preonly")
-        configure_cholesky(ksp, self.method, self.PREFIX)
+        if pc is None:
+            configure_cholesky(ksp, self.method, self.PREFIX)
+        else:
+            ksp.setPC(pc)
 
     def run(self, u: np.ndarray, rtol: float, atol: float, max_iterations: int,
             stall_window: int | None) -> NewtonResult:
@@ -789,15 +796,15 @@ class _SnesSolve:
         P = K.convert("aij", PETSc.Mat()) if self.method == "cholmod" else K.duplicate(copy=True)
         x, f = K.createVecs()
         x.getArray()[:] = u
-        snes, ksp = None, None
+        snes, pc = None, None
         while True:
-            snes = self._snes(K, P, f, ksp)
+            snes = self._snes(K, P, f, pc)
             try:
                 snes.solve(None, x)
             except PETSc.Error:
                 if self.method != "cholmod":
                     raise
-                self.method, ksp = "mumps", None        # CHOLMOD: K is not positive definite
+                self.method, pc = "mumps", None        # CHOLMOD: K is not positive definite
                 P.destroy()
                 P = K.duplicate(copy=True)
             else:
@@ -805,6 +812,8 @@ class _SnesSolve:
                     break
                 self.energy_merit, self.leg_done = False, False
                 ksp = snes.getKSP()
+                pc = ksp.getPC()
+                self._last_direction = (ksp.getConvergedReason(), ksp.getIterationNumber())
             self.linear_iterations += snes.getLinearSolveIterations()
             self.history.pop()          # the next leg tests its first residual again
             snes.destroy()

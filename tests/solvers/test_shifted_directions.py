@@ -16,7 +16,6 @@ References used:
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -75,9 +74,6 @@ def _solve(descent):
     return result
 
 
-@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason=(
-    "a serial test (COMM_SELF); under mpirun -n 2 the runs with it were the ones that crashed or hung "
-    "in a later test (docs/results.md, 2026-12-20 third session); the serial suite runs it"))
 def test_a_remembered_shift_factors_less_and_reaches_a_minimum():
     remembered, forgetful = _solve(TangentDescent(inexact=False)), _solve(Forgetful(inexact=False))
     for result in (remembered, forgetful):

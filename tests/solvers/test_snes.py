@@ -10,6 +10,10 @@ What is checked, and against what:
 * its convergence test is the hand-written one's: the final residual is within rtol *
   scale and the iteration before it was not;
 * on the residual norm (``any_equilibrium``) it converges to the same equilibrium;
+* a solve in legs (on the energy, then on ||g||^2) gives each leg a KSP of its own SNES
+  (SNES points its KSP's Eisenstat-Walker hooks at itself: a KSP handed to the next leg's
+  SNES read the destroyed one, a use-after-free that valgrind showed and that crashed
+  mpirun runs now and then) and carries the factorization, the preconditioner, over;
 * the stall window and the iteration cap end it with their named errors;
 * a wrong ``nonlinear`` is refused.
 
@@ -28,7 +32,7 @@ from box_meshes import make_box_mesh
 from fenics_face.errors import InputError, MaxIterationsReached, NewtonStalled
 from fenics_face.fem import compat
 from fenics_face.fem.model import FleshModel, Material
-from fenics_face.solvers.newton import EnergySearch, Newton, TangentDescent
+from fenics_face.solvers.newton import EnergySearch, Newton, TangentDescent, _SnesSolve
 from fenics_face.solvers.quasi_static import Equilibrium, QuasiStaticSolver, default_nonlinear
 
 EXTENT = ((0.0, 0.0, 0.0), (0.03, 0.03, 0.015))
@@ -107,6 +111,26 @@ def test_snes_on_the_residual_norm_finds_the_same_equilibrium(block, smallest_ei
     snes = _solve(model, bottom, f, "snes", True, any_equilibrium=True)
     bound = 2.0 * (snes.residual_history[-1] + hand.residual_history[-1]) / smallest_eigenvalue
     assert _norm(model.comm, snes.u - hand.u) <= bound
+
+
+def test_each_leg_has_its_own_ksp_and_the_last_legs_factorization(block, monkeypatch):
+    model, bottom, f = block
+    legs = []
+    make_snes = _SnesSolve._snes
+
+    def recording(self, K, P, f, pc):
+        snes = make_snes(self, K, P, f, pc)
+        ksp = snes.getKSP()
+        legs.append((snes.handle, ksp.handle, ksp.getPC().handle, None if pc is None else pc.handle))
+        return snes
+
+    monkeypatch.setattr(_SnesSolve, "_snes", recording)
+    result = _solve(model, bottom, f, "snes", True)
+    assert result.converged and len(legs) >= 2       # on the energy, then on ||g||^2
+    assert legs[0][3] is None
+    for (_, ksp_before, pc_before, _), (_, ksp, pc, carried) in zip(legs, legs[1:]):
+        assert ksp != ksp_before                      # a KSP never moves to another SNES
+        assert carried == pc_before and pc == pc_before   # the factorization does
 
 
 def test_snes_gives_up_with_the_named_errors(block):

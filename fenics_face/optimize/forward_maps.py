@@ -507,18 +507,25 @@ class FaceProblem:
             return r
         return np.concatenate([r, self.barrier.residual(u)])
 
-    def balance_targets(self, balanced: bool = True) -> None:
+    def rest_fit_costs(self) -> dict:
+        """name -> the target's rest fit cost ||residual_scale (obs(0) - y)||^2 (dimensionless,
+        its weight left out)."""
+        return {name: float(np.sum((self.residual_scale * (self.rest_obs - t.y)) ** 2))
+                for name, t in self.targets.items()}
+
+    def balance_targets(self, balanced: bool = True, broadest: float | None = None) -> None:
         """Weigh each target's fit rows so that every target's rest fit cost
-        ||residual_scale (obs(0) - y)||^2 is the largest of theirs: a subtle expression counts
-        as much as a broad one in the fit of the materials they share; the broadest target
-        (and a lone one) keeps weight 1, so the regularizations keep their scale. The tet
-        barrier and site reaction rows are not weighted. ``balanced=False``: every weight 1
-        (the paper's plain sum). Called at construction with the formulation's
-        ``fit.balance_targets``."""
-        targets = list(self.targets.values())
-        costs = np.array([float(np.sum((self.residual_scale * (self.rest_obs - t.y)) ** 2)) for t in targets])
-        for t, c in zip(targets, costs):
-            t.weight = float(np.sqrt(costs.max() / c)) if balanced and c > 0 else 1.0
+        (``rest_fit_costs``) is the broadest target's: a subtle expression counts as much as
+        a broad one in the fit of the materials they share; the broadest target (and a lone
+        one) keeps weight 1, so the regularizations keep their scale. The tet barrier and
+        site reaction rows are not weighted. ``balanced=False``: every weight 1 (the paper's
+        plain sum). ``broadest``: the broadest target's cost when it may be another
+        problem's (the fit's targets split over groups: Optimizer); default the largest of
+        this problem's. Called at construction with the formulation's ``fit.balance_targets``."""
+        costs = self.rest_fit_costs()
+        top = max(costs.values(), default=0.0) if broadest is None else float(broadest)
+        for name, t in self.targets.items():
+            t.weight = float(np.sqrt(top / costs[name])) if balanced and costs[name] > 0 else 1.0
 
     @property
     def residual_size(self) -> int:

@@ -167,7 +167,10 @@ class Optimizer:
             raise InputError("[jaw] pose", "a fitted jaw pose is an unknown of the force fit or the joint fit: "
                                            "needs control_mode = \"force\" or kernel loads (held point sites "
                                            "would keep the pose fixed)")
-        if self.s.fit.balance_targets and len(problem.targets) > 1:
+        if self.s.fit.balance_targets and self.groups.is_grouped:
+            # the weights are relative to the broadest target of every group, not of this one
+            problem.balance_targets(True, broadest=max(self.groups.gather(max(problem.rest_fit_costs().values()))))
+        if self.s.fit.balance_targets and len(self.groups.names) > 1:
             log("targets balanced (weights of their fit rows): "
                 + ", ".join(f"{t.name} {t.weight:.3g}" for t in problem.targets.values()))
         self.progress: list[dict] = []

@@ -159,6 +159,25 @@ def test_grouped_fit_equals_the_one_rank_fit(scene):
         assert "target_groups" not in summary
 
 
+def test_balanced_targets_weigh_alike_in_groups_and_on_one_rank(scene):
+    """``balance_targets``: each target's weight is relative to the broadest target of the
+    whole fit, not of its group (the two groups' lone targets would each get weight 1)."""
+    quiet = lambda *args, **kwargs: None       # noqa: E731
+    balanced = scene.formulation.replace(balance_targets=True)
+    serial = setup_face(scene, balanced, log=quiet, comm=MPI.COMM_SELF)
+    weights = {name: t.weight for name, t in serial.problem.targets.items()}
+    assert weights["Bump"] == 1.0 and weights["Dent"] > 1.2      # Dent moves the skin 0.6 as far
+    groups = TargetGroups.split(COMM, list(scene.targets), costs={"Bump": 1.0, "Dent": 2.0})
+    setup = setup_face(scene, balanced, log=quiet, groups=groups)
+    reference = optimize_face(serial, log=quiet)
+    grouped = optimize_face(setup, log=quiet)
+    for name, t in setup.problem.targets.items():
+        assert t.weight == pytest.approx(weights[name], rel=1e-12), name
+    for name, ref in reference.targets.items():
+        assert _rel(grouped.targets[name].errors_cm, ref.errors_cm) <= 1e-6, name
+    assert _rel(grouped.material.mu, reference.material.mu) <= 1e-6
+
+
 class Interrupt(KeyboardInterrupt):
     pass
 

@@ -121,16 +121,16 @@ def test_each_leg_has_its_own_ksp_and_the_last_legs_factorization(block, monkeyp
     def recording(self, K, P, f, pc):
         snes = make_snes(self, K, P, f, pc)
         ksp = snes.getKSP()
-        legs.append((snes.handle, ksp.handle, ksp.getPC().handle, None if pc is None else pc.handle))
+        legs.append((ksp, ksp.getPC(), pc))       # (held: no handle is freed and reused)
         return snes
 
     monkeypatch.setattr(_SnesSolve, "_snes", recording)
     result = _solve(model, bottom, f, "snes", True)
     assert result.converged and len(legs) >= 2       # on the energy, then on ||g||^2
-    assert legs[0][3] is None
-    for (_, ksp_before, pc_before, _), (_, ksp, pc, carried) in zip(legs, legs[1:]):
-        assert ksp != ksp_before                      # a KSP never moves to another SNES
-        assert carried == pc_before and pc == pc_before   # the factorization does
+    assert legs[0][2] is None
+    for (ksp_before, pc_before, _), (ksp, pc, carried) in zip(legs, legs[1:]):
+        assert ksp.handle != ksp_before.handle        # a KSP never moves to another SNES
+        assert carried.handle == pc_before.handle == pc.handle   # the factorization does
 
 
 def test_snes_gives_up_with_the_named_errors(block):

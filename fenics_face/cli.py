@@ -210,7 +210,7 @@ def cmd_optimize(args) -> int:
     if args.outer_iterations is not None:
         overrides["outer_iterations"] = args.outer_iterations
     formulation = formulation_from_scene(scene, **overrides)     # checked before the (slow) meshing
-    groups = TargetGroups.of_scene(MPI.COMM_WORLD, scene, args.target_groups)
+    groups = TargetGroups.of_scene(MPI.COMM_WORLD, scene, args.target_groups, rebalance=not args.fixed_groups)
     if groups.is_grouped:
         say(f"{groups.count} target groups of {MPI.COMM_WORLD.size // groups.count} rank(s)")
     setup = setup_face(scene, formulation, **_mesh_overrides(args, scene), log=say, groups=groups)
@@ -354,6 +354,9 @@ def _add_optimize(sub) -> None:
                         "(the shared material step sums over them); G divides the ranks; default: as many "
                         "groups as divide the ranks, at most one per target; 1: every target on the model "
                         "distributed over all ranks")
+    p.add_argument("--fixed-groups", action="store_true",
+                   help="keep the target groups' first shares (by the sculpts' skin moves) instead of moving "
+                        "targets between groups by the solver work each outer iteration measured")
     p.set_defaults(func=cmd_optimize)
 
 

@@ -257,8 +257,7 @@ def _group_log(log, groups: TargetGroups):
     """``log`` on the first rank of every group, each line prefixed by its group."""
     if groups.comm.rank != 0:
         return lambda *args, **kwargs: None
-    prefix = f"[targets {', '.join(groups.mine)}]"
-    return lambda line="", *args, **kwargs: log(f"{prefix} {line}", *args, **kwargs)
+    return lambda line="", *args, **kwargs: log(f"[targets {', '.join(groups.mine)}] {line}", *args, **kwargs)
 
 
 def _gathered(setup: FaceSetup, result: OptimizationResult) -> OptimizationResult:

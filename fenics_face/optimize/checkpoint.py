@@ -28,6 +28,9 @@ from ..errors import InputError
 from ..mesh_identity import mesh_fingerprint, same_mesh
 
 FORMAT = 2   # 2: fields in block-key order (1: DOLFINx's serial numbering)
+#: each target's arrays (and ``work``, its solves' cost in the last outer iteration, which the
+#: next one's rebalance of the target groups reads; 0 when an older checkpoint has none)
+FIELDS = ("control_nodes", "z", "forces", "u")
 
 
 @dataclass
@@ -88,11 +91,23 @@ def save(path: Path, key: str, cp: Checkpoint, points: np.ndarray, tets: np.ndar
         "points": np.asarray(points, dtype=np.float64), "tets": np.asarray(tets, dtype=np.int64),
     }
     for i, t in enumerate(cp.targets.values()):
-        for field in ("control_nodes", "z", "forces", "u"):
-            arrays[f"target{i}_{field}"] = t[field]
+        for field in FIELDS + ("work",):
+            if field in t:
+                arrays[f"target{i}_{field}"] = t[field]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
+
+
+def target_names(path: Path) -> list[str] | None:
+    """The targets a checkpoint holds (None: no file, or not one this version can read;
+    ``load`` then says why)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return [str(n) for n in f["target_names"]]
+    except Exception:       # noqa: BLE001 -- absent or unreadable: load reports it
+        return None
 
 
 def load(path: Path, key: str, points: np.ndarray, tets: np.ndarray) -> Checkpoint | None:
@@ -114,8 +129,10 @@ def load(path: Path, key: str, points: np.ndarray, tets: np.ndarray) -> Checkpoi
                                "(or another [flesh] degree); "
                                "delete it or run without --resume")
     names = [str(n) for n in data["target_names"]]
-    targets = {n: {field: data[f"target{i}_{field}"] for field in ("control_nodes", "z", "forces", "u")}
-               for i, n in enumerate(names)}
+    targets = {n: {field: data[f"target{i}_{field}"] for field in FIELDS} for i, n in enumerate(names)}
+    for i, n in enumerate(names):
+        if f"target{i}_work" in data:
+            targets[n]["work"] = float(data[f"target{i}_work"])
     return Checkpoint(int(data["outer_done"]), bool(data["finished"]), str(data["status"]),
                       float(data["previous_cost"]), float(data["elapsed_seconds"]),
                       data["mu"], data["lam"], targets, json.loads(str(data["progress"])),

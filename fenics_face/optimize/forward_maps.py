@@ -84,6 +84,15 @@ def _between(start: np.ndarray | None, end: np.ndarray | None, fraction: float) 
     return fraction * end if start is None else start + fraction * (end - start)
 
 
+#: A target's solver work (``TargetState.work``) is counted in Newton iterations (each
+#: assembles and factors a tangent and evaluates residuals), wherever its solves converge
+#: or fail; a product of its linearization in a least-squares solver's inner iterations (a
+#: back-substitution with the kept factorization and its sparse products) adds this many
+#: (measured on the lips scene, docs/mpi.md). A count, not a clock: the groups balanced by
+#: it (Optimizer) split the targets alike on every run.
+PRODUCT_WORK = 0.03
+
+
 @dataclass
 class TargetState:
     """One sculpted target and the simulation that tries to reach it."""
@@ -98,6 +107,7 @@ class TargetState:
     held: bool = False                    # control nodes held at u (displacement control), forces their reactions
     weight: float = 1.0                   # of its fit rows in E_f and E_m (FaceProblem.balance_targets)
     jaw: JawState | None = None           # its jaw pose (a problem with mandible nodes), jaw_pose
+    work: float = 0.0                     # solver work spent on it since last set to 0 (FaceProblem: WORK)
 
 
 class FaceProblem:
@@ -265,6 +275,36 @@ class FaceProblem:
         self._last_evaluation = {}
         self._last_jaw = {}
 
+    def packed_target(self, target: TargetState) -> dict:
+        """The target's state with its dof arrays as whole fields (``FleshModel.gather_dofs``;
+        collective over the model's ranks), for a problem on another group of ranks to take
+        over (``take_targets``)."""
+        model = self.model
+        return {"positions": target.positions, "forces": model.gather_dofs(target.forces),
+                "u": None if target.u is None else model.gather_dofs(target.u),
+                "control_nodes": target.control_nodes, "held": target.held, "weight": target.weight,
+                "jaw": target.jaw, "work": target.work}
+
+    def take_targets(self, names, arriving: dict) -> None:
+        """Hold the targets ``names``, in that order: those held already keep their state,
+        the others are made from their ``packed_target`` in ``arriving``. A taken target's
+        next solve starts from its u, as every solve of a target that stayed does (and a
+        resumed run's)."""
+        model, targets = self.model, {}
+        for name in names:
+            if name in self.targets:
+                targets[name] = self.targets[name]
+                continue
+            state = arriving[name]
+            positions = np.asarray(state["positions"], dtype=float)
+            targets[name] = TargetState(
+                name, positions, self.obs.of_positions(positions), model.dofs_of(state["forces"]),
+                np.asarray(state["control_nodes"], dtype=np.int64),
+                None if state["u"] is None else model.dofs_of(state["u"]), None, bool(state["held"]),
+                float(state["weight"]), state["jaw"], float(state["work"]))
+        self.targets = targets
+        self._last_evaluation, self._last_jaw = {}, {}
+
     def holds_kernel_sites(self, target: TargetState) -> bool:
         """True for a target whose sites are held and also carry kernel loads (module docstring)."""
         return target.held and not self.loads.is_point
@@ -337,6 +377,14 @@ class FaceProblem:
         can have several, and the load path may find another than a warm start would;
         that is why the optimizer keeps the states LM accepted instead of re-solving them.
         """
+        spent = self.newton_iterations
+        try:
+            return self._solve_target(target, forces, predictor, robust, held, jaw, base)
+        finally:
+            target.work += self.newton_iterations - spent
+
+    def _solve_target(self, target, forces, predictor, robust, held, jaw, base) -> NewtonResult:
+        """``solve_target``'s solve."""
         self.forward_solves += 1
         self.model.free_petsc_garbage()     # the factorizations of earlier trials
         solver = self.solver if held is None else self.held_solver(target.control_nodes)
@@ -351,14 +399,14 @@ class FaceProblem:
         any_equilibrium = self.stable_only and stall is not None
         if predictor is not None and target.u is not None:
             try:
-                result = solver.solve(forces, u0=target.u + predictor, prescribed=prescribed,
+                result = self._newton(solver, forces, u0=target.u + predictor, prescribed=prescribed,
                                       rtol=self.newton_rtol, max_iterations=self.newton_max_iterations,
                                       stall_window=stall, any_equilibrium=any_equilibrium)
             except (SolverError, InputError):   # InputError: a non-finite predictor
                 result = None
         if result is None:
             try:
-                result = solver.solve(forces, u0=target.u, prescribed=prescribed, rtol=self.newton_rtol,
+                result = self._newton(solver, forces, u0=target.u, prescribed=prescribed, rtol=self.newton_rtol,
                                       max_iterations=self.newton_max_iterations, stall_window=stall,
                                       any_equilibrium=any_equilibrium, linear_start=self.mandible is not None)
             except SolverError:
@@ -370,6 +418,17 @@ class FaceProblem:
                                                        self.TRIAL_LOAD_HALVINGS)
                 else:
                     raise
+        return result
+
+    def _newton(self, solver: QuasiStaticSolver, *args, **kwargs) -> NewtonResult:
+        """``solver.solve(*args, **kwargs)``, its Newton iterations counted in
+        ``newton_iterations`` whether it converges or not (a failed solve's: the residuals
+        it saw)."""
+        try:
+            result = solver.solve(*args, **kwargs)
+        except SolverError as exc:
+            self.newton_iterations += max(len(exc.history) - 1, 1)
+            raise
         self.newton_iterations += result.iterations
         return result
 
@@ -433,7 +492,7 @@ class FaceProblem:
             posed = 1.0 if base is not None else trial
             self.pose_contact(jaw, posed)
             try:
-                result = solver.solve(_between(forces0, forces, trial), u0=u,
+                result = self._newton(solver, _between(forces0, forces, trial), u0=u,
                                       prescribed=self._prescribed(_between(held0, held, trial), jaw, posed),
                                       rtol=self.newton_rtol, max_iterations=self.LOAD_STEP_ITERATIONS,
                                       stall_window=2 * self.trial_stall_window, linear_start=self.mandible is not None)
@@ -839,7 +898,7 @@ class FaceProblem:
             blocks = [_material_block(self, t, result, layout.entry(i), derivatives, weight, layout.num_forces)
                       for i, (t, result) in enumerate(zip(targets, results))]
             linear["blocks"], linear["x"] = blocks, np.array(x, dtype=float)
-            return _stacked(blocks, len(x))
+            return _stacked(blocks, len(x), targets)
 
         return residual, jacobian
 
@@ -1020,15 +1079,22 @@ def _material_block(problem: FaceProblem, t: TargetState, result: NewtonResult, 
                                   solver.constrained_dofs, held, load, num_forces, columns, jaw)
 
 
-def _stacked(blocks: list[LinearOperator], n: int) -> LinearOperator:
+def _stacked(blocks: list[LinearOperator], n: int, targets: list[TargetState]) -> LinearOperator:
     """[A_1; A_2; ...] of operators with n columns each, as one LinearOperator (the row
-    blocks' products summed for the transpose)."""
+    blocks' products summed for the transpose); each product adds PRODUCT_WORK to the work
+    of every block's target (``targets``, one per block)."""
     offsets = np.concatenate([[0], np.cumsum([b.shape[0] for b in blocks])]).astype(int)
 
+    def charge():
+        for t in targets:
+            t.work += PRODUCT_WORK
+
     def matvec(v):
+        charge()
         return np.concatenate([b.matvec(v) for b in blocks])
 
     def rmatvec(w):
+        charge()
         return sum(b.rmatvec(w[offsets[i]:offsets[i + 1]]) for i, b in enumerate(blocks))
 
     return LinearOperator((int(offsets[-1]), n), matvec=matvec, rmatvec=rmatvec, dtype=float)

@@ -71,7 +71,7 @@ from .forward_maps import FaceProblem, TargetState
 from .jaw_pose import JawState
 from .jaw_relief import Relief, offending, relieve
 from .observations import vertex_errors_cm
-from .target_groups import TargetGroups
+from .target_groups import REBALANCE_GAIN, TargetGroups, busiest, shares
 from .tet_laplacian import material_smoothness
 
 #: The part of the collision-free fraction of a held-site jump that LM's step is cut to
@@ -191,8 +191,11 @@ class Optimizer:
         self.resume = bool(resume)
         if self.resume and self.checkpoint is None:
             raise InputError("resume", "needs a checkpoint file to resume from")
-        self._key = checkpoint_io.fingerprint(problem.model, {n: t.positions for n, t in problem.targets.items()},
-                                              self.s)
+        # of every group's targets: a group's checkpoint holds the share it had when written
+        positions = {n: t.positions for n, t in problem.targets.items()}
+        if self.groups.is_grouped:
+            positions = {n: x for part in self.groups.gather(positions) for n, x in part.items()}
+        self._key = checkpoint_io.fingerprint(problem.model, positions, self.s)
 
     # ----------------------------------------------------------------- progress
     def _record(self, stage: str, target: TargetState, u: np.ndarray, objective: float) -> dict:
@@ -653,7 +656,8 @@ class Optimizer:
         m = model.material
         targets = {t.name: {"control_nodes": t.control_nodes, "z": z_of[t.name],
                             "forces": model.gather_dofs(t.forces),
-                            "u": np.zeros(0) if t.u is None else model.gather_dofs(t.u)}
+                            "u": np.zeros(0) if t.u is None else model.gather_dofs(t.u),
+                            "work": np.array(t.work)}
                    for t in self.p.targets.values() if t.name in z_of}     # (mid-search: those searched)
         if model.comm.rank != 0:      # the arrays are whole on every rank: rank 0 writes them
             return
@@ -675,6 +679,7 @@ class Optimizer:
             t.forces, z_of[t.name] = p.model.dofs_of(saved["forces"]), saved["z"].copy()
             t.u = p.model.dofs_of(saved["u"]) if saved["u"].size else None
             t.held = self.s.control.control_mode == "displacement"
+            t.work = float(saved.get("work", 0.0))
             if self._fits_jaw(t):      # the pose the saved state is at (the last six of z)
                 pose = z_of[t.name][-6:] * p.mandible.scales
                 t.jaw = JawState(pose[:3], pose[3:], True, t.jaw.teeth_residual_m)
@@ -806,6 +811,8 @@ class Optimizer:
         # earlier run's state (its cached rest-state operators are the same every time)
         p.reset()
         self.progress, self._material_damping, self._jaw_starts, self._jaw_equilibria = [], None, {}, {}
+        if self.groups.is_grouped and list(self.groups.first) != list(self.groups.gather(self.groups.mine)):
+            self._hand_over(list(self.groups.first), {})      # (an earlier run on this problem moved them)
         cp, searching = self._load_checkpoint()
         if searching:
             searched = self.groups.collective(lambda: None if cp is None else self._restore(cp))
@@ -819,6 +826,9 @@ class Optimizer:
             status = status or "max_outer_iterations"
         if not finished:
             for k in range(first, s.fit.outer_iterations):
+                z_of = self._rebalance(z_of, k)
+                for t in p.targets.values():
+                    t.work = 0.0          # (what this outer iteration's solves cost: _rebalance)
                 gamma_f = s.fit.gamma_f * s.fit.gamma_decay**k
                 gamma_m = s.fit.gamma_m * s.fit.gamma_decay**k
                 kept = self._snapshot(z_of)
@@ -877,6 +887,8 @@ class Optimizer:
         search, and then every group goes through the search (a finished group's is empty).
         Past the search every group must resume from the same outer iteration."""
         m = self.p.model
+        if self.resume and self.groups.is_grouped:
+            self._adopt_checkpoint_shares()
         cp = self.groups.collective(checkpoint_io.load, self.checkpoint, self._key, m.points, m.tets) \
             if self.resume else None
         states = self.groups.gather(None if cp is None else (cp.outer_done, cp.finished))
@@ -885,6 +897,58 @@ class Optimizer:
             raise InputError(self.checkpoint, f"the target groups' checkpoints are at different points "
                                               f"({states}: the run was stopped while saving); run without --resume")
         return cp, searching
+
+    # ------------------------------------------------------------ target groups
+    def _rebalance(self, z_of: dict, outer: int) -> dict:
+        """Before outer iteration ``outer`` (0-based): from the second on, new shares for the
+        groups when the last outer iteration's solver work (``TargetState.work``) says that
+        another split lowers the busiest group's by REBALANCE_GAIN (target_groups
+        docstring); before the first, the control search's work is only reported."""
+        g = self.groups
+        if not (g.is_grouped and g.rebalance):
+            return z_of
+        work = {name: w for part in g.gather({t.name: t.work for t in self.p.targets.values()})
+                for name, w in part.items()}
+        current, new = g.gather(g.mine), shares(g.names, g.count, work)
+        spent = ", ".join(f"{name} {work[name]:.0f}" for name in g.names)
+        if outer == 0:
+            self.log(f"target groups: the search's solver work (Newton iterations) {spent}")
+            return z_of
+        if busiest(new, work) > (1.0 - REBALANCE_GAIN) * busiest(current, work):
+            self.log(f"target groups kept before outer iteration {outer + 1}: the last one's solver work "
+                     f"(Newton iterations) {spent}")
+            return z_of
+        z_of = self._hand_over(new, z_of)
+        self.log(f"target groups rebalanced before outer iteration {outer + 1} by the last one's solver work "
+                 f"(Newton iterations) {spent}: busiest group {busiest(current, work):.0f} -> "
+                 f"{busiest(new, work):.0f}, now " + "; ".join(", ".join(share) for share in new))
+        return z_of
+
+    def _hand_over(self, new: list, z_of: dict) -> dict:
+        """Make ``new`` (every group's share) the groups' targets (collective): each target
+        that changes groups goes with its state (``FaceProblem.packed_target``) and its z."""
+        g, p = self.groups, self.p
+        mine = tuple(new[g.index])
+        leaving = {t.name: (p.packed_target(t), z_of.get(t.name)) for t in p.targets.values() if t.name not in mine}
+        arriving = {name: state for part in g.gather(leaving) for name, state in part.items() if name in mine}
+        p.take_targets(mine, {name: state for name, (state, _) in arriving.items()})
+        g.mine = mine
+        kept = {name: z for name, z in z_of.items() if name in mine}
+        kept.update({name: z for name, (_, z) in arriving.items() if z is not None})
+        return {name: kept[name] for name in mine if name in kept}
+
+    def _adopt_checkpoint_shares(self) -> None:
+        """A resumed grouped run holds the shares its groups' checkpoints were written with
+        (a rebalanced run's are not the first split's); nothing to adopt when a group has no
+        checkpoint or they do not split the targets."""
+        g = self.groups
+        held = g.gather(checkpoint_io.target_names(self.checkpoint))
+        if any(names is None for names in held) or sorted(n for names in held for n in names) != sorted(g.names):
+            return
+        order = {name: i for i, name in enumerate(g.names)}
+        new = [tuple(sorted(names, key=order.get)) for names in held]
+        if new != list(g.gather(g.mine)):
+            self._hand_over(new, {})
 
     def _outcomes(self, z_of: dict) -> dict[str, TargetOutcome]:
         """Each target's outcome at the final state (a state resumed after the search

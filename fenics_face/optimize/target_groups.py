@@ -18,6 +18,14 @@ fixed-order sum, not an MPI reduction whose order may differ by rank), so all gr
 identical steps and the arithmetic does not depend on how the targets were split, to
 round-off (which a fit's path may amplify: docs/mpi.md).
 
+The estimate is only a start: before each outer iteration after the first the optimizer
+gathers what every target's solves cost in the last one (its solver work: Newton
+iterations and linearization products, counted, not timed, so that a run splits alike
+every time: ``forward_maps.PRODUCT_WORK``), and when the shares ``shares`` makes of that
+work would lower the busiest group's by at least ``REBALANCE_GAIN``, the targets that
+change groups are handed over with their state (``FaceProblem.packed_target``), as a
+resumed run would continue them (docs/mpi.md).
+
 Ranks with the same place in their group form the ``across`` communicator: that is where
 the groups exchange. With G = 1 (one rank, or ``--target-groups 1``) every function here is
 the identity and the fit is exactly the ungrouped one.
@@ -32,6 +40,14 @@ from mpi4py import MPI
 from scipy.sparse.linalg import LinearOperator
 
 from ..errors import InputError, SolverError
+
+#: the busiest group's work must fall by at least this fraction for targets to change groups
+REBALANCE_GAIN = 0.05
+
+
+def busiest(share_list, costs: dict) -> float:
+    """The largest total of ``costs`` over the shares (the work the slowest group has)."""
+    return max(sum(float(costs[name]) for name in share) for share in share_list)
 
 
 def estimated_costs(rest: np.ndarray, targets: dict) -> dict:
@@ -66,7 +82,8 @@ class TargetGroups:
     Attributes: ``comm``, this group's ranks (the model's communicator); ``across``, this
     rank and its counterparts in the other groups; ``index`` and ``count``, this group's
     place and the number of groups; ``names``, every target in scene order; ``mine``, this
-    group's targets; ``waited_seconds``, this rank's time in the exchanges (``gather``: mostly
+    group's targets (the optimizer moves them between groups with ``rebalance``: module
+    docstring); ``waited_seconds``, this rank's time in the exchanges (``gather``: mostly
     waiting for the slowest group).
     """
 
@@ -77,10 +94,16 @@ class TargetGroups:
     names: tuple
     mine: tuple
     waited_seconds: float = 0.0
+    rebalance: bool = True
+    first: tuple = ()          # every group's share as split (a run starts from it: Optimizer.run)
+
+    def __post_init__(self):
+        if not self.first:
+            self.first = tuple(self.gather(self.mine)) if self.count > 1 else (self.mine,)
 
     @classmethod
     def split(cls, world: MPI.Comm, names: list[str], count: int | None = None,
-              costs: dict | None = None) -> "TargetGroups":
+              costs: dict | None = None, rebalance: bool = True) -> "TargetGroups":
         """Split ``world`` into ``count`` groups over the targets ``names`` (collective).
 
         Parameters
@@ -98,6 +121,9 @@ class TargetGroups:
         costs : dict, optional
             name -> the target's estimated cost (``estimated_costs``): the shares are
             balanced by it (``shares``). Default: blocks of equal count in scene order.
+        rebalance : bool
+            Let the optimizer move targets between the groups by their measured solver
+            work (module docstring); False: the shares stay these.
 
         Returns
         -------
@@ -123,13 +149,14 @@ class TargetGroups:
         index = world.rank * count // world.size
         comm = world.Split(color=index, key=world.rank) if count > 1 else world
         across = world.Split(color=comm.rank, key=index) if count > 1 else MPI.COMM_SELF
-        return cls(comm, across, index, count, names, shares(names, count, costs)[index])
+        return cls(comm, across, index, count, names, shares(names, count, costs)[index], rebalance=bool(rebalance))
 
     @classmethod
-    def of_scene(cls, world: MPI.Comm, scene, count: int | None = None) -> "TargetGroups":
+    def of_scene(cls, world: MPI.Comm, scene, count: int | None = None, rebalance: bool = True) -> "TargetGroups":
         """``split`` over a scene's targets (its ``targets``: name -> sculpted skin, m), the
         shares balanced by ``estimated_costs`` from its rest skin (``skin_vertices``)."""
-        return cls.split(world, list(scene.targets), count, estimated_costs(scene.skin_vertices, scene.targets))
+        return cls.split(world, list(scene.targets), count, estimated_costs(scene.skin_vertices, scene.targets),
+                         rebalance)
 
     @classmethod
     def single(cls, comm: MPI.Comm, names: list[str]) -> "TargetGroups":

@@ -232,3 +232,92 @@ def test_a_run_stopped_during_the_control_search_redoes_no_searched_target(scene
     for name, ref in whole.targets.items():
         np.testing.assert_array_equal(resumed.targets[name].control_nodes, ref.control_nodes)
         assert _rel(resumed.targets[name].errors_cm, ref.errors_cm) <= 1e-9, name
+
+
+@pytest.fixture(scope="module")
+def trio(tmp_path_factory):
+    """The pair scene with a third, smaller bump: three targets on two groups, so that one
+    group holds two and the split can be wrong."""
+    folder = COMM.bcast(str(tmp_path_factory.mktemp("trio")) if COMM.rank == 0 else None)
+    if COMM.rank == 0:
+        v, t = shell_patch(n=6)
+        bump = analytic_target(v)
+        dent = v - 0.6 * (bump - v) + np.array([0.0005, 0.0, 0.0]) * ((bump - v) != 0).any(axis=1)[:, None]
+        np.savez(Path(folder) / "pair.npz", vertices=v, triangles=t, bump=bump, dent=dent, small=v + 0.3 * (bump - v))
+        (Path(folder) / "scene.toml").write_text(SCENE.replace('Dent = "dent"\n', 'Dent = "dent"\nSmall = "small"\n'))
+    COMM.Barrier()
+    return load_scene(Path(folder) / "scene.toml")
+
+
+def _collect(lines: list):
+    """A log that keeps its lines in ``lines``."""
+    return lambda line="", *args, **kwargs: lines.append(line)
+
+
+#: first splits by estimate that put each target alone in the first group
+ALONE_FIRST = ({"Bump": 3.0, "Dent": 2.0, "Small": 1.0}, {"Bump": 2.0, "Dent": 3.0, "Small": 1.0},
+               {"Bump": 1.0, "Dent": 2.0, "Small": 3.0})
+
+
+def test_groups_rebalanced_by_solver_work_equal_the_one_rank_fit(trio):
+    """Whichever target the first split puts alone, the groups move the targets by the
+    first outer iteration's solver work to the same shares (a count, so the same on every
+    run), the moved targets carry on from their state, and the result is the one-rank fit's;
+    with ``rebalance=False`` the first split stays."""
+    quiet = lambda *args, **kwargs: None       # noqa: E731
+    reference = optimize_face(setup_face(trio, log=quiet, comm=MPI.COMM_SELF), log=quiet)
+    finals, moves = set(), 0
+    for costs in ALONE_FIRST if COMM.size > 1 else ALONE_FIRST[:1]:      # (one rank: one group, no split)
+        groups = TargetGroups.split(COMM, list(trio.targets), costs=costs)
+        first = tuple(groups.gather(groups.mine))
+        lines = []
+        grouped = optimize_face(setup_face(trio, log=quiet, groups=groups), log=_collect(lines))
+        for name, ref in reference.targets.items():
+            np.testing.assert_array_equal(grouped.targets[name].control_nodes, ref.control_nodes)
+            assert _rel(grouped.targets[name].errors_cm, ref.errors_cm) <= 1e-6, (costs, name)
+            assert _rel(grouped.targets[name].skin_positions, ref.skin_positions) <= 1e-6, (costs, name)
+        assert _rel(grouped.material.mu, reference.material.mu) <= 1e-6, costs
+        if groups.is_grouped:
+            finals.add(grouped.target_groups)
+            moved = any("target groups rebalanced before outer iteration 2" in line for line in lines)
+            assert moved == (grouped.target_groups != first), (costs, first, grouped.target_groups)
+            moves += moved
+    if COMM.size > 1:
+        assert len(finals) == 1 and moves >= 2, (finals, moves)
+        fixed = TargetGroups.split(COMM, list(trio.targets), costs=ALONE_FIRST[2], rebalance=False)
+        first = tuple(fixed.gather(fixed.mine))
+        kept = optimize_face(setup_face(trio, log=quiet, groups=fixed), log=quiet)
+        assert kept.target_groups == first != finals.pop()
+        for name, ref in reference.targets.items():
+            assert _rel(kept.targets[name].errors_cm, ref.errors_cm) <= 1e-6, name
+
+
+def test_a_rebalanced_run_resumes_with_its_checkpoints_shares(trio, tmp_path_factory):
+    """Stopped after the targets changed groups, a run resumes in the shares its checkpoints
+    hold (not the first split's), with the last outer iteration's work for the next
+    rebalance: the uninterrupted run's result; resuming the finished run gives it again."""
+    folder = Path(COMM.bcast(str(tmp_path_factory.mktemp("rebalanced")) if COMM.rank == 0 else None))
+    quiet = lambda *args, **kwargs: None       # noqa: E731
+    three = trio.formulation.replace(outer_iterations=3)
+
+    def setup():
+        return setup_face(trio, three, log=quiet, groups=TargetGroups.split(COMM, list(trio.targets),
+                                                                            costs=ALONE_FIRST[2]))
+
+    whole = optimize_face(setup(), log=quiet)
+
+    def stop_at_third_outer(line, *args, **kwargs):
+        if "outer iteration 3/" in line:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        optimize_face(setup(), log=stop_at_third_outer, checkpoint=folder / "checkpoint.npz")
+    for _ in range(2):       # the stopped run, then the finished one
+        lines = []
+        resumed = optimize_face(setup(), log=_collect(lines), checkpoint=folder / "checkpoint.npz", resume=True)
+        assert any("resuming from" in line for line in lines)
+        assert resumed.target_groups == whole.target_groups
+        for name, ref in whole.targets.items():
+            np.testing.assert_array_equal(resumed.targets[name].control_nodes, ref.control_nodes)
+            assert _rel(resumed.targets[name].errors_cm, ref.errors_cm) <= 1e-9, name
+        assert _rel(resumed.material.mu, whole.material.mu) <= 1e-9

@@ -264,12 +264,12 @@ class FaceProblem:
 
     def reset(self) -> None:
         """The state a run starts from: the model at the initial material, every target
-        with no control sites, no forces and no equilibrium yet (its weight is kept)."""
+        with no control sites, no forces, no equilibrium and no work yet (its weight is kept)."""
         self.model.set_material(self.initial_material)
         for t in self.targets.values():
             t.forces = np.zeros(self.model.num_dofs)
             t.control_nodes = np.zeros(0, dtype=np.int64)
-            t.u, t.result, t.held = None, None, False
+            t.u, t.result, t.held, t.work = None, None, False, 0.0
             if t.jaw is not None:
                 t.jaw = JawState.of_pose(self.jaw_poses.get(t.name), fitted=self.fit_jaw_pose)
         self._last_evaluation = {}

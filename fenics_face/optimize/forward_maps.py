@@ -107,7 +107,7 @@ class TargetState:
     held: bool = False                    # control nodes held at u (displacement control), forces their reactions
     weight: float = 1.0                   # of its fit rows in E_f and E_m (FaceProblem.balance_targets)
     jaw: JawState | None = None           # its jaw pose (a problem with mandible nodes), jaw_pose
-    work: float = 0.0                     # solver work spent on it since last set to 0 (FaceProblem: WORK)
+    work: float = 0.0                     # its solves' cost since last set to 0 (PRODUCT_WORK), Newton iterations
 
 
 class FaceProblem:

@@ -25,6 +25,7 @@
 # mpirun -n 2 python demos/rig.py          # the rig's 15 targets (see meshes/ict_rig.toml)
 # python demos/rig.py --quick              # three targets, short fit and 1 s of the performance
 # python demos/rig.py --resume             # continue an interrupted fit from its checkpoint
+# mpirun -n 2 python demos/rig.py --scene meshes/ict_face_rig.toml   # the whole face: 26 shapes
 # ```
 #
 # Under mpirun the fit runs on every rank; the playback (contact runs on one rank) is then
@@ -65,11 +66,13 @@ QUICK_FRAMES = 24
 # a target too, and `[playback] base = "neutral"` makes all weights 0 play it. `--quick`
 # keeps three targets (`with_targets`: the scene as if it listed only them) and shortens the
 # fit (`fenics_face.presets.QUICK_SETTINGS`); the stored flesh mesh is the same.
+# `--scene meshes/ict_face_rig.toml` takes the whole face instead (the brows, cheeks and nose
+# too, with jawOpen and jawOpen + mouthClose: all 26 of ICT's shapes, L and R apart).
 
 
 # %%
-def read_rig(quick: bool):
-    scene = load_scene(SCENE)
+def read_rig(quick: bool, path: Path = SCENE):
+    scene = load_scene(path)
     if quick:
         scene = with_targets(scene, QUICK_TARGETS)
     formulation = formulation_from_scene(scene, **(QUICK_SETTINGS if quick else {}))
@@ -129,8 +132,8 @@ def report(setup, result, out: Path, log) -> dict:
 
 
 # %%
-def play(out: Path, quick: bool, log):
-    played = play_scene(SCENE, out, out / "playback", weights=str(PERFORMANCE), detail="residual",
+def play(scene: Path, out: Path, quick: bool, log):
+    played = play_scene(scene, out, out / "playback", weights=str(PERFORMANCE), detail="residual",
                         frames=QUICK_FRAMES if quick else None, log=log,
                         progress=lambda k, n, row: log(f"frame {k}/{n}: {row.get('substeps', 1)} substep(s)"))
     s = played.summary()
@@ -148,6 +151,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results_rig", help="output folder (default: results_rig/)")
     parser.add_argument("--quick", action="store_true", help="three targets, a short fit, 1 s of playback")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted fit from OUT/checkpoint.npz")
+    parser.add_argument("--scene", type=Path, default=SCENE,
+                        help="the rig scene (default: meshes/ict_rig.toml; meshes/ict_face_rig.toml: the whole face)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     t0 = time.perf_counter()
@@ -158,7 +163,7 @@ def main(argv=None) -> int:
             print(f"[{time.perf_counter() - t0:7.1f} s] {line}", flush=True)
 
     try:
-        scene, formulation = read_rig(args.quick)
+        scene, formulation = read_rig(args.quick, args.scene)
         setup, result, groups = fit(scene, formulation, out, args.resume, log)
         if groups.index == 0:                  # the first group writes every target's results
             report(setup, result, out, log)
@@ -166,11 +171,11 @@ def main(argv=None) -> int:
         print(f"demos/rig.py: error: {exc}", file=sys.stderr)
         return 2
     if MPI.COMM_WORLD.size > 1:
-        log(f"playback (one rank): fenics-face play {SCENE} --result {out} --out {out / 'playback'} "
+        log(f"playback (one rank): fenics-face play {args.scene} --result {out} --out {out / 'playback'} "
             f"--weights {PERFORMANCE} --detail residual")
     else:
         try:
-            play(out, args.quick, log)
+            play(args.scene, out, args.quick, log)
         except FenicsFaceError as exc:     # the fit's results stay in OUT (README: known limitations)
             print(f"demos/rig.py: playback stopped: {exc}; the fit's results are in {out}", file=sys.stderr)
             return 1

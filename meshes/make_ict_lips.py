@@ -3,11 +3,13 @@
 
     python meshes/make_ict_lips.py --src ../shared/data/ict-facekit     # skin + teeth + stored meshes
     python meshes/make_ict_lips.py --meshes-only                         # stored meshes from the shipped npz
+    python meshes/make_ict_lips.py --src ../shared/data/ict-facekit --region face   # the whole face's
 
 The skin is one 2-manifold patch with boundary, the lips' outside and inside:
 
 * the face area around the mouth: the quads of ``make_ict_mouth.py``'s mouth region (the
-  ellipsoid about the mouth, below the nostrils' vaults), and
+  ellipsoid about the mouth, below the nostrils' vaults; with ``--region face`` the whole
+  face area, meshes/ict_face_lips.npz with the brow, cheek and nose shapes too), and
 * the ICT mouth socket (vertices 11,248-13,293, quads 11,144-13,225) cropped to the inner
   lip surface: the socket's quads within ``SOCKET_RINGS`` edge rings of the lip opening
   (ring 0 is the opening's 74 vertices, which the face and the socket share; measured, ring
@@ -75,15 +77,25 @@ SOCKET_RINGS = 8
 ALPHA = 0.3
 #: tooth shells closer than this to the inner lip surface are kept (cm)
 TEETH_REACH_CM = 0.5
-#: the contact's activation distance the rest skin must keep between non-adjacent primitives (m)
+#: the contact's activation distance the rest skin must keep between non-adjacent primitives (m); the whole
+#: face's inner eye corners come within 0.11 mm of each other, so its scene's dhat is 0.1 mm (FACE_DHAT_M)
 DHAT_M = 2e-4
+FACE_DHAT_M = 1e-4
 CM = 0.01
 SHAPES = ("neutral", "jawOpen", "jawLeft", "mouthClose", "mouthFunnel", "mouthRollLower", "mouthLowerDown_L",
           "mouthLowerDown_R", "mouthUpperUp_L", "mouthUpperUp_R", "mouthShrugLower", "mouthShrugUpper",
           "mouthLeft", "mouthSmile_L", "mouthSmile_R", "mouthFrown_L", "mouthFrown_R")
-SKIN_FILE = "ict_lips.npz"
-#: scene -> {stored mesh file: mesh size m}
-STORED = {"ict_lips.toml": {"ict_lips_flesh_4.8mm.npz": 0.0048}}
+#: the shapes of the whole face's rig beyond the mouth's (brows, cheeks, nose: they move skin outside the mouth region)
+FACE_SHAPES = SHAPES + ("cheekSquint_L", "cheekSquint_R", "noseSneer_L", "noseSneer_R", "browDown_L", "browDown_R",
+                        "browInnerUp_L", "browInnerUp_R", "browOuterUp_L", "browOuterUp_R")
+#: region -> (skin file, its source shapes, the rest's dhat (m), {scene: {stored mesh file: mesh size m}});
+#: the face area taken is make_ict_mouth.py's region of that name (mouth: the ellipsoid about the mouth;
+#: face: all of it)
+REGIONS = {
+    "mouth": ("ict_lips.npz", SHAPES, DHAT_M, {"ict_lips.toml": {"ict_lips_flesh_4.8mm.npz": 0.0048}}),
+    "face": ("ict_face_lips.npz", FACE_SHAPES, FACE_DHAT_M,
+             {"ict_face_rig.toml": {"ict_face_lips_flesh_8mm.npz": 0.008}}),
+}
 
 
 def socket_rings(socket_quads: np.ndarray, opening: np.ndarray, n: int) -> np.ndarray:
@@ -123,8 +135,8 @@ def split_quads(points: np.ndarray, quads: np.ndarray) -> np.ndarray:
     return np.stack([first, second], axis=1).reshape(-1, 3)
 
 
-def lips_patch(neutral_cm: np.ndarray, polys: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(ICT ids of the patch's vertices, triangles into them, ring number per ICT vertex)."""
+def lips_patch(neutral_cm: np.ndarray, polys: list, region: str = "mouth") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ICT ids of the patch's vertices, triangles into them, ring number per ICT vertex) of ``region``'s face area."""
     n = len(neutral_cm)
     face_q = np.asarray(polys[:mouth.FACE_QUADS], dtype=np.int64)
     sock_q = np.asarray(polys[SOCKET_QUADS[0]:SOCKET_QUADS[1]], dtype=np.int64)
@@ -132,9 +144,7 @@ def lips_patch(neutral_cm: np.ndarray, polys: list) -> tuple[np.ndarray, np.ndar
     if len(opening) != 74:
         raise InputError("generic_neutral_mesh.obj.gz", f"the face and the mouth socket share {len(opening)} "
                                                         f"vertices, not the lip opening's 74")
-    fv = neutral_cm[:mouth.FACE_VERTS]
-    inside = np.sum(((fv - mouth.CENTER_CM) / mouth.SEMI_AXES_CM) ** 2, axis=1) < 1.0
-    inside &= fv[:, 1] < mouth.TOP_Y_CM
+    inside = mouth.region_vertices(neutral_cm, region)
     ring = socket_rings(sock_q, opening, n)
     near = (ring >= 0) & (ring <= SOCKET_RINGS)
     q = np.concatenate([face_q[inside[face_q].all(axis=1)], sock_q[near[sock_q].all(axis=1)]])
@@ -222,15 +232,16 @@ def _compact(tri_list):
     return ids, remap[t].astype(np.int32)
 
 
-def write_lips(src: Path, out_path: Path) -> None:
-    """Cut the skin and the teeth from the ICT data in ``src``, check the rest pose, write ``out_path``."""
+def write_lips(src: Path, out_path: Path, region: str = "mouth") -> None:
+    """Cut ``region``'s skin and the teeth from the ICT data in ``src``, check the rest pose, write ``out_path``."""
     from fenics_face.scene.rigid_fit import fit_rigid
 
     neutral, polys = read_obj(src / "generic_neutral_mesh.obj.gz")
-    shapes = {s: (neutral if s == "neutral" else mouth._load(src, s, len(neutral))) for s in SHAPES}
-    used, tris, ring = lips_patch(neutral, polys)
+    shapes = {s: (neutral if s == "neutral" else mouth._load(src, s, len(neutral))) for s in REGIONS[region][1]}
+    used, tris, ring = lips_patch(neutral, polys, region)
     rest_cm = neutral + ALPHA * (shapes["jawOpen"] - neutral)
-    check = rest_check(rest_cm[used] * CM, tris)
+    dhat = REGIONS[region][2]
+    check = rest_check(rest_cm[used] * CM, tris, dhat)
     if check["intersects"] or check["pairs_within_dhat"]:
         raise InputError(f"{src}: jawOpen", f"the rest pose at ALPHA = {ALPHA} is not contact-free: {check}")
     upper, lower = teeth_shells(neutral, polys, shapes["jawOpen"], neutral[used])
@@ -256,7 +267,7 @@ def write_lips(src: Path, out_path: Path) -> None:
           f"{SOCKET_RINGS} rings), {len(tris)} triangles, boundary loops (edges): {mouth.boundary_loops(tris)}")
     print(f"  rest = neutral + {ALPHA} (jawOpen - neutral): lip gap {gap[0] * 10:.2f} mm (smallest, at the "
           f"corners), {gap[1] * 10:.2f} mm (smallest within |x| < half the corners'); self-intersection "
-          f"{check['intersects']}, pairs within dhat {DHAT_M * 1000:.1f} mm: {check['pairs_within_dhat']}")
+          f"{check['intersects']}, pairs within dhat {dhat * 1000:.1f} mm: {check['pairs_within_dhat']}")
     print(f"  teeth: upper {len(upper)} shells ({len(up_ids)} vertices, {len(up_t)} triangles), lower "
           f"{len(lower)} shells ({len(lo_ids)} vertices, {len(lo_t)} triangles)")
     print(f"  jawOpen's lower teeth: {fit.angle_deg:.1f} deg, rigid residual at most "
@@ -283,13 +294,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--src", type=Path, help="folder with the ICT FaceKit .obj.gz files")
     ap.add_argument("--meshes-only", action="store_true", help="only remake the stored flesh meshes")
+    ap.add_argument("--region", choices=sorted(REGIONS), default="mouth",
+                    help="the face area around the mouth (default) or the whole face")
     args = ap.parse_args(argv)
+    skin_file, _, _, stored = REGIONS[args.region]
     try:
         if not args.meshes_only:
             if args.src is None:
                 ap.error("--src is needed to cut the skin (or give --meshes-only)")
-            write_lips(args.src, HERE / SKIN_FILE)
-        mouth.make_stored_meshes_of(STORED)
+            write_lips(args.src, HERE / skin_file, args.region)
+        mouth.make_stored_meshes_of(stored)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -147,13 +147,18 @@ def boundary_loops(tris: np.ndarray) -> list[int]:
     return sorted(loops, reverse=True)
 
 
-def cut_patch(neutral_cm: np.ndarray, quads: np.ndarray, region: str = "mouth"):
-    fv = neutral_cm[:FACE_VERTS]
+def region_vertices(neutral_cm: np.ndarray, region: str) -> np.ndarray:
+    """bool (FACE_VERTS,): the face-area vertices of ``region`` ("face": all; "mouth": the ellipsoid
+    about the mouth, below the nostrils' vaults)."""
     if region == "face":
-        inside = np.ones(FACE_VERTS, dtype=bool)
-    else:
-        inside = np.sum(((fv - CENTER_CM) / SEMI_AXES_CM) ** 2, axis=1) < 1.0
-        inside &= fv[:, 1] < TOP_Y_CM
+        return np.ones(FACE_VERTS, dtype=bool)
+    fv = neutral_cm[:FACE_VERTS]
+    inside = np.sum(((fv - CENTER_CM) / SEMI_AXES_CM) ** 2, axis=1) < 1.0
+    return inside & (fv[:, 1] < TOP_Y_CM)
+
+
+def cut_patch(neutral_cm: np.ndarray, quads: np.ndarray, region: str = "mouth"):
+    inside = region_vertices(neutral_cm, region)
     q = quads[inside[quads].all(axis=1)]
     for _ in range(20):
         q = largest_component(q, FACE_VERTS)

@@ -233,8 +233,8 @@ class Optimizer:
 
     def _jaw_start(self, target: TargetState):
         """The target's equilibrium with its jaw posed and no load (solved once per search), as
-        a Relief: when that equilibrium has a tet past a barrier's limit (or torn past the
-        stretch limit), the loads at relief sites that bring it back (``jaw_relief``).
+        a Relief: when that equilibrium has a tet past a barrier's goal (``jaw_relief.goals``:
+        a quarter of the band inside the limit), the loads at relief sites that bring it back.
 
         Raises
         ------
@@ -261,7 +261,10 @@ class Optimizer:
         start = Relief(result, np.zeros(0, dtype=np.int64), np.zeros(0))
         # relief sites are point loads: the sites of the fit are held, or point forces
         relievable = self.s.control.control_mode == "displacement" or self.p.loads.is_point
-        if self.p.barrier is not None and offending(self.p.barrier, result.u, limits=True):
+        # past the goals, not only the limits: a start a hair inside a limit is admissible, but
+        # the barrier's residual there is unbounded in all but name, and it stalls every
+        # target's steps of a joint fit (docs/results.md, the whole face's first rig fit)
+        if self.p.barrier is not None and offending(self.p.barrier, result.u):
             relief = relieve(self.p, target, result, self.candidates,
                              start=None if near is None else self._jaw_starts[near]) if relievable else None
             if relief is None:
@@ -269,8 +272,8 @@ class Optimizer:
             else:
                 start = relief
                 largest = self.p.force_scale * np.linalg.norm(relief.z.reshape(-1, 3), axis=1).max()
-                self.log(f"  {target.name}: its jaw pose alone tears or crushes tets past the barriers; "
-                         f"{len(relief.sites)} relief sites (largest load {largest:.3g} N) keep them inside")
+                self.log(f"  {target.name}: its jaw pose alone takes tets past the barriers' goals; "
+                         f"{len(relief.sites)} relief sites (largest load {largest:.3g} N) bring them back")
         return start
 
     def _same_jaw_pose(self, target: TargetState) -> str | None:

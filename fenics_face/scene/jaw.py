@@ -10,6 +10,8 @@ Schema::
                                        # neither: free flesh between the bones (default 0)
     bone_reach_m = 0.03                # mandible-side nodes farther than this from the rest lower
                                        # teeth are not bone either: free (default: no limit)
+    soft_reach_m = 0.06                # with bone_reach_m: mandible-side nodes farther than this
+                                       # are held with the cranium (the neck; default: none, all free)
     pose = "teeth"                     # "teeth": each target's pose is the rigid fit of its sculpted
                                        # lower teeth ([teeth]); "fitted": an unknown of the force fit
 
@@ -29,7 +31,10 @@ With ``bone_reach_m`` the mandible is also bounded: a skull-side node on its sid
 that from every rest lower-teeth vertex (the floor of the mouth, the neck under the chin: soft
 tissue that the rigid jaw does not carry) is free as well. Held with the jaw, those nodes
 drag the skin under the chin by the jaw's whole motion, where the sculpt moves it a quarter
-of that (docs/results.md, the lips scene's fit).
+of that (docs/results.md, the lips scene's fit). On a whole face the mandible's side of the
+plane also holds the neck, which hangs from the spine, not from the jaw: with ``soft_reach_m``
+the skull-side nodes on that side farther than it from the rest lower teeth are held fixed
+with the cranium, and only those between the two reaches (the floor of the mouth) are free.
 """
 from __future__ import annotations
 
@@ -47,7 +52,7 @@ __all__ = ["Jaw", "JawPose", "JAW_KEYS", "MANDIBLE_RULES", "POSE_SOURCES", "load
 
 #: [jaw] keys -> kind ("vector" is three finite numbers)
 JAW_KEYS = {"mandible": "str", "plane_point_m": "vector", "plane_normal": "vector", "pose": "str", "gap_m": "float",
-            "bone_reach_m": "float"}
+            "bone_reach_m": "float", "soft_reach_m": "float"}
 MANDIBLE_RULES = ("plane",)
 #: where each target's jaw pose comes from
 POSE_SOURCES = ("teeth", "fitted")
@@ -63,6 +68,7 @@ class Jaw:
     pose: str = "teeth"            # "teeth" | "fitted"
     gap_m: float = 0.0             # m: the band of free skull-side nodes about the plane (module docstring)
     bone_reach_m: float | None = None   # m: mandible nodes at most this far from the rest lower teeth
+    soft_reach_m: float | None = None   # m: mandible-side nodes farther than this are held with the cranium
 
 
 @dataclass(frozen=True)
@@ -136,7 +142,15 @@ def load_jaw(raw: dict | None, where, *, has_teeth: bool) -> Jaw | None:
         raise InputError(where("bone_reach_m"), f"must be a length > 0 in m, got {reach!r}")
     if reach is not None and not has_teeth:
         raise InputError(where("bone_reach_m"), "is measured from the lower teeth: it needs a [teeth] section")
-    return Jaw(mandible, point, normal / length, pose, float(gap), None if reach is None else float(reach))
+    soft = raw.get("soft_reach_m")
+    if soft is not None:
+        if reach is None:
+            raise InputError(where("soft_reach_m"), "needs bone_reach_m (the free nodes lie between the two reaches)")
+        if not (is_number(soft) and soft > reach):
+            raise InputError(where("soft_reach_m"), f"must be a length in m larger than bone_reach_m ({reach!r} m), "
+                                                    f"got {soft!r}")
+    return Jaw(mandible, point, normal / length, pose, float(gap), None if reach is None else float(reach),
+               None if soft is None else float(soft))
 
 
 def jaw_poses(jaw: Jaw | None, teeth, target_names, where) -> dict | None:
@@ -214,15 +228,23 @@ def select_mandible(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, where:
     return mandible
 
 
-def jaw_band(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray, lower_teeth: np.ndarray | None = None) -> np.ndarray:
-    """The skull-side nodes that are neither bone, free (bool (N,)): those within ``gap_m / 2``
-    of [jaw]'s plane, and with ``bone_reach_m`` those on the mandible's side farther than it
-    from every vertex of ``lower_teeth`` (the rest lower teeth, m)."""
+def jaw_band(jaw: Jaw, points: np.ndarray, skull_side: np.ndarray,
+             lower_teeth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(free, held): the mandible-side and band nodes that are not bone, bool (N,) each.
+
+    Free: the skull-side nodes within ``gap_m / 2`` of [jaw]'s plane, and with ``bone_reach_m``
+    those on the mandible's side farther than it from every vertex of ``lower_teeth`` (the rest
+    lower teeth, m) but, with ``soft_reach_m``, not farther than that. Held (with the cranium):
+    the mandible-side nodes farther than ``soft_reach_m``."""
     points = np.asarray(points, dtype=np.float64)
     skull_side = np.asarray(skull_side, dtype=bool)
     distance = (points - jaw.plane_point_m) @ jaw.plane_normal
     free = skull_side & (np.abs(distance) <= 0.5 * jaw.gap_m) & (jaw.gap_m > 0)
+    held = np.zeros_like(free)
     if jaw.bone_reach_m is not None and lower_teeth is not None:
-        far = scipy.spatial.cKDTree(np.asarray(lower_teeth, dtype=np.float64)).query(points)[0] > jaw.bone_reach_m
-        free |= skull_side & (distance > 0.5 * jaw.gap_m) & far
-    return free
+        reach = scipy.spatial.cKDTree(np.asarray(lower_teeth, dtype=np.float64)).query(points)[0]
+        side = skull_side & (distance > 0.5 * jaw.gap_m)
+        if jaw.soft_reach_m is not None:
+            held = side & (reach > jaw.soft_reach_m)
+        free |= side & (reach > jaw.bone_reach_m) & ~held
+    return free, held

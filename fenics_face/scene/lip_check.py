@@ -20,6 +20,9 @@ lip). Two measures, on the tets:
   lip vertices whose line
   enters the tets (a vertex outside the tets, within the skin tolerance, whose line misses
   them has no measure).
+
+On a whole face the skin also faces itself across the eye openings, the ears' folds and the
+nostrils; with the teeth given, only the pairs within ``LIP_REACH_M`` of them are the lips.
 """
 from __future__ import annotations
 
@@ -34,6 +37,9 @@ __all__ = ["locate_points", "lip_separation"]
 SEGMENT_SAMPLES = (0.5,)
 #: the mouth corners: where the gap between the lips is narrower than this many lip tet sizes
 CORNER_GAP_LIP_SIZES = 1.25
+#: the lips: facing skin within this distance of the teeth (m). On ICT's whole face (facing gaps
+#: up to 8 mm) the lips' pairs lie within 1.0 cm of the teeth, the nostrils' 1.5 cm and farther
+LIP_REACH_M = 0.012
 
 
 def locate_points(points: np.ndarray, tets: np.ndarray, query: np.ndarray, *, k: int = 24) -> np.ndarray:
@@ -89,7 +95,7 @@ def _thickness_in_tets(points, tets, starts, inward, step, depth):
 
 
 def lip_separation(points: np.ndarray, tets: np.ndarray, skin_vertices: np.ndarray, skin_triangles: np.ndarray,
-                   *, max_gap: float, lip_size: float, depth: float) -> dict:
+                   *, max_gap: float, lip_size: float, depth: float, teeth: np.ndarray | None = None) -> dict:
     """The lips' separation and thickness in a tet mesh (module docstring).
 
     Parameters
@@ -104,6 +110,9 @@ def lip_separation(points: np.ndarray, tets: np.ndarray, skin_vertices: np.ndarr
         The lips' tet size (m): the thickness lines' sampling is a tenth of it.
     depth : float
         How far a thickness line goes into the flesh at most (m).
+    teeth : numpy.ndarray, optional
+        The teeth's vertices (m): the lips are the facing pairs within ``LIP_REACH_M`` of them
+        (None: every facing pair).
 
     Returns
     -------
@@ -114,6 +123,9 @@ def lip_separation(points: np.ndarray, tets: np.ndarray, skin_vertices: np.ndarr
     """
     v = np.asarray(skin_vertices, dtype=np.float64)
     pairs = facing_pairs(v, skin_triangles, max_gap)
+    if teeth is not None and len(pairs):
+        near = cKDTree(np.asarray(teeth, dtype=np.float64)).query(v[pairs.ravel()])[0].reshape(-1, 2)
+        pairs = pairs[(near <= LIP_REACH_M).all(axis=1)]
     out = {"lip_facing_pairs": int(len(pairs)), "lip_corner_pairs": 0, "lip_bridging_pairs": 0, "lip_vertices": 0,
            "lip_thickness_tets_min": 0, "lip_thickness_tets_median": 0.0, "lip_lines_below_two_tets": 0}
     if not len(pairs):

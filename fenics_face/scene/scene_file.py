@@ -837,9 +837,9 @@ def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
                              control_distance=scene.control_distance, skin_vertices=scene.skin_vertices)
     if scene.jaw is not None:       # the skull side split: cranium (fixed) and mandible
         classes["mandible"] = select_mandible(scene.jaw, mesh.points, classes["fixed"], scene.where("jaw", "mandible"))
-        band = jaw_band(scene.jaw, mesh.points, classes["fixed"],        # free: no bone between the jaws,
-                        None if scene.teeth is None else scene.teeth.lower_vertices)   # nor beyond its reach
-        classes["mandible"] = classes["mandible"] & ~band
+        band, neck = jaw_band(scene.jaw, mesh.points, classes["fixed"],  # free: no bone between the jaws,
+                              None if scene.teeth is None else scene.teeth.lower_vertices)   # nor beyond its reach
+        classes["mandible"] = classes["mandible"] & ~band & ~neck          # neck: held with the cranium
         classes["fixed"] = classes["fixed"] & ~classes["mandible"] & ~band
         classes["free"] = classes["free"] | band
     moving = moving_vertices(scene.skin_vertices, scene.targets, scene.moving_threshold)
@@ -869,6 +869,8 @@ def build_scene_mesh(scene: Scene, *, remesh: bool = False) -> SceneMesh:
 
         counts.update(lip_separation(mesh.points, mesh.tets, scene.skin_vertices, scene.skin_triangles,
                                      max_gap=scene.mesh_size, lip_size=scene.lip_mesh_size,
-                                     depth=scene.thickness))
+                                     depth=scene.thickness,
+                                     teeth=None if scene.teeth is None else
+                                     np.vstack([scene.teeth.upper_vertices, scene.teeth.lower_vertices])))
     return SceneMesh(mesh=mesh, node_classes=classes, optimized=opt, moving=moving, skin_outside_m=outside,
                      counts=counts, mesh_time_s=elapsed, stored=stored)

@@ -10,7 +10,9 @@ clamped bottom and the mandible) is torn past the barrier, which no load can cha
 - 8.5 mm: relief sites at the candidate corners of the torn tets bring every tet inside the
   limits, and the relieved state is the equilibrium of the relief loads;
 - 12 mm: refused, naming the target and the barrier;
-- 4 mm: nothing torn, no relief;
+- 8 mm: nothing torn, but tets past the goals (a hair inside a limit, where the barrier's
+  residual is unbounded in all but name and stalls a joint fit): relieved to the goals;
+- 4 mm: nothing past a goal, no relief;
 - the control search adds the relief sites to the searched ones, their loads kept, and the
   fit starts from an admissible state;
 - a second target with the same pose (to 1e-9 m) starts from the first's jaw start and its
@@ -29,7 +31,7 @@ from box_face_problem import box_jaw_problem
 from fenics_face.errors import InputError
 from fenics_face.fem.tet_geometry import deformation_gradients, largest_stretches, volume_ratios
 from fenics_face.optimize.formulation import SOUND
-from fenics_face.optimize.jaw_relief import GOAL_TOLERANCE, goals, measure_gradient, offending
+from fenics_face.optimize.jaw_relief import GOAL_TOLERANCE, goals, measure_gradient, offending, violation
 from fenics_face.optimize.optimizer import Optimizer
 from taylor import TAYLOR_EPS, orders_of
 
@@ -87,6 +89,22 @@ def test_a_jaw_tearing_tets_between_held_nodes_is_refused(box_mesh):
         opt._jaw_start(t)
     text = str(err.value)
     assert "target lift" in text and "past the tet barrier" in text and "held nodes" in text
+
+
+def test_an_admissible_jaw_start_past_the_goals_is_relieved_to_them(box_mesh):
+    problem, opt, t, candidates = lifted_jaw(box_mesh, 0.008)
+    plain = problem.solve_target(t, None, robust=True)
+    assert problem.barrier.admissible(plain.u) and not offending(problem.barrier, plain.u, limits=True)
+    assert offending(problem.barrier, plain.u)                    # past the goals, inside the limits
+    start = opt._jaw_start(t)
+    assert len(start.sites) > 0 and np.all(np.isin(start.sites, candidates))
+    movable = np.isin(problem.model.tets, candidates).any(axis=1)
+
+    def past(u):        # the movable tets' squared gaps past their goals
+        return violation([b for b in offending(problem.barrier, u) if movable[b[0]]])
+
+    # at the goals but for Newton's tolerance: no gap past 1e-4 (stretch, I1_bar or J) is left
+    assert past(plain.u) > 1e-2 and past(start.u) < len(offending(problem.barrier, plain.u)) * 1e-8
 
 
 def test_an_admissible_jaw_start_has_no_relief(box_mesh):

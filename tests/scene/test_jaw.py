@@ -129,6 +129,30 @@ def test_a_bone_reach_frees_the_mandible_side_far_from_the_lower_teeth(tmp_path)
     assert sm.node_classes["free"][was & ~near].all()
 
 
+def test_a_soft_reach_holds_the_mandible_side_beyond_it_with_the_cranium(tmp_path):
+    """[jaw] soft_reach_m: mandible-side skull nodes farther than it from every rest lower teeth
+    vertex (a whole face's neck) are held fixed with the cranium; those between bone_reach_m
+    and it stay free; the mandible is as with bone_reach_m alone."""
+    import scipy.spatial
+
+    def classes(name, extra):
+        scene = load_scene(make_mouth_scene(tmp_path / name, edits=[("pose = \"teeth\"",
+                                                                     "pose = \"teeth\"\n" + extra)]))
+        sm = build_scene_mesh(scene)
+        return scene, sm, sm.node_classes
+
+    _, _, plain = classes("reach", "bone_reach_m = 0.02")
+    scene, sm, held = classes("soft", "bone_reach_m = 0.02\nsoft_reach_m = 0.03")
+    assert scene.jaw.soft_reach_m == 0.03
+    reach = scipy.spatial.cKDTree(scene.teeth.lower_vertices).query(sm.mesh.points)[0]
+    freed = plain["free"] & ~held["free"]
+    assert freed.any() and (reach[freed] > 0.03).all()                # the far free nodes now held
+    assert np.array_equal(held["fixed"], plain["fixed"] | freed)
+    assert np.array_equal(held["mandible"], plain["mandible"])
+    between = plain["free"] & (reach > 0.02) & (reach <= 0.03) & sm.mesh.skull_nodes
+    assert between.any() and held["free"][between].all()              # the floor of the mouth stays free
+
+
 def test_mesh_command_prints_and_writes_the_mandible(tmp_path, capsys):
     from fenics_face.cli import main
 
@@ -159,6 +183,9 @@ BAD = [
     ([("pose = \"teeth\"", "pose = \"teeth\"\nhinge = 1")], {}, "[jaw] hinge", "unknown key"),
     ([("pose = \"teeth\"", "pose = \"teeth\"\ngap_m = -0.01")], {}, "[jaw] gap_m", "length >= 0"),
     ([("pose = \"teeth\"", "pose = \"teeth\"\nbone_reach_m = 0")], {}, "[jaw] bone_reach_m", "length > 0"),
+    ([("pose = \"teeth\"", "pose = \"teeth\"\nsoft_reach_m = 0.05")], {}, "[jaw] soft_reach_m", "needs bone_reach_m"),
+    ([("pose = \"teeth\"", "pose = \"teeth\"\nbone_reach_m = 0.03\nsoft_reach_m = 0.02")], {}, "[jaw] soft_reach_m",
+     "larger than bone_reach_m"),
     ([("[teeth]\nfile = \"mouth.npz\"\nrigid_tolerance_m = 0.0005\n", ""), ("teeth = true\n", "")], {},
      "[jaw] pose", "needs a [teeth]"),
     ([("Open = [\"jawOpen\"]", "Open = [\"jawOpen\", \"missing\"]")], {}, "[targets] Open", "no array 'missing'"),

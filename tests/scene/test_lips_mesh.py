@@ -90,6 +90,21 @@ def test_lip_size_keeps_the_lips_apart_and_two_tets_thick(meshes):
     assert apart.settings["lip_mesh_size_m"] == LIP
 
 
+def test_with_teeth_only_the_facing_skin_near_them_is_lips(meshes):
+    """The teeth given, facing pairs farther than LIP_REACH_M from them (a face's eyes, ears,
+    nostrils) are not counted; near them every pair is."""
+    from fenics_face.scene.lip_check import LIP_REACH_M
+
+    v, t, _, apart = meshes
+    plain = _check(apart, v, t)
+    behind = np.column_stack([np.linspace(-0.012, 0.012, 13), np.zeros(13), np.full(13, -0.5 * THICK)])  # "teeth"
+    near = lip_separation(apart.points, apart.tets, v, t, max_gap=MESH, lip_size=LIP, depth=THICK, teeth=behind)
+    assert near == plain
+    far = lip_separation(apart.points, apart.tets, v, t, max_gap=MESH, lip_size=LIP, depth=THICK,
+                         teeth=behind + [0.0, 0.0, -10 * LIP_REACH_M])
+    assert far["lip_facing_pairs"] == 0 and far["lip_vertices"] == 0
+
+
 def test_lip_size_larger_than_mesh_size_is_refused():
     v, t = synthetic_mouth()
     with pytest.raises(InputError, match="lip_mesh_size"):
@@ -126,6 +141,29 @@ def test_shipped_lips_mesh_loads_with_lips_apart():
     assert k["lip_thickness_tets_min"] >= 2
     assert sm.mesh.quality["meets_quality_bars"]
     assert k["tets"] < 30_000
+
+
+def test_shipped_face_rig_mesh_keeps_the_lips_apart_and_holds_the_neck():
+    """The whole face with the mouth (meshes/ict_face_rig.toml): its stored mesh has the lips
+    apart, the quality bars, a mandible, and the neck's skull side held with the cranium."""
+    import scipy.spatial
+
+    from fenics_face.scene.scene_file import build_scene_mesh, load_scene
+
+    scene = load_scene(MESHES / "ict_face_rig.toml")
+    assert len(scene.targets) == 27                  # the neutral and ICT's 26 face shapes
+    sm = build_scene_mesh(scene)
+    assert sm.stored is not None and sm.stored.name == "ict_face_lips_flesh_8mm.npz"
+    k = sm.counts
+    assert k["lip_facing_pairs"] > 300 and k["lip_bridging_pairs"] == 0
+    assert k["lip_thickness_tets_median"] >= 2
+    assert sm.mesh.quality["meets_quality_bars"]
+    c, pts = sm.node_classes, sm.mesh.points
+    assert k["mandible_nodes"] == np.count_nonzero(c["mandible"]) > 0
+    reach = scipy.spatial.cKDTree(scene.teeth.lower_vertices).query(pts)[0]
+    side = sm.mesh.skull_nodes & ((pts - scene.jaw.plane_point_m) @ scene.jaw.plane_normal > 0.5 * scene.jaw.gap_m)
+    neck = side & (reach > scene.jaw.soft_reach_m)
+    assert neck.any() and c["fixed"][neck].all()
 
 
 @pytest.mark.parametrize("made, asked", [(0.0024, None), (None, 0.0024), (0.0024, 0.002)])

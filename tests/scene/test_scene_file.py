@@ -144,7 +144,7 @@ def test_regenerated_ict_mesh_is_within_table1_and_the_quality_bars(ict):
 
 
 @pytest.mark.parametrize("toml, size_m", [("ict_mouth.toml", 0.008), ("ict_face.toml", 0.008),
-                                          ("ict_mouth_skull.toml", 0.008)])
+                                          ("ict_mouth_skull.toml", 0.008), ("ict_face_rig.toml", 0.008)])
 def test_every_shipped_scene_has_a_stored_mesh_of_the_quality_bars(toml, size_m):
     import dataclasses
 

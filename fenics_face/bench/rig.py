@@ -1,7 +1,7 @@
 """Rig benchmark: the fit's wall time and peak memory against the number of targets and ranks.
 
     fenics-face bench rig [--scene meshes/ict_rig.toml] [--counts 2 8 15] [--ranks 2]
-                          [--serial-count N] [--outer-iterations N] [--out DIR] [--mpirun CMD]
+                          [--serial-count N] [--outer-iterations N] [--quick] [--out DIR] [--mpirun CMD]
 
 For each count c, the scene's first c targets (scene order; ``optimize --targets``) are fitted
 by ``mpirun -n RANKS fenics-face optimize`` in a fresh process (one target group per rank), and
@@ -64,16 +64,20 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--out", default="bench_rig", help="output folder (one folder per run, rig_bench.csv)")
     p.add_argument("--outer-iterations", type=int, default=None, metavar="N",
                    help="outer iterations of each fit instead of the scene's (the cost per iteration scales)")
+    p.add_argument("--quick", action="store_true",
+                   help="each fit as `optimize --quick` (its outer, force and material iterations)")
     p.add_argument("--mpirun", default="mpirun --oversubscribe --allow-run-as-root",
                    help="the MPI launcher and its options (default: Open MPI's, as setup.sh runs the tests)")
     return p
 
 
 def optimize_command(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str,
-                     outer_iterations: int | None = None) -> list[str]:
+                     outer_iterations: int | None = None, quick: bool = False) -> list[str]:
     """The command that fits ``names`` of ``scene`` into ``out`` on ``ranks`` ranks."""
     cmd = [sys.executable, "-c", "import sys; from fenics_face.cli import main; sys.exit(main())",
            "optimize", str(scene), "--out", str(out)]
+    if quick:
+        cmd += ["--quick"]
     if outer_iterations is not None:
         cmd += ["--outer-iterations", str(outer_iterations)]
     cmd += ["--targets", *names]
@@ -81,7 +85,7 @@ def optimize_command(scene: Path, names: list[str], out: Path, ranks: int, mpiru
 
 
 def run_one(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str,
-            outer_iterations: int | None = None) -> tuple[RigRow, dict | None]:
+            outer_iterations: int | None = None, quick: bool = False) -> tuple[RigRow, dict | None]:
     """Fit ``names`` on ``ranks`` ranks in a new process; the row and the summary (None: it failed)."""
     row = RigRow(targets=len(names), ranks=ranks)
     env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"),
@@ -89,7 +93,7 @@ def run_one(scene: Path, names: list[str], out: Path, ranks: int, mpirun: str,
     t0 = time.perf_counter()
     log = out.with_suffix(".log")
     with open(log, "w", encoding="utf-8") as fh:
-        done = subprocess.run(optimize_command(scene, names, out, ranks, mpirun, outer_iterations), stdout=fh,
+        done = subprocess.run(optimize_command(scene, names, out, ranks, mpirun, outer_iterations, quick), stdout=fh,
                               stderr=subprocess.STDOUT, env=env, cwd=REPO, check=False)
     row.process_seconds = time.perf_counter() - t0
     summary_path = out / "summary.json"
@@ -180,7 +184,7 @@ def main(argv=None, prog: str | None = None) -> int:
         plan.append((args.serial_count, 1))
     for count, ranks in plan:
         row, summary = run_one(scene_path, names[:count], out / f"t{count}_n{ranks}", ranks, args.mpirun,
-                               args.outer_iterations)
+                               args.outer_iterations, args.quick)
         rows.append(row)
         summaries[(count, ranks)] = summary
         print(format_row(row), flush=True)

@@ -26,7 +26,14 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["skew", "rotation_matrix", "rotation_vector", "left_jacobian", "JawState", "MandibleMotion"]
+__all__ = ["skew", "rotation_matrix", "rotation_vector", "left_jacobian", "JawState", "MandibleMotion",
+           "SAME_JAW_POSE_M"]
+
+#: Two jaw poses that move no mandible node farther apart than this (m) are the same pose to a
+#: sculpt's round-off (ICT's poses of one jaw shape differ by less than 1e-7 m): the jaw start
+#: of the second is solved from the first's equilibrium (``Optimizer._jaw_start``), and the
+#: target groups keep such targets together (``target_groups.same_pose_targets``).
+SAME_JAW_POSE_M = 1e-5
 
 
 def skew(v: np.ndarray) -> np.ndarray:

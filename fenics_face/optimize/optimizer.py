@@ -68,7 +68,7 @@ from ..solvers.blas_threads import single_threaded_blas
 from ..solvers.levenberg_marquardt import levenberg_marquardt
 from . import checkpoint as checkpoint_io
 from .forward_maps import FaceProblem, TargetState
-from .jaw_pose import JawState
+from .jaw_pose import SAME_JAW_POSE_M, JawState
 from .jaw_relief import Relief, offending, relieve
 from .observations import vertex_errors_cm
 from .target_groups import REBALANCE_GAIN, TargetGroups, busiest, shares
@@ -79,10 +79,6 @@ from .tet_laplacian import material_smoothness
 #: tenth of its gap or a skin vertex moved exactly the contact's cap, which a trial's start
 #: must not reach.
 HELD_JUMP_SAFETY = 0.9
-#: Two jaw poses that move no mandible node farther apart than this (m) are the same pose to a
-#: sculpt's round-off (ICT's poses of one jaw shape differ by less than 1e-7 m): the jaw start
-#: of the second is solved from the first's equilibrium (``Optimizer._jaw_start``).
-SAME_JAW_POSE_M = 1e-5
 
 
 @dataclass

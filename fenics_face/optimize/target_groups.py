@@ -8,10 +8,14 @@ waits for the slowest group, so the shares are balanced by an estimate of each t
 cost (``estimated_costs``: the square of its sculpt's largest skin move; a jaw opening that
 moves the skin 3 cm costs several times a shape that moves it 1 cm): the largest first,
 each to the group with the least so far; without estimates, blocks of equal count in scene
-order. A target's control search, its force fits and its equilibria are its group's
-alone. The materials are one flesh: the material (and joint) least-squares problem stacks
-every target's rows, so its residual is gathered from the groups and its transposed
-products summed over them. Every group then runs the same Levenberg-Marquardt on the same
+order. Targets with the same jaw pose (``same_pose_targets``: a jaw shape and its
+correctives) go to one group together while their summed estimate is at most a group's fair
+share: the later ones start from the first's jaw-only equilibrium and its relief, the
+costliest solve of a jaw opening (docs/mpi.md), which two groups would each solve. A
+target's control search, its force fits and its equilibria are its group's alone. The
+materials are one flesh: the material (and joint) least-squares problem stacks every
+target's rows, so its residual is gathered from the groups and its transposed products
+summed over them. Every group then runs the same Levenberg-Marquardt on the same
 numbers: the stacked unknowns and rows are in group order (each group's targets in scene
 order) and the sums are taken in group order on every rank (an allgather, then a
 fixed-order sum, not an MPI reduction whose order may differ by rank), so all groups take
@@ -40,6 +44,7 @@ from mpi4py import MPI
 from scipy.sparse.linalg import LinearOperator
 
 from ..errors import InputError, SolverError
+from .jaw_pose import SAME_JAW_POSE_M
 
 #: the busiest group's work must fall by at least this fraction for targets to change groups
 REBALANCE_GAIN = 0.05
@@ -59,20 +64,62 @@ def estimated_costs(rest: np.ndarray, targets: dict) -> dict:
             for name, y in targets.items()}
 
 
-def shares(names, count: int, costs: dict | None = None) -> list[tuple]:
+def same_pose_targets(scene) -> list[tuple]:
+    """The targets of ``scene`` that share a jaw pose, in bunches of two or more (scene order
+    in each, bunches by their first): poses taken from the sculpted teeth (``[jaw] pose =
+    "teeth"``) that move no rest lower-teeth vertex farther apart than SAME_JAW_POSE_M, the
+    optimizer's test for one jaw start (``Optimizer._same_jaw_pose``, on the mandible nodes).
+    Empty without a jaw or with fitted poses."""
+    jaw, teeth, poses = getattr(scene, "jaw", None), getattr(scene, "teeth", None), getattr(scene, "jaw_poses", None)
+    if jaw is None or jaw.pose != "teeth" or teeth is None or not poses:
+        return []
+    bunches: list[list[str]] = []
+    placed = {}
+    for name in scene.targets:
+        if name not in poses:
+            continue
+        moved = poses[name].apply(teeth.lower_vertices)
+        for bunch in bunches:
+            if np.max(np.linalg.norm(moved - placed[bunch[0]], axis=1)) <= SAME_JAW_POSE_M:
+                bunch.append(name)
+                break
+        else:
+            bunches.append([name])
+            placed[name] = moved
+    return [tuple(b) for b in bunches if len(b) > 1]
+
+
+def shares(names, count: int, costs: dict | None = None, together=()) -> list[tuple]:
     """The targets of each of ``count`` groups, each share in scene order. With ``costs``
     (name -> estimate): the costliest first, each to the group whose share costs least so
-    far (the first of equals); without: blocks of equal count in scene order."""
+    far (the first of equals); without: blocks of equal count in scene order.
+
+    ``together``: bunches of names (``same_pose_targets``) each placed as one, its cost the
+    sum of its members', when that sum is at most a fair share (the total over ``count``)
+    and there are still ``count`` pieces to place; a larger bunch (a rig's many shapes at
+    the closed jaw) is placed target by target."""
     names = tuple(names)
     if costs is None:
         bounds = [len(names) * g // count for g in range(count + 1)]
         return [names[bounds[g]:bounds[g + 1]] for g in range(count)]
-    totals, members = [0.0] * count, [[] for _ in range(count)]
-    for i in sorted(range(len(names)), key=lambda i: (-float(costs[names[i]]), i)):
+    index = {name: i for i, name in enumerate(names)}
+    fair = sum(float(costs[name]) for name in names) / count
+    pieces = {i: [i] for i in range(len(names))}          # first member -> members
+    for bunch in together:
+        members = sorted(index[name] for name in bunch if name in index)
+        if len(members) < 2 or len(pieces) - len(members) + 1 < count:
+            continue
+        if sum(float(costs[names[i]]) for i in members) <= fair and all(i in pieces for i in members):
+            for i in members:
+                del pieces[i]
+            pieces[members[0]] = members
+    cost = {first: sum(float(costs[names[i]]) for i in members) for first, members in pieces.items()}
+    totals, groups = [0.0] * count, [[] for _ in range(count)]
+    for first in sorted(pieces, key=lambda first: (-cost[first], first)):
         g = min(range(count), key=lambda g: (totals[g], g))
-        totals[g] += float(costs[names[i]])
-        members[g].append(i)
-    return [tuple(names[i] for i in sorted(m)) for m in members]
+        totals[g] += cost[first]
+        groups[g].extend(pieces[first])
+    return [tuple(names[i] for i in sorted(m)) for m in groups]
 
 
 @dataclass
@@ -103,7 +150,7 @@ class TargetGroups:
 
     @classmethod
     def split(cls, world: MPI.Comm, names: list[str], count: int | None = None,
-              costs: dict | None = None, rebalance: bool = True) -> "TargetGroups":
+              costs: dict | None = None, rebalance: bool = True, together=()) -> "TargetGroups":
         """Split ``world`` into ``count`` groups over the targets ``names`` (collective).
 
         Parameters
@@ -124,6 +171,8 @@ class TargetGroups:
         rebalance : bool
             Let the optimizer move targets between the groups by their measured solver
             work (module docstring); False: the shares stay these.
+        together : sequence of tuples, optional
+            Bunches of targets to place in one group (``same_pose_targets``; ``shares``).
 
         Returns
         -------
@@ -149,14 +198,16 @@ class TargetGroups:
         index = world.rank * count // world.size
         comm = world.Split(color=index, key=world.rank) if count > 1 else world
         across = world.Split(color=comm.rank, key=index) if count > 1 else MPI.COMM_SELF
-        return cls(comm, across, index, count, names, shares(names, count, costs)[index], rebalance=bool(rebalance))
+        return cls(comm, across, index, count, names, shares(names, count, costs, together)[index],
+                   rebalance=bool(rebalance))
 
     @classmethod
     def of_scene(cls, world: MPI.Comm, scene, count: int | None = None, rebalance: bool = True) -> "TargetGroups":
         """``split`` over a scene's targets (its ``targets``: name -> sculpted skin, m), the
-        shares balanced by ``estimated_costs`` from its rest skin (``skin_vertices``)."""
+        shares balanced by ``estimated_costs`` from its rest skin (``skin_vertices``), the
+        targets of one jaw pose together (``same_pose_targets``)."""
         return cls.split(world, list(scene.targets), count, estimated_costs(scene.skin_vertices, scene.targets),
-                         rebalance)
+                         rebalance, same_pose_targets(scene))
 
     @classmethod
     def single(cls, comm: MPI.Comm, names: list[str]) -> "TargetGroups":

@@ -19,6 +19,9 @@ def test_the_command_fits_the_first_targets_on_the_ranks(tmp_path):
     assert two[:4] == ["mpirun", "-x", "-n", "2"] and two[4:] == one[:-1]
     short = bench_rig.optimize_command(tmp_path / "s.toml", ["a"], tmp_path / "out", 1, "mpirun", 3)
     assert short[-4:] == ["--outer-iterations", "3", "--targets", "a"]
+    quick = bench_rig.optimize_command(tmp_path / "s.toml", ["a"], tmp_path / "out", 1, "mpirun", quick=True)
+    assert quick[3:] == ["optimize", str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--quick",
+                         "--targets", "a"]
 
 
 def test_the_summaries_compare_by_their_figures_without_timings():

@@ -17,7 +17,7 @@ from mpi4py import MPI
 
 from fenics_face.errors import InputError, SolverError
 from fenics_face.io.report import summary_dict, table1
-from fenics_face.optimize.target_groups import TargetGroups, estimated_costs, shares
+from fenics_face.optimize.target_groups import TargetGroups, estimated_costs, same_pose_targets, shares
 from fenics_face.pipeline import optimize_face, setup_face
 from fenics_face.scene.analytic_scene import analytic_target, shell_patch
 from fenics_face.scene.scene_file import load_scene
@@ -82,6 +82,37 @@ def test_shares_balance_the_estimated_costs():
     assert shares(names, 2) == [tuple(names[:3]), tuple(names[3:])]
     assert shares(names[:2], 2, {"neutral": 1.0, "jawOpen": 1.0}) == [("neutral",), ("jawOpen",)]
     assert [len(s) for s in shares(names, 3, dict.fromkeys(names, 1.0))] == [2, 2, 2]
+
+
+def test_targets_of_one_jaw_pose_share_a_group_when_it_fits_a_fair_share():
+    """A jaw shape and its corrective (one jaw-only solve, the costliest of a jaw opening)
+    go to one group, placed as one, when their summed estimate is at most the total over
+    the groups; a larger bunch, or one that would leave a group empty, is placed target by
+    target as before."""
+    names = ["neutral", "jawOpen", "jawOpen_mouthClose", "jawLeft", "funnel", "roll", "brow_L", "brow_R"]
+    costs = {"neutral": 1.6, "jawOpen": 8.6, "jawOpen_mouthClose": 6.5, "jawLeft": 2.5, "funnel": 2.4,
+             "roll": 4.7, "brow_L": 2.0, "brow_R": 2.0}
+    jaw = [("jawOpen", "jawOpen_mouthClose")]
+    # 15.1 of 30.3 over 2 groups: together, the other targets in the other group
+    assert shares(names, 2, costs, jaw) == [("jawOpen", "jawOpen_mouthClose"),
+                                            ("neutral", "jawLeft", "funnel", "roll", "brow_L", "brow_R")]
+    apart = shares(names, 2, costs)         # without the bunch the two openings go apart
+    assert [("jawOpen" in share, "jawOpen_mouthClose" in share) for share in apart] == [(True, False), (False, True)]
+    # past a fair share (26.3 / 2 = 13.15 < 15.1): target by target, as without the bunch
+    assert shares(names[:6], 2, costs, jaw) == shares(names[:6], 2, costs)
+    # a bunch that fits but would leave a group with nothing
+    assert shares(["a", "b", "c"], 3, {"a": 1.0, "b": 1.0, "c": 10.0}, [("a", "b")]) == [("c",), ("a",), ("b",)]
+
+
+def test_same_pose_targets_are_the_shipped_scenes_jaw_bunches():
+    """The lips scene's targets at the closed jaw (the teeth as the neutral's) and its two jaw
+    openings (jawOpen with and without mouthClose) share poses; jawLeft has its own; the
+    Table 1 patch has no jaw."""
+    meshes = Path(__file__).resolve().parents[2] / "meshes"
+    assert same_pose_targets(load_scene(meshes / "ict_lips.toml")) == [
+        ("neutral", "mouthFunnel", "mouthRollLower", "mouthLowerDown", "mouthUpperUp"),
+        ("jawOpen", "jawOpen_mouthClose")]
+    assert same_pose_targets(load_scene(meshes / "ict_mouth.toml")) == []
 
 
 def test_estimated_costs_are_the_squared_largest_skin_move():

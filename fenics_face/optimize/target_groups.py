@@ -70,8 +70,8 @@ def same_pose_targets(scene) -> list[tuple]:
     "teeth"``) that move no rest lower-teeth vertex farther apart than SAME_JAW_POSE_M, the
     optimizer's test for one jaw start (``Optimizer._same_jaw_pose``, on the mandible nodes).
     Empty without a jaw or with fitted poses."""
-    jaw, teeth, poses = getattr(scene, "jaw", None), getattr(scene, "teeth", None), getattr(scene, "jaw_poses", None)
-    if jaw is None or jaw.pose != "teeth" or teeth is None or not poses:
+    teeth, poses = scene.teeth, scene.jaw_poses
+    if scene.jaw is None or scene.jaw.pose != "teeth" or teeth is None or not poses:
         return []
     bunches: list[list[str]] = []
     placed = {}
@@ -105,15 +105,16 @@ def shares(names, count: int, costs: dict | None = None, together=()) -> list[tu
     index = {name: i for i, name in enumerate(names)}
     fair = sum(float(costs[name]) for name in names) / count
     pieces = {i: [i] for i in range(len(names))}          # first member -> members
+    cost = {i: float(costs[name]) for i, name in enumerate(names)}
     for bunch in together:
         members = sorted(index[name] for name in bunch if name in index)
         if len(members) < 2 or len(pieces) - len(members) + 1 < count:
             continue
-        if sum(float(costs[names[i]]) for i in members) <= fair and all(i in pieces for i in members):
+        summed = sum(cost[i] for i in members)
+        if summed <= fair and all(i in pieces for i in members):
             for i in members:
-                del pieces[i]
-            pieces[members[0]] = members
-    cost = {first: sum(float(costs[names[i]]) for i in members) for first, members in pieces.items()}
+                del pieces[i], cost[i]
+            pieces[members[0]], cost[members[0]] = members, summed
     totals, groups = [0.0] * count, [[] for _ in range(count)]
     for first in sorted(pieces, key=lambda first: (-cost[first], first)):
         g = min(range(count), key=lambda g: (totals[g], g))
